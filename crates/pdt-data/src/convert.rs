@@ -1,0 +1,347 @@
+//! `convert` (D4RL HDF5 -> a directory of MCAP shards) and `export` (back to D4RL HDF5).
+//! Outputs are written under a temporary name beside the target and renamed when complete,
+//! so a failure at any point leaves nothing behind and an existing output untouched.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use crate::Progress;
+use crate::d4rl::{SourceFile, WriteOptions, read_d4rl, write_d4rl};
+use crate::dataset::{Dataset, content_sha256, metadata_bytes};
+use crate::env::EnvId;
+use crate::error::{DataError, Result};
+use crate::manifest::{FORMAT, FORMAT_VERSION, InfoSpec, MANIFEST, Manifest, ReturnStats, ShardEntry};
+use crate::shard::{ShardHeader, encode_trajectory, split_trajectories, write_shard};
+
+/// Options of [`convert`].
+#[derive(Clone, Debug)]
+pub struct ConvertOptions {
+    pub env: EnvId,
+    /// Replace an existing output.
+    pub force: bool,
+    /// Start a new shard once a shard's messages reach this many bytes (uncompressed).
+    pub shard_bytes: u64,
+}
+
+impl ConvertOptions {
+    pub fn new(env: EnvId) -> Self {
+        ConvertOptions {
+            env,
+            force: false,
+            shard_bytes: 64 << 20,
+        }
+    }
+}
+
+/// What `convert` did, for its summary.
+#[derive(Clone, Debug)]
+pub struct ConvertReport {
+    pub manifest: Manifest,
+    pub source_bytes: u64,
+    pub output_bytes: u64,
+    /// Top-level keys of the source that pdt does not keep.
+    pub ignored_keys: Vec<String>,
+    pub metadata_arrays: usize,
+}
+
+/// Converts a D4RL HDF5 file into a pdt dataset directory at `out`.
+pub fn convert(input: &Path, out: &Path, opts: &ConvertOptions, progress: &dyn Progress) -> Result<ConvertReport> {
+    refuse_existing(out, opts.force)?;
+    progress.stage("reading HDF5", 1);
+    let SourceFile { data, sha256, bytes } = read_d4rl(input)?;
+    progress.advance(1);
+
+    let steps = &data.steps;
+    let spans = split_trajectories(&steps.terminals, &steps.timeouts);
+    progress.stage("encoding trajectories", spans.len() as u64);
+    let messages: Vec<Vec<u8>> = spans
+        .par_iter()
+        .map(|&span| {
+            let mut buf = Vec::new();
+            encode_trajectory(steps, &data.rewards, span, &mut buf);
+            progress.advance(1);
+            buf
+        })
+        .collect();
+    let attachment = metadata_bytes(&data.metadata);
+
+    // Group trajectories into shards of about `shard_bytes`.
+    let mut groups: Vec<std::ops::Range<usize>> = Vec::new();
+    let (mut first, mut acc) = (0, 0u64);
+    for (i, m) in messages.iter().enumerate() {
+        acc += m.len() as u64;
+        if acc >= opts.shard_bytes {
+            groups.push(first..i + 1);
+            first = i + 1;
+            acc = 0;
+        }
+    }
+    if first < messages.len() {
+        groups.push(first..messages.len());
+    }
+
+    let returns: Vec<f64> = spans
+        .iter()
+        .map(|s| data.rewards[s.range()].iter().map(|&r| f64::from(r)).sum())
+        .collect();
+    let (state_mean, state_std) = mean_std(&steps.observations, steps.obs_dim);
+    let source_file = input
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let mut manifest = Manifest {
+        format: FORMAT.into(),
+        format_version: FORMAT_VERSION,
+        env: opts.env,
+        source_file,
+        source_sha256: sha256,
+        content_sha256: content_sha256(&messages, &attachment),
+        obs_dim: steps.obs_dim,
+        act_dim: steps.act_dim,
+        n_trajectories: spans.len(),
+        n_transitions: steps.len(),
+        truncated_trajectories: spans.iter().filter(|s| s.truncated).count(),
+        max_trajectory_length: spans.iter().map(|s| s.len).max().unwrap_or(0),
+        has_next_observations: steps.next_observations.is_some(),
+        infos: steps
+            .infos
+            .iter()
+            .map(|i| InfoSpec {
+                name: i.name.clone(),
+                dtype: i.values.dtype(),
+                shape: i.step_shape.clone(),
+            })
+            .collect(),
+        metadata_keys: data.metadata.keys().cloned().collect(),
+        returns: ReturnStats {
+            min: returns.iter().copied().fold(f64::INFINITY, f64::min),
+            mean: returns.iter().sum::<f64>() / returns.len() as f64,
+            max: returns.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        },
+        reference: opts.env.reference(),
+        state_mean,
+        state_std,
+        trajectory_lengths: spans.iter().map(|s| s.len).collect(),
+        shards: Vec::new(),
+    };
+    manifest.shards = groups
+        .iter()
+        .enumerate()
+        .map(|(i, g)| ShardEntry {
+            file: format!("shard-{i:05}.mcap"),
+            first_trajectory: g.start,
+            n_trajectories: g.len(),
+            n_transitions: spans[g.clone()].iter().map(|s| s.len).sum(),
+            bytes: 0,
+        })
+        .collect();
+
+    let staging = Staging::new(out)?;
+    std::fs::create_dir(&staging.tmp).map_err(|e| DataError::io(&staging.tmp, e))?;
+    progress.stage("writing shards", groups.len() as u64);
+    let dataset_record = dataset_record(&manifest);
+    let sizes: Vec<u64> = manifest
+        .shards
+        .par_iter()
+        .enumerate()
+        .map(|(i, entry)| {
+            let header = ShardHeader {
+                dataset: dataset_record.clone(),
+                shard: BTreeMap::from([
+                    ("shard_index".into(), i.to_string()),
+                    ("first_trajectory".into(), entry.first_trajectory.to_string()),
+                    ("n_trajectories".into(), entry.n_trajectories.to_string()),
+                    ("n_transitions".into(), entry.n_transitions.to_string()),
+                ]),
+                attachment: (i == 0 && !attachment.is_empty()).then(|| attachment.clone()),
+            };
+            let range = entry.first_trajectory..entry.first_trajectory + entry.n_trajectories;
+            let path = staging.tmp.join(&entry.file);
+            let bytes = write_shard(&header, range.start as u64, &messages[range]).map_err(|e| {
+                DataError::Io {
+                    path: path.clone(),
+                    source: std::io::Error::other(e.to_string()),
+                }
+            })?;
+            std::fs::write(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
+            progress.advance(1);
+            Ok(bytes.len() as u64)
+        })
+        .collect::<Result<_>>()?;
+    for (entry, size) in manifest.shards.iter_mut().zip(&sizes) {
+        entry.bytes = *size;
+    }
+    let manifest_path = staging.tmp.join(MANIFEST);
+    std::fs::write(&manifest_path, manifest.to_json()).map_err(|e| DataError::io(&manifest_path, e))?;
+    staging.commit()?;
+
+    Ok(ConvertReport {
+        source_bytes: bytes,
+        output_bytes: sizes.iter().sum(),
+        ignored_keys: data.ignored_keys.clone(),
+        metadata_arrays: crate::values::count_meta_arrays(&data.metadata),
+        manifest,
+    })
+}
+
+/// The `pdt.dataset` metadata record every shard carries.
+fn dataset_record(m: &Manifest) -> BTreeMap<String, String> {
+    let json = |v: &[f32]| serde_json::to_string(v).unwrap_or_default();
+    BTreeMap::from([
+        ("format_version".into(), m.format_version.to_string()),
+        ("env".into(), m.env.to_string()),
+        ("source_file".into(), m.source_file.clone()),
+        ("source_sha256".into(), m.source_sha256.clone()),
+        ("obs_dim".into(), m.obs_dim.to_string()),
+        ("act_dim".into(), m.act_dim.to_string()),
+        ("n_trajectories".into(), m.n_trajectories.to_string()),
+        ("n_transitions".into(), m.n_transitions.to_string()),
+        ("ref_min".into(), m.reference.min.to_string()),
+        ("ref_max".into(), m.reference.max.to_string()),
+        ("state_mean".into(), json(&m.state_mean)),
+        ("state_std".into(), json(&m.state_std)),
+    ])
+}
+
+/// Per-column mean and population std of a `[n, dim]` matrix, accumulated in f64.
+fn mean_std(x: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = (x.len() / dim.max(1)).max(1) as f64;
+    let mut sum = vec![0.0f64; dim];
+    for row in x.chunks_exact(dim) {
+        for (s, &v) in sum.iter_mut().zip(row) {
+            *s += f64::from(v);
+        }
+    }
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    let mut sq = vec![0.0f64; dim];
+    for row in x.chunks_exact(dim) {
+        for ((s, &v), m) in sq.iter_mut().zip(row).zip(&mean) {
+            let d = f64::from(v) - m;
+            *s += d * d;
+        }
+    }
+    (
+        mean.iter().map(|&m| m as f32).collect(),
+        sq.iter().map(|&s| (s / n).sqrt() as f32).collect(),
+    )
+}
+
+/// Options of [`export`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ExportOptions {
+    pub force: bool,
+    pub hdf5: WriteOptions,
+}
+
+/// Writes a pdt dataset back to a D4RL HDF5 file.
+pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progress) -> Result<u64> {
+    refuse_existing(out, opts.force)?;
+    progress.stage("reading dataset", 1);
+    let dataset = Dataset::open(dir)?;
+    progress.advance(1);
+    progress.stage("writing HDF5", 1);
+    let staging = Staging::new(out)?;
+    write_d4rl(&staging.tmp, &dataset.to_d4rl(), opts.hdf5)?;
+    let size = std::fs::metadata(&staging.tmp).map_err(|e| DataError::io(&staging.tmp, e))?.len();
+    staging.commit()?;
+    progress.advance(1);
+    Ok(size)
+}
+
+fn refuse_existing(out: &Path, force: bool) -> Result<()> {
+    if out.exists() && !force {
+        return Err(DataError::OutputExists { path: out.to_path_buf() });
+    }
+    Ok(())
+}
+
+/// A temporary sibling of the output; removed on drop unless committed.
+struct Staging {
+    tmp: PathBuf,
+    target: PathBuf,
+    committed: bool,
+}
+
+impl Staging {
+    fn new(target: &Path) -> Result<Staging> {
+        let name = target
+            .file_name()
+            .ok_or_else(|| DataError::io(target, std::io::Error::other("output path has no file name")))?
+            .to_string_lossy()
+            .into_owned();
+        let parent = match target.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        if !parent.is_dir() {
+            return Err(DataError::io(
+                &parent,
+                std::io::Error::new(std::io::ErrorKind::NotFound, "output directory does not exist"),
+            ));
+        }
+        Ok(Staging {
+            tmp: parent.join(format!(".{name}.pdt-tmp-{}", std::process::id())),
+            target: target.to_path_buf(),
+            committed: false,
+        })
+    }
+
+    /// Moves the finished output into place, replacing an existing one (only reached with
+    /// `--force`, checked before any work).
+    fn commit(mut self) -> Result<()> {
+        let old = self.tmp.with_extension("old");
+        let replacing = self.target.exists();
+        if replacing {
+            std::fs::rename(&self.target, &old).map_err(|e| DataError::io(&self.target, e))?;
+        }
+        if let Err(e) = std::fs::rename(&self.tmp, &self.target) {
+            if replacing {
+                let _ = std::fs::rename(&old, &self.target);
+            }
+            return Err(DataError::io(&self.target, e));
+        }
+        self.committed = true;
+        if replacing {
+            remove_any(&old);
+        }
+        Ok(())
+    }
+}
+
+fn remove_any(path: &Path) {
+    let _ = if path.is_dir() {
+        std::fs::remove_dir_all(path)
+    } else {
+        std::fs::remove_file(path)
+    };
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.committed {
+            remove_any(&self.tmp);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::shard::Span;
+
+    #[test]
+    fn mean_std_is_per_column_and_population() {
+        let x = [1.0, 10.0, 3.0, 10.0];
+        let (m, s) = mean_std(&x, 2);
+        assert_eq!(m, vec![2.0, 10.0]);
+        assert_eq!(s, vec![1.0, 0.0]);
+    }
+
+    #[test]
+    fn spans_are_what_shards_group() {
+        let spans = split_trajectories(&[false, true, false], &[false, false, false]);
+        assert_eq!(spans, vec![Span { start: 0, len: 2, truncated: false }, Span { start: 2, len: 1, truncated: true }]);
+    }
+}

@@ -1,0 +1,624 @@
+//! Reading and writing the D4RL HDF5 layout (SPEC.md §4) through the pure-Rust `hdf5-pure`
+//! crate: `observations`, `actions`, `rewards`, `terminals`, `timeouts`, `next_observations`,
+//! `infos/*` and the `metadata/*` tree.
+//!
+//! Reading validates everything a trainer would otherwise trip over later: required keys,
+//! shapes, equal lengths, and finite values (the first bad index is named).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use hdf5_pure as h5;
+use rayon::prelude::*;
+use sha2::{Digest, Sha256};
+
+use crate::error::{DataError, Result};
+use crate::values::{InfoColumn, MetaArray, MetaNode, Values, each_values};
+
+/// The per-step columns every trajectory has, without rewards. Keeping rewards out of this
+/// struct is what lets [`crate::RewardFreeDataset`] exist without them.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Steps {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// `[n, obs_dim]`, row-major.
+    pub observations: Vec<f32>,
+    /// `[n, act_dim]`.
+    pub actions: Vec<f32>,
+    pub terminals: Vec<bool>,
+    pub timeouts: Vec<bool>,
+    /// `[n, obs_dim]` when the source had them.
+    pub next_observations: Option<Vec<f32>>,
+    pub infos: Vec<InfoColumn>,
+}
+
+impl Steps {
+    /// Number of steps.
+    pub fn len(&self) -> usize {
+        self.terminals.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.terminals.is_empty()
+    }
+}
+
+/// Everything pdt keeps of a D4RL file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct D4rlFile {
+    pub steps: Steps,
+    /// `[n]`.
+    pub rewards: Vec<f32>,
+    /// The `metadata/*` tree, verbatim.
+    pub metadata: BTreeMap<String, MetaNode>,
+    /// Top-level keys pdt does not know and did not keep.
+    pub ignored_keys: Vec<String>,
+}
+
+/// A file read from disk, with the sha256 of its bytes.
+pub struct SourceFile {
+    pub data: D4rlFile,
+    pub sha256: String,
+    pub bytes: u64,
+}
+
+const REQUIRED: [&str; 4] = ["observations", "actions", "rewards", "terminals"];
+const KNOWN: [&str; 6] = [
+    "observations",
+    "actions",
+    "rewards",
+    "terminals",
+    "timeouts",
+    "next_observations",
+];
+
+/// Reads and validates a D4RL HDF5 file.
+pub fn read_d4rl(path: &Path) -> Result<SourceFile> {
+    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
+    if !h5::is_hdf5_bytes(&bytes) {
+        return Err(DataError::NotHdf5 {
+            path: path.to_path_buf(),
+        });
+    }
+    let n_bytes = bytes.len() as u64;
+    // Hash on one core while the other starts parsing; the parse needs its own copy of the
+    // bytes (`from_bytes` takes ownership), which costs less than hashing first.
+    let (sha256, data) = rayon::join(
+        || hex(&Sha256::digest(&bytes)),
+        || {
+            let file = h5::File::from_bytes(bytes.clone()).map_err(|e| h5_err(path, e))?;
+            Reader { path, file: &file }.read()
+        },
+    );
+    Ok(SourceFile {
+        data: data?,
+        sha256,
+        bytes: n_bytes,
+    })
+}
+
+pub(crate) fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn h5_err(path: &Path, e: h5::Error) -> DataError {
+    DataError::Hdf5 {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    }
+}
+
+struct Reader<'a> {
+    path: &'a Path,
+    file: &'a h5::File,
+}
+
+/// A float matrix read from a dataset: `[rows, cols]`.
+struct Matrix {
+    data: Vec<f32>,
+    cols: usize,
+}
+
+impl Reader<'_> {
+    fn err(&self, e: h5::Error) -> DataError {
+        h5_err(self.path, e)
+    }
+
+    fn read(&self) -> Result<D4rlFile> {
+        let root = self.file.root();
+        let datasets = root.datasets().map_err(|e| self.err(e))?;
+        let groups = root.groups().map_err(|e| self.err(e))?;
+        for key in REQUIRED {
+            if !datasets.iter().any(|d| d == key) {
+                return Err(DataError::MissingKey {
+                    path: self.path.to_path_buf(),
+                    key: key.to_string(),
+                });
+            }
+        }
+        let has = |k: &str| datasets.iter().any(|d| d == k);
+
+        let obs_shape = self.shape("observations")?;
+        if obs_shape.len() != 2 {
+            return Err(self.shape_err("observations", obs_shape, "[N, obs_dim]"));
+        }
+        let n = obs_shape[0];
+        if n == 0 {
+            return Err(DataError::Empty {
+                path: self.path.to_path_buf(),
+            });
+        }
+
+        // The big arrays are independent: read them on all cores.
+        let (obs, (next_obs, (actions, (rewards, (terminals, timeouts))))) = rayon::join(
+            || self.matrix("observations", n, true),
+            || {
+                rayon::join(
+                    || {
+                        has("next_observations")
+                            .then(|| self.matrix("next_observations", n, true))
+                            .transpose()
+                    },
+                    || {
+                        rayon::join(
+                            || self.matrix("actions", n, true),
+                            || {
+                                rayon::join(
+                                    || self.matrix("rewards", n, false),
+                                    || {
+                                        rayon::join(
+                                            || self.flags("terminals", n),
+                                            || {
+                                                if has("timeouts") {
+                                                    self.flags("timeouts", n)
+                                                } else {
+                                                    Ok(vec![false; n as usize])
+                                                }
+                                            },
+                                        )
+                                    },
+                                )
+                            },
+                        )
+                    },
+                )
+            },
+        );
+        let obs = obs?;
+        let next_obs = next_obs?;
+        if let Some(next) = &next_obs
+            && next.cols != obs.cols
+        {
+            return Err(self.shape_err(
+                "next_observations",
+                vec![n, next.cols as u64],
+                &format!("[{n}, {}] like observations", obs.cols),
+            ));
+        }
+        let actions = actions?;
+
+        let infos = if groups.iter().any(|g| g == "infos") {
+            self.infos(n)?
+        } else {
+            Vec::new()
+        };
+        let metadata = if groups.iter().any(|g| g == "metadata") {
+            let group = self.file.group("metadata").map_err(|e| self.err(e))?;
+            self.meta_group(&group, "metadata")?
+        } else {
+            BTreeMap::new()
+        };
+        let mut ignored_keys: Vec<String> = datasets
+            .iter()
+            .filter(|d| !KNOWN.contains(&d.as_str()))
+            .cloned()
+            .chain(
+                groups
+                    .iter()
+                    .filter(|g| *g != "infos" && *g != "metadata")
+                    .map(|g| format!("{g}/")),
+            )
+            .collect();
+        ignored_keys.sort();
+
+        Ok(D4rlFile {
+            steps: Steps {
+                obs_dim: obs.cols,
+                act_dim: actions.cols,
+                observations: obs.data,
+                actions: actions.data,
+                terminals: terminals?,
+                timeouts: timeouts?,
+                next_observations: next_obs.map(|m| m.data),
+                infos,
+            },
+            rewards: rewards?.data,
+            metadata,
+            ignored_keys,
+        })
+    }
+
+    fn shape_err(&self, key: &str, shape: Vec<u64>, expected: &str) -> DataError {
+        DataError::Shape {
+            path: self.path.to_path_buf(),
+            key: key.to_string(),
+            shape,
+            expected: expected.to_string(),
+        }
+    }
+
+    fn dataset(&self, key: &str) -> Result<h5::Dataset> {
+        self.file.dataset(key).map_err(|e| self.err(e))
+    }
+
+    fn shape(&self, key: &str) -> Result<Vec<u64>> {
+        self.dataset(key)?.shape().map_err(|e| self.err(e))
+    }
+
+    /// Checks that `key` has `n` rows; returns its shape.
+    fn rows(&self, key: &str, n: u64) -> Result<Vec<u64>> {
+        let shape = self.shape(key)?;
+        match shape.first() {
+            None => Err(self.shape_err(key, shape, &format!("[{n}, ...]"))),
+            Some(&rows) if rows != n => Err(DataError::LengthMismatch {
+                path: self.path.to_path_buf(),
+                key: key.to_string(),
+                len: rows,
+                expected: n,
+            }),
+            Some(_) => Ok(shape),
+        }
+    }
+
+    /// A float array of `n` rows, stored as f32. `matrix` = the key must be 2-D (observations,
+    /// actions); otherwise `[n]` or `[n, 1]` (rewards).
+    fn matrix(&self, key: &str, n: u64, matrix: bool) -> Result<Matrix> {
+        let shape = self.rows(key, n)?;
+        let cols = match (matrix, shape.as_slice()) {
+            (true, [_, c]) => *c as usize,
+            (false, [_]) | (false, [_, 1]) => 1,
+            (true, _) => return Err(self.shape_err(key, shape, &format!("[{n}, dim]"))),
+            (false, _) => return Err(self.shape_err(key, shape, &format!("[{n}]"))),
+        };
+        let values = self.values(key, &self.dataset(key)?)?;
+        let data = self.to_f32(key, values, &shape)?;
+        Ok(Matrix { data, cols })
+    }
+
+    /// Floats of either width as f32, refusing NaN, infinities and f64 values that do not
+    /// fit in f32.
+    fn to_f32(&self, key: &str, values: Values, shape: &[u64]) -> Result<Vec<f32>> {
+        let data = match values {
+            Values::F32(v) => v,
+            Values::F64(v) => {
+                check_finite(self.path, key, shape, v.iter().map(|x| x.is_finite()), |i| {
+                    non_finite_name(v[i])
+                })?;
+                let out: Vec<f32> = v.iter().map(|&x| x as f32).collect();
+                check_finite(self.path, key, shape, out.iter().map(|x| x.is_finite()), |_| {
+                    "outside the float32 range".into()
+                })?;
+                return Ok(out);
+            }
+            other => {
+                return Err(DataError::UnsupportedType {
+                    path: self.path.to_path_buf(),
+                    key: key.to_string(),
+                    dtype: format!("{} (expected a float type)", other.dtype().name()),
+                });
+            }
+        };
+        check_finite(self.path, key, shape, data.iter().map(|x| x.is_finite()), |i| {
+            non_finite_name(f64::from(data[i]))
+        })?;
+        Ok(data)
+    }
+
+    /// A flag array (`terminals`, `timeouts`): bool, integer or float, `[n]` or `[n, 1]`.
+    fn flags(&self, key: &str, n: u64) -> Result<Vec<bool>> {
+        let shape = self.rows(key, n)?;
+        if !matches!(shape.as_slice(), [_] | [_, 1]) {
+            return Err(self.shape_err(key, shape, &format!("[{n}]")));
+        }
+        let values = self.values(key, &self.dataset(key)?)?;
+        if let Values::Str(_) = values {
+            return Err(DataError::UnsupportedType {
+                path: self.path.to_path_buf(),
+                key: key.to_string(),
+                dtype: "str (expected bool)".into(),
+            });
+        }
+        let flags = each_values!(&values, v => v.iter().map(|x| *x != zero_of(x)).collect());
+        Ok(flags)
+    }
+
+    /// Reads a dataset with its own element type.
+    fn values(&self, key: &str, ds: &h5::Dataset) -> Result<Values> {
+        let dtype = ds.dtype().map_err(|e| self.err(e))?;
+        let e = |e| self.err(e);
+        Ok(match dtype {
+            h5::DType::F32 => Values::F32(ds.read_f32().map_err(e)?),
+            h5::DType::F64 => Values::F64(ds.read_f64().map_err(e)?),
+            h5::DType::I8 => Values::I8(ds.read_i8().map_err(e)?),
+            h5::DType::I16 => Values::I16(ds.read_i16().map_err(e)?),
+            h5::DType::I32 => Values::I32(ds.read_i32().map_err(e)?),
+            h5::DType::I64 => Values::I64(ds.read_i64().map_err(e)?),
+            h5::DType::U8 => Values::U8(ds.read_u8().map_err(e)?),
+            h5::DType::U16 => Values::U16(ds.read_u16().map_err(e)?),
+            h5::DType::U32 => Values::U32(ds.read_u32().map_err(e)?),
+            h5::DType::U64 => Values::U64(ds.read_u64().map_err(e)?),
+            h5::DType::Enum(names) if is_bool_enum(&names) => {
+                Values::Bool(ds.read_u8().map_err(e)?.into_iter().map(|b| b != 0).collect())
+            }
+            h5::DType::String | h5::DType::VariableLengthString => {
+                Values::Str(ds.read_string().map_err(e)?)
+            }
+            other => {
+                return Err(DataError::UnsupportedType {
+                    path: self.path.to_path_buf(),
+                    key: key.to_string(),
+                    dtype: other.to_string(),
+                });
+            }
+        })
+    }
+
+    fn infos(&self, n: u64) -> Result<Vec<InfoColumn>> {
+        let group = self.file.group("infos").map_err(|e| self.err(e))?;
+        let mut names = group.datasets().map_err(|e| self.err(e))?;
+        names.sort();
+        names
+            .par_iter()
+            .map(|name| {
+                let key = format!("infos/{name}");
+                let shape = self.rows(&key, n)?;
+                let values = self.values(&key, &self.dataset(&key)?)?;
+                let values = match values {
+                    Values::F32(_) | Values::F64(_) => Values::F32(self.to_f32(&key, values, &shape)?),
+                    Values::Str(_) => {
+                        return Err(DataError::UnsupportedType {
+                            path: self.path.to_path_buf(),
+                            key,
+                            dtype: "str (per-step infos must be numbers)".into(),
+                        });
+                    }
+                    v => v,
+                };
+                Ok(InfoColumn {
+                    name: name.clone(),
+                    step_shape: shape[1..].iter().map(|&d| d as u32).collect(),
+                    values,
+                })
+            })
+            .collect()
+    }
+
+    fn meta_group(&self, group: &h5::Group, prefix: &str) -> Result<BTreeMap<String, MetaNode>> {
+        let mut tree = BTreeMap::new();
+        for (name, ds) in group.iter_datasets().map_err(|e| self.err(e))? {
+            let key = format!("{prefix}/{name}");
+            let shape = ds.shape().map_err(|e| self.err(e))?;
+            let values = self.values(&key, &ds)?;
+            match &values {
+                Values::F32(v) => check_finite(self.path, &key, &shape, v.iter().map(|x| x.is_finite()), |i| {
+                    non_finite_name(f64::from(v[i]))
+                })?,
+                Values::F64(v) => check_finite(self.path, &key, &shape, v.iter().map(|x| x.is_finite()), |i| {
+                    non_finite_name(v[i])
+                })?,
+                _ => {}
+            }
+            tree.insert(name, MetaNode::Array(MetaArray { shape, values }));
+        }
+        for (name, sub) in group.iter_groups().map_err(|e| self.err(e))? {
+            let key = format!("{prefix}/{name}");
+            tree.insert(name, MetaNode::Group(self.meta_group(&sub, &key)?));
+        }
+        Ok(tree)
+    }
+}
+
+/// The zero of an element's type (a helper so `each_values!` can compare any element).
+fn zero_of<T: Default>(_: &T) -> T {
+    T::default()
+}
+
+fn is_bool_enum(names: &[String]) -> bool {
+    names.len() == 2 && names.iter().any(|n| n == "FALSE") && names.iter().any(|n| n == "TRUE")
+}
+
+fn non_finite_name(x: f64) -> String {
+    if x.is_nan() {
+        "NaN".into()
+    } else if x > 0.0 {
+        "inf".into()
+    } else {
+        "-inf".into()
+    }
+}
+
+/// Fails on the first `false` in `ok`, naming the key and the multi-index of that element.
+fn check_finite(
+    path: &Path,
+    key: &str,
+    shape: &[u64],
+    mut ok: impl Iterator<Item = bool>,
+    what: impl FnOnce(usize) -> String,
+) -> Result<()> {
+    match ok.position(|fine| !fine) {
+        None => Ok(()),
+        Some(flat) => Err(DataError::NonFinite {
+            path: path.to_path_buf(),
+            key: key.to_string(),
+            index: format_index(flat as u64, shape),
+            what: what(flat),
+        }),
+    }
+}
+
+/// `[17]`, `[17, 3]`: the multi-index of a flat element index in a row-major array. A
+/// `[n, 1]` array is indexed as if it were `[n]`, as D4RL users think of `rewards`.
+fn format_index(flat: u64, shape: &[u64]) -> String {
+    let dims: Vec<u64> = match shape {
+        [n, 1] => vec![*n],
+        [] => vec![1],
+        s => s.to_vec(),
+    };
+    let mut rest = flat;
+    let mut index = vec![0u64; dims.len()];
+    for (i, &d) in dims.iter().enumerate().rev() {
+        let d = d.max(1);
+        index[i] = rest % d;
+        rest /= d;
+    }
+    let parts: Vec<String> = index.iter().map(|i| i.to_string()).collect();
+    format!("[{}]", parts.join(", "))
+}
+
+/// How `write_d4rl` stores the big arrays.
+#[derive(Clone, Copy, Debug)]
+pub struct WriteOptions {
+    /// gzip level 1-9, or 0 for uncompressed contiguous storage.
+    pub gzip: u32,
+}
+
+impl Default for WriteOptions {
+    fn default() -> Self {
+        WriteOptions { gzip: 1 }
+    }
+}
+
+/// Writes `data` in the D4RL layout to `path` (which should be a temporary name; the caller
+/// renames it when complete).
+pub fn write_d4rl(path: &Path, data: &D4rlFile, opts: WriteOptions) -> Result<()> {
+    let n = data.steps.len() as u64;
+    let s = &data.steps;
+    let mut fb = h5::FileBuilder::new();
+    let bool_type = bool_enum_type().map_err(|detail| write_err(path, detail))?;
+
+    let chunk_rows = n.clamp(1, 10_000);
+    let put_f32 = |fb: &mut h5::FileBuilder, name: &str, v: &[f32], cols: usize| {
+        let shape: Vec<u64> = if cols == 0 { vec![n] } else { vec![n, cols as u64] };
+        let ds = fb.create_dataset(name);
+        ds.with_f32_data(v).with_shape(&shape);
+        compress(ds, &shape, chunk_rows, opts);
+    };
+    put_f32(&mut fb, "observations", &s.observations, s.obs_dim);
+    put_f32(&mut fb, "actions", &s.actions, s.act_dim);
+    put_f32(&mut fb, "rewards", &data.rewards, 0);
+    if let Some(next) = &s.next_observations {
+        put_f32(&mut fb, "next_observations", next, s.obs_dim);
+    }
+    for (name, flags) in [("terminals", &s.terminals), ("timeouts", &s.timeouts)] {
+        let bytes: Vec<u8> = flags.iter().map(|&b| u8::from(b)).collect();
+        let ds = fb.create_dataset(name);
+        ds.with_enum_u8_data(bool_type.clone(), &bytes).with_shape(&[n]);
+        compress(ds, &[n], chunk_rows, opts);
+    }
+
+    if !s.infos.is_empty() {
+        let mut group = fb.create_group("infos");
+        for info in &s.infos {
+            let mut shape = vec![n];
+            shape.extend(info.step_shape.iter().map(|&d| u64::from(d)));
+            let ds = group.create_dataset(&info.name);
+            put_values(ds, &info.values, &bool_type).map_err(|d| write_err(path, d))?;
+            ds.with_shape(&shape);
+            compress(ds, &shape, chunk_rows, opts);
+        }
+        fb.add_group(group.finish());
+    }
+    if !data.metadata.is_empty() {
+        let mut group = fb.create_group("metadata");
+        write_meta(&mut group, &data.metadata, &bool_type).map_err(|d| write_err(path, d))?;
+        fb.add_group(group.finish());
+    }
+    fb.write(path).map_err(|e| write_err(path, e.to_string()))
+}
+
+fn write_err(path: &Path, detail: String) -> DataError {
+    DataError::Hdf5Write {
+        path: PathBuf::from(path),
+        detail,
+    }
+}
+
+/// h5py's bool: an enum over int8 with FALSE = 0 and TRUE = 1.
+fn bool_enum_type() -> std::result::Result<h5::Datatype, String> {
+    h5::EnumTypeBuilder::with_base(h5::make_i8_type())
+        .value("FALSE", 0)
+        .value("TRUE", 1)
+        .build()
+        .map_err(|e| e.to_string())
+}
+
+fn compress(ds: &mut h5::DatasetBuilder, shape: &[u64], chunk_rows: u64, opts: WriteOptions) {
+    if opts.gzip > 0 && shape.first().is_some_and(|&n| n > 0) {
+        let mut chunk = shape.to_vec();
+        chunk[0] = chunk_rows.min(shape[0]);
+        ds.with_chunks(&chunk).with_deflate(opts.gzip);
+    }
+}
+
+fn put_values(
+    ds: &mut h5::DatasetBuilder,
+    values: &Values,
+    bool_type: &h5::Datatype,
+) -> std::result::Result<(), String> {
+    match values {
+        Values::F32(v) => ds.with_f32_data(v),
+        Values::F64(v) => ds.with_f64_data(v),
+        Values::I8(v) => ds.with_i8_data(v),
+        Values::I16(v) => ds.with_i16_data(v),
+        Values::I32(v) => ds.with_i32_data(v),
+        Values::I64(v) => ds.with_i64_data(v),
+        Values::U8(v) => ds.with_u8_data(v),
+        Values::U16(v) => ds.with_u16_data(v),
+        Values::U32(v) => ds.with_u32_data(v),
+        Values::U64(v) => ds.with_u64_data(v),
+        Values::Bool(v) => {
+            let bytes: Vec<u8> = v.iter().map(|&b| u8::from(b)).collect();
+            ds.with_enum_u8_data(bool_type.clone(), &bytes)
+        }
+        Values::Str(v) => {
+            let refs: Vec<&str> = v.iter().map(String::as_str).collect();
+            ds.with_vlen_strings(&refs)
+        }
+    };
+    Ok(())
+}
+
+fn write_meta(
+    group: &mut h5::GroupBuilder,
+    tree: &BTreeMap<String, MetaNode>,
+    bool_type: &h5::Datatype,
+) -> std::result::Result<(), String> {
+    for (name, node) in tree {
+        match node {
+            MetaNode::Array(arr) => {
+                let ds = group.create_dataset(name);
+                put_values(ds, &arr.values, bool_type)?;
+                ds.with_shape(&arr.shape);
+            }
+            MetaNode::Group(sub) => {
+                let mut child = group.create_group(name);
+                write_meta(&mut child, sub, bool_type)?;
+                group.add_group(child.finish());
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn indexes_name_rows_and_columns() {
+        assert_eq!(format_index(17, &[100]), "[17]");
+        assert_eq!(format_index(17, &[100, 1]), "[17]");
+        assert_eq!(format_index(2 * 11 + 5, &[100, 11]), "[2, 5]");
+        assert_eq!(format_index(7, &[4, 2, 2]), "[1, 1, 1]");
+    }
+}

@@ -1,0 +1,89 @@
+//! The one error type of pdt-data. Every variant renders as one line that says what went wrong
+//! and where (file, key, index), because that line is all a user sees at the CLI edge.
+
+use std::path::PathBuf;
+
+/// Result alias for this crate.
+pub type Result<T, E = DataError> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    #[error("{}: not an HDF5 file", path.display())]
+    NotHdf5 { path: PathBuf },
+
+    #[error("{}: cannot read HDF5 ({detail}); the file may be truncated or corrupt", path.display())]
+    Hdf5 { path: PathBuf, detail: String },
+
+    #[error("{}: missing required key '{key}'", path.display())]
+    MissingKey { path: PathBuf, key: String },
+
+    #[error("{}: '{key}' has shape {shape:?}, expected {expected}", path.display())]
+    Shape {
+        path: PathBuf,
+        key: String,
+        shape: Vec<u64>,
+        expected: String,
+    },
+
+    #[error("{}: '{key}' has {len} rows but 'observations' has {expected}", path.display())]
+    LengthMismatch {
+        path: PathBuf,
+        key: String,
+        len: u64,
+        expected: u64,
+    },
+
+    #[error("{}: {key}{index} is {what}", path.display())]
+    NonFinite {
+        path: PathBuf,
+        key: String,
+        /// `[17]` or `[17, 3]`.
+        index: String,
+        /// `NaN`, `inf`, `-inf`, or `outside the float32 range`.
+        what: String,
+    },
+
+    #[error("{}: '{key}' has unsupported type {dtype}", path.display())]
+    UnsupportedType {
+        path: PathBuf,
+        key: String,
+        dtype: String,
+    },
+
+    #[error("{}: the file holds no transitions", path.display())]
+    Empty { path: PathBuf },
+
+    #[error("{} already exists (pass --force to replace it)", path.display())]
+    OutputExists { path: PathBuf },
+
+    #[error("{}: not a pdt dataset ({detail})", path.display())]
+    NotADataset { path: PathBuf, detail: String },
+
+    #[error("{}: corrupt shard ({detail})", path.display())]
+    CorruptShard { path: PathBuf, detail: String },
+
+    #[error("asked for {requested} labelled trajectories but the dataset has {available}")]
+    SubsetTooLarge { requested: usize, available: usize },
+
+    #[error("invalid subset '{0}': expected a positive number of trajectories or 'all'")]
+    BadSubset(String),
+
+    #[error("{}: cannot write HDF5 ({detail})", path.display())]
+    Hdf5Write { path: PathBuf, detail: String },
+}
+
+impl DataError {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        DataError::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

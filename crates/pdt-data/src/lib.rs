@@ -1,0 +1,49 @@
+//! # pdt-data
+//!
+//! D4RL datasets for pdt: read a D4RL HDF5 file (pure Rust, `hdf5-pure`), split it into
+//! trajectories, store them as MCAP shards (docs/FORMAT.md), and load them back for training
+//! and evaluation.
+//!
+//! ```no_run
+//! use pdt_data::{Dataset, EnvId, ConvertOptions, Subset, convert};
+//! # fn main() -> Result<(), pdt_data::DataError> {
+//! convert("hopper-medium-replay-v2.hdf5".as_ref(), "hopper-mr".as_ref(),
+//!         &ConvertOptions::new(EnvId::Hopper), &())?;
+//! let data = Dataset::open("hopper-mr")?;
+//! let labelled = data.labelled(Subset::Count(10), 0)?;   // fine-tuning's 10 trajectories
+//! let rtg = labelled.get(0).unwrap().returns_to_go();
+//! let pool = data.into_reward_free();                     // pre-training sees no rewards
+//! # Ok(()) }
+//! ```
+//!
+//! The data flows one way: nothing here knows about models or environments.
+
+mod convert;
+mod d4rl;
+mod dataset;
+mod env;
+mod error;
+mod manifest;
+mod shard;
+mod values;
+
+pub use convert::{ConvertOptions, ConvertReport, ExportOptions, convert, export};
+pub use d4rl::{D4rlFile, SourceFile, Steps, WriteOptions, read_d4rl, write_d4rl};
+pub use dataset::{
+    Dataset, LabelledSubset, RewardFreeDataset, RewardFreeInfo, StateActions, Subset, Trajectory,
+};
+pub use env::{EnvId, ReferenceScores, UnknownEnv};
+pub use error::{DataError, Result};
+pub use manifest::{InfoSpec, MANIFEST, Manifest, ReturnStats, ShardEntry};
+pub use shard::{ENCODING, METADATA_ATTACHMENT, Span, TOPIC, split_trajectories};
+pub use values::{DType, InfoColumn, MetaArray, MetaNode, Values};
+
+/// Progress reports from long operations; the CLI draws them as bars. `()` reports nothing.
+pub trait Progress: Sync {
+    /// A new stage of `total` units begins.
+    fn stage(&self, _name: &str, _total: u64) {}
+    /// `n` more units of the current stage are done.
+    fn advance(&self, _n: u64) {}
+}
+
+impl Progress for () {}

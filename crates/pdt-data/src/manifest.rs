@@ -1,0 +1,113 @@
+//! `manifest.json`: what a converted dataset holds, readable without opening a shard.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::env::{EnvId, ReferenceScores};
+use crate::error::{DataError, Result};
+use crate::values::DType;
+
+/// The file name of the manifest inside a dataset directory.
+pub const MANIFEST: &str = "manifest.json";
+/// The value of `format` in every manifest.
+pub const FORMAT: &str = "pdt-dataset";
+/// The version of the layout in docs/FORMAT.md this crate writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    pub env: EnvId,
+    /// File name of the HDF5 file this was converted from.
+    pub source_file: String,
+    /// sha256 of that file's bytes.
+    pub source_sha256: String,
+    /// sha256 of every trajectory message in order, then the metadata attachment: the data's
+    /// identity, independent of the file it came from.
+    pub content_sha256: String,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub n_trajectories: usize,
+    pub n_transitions: usize,
+    pub truncated_trajectories: usize,
+    pub max_trajectory_length: usize,
+    pub has_next_observations: bool,
+    pub infos: Vec<InfoSpec>,
+    /// Names of the top-level `metadata/*` entries.
+    pub metadata_keys: Vec<String>,
+    #[serde(rename = "return")]
+    pub returns: ReturnStats,
+    pub reference: ReferenceScores,
+    pub state_mean: Vec<f32>,
+    /// Population std (ddof = 0), no epsilon.
+    pub state_std: Vec<f32>,
+    pub trajectory_lengths: Vec<usize>,
+    pub shards: Vec<ShardEntry>,
+}
+
+/// Undiscounted trajectory returns over the whole dataset.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReturnStats {
+    pub min: f64,
+    pub mean: f64,
+    pub max: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InfoSpec {
+    pub name: String,
+    pub dtype: DType,
+    pub shape: Vec<u32>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShardEntry {
+    pub file: String,
+    pub first_trajectory: usize,
+    pub n_trajectories: usize,
+    pub n_transitions: usize,
+    pub bytes: u64,
+}
+
+impl Manifest {
+    /// Reads `DIR/manifest.json`, refusing other formats and newer versions.
+    pub fn read(dir: &Path) -> Result<Manifest> {
+        let path = dir.join(MANIFEST);
+        let not = |detail: String| DataError::NotADataset {
+            path: dir.to_path_buf(),
+            detail,
+        };
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err(if dir.is_dir() {
+                    not(format!("no {MANIFEST}; convert a D4RL file with `pdt convert` first"))
+                } else if dir.exists() {
+                    not("not a directory".into())
+                } else {
+                    DataError::io(dir, e)
+                });
+            }
+            Err(e) => return Err(DataError::io(path, e)),
+        };
+        let m: Manifest =
+            serde_json::from_str(&text).map_err(|e| not(format!("{MANIFEST}: {e}")))?;
+        if m.format != FORMAT {
+            return Err(not(format!("{MANIFEST} has format '{}'", m.format)));
+        }
+        if m.format_version != FORMAT_VERSION {
+            return Err(not(format!(
+                "format version {} (this pdt reads version {FORMAT_VERSION})",
+                m.format_version
+            )));
+        }
+        Ok(m)
+    }
+
+    pub fn to_json(&self) -> String {
+        // Serializing plain data cannot fail.
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+}
