@@ -1,1 +1,79 @@
-fn main() {}
+//! `pdt`: semi-supervised offline RL with Pre-trained Decision Transformers.
+//!
+//! A thin shell over the crates: it parses flags, draws progress bars on stderr, prints
+//! summaries (or `--json`) on stdout, and turns every error into one line and a non-zero exit.
+
+mod data_cmds;
+mod progress;
+
+use std::io::Write;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Pre-trained Decision Transformers: pre-train on reward-free logs, fine-tune on a few
+/// reward-labelled trajectories, evaluate in MuJoCo.
+#[derive(Parser, Debug)]
+#[command(name = "pdt", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Convert a D4RL HDF5 file into a pdt dataset directory (MCAP shards + manifest.json).
+    Convert(data_cmds::ConvertArgs),
+    /// Show what a converted dataset holds.
+    Inspect(data_cmds::InspectArgs),
+    /// Write a converted dataset back to a D4RL HDF5 file, for any other D4RL tool.
+    Export(data_cmds::ExportArgs),
+}
+
+fn main() -> ExitCode {
+    // A bug must still end in one line, not a backtrace dump.
+    std::panic::set_hook(Box::new(|info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        let _ = writeln!(std::io::stderr(), "error: internal error{at}: {msg} (please report this)");
+    }));
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Convert(args) => data_cmds::convert(args),
+        Command::Inspect(args) => data_cmds::inspect(args),
+        Command::Export(args) => data_cmds::export(args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        // `pdt inspect | head`: the reader went away; that is not an error.
+        Err(e) if is_broken_pipe(&e) => ExitCode::SUCCESS,
+        Err(e) => {
+            let line = format!("{e:#}").replace('\n', " ");
+            let _ = writeln!(std::io::stderr(), "error: {line}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+/// Prints to stdout, surfacing a closed pipe as an error `main` recognises.
+pub(crate) fn out(text: &str) -> anyhow::Result<()> {
+    let mut stdout = std::io::stdout().lock();
+    stdout.write_all(text.as_bytes())?;
+    if !text.ends_with('\n') {
+        stdout.write_all(b"\n")?;
+    }
+    stdout.flush()?;
+    Ok(())
+}

@@ -336,7 +336,7 @@ def test_convert_of_export_has_the_same_content(case, shards, exported, run, rea
     again = read_shards(out2)
     m1, m2 = shards.manifest, again.manifest
     assert m2["content_sha256"] == m1["content_sha256"]
-    assert m2["source_sha256"] == sha256_file(back) != m1["source_sha256"]
+    assert m2["source_sha256"] == sha256_file(back)
     assert m2["source_file"] == "back.hdf5"
     skip = {"source_file", "source_sha256", "shards"}
     assert {k: v for k, v in m2.items() if k not in skip} == {

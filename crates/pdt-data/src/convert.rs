@@ -160,10 +160,7 @@ pub fn convert(input: &Path, out: &Path, opts: &ConvertOptions, progress: &dyn P
             let range = entry.first_trajectory..entry.first_trajectory + entry.n_trajectories;
             let path = staging.tmp.join(&entry.file);
             let bytes = write_shard(&header, range.start as u64, &messages[range]).map_err(|e| {
-                DataError::Io {
-                    path: path.clone(),
-                    source: std::io::Error::other(e.to_string()),
-                }
+                DataError::io(&path, std::io::Error::other(e.to_string()))
             })?;
             std::fs::write(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
             progress.advance(1);

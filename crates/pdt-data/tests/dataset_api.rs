@@ -1,0 +1,180 @@
+//! The Dataset API end to end: a D4RL-layout file written with `write_d4rl`, converted, and
+//! loaded back (h5py-written fixtures are covered by tests/py).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use pdt_data::{
+    ConvertOptions, D4rlFile, DataError, Dataset, EnvId, InfoColumn, MetaArray, MetaNode,
+    RewardFreeDataset, Steps, Subset, Values, WriteOptions, convert, write_d4rl,
+};
+
+/// 60 trajectories of 5..=40 steps, obs 4, act 2; the last one runs off the end.
+fn fixture(seed: u32) -> D4rlFile {
+    let lens: Vec<usize> = (0..60).map(|i| 5 + (i * 7 + seed as usize) % 36).collect();
+    let n: usize = lens.iter().sum();
+    let mut terminals = vec![false; n];
+    let mut timeouts = vec![false; n];
+    let mut end = 0;
+    for (i, len) in lens.iter().enumerate() {
+        end += len;
+        if i + 1 < lens.len() {
+            if i % 3 == 0 {
+                terminals[end - 1] = true;
+            } else {
+                timeouts[end - 1] = true;
+            }
+        }
+    }
+    let wave = |i: usize, k: f32| ((i as f32 * 0.37 + k + seed as f32).sin() * 3.0).round() / 4.0;
+    D4rlFile {
+        steps: Steps {
+            obs_dim: 4,
+            act_dim: 2,
+            observations: (0..n * 4).map(|i| wave(i, 0.0)).collect(),
+            actions: (0..n * 2).map(|i| wave(i, 1.0).clamp(-1.0, 1.0)).collect(),
+            terminals,
+            timeouts,
+            next_observations: None,
+            infos: vec![InfoColumn {
+                name: "qpos".into(),
+                step_shape: vec![2],
+                values: Values::F32((0..n * 2).map(|i| wave(i, 2.0)).collect()),
+            }],
+        },
+        rewards: (0..n).map(|i| wave(i, 3.0) + 1.0).collect(),
+        metadata: BTreeMap::from([(
+            "algorithm".to_string(),
+            MetaNode::Array(MetaArray {
+                shape: vec![],
+                values: Values::Str(vec!["ARS".into()]),
+            }),
+        )]),
+        ignored_keys: vec![],
+    }
+}
+
+fn converted(dir: &Path, name: &str, data: &D4rlFile, shard_bytes: u64) -> std::path::PathBuf {
+    let h5 = dir.join(format!("{name}.hdf5"));
+    write_d4rl(&h5, data, WriteOptions { gzip: 1 }).unwrap();
+    let out = dir.join(name);
+    let opts = ConvertOptions {
+        shard_bytes,
+        ..ConvertOptions::new(EnvId::Hopper)
+    };
+    convert(&h5, &out, &opts, &()).unwrap();
+    out
+}
+
+#[test]
+fn trajectories_come_back_in_order_across_shards() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = fixture(0);
+    // Small shards, so the dataset spans several files.
+    let dir = converted(tmp.path(), "many-shards", &src, 2_000);
+    let data = Dataset::open(&dir).unwrap();
+    assert!(data.manifest().shards.len() > 3, "{:?}", data.manifest().shards.len());
+    assert_eq!(data.len(), 60);
+    assert_eq!(data.steps().observations, src.steps.observations);
+    assert_eq!(data.steps().infos, src.steps.infos);
+    assert!(data.get(59).unwrap().steps.truncated);
+    assert!(!data.get(58).unwrap().steps.truncated);
+    assert!(data.get(60).is_none());
+    let total: f64 = data.iter().map(|t| t.total_return()).sum();
+    let want: f64 = src.rewards.iter().map(|&r| f64::from(r)).sum();
+    assert!((total - want).abs() < 1e-6);
+    assert_eq!(data.content_sha256(), data.manifest().content_sha256);
+}
+
+#[test]
+fn random_access_returns_the_trajectory_at_its_offset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = fixture(1);
+    let data = Dataset::open(converted(tmp.path(), "ra", &src, 3_000)).unwrap();
+    let mut start = 0;
+    let starts: Vec<usize> = data
+        .manifest()
+        .trajectory_lengths
+        .iter()
+        .map(|len| {
+            start += len;
+            start - len
+        })
+        .collect();
+    // Out of order on purpose: access must not depend on iteration.
+    for k in (0..data.len()).rev().step_by(3) {
+        let t = data.get(k).unwrap();
+        let (s, n) = (starts[k], t.len());
+        assert_eq!(t.steps.index, k);
+        assert_eq!(t.steps.observations, &src.steps.observations[s * 4..(s + n) * 4]);
+        assert_eq!(t.steps.action(n - 1), &src.steps.actions[(s + n - 1) * 2..(s + n) * 2]);
+        assert_eq!(t.rewards, &src.rewards[s..s + n]);
+    }
+}
+
+#[test]
+fn labelled_subsets_are_seeded_and_uniform_without_replacement() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = Dataset::open(converted(tmp.path(), "sub", &fixture(2), 64 << 20)).unwrap();
+    let a = data.labelled(Subset::Count(10), 7).unwrap();
+    let b = data.labelled(Subset::Count(10), 7).unwrap();
+    let c = data.labelled(Subset::Count(10), 8).unwrap();
+    assert_eq!(a.indices(), b.indices());
+    assert_ne!(a.indices(), c.indices());
+    assert_eq!(a.len(), 10);
+    assert!(a.indices().windows(2).all(|w| w[0] < w[1]), "sorted, distinct");
+    assert_eq!(data.labelled(Subset::All, 0).unwrap().len(), 60);
+    assert!(matches!(
+        data.labelled(Subset::Count(61), 0),
+        Err(DataError::SubsetTooLarge { requested: 61, available: 60 })
+    ));
+    // Every trajectory gets picked by some seed: the sample covers the dataset.
+    let mut seen = [false; 60];
+    for seed in 0..200 {
+        for &i in data.labelled(Subset::Count(10), seed).unwrap().indices() {
+            seen[i] = true;
+        }
+    }
+    assert!(seen.iter().all(|&s| s));
+    let (lo, hi) = a.rtg_range();
+    assert!(lo <= hi && hi as f64 <= a.max_return() + 1e-3);
+}
+
+#[test]
+fn reward_free_view_is_the_same_whatever_the_rewards() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = fixture(3);
+    let mut scrambled = src.clone();
+    scrambled.rewards.reverse();
+    scrambled.rewards.iter_mut().for_each(|r| *r = *r * -3.0 + 11.0);
+    let a = RewardFreeDataset::open(converted(tmp.path(), "a", &src, 64 << 20)).unwrap();
+    let b_dir = converted(tmp.path(), "b", &scrambled, 64 << 20);
+    let b = RewardFreeDataset::open(&b_dir).unwrap();
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(b.iter()) {
+        assert_eq!(x.observations, y.observations);
+        assert_eq!(x.actions, y.actions);
+        assert_eq!(x.terminals, y.terminals);
+    }
+    assert_eq!(a.state_mean_std(), b.state_mean_std());
+    // The labelled view of the scrambled copy does differ: rewards really were changed.
+    let full = Dataset::open(&b_dir).unwrap();
+    assert_ne!(full.get(0).unwrap().rewards, &src.rewards[..full.get(0).unwrap().len()]);
+    let pool = full.into_reward_free();
+    assert_eq!(pool.len(), a.len());
+}
+
+#[test]
+fn a_tampered_shard_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = converted(tmp.path(), "tamper", &fixture(4), 64 << 20);
+    let shard = dir.join("shard-00000.mcap");
+    let bytes = std::fs::read(&shard).unwrap();
+    std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
+    let err = Dataset::open(&dir).unwrap_err().to_string();
+    assert!(err.contains("shard-00000.mcap"), "{err}");
+    let err = Dataset::open(tmp.path().join("nothing-here")).unwrap_err().to_string();
+    assert!(err.contains("nothing-here"), "{err}");
+    let err = Dataset::open(tmp.path()).unwrap_err().to_string();
+    assert!(err.contains("not a pdt dataset"), "{err}");
+}

@@ -1,0 +1,44 @@
+# pdt: `just demo` and `just test` are all a newcomer needs (README.md).
+
+set shell := ["bash", "-euo", "pipefail", "-c"]
+
+root := justfile_directory()
+python := root / ".venv/bin/python"
+
+# mujoco-rs links against the wheel's libmujoco (SPEC.md §3); `setup` makes this directory.
+export MUJOCO_DYNAMIC_LINK_DIR := root / ".venv/mujoco-link"
+# The Python end-to-end tests drive this binary.
+export PDT_BIN := root / "target/debug/pdt"
+
+# List the recipes.
+default:
+    @just --list
+
+# Create .venv with the pinned Python packages and the libmujoco link directory (idempotent).
+setup:
+    @scripts/setup.sh
+
+# Run the main job on a small dataset (convert -> inspect -> export -> convert).
+demo: setup
+    cargo build --quiet -p pdt-cli
+    {{python}} scripts/demo.py
+
+# Every test: Rust unit and integration tests, then the Python end-to-end tests.
+test: setup
+    cargo build --workspace --all-targets
+    cargo test --workspace
+    {{python}} -m pytest tests/py -q
+
+# Benchmarks against the Python reference (`just bench convert`); not tests.
+bench what="convert": setup
+    cargo build --release -p pdt-cli
+    {{python}} bench/{{what}}_bench.py --pdt {{root}}/target/release/pdt
+
+# Format the Rust code.
+fmt:
+    cargo fmt --all
+
+# Formatting and clippy, warnings are errors.
+lint:
+    cargo fmt --all --check
+    cargo clippy --workspace --all-targets -- -D warnings

@@ -1,0 +1,318 @@
+//! `pdt convert`, `pdt inspect`, `pdt export`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use pdt_data::{ConvertOptions, Dataset, EnvId, ExportOptions, Manifest, WriteOptions};
+use serde::Serialize;
+
+use crate::out;
+use crate::progress::Bars;
+
+fn parse_env(s: &str) -> Result<EnvId, String> {
+    s.parse::<EnvId>().map_err(|e| e.to_string())
+}
+
+#[derive(Args, Debug)]
+#[command(after_help = "Examples:\n  pdt convert hopper-medium-replay-v2.hdf5 -o data/hopper-mr\n  \
+pdt convert my_log.hdf5 -o data/mine --env walker2d --force")]
+pub struct ConvertArgs {
+    /// A D4RL HDF5 file (float32 or float64; gzip, chunked or contiguous).
+    pub input: PathBuf,
+    /// Output directory; must not exist unless --force.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// The environment (halfcheetah, hopper, walker2d, maze2d-umaze, maze2d-medium,
+    /// maze2d-large, kitchen). Guessed from the file name when omitted.
+    #[arg(long, value_parser = parse_env)]
+    pub env: Option<EnvId>,
+    /// Replace the output directory if it exists.
+    #[arg(long)]
+    pub force: bool,
+    /// Start a new shard after this many MiB of (uncompressed) trajectories.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
+    pub shard_mib: u64,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn convert(args: ConvertArgs) -> Result<()> {
+    let env = match args.env {
+        Some(env) => env,
+        None => {
+            let name = args.input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            match EnvId::guess_from_file_name(&name) {
+                Some(env) => env,
+                None => bail!(
+                    "cannot tell the env from the file name '{name}'; pass --env (one of: {})",
+                    EnvId::ALL.map(|e| e.name()).join(", ")
+                ),
+            }
+        }
+    };
+    let opts = ConvertOptions {
+        env,
+        force: args.force,
+        shard_bytes: args.shard_mib << 20,
+    };
+    let started = Instant::now();
+    let report = {
+        let bars = Bars::new();
+        pdt_data::convert(&args.input, &args.out, &opts, &bars)?
+    };
+    let seconds = started.elapsed().as_secs_f64();
+    let m = &report.manifest;
+    if args.json {
+        #[derive(Serialize)]
+        struct Summary<'a> {
+            input: &'a Path,
+            output: &'a Path,
+            seconds: f64,
+            source_bytes: u64,
+            output_bytes: u64,
+            ignored_keys: &'a [String],
+            #[serde(flatten)]
+            summary: InspectSummary<'a>,
+        }
+        return out(&serde_json::to_string_pretty(&Summary {
+            input: &args.input,
+            output: &args.out,
+            seconds,
+            source_bytes: report.source_bytes,
+            output_bytes: report.output_bytes,
+            ignored_keys: &report.ignored_keys,
+            summary: InspectSummary::new(m),
+        })?);
+    }
+    let mut text = format!(
+        "converted {} -> {} in {seconds:.2} s\n{}",
+        args.input.display(),
+        args.out.display(),
+        describe(m)
+    );
+    text.push_str(&format!(
+        "\nsize         {} -> {} ({} shard{})",
+        mib(report.source_bytes),
+        mib(report.output_bytes),
+        m.shards.len(),
+        if m.shards.len() == 1 { "" } else { "s" }
+    ));
+    text.push_str(&format!("\nmetadata     {} arrays kept", report.metadata_arrays));
+    if !report.ignored_keys.is_empty() {
+        text.push_str(&format!("\nignored      {}", report.ignored_keys.join(", ")));
+    }
+    out(&text)
+}
+
+fn mib(bytes: u64) -> String {
+    format!("{:.1} MiB", bytes as f64 / (1u64 << 20) as f64)
+}
+
+/// The human summary shared by `convert` and `inspect`.
+fn describe(m: &Manifest) -> String {
+    let infos: Vec<String> = m
+        .infos
+        .iter()
+        .map(|i| format!("{} {}{:?}", i.name, i.dtype.name(), i.shape))
+        .collect();
+    let r = &m.returns;
+    let norm = |x: f64| m.reference.normalize(x);
+    format!(
+        "env          {}\n\
+         trajectories {} ({} truncated), longest {}\n\
+         transitions  {}\n\
+         dims         obs {}, act {}{}\n\
+         infos        {}\n\
+         return       min {:.1}  mean {:.1}  max {:.1}  (D4RL-normalized {:.1} / {:.1} / {:.1})\n\
+         source       {} (sha256 {})",
+        m.env,
+        m.n_trajectories,
+        m.truncated_trajectories,
+        m.max_trajectory_length,
+        m.n_transitions,
+        m.obs_dim,
+        m.act_dim,
+        if m.has_next_observations { ", next_observations" } else { "" },
+        if infos.is_empty() { "none".into() } else { infos.join(", ") },
+        r.min,
+        r.mean,
+        r.max,
+        norm(r.min),
+        norm(r.mean),
+        norm(r.max),
+        m.source_file,
+        &m.source_sha256[..m.source_sha256.len().min(16)],
+    )
+}
+
+/// The machine-readable summary of a dataset (`pdt inspect --json`).
+#[derive(Serialize)]
+struct InspectSummary<'a> {
+    env: EnvId,
+    n_trajectories: usize,
+    n_transitions: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    #[serde(rename = "return")]
+    returns: pdt_data::ReturnStats,
+    d4rl_normalized_return: pdt_data::ReturnStats,
+    truncated_trajectories: usize,
+    max_trajectory_length: usize,
+    has_next_observations: bool,
+    infos: &'a [pdt_data::InfoSpec],
+    metadata_keys: &'a [String],
+    reference: pdt_data::ReferenceScores,
+    source_file: &'a str,
+    source_sha256: &'a str,
+    content_sha256: &'a str,
+    shards: usize,
+    shard_bytes: u64,
+}
+
+impl<'a> InspectSummary<'a> {
+    fn new(m: &'a Manifest) -> Self {
+        let norm = |x: f64| m.reference.normalize(x);
+        InspectSummary {
+            env: m.env,
+            n_trajectories: m.n_trajectories,
+            n_transitions: m.n_transitions,
+            obs_dim: m.obs_dim,
+            act_dim: m.act_dim,
+            returns: m.returns,
+            d4rl_normalized_return: pdt_data::ReturnStats {
+                min: norm(m.returns.min),
+                mean: norm(m.returns.mean),
+                max: norm(m.returns.max),
+            },
+            truncated_trajectories: m.truncated_trajectories,
+            max_trajectory_length: m.max_trajectory_length,
+            has_next_observations: m.has_next_observations,
+            infos: &m.infos,
+            metadata_keys: &m.metadata_keys,
+            reference: m.reference,
+            source_file: &m.source_file,
+            source_sha256: &m.source_sha256,
+            content_sha256: &m.content_sha256,
+            shards: m.shards.len(),
+            shard_bytes: m.shards.iter().map(|s| s.bytes).sum(),
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+#[command(after_help = "Examples:\n  pdt inspect data/hopper-mr\n  pdt inspect data/hopper-mr --verify --json")]
+pub struct InspectArgs {
+    /// A directory written by `pdt convert`.
+    pub dir: PathBuf,
+    /// Read every shard and check the data against the manifest's content hash.
+    #[arg(long)]
+    pub verify: bool,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct Verify {
+    ok: bool,
+    /// Seconds to read and decode every shard into memory.
+    read_s: f64,
+    /// Seconds to re-encode and hash the data.
+    hash_s: f64,
+    content_sha256: String,
+}
+
+pub fn inspect(args: InspectArgs) -> Result<()> {
+    let manifest = Manifest::read(&args.dir)?;
+    let verify = if args.verify {
+        let started = Instant::now();
+        let data = Dataset::open(&args.dir)?;
+        let read_s = started.elapsed().as_secs_f64();
+        let started = Instant::now();
+        let hash = data.content_sha256();
+        let v = Verify {
+            ok: hash == manifest.content_sha256,
+            read_s,
+            hash_s: started.elapsed().as_secs_f64(),
+            content_sha256: hash,
+        };
+        if !v.ok {
+            bail!(
+                "{}: content hash {} differs from the manifest's {}; the dataset was modified or is corrupt",
+                args.dir.display(),
+                v.content_sha256,
+                manifest.content_sha256
+            );
+        }
+        Some(v)
+    } else {
+        None
+    };
+    if args.json {
+        #[derive(Serialize)]
+        struct Json<'a> {
+            #[serde(flatten)]
+            summary: InspectSummary<'a>,
+            #[serde(skip_serializing_if = "Option::is_none")]
+            verify: Option<Verify>,
+        }
+        return out(&serde_json::to_string_pretty(&Json {
+            summary: InspectSummary::new(&manifest),
+            verify,
+        })?);
+    }
+    let mut text = format!("dataset      {}\n{}", args.dir.display(), describe(&manifest));
+    text.push_str(&format!(
+        "\nshards       {} ({})",
+        manifest.shards.len(),
+        mib(manifest.shards.iter().map(|s| s.bytes).sum())
+    ));
+    if let Some(v) = verify {
+        text.push_str(&format!(
+            "\nverified     content sha256 {} (read {:.3} s, hash {:.3} s)",
+            &v.content_sha256[..16],
+            v.read_s,
+            v.hash_s
+        ));
+    }
+    out(&text)
+}
+
+#[derive(Args, Debug)]
+#[command(after_help = "Example:\n  pdt export data/hopper-mr -o hopper-medium-replay-v2.hdf5")]
+pub struct ExportArgs {
+    /// A directory written by `pdt convert`.
+    pub dir: PathBuf,
+    /// The HDF5 file to write; must not exist unless --force.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// Replace the output file if it exists.
+    #[arg(long)]
+    pub force: bool,
+    /// gzip level of the arrays (0 = uncompressed, contiguous).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(0..=9))]
+    pub gzip: u32,
+}
+
+pub fn export(args: ExportArgs) -> Result<()> {
+    let started = Instant::now();
+    let opts = ExportOptions {
+        force: args.force,
+        hdf5: WriteOptions { gzip: args.gzip },
+    };
+    let size = {
+        let bars = Bars::new();
+        pdt_data::export(&args.dir, &args.out, opts, &bars)
+            .with_context(|| format!("exporting {}", args.dir.display()))?
+    };
+    out(&format!(
+        "exported {} -> {} ({}) in {:.2} s",
+        args.dir.display(),
+        args.out.display(),
+        mib(size),
+        started.elapsed().as_secs_f64()
+    ))
+}

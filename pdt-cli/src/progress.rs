@@ -1,0 +1,51 @@
+//! Progress bars for long work, on stderr (hidden when stderr is not a terminal, so logs
+//! and tests see only the final summary).
+
+use std::sync::Mutex;
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// One bar per stage of a [`pdt_data::Progress`] report.
+#[derive(Default)]
+pub struct Bars {
+    bar: Mutex<Option<ProgressBar>>,
+}
+
+impl Bars {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    fn finish_current(&self) {
+        if let Some(bar) = self.bar.lock().ok().and_then(|mut b| b.take()) {
+            bar.finish_and_clear();
+        }
+    }
+}
+
+impl pdt_data::Progress for Bars {
+    fn stage(&self, name: &str, total: u64) {
+        self.finish_current();
+        let bar = ProgressBar::new(total);
+        let style = ProgressStyle::with_template("{msg:>22} [{bar:30}] {pos}/{len} {elapsed_precise} ETA {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> ");
+        bar.set_style(style);
+        bar.set_message(name.to_string());
+        if let Ok(mut slot) = self.bar.lock() {
+            *slot = Some(bar);
+        }
+    }
+
+    fn advance(&self, n: u64) {
+        if let Some(bar) = self.bar.lock().ok().as_ref().and_then(|b| b.as_ref()) {
+            bar.inc(n);
+        }
+    }
+}
+
+impl Drop for Bars {
+    fn drop(&mut self) {
+        self.finish_current();
+    }
+}

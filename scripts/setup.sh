@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Idempotent setup: a .venv with the pinned Python packages, and the link directory that
+# mujoco-rs's build script needs (a file named exactly libmujoco.so, SPEC.md §3).
+# Fast when everything is already there: it compares a stamp of requirements-dev.txt.
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+venv="$root/.venv"
+req="$root/requirements-dev.txt"
+stamp="$venv/.pdt-setup-$(sha256sum "$req" | cut -c1-16)"
+
+if [ ! -x "$venv/bin/python" ]; then
+    echo "setup: creating $venv" >&2
+    python3 -m venv "$venv"
+fi
+if [ ! -f "$stamp" ]; then
+    echo "setup: installing $(grep -cv '^#' "$req") Python packages into .venv" >&2
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade pip
+    "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$req"
+    rm -f "$venv"/.pdt-setup-*
+    touch "$stamp"
+fi
+
+link="$venv/mujoco-link"
+if [ ! -e "$link/libmujoco.so" ]; then
+    lib="$("$venv/bin/python" - <<'PY'
+import glob, os, mujoco
+d = os.path.dirname(mujoco.__file__)
+libs = sorted(glob.glob(os.path.join(d, "libmujoco.so.*")))
+print(libs[-1] if libs else "")
+PY
+)"
+    if [ -z "$lib" ]; then
+        echo "setup: the mujoco wheel has no libmujoco.so.*" >&2
+        exit 1
+    fi
+    mkdir -p "$link"
+    ln -sf "$lib" "$link/libmujoco.so"
+fi
