@@ -9,6 +9,7 @@ python := root / ".venv/bin/python"
 export MUJOCO_DYNAMIC_LINK_DIR := root / ".venv/mujoco-link"
 # The Python end-to-end tests drive this binary.
 export PDT_BIN := root / "target/debug/pdt"
+pdt := root / "target/debug/pdt"
 
 # List the recipes.
 default:
@@ -18,10 +19,15 @@ default:
 setup:
     @scripts/setup.sh
 
-# Run the main job on a small dataset (convert -> inspect -> export -> convert).
+# Run the main job on a small dataset: convert -> inspect -> export -> convert again.
 demo: setup
     cargo build --quiet -p pdt-cli
-    {{python}} scripts/demo.py
+    {{python}} scripts/demo_hdf5.py out/demo/hopper-medium-v2.hdf5
+    {{pdt}} convert out/demo/hopper-medium-v2.hdf5 -o out/demo/hopper-medium --force
+    {{pdt}} inspect out/demo/hopper-medium --verify
+    {{pdt}} export out/demo/hopper-medium -o out/demo/exported.hdf5 --force
+    {{pdt}} convert out/demo/exported.hdf5 -o out/demo/round-trip --env hopper --force --json \
+        | {{python}} -c 'import json,sys; a=json.load(open("out/demo/hopper-medium/manifest.json")); b=json.load(sys.stdin); print("round trip lossless:", a["content_sha256"] == b["content_sha256"])'
 
 # Every test: Rust unit and integration tests, then the Python end-to-end tests.
 test: setup

@@ -16,8 +16,10 @@ fn parse_env(s: &str) -> Result<EnvId, String> {
 }
 
 #[derive(Args, Debug)]
-#[command(after_help = "Examples:\n  pdt convert hopper-medium-replay-v2.hdf5 -o data/hopper-mr\n  \
-pdt convert my_log.hdf5 -o data/mine --env walker2d --force")]
+#[command(
+    after_help = "Examples:\n  pdt convert hopper-medium-replay-v2.hdf5 -o data/hopper-mr\n  \
+pdt convert my_log.hdf5 -o data/mine --env walker2d --force"
+)]
 pub struct ConvertArgs {
     /// A D4RL HDF5 file (float32 or float64; gzip, chunked or contiguous).
     pub input: PathBuf,
@@ -43,7 +45,11 @@ pub fn convert(args: ConvertArgs) -> Result<()> {
     let env = match args.env {
         Some(env) => env,
         None => {
-            let name = args.input.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = args
+                .input
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             match EnvId::guess_from_file_name(&name) {
                 Some(env) => env,
                 None => bail!(
@@ -100,9 +106,15 @@ pub fn convert(args: ConvertArgs) -> Result<()> {
         m.shards.len(),
         if m.shards.len() == 1 { "" } else { "s" }
     ));
-    text.push_str(&format!("\nmetadata     {} arrays kept", report.metadata_arrays));
+    text.push_str(&format!(
+        "\nmetadata     {} arrays kept",
+        report.metadata_arrays
+    ));
     if !report.ignored_keys.is_empty() {
-        text.push_str(&format!("\nignored      {}", report.ignored_keys.join(", ")));
+        text.push_str(&format!(
+            "\nignored      {}",
+            report.ignored_keys.join(", ")
+        ));
     }
     out(&text)
 }
@@ -135,8 +147,16 @@ fn describe(m: &Manifest) -> String {
         m.n_transitions,
         m.obs_dim,
         m.act_dim,
-        if m.has_next_observations { ", next_observations" } else { "" },
-        if infos.is_empty() { "none".into() } else { infos.join(", ") },
+        if m.has_next_observations {
+            ", next_observations"
+        } else {
+            ""
+        },
+        if infos.is_empty() {
+            "none".into()
+        } else {
+            infos.join(", ")
+        },
         r.min,
         r.mean,
         r.max,
@@ -203,7 +223,9 @@ impl<'a> InspectSummary<'a> {
 }
 
 #[derive(Args, Debug)]
-#[command(after_help = "Examples:\n  pdt inspect data/hopper-mr\n  pdt inspect data/hopper-mr --verify --json")]
+#[command(
+    after_help = "Examples:\n  pdt inspect data/hopper-mr\n  pdt inspect data/hopper-mr --verify --json"
+)]
 pub struct InspectArgs {
     /// A directory written by `pdt convert`.
     pub dir: PathBuf,
@@ -264,7 +286,11 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
             verify,
         })?);
     }
-    let mut text = format!("dataset      {}\n{}", args.dir.display(), describe(&manifest));
+    let mut text = format!(
+        "dataset      {}\n{}",
+        args.dir.display(),
+        describe(&manifest)
+    );
     text.push_str(&format!(
         "\nshards       {} ({})",
         manifest.shards.len(),

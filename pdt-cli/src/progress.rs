@@ -27,9 +27,11 @@ impl pdt_data::Progress for Bars {
     fn stage(&self, name: &str, total: u64) {
         self.finish_current();
         let bar = ProgressBar::new(total);
-        let style = ProgressStyle::with_template("{msg:>22} [{bar:30}] {pos}/{len} {elapsed_precise} ETA {eta}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> ");
+        let style = ProgressStyle::with_template(
+            "{msg:>22} [{bar:30}] {pos}/{len} {elapsed_precise} ETA {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
         bar.set_style(style);
         bar.set_message(name.to_string());
         if let Ok(mut slot) = self.bar.lock() {

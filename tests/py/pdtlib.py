@@ -25,6 +25,10 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_PDT = REPO / "target" / "debug" / "pdt"
 RUN_TIMEOUT_S = 300
+# docs/FORMAT.md: "Shard 0 carries one attachment, d4rl_metadata.msgpack" -- read as: always,
+# an empty map when the source has no metadata/ group. Set to False if the format instead says
+# "no attachment when there is no metadata" (then the tree reads as {} and hashes as b"").
+METADATA_ATTACHMENT_WHEN_EMPTY = False
 
 # dtype code -> (name used in manifest.json / msgpack, numpy little-endian dtype)
 DTYPE_CODES = {
@@ -195,7 +199,7 @@ def _msgpack():
 
 
 def flatten_metadata_tree(tree: dict, prefix: str = "metadata/") -> dict[str, np.ndarray]:
-    """{"name": {"group": {...}} | {"array": {dtype, shape, data}}} -> {"metadata/a/b": array}.
+    """{"name": {"group": {...}} | {"array": {shape, values: {dtype: data}}}} -> {"metadata/a/b": array}.
 
     Strings come back as numpy ``str`` arrays (a scalar string as a 0-d array)."""
     out = {}
@@ -208,17 +212,18 @@ def flatten_metadata_tree(tree: dict, prefix: str = "metadata/") -> dict[str, np
         if kind == "group":
             out.update(flatten_metadata_tree(body, key + "/"))
         elif kind == "array":
-            assert {"dtype", "shape", "data"} <= set(body), f"{key}: array keys {set(body)}"
+            assert set(body) == {"shape", "values"}, f"{key}: array keys {set(body)}"
             shape = tuple(body["shape"])
-            data = body["data"]
+            assert isinstance(body["values"], dict) and len(body["values"]) == 1, f"{key}: values"
+            (dtype, data), = body["values"].items()
             assert isinstance(data, list), f"{key}: data is not a list"
             assert len(data) == int(np.prod(shape, dtype=np.int64)), f"{key}: data/shape mismatch"
-            if body["dtype"] == "str":
+            if dtype == "str":
                 assert all(isinstance(s, str) for s in data), f"{key}: non-str in str data"
                 out[key] = np.array(data, dtype=str).reshape(shape)
             else:
-                assert body["dtype"] in DTYPE_NAMES, f"{key}: unknown dtype {body['dtype']!r}"
-                out[key] = np.array(data, dtype=DTYPE_NAMES[body["dtype"]]).reshape(shape)
+                assert dtype in DTYPE_NAMES, f"{key}: unknown dtype {dtype!r}"
+                out[key] = np.array(data, dtype=DTYPE_NAMES[dtype]).reshape(shape)
         else:
             raise AssertionError(f"{key}: node kind {kind!r} is neither group nor array")
     return out
@@ -233,9 +238,9 @@ class Shards:
     manifest: dict
     trajectories: list[dict]  # one decoded dict per trajectory, in global order
     messages: list[bytes]  # raw message data, same order
-    metadata_tree: dict | None  # the decoded msgpack map (None when no attachment)
-    metadata: dict[str, np.ndarray] | None  # the same, flattened to {"metadata/...": array}
-    attachment_bytes: bytes | None
+    metadata_tree: dict  # the decoded msgpack map
+    metadata: dict[str, np.ndarray]  # the same, flattened to {"metadata/...": array}
+    attachment_bytes: bytes  # the attachment's data, as hashed into content_sha256
     mcap_metadata: list[dict[str, dict[str, str]]] = field(default_factory=list)  # per shard
 
     def concat(self, key: str) -> np.ndarray:
@@ -326,7 +331,7 @@ def read_shards(directory) -> Shards:
         assert entry["first_trajectory"] == len(trajectories), f"{entry['file']}: first_trajectory"
         assert entry["n_trajectories"] == len(shard["messages"]), f"{entry['file']}: n_traj"
         names = [a.name for a in shard["attachments"]]
-        if shard_index == 0:
+        if shard_index == 0 and (names or METADATA_ATTACHMENT_WHEN_EMPTY):
             assert names == ["d4rl_metadata.msgpack"], names
             assert shard["attachments"][0].media_type == "application/msgpack"
             attachment = shard["attachments"][0].data
@@ -346,8 +351,9 @@ def read_shards(directory) -> Shards:
         assert entry["n_transitions"] == n_transitions, f"{entry['file']}: n_transitions"
         per_shard_meta.append(shard["metadata"])
 
-    tree = flat = None
-    if attachment is not None:
+    if attachment is None:  # only when METADATA_ATTACHMENT_WHEN_EMPTY is False
+        tree, flat, attachment = {}, {}, b""
+    else:
         tree = _msgpack().unpackb(attachment, raw=False)
         flat = flatten_metadata_tree(tree)
     return Shards(

@@ -3,11 +3,13 @@ problem, and leave nothing behind (no output directory, no temp directory beside
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 import fixtures as fx
 from pdtlib import check_ok, describe
@@ -228,3 +230,31 @@ def test_missing_dataset_dir(tmp_path, run, command):
     proc = run(*args)
     assert_clean_error(proc, str(missing))
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "files appeared after a failure"
+
+
+# ---------------------------------------------------------------------------------------------
+# inspect --verify catches damage
+
+
+def test_verify_detects_a_corrupted_chunk(tmp_path, run, dataset):
+    out, _ = dataset
+    shard = out / "shard-00000.mcap"
+    with open(shard, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data = bytearray(shard.read_bytes())
+    # a byte in the middle of the chunk record, well inside its compressed records
+    pos = chunk.chunk_start_offset + chunk.chunk_length // 2
+    data[pos] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    proc = run("inspect", out, "--verify", "--json")
+    assert_clean_error(proc)
+
+
+def test_verify_detects_a_wrong_content_hash(tmp_path, run, dataset):
+    out, _ = dataset
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["content_sha256"] = "0" * 64
+    manifest_path.write_text(json.dumps(manifest, indent=2))
+    proc = run("inspect", out, "--verify")
+    assert_clean_error(proc)

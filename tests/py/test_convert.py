@@ -242,7 +242,8 @@ def test_metadata_attachment_node_dtypes(case, shards):
     tree = shards.metadata_tree
     if "algorithm" in tree:
         node = tree["algorithm"]["array"]
-        assert node["dtype"] == "str" and node["shape"] == [] and len(node["data"]) == 1
+        assert node["shape"] == [] and list(node["values"]) == ["str"]
+        assert len(node["values"]["str"]) == 1
     if "policy" in tree:
         assert "group" in tree["policy"]
         assert tree["policy"]["group"]["fc0"]["group"]["weight"]["array"]["shape"] == list(
@@ -277,6 +278,17 @@ def test_inspect_json(case, run):
         rtol=1e-5,
         atol=1e-4,
     )
+
+
+def test_inspect_verify(case, run):
+    check_ok(case.proc)
+    proc = check_ok(run("inspect", case.out, "--verify", "--json"))
+    info = json.loads(proc.stdout)
+    manifest = json.loads((case.out / "manifest.json").read_text())
+    verify = info["verify"]
+    assert verify["ok"] is True
+    assert verify["content_sha256"] == manifest["content_sha256"]
+    assert isinstance(verify["read_s"], float) and verify["read_s"] >= 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -404,6 +416,28 @@ def test_replay_float64_is_stored_as_float32(tmp_path, run, read_shards):
     np.testing.assert_array_equal(
         s.metadata["metadata/policy/fc0/weight"], a["metadata/policy/fc0/weight"]
     )
+
+
+def test_several_shards(tmp_path, run, read_shards):
+    """--shard-mib 1 on ~1.3 MiB of trajectories: several shards, the attachment only in shard
+    0, global log_time / first_trajectory, and the same content as a one-shard conversion."""
+    src = tmp_path / "big.hdf5"
+    a = fx.write_medium_like(src, n_traj=20, seed=5)
+    one, many = tmp_path / "one", tmp_path / "many"
+    check_ok(run("convert", src, "-o", one, "--env", "hopper"))
+    check_ok(run("convert", src, "-o", many, "--env", "hopper", "--shard-mib", "1"))
+    s1, s = read_shards(one), read_shards(many)
+    assert len(s1.manifest["shards"]) == 1
+    assert len(s.manifest["shards"]) >= 2
+    assert len({t["shard"] for t in s.trajectories}) == len(s.manifest["shards"])
+    np.testing.assert_array_equal(s.concat("observations"), a["observations"])
+    np.testing.assert_array_equal(s.concat_info("qvel"), a["infos/qvel"])
+    assert s.messages == s1.messages
+    assert s.manifest["content_sha256"] == s1.manifest["content_sha256"]
+    _assert_metadata_equal(s.metadata, a, "multi-shard attachment")
+    for records in s.mcap_metadata:
+        assert records["pdt.dataset"] == s.mcap_metadata[0]["pdt.dataset"]
+    check_ok(run("inspect", many, "--verify", "--json"))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -12,7 +12,9 @@ use crate::d4rl::{SourceFile, WriteOptions, read_d4rl, write_d4rl};
 use crate::dataset::{Dataset, content_sha256, metadata_bytes};
 use crate::env::EnvId;
 use crate::error::{DataError, Result};
-use crate::manifest::{FORMAT, FORMAT_VERSION, InfoSpec, MANIFEST, Manifest, ReturnStats, ShardEntry};
+use crate::manifest::{
+    FORMAT, FORMAT_VERSION, InfoSpec, MANIFEST, Manifest, ReturnStats, ShardEntry,
+};
 use crate::shard::{ShardHeader, encode_trajectory, split_trajectories, write_shard};
 
 /// Options of [`convert`].
@@ -47,10 +49,19 @@ pub struct ConvertReport {
 }
 
 /// Converts a D4RL HDF5 file into a pdt dataset directory at `out`.
-pub fn convert(input: &Path, out: &Path, opts: &ConvertOptions, progress: &dyn Progress) -> Result<ConvertReport> {
+pub fn convert(
+    input: &Path,
+    out: &Path,
+    opts: &ConvertOptions,
+    progress: &dyn Progress,
+) -> Result<ConvertReport> {
     refuse_existing(out, opts.force)?;
     progress.stage("reading HDF5", 1);
-    let SourceFile { data, sha256, bytes } = read_d4rl(input)?;
+    let SourceFile {
+        data,
+        sha256,
+        bytes,
+    } = read_d4rl(input)?;
     progress.advance(1);
 
     let steps = &data.steps;
@@ -151,7 +162,10 @@ pub fn convert(input: &Path, out: &Path, opts: &ConvertOptions, progress: &dyn P
                 dataset: dataset_record.clone(),
                 shard: BTreeMap::from([
                     ("shard_index".into(), i.to_string()),
-                    ("first_trajectory".into(), entry.first_trajectory.to_string()),
+                    (
+                        "first_trajectory".into(),
+                        entry.first_trajectory.to_string(),
+                    ),
                     ("n_trajectories".into(), entry.n_trajectories.to_string()),
                     ("n_transitions".into(), entry.n_transitions.to_string()),
                 ]),
@@ -159,9 +173,8 @@ pub fn convert(input: &Path, out: &Path, opts: &ConvertOptions, progress: &dyn P
             };
             let range = entry.first_trajectory..entry.first_trajectory + entry.n_trajectories;
             let path = staging.tmp.join(&entry.file);
-            let bytes = write_shard(&header, range.start as u64, &messages[range]).map_err(|e| {
-                DataError::io(&path, std::io::Error::other(e.to_string()))
-            })?;
+            let bytes = write_shard(&header, range.start as u64, &messages[range])
+                .map_err(|e| DataError::io(&path, std::io::Error::other(e.to_string())))?;
             std::fs::write(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
             progress.advance(1);
             Ok(bytes.len() as u64)
@@ -171,7 +184,8 @@ pub fn convert(input: &Path, out: &Path, opts: &ConvertOptions, progress: &dyn P
         entry.bytes = *size;
     }
     let manifest_path = staging.tmp.join(MANIFEST);
-    std::fs::write(&manifest_path, manifest.to_json()).map_err(|e| DataError::io(&manifest_path, e))?;
+    std::fs::write(&manifest_path, manifest.to_json())
+        .map_err(|e| DataError::io(&manifest_path, e))?;
     staging.commit()?;
 
     Ok(ConvertReport {
@@ -241,7 +255,9 @@ pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progre
     progress.stage("writing HDF5", 1);
     let staging = Staging::new(out)?;
     write_d4rl(&staging.tmp, &dataset.to_d4rl(), opts.hdf5)?;
-    let size = std::fs::metadata(&staging.tmp).map_err(|e| DataError::io(&staging.tmp, e))?.len();
+    let size = std::fs::metadata(&staging.tmp)
+        .map_err(|e| DataError::io(&staging.tmp, e))?
+        .len();
     staging.commit()?;
     progress.advance(1);
     Ok(size)
@@ -249,7 +265,9 @@ pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progre
 
 fn refuse_existing(out: &Path, force: bool) -> Result<()> {
     if out.exists() && !force {
-        return Err(DataError::OutputExists { path: out.to_path_buf() });
+        return Err(DataError::OutputExists {
+            path: out.to_path_buf(),
+        });
     }
     Ok(())
 }
@@ -265,7 +283,12 @@ impl Staging {
     fn new(target: &Path) -> Result<Staging> {
         let name = target
             .file_name()
-            .ok_or_else(|| DataError::io(target, std::io::Error::other("output path has no file name")))?
+            .ok_or_else(|| {
+                DataError::io(
+                    target,
+                    std::io::Error::other("output path has no file name"),
+                )
+            })?
             .to_string_lossy()
             .into_owned();
         let parent = match target.parent() {
@@ -275,7 +298,10 @@ impl Staging {
         if !parent.is_dir() {
             return Err(DataError::io(
                 &parent,
-                std::io::Error::new(std::io::ErrorKind::NotFound, "output directory does not exist"),
+                std::io::Error::new(
+                    std::io::ErrorKind::NotFound,
+                    "output directory does not exist",
+                ),
             ));
         }
         Ok(Staging {
@@ -339,6 +365,20 @@ mod tests {
     #[test]
     fn spans_are_what_shards_group() {
         let spans = split_trajectories(&[false, true, false], &[false, false, false]);
-        assert_eq!(spans, vec![Span { start: 0, len: 2, truncated: false }, Span { start: 2, len: 1, truncated: true }]);
+        assert_eq!(
+            spans,
+            vec![
+                Span {
+                    start: 0,
+                    len: 2,
+                    truncated: false
+                },
+                Span {
+                    start: 2,
+                    len: 1,
+                    truncated: true
+                }
+            ]
+        );
     }
 }

@@ -291,13 +291,21 @@ impl Reader<'_> {
         let data = match values {
             Values::F32(v) => v,
             Values::F64(v) => {
-                check_finite(self.path, key, shape, v.iter().map(|x| x.is_finite()), |i| {
-                    non_finite_name(v[i])
-                })?;
+                check_finite(
+                    self.path,
+                    key,
+                    shape,
+                    v.iter().map(|x| x.is_finite()),
+                    |i| non_finite_name(v[i]),
+                )?;
                 let out: Vec<f32> = v.iter().map(|&x| x as f32).collect();
-                check_finite(self.path, key, shape, out.iter().map(|x| x.is_finite()), |_| {
-                    "outside the float32 range".into()
-                })?;
+                check_finite(
+                    self.path,
+                    key,
+                    shape,
+                    out.iter().map(|x| x.is_finite()),
+                    |_| "outside the float32 range".into(),
+                )?;
                 return Ok(out);
             }
             other => {
@@ -308,9 +316,13 @@ impl Reader<'_> {
                 });
             }
         };
-        check_finite(self.path, key, shape, data.iter().map(|x| x.is_finite()), |i| {
-            non_finite_name(f64::from(data[i]))
-        })?;
+        check_finite(
+            self.path,
+            key,
+            shape,
+            data.iter().map(|x| x.is_finite()),
+            |i| non_finite_name(f64::from(data[i])),
+        )?;
         Ok(data)
     }
 
@@ -347,9 +359,13 @@ impl Reader<'_> {
             h5::DType::U16 => Values::U16(ds.read_u16().map_err(e)?),
             h5::DType::U32 => Values::U32(ds.read_u32().map_err(e)?),
             h5::DType::U64 => Values::U64(ds.read_u64().map_err(e)?),
-            h5::DType::Enum(names) if is_bool_enum(&names) => {
-                Values::Bool(ds.read_u8().map_err(e)?.into_iter().map(|b| b != 0).collect())
-            }
+            h5::DType::Enum(names) if is_bool_enum(&names) => Values::Bool(
+                ds.read_u8()
+                    .map_err(e)?
+                    .into_iter()
+                    .map(|b| b != 0)
+                    .collect(),
+            ),
             h5::DType::String | h5::DType::VariableLengthString => {
                 Values::Str(ds.read_string().map_err(e)?)
             }
@@ -374,7 +390,9 @@ impl Reader<'_> {
                 let shape = self.rows(&key, n)?;
                 let values = self.values(&key, &self.dataset(&key)?)?;
                 let values = match values {
-                    Values::F32(_) | Values::F64(_) => Values::F32(self.to_f32(&key, values, &shape)?),
+                    Values::F32(_) | Values::F64(_) => {
+                        Values::F32(self.to_f32(&key, values, &shape)?)
+                    }
                     Values::Str(_) => {
                         return Err(DataError::UnsupportedType {
                             path: self.path.to_path_buf(),
@@ -400,12 +418,20 @@ impl Reader<'_> {
             let shape = ds.shape().map_err(|e| self.err(e))?;
             let values = self.values(&key, &ds)?;
             match &values {
-                Values::F32(v) => check_finite(self.path, &key, &shape, v.iter().map(|x| x.is_finite()), |i| {
-                    non_finite_name(f64::from(v[i]))
-                })?,
-                Values::F64(v) => check_finite(self.path, &key, &shape, v.iter().map(|x| x.is_finite()), |i| {
-                    non_finite_name(v[i])
-                })?,
+                Values::F32(v) => check_finite(
+                    self.path,
+                    &key,
+                    &shape,
+                    v.iter().map(|x| x.is_finite()),
+                    |i| non_finite_name(f64::from(v[i])),
+                )?,
+                Values::F64(v) => check_finite(
+                    self.path,
+                    &key,
+                    &shape,
+                    v.iter().map(|x| x.is_finite()),
+                    |i| non_finite_name(v[i]),
+                )?,
                 _ => {}
             }
             tree.insert(name, MetaNode::Array(MetaArray { shape, values }));
@@ -498,7 +524,11 @@ pub fn write_d4rl(path: &Path, data: &D4rlFile, opts: WriteOptions) -> Result<()
 
     let chunk_rows = n.clamp(1, 10_000);
     let put_f32 = |fb: &mut h5::FileBuilder, name: &str, v: &[f32], cols: usize| {
-        let shape: Vec<u64> = if cols == 0 { vec![n] } else { vec![n, cols as u64] };
+        let shape: Vec<u64> = if cols == 0 {
+            vec![n]
+        } else {
+            vec![n, cols as u64]
+        };
         let ds = fb.create_dataset(name);
         ds.with_f32_data(v).with_shape(&shape);
         compress(ds, &shape, chunk_rows, opts);
@@ -512,7 +542,8 @@ pub fn write_d4rl(path: &Path, data: &D4rlFile, opts: WriteOptions) -> Result<()
     for (name, flags) in [("terminals", &s.terminals), ("timeouts", &s.timeouts)] {
         let bytes: Vec<u8> = flags.iter().map(|&b| u8::from(b)).collect();
         let ds = fb.create_dataset(name);
-        ds.with_enum_u8_data(bool_type.clone(), &bytes).with_shape(&[n]);
+        ds.with_enum_u8_data(bool_type.clone(), &bytes)
+            .with_shape(&[n]);
         compress(ds, &[n], chunk_rows, opts);
     }
 

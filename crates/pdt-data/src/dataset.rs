@@ -48,7 +48,10 @@ impl<'a> StateActions<'a> {
             actions: &steps.actions[r.start * a..r.end * a],
             terminals: &steps.terminals[r.clone()],
             timeouts: &steps.timeouts[r.clone()],
-            next_observations: steps.next_observations.as_ref().map(|n| &n[r.start * o..r.end * o]),
+            next_observations: steps
+                .next_observations
+                .as_ref()
+                .map(|n| &n[r.start * o..r.end * o]),
             truncated: span.truncated,
         }
     }
@@ -236,7 +239,10 @@ impl Dataset {
                 idx
             }
         };
-        Ok(LabelledSubset { dataset: self, indices })
+        Ok(LabelledSubset {
+            dataset: self,
+            indices,
+        })
     }
 
     /// Drops the rewards for good: what pre-training gets.
@@ -318,19 +324,25 @@ impl<'a> LabelledSubset<'a> {
     }
 
     pub fn iter(&self) -> impl ExactSizeIterator<Item = Trajectory<'a>> + '_ {
-        self.indices.iter().map(|&i| self.dataset.get(i).expect("index in range"))
+        self.indices
+            .iter()
+            .map(|&i| self.dataset.get(i).expect("index in range"))
     }
 
     /// Smallest and largest return-to-go over every step of the subset (for the RTG bins).
     pub fn rtg_range(&self) -> (f32, f32) {
         self.iter()
             .flat_map(|t| t.returns_to_go())
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), r| (lo.min(r), hi.max(r)))
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), r| {
+                (lo.min(r), hi.max(r))
+            })
     }
 
     /// Largest trajectory return in the subset.
     pub fn max_return(&self) -> f64 {
-        self.iter().map(|t| t.total_return()).fold(f64::NEG_INFINITY, f64::max)
+        self.iter()
+            .map(|t| t.total_return())
+            .fold(f64::NEG_INFINITY, f64::max)
     }
 }
 
@@ -363,7 +375,11 @@ impl RewardFreeDataset {
     /// Loads a converted directory, skipping the reward column of every message.
     pub fn open(dir: impl AsRef<Path>) -> Result<RewardFreeDataset> {
         let loaded = load(dir.as_ref(), false)?;
-        Ok(Self::from_parts(loaded.manifest, loaded.decoded.steps, loaded.spans))
+        Ok(Self::from_parts(
+            loaded.manifest,
+            loaded.decoded.steps,
+            loaded.spans,
+        ))
     }
 
     fn from_parts(m: Manifest, steps: Steps, spans: Vec<Span>) -> Self {
@@ -431,7 +447,8 @@ fn load(dir: &Path, with_rewards: bool) -> Result<Loaded> {
             let bytes = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
             let shard = read_shard(&bytes, with_rewards).map_err(corrupt)?;
             let d = &shard.decoded;
-            if d.trajectories.len() != entry.n_trajectories || d.steps.len() != entry.n_transitions {
+            if d.trajectories.len() != entry.n_trajectories || d.steps.len() != entry.n_transitions
+            {
                 return Err(corrupt(format!(
                     "holds {} trajectories / {} steps, the manifest says {} / {}",
                     d.trajectories.len(),
@@ -459,10 +476,12 @@ fn load(dir: &Path, with_rewards: bool) -> Result<Loaded> {
     let mut attachment = None;
     for (shard, entry) in shards.into_iter().zip(&manifest.shards) {
         attachment = attachment.or(shard.attachment);
-        decoded.append(shard.decoded).map_err(|detail| DataError::CorruptShard {
-            path: dir.join(&entry.file),
-            detail,
-        })?;
+        decoded
+            .append(shard.decoded)
+            .map_err(|detail| DataError::CorruptShard {
+                path: dir.join(&entry.file),
+                detail,
+            })?;
     }
     let lengths: Vec<usize> = decoded.trajectories.iter().map(|&(len, _)| len).collect();
     if lengths != manifest.trajectory_lengths {
@@ -476,7 +495,11 @@ fn load(dir: &Path, with_rewards: bool) -> Result<Loaded> {
         .trajectories
         .iter()
         .map(|&(len, truncated)| {
-            let span = Span { start, len, truncated };
+            let span = Span {
+                start,
+                len,
+                truncated,
+            };
             start += len;
             span
         })
@@ -515,7 +538,15 @@ mod tests {
         };
         let rewards = [1.0, 2.0, 3.0, 4.0];
         let t = Trajectory {
-            steps: StateActions::new(&steps, 0, Span { start: 0, len: 4, truncated: false }),
+            steps: StateActions::new(
+                &steps,
+                0,
+                Span {
+                    start: 0,
+                    len: 4,
+                    truncated: false,
+                },
+            ),
             rewards: &rewards,
         };
         assert_eq!(t.returns_to_go(), vec![10.0, 9.0, 7.0, 4.0]);

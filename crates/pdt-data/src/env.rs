@@ -117,7 +117,11 @@ impl fmt::Display for EnvId {
 pub struct UnknownEnv(pub String);
 
 fn known_names() -> String {
-    EnvId::ALL.iter().map(|e| e.name()).collect::<Vec<_>>().join(", ")
+    EnvId::ALL
+        .iter()
+        .map(|e| e.name())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 impl FromStr for EnvId {
@@ -140,11 +144,17 @@ mod tests {
     fn guesses_env_from_d4rl_file_names() {
         let cases = [
             ("hopper-medium-replay-v2.hdf5", Some(EnvId::Hopper)),
-            ("halfcheetah_medium_expert-v2.hdf5", Some(EnvId::Halfcheetah)),
+            (
+                "halfcheetah_medium_expert-v2.hdf5",
+                Some(EnvId::Halfcheetah),
+            ),
             ("walker2d-expert-v2.hdf5", Some(EnvId::Walker2d)),
             ("maze2d-umaze-sparse-v1.hdf5", Some(EnvId::Maze2dUmaze)),
             ("maze2d-large-dense-v1.hdf5", Some(EnvId::Maze2dLarge)),
-            ("mini_kitchen_microwave_kettle_light_slider-v0.hdf5", Some(EnvId::Kitchen)),
+            (
+                "mini_kitchen_microwave_kettle_light_slider-v0.hdf5",
+                Some(EnvId::Kitchen),
+            ),
             ("antmaze-umaze-v0.hdf5", None),
             ("data.hdf5", None),
         ];

@@ -83,7 +83,9 @@ impl Manifest {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                 return Err(if dir.is_dir() {
-                    not(format!("no {MANIFEST}; convert a D4RL file with `pdt convert` first"))
+                    not(format!(
+                        "no {MANIFEST}; convert a D4RL file with `pdt convert` first"
+                    ))
                 } else if dir.exists() {
                     not("not a directory".into())
                 } else {

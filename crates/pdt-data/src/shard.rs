@@ -204,7 +204,8 @@ impl Decoded {
             a.extend_from_slice(b);
         }
         for (a, b) in s.infos.iter_mut().zip(&o.infos) {
-            if a.name != b.name || a.step_shape != b.step_shape || !a.values.extend_from(&b.values) {
+            if a.name != b.name || a.step_shape != b.step_shape || !a.values.extend_from(&b.values)
+            {
                 return Err(format!("trajectories disagree on infos/{}", a.name));
             }
         }
@@ -232,7 +233,8 @@ struct Bytes<'a> {
 impl<'a> Bytes<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
         let end = self.pos.checked_add(n).filter(|&e| e <= self.buf.len());
-        let end = end.ok_or_else(|| format!("message ends early (needs {n} bytes at {})", self.pos))?;
+        let end =
+            end.ok_or_else(|| format!("message ends early (needs {n} bytes at {})", self.pos))?;
         let out = &self.buf[self.pos..end];
         self.pos = end;
         Ok(out)
@@ -318,7 +320,7 @@ fn decode_into(msg: &[u8], out: &mut Decoded) -> Result<(), String> {
         let step_shape = (0..ndim).map(|_| b.u32()).collect::<Result<Vec<_>, _>>()?;
         infos.push((name, dtype, step_shape));
     }
-    if header_len < b.pos || header_len % 8 != 0 {
+    if header_len < b.pos || !header_len.is_multiple_of(8) {
         return Err(format!("bad header length {header_len}"));
     }
     b.pos = header_len;
@@ -367,14 +369,21 @@ pub struct ShardHeader {
 /// Writes one shard into memory: metadata records first (a metadata record written into an
 /// empty chunk makes an index mcap readers reject, SPEC.md §5), then one message per
 /// trajectory. `first` is the global index of the first trajectory.
-pub fn write_shard(header: &ShardHeader, first: u64, messages: &[Vec<u8>]) -> mcap::McapResult<Vec<u8>> {
+pub fn write_shard(
+    header: &ShardHeader,
+    first: u64,
+    messages: &[Vec<u8>],
+) -> mcap::McapResult<Vec<u8>> {
     let opts = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
         .chunk_size(Some(CHUNK_BYTES))
         .profile("")
         .library(format!("pdt {}", env!("CARGO_PKG_VERSION")));
     let mut w = opts.create(Cursor::new(Vec::new()))?;
-    for (name, map) in [("pdt.dataset", &header.dataset), ("pdt.shard", &header.shard)] {
+    for (name, map) in [
+        ("pdt.dataset", &header.dataset),
+        ("pdt.shard", &header.shard),
+    ] {
         w.write_metadata(&mcap::records::Metadata {
             name: name.into(),
             metadata: map.clone(),
@@ -475,7 +484,9 @@ pub fn read_shard(buf: &[u8], with_rewards: bool) -> Result<ReadShard, String> {
 
 /// The metadata records of a shard, by name.
 #[cfg(test)]
-pub fn read_shard_metadata(buf: &[u8]) -> Result<BTreeMap<String, BTreeMap<String, String>>, String> {
+pub fn read_shard_metadata(
+    buf: &[u8],
+) -> Result<BTreeMap<String, BTreeMap<String, String>>, String> {
     let summary = mcap::Summary::read(buf)
         .map_err(|e| e.to_string())?
         .ok_or("the MCAP file has no summary section")?;
@@ -529,7 +540,10 @@ mod tests {
         let (s, _) = steps(10);
         let spans = split_trajectories(&s.terminals, &s.timeouts);
         let want = [(0, 5, false), (5, 3, false), (8, 2, true)];
-        let got: Vec<_> = spans.iter().map(|s| (s.start, s.len, s.truncated)).collect();
+        let got: Vec<_> = spans
+            .iter()
+            .map(|s| (s.start, s.len, s.truncated))
+            .collect();
         assert_eq!(got, want);
         // A stream whose last step is flagged has no truncated piece.
         assert_eq!(split_trajectories(&[false, true], &[false, false]).len(), 1);
@@ -548,14 +562,26 @@ mod tests {
         }
         assert_eq!(decoded.steps, s);
         assert_eq!(decoded.rewards.as_deref(), Some(&r[..]));
-        assert_eq!(decoded.trajectories, vec![(5, false), (3, false), (2, true)]);
+        assert_eq!(
+            decoded.trajectories,
+            vec![(5, false), (3, false), (2, true)]
+        );
     }
 
     #[test]
     fn reward_free_decoding_never_holds_rewards() {
         let (s, r) = steps(10);
         let mut buf = Vec::new();
-        encode_trajectory(&s, &r, Span { start: 0, len: 10, truncated: true }, &mut buf);
+        encode_trajectory(
+            &s,
+            &r,
+            Span {
+                start: 0,
+                len: 10,
+                truncated: true,
+            },
+            &mut buf,
+        );
         let mut decoded = Decoded::new(false);
         decoded.push_message(&buf).unwrap();
         assert!(decoded.rewards.is_none());
@@ -566,7 +592,16 @@ mod tests {
     fn truncated_or_foreign_messages_are_errors() {
         let (s, r) = steps(10);
         let mut buf = Vec::new();
-        encode_trajectory(&s, &r, Span { start: 0, len: 10, truncated: false }, &mut buf);
+        encode_trajectory(
+            &s,
+            &r,
+            Span {
+                start: 0,
+                len: 10,
+                truncated: false,
+            },
+            &mut buf,
+        );
         for cut in [0, 3, 20, buf.len() / 2, buf.len() - 1] {
             let mut d = Decoded::new(true);
             assert!(d.push_message(&buf[..cut]).is_err(), "cut at {cut}");

@@ -40,7 +40,10 @@ impl DType {
 
     /// The code stored in a trajectory message; strings are never per-step columns.
     pub fn code(self) -> Option<u8> {
-        Self::BY_CODE.iter().position(|&d| d == self).map(|i| i as u8)
+        Self::BY_CODE
+            .iter()
+            .position(|&d| d == self)
+            .map(|i| i as u8)
     }
 
     pub fn from_code(code: u8) -> Option<DType> {

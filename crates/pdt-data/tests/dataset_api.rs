@@ -73,7 +73,11 @@ fn trajectories_come_back_in_order_across_shards() {
     // Small shards, so the dataset spans several files.
     let dir = converted(tmp.path(), "many-shards", &src, 2_000);
     let data = Dataset::open(&dir).unwrap();
-    assert!(data.manifest().shards.len() > 3, "{:?}", data.manifest().shards.len());
+    assert!(
+        data.manifest().shards.len() > 3,
+        "{:?}",
+        data.manifest().shards.len()
+    );
     assert_eq!(data.len(), 60);
     assert_eq!(data.steps().observations, src.steps.observations);
     assert_eq!(data.steps().infos, src.steps.infos);
@@ -106,8 +110,14 @@ fn random_access_returns_the_trajectory_at_its_offset() {
         let t = data.get(k).unwrap();
         let (s, n) = (starts[k], t.len());
         assert_eq!(t.steps.index, k);
-        assert_eq!(t.steps.observations, &src.steps.observations[s * 4..(s + n) * 4]);
-        assert_eq!(t.steps.action(n - 1), &src.steps.actions[(s + n - 1) * 2..(s + n) * 2]);
+        assert_eq!(
+            t.steps.observations,
+            &src.steps.observations[s * 4..(s + n) * 4]
+        );
+        assert_eq!(
+            t.steps.action(n - 1),
+            &src.steps.actions[(s + n - 1) * 2..(s + n) * 2]
+        );
         assert_eq!(t.rewards, &src.rewards[s..s + n]);
     }
 }
@@ -122,11 +132,17 @@ fn labelled_subsets_are_seeded_and_uniform_without_replacement() {
     assert_eq!(a.indices(), b.indices());
     assert_ne!(a.indices(), c.indices());
     assert_eq!(a.len(), 10);
-    assert!(a.indices().windows(2).all(|w| w[0] < w[1]), "sorted, distinct");
+    assert!(
+        a.indices().windows(2).all(|w| w[0] < w[1]),
+        "sorted, distinct"
+    );
     assert_eq!(data.labelled(Subset::All, 0).unwrap().len(), 60);
     assert!(matches!(
         data.labelled(Subset::Count(61), 0),
-        Err(DataError::SubsetTooLarge { requested: 61, available: 60 })
+        Err(DataError::SubsetTooLarge {
+            requested: 61,
+            available: 60
+        })
     ));
     // Every trajectory gets picked by some seed: the sample covers the dataset.
     let mut seen = [false; 60];
@@ -146,7 +162,10 @@ fn reward_free_view_is_the_same_whatever_the_rewards() {
     let src = fixture(3);
     let mut scrambled = src.clone();
     scrambled.rewards.reverse();
-    scrambled.rewards.iter_mut().for_each(|r| *r = *r * -3.0 + 11.0);
+    scrambled
+        .rewards
+        .iter_mut()
+        .for_each(|r| *r = *r * -3.0 + 11.0);
     let a = RewardFreeDataset::open(converted(tmp.path(), "a", &src, 64 << 20)).unwrap();
     let b_dir = converted(tmp.path(), "b", &scrambled, 64 << 20);
     let b = RewardFreeDataset::open(&b_dir).unwrap();
@@ -159,7 +178,10 @@ fn reward_free_view_is_the_same_whatever_the_rewards() {
     assert_eq!(a.state_mean_std(), b.state_mean_std());
     // The labelled view of the scrambled copy does differ: rewards really were changed.
     let full = Dataset::open(&b_dir).unwrap();
-    assert_ne!(full.get(0).unwrap().rewards, &src.rewards[..full.get(0).unwrap().len()]);
+    assert_ne!(
+        full.get(0).unwrap().rewards,
+        &src.rewards[..full.get(0).unwrap().len()]
+    );
     let pool = full.into_reward_free();
     assert_eq!(pool.len(), a.len());
 }
@@ -173,7 +195,9 @@ fn a_tampered_shard_is_refused() {
     std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
     let err = Dataset::open(&dir).unwrap_err().to_string();
     assert!(err.contains("shard-00000.mcap"), "{err}");
-    let err = Dataset::open(tmp.path().join("nothing-here")).unwrap_err().to_string();
+    let err = Dataset::open(tmp.path().join("nothing-here"))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("nothing-here"), "{err}");
     let err = Dataset::open(tmp.path()).unwrap_err().to_string();
     assert!(err.contains("not a pdt dataset"), "{err}");
