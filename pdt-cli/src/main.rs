@@ -11,10 +11,10 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-/// Pre-trained Decision Transformers: pre-train on reward-free logs, fine-tune on a few
-/// reward-labelled trajectories, evaluate in MuJoCo.
+/// Pre-trained Decision Transformers for semi-supervised offline RL: D4RL datasets in,
+/// reproducible MCAP shards out (training and MuJoCo evaluation are the next commands to land).
 #[derive(Parser, Debug)]
-#[command(name = "pdt", version, about, long_about = None, propagate_version = true)]
+#[command(name = "pdt", version, propagate_version = true)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
