@@ -187,14 +187,16 @@ def pdt_convert(pdt: Path, src: Path, out: Path) -> float:
     return elapsed
 
 
-def pdt_inspect_verify(pdt: Path, out: Path) -> tuple[float, float]:
+def pdt_inspect_verify(pdt: Path, out: Path) -> tuple[float, float, float]:
+    """(wall s, verify.read_s, verify.get_ns: one random trajectory access after loading)."""
     elapsed, proc = _run([str(pdt), "inspect", str(out), "--verify", "--json"])
     try:
         info = json.loads(proc.stdout)
         read_s = float(info["verify"]["read_s"])
+        get_ns = float(info["verify"]["get_ns"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        sys.exit(f"error: `pdt inspect --verify --json` printed no verify.read_s ({e}): {proc.stdout[:500]}")
-    return elapsed, read_s
+        sys.exit(f"error: `pdt inspect --verify --json` printed no verify.read_s/get_ns ({e}): {proc.stdout[:500]}")
+    return elapsed, read_s, get_ns
 
 
 def _median(xs):
@@ -226,6 +228,8 @@ def report(results: dict) -> str:
         f"{'yes' if r['convert_over_h5py_read']['met'] else 'NO'} |",
         f"| h5py read / pdt read | {r['h5py_read_over_pdt_read']['value']:.2f} | >= {READ_TARGET} | "
         f"{'yes' if r['h5py_read_over_pdt_read']['met'] else 'NO'} |",
+        "",
+        f"random access to one trajectory after loading (Dataset::get): {results['random_access_ns']:.0f} ns",
     ]
     return "\n".join(lines)
 
@@ -254,12 +258,14 @@ def main(argv=None) -> int:
     src.read_bytes()  # warm the page cache so neither side pays for the disk
     log(f"cpu_count={os.cpu_count()}  pdt={pdt}")
     runs = {"h5py_read": [], "convert": [], "inspect_verify_wall": [], "pdt_read": []}
+    get_ns = []
     for i in range(args.repeats):
         runs["h5py_read"].append(h5py_read(src))
         runs["convert"].append(pdt_convert(pdt, src, out))
-        wall, read_s = pdt_inspect_verify(pdt, out)
+        wall, read_s, ns = pdt_inspect_verify(pdt, out)
         runs["inspect_verify_wall"].append(wall)
         runs["pdt_read"].append(read_s)
+        get_ns.append(ns)
         log(f"repeat {i + 1}/{args.repeats}: " + ", ".join(f"{k}={v[-1]:.3f}s" for k, v in runs.items()))
 
     med = {k: _median(v) for k, v in runs.items()}
@@ -279,6 +285,7 @@ def main(argv=None) -> int:
         "pdt": str(pdt),
         "median_s": med,
         "runs": runs,
+        "random_access_ns": _median(get_ns),
         "ratios": {
             "convert_over_h5py_read": {"value": conv, "target_max": CONVERT_TARGET, "met": conv <= CONVERT_TARGET},
             "h5py_read_over_pdt_read": {"value": read, "target_min": READ_TARGET, "met": read >= READ_TARGET},

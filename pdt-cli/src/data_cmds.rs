@@ -244,6 +244,8 @@ struct Verify {
     read_s: f64,
     /// Seconds to re-encode and hash the data.
     hash_s: f64,
+    /// Mean nanoseconds of one random `Dataset::get` (a trajectory view) after loading.
+    get_ns: f64,
     content_sha256: String,
 }
 
@@ -253,12 +255,14 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         let started = Instant::now();
         let data = Dataset::open(&args.dir)?;
         let read_s = started.elapsed().as_secs_f64();
+        let get_ns = time_random_access(&data);
         let started = Instant::now();
         let hash = data.content_sha256();
         let v = Verify {
             ok: hash == manifest.content_sha256,
             read_s,
             hash_s: started.elapsed().as_secs_f64(),
+            get_ns,
             content_sha256: hash,
         };
         if !v.ok {
@@ -298,13 +302,35 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
     ));
     if let Some(v) = verify {
         text.push_str(&format!(
-            "\nverified     content sha256 {} (read {:.3} s, hash {:.3} s)",
+            "\nverified     content sha256 {} (read {:.3} s, hash {:.3} s, random access {:.0} ns)",
             &v.content_sha256[..16],
             v.read_s,
-            v.hash_s
+            v.hash_s,
+            v.get_ns
         ));
     }
     out(&text)
+}
+
+/// Mean time of `Dataset::get` over a fixed pseudo-random order, touching each trajectory's
+/// last step so the access cannot be optimised away.
+fn time_random_access(data: &Dataset) -> f64 {
+    let n = data.len();
+    let reps = 100_000usize;
+    let started = Instant::now();
+    let mut touch = 0.0f32;
+    let mut i = 0usize;
+    for _ in 0..reps {
+        i = (i
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407))
+            % n.max(1);
+        if let Some(t) = data.get(i) {
+            touch += t.steps.observation(t.len() - 1)[0] + t.rewards[t.len() - 1];
+        }
+    }
+    std::hint::black_box(touch);
+    started.elapsed().as_secs_f64() * 1e9 / reps as f64
 }
 
 #[derive(Args, Debug)]
