@@ -5,14 +5,15 @@
 
 mod data_cmds;
 mod progress;
+mod train_cmds;
 
 use std::io::Write;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-/// Pre-trained Decision Transformers for semi-supervised offline RL: D4RL datasets in,
-/// reproducible MCAP shards out (training and MuJoCo evaluation are the next commands to land).
+/// Pre-trained Decision Transformers for semi-supervised offline RL: convert D4RL data, pre-train
+/// on reward-free logs, fine-tune on a few labelled trajectories (MuJoCo evaluation lands next).
 #[derive(Parser, Debug)]
 #[command(name = "pdt", version, propagate_version = true)]
 struct Cli {
@@ -28,6 +29,15 @@ enum Command {
     Inspect(data_cmds::InspectArgs),
     /// Write a converted dataset back to a D4RL HDF5 file, for any other D4RL tool.
     Export(data_cmds::ExportArgs),
+    /// Pre-train on the reward-free data: RTG tokens zeroed and masked, action loss only.
+    Pretrain(train_cmds::PretrainArgs),
+    /// Fine-tune a pre-trained checkpoint on labelled trajectories (actions + RTG bins).
+    Finetune(train_cmds::FinetuneArgs),
+    /// Train a baseline with the same model and data path: dt or bc.
+    #[command(subcommand)]
+    Train(train_cmds::Baseline),
+    /// Show what a checkpoint holds.
+    Checkpoint(train_cmds::CheckpointArgs),
 }
 
 fn main() -> ExitCode {
@@ -53,6 +63,10 @@ fn main() -> ExitCode {
         Command::Convert(args) => data_cmds::convert(args),
         Command::Inspect(args) => data_cmds::inspect(args),
         Command::Export(args) => data_cmds::export(args),
+        Command::Pretrain(args) => train_cmds::pretrain(args),
+        Command::Finetune(args) => train_cmds::finetune(args),
+        Command::Train(which) => train_cmds::baseline(which),
+        Command::Checkpoint(args) => train_cmds::checkpoint(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

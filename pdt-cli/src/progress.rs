@@ -51,3 +51,42 @@ impl Drop for Bars {
         self.finish_current();
     }
 }
+
+/// A training run's bar: step, loss, steps/s, ETA.
+pub struct TrainBar {
+    bar: ProgressBar,
+}
+
+impl TrainBar {
+    pub fn new(kind: &str) -> Self {
+        let bar = ProgressBar::new(0);
+        let style = ProgressStyle::with_template(
+            "{prefix:>9} [{bar:30}] {pos}/{len} {msg} {elapsed_precise} ETA {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+        bar.set_style(style);
+        bar.set_prefix(kind.to_string());
+        TrainBar { bar }
+    }
+}
+
+impl pdt_train::Observer for TrainBar {
+    fn start(&self, done: u64, total: u64) {
+        self.bar.set_length(total);
+        self.bar.set_position(done);
+    }
+
+    fn step(&self, m: &pdt_train::StepMetrics) {
+        self.bar.set_position(m.step);
+        let rtg = m.loss_rtg.map(|l| format!(" ce {l:.3}")).unwrap_or_default();
+        self.bar
+            .set_message(format!("mse {:.4}{rtg} {:.2} steps/s", m.loss_action, m.steps_per_s));
+    }
+}
+
+impl Drop for TrainBar {
+    fn drop(&mut self) {
+        self.bar.finish_and_clear();
+    }
+}

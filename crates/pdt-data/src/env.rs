@@ -81,6 +81,17 @@ impl EnvId {
         }
     }
 
+    /// Steps after which an episode is truncated (gymnasium's and D4RL's limits).
+    pub fn max_episode_steps(self) -> usize {
+        match self {
+            EnvId::Halfcheetah | EnvId::Hopper | EnvId::Walker2d => 1000,
+            EnvId::Maze2dUmaze => 300,
+            EnvId::Maze2dMedium => 600,
+            EnvId::Maze2dLarge => 800,
+            EnvId::Kitchen => 280,
+        }
+    }
+
     /// Guess the env from a D4RL-style file name (`hopper-medium-replay-v2.hdf5`,
     /// `maze2d-umaze-v1.hdf5`, `kitchen_partial.hdf5`, `halfcheetah_medium-v2.hdf5`).
     pub fn guess_from_file_name(name: &str) -> Option<EnvId> {

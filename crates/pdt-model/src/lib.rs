@@ -1,5 +1,18 @@
 //! # pdt-model
 //!
-//! The masked-causal Decision Transformer of the paper, on burn (issue 3): token order
-//! `(s_t, R_t, a_t)`, the pre-training RTG-key mask, the action head at `R_t` and the RTG head
-//! at `s_t` (SPEC.md §1). Empty until that issue lands; nothing here is used yet.
+//! The masked-causal Decision Transformer of PDT on burn (SPEC.md §1), in one file read
+//! top-down: [`model`]. The device is a run-time choice (`Device::flex()` on CPU; burn's CUDA or
+//! wgpu devices with the `cuda` / `wgpu` features), so nothing here names a backend.
+//!
+//! ```no_run
+//! use burn::prelude::*;
+//! use pdt_model::{PdtConfig, RtgMode};
+//! let device = Device::flex();
+//! let model = PdtConfig::new(11, 3).init(&device);
+//! # let inputs: pdt_model::Inputs = unimplemented!();
+//! let out = model.forward(inputs, RtgMode::Masked); // pre-training: rewards invisible
+//! ```
+
+pub mod model;
+
+pub use model::{Inputs, Outputs, Pdt, PdtConfig, RtgMode, attention_mask};

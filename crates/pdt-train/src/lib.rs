@@ -1,5 +1,31 @@
 //! # pdt-train
 //!
-//! Pre-training on a reward-free `pdt_data::RewardFreeDataset`, fine-tuning on a labelled
-//! subset, the DT and BC baselines, and `.mpk` checkpoints (issue 3). Empty until that issue
-//! lands; nothing here is used yet.
+//! Pre-training on reward-free data, fine-tuning on a labelled subset, the DT and BC baselines
+//! (same model, same data path), and `.mpk` checkpoints.
+//!
+//! ```no_run
+//! use burn::prelude::*;
+//! use pdt_data::{Dataset, RewardFreeDataset};
+//! use pdt_train::{Checkpoint, Kind, RunOptions, TrainConfig, finetune, pretrain};
+//! # fn main() -> Result<(), pdt_train::TrainError> {
+//! let device = Device::flex().autodiff();
+//! let cfg = TrainConfig::default();
+//! let pool = RewardFreeDataset::open("data/hopper-mr")?;          // no rewards, by type
+//! pretrain(&pool, &cfg, Kind::Pretrain, &RunOptions::new("pre.mpk"), &device, &())?;
+//! let pre = Checkpoint::read("pre.mpk".as_ref())?;
+//! let labelled = Dataset::open("data/hopper-mr")?;
+//! finetune(&labelled, Some((&pre, "pre.mpk".as_ref())), &cfg, &RunOptions::new("ft.mpk"), &device, &())?;
+//! # Ok(()) }
+//! ```
+
+mod batch;
+mod checkpoint;
+mod config;
+mod error;
+mod train;
+
+pub use batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins, STATE_STD_EPS};
+pub use checkpoint::{Checkpoint, DatasetIdentity, Kind, model_config, weights_bytes};
+pub use config::{Freeze, FinetuneSection, ModelSection, TrainConfig, TrainSection, parse_steps};
+pub use error::{Result, TrainError};
+pub use train::{Observer, RunOptions, StepMetrics, Summary, finetune, pretrain};

@@ -1,0 +1,355 @@
+//! The Pre-trained Decision Transformer of "Semi-supervised offline reinforcement learning with
+//! pre-trained decision transformers" (paper §3.2), on a Decision Transformer (Chen et al. 2021)
+//! body. Read top-down like nanoGPT: attention, MLP, block, config, model, masks.
+//!
+//! Tokens per timestep t, in this order: `s_t`, `R_t`, `a_t` (SPEC.md §1). The action head
+//! reads the output at `R_t` (it has seen `s_<=t`, `R_<=t`, `a_<t`); the RTG head reads the
+//! output at `s_t` (it has seen everything before `R_t`). In pre-training every RTG input is
+//! zero and no query may attend to an RTG key, so the model cannot see rewards at all.
+
+use burn::module::{Module, ModuleMapper, Param, ParamId};
+use burn::nn::{
+    Dropout, DropoutConfig, Embedding, EmbeddingConfig, Gelu, Initializer, LayerNorm,
+    LayerNormConfig, Linear, LinearConfig,
+};
+use burn::prelude::*;
+use burn::tensor::activation::softmax;
+
+/// A score no softmax weight survives: `exp(MASKED - max)` is exactly 0 in f32, and a row with
+/// every key masked (a padded query) stays finite instead of turning into NaN.
+const MASKED: f32 = -1.0e9;
+
+/// GPT-2's initialisation: N(0, 0.02) weights, zero biases.
+fn gpt2_init() -> Initializer {
+    Initializer::Normal {
+        mean: 0.0,
+        std: 0.02,
+    }
+}
+
+fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
+    LinearConfig::new(d_in, d_out)
+        .with_initializer(gpt2_init())
+        .init(device)
+}
+
+/// Causal self-attention with attention dropout (minGPT's `CausalSelfAttention`).
+#[derive(Module, Debug)]
+pub struct CausalSelfAttention {
+    c_attn: Linear,
+    c_proj: Linear,
+    attn_drop: Dropout,
+    resid_drop: Dropout,
+    n_head: usize,
+}
+
+impl CausalSelfAttention {
+    fn new(cfg: &PdtConfig, device: &Device) -> Self {
+        let d = cfg.embed_dim;
+        CausalSelfAttention {
+            c_attn: linear(d, 3 * d, device),
+            c_proj: linear(d, d, device),
+            attn_drop: DropoutConfig::new(cfg.dropout).init(),
+            resid_drop: DropoutConfig::new(cfg.dropout).init(),
+            n_head: cfg.n_head,
+        }
+    }
+
+    /// # Shapes
+    /// - `x`: `[B, T, d]`; `blocked`: `[B, n_head, T, T]`, true where a query may not see a key.
+    fn forward(&self, x: Tensor<3>, blocked: Tensor<4, Bool>) -> Tensor<3> {
+        let [b, t, d] = x.dims();
+        let hs = d / self.n_head;
+        let qkv = self.c_attn.forward(x); // (B, T, 3d)
+        let qkv = qkv.reshape([b, t, 3, self.n_head, hs]); // (B, T, 3, nh, hs)
+        let qkv = qkv.permute([2, 0, 3, 1, 4]); // (3, B, nh, T, hs)
+        let q = qkv.clone().slice(s![0..1]).squeeze_dim::<4>(0); // (B, nh, T, hs)
+        let k = qkv.clone().slice(s![1..2]).squeeze_dim::<4>(0); // (B, nh, T, hs)
+        let v = qkv.slice(s![2..3]).squeeze_dim::<4>(0); // (B, nh, T, hs)
+
+        let att = q.matmul(k.transpose()) * (1.0 / (hs as f64).sqrt()); // (B, nh, T, T)
+        let att = att.mask_fill(blocked, MASKED); // (B, nh, T, T)
+        let att = softmax(att, 3); // (B, nh, T, T)
+        let att = self.attn_drop.forward(att); // (B, nh, T, T)
+        let y = att.matmul(v); // (B, nh, T, hs)
+        let y = y.swap_dims(1, 2).reshape([b, t, d]); // (B, T, d)
+        self.resid_drop.forward(self.c_proj.forward(y)) // (B, T, d)
+    }
+}
+
+/// The 4x MLP with GELU (GPT-2's tanh approximation).
+#[derive(Module, Debug)]
+pub struct Mlp {
+    c_fc: Linear,
+    gelu: Gelu,
+    c_proj: Linear,
+    dropout: Dropout,
+}
+
+impl Mlp {
+    fn new(cfg: &PdtConfig, device: &Device) -> Self {
+        let d = cfg.embed_dim;
+        Mlp {
+            c_fc: linear(d, 4 * d, device),
+            gelu: Gelu::new_approximate(),
+            c_proj: linear(4 * d, d, device),
+            dropout: DropoutConfig::new(cfg.dropout).init(),
+        }
+    }
+
+    /// `x`: `[B, T, d]` -> `[B, T, d]`.
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let h = self.gelu.forward(self.c_fc.forward(x)); // (B, T, 4d)
+        self.dropout.forward(self.c_proj.forward(h)) // (B, T, d)
+    }
+}
+
+/// A pre-LN GPT-2 block.
+#[derive(Module, Debug)]
+pub struct Block {
+    ln_1: LayerNorm,
+    attn: CausalSelfAttention,
+    ln_2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl Block {
+    fn new(cfg: &PdtConfig, device: &Device) -> Self {
+        Block {
+            ln_1: LayerNormConfig::new(cfg.embed_dim).init(device),
+            attn: CausalSelfAttention::new(cfg, device),
+            ln_2: LayerNormConfig::new(cfg.embed_dim).init(device),
+            mlp: Mlp::new(cfg, device),
+        }
+    }
+
+    /// `x`: `[B, T, d]` -> `[B, T, d]`.
+    fn forward(&self, x: Tensor<3>, blocked: Tensor<4, Bool>) -> Tensor<3> {
+        let x = x.clone() + self.attn.forward(self.ln_1.forward(x), blocked); // (B, T, d)
+        x.clone() + self.mlp.forward(self.ln_2.forward(x)) // (B, T, d)
+    }
+}
+
+/// The model's shape. Training settings live in pdt-train's config; this is what the weights
+/// depend on, saved in every checkpoint.
+#[derive(Config, Debug, PartialEq)]
+pub struct PdtConfig {
+    /// Observation size.
+    pub state_dim: usize,
+    /// Action size.
+    pub act_dim: usize,
+    /// Timesteps the timestep embedding covers (the longest trajectory of the data).
+    #[config(default = 1000)]
+    pub max_ep_len: usize,
+    /// K: timesteps of context (3K tokens).
+    #[config(default = 20)]
+    pub context: usize,
+    #[config(default = 128)]
+    pub embed_dim: usize,
+    #[config(default = 3)]
+    pub n_layer: usize,
+    #[config(default = 1)]
+    pub n_head: usize,
+    #[config(default = 0.1)]
+    pub dropout: f64,
+    /// B: return-to-go bins the RTG head predicts over.
+    #[config(default = 64)]
+    pub rtg_bins: usize,
+}
+
+impl PdtConfig {
+    /// Builds the model with every parameter initialised (in a fixed order, so a seeded device
+    /// gives the same weights every time) and ids derived from parameter paths (so optimizer
+    /// state saved by one process applies to the model built by another).
+    pub fn init(&self, device: &Device) -> Pdt {
+        let d = self.embed_dim;
+        let model = Pdt {
+            embed_timestep: EmbeddingConfig::new(self.max_ep_len, d)
+                .with_initializer(gpt2_init())
+                .init(device),
+            embed_state: linear(self.state_dim, d, device),
+            embed_rtg: linear(1, d, device),
+            embed_action: linear(self.act_dim, d, device),
+            embed_ln: LayerNormConfig::new(d).init(device),
+            drop: DropoutConfig::new(self.dropout).init(),
+            blocks: (0..self.n_layer).map(|_| Block::new(self, device)).collect(),
+            ln_f: LayerNormConfig::new(d).init(device),
+            predict_action: linear(d, self.act_dim, device),
+            predict_rtg: linear(d, self.rtg_bins, device),
+            context: self.context,
+        };
+        model.map(&mut PathIds::default())
+    }
+}
+
+/// Replaces random `ParamId`s by ids hashed from each parameter's path (`blocks.0.attn.c_attn.weight`),
+/// materialising the lazily initialised tensors in traversal order.
+#[derive(Default)]
+struct PathIds {
+    path: Vec<String>,
+}
+
+impl ModuleMapper for PathIds {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (_, value, mapper) = param.consume();
+        // FNV-1a: stable across runs and platforms, unlike std's hasher.
+        let key = self.path.join(".");
+        let id = key
+            .bytes()
+            .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+        Param::from_mapped_value(ParamId::from(id), value, mapper)
+    }
+}
+
+/// Whether RTG tokens take part (SPEC.md §1).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RtgMode {
+    /// Pre-training: RTG inputs are replaced by zeros and every RTG key is masked.
+    Masked,
+    /// Fine-tuning and evaluation: RTG inputs are used and visible.
+    Visible,
+}
+
+/// One batch of left-padded contexts.
+#[derive(Clone, Debug)]
+pub struct Inputs {
+    /// `[B, K, state_dim]`, normalised.
+    pub states: Tensor<3>,
+    /// `[B, K, act_dim]`.
+    pub actions: Tensor<3>,
+    /// `[B, K, 1]`, returns-to-go divided by `rtg_scale`.
+    pub rtg: Tensor<3>,
+    /// `[B, K]`, each step's index in its episode.
+    pub timesteps: Tensor<2, Int>,
+    /// `[B, K]`, true for real steps, false for padding.
+    pub real: Tensor<2, Bool>,
+}
+
+/// What the heads say at every timestep of the context.
+#[derive(Clone, Debug)]
+pub struct Outputs {
+    /// `[B, K, act_dim]`: `a_t`, read at `R_t`, in (-1, 1).
+    pub action: Tensor<3>,
+    /// `[B, K, rtg_bins]`: logits of `R_t`'s bin, read at `s_t`.
+    pub rtg_logits: Tensor<3>,
+}
+
+/// The Pre-trained Decision Transformer.
+#[derive(Module, Debug)]
+pub struct Pdt {
+    embed_timestep: Embedding,
+    embed_state: Linear,
+    embed_rtg: Linear,
+    embed_action: Linear,
+    embed_ln: LayerNorm,
+    drop: Dropout,
+    blocks: Vec<Block>,
+    ln_f: LayerNorm,
+    predict_action: Linear,
+    predict_rtg: Linear,
+    context: usize,
+}
+
+impl Pdt {
+    /// K, the context length the model was built for.
+    pub fn context(&self) -> usize {
+        self.context
+    }
+
+    /// Stops gradients to the attention layers and, with `mlp`, the MLPs of every block
+    /// (fine-tuning ablations, paper Figure 4). Embeddings, LayerNorms and heads keep training.
+    pub fn freeze(mut self, attention: bool, mlp: bool) -> Self {
+        self.blocks = self
+            .blocks
+            .into_iter()
+            .map(|mut block| {
+                if attention {
+                    block.attn = block.attn.no_grad();
+                }
+                if mlp {
+                    block.mlp = block.mlp.no_grad();
+                }
+                block
+            })
+            .collect();
+        self
+    }
+
+    /// # Shapes
+    /// Every input is `[B, K, ...]` with `K <= context`; see [`Inputs`] and [`Outputs`].
+    pub fn forward(&self, inputs: Inputs, mode: RtgMode) -> Outputs {
+        let Inputs {
+            states,
+            actions,
+            rtg,
+            timesteps,
+            real,
+        } = inputs;
+        let [b, k, _] = states.dims();
+        let device = states.device();
+        let d = self.embed_ln.gamma.dims()[0];
+        // Pre-training never looks at the RTG values it was given.
+        let rtg = match mode {
+            RtgMode::Masked => Tensor::<3>::zeros([b, k, 1], &device),
+            RtgMode::Visible => rtg,
+        };
+
+        let time = self.embed_timestep.forward(timesteps); // (B, K, d)
+        let s = self.embed_state.forward(states) + time.clone(); // (B, K, d)
+        let r = self.embed_rtg.forward(rtg) + time.clone(); // (B, K, d)
+        let a = self.embed_action.forward(actions) + time; // (B, K, d)
+        let x = Tensor::stack::<4>(vec![s, r, a], 2).reshape([b, 3 * k, d]); // (B, 3K, d): s_0 R_0 a_0 s_1 ...
+        let x = self.drop.forward(self.embed_ln.forward(x)); // (B, 3K, d)
+
+        let blocked = attention_mask(real, mode, self.blocks.first().map_or(1, |bl| bl.attn.n_head)); // (B, nh, 3K, 3K)
+        let mut x = x;
+        for block in &self.blocks {
+            x = block.forward(x, blocked.clone()); // (B, 3K, d)
+        }
+        let x = self.ln_f.forward(x).reshape([b, k, 3, d]); // (B, K, 3, d)
+
+        let at_s = x.clone().slice(s![.., .., 0..1, ..]).reshape([b, k, d]); // (B, K, d) outputs at s_t
+        let at_r = x.slice(s![.., .., 1..2, ..]).reshape([b, k, d]); // (B, K, d) outputs at R_t
+        Outputs {
+            action: self.predict_action.forward(at_r).tanh(), // (B, K, act_dim)
+            rtg_logits: self.predict_rtg.forward(at_s), // (B, K, rtg_bins)
+        }
+    }
+}
+
+/// True where query i may not attend to key j: j > i (causal), j is a padded step, or, in
+/// pre-training, j is an RTG token (an extra mask on the RTG key columns).
+///
+/// `real`: `[B, K]` -> `[B, n_head, 3K, 3K]`.
+pub fn attention_mask(real: Tensor<2, Bool>, mode: RtgMode, n_head: usize) -> Tensor<4, Bool> {
+    let [b, k] = real.dims();
+    let t = 3 * k;
+    let device = real.device();
+    let causal = Tensor::<2, Bool>::tril_mask([t, t], 0, &device); // (3K, 3K) true above the diagonal
+    let padded_key = real
+        .bool_not()
+        .unsqueeze_dim::<3>(2)
+        .expand([b, k, 3])
+        .reshape([b, 1, t]); // (B, 1, 3K) true for every token of a padded step
+    let mut blocked = causal.unsqueeze::<3>().expand([b, t, t]).bool_or(padded_key.expand([b, t, t])); // (B, 3K, 3K)
+    if mode == RtgMode::Masked {
+        let is_rtg: Vec<bool> = (0..t).map(|j| j % 3 == 1).collect();
+        let rtg_key = Tensor::<1, Bool>::from_data(TensorData::new(is_rtg, [t]), &device)
+            .reshape([1, 1, t])
+            .expand([b, t, t]); // (B, 3K, 3K) true in RTG key columns
+        blocked = blocked.bool_or(rtg_key);
+    }
+    blocked.unsqueeze_dim::<4>(1).expand([b, n_head, t, t]) // (B, nh, 3K, 3K)
+}
+
+#[cfg(test)]
+#[path = "tests.rs"]
+mod tests;

@@ -1,0 +1,260 @@
+//! The training config: one struct with grouped sections (CORL-style), every field settable from
+//! a TOML file and overridable by a flag. Defaults are SPEC.md §1's (the DT paper's, which kzl
+//! and CORL agree on). The effective config is saved in the run directory and the checkpoint.
+
+use std::path::Path;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// Everything a run depends on besides the data.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub model: ModelSection,
+    pub train: TrainSection,
+    pub finetune: FinetuneSection,
+}
+
+/// The transformer's shape (`pdt_model::PdtConfig` minus the dims the data fixes).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelSection {
+    /// K: timesteps of context.
+    pub context: usize,
+    pub embed_dim: usize,
+    pub n_layer: usize,
+    pub n_head: usize,
+    pub dropout: f64,
+    /// B: return-to-go bins of the RTG head.
+    pub rtg_bins: usize,
+}
+
+/// The optimisation loop.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainSection {
+    pub steps: u64,
+    pub batch_size: usize,
+    /// AdamW learning rate after warm-up.
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Linear warm-up from 0 to `lr` over this many steps.
+    pub warmup_steps: u64,
+    /// Clip the global gradient norm to this.
+    pub grad_clip: f64,
+    pub seed: u64,
+    /// Compute threads; 0 = every core. Part of the config because results depend on it.
+    pub threads: usize,
+    /// Pre-training only: mask RTG keys in attention (the paper's default; Table 2 ablates it).
+    pub rtg_mask: bool,
+    /// Write `metrics.jsonl` every this many steps.
+    pub log_every: u64,
+    /// Write the checkpoint every this many steps (and at the end).
+    pub save_every: u64,
+}
+
+/// Fine-tuning on labelled trajectories.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FinetuneSection {
+    /// Labelled trajectories: a number or `all`.
+    pub trajectories: String,
+    /// Seed of the labelled subset's sample (separate from the training seed).
+    pub subset_seed: u64,
+    pub freeze: Freeze,
+    /// Train the RTG head (loss = action MSE + `rtg_weight` x cross-entropy); false is the
+    /// maze2d table's "w/o RTG prediction" ablation.
+    pub rtg_head: bool,
+    pub rtg_weight: f64,
+}
+
+/// Which parameters fine-tuning leaves alone (paper Figure 4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Freeze {
+    None,
+    Attention,
+    AttentionMlp,
+}
+
+impl FromStr for Freeze {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "none" => Ok(Freeze::None),
+            "attention" => Ok(Freeze::Attention),
+            "attention-mlp" => Ok(Freeze::AttentionMlp),
+            _ => Err(format!("unknown freeze '{s}' (none, attention, attention-mlp)")),
+        }
+    }
+}
+
+impl Default for ModelSection {
+    fn default() -> Self {
+        ModelSection {
+            context: 20,
+            embed_dim: 128,
+            n_layer: 3,
+            n_head: 1,
+            dropout: 0.1,
+            rtg_bins: 64,
+        }
+    }
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        TrainSection {
+            steps: 100_000,
+            batch_size: 64,
+            lr: 1e-4,
+            weight_decay: 1e-4,
+            warmup_steps: 10_000,
+            grad_clip: 0.25,
+            seed: 0,
+            threads: 0,
+            rtg_mask: true,
+            log_every: 100,
+            save_every: 5_000,
+        }
+    }
+}
+
+impl Default for FinetuneSection {
+    fn default() -> Self {
+        FinetuneSection {
+            trajectories: "10".into(),
+            subset_seed: 0,
+            freeze: Freeze::None,
+            rtg_head: true,
+            rtg_weight: 1.0,
+        }
+    }
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            model: ModelSection::default(),
+            train: TrainSection::default(),
+            finetune: FinetuneSection::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Reads a TOML file; missing fields keep their defaults, unknown ones are errors.
+    pub fn from_toml_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        toml::from_str(&text).map_err(|e| TrainError::Config {
+            path: path.to_path_buf(),
+            detail: e.message().to_string(),
+        })
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    /// Refuses settings no run can use, with the field's name.
+    pub fn validate(&self) -> Result<()> {
+        let m = &self.model;
+        let t = &self.train;
+        let bad = |field: &str, why: &str| {
+            Err(TrainError::BadSetting {
+                field: field.into(),
+                why: why.into(),
+            })
+        };
+        if m.context == 0 {
+            return bad("model.context", "must be at least 1");
+        }
+        if m.n_head == 0 || m.embed_dim % m.n_head != 0 {
+            return bad("model.n_head", "must divide model.embed_dim");
+        }
+        if m.n_layer == 0 {
+            return bad("model.n_layer", "must be at least 1");
+        }
+        if !(0.0..1.0).contains(&m.dropout) {
+            return bad("model.dropout", "must be in [0, 1)");
+        }
+        if m.rtg_bins < 2 {
+            return bad("model.rtg_bins", "must be at least 2");
+        }
+        if t.batch_size == 0 {
+            return bad("train.batch_size", "must be at least 1");
+        }
+        if !(t.lr > 0.0 && t.lr.is_finite()) {
+            return bad("train.lr", "must be a positive number");
+        }
+        if !(t.grad_clip > 0.0) {
+            return bad("train.grad_clip", "must be positive");
+        }
+        if t.log_every == 0 || t.save_every == 0 {
+            return bad("train.log_every / train.save_every", "must be at least 1");
+        }
+        self.finetune
+            .trajectories
+            .parse::<pdt_data::Subset>()
+            .map_err(|e| TrainError::BadSetting {
+                field: "finetune.trajectories".into(),
+                why: e.to_string(),
+            })?;
+        Ok(())
+    }
+}
+
+/// Parses step counts the way people write them: `100k`, `1m`, `2500`, `1_000`.
+pub fn parse_steps(s: &str) -> std::result::Result<u64, String> {
+    let t = s.trim().to_ascii_lowercase().replace('_', "");
+    let (num, mult) = match t.strip_suffix('k') {
+        Some(n) => (n, 1_000f64),
+        None => match t.strip_suffix('m') {
+            Some(n) => (n, 1_000_000f64),
+            None => (t.as_str(), 1f64),
+        },
+    };
+    match num.parse::<f64>() {
+        Ok(v) if v >= 0.0 && v.is_finite() && (v * mult).fract() == 0.0 => Ok((v * mult) as u64),
+        _ => Err(format!("'{s}' is not a step count (e.g. 2500, 100k, 1m)")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn steps_accept_suffixes() {
+        assert_eq!(parse_steps("100k"), Ok(100_000));
+        assert_eq!(parse_steps("1m"), Ok(1_000_000));
+        assert_eq!(parse_steps("1.5k"), Ok(1_500));
+        assert_eq!(parse_steps("2_500"), Ok(2_500));
+        assert!(parse_steps("ten").is_err());
+        assert!(parse_steps("1.0001k").is_err());
+    }
+
+    #[test]
+    fn toml_sets_fields_and_keeps_defaults() {
+        let cfg: TrainConfig = toml::from_str("[model]\nn_layer = 2\n[train]\nlr = 3e-4\n").unwrap();
+        assert_eq!(cfg.model.n_layer, 2);
+        assert_eq!(cfg.train.lr, 3e-4);
+        assert_eq!(cfg.train.batch_size, 64);
+        let back: TrainConfig = toml::from_str(&cfg.to_toml()).unwrap();
+        assert_eq!(back, cfg);
+        assert!(toml::from_str::<TrainConfig>("[model]\nlayers = 2\n").is_err());
+    }
+
+    #[test]
+    fn defaults_are_the_spec() {
+        let c = TrainConfig::default();
+        assert_eq!((c.model.embed_dim, c.model.n_layer, c.model.n_head, c.model.context), (128, 3, 1, 20));
+        assert_eq!((c.train.lr, c.train.weight_decay, c.train.warmup_steps), (1e-4, 1e-4, 10_000));
+        assert_eq!((c.train.grad_clip, c.train.batch_size, c.model.rtg_bins), (0.25, 64, 64));
+        c.validate().unwrap();
+    }
+}

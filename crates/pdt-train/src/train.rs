@@ -1,0 +1,515 @@
+//! The training loop shared by every kind of run (a custom loop, as burn's book suggests when
+//! masking phases don't fit a generic Learner): sample a batch, forward, loss, backward, clip the
+//! global gradient norm, AdamW step with linear warm-up; log, checkpoint, resume.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::activation::log_softmax;
+use pdt_data::{Dataset, EnvId, RewardFreeDataset, Subset};
+use pdt_model::{Pdt, RtgMode};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins};
+use crate::checkpoint::{Checkpoint, DatasetIdentity, FORMAT, Kind, VERSION, model_config, weights_bytes};
+use crate::config::{Freeze, TrainConfig};
+use crate::error::{Result, TrainError};
+
+/// One line of `metrics.jsonl`.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepMetrics {
+    pub step: u64,
+    pub loss_action: f32,
+    /// Cross-entropy of the RTG bin; `null` when the run does not train the RTG head.
+    pub loss_rtg: Option<f32>,
+    pub lr: f64,
+    pub grad_norm: f32,
+    pub steps_per_s: f64,
+    /// Seconds since the run started.
+    pub wall_time: f64,
+}
+
+/// Receives progress (the CLI draws a bar).
+pub trait Observer {
+    fn start(&self, _done: u64, _total: u64) {}
+    fn step(&self, _m: &StepMetrics) {}
+}
+
+impl Observer for () {}
+
+/// Where a run writes.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// The checkpoint.
+    pub out: PathBuf,
+    /// `metrics.jsonl` and `config.toml` go here.
+    pub run_dir: PathBuf,
+    /// Continue from `out` if it exists.
+    pub resume: bool,
+    /// Replace an existing `out` (without `resume`).
+    pub force: bool,
+}
+
+impl RunOptions {
+    /// `pre.mpk` -> run directory `pre.run/` beside it.
+    pub fn new(out: impl Into<PathBuf>) -> Self {
+        let out = out.into();
+        let run_dir = out.with_extension("run");
+        RunOptions {
+            out,
+            run_dir,
+            resume: false,
+            force: false,
+        }
+    }
+}
+
+/// What a finished run reports (`--json` prints it).
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub kind: Kind,
+    pub checkpoint: PathBuf,
+    pub run_dir: PathBuf,
+    pub steps: u64,
+    /// The step the run started from (non-zero after `--resume`).
+    pub resumed_from: u64,
+    /// Median over the steps after warm-up (the first 10 or 10%, whichever is fewer).
+    pub steps_per_s: f64,
+    pub loss_action: f32,
+    pub loss_rtg: Option<f32>,
+    pub n_params: usize,
+    pub weights_sha256: String,
+    pub wall_time: f64,
+}
+
+/// Reward-free runs: PDT pre-training and the BC baseline. They read `RewardFreeDataset`
+/// only, so no reward can reach them.
+pub fn pretrain(
+    data: &RewardFreeDataset,
+    cfg: &TrainConfig,
+    kind: Kind,
+    opts: &RunOptions,
+    device: &Device,
+    observer: &dyn Observer,
+) -> Result<Summary> {
+    cfg.validate()?;
+    assert!(matches!(kind, Kind::Pretrain | Kind::Bc), "pretrain runs are reward-free");
+    let info = data.info();
+    let max_ep_len = info.max_trajectory_length.max(info.env.max_episode_steps());
+    let pool = Pool::reward_free(data);
+    let norm = Normalizer {
+        mean: info.state_mean.clone(),
+        std: info.state_std.clone(),
+    };
+    // BC is the same reward-free model read as a policy; only pre-training may ablate the mask.
+    let mode = if kind == Kind::Bc || cfg.train.rtg_mask {
+        RtgMode::Masked
+    } else {
+        RtgMode::Visible
+    };
+    let base = Checkpoint {
+        format: FORMAT.into(),
+        version: VERSION,
+        kind,
+        config: cfg.clone(),
+        state_dim: info.obs_dim,
+        act_dim: info.act_dim,
+        max_ep_len,
+        step: 0,
+        dataset: DatasetIdentity {
+            env: info.env,
+            source_sha256: info.source_sha256.clone(),
+            n_trajectories: info.n_trajectories,
+            n_transitions: info.n_transitions,
+            labelled: None,
+        },
+        pretrained_from: None,
+        state_mean: norm.mean.clone(),
+        state_std: norm.std.clone(),
+        rtg_scale: info.env.rtg_scale(),
+        rtg_range: None,
+        sampler_word_pos: "0".into(),
+        optimizer: Vec::new(),
+        weights: Vec::new(),
+    };
+    run(Setup {
+        base,
+        pool,
+        mode,
+        rtg_loss: false,
+        init: None,
+        freeze: Freeze::None,
+        opts,
+        device,
+        observer,
+    })
+}
+
+/// Labelled runs: PDT fine-tuning (from `init`, a pre-trained checkpoint) and the DT baseline
+/// (`init` = `None`: from scratch).
+pub fn finetune(
+    data: &Dataset,
+    init: Option<(&Checkpoint, &Path)>,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+    device: &Device,
+    observer: &dyn Observer,
+) -> Result<Summary> {
+    let kind = if init.is_some() { Kind::Finetune } else { Kind::Dt };
+    let m = data.manifest();
+    let mut cfg = cfg.clone();
+    let (max_ep_len, norm, pretrained_from) = match init {
+        Some((ckpt, path)) => {
+            if (ckpt.state_dim, ckpt.act_dim) != (m.obs_dim, m.act_dim) {
+                return Err(TrainError::Mismatch {
+                    path: path.to_path_buf(),
+                    detail: format!(
+                        "the checkpoint is for obs {} / act {}, the data {} has obs {} / act {}",
+                        ckpt.state_dim,
+                        ckpt.act_dim,
+                        data.dir().display(),
+                        m.obs_dim,
+                        m.act_dim
+                    ),
+                });
+            }
+            // The weights fix the model's shape.
+            cfg.model = ckpt.config.model.clone();
+            (ckpt.max_ep_len, ckpt.normalizer(), Some(ckpt.weights_sha256()))
+        }
+        None => {
+            let (mean, std) = data.state_mean_std();
+            (
+                m.max_trajectory_length.max(m.env.max_episode_steps()),
+                Normalizer {
+                    mean: mean.to_vec(),
+                    std: std.to_vec(),
+                },
+                None,
+            )
+        }
+    };
+    cfg.validate()?;
+    let subset: Subset = cfg.finetune.trajectories.parse()?;
+    let labelled = data.labelled(subset, cfg.finetune.subset_seed)?;
+    let pool = Pool::labelled(&labelled);
+    let env: EnvId = m.env;
+    let base = Checkpoint {
+        format: FORMAT.into(),
+        version: VERSION,
+        kind,
+        config: cfg.clone(),
+        state_dim: m.obs_dim,
+        act_dim: m.act_dim,
+        max_ep_len,
+        step: 0,
+        dataset: DatasetIdentity {
+            env,
+            source_sha256: m.source_sha256.clone(),
+            n_trajectories: m.n_trajectories,
+            n_transitions: m.n_transitions,
+            labelled: Some(labelled.indices().to_vec()),
+        },
+        pretrained_from,
+        state_mean: norm.mean.clone(),
+        state_std: norm.std.clone(),
+        rtg_scale: env.rtg_scale(),
+        rtg_range: pool.rtg_range(),
+        sampler_word_pos: "0".into(),
+        optimizer: Vec::new(),
+        weights: Vec::new(),
+    };
+    run(Setup {
+        base,
+        pool,
+        mode: RtgMode::Visible,
+        // DT is trained on actions only, as in Chen et al.; PDT adds the RTG head (Eq. 2).
+        rtg_loss: kind == Kind::Finetune && cfg.finetune.rtg_head,
+        init: init.map(|(c, p)| (c, p.to_path_buf())),
+        freeze: if kind == Kind::Finetune { cfg.finetune.freeze } else { Freeze::None },
+        opts,
+        device,
+        observer,
+    })
+}
+
+struct Setup<'a> {
+    /// The checkpoint every save starts from (weights, optimizer and step filled in).
+    base: Checkpoint,
+    pool: Pool<'a>,
+    mode: RtgMode,
+    rtg_loss: bool,
+    /// Weights to start from.
+    init: Option<(&'a Checkpoint, PathBuf)>,
+    freeze: Freeze,
+    opts: &'a RunOptions,
+    device: &'a Device,
+    observer: &'a dyn Observer,
+}
+
+fn run(s: Setup<'_>) -> Result<Summary> {
+    let started = Instant::now();
+    let opts = s.opts;
+    let cfg = &s.base.config;
+    let t = &cfg.train;
+    if opts.out.exists() && !opts.resume && !opts.force {
+        return Err(TrainError::Data(pdt_data::DataError::OutputExists { path: opts.out.clone() }));
+    }
+    if s.pool.n_steps() == 0 {
+        return Err(TrainError::BadSetting {
+            field: "data".into(),
+            why: "no steps to train on".into(),
+        });
+    }
+    let resume = match opts.resume && opts.out.exists() {
+        true => Some(resume_from(&opts.out, &s.base)?),
+        false => None,
+    };
+
+    // Same seed, same thread count -> same weights: the backend RNG drives init and dropout,
+    // a ChaCha8 stream drives batches.
+    let step0 = resume.as_ref().map_or(0, |c| c.step);
+    s.device.seed(t.seed.wrapping_add(step0));
+    let mut model = match (&resume, &s.init) {
+        (Some(c), _) => c.load_model(s.device, &opts.out)?,
+        (None, Some((c, path))) => c.load_model(s.device, path)?,
+        (None, None) => model_config(cfg, s.base.state_dim, s.base.act_dim, s.base.max_ep_len).init(s.device),
+    };
+    model = match s.freeze {
+        Freeze::None => model,
+        Freeze::Attention => model.freeze(true, false),
+        Freeze::AttentionMlp => model.freeze(true, true),
+    };
+    let mut optim = AdamWConfig::new()
+        .with_beta_1(0.9)
+        .with_beta_2(0.999)
+        .with_epsilon(1e-8)
+        .with_weight_decay(t.weight_decay as f32)
+        .init();
+    let mut rng = ChaCha8Rng::seed_from_u64(t.seed);
+    if let Some(c) = &resume {
+        optim = optim
+            .from_bytes(burn::tensor::Bytes::from_bytes_vec(c.optimizer.clone()))
+            .map_err(|e| TrainError::NotACheckpoint {
+                path: opts.out.clone(),
+                detail: format!("optimizer state: {e}"),
+            })?;
+        rng.set_word_pos(c.sampler_word_pos.parse().unwrap_or(0));
+    }
+
+    std::fs::create_dir_all(&opts.run_dir).map_err(|e| TrainError::io(&opts.run_dir, e))?;
+    std::fs::write(opts.run_dir.join("config.toml"), cfg.to_toml())
+        .map_err(|e| TrainError::io(opts.run_dir.join("config.toml"), e))?;
+    let metrics_path = opts.run_dir.join("metrics.jsonl");
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(step0 > 0)
+        .write(true)
+        .truncate(step0 == 0)
+        .open(&metrics_path)
+        .map_err(|e| TrainError::io(&metrics_path, e))?;
+
+    let shape = BatchShape {
+        b: t.batch_size,
+        k: cfg.model.context,
+        obs: s.base.state_dim,
+        act: s.base.act_dim,
+        max_ep_len: s.base.max_ep_len,
+        rtg_scale: s.base.rtg_scale,
+        bins: s.base.rtg_range.map(|(lo, hi)| RtgBins {
+            lo,
+            hi,
+            n: cfg.model.rtg_bins,
+        }),
+    };
+    let norm = Normalizer {
+        mean: s.base.state_mean.clone(),
+        std: s.base.state_std.clone(),
+    };
+    s.observer.start(step0, t.steps);
+    let mut durations = Vec::new();
+    let mut last = (f32::NAN, None);
+    let mut window = (Instant::now(), 0u64);
+    let save = |model: &Pdt, optim: &burn::optim::ModuleOptimizer, step: u64, rng: &ChaCha8Rng| -> Result<()> {
+        let ckpt = Checkpoint {
+            step,
+            sampler_word_pos: rng.get_word_pos().to_string(),
+            optimizer: optim
+                .into_bytes()
+                .map_err(|e| TrainError::io(&opts.out, std::io::Error::other(e.to_string())))?
+                .to_vec(),
+            weights: weights_bytes(model)?,
+            ..s.base.clone()
+        };
+        ckpt.write(&opts.out)
+    };
+
+    for step in step0..t.steps {
+        let step_started = Instant::now();
+        let batch = s.pool.sample(&mut rng, &shape, &norm);
+        let (loss, loss_action, loss_rtg) = losses(&model, &batch, s.mode, s.rtg_loss, cfg.finetune.rtg_weight, s.device);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let (grads, grad_norm) = clip_global_norm(&model, grads, t.grad_clip as f32);
+        // Linear warm-up, as the DT reference's LambdaLR.
+        let lr = t.lr * ((step + 1) as f64 / t.warmup_steps.max(1) as f64).min(1.0);
+        model = optim.step(lr, model, grads);
+
+        let la = loss_action.into_scalar::<f32>();
+        let lr_loss = loss_rtg.map(|l| l.into_scalar::<f32>());
+        if !la.is_finite() || lr_loss.is_some_and(|l| !l.is_finite()) {
+            return Err(TrainError::Diverged {
+                step,
+                loss: if la.is_finite() { lr_loss.unwrap_or(f32::NAN) } else { la },
+            });
+        }
+        durations.push(step_started.elapsed().as_secs_f64());
+        last = (la, lr_loss);
+        window.1 += 1;
+        let done = step + 1;
+        if done % t.log_every == 0 || done == t.steps {
+            let m = StepMetrics {
+                step: done,
+                loss_action: la,
+                loss_rtg: lr_loss,
+                lr,
+                grad_norm,
+                steps_per_s: window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9),
+                wall_time: started.elapsed().as_secs_f64(),
+            };
+            let line = serde_json::to_string(&m).unwrap_or_default();
+            writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
+            s.observer.step(&m);
+            window = (Instant::now(), 0);
+        }
+        if done % t.save_every == 0 && done != t.steps {
+            save(&model, &optim, done, &rng)?;
+        }
+    }
+    save(&model, &optim, t.steps.max(step0), &rng)?;
+
+    let warm = (durations.len() / 10).min(10);
+    let mut after: Vec<f64> = durations[warm..].to_vec();
+    after.sort_by(f64::total_cmp);
+    let median = after.get(after.len() / 2).copied().unwrap_or(f64::NAN);
+    let weights_sha256 = Checkpoint::read(&opts.out)?.weights_sha256();
+    Ok(Summary {
+        kind: s.base.kind,
+        checkpoint: opts.out.clone(),
+        run_dir: opts.run_dir.clone(),
+        steps: t.steps.max(step0),
+        resumed_from: step0,
+        steps_per_s: 1.0 / median,
+        loss_action: last.0,
+        loss_rtg: last.1,
+        n_params: model.num_params(),
+        weights_sha256,
+        wall_time: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Loads `out` to continue it, refusing a checkpoint of another kind or config.
+fn resume_from(out: &Path, base: &Checkpoint) -> Result<Checkpoint> {
+    let c = Checkpoint::read(out)?;
+    let mismatch = |detail: String| TrainError::Mismatch {
+        path: out.to_path_buf(),
+        detail,
+    };
+    if c.kind != base.kind {
+        return Err(mismatch(format!("cannot resume a {} run as {}", c.kind.name(), base.kind.name())));
+    }
+    let mut theirs = c.config.clone();
+    let mut ours = base.config.clone();
+    // Only the length and the logging cadence may change on resume.
+    for cfg in [&mut theirs, &mut ours] {
+        cfg.train.steps = 0;
+        cfg.train.log_every = 1;
+        cfg.train.save_every = 1;
+    }
+    if theirs != ours {
+        return Err(mismatch("its config differs from this run's (only --steps may change on --resume)".into()));
+    }
+    if c.dataset.source_sha256 != base.dataset.source_sha256 {
+        return Err(mismatch("it was trained on other data".into()));
+    }
+    Ok(c)
+}
+
+/// `(total, action MSE, RTG cross-entropy)`, each averaged over real (unpadded) steps.
+fn losses(
+    model: &Pdt,
+    batch: &HostBatch,
+    mode: RtgMode,
+    rtg_loss: bool,
+    rtg_weight: f64,
+    device: &Device,
+) -> (Tensor<1>, Tensor<1>, Option<Tensor<1>>) {
+    let (b, k, act) = (batch.b, batch.k, batch.act);
+    let inputs = batch.inputs(device);
+    let target = inputs.actions.clone(); // (B, K, act)
+    let real = inputs.real.clone().float(); // (B, K)
+    let n_real = real.clone().sum(); // (1)
+    let out = model.forward(inputs, mode);
+
+    let err = out.action - target; // (B, K, act)
+    let se = (err.clone() * err).sum_dim(2).reshape([b, k]); // (B, K)
+    let loss_action = (se * real.clone()).sum() / (n_real.clone() * act as f32); // (1)
+    if !rtg_loss {
+        return (loss_action.clone(), loss_action, None);
+    }
+    let bins = out.rtg_logits.dims()[2];
+    let logp = log_softmax(out.rtg_logits, 2); // (B, K, bins)
+    let target_bin = Tensor::<3, Int>::from_data(TensorData::new(batch.rtg_bin.clone(), [b, k, 1]), device); // (B, K, 1)
+    debug_assert!(batch.rtg_bin.iter().all(|&i| (i as usize) < bins));
+    let nll = -logp.gather(2, target_bin).reshape([b, k]); // (B, K)
+    let loss_rtg = (nll * real).sum() / n_real; // (1)
+    (loss_action.clone() + loss_rtg.clone() * rtg_weight, loss_action, Some(loss_rtg))
+}
+
+/// Scales every gradient by `max / norm` when the global L2 norm exceeds `max` (PyTorch's
+/// `clip_grad_norm_`; burn's own clipping works per tensor). Returns the norm before clipping.
+fn clip_global_norm(model: &Pdt, mut grads: GradientsParams, max: f32) -> (GradientsParams, f32) {
+    struct SquaredNorm<'a> {
+        grads: &'a GradientsParams,
+        total: Option<Tensor<1>>,
+    }
+    impl ModuleVisitor for SquaredNorm<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.get::<D>(p.id) {
+                let sq = (g.clone() * g).sum();
+                self.total = Some(match self.total.take() {
+                    Some(t) => t + sq,
+                    None => sq,
+                });
+            }
+        }
+    }
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        k: f32,
+    }
+    impl ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.remove::<D>(p.id) {
+                self.grads.register::<D>(p.id, g * self.k);
+            }
+        }
+    }
+    let mut sq = SquaredNorm {
+        grads: &grads,
+        total: None,
+    };
+    model.visit(&mut sq);
+    let norm = sq.total.map_or(0.0, |t| t.sqrt().into_scalar::<f32>());
+    if norm > max {
+        // PyTorch's clip coefficient, eps included.
+        let k = max / (norm + 1e-6);
+        model.visit(&mut Scale { grads: &mut grads, k });
+    }
+    (grads, norm)
+}

@@ -1,0 +1,344 @@
+//! `pdt pretrain`, `pdt finetune`, `pdt train dt|bc`, `pdt checkpoint`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use burn::prelude::*;
+use clap::{Args, Subcommand};
+use pdt_data::{Dataset, RewardFreeDataset};
+use pdt_train::{Checkpoint, Freeze, Kind, RunOptions, Summary, TrainConfig, parse_steps};
+use serde::Serialize;
+
+use crate::out;
+use crate::progress::TrainBar;
+
+/// Flags every training command shares; each overrides the `--config` file.
+#[derive(Args, Debug)]
+pub struct Common {
+    /// A pdt dataset directory (from `pdt convert`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Where to write the checkpoint (`.mpk`); its run directory (`metrics.jsonl`,
+    /// `config.toml`) goes beside it as `NAME.run/` unless --run-dir says otherwise.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Optimisation steps: 2500, 100k, 1m.
+    #[arg(long, value_parser = parse_steps)]
+    pub steps: Option<u64>,
+    /// A TOML file with any of the config's fields ([model], [train], [finetune]).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Peak learning rate (after warm-up).
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// Warm-up steps of the learning rate.
+    #[arg(long, value_parser = parse_steps)]
+    pub warmup_steps: Option<u64>,
+    /// Compute threads (default: every core). Results are reproducible for a given count.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Continue from --out if it exists (same config; --steps may grow).
+    #[arg(long)]
+    pub resume: bool,
+    /// Replace an existing --out.
+    #[arg(long, conflicts_with = "resume")]
+    pub force: bool,
+    /// Directory for metrics.jsonl and config.toml.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Print one JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl Common {
+    /// Default -> `--config` -> flags.
+    fn config(&self) -> Result<TrainConfig> {
+        let mut cfg = match &self.config {
+            Some(path) => TrainConfig::from_toml_file(path)?,
+            None => TrainConfig::default(),
+        };
+        let t = &mut cfg.train;
+        if let Some(v) = self.steps {
+            t.steps = v;
+        }
+        if let Some(v) = self.seed {
+            t.seed = v;
+        }
+        if let Some(v) = self.batch_size {
+            t.batch_size = v;
+        }
+        if let Some(v) = self.lr {
+            t.lr = v;
+        }
+        if let Some(v) = self.warmup_steps {
+            t.warmup_steps = v;
+        }
+        if let Some(v) = self.threads {
+            t.threads = v;
+        }
+        Ok(cfg)
+    }
+
+    fn run_options(&self) -> RunOptions {
+        let mut opts = RunOptions::new(&self.out);
+        if let Some(dir) = &self.run_dir {
+            opts.run_dir = dir.clone();
+        }
+        opts.resume = self.resume;
+        opts.force = self.force;
+        opts
+    }
+}
+
+/// Sizes the global thread pool before any parallel work, and records the count in the config.
+fn set_threads(cfg: &mut TrainConfig) -> Result<()> {
+    let n = match cfg.train.threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    };
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+        .context("cannot size the thread pool")?;
+    cfg.train.threads = n;
+    Ok(())
+}
+
+fn device() -> Device {
+    Device::flex().autodiff()
+}
+
+#[derive(Args, Debug)]
+#[command(after_help = "Example:\n  pdt pretrain --data data/hopper-mr --steps 100k --out pre.mpk --seed 0")]
+pub struct PretrainArgs {
+    #[command(flatten)]
+    pub common: Common,
+    /// Ablation (paper Table 2): let queries attend to the (zeroed) RTG tokens.
+    #[arg(long)]
+    pub no_rtg_mask: bool,
+}
+
+pub fn pretrain(args: PretrainArgs) -> Result<()> {
+    let mut cfg = args.common.config()?;
+    if args.no_rtg_mask {
+        cfg.train.rtg_mask = false;
+    }
+    reward_free(&args.common, cfg, Kind::Pretrain)
+}
+
+/// Pre-training and BC: the data is opened reward-free, so no reward is ever decoded.
+fn reward_free(common: &Common, mut cfg: TrainConfig, kind: Kind) -> Result<()> {
+    set_threads(&mut cfg)?;
+    let data = RewardFreeDataset::open(&common.data)?;
+    let bar = TrainBar::new(kind.name());
+    let summary = pdt_train::pretrain(&data, &cfg, kind, &common.run_options(), &device(), &bar)?;
+    drop(bar);
+    report(&summary, common.json)
+}
+
+#[derive(Args, Debug)]
+#[command(after_help = "Example:\n  pdt finetune --checkpoint pre.mpk --data data/hopper-mr --trajectories 10 --steps 5k --out ft.mpk")]
+pub struct FinetuneArgs {
+    /// A pre-trained checkpoint (`pdt pretrain`).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[command(flatten)]
+    pub labelled: Labelled,
+    #[command(flatten)]
+    pub common: Common,
+    /// Parameters left unchanged: none, attention, attention-mlp (paper Figure 4).
+    #[arg(long)]
+    pub freeze: Option<Freeze>,
+    /// Ablation: train actions only and evaluate with a fixed target return.
+    #[arg(long)]
+    pub no_rtg_head: bool,
+}
+
+/// Which trajectories carry rewards.
+#[derive(Args, Debug)]
+pub struct Labelled {
+    /// Labelled trajectories to train on: a number (10, 25) or all.
+    #[arg(long)]
+    pub trajectories: Option<String>,
+    /// Seed of the labelled subset's sample.
+    #[arg(long)]
+    pub subset_seed: Option<u64>,
+}
+
+impl Labelled {
+    fn apply(&self, cfg: &mut TrainConfig) {
+        if let Some(t) = &self.trajectories {
+            cfg.finetune.trajectories = t.clone();
+        }
+        if let Some(s) = self.subset_seed {
+            cfg.finetune.subset_seed = s;
+        }
+    }
+}
+
+pub fn finetune(args: FinetuneArgs) -> Result<()> {
+    let mut cfg = args.common.config()?;
+    args.labelled.apply(&mut cfg);
+    if let Some(f) = args.freeze {
+        cfg.finetune.freeze = f;
+    }
+    if args.no_rtg_head {
+        cfg.finetune.rtg_head = false;
+    }
+    let pre = Checkpoint::read(&args.checkpoint)?;
+    labelled(&args.common, cfg, Some((&pre, &args.checkpoint)))
+}
+
+fn labelled(common: &Common, mut cfg: TrainConfig, init: Option<(&Checkpoint, &PathBuf)>) -> Result<()> {
+    set_threads(&mut cfg)?;
+    let data = Dataset::open(&common.data)?;
+    let kind = if init.is_some() { Kind::Finetune } else { Kind::Dt };
+    let bar = TrainBar::new(kind.name());
+    let init = init.map(|(c, p)| (c, p.as_path()));
+    let summary = pdt_train::finetune(&data, init, &cfg, &common.run_options(), &device(), &bar)?;
+    drop(bar);
+    report(&summary, common.json)
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Baseline {
+    /// The Decision Transformer: the same model from scratch on the labelled subset only.
+    #[command(after_help = "Example:\n  pdt train dt --data data/hopper-mr --trajectories 10 --steps 5k --out dt.mpk")]
+    Dt {
+        #[command(flatten)]
+        labelled: Labelled,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Behavioural cloning: actions only, on the whole reward-free data.
+    #[command(after_help = "Example:\n  pdt train bc --data data/hopper-mr --steps 100k --out bc.mpk")]
+    Bc {
+        #[command(flatten)]
+        common: Common,
+    },
+}
+
+pub fn baseline(which: Baseline) -> Result<()> {
+    match which {
+        Baseline::Dt { labelled: l, common } => {
+            let mut cfg = common.config()?;
+            l.apply(&mut cfg);
+            labelled(&common, cfg, None)
+        }
+        Baseline::Bc { common } => {
+            let cfg = common.config()?;
+            reward_free(&common, cfg, Kind::Bc)
+        }
+    }
+}
+
+fn report(s: &Summary, json: bool) -> Result<()> {
+    if json {
+        return out(&serde_json::to_string_pretty(s)?);
+    }
+    let rtg = s.loss_rtg.map(|l| format!(", RTG cross-entropy {l:.4}")).unwrap_or_default();
+    out(&format!(
+        "{} done: {} steps in {:.1} s ({:.2} steps/s), action MSE {:.4}{rtg}\ncheckpoint   {} (weights sha256 {})\nrun dir      {}",
+        s.kind.name(),
+        s.steps,
+        s.wall_time,
+        s.steps_per_s,
+        s.loss_action,
+        s.checkpoint.display(),
+        &s.weights_sha256[..16],
+        s.run_dir.display()
+    ))
+}
+
+#[derive(Args, Debug)]
+#[command(after_help = "Example:\n  pdt checkpoint ft.mpk --json")]
+pub struct CheckpointArgs {
+    /// A `.mpk` checkpoint.
+    pub file: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Serialize)]
+struct CheckpointInfo<'a> {
+    kind: Kind,
+    step: u64,
+    env: pdt_data::EnvId,
+    state_dim: usize,
+    act_dim: usize,
+    max_ep_len: usize,
+    n_params: usize,
+    weights_sha256: String,
+    weights_bytes: usize,
+    optimizer_bytes: usize,
+    dataset: &'a pdt_train::DatasetIdentity,
+    pretrained_from: &'a Option<String>,
+    rtg_scale: f32,
+    rtg_range: Option<(f32, f32)>,
+    state_mean: &'a [f32],
+    state_std: &'a [f32],
+    config: &'a TrainConfig,
+}
+
+pub fn checkpoint(args: CheckpointArgs) -> Result<()> {
+    let c = Checkpoint::read(&args.file)?;
+    let model = c.load_model(&Device::flex(), &args.file)?;
+    let info = CheckpointInfo {
+        kind: c.kind,
+        step: c.step,
+        env: c.dataset.env,
+        state_dim: c.state_dim,
+        act_dim: c.act_dim,
+        max_ep_len: c.max_ep_len,
+        n_params: model.num_params(),
+        weights_sha256: c.weights_sha256(),
+        weights_bytes: c.weights.len(),
+        optimizer_bytes: c.optimizer.len(),
+        dataset: &c.dataset,
+        pretrained_from: &c.pretrained_from,
+        rtg_scale: c.rtg_scale,
+        rtg_range: c.rtg_range,
+        state_mean: &c.state_mean,
+        state_std: &c.state_std,
+        config: &c.config,
+    };
+    if args.json {
+        return out(&serde_json::to_string_pretty(&info)?);
+    }
+    let m = &c.config.model;
+    let labelled = c
+        .dataset
+        .labelled
+        .as_ref()
+        .map(|l| format!("{} labelled trajectories", l.len()))
+        .unwrap_or_else(|| "reward-free".into());
+    out(&format!(
+        "checkpoint   {}\nkind         {} at step {}\nmodel        {} layers x {} dims, {} heads, K {}, {} RTG bins ({} params)\n\
+         data         {} obs {} act {}, {} trajectories ({labelled}); source sha256 {}\n\
+         rtg          scale {}{}\nweights      sha256 {} ({} bytes safetensors)",
+        args.file.display(),
+        c.kind.name(),
+        c.step,
+        m.n_layer,
+        m.embed_dim,
+        m.n_head,
+        m.context,
+        m.rtg_bins,
+        info.n_params,
+        c.dataset.env,
+        c.state_dim,
+        c.act_dim,
+        c.dataset.n_trajectories,
+        &c.dataset.source_sha256[..16.min(c.dataset.source_sha256.len())],
+        c.rtg_scale,
+        c.rtg_range.map(|(lo, hi)| format!(", bins over [{lo:.1}, {hi:.1}]")).unwrap_or_default(),
+        info.weights_sha256,
+        c.weights.len()
+    ))
+}
