@@ -25,6 +25,7 @@ mod env;
 mod error;
 mod manifest;
 mod shard;
+pub mod synthetic;
 mod values;
 
 pub use convert::{ConvertOptions, ConvertReport, ExportOptions, convert, export};

@@ -1,69 +1,16 @@
 //! The Dataset API end to end: a D4RL-layout file written with `write_d4rl`, converted, and
 //! loaded back (h5py-written fixtures are covered by tests/py).
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
-use pdt_data::{
-    ConvertOptions, D4rlFile, DataError, Dataset, EnvId, InfoColumn, MetaArray, MetaNode,
-    RewardFreeDataset, Steps, Subset, Values, WriteOptions, convert, write_d4rl,
-};
+use pdt_data::{D4rlFile, DataError, Dataset, EnvId, RewardFreeDataset, Subset, synthetic};
 
-/// 60 trajectories of 5..=40 steps, obs 4, act 2; the last one runs off the end.
 fn fixture(seed: u32) -> D4rlFile {
-    let lens: Vec<usize> = (0..60).map(|i| 5 + (i * 7 + seed as usize) % 36).collect();
-    let n: usize = lens.iter().sum();
-    let mut terminals = vec![false; n];
-    let mut timeouts = vec![false; n];
-    let mut end = 0;
-    for (i, len) in lens.iter().enumerate() {
-        end += len;
-        if i + 1 < lens.len() {
-            if i % 3 == 0 {
-                terminals[end - 1] = true;
-            } else {
-                timeouts[end - 1] = true;
-            }
-        }
-    }
-    let wave = |i: usize, k: f32| ((i as f32 * 0.37 + k + seed as f32).sin() * 3.0).round() / 4.0;
-    D4rlFile {
-        steps: Steps {
-            obs_dim: 4,
-            act_dim: 2,
-            observations: (0..n * 4).map(|i| wave(i, 0.0)).collect(),
-            actions: (0..n * 2).map(|i| wave(i, 1.0).clamp(-1.0, 1.0)).collect(),
-            terminals,
-            timeouts,
-            next_observations: None,
-            infos: vec![InfoColumn {
-                name: "qpos".into(),
-                step_shape: vec![2],
-                values: Values::F32((0..n * 2).map(|i| wave(i, 2.0)).collect()),
-            }],
-        },
-        rewards: (0..n).map(|i| wave(i, 3.0) + 1.0).collect(),
-        metadata: BTreeMap::from([(
-            "algorithm".to_string(),
-            MetaNode::Array(MetaArray {
-                shape: vec![],
-                values: Values::Str(vec!["ARS".into()]),
-            }),
-        )]),
-        ignored_keys: vec![],
-    }
+    synthetic::d4rl_like(60, 4, 2, seed)
 }
 
 fn converted(dir: &Path, name: &str, data: &D4rlFile, shard_bytes: u64) -> std::path::PathBuf {
-    let h5 = dir.join(format!("{name}.hdf5"));
-    write_d4rl(&h5, data, WriteOptions { gzip: 1 }).unwrap();
-    let out = dir.join(name);
-    let opts = ConvertOptions {
-        shard_bytes,
-        ..ConvertOptions::new(EnvId::Hopper)
-    };
-    convert(&h5, &out, &opts, &()).unwrap();
-    out
+    synthetic::write_dataset(dir, name, data, EnvId::Hopper, shard_bytes).unwrap()
 }
 
 #[test]

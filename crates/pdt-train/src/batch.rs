@@ -260,7 +260,8 @@ mod tests {
             let r = &batch.real[row * 3..row * 3 + 3];
             let n_real = r.iter().filter(|&&x| x).count();
             assert!(r[3 - n_real..].iter().all(|&x| x), "padding is on the left: {r:?}");
-            let s = &batch.states[row * 3..row * 3 + 3];
+            // States come back divided by (1 + eps): round to recover the step value.
+            let s: Vec<f32> = batch.states[row * 3..row * 3 + 3].iter().map(|x| x.round()).collect();
             let ts = &batch.timesteps[row * 3..row * 3 + 3];
             for j in 3 - n_real..3 {
                 // Consecutive steps of one trajectory, timesteps counted from its start.
@@ -279,7 +280,7 @@ mod tests {
             .map(|row| {
                 let r = &batch.real[row * 3..row * 3 + 3];
                 let first = r.iter().position(|&x| x).unwrap();
-                batch.states[row * 3 + first] as i64
+                batch.states[row * 3 + first].round() as i64
             })
             .collect();
         assert_eq!(starts.len(), 7);

@@ -198,15 +198,31 @@ pub fn model_config(cfg: &TrainConfig, state_dim: usize, act_dim: usize, max_ep_
         .with_rtg_bins(m.rtg_bins)
 }
 
-/// The safetensors bytes of a model's weights.
+/// The safetensors bytes of a model's weights, in a canonical form: the same weights always
+/// give the same bytes (so `weights_sha256` identifies what was learned).
 pub fn weights_bytes(model: &Pdt) -> Result<Vec<u8>> {
+    let err = |e: String| not_io(Path::new("<weights>"), e);
     let mut store = SafetensorsStore::from_bytes(None);
-    model
-        .save_into(&mut store)
-        .map_err(|e| not_io(Path::new("<weights>"), e.to_string()))?;
-    store
-        .get_bytes()
-        .map_err(|e| not_io(Path::new("<weights>"), e.to_string()))
+    model.save_into(&mut store).map_err(|e| err(e.to_string()))?;
+    let bytes = store.get_bytes().map_err(|e| err(e.to_string()))?;
+    canonical_safetensors(&bytes).ok_or_else(|| err("burn-store wrote malformed safetensors".into()))
+}
+
+/// Rewrites a safetensors header with sorted keys (burn-store fills `__metadata__` from a
+/// HashMap, whose order changes from run to run). The data section is untouched: its offsets
+/// are relative to the end of the header.
+fn canonical_safetensors(bytes: &[u8]) -> Option<Vec<u8>> {
+    let n = usize::try_from(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?)).ok()?;
+    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..8 + n)?).ok()?;
+    // serde_json's map is a BTreeMap: keys come out sorted at every level.
+    let mut json = serde_json::to_vec(&header).ok()?;
+    // The format pads the header with spaces to keep the data 8-byte aligned.
+    json.resize(json.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[8 + n..]);
+    Some(out)
 }
 
 pub(crate) fn hex(bytes: &[u8]) -> String {
