@@ -79,9 +79,14 @@ impl pdt_train::Observer for TrainBar {
 
     fn step(&self, m: &pdt_train::StepMetrics) {
         self.bar.set_position(m.step);
-        let rtg = m.loss_rtg.map(|l| format!(" ce {l:.3}")).unwrap_or_default();
-        self.bar
-            .set_message(format!("mse {:.4}{rtg} {:.2} steps/s", m.loss_action, m.steps_per_s));
+        let rtg = m
+            .loss_rtg
+            .map(|l| format!(" ce {l:.3}"))
+            .unwrap_or_default();
+        self.bar.set_message(format!(
+            "mse {:.4}{rtg} {:.2} steps/s",
+            m.loss_action, m.steps_per_s
+        ));
     }
 }
 

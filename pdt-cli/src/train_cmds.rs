@@ -114,7 +114,9 @@ fn device() -> Device {
 }
 
 #[derive(Args, Debug)]
-#[command(after_help = "Example:\n  pdt pretrain --data data/hopper-mr --steps 100k --out pre.mpk --seed 0")]
+#[command(
+    after_help = "Example:\n  pdt pretrain --data data/hopper-mr --steps 100k --out pre.mpk --seed 0"
+)]
 pub struct PretrainArgs {
     #[command(flatten)]
     pub common: Common,
@@ -142,7 +144,9 @@ fn reward_free(common: &Common, mut cfg: TrainConfig, kind: Kind) -> Result<()> 
 }
 
 #[derive(Args, Debug)]
-#[command(after_help = "Example:\n  pdt finetune --checkpoint pre.mpk --data data/hopper-mr --trajectories 10 --steps 5k --out ft.mpk")]
+#[command(
+    after_help = "Example:\n  pdt finetune --checkpoint pre.mpk --data data/hopper-mr --trajectories 10 --steps 5k --out ft.mpk"
+)]
 pub struct FinetuneArgs {
     /// A pre-trained checkpoint (`pdt pretrain`).
     #[arg(long)]
@@ -194,10 +198,18 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     labelled(&args.common, cfg, Some((&pre, &args.checkpoint)))
 }
 
-fn labelled(common: &Common, mut cfg: TrainConfig, init: Option<(&Checkpoint, &PathBuf)>) -> Result<()> {
+fn labelled(
+    common: &Common,
+    mut cfg: TrainConfig,
+    init: Option<(&Checkpoint, &PathBuf)>,
+) -> Result<()> {
     set_threads(&mut cfg)?;
     let data = Dataset::open(&common.data)?;
-    let kind = if init.is_some() { Kind::Finetune } else { Kind::Dt };
+    let kind = if init.is_some() {
+        Kind::Finetune
+    } else {
+        Kind::Dt
+    };
     let bar = TrainBar::new(kind.name());
     let init = init.map(|(c, p)| (c, p.as_path()));
     let summary = pdt_train::finetune(&data, init, &cfg, &common.run_options(), &device(), &bar)?;
@@ -208,7 +220,9 @@ fn labelled(common: &Common, mut cfg: TrainConfig, init: Option<(&Checkpoint, &P
 #[derive(Subcommand, Debug)]
 pub enum Baseline {
     /// The Decision Transformer: the same model from scratch on the labelled subset only.
-    #[command(after_help = "Example:\n  pdt train dt --data data/hopper-mr --trajectories 10 --steps 5k --out dt.mpk")]
+    #[command(
+        after_help = "Example:\n  pdt train dt --data data/hopper-mr --trajectories 10 --steps 5k --out dt.mpk"
+    )]
     Dt {
         #[command(flatten)]
         labelled: Labelled,
@@ -216,7 +230,9 @@ pub enum Baseline {
         common: Common,
     },
     /// Behavioural cloning: actions only, on the whole reward-free data.
-    #[command(after_help = "Example:\n  pdt train bc --data data/hopper-mr --steps 100k --out bc.mpk")]
+    #[command(
+        after_help = "Example:\n  pdt train bc --data data/hopper-mr --steps 100k --out bc.mpk"
+    )]
     Bc {
         #[command(flatten)]
         common: Common,
@@ -225,7 +241,10 @@ pub enum Baseline {
 
 pub fn baseline(which: Baseline) -> Result<()> {
     match which {
-        Baseline::Dt { labelled: l, common } => {
+        Baseline::Dt {
+            labelled: l,
+            common,
+        } => {
             let mut cfg = common.config()?;
             l.apply(&mut cfg);
             labelled(&common, cfg, None)
@@ -241,7 +260,10 @@ fn report(s: &Summary, json: bool) -> Result<()> {
     if json {
         return out(&serde_json::to_string_pretty(s)?);
     }
-    let rtg = s.loss_rtg.map(|l| format!(", RTG cross-entropy {l:.4}")).unwrap_or_default();
+    let rtg = s
+        .loss_rtg
+        .map(|l| format!(", RTG cross-entropy {l:.4}"))
+        .unwrap_or_default();
     out(&format!(
         "{} done: {} steps in {:.1} s ({:.2} steps/s), action MSE {:.4}{rtg}\ncheckpoint   {} (weights sha256 {})\nrun dir      {}",
         s.kind.name(),
@@ -337,7 +359,9 @@ pub fn checkpoint(args: CheckpointArgs) -> Result<()> {
         c.dataset.n_trajectories,
         &c.dataset.source_sha256[..16.min(c.dataset.source_sha256.len())],
         c.rtg_scale,
-        c.rtg_range.map(|(lo, hi)| format!(", bins over [{lo:.1}, {hi:.1}]")).unwrap_or_default(),
+        c.rtg_range
+            .map(|(lo, hi)| format!(", bins over [{lo:.1}, {hi:.1}]"))
+            .unwrap_or_default(),
         info.weights_sha256,
         c.weights.len()
     ))

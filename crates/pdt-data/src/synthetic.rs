@@ -15,7 +15,9 @@ use crate::values::{InfoColumn, MetaArray, MetaNode, Values};
 /// `n_traj` trajectories of 5..=40 steps with `obs` / `act` dims; trajectories end alternately
 /// by `terminals` and `timeouts`, and the last one runs off the end (truncated).
 pub fn d4rl_like(n_traj: usize, obs: usize, act: usize, seed: u32) -> D4rlFile {
-    let lens: Vec<usize> = (0..n_traj).map(|i| 5 + (i * 7 + seed as usize) % 36).collect();
+    let lens: Vec<usize> = (0..n_traj)
+        .map(|i| 5 + (i * 7 + seed as usize) % 36)
+        .collect();
     let n: usize = lens.iter().sum();
     let mut terminals = vec![false; n];
     let mut timeouts = vec![false; n];
@@ -38,13 +40,19 @@ pub fn d4rl_like(n_traj: usize, obs: usize, act: usize, seed: u32) -> D4rlFile {
             let s = &observations[t * obs..(t + 1) * obs];
             (0..act)
                 .map(|j| {
-                    let z: f32 = s.iter().enumerate().map(|(i, &x)| x * (((i + 2 * j) % 5) as f32 - 2.0) * 0.4).sum();
+                    let z: f32 = s
+                        .iter()
+                        .enumerate()
+                        .map(|(i, &x)| x * (((i + 2 * j) % 5) as f32 - 2.0) * 0.4)
+                        .sum();
                     z.tanh()
                 })
                 .collect::<Vec<_>>()
         })
         .collect();
-    let rewards = (0..n).map(|t| 1.0 + actions[t * act] - 0.1 * observations[t * obs].abs()).collect();
+    let rewards = (0..n)
+        .map(|t| 1.0 + actions[t * act] - 0.1 * observations[t * obs].abs())
+        .collect();
     D4rlFile {
         steps: Steps {
             obs_dim: obs,
@@ -73,7 +81,13 @@ pub fn d4rl_like(n_traj: usize, obs: usize, act: usize, seed: u32) -> D4rlFile {
 }
 
 /// Writes `data` as `DIR/NAME.hdf5` and converts it to the dataset directory `DIR/NAME`.
-pub fn write_dataset(dir: &Path, name: &str, data: &D4rlFile, env: EnvId, shard_bytes: u64) -> Result<PathBuf> {
+pub fn write_dataset(
+    dir: &Path,
+    name: &str,
+    data: &D4rlFile,
+    env: EnvId,
+    shard_bytes: u64,
+) -> Result<PathBuf> {
     let h5 = dir.join(format!("{name}.hdf5"));
     write_d4rl(&h5, data, WriteOptions { gzip: 1 })?;
     let out = dir.join(name);

@@ -15,4 +15,4 @@
 
 pub mod model;
 
-pub use model::{Inputs, Outputs, Pdt, PdtConfig, RtgMode, attention_mask};
+pub use model::{DropoutKey, Inputs, Outputs, Pdt, PdtConfig, RtgMode, attention_mask};

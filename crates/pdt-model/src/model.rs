@@ -9,11 +9,11 @@
 
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::nn::{
-    Dropout, DropoutConfig, Embedding, EmbeddingConfig, Gelu, Initializer, LayerNorm,
-    LayerNormConfig, Linear, LinearConfig,
+    Embedding, EmbeddingConfig, Gelu, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig,
 };
 use burn::prelude::*;
 use burn::tensor::activation::softmax;
+use rayon::prelude::*;
 
 /// A score no softmax weight survives: `exp(MASKED - max)` is exactly 0 in f32, and a row with
 /// every key masked (a padded query) stays finite instead of turning into NaN.
@@ -33,13 +33,63 @@ fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
         .init(device)
 }
 
+/// Where dropout masks come from: one key per training step, `None` at evaluation.
+///
+/// Masks are a counter-based hash of (key, call site, element index) rather than draws from
+/// the backend's sequential RNG: the same key gives the same masks whatever the thread count,
+/// and hashing in parallel is an order of magnitude cheaper than burn's per-element sampler.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DropoutKey(pub u64);
+
+impl DropoutKey {
+    /// The key of one call site (an embedding, a block's attention, ...).
+    fn at(self, site: u64) -> DropoutKey {
+        DropoutKey(splitmix64(
+            self.0 ^ site.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        ))
+    }
+}
+
+/// SplitMix64's finaliser: a fast, well-mixed 64-bit hash.
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Inverted dropout: zero each element with probability `p`, scale the rest by `1 / (1 - p)`.
+fn dropout<const D: usize>(x: Tensor<D>, p: f64, key: Option<DropoutKey>) -> Tensor<D> {
+    let Some(DropoutKey(key)) = key else {
+        return x;
+    };
+    if p == 0.0 {
+        return x;
+    }
+    let shape = x.shape();
+    let scale = (1.0 / (1.0 - p)) as f32;
+    // Keep an element when its hash, read as a fraction of 2^64, is at least p.
+    let threshold = (p * 18_446_744_073_709_551_616.0) as u64;
+    let mask: Vec<f32> = (0..shape.num_elements() as u64)
+        .into_par_iter()
+        .map(|i| {
+            if splitmix64(key.wrapping_add(i)) >= threshold {
+                scale
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let mask = Tensor::<D>::from_data(TensorData::new(mask, shape), &x.device()); // same shape as x
+    x * mask
+}
+
 /// Causal self-attention with attention dropout (minGPT's `CausalSelfAttention`).
 #[derive(Module, Debug)]
 pub struct CausalSelfAttention {
     c_attn: Linear,
     c_proj: Linear,
-    attn_drop: Dropout,
-    resid_drop: Dropout,
+    dropout: f64,
     n_head: usize,
 }
 
@@ -49,15 +99,19 @@ impl CausalSelfAttention {
         CausalSelfAttention {
             c_attn: linear(d, 3 * d, device),
             c_proj: linear(d, d, device),
-            attn_drop: DropoutConfig::new(cfg.dropout).init(),
-            resid_drop: DropoutConfig::new(cfg.dropout).init(),
+            dropout: cfg.dropout,
             n_head: cfg.n_head,
         }
     }
 
     /// # Shapes
     /// - `x`: `[B, T, d]`; `blocked`: `[B, n_head, T, T]`, true where a query may not see a key.
-    fn forward(&self, x: Tensor<3>, blocked: Tensor<4, Bool>) -> Tensor<3> {
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        blocked: Tensor<4, Bool>,
+        key: Option<DropoutKey>,
+    ) -> Tensor<3> {
         let [b, t, d] = x.dims();
         let hs = d / self.n_head;
         let qkv = self.c_attn.forward(x); // (B, T, 3d)
@@ -70,20 +124,21 @@ impl CausalSelfAttention {
         let att = q.matmul(k.transpose()) * (1.0 / (hs as f64).sqrt()); // (B, nh, T, T)
         let att = att.mask_fill(blocked, MASKED); // (B, nh, T, T)
         let att = softmax(att, 3); // (B, nh, T, T)
-        let att = self.attn_drop.forward(att); // (B, nh, T, T)
+        let att = dropout(att, self.dropout, key.map(|k| k.at(0))); // (B, nh, T, T)
         let y = att.matmul(v); // (B, nh, T, hs)
         let y = y.swap_dims(1, 2).reshape([b, t, d]); // (B, T, d)
-        self.resid_drop.forward(self.c_proj.forward(y)) // (B, T, d)
+        dropout(self.c_proj.forward(y), self.dropout, key.map(|k| k.at(1))) // (B, T, d)
     }
 }
 
-/// The 4x MLP with GELU (GPT-2's tanh approximation).
+/// The 4x MLP with GELU (the exact erf form: one fused pass each way on Flex, where the tanh
+/// approximation costs six; the two differ by under 1e-3).
 #[derive(Module, Debug)]
 pub struct Mlp {
     c_fc: Linear,
     gelu: Gelu,
     c_proj: Linear,
-    dropout: Dropout,
+    dropout: f64,
 }
 
 impl Mlp {
@@ -91,16 +146,16 @@ impl Mlp {
         let d = cfg.embed_dim;
         Mlp {
             c_fc: linear(d, 4 * d, device),
-            gelu: Gelu::new_approximate(),
+            gelu: Gelu::new(),
             c_proj: linear(4 * d, d, device),
-            dropout: DropoutConfig::new(cfg.dropout).init(),
+            dropout: cfg.dropout,
         }
     }
 
     /// `x`: `[B, T, d]` -> `[B, T, d]`.
-    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+    fn forward(&self, x: Tensor<3>, key: Option<DropoutKey>) -> Tensor<3> {
         let h = self.gelu.forward(self.c_fc.forward(x)); // (B, T, 4d)
-        self.dropout.forward(self.c_proj.forward(h)) // (B, T, d)
+        dropout(self.c_proj.forward(h), self.dropout, key) // (B, T, d)
     }
 }
 
@@ -124,9 +179,17 @@ impl Block {
     }
 
     /// `x`: `[B, T, d]` -> `[B, T, d]`.
-    fn forward(&self, x: Tensor<3>, blocked: Tensor<4, Bool>) -> Tensor<3> {
-        let x = x.clone() + self.attn.forward(self.ln_1.forward(x), blocked); // (B, T, d)
-        x.clone() + self.mlp.forward(self.ln_2.forward(x)) // (B, T, d)
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        blocked: Tensor<4, Bool>,
+        key: Option<DropoutKey>,
+    ) -> Tensor<3> {
+        let x = x.clone()
+            + self
+                .attn
+                .forward(self.ln_1.forward(x), blocked, key.map(|k| k.at(0))); // (B, T, d)
+        x.clone() + self.mlp.forward(self.ln_2.forward(x), key.map(|k| k.at(1))) // (B, T, d)
     }
 }
 
@@ -171,8 +234,10 @@ impl PdtConfig {
             embed_rtg: linear(1, d, device),
             embed_action: linear(self.act_dim, d, device),
             embed_ln: LayerNormConfig::new(d).init(device),
-            drop: DropoutConfig::new(self.dropout).init(),
-            blocks: (0..self.n_layer).map(|_| Block::new(self, device)).collect(),
+            dropout: self.dropout,
+            blocks: (0..self.n_layer)
+                .map(|_| Block::new(self, device))
+                .collect(),
             ln_f: LayerNormConfig::new(d).init(device),
             predict_action: linear(d, self.act_dim, device),
             predict_rtg: linear(d, self.rtg_bins, device),
@@ -202,9 +267,9 @@ impl ModuleMapper for PathIds {
         let (_, value, mapper) = param.consume();
         // FNV-1a: stable across runs and platforms, unlike std's hasher.
         let key = self.path.join(".");
-        let id = key
-            .bytes()
-            .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+        let id = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+        });
         Param::from_mapped_value(ParamId::from(id), value, mapper)
     }
 }
@@ -231,6 +296,8 @@ pub struct Inputs {
     pub timesteps: Tensor<2, Int>,
     /// `[B, K]`, true for real steps, false for padding.
     pub real: Tensor<2, Bool>,
+    /// Dropout masks for this step (training); `None` turns dropout off (evaluation).
+    pub dropout: Option<DropoutKey>,
 }
 
 /// What the heads say at every timestep of the context.
@@ -250,7 +317,7 @@ pub struct Pdt {
     embed_rtg: Linear,
     embed_action: Linear,
     embed_ln: LayerNorm,
-    drop: Dropout,
+    dropout: f64,
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     predict_action: Linear,
@@ -292,6 +359,7 @@ impl Pdt {
             rtg,
             timesteps,
             real,
+            dropout: key,
         } = inputs;
         let [b, k, _] = states.dims();
         let device = states.device();
@@ -307,12 +375,16 @@ impl Pdt {
         let r = self.embed_rtg.forward(rtg) + time.clone(); // (B, K, d)
         let a = self.embed_action.forward(actions) + time; // (B, K, d)
         let x = Tensor::stack::<4>(vec![s, r, a], 2).reshape([b, 3 * k, d]); // (B, 3K, d): s_0 R_0 a_0 s_1 ...
-        let x = self.drop.forward(self.embed_ln.forward(x)); // (B, 3K, d)
+        let x = dropout(self.embed_ln.forward(x), self.dropout, key.map(|k| k.at(0))); // (B, 3K, d)
 
-        let blocked = attention_mask(real, mode, self.blocks.first().map_or(1, |bl| bl.attn.n_head)); // (B, nh, 3K, 3K)
+        let blocked = attention_mask(
+            real,
+            mode,
+            self.blocks.first().map_or(1, |bl| bl.attn.n_head),
+        ); // (B, nh, 3K, 3K)
         let mut x = x;
-        for block in &self.blocks {
-            x = block.forward(x, blocked.clone()); // (B, 3K, d)
+        for (l, block) in self.blocks.iter().enumerate() {
+            x = block.forward(x, blocked.clone(), key.map(|k| k.at(1 + l as u64))); // (B, 3K, d)
         }
         let x = self.ln_f.forward(x).reshape([b, k, 3, d]); // (B, K, 3, d)
 
@@ -320,7 +392,7 @@ impl Pdt {
         let at_r = x.slice(s![.., .., 1..2, ..]).reshape([b, k, d]); // (B, K, d) outputs at R_t
         Outputs {
             action: self.predict_action.forward(at_r).tanh(), // (B, K, act_dim)
-            rtg_logits: self.predict_rtg.forward(at_s), // (B, K, rtg_bins)
+            rtg_logits: self.predict_rtg.forward(at_s),       // (B, K, rtg_bins)
         }
     }
 }
@@ -339,7 +411,10 @@ pub fn attention_mask(real: Tensor<2, Bool>, mode: RtgMode, n_head: usize) -> Te
         .unsqueeze_dim::<3>(2)
         .expand([b, k, 3])
         .reshape([b, 1, t]); // (B, 1, 3K) true for every token of a padded step
-    let mut blocked = causal.unsqueeze::<3>().expand([b, t, t]).bool_or(padded_key.expand([b, t, t])); // (B, 3K, 3K)
+    let mut blocked = causal
+        .unsqueeze::<3>()
+        .expand([b, t, t])
+        .bool_or(padded_key.expand([b, t, t])); // (B, 3K, 3K)
     if mode == RtgMode::Masked {
         let is_rtg: Vec<bool> = (0..t).map(|j| j % 3 == 1).collect();
         let rtg_key = Tensor::<1, Bool>::from_data(TensorData::new(is_rtg, [t]), &device)

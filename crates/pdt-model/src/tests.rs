@@ -34,7 +34,11 @@ struct Raw {
 
 impl Raw {
     fn new() -> Self {
-        let wave = |n: usize, k: f32| (0..n).map(|i| ((i as f32 + k) * 0.7).sin()).collect::<Vec<_>>();
+        let wave = |n: usize, k: f32| {
+            (0..n)
+                .map(|i| ((i as f32 + k) * 0.7).sin())
+                .collect::<Vec<_>>()
+        };
         let mut real = vec![true; B * K];
         // The second sequence is left-padded by two steps.
         real[K] = false;
@@ -55,6 +59,7 @@ impl Raw {
             rtg: Tensor::from_data(TensorData::new(self.rtg.clone(), [B, K, 1]), device),
             timesteps: Tensor::from_data(TensorData::new(self.timesteps.clone(), [B, K]), device),
             real: Tensor::from_data(TensorData::new(self.real.clone(), [B, K]), device),
+            dropout: None,
         }
     }
 }
@@ -65,7 +70,9 @@ fn run(model: &Pdt, raw: &Raw, mode: RtgMode, device: &Device) -> (Vec<Vec<u32>>
     let split = |t: Tensor<3>| {
         let [_, _, n] = t.dims();
         let v: Vec<f32> = t.into_data().try_to_vec().unwrap();
-        v.chunks(n).map(|c| c.iter().map(|x| x.to_bits()).collect()).collect::<Vec<Vec<u32>>>()
+        v.chunks(n)
+            .map(|c| c.iter().map(|x| x.to_bits()).collect())
+            .collect::<Vec<Vec<u32>>>()
     };
     (split(out.action), split(out.rtg_logits))
 }
@@ -79,10 +86,20 @@ fn pretraining_outputs_ignore_every_rtg_input() {
     let (model, device) = tiny();
     let raw = Raw::new();
     let mut other = raw.clone();
-    other.rtg.iter_mut().enumerate().for_each(|(i, r)| *r = i as f32 * 100.0 - 7.0);
-    assert_eq!(run(&model, &raw, RtgMode::Masked, &device), run(&model, &other, RtgMode::Masked, &device));
+    other
+        .rtg
+        .iter_mut()
+        .enumerate()
+        .for_each(|(i, r)| *r = i as f32 * 100.0 - 7.0);
+    assert_eq!(
+        run(&model, &raw, RtgMode::Masked, &device),
+        run(&model, &other, RtgMode::Masked, &device)
+    );
     // The same change is visible once rewards are unmasked: the test can fail.
-    assert_ne!(run(&model, &raw, RtgMode::Visible, &device), run(&model, &other, RtgMode::Visible, &device));
+    assert_ne!(
+        run(&model, &raw, RtgMode::Visible, &device),
+        run(&model, &other, RtgMode::Visible, &device)
+    );
 }
 
 #[test]
@@ -102,10 +119,22 @@ fn later_tokens_never_change_earlier_outputs() {
             later.rtg[at(0, j)] += 3.0;
             let changed = run(&model, &later, mode, &device);
             for t in 0..j {
-                assert_eq!(base.0[at(0, t)], changed.0[at(0, t)], "{mode:?}: action at {t} saw step {j}");
-                assert_eq!(base.1[at(0, t)], changed.1[at(0, t)], "{mode:?}: rtg at {t} saw step {j}");
+                assert_eq!(
+                    base.0[at(0, t)],
+                    changed.0[at(0, t)],
+                    "{mode:?}: action at {t} saw step {j}"
+                );
+                assert_eq!(
+                    base.1[at(0, t)],
+                    changed.1[at(0, t)],
+                    "{mode:?}: rtg at {t} saw step {j}"
+                );
             }
-            assert_ne!(base.0[at(0, j)], changed.0[at(0, j)], "step {j}'s own action must react");
+            assert_ne!(
+                base.0[at(0, j)],
+                changed.0[at(0, j)],
+                "step {j}'s own action must react"
+            );
         }
     }
 }
@@ -117,8 +146,12 @@ fn padded_steps_do_not_leak_into_real_ones() {
     let mut noisy = raw.clone();
     for t in 0..2 {
         let i = at(1, t);
-        noisy.states[i * S..(i + 1) * S].iter_mut().for_each(|x| *x = 9.0);
-        noisy.actions[i * A..(i + 1) * A].iter_mut().for_each(|x| *x = -9.0);
+        noisy.states[i * S..(i + 1) * S]
+            .iter_mut()
+            .for_each(|x| *x = 9.0);
+        noisy.actions[i * A..(i + 1) * A]
+            .iter_mut()
+            .for_each(|x| *x = -9.0);
         noisy.rtg[i] = 42.0;
         noisy.timesteps[i] = 0;
     }
@@ -126,8 +159,16 @@ fn padded_steps_do_not_leak_into_real_ones() {
         let (a0, r0) = run(&model, &raw, mode, &device);
         let (a1, r1) = run(&model, &noisy, mode, &device);
         for t in 2..K {
-            assert_eq!(a0[at(1, t)], a1[at(1, t)], "{mode:?}: padding leaked into action {t}");
-            assert_eq!(r0[at(1, t)], r1[at(1, t)], "{mode:?}: padding leaked into rtg {t}");
+            assert_eq!(
+                a0[at(1, t)],
+                a1[at(1, t)],
+                "{mode:?}: padding leaked into action {t}"
+            );
+            assert_eq!(
+                r0[at(1, t)],
+                r1[at(1, t)],
+                "{mode:?}: padding leaked into rtg {t}"
+            );
         }
     }
 }
@@ -143,21 +184,41 @@ fn action_head_reads_r_t_and_rtg_head_reads_s_t() {
     let mut r = raw.clone();
     r.rtg[at(0, t)] += 2.0;
     let with_r = run(&model, &r, RtgMode::Visible, &device);
-    assert_ne!(base.0[at(0, t)], with_r.0[at(0, t)], "action head must see R_t");
-    assert_eq!(base.1[at(0, t)], with_r.1[at(0, t)], "RTG head must be read before R_t");
+    assert_ne!(
+        base.0[at(0, t)],
+        with_r.0[at(0, t)],
+        "action head must see R_t"
+    );
+    assert_eq!(
+        base.1[at(0, t)],
+        with_r.1[at(0, t)],
+        "RTG head must be read before R_t"
+    );
 
     // a_t: the action head must be read before it (it predicts it).
     let mut a = raw.clone();
     a.actions[at(0, t) * A] += 2.0;
     let with_a = run(&model, &a, RtgMode::Visible, &device);
-    assert_eq!(base.0[at(0, t)], with_a.0[at(0, t)], "action head must be read before a_t");
+    assert_eq!(
+        base.0[at(0, t)],
+        with_a.0[at(0, t)],
+        "action head must be read before a_t"
+    );
 
     // s_t: both heads see it.
     let mut s = raw.clone();
     s.states[at(0, t) * S] += 2.0;
     let with_s = run(&model, &s, RtgMode::Visible, &device);
-    assert_ne!(base.1[at(0, t)], with_s.1[at(0, t)], "RTG head must see s_t");
-    assert_ne!(base.0[at(0, t)], with_s.0[at(0, t)], "action head must see s_t");
+    assert_ne!(
+        base.1[at(0, t)],
+        with_s.1[at(0, t)],
+        "RTG head must see s_t"
+    );
+    assert_ne!(
+        base.0[at(0, t)],
+        with_s.0[at(0, t)],
+        "action head must see s_t"
+    );
 }
 
 #[test]
@@ -165,7 +226,8 @@ fn default_config_has_the_decision_transformer_size() {
     let device = Device::flex();
     let model = PdtConfig::new(11, 3).init(&device);
     let (d, l) = (128, 3);
-    let block = 2 * (2 * d) + (d * 3 * d + 3 * d) + (d * d + d) + (d * 4 * d + 4 * d) + (4 * d * d + d);
+    let block =
+        2 * (2 * d) + (d * 3 * d + 3 * d) + (d * d + d) + (d * 4 * d + 4 * d) + (4 * d * d + d);
     let embeds = 1000 * d + (11 * d + d) + (d + d) + (3 * d + d) + 2 * d;
     let heads = 2 * d + (d * 3 + 3) + (d * 64 + 64);
     assert_eq!(model.num_params(), l * block + embeds + heads);
@@ -177,11 +239,19 @@ fn the_same_seed_gives_the_same_weights() {
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _guard = LOCK.lock().unwrap();
     let device = Device::flex();
-    let cfg = PdtConfig::new(4, 2).with_embed_dim(8).with_n_layer(1).with_max_ep_len(10);
+    let cfg = PdtConfig::new(4, 2)
+        .with_embed_dim(8)
+        .with_n_layer(1)
+        .with_max_ep_len(10);
     let weights = |seed| {
         device.seed(seed);
         let m = cfg.init(&device);
-        m.embed_state.weight.val().into_data().try_to_vec::<f32>().unwrap()
+        m.embed_state
+            .weight
+            .val()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
     };
     assert_eq!(weights(3), weights(3));
     assert_ne!(weights(3), weights(4));
@@ -190,17 +260,52 @@ fn the_same_seed_gives_the_same_weights() {
 #[test]
 fn the_mask_blocks_future_padded_and_pretraining_rtg_keys() {
     let device = Device::flex();
-    let real = Tensor::<2, Bool>::from_data(TensorData::new(vec![false, true, true], [1, 3]), &device);
+    let real =
+        Tensor::<2, Bool>::from_data(TensorData::new(vec![false, true, true], [1, 3]), &device);
     for mode in [RtgMode::Masked, RtgMode::Visible] {
-        let m: Vec<bool> = crate::attention_mask(real.clone(), mode, 2).into_data().try_to_vec().unwrap();
+        let m: Vec<bool> = crate::attention_mask(real.clone(), mode, 2)
+            .into_data()
+            .try_to_vec()
+            .unwrap();
         assert_eq!(m.len(), 2 * 9 * 9);
         for h in 0..2 {
             for i in 0..9 {
                 for j in 0..9 {
                     let want = j > i || j < 3 || (mode == RtgMode::Masked && j % 3 == 1);
-                    assert_eq!(m[h * 81 + i * 9 + j], want, "{mode:?} head {h} query {i} key {j}");
+                    assert_eq!(
+                        m[h * 81 + i * 9 + j],
+                        want,
+                        "{mode:?} head {h} query {i} key {j}"
+                    );
                 }
             }
         }
     }
+}
+
+#[test]
+fn dropout_masks_depend_on_the_key_only() {
+    use super::{DropoutKey, dropout};
+    let device = Device::flex();
+    let x = Tensor::<2>::ones([64, 500], &device);
+    let bits = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+    let key = Some(DropoutKey(7));
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let a = one.install(|| bits(dropout(x.clone(), 0.1, key)));
+    let b = two.install(|| bits(dropout(x.clone(), 0.1, key)));
+    assert_eq!(a, b, "thread count changed the mask");
+    assert_ne!(a, bits(dropout(x.clone(), 0.1, Some(DropoutKey(8)))));
+    assert_eq!(bits(dropout(x.clone(), 0.1, None)), vec![1.0; 32_000]);
+    let dropped = a.iter().filter(|&&v| v == 0.0).count() as f64 / a.len() as f64;
+    assert!((dropped - 0.1).abs() < 0.01, "dropped {dropped}");
+    assert!(a.iter().all(|&v| v == 0.0 || (v - 1.0 / 0.9).abs() < 1e-6));
+    // Different call sites of one step get different masks.
+    assert_ne!(DropoutKey(7).at(0), DropoutKey(7).at(1));
 }

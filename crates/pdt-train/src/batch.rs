@@ -4,7 +4,7 @@
 
 use burn::prelude::*;
 use pdt_data::{LabelledSubset, RewardFreeDataset, StateActions};
-use pdt_model::Inputs;
+use pdt_model::{DropoutKey, Inputs};
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 
@@ -97,7 +97,9 @@ impl<'a> Pool<'a> {
         let (lo, hi) = rtg
             .iter()
             .flatten()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &r| {
+                (lo.min(r), hi.max(r))
+            });
         Some((lo, hi))
     }
 
@@ -123,7 +125,10 @@ impl<'a> Pool<'a> {
             let pad = k - tlen;
             for j in 0..tlen {
                 let (t, slot) = (si + j, row * k + pad + j);
-                norm.apply(traj.observation(t), &mut out.states[slot * obs..(slot + 1) * obs]);
+                norm.apply(
+                    traj.observation(t),
+                    &mut out.states[slot * obs..(slot + 1) * obs],
+                );
                 out.actions[slot * act..(slot + 1) * act].copy_from_slice(traj.action(t));
                 out.timesteps[slot] = t.min(max_ep_len - 1) as i64;
                 out.real[slot] = true;
@@ -186,15 +191,22 @@ impl HostBatch {
         }
     }
 
-    /// The model's inputs on `device`.
-    pub fn inputs(&self, device: &Device) -> Inputs {
+    /// The model's inputs on `device`, with dropout keyed by `dropout` (training) or off.
+    pub fn inputs(&self, device: &Device, dropout: Option<DropoutKey>) -> Inputs {
         let (b, k) = (self.b, self.k);
         Inputs {
-            states: Tensor::from_data(TensorData::new(self.states.clone(), [b, k, self.obs]), device),
-            actions: Tensor::from_data(TensorData::new(self.actions.clone(), [b, k, self.act]), device),
+            states: Tensor::from_data(
+                TensorData::new(self.states.clone(), [b, k, self.obs]),
+                device,
+            ),
+            actions: Tensor::from_data(
+                TensorData::new(self.actions.clone(), [b, k, self.act]),
+                device,
+            ),
             rtg: Tensor::from_data(TensorData::new(self.rtg.clone(), [b, k, 1]), device),
             timesteps: Tensor::from_data(TensorData::new(self.timesteps.clone(), [b, k]), device),
             real: Tensor::from_data(TensorData::new(self.real.clone(), [b, k]), device),
+            dropout,
         }
     }
 }
@@ -206,14 +218,22 @@ mod tests {
 
     #[test]
     fn bins_are_uniform_and_nearest() {
-        let bins = RtgBins { lo: 0.0, hi: 10.0, n: 5 };
+        let bins = RtgBins {
+            lo: 0.0,
+            hi: 10.0,
+            n: 5,
+        };
         assert_eq!(bins.centres(), vec![1.0, 3.0, 5.0, 7.0, 9.0]);
         assert_eq!(bins.bin_of(0.0), 0);
         assert_eq!(bins.bin_of(3.9), 1);
         assert_eq!(bins.bin_of(10.0), 4);
         assert_eq!(bins.bin_of(-5.0), 0);
         assert_eq!(bins.bin_of(99.0), 4);
-        let flat = RtgBins { lo: 2.0, hi: 2.0, n: 4 };
+        let flat = RtgBins {
+            lo: 2.0,
+            hi: 2.0,
+            n: 4,
+        };
         assert_eq!(flat.bin_of(2.0), 0);
     }
 
@@ -251,23 +271,40 @@ mod tests {
             act: 1,
             max_ep_len: 100,
             rtg_scale: 10.0,
-            bins: Some(RtgBins { lo: 0.0, hi: 40.0, n: 4 }),
+            bins: Some(RtgBins {
+                lo: 0.0,
+                hi: 40.0,
+                n: 4,
+            }),
         };
-        let norm = Normalizer { mean: vec![0.0], std: vec![1.0] };
+        let norm = Normalizer {
+            mean: vec![0.0],
+            std: vec![1.0],
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let batch = pool.sample(&mut rng, &shape, &norm);
         for row in 0..64 {
             let r = &batch.real[row * 3..row * 3 + 3];
             let n_real = r.iter().filter(|&&x| x).count();
-            assert!(r[3 - n_real..].iter().all(|&x| x), "padding is on the left: {r:?}");
+            assert!(
+                r[3 - n_real..].iter().all(|&x| x),
+                "padding is on the left: {r:?}"
+            );
             // States come back divided by (1 + eps): round to recover the step value.
-            let s: Vec<f32> = batch.states[row * 3..row * 3 + 3].iter().map(|x| x.round()).collect();
+            let s: Vec<f32> = batch.states[row * 3..row * 3 + 3]
+                .iter()
+                .map(|x| x.round())
+                .collect();
             let ts = &batch.timesteps[row * 3..row * 3 + 3];
             for j in 3 - n_real..3 {
                 // Consecutive steps of one trajectory, timesteps counted from its start.
                 let v = s[j] as usize;
                 assert_eq!(batch.actions[row * 3 + j], -s[j]);
-                let (start, rtg) = if v < 3 { (0, [3.0, 2.0, 1.0].as_slice()) } else { (3, [40.0, 30.0, 20.0, 10.0].as_slice()) };
+                let (start, rtg) = if v < 3 {
+                    (0, [3.0, 2.0, 1.0].as_slice())
+                } else {
+                    (3, [40.0, 30.0, 20.0, 10.0].as_slice())
+                };
                 assert_eq!(ts[j] as usize, v - start);
                 assert_eq!(batch.rtg[row * 3 + j], rtg[v - start] / 10.0);
                 if j > 3 - n_real {

@@ -118,10 +118,12 @@ impl Checkpoint {
     pub fn load_model(&self, device: &Device, path: &Path) -> Result<Pdt> {
         let mut model = self.model_config().init(device);
         let mut store = SafetensorsStore::from_bytes(Some(self.weights.clone()));
-        let result = model.load_from(&mut store).map_err(|e| TrainError::NotACheckpoint {
-            path: path.to_path_buf(),
-            detail: format!("weights: {e}"),
-        })?;
+        let result = model
+            .load_from(&mut store)
+            .map_err(|e| TrainError::NotACheckpoint {
+                path: path.to_path_buf(),
+                detail: format!("weights: {e}"),
+            })?;
         if !result.missing.is_empty() || !result.errors.is_empty() || !result.unused.is_empty() {
             return Err(TrainError::Mismatch {
                 path: path.to_path_buf(),
@@ -149,14 +151,19 @@ impl Checkpoint {
             format: String,
             version: u32,
         }
-        let head: Head = rmp_serde::from_slice(&bytes).map_err(|e| not(format!("truncated or corrupt: {e}")))?;
+        let head: Head =
+            rmp_serde::from_slice(&bytes).map_err(|e| not(format!("truncated or corrupt: {e}")))?;
         if head.format != FORMAT {
             return Err(not(format!("format '{}'", head.format)));
         }
         if head.version != VERSION {
-            return Err(not(format!("version {} (this pdt reads version {VERSION})", head.version)));
+            return Err(not(format!(
+                "version {} (this pdt reads version {VERSION})",
+                head.version
+            )));
         }
-        let ckpt: Checkpoint = rmp_serde::from_slice(&bytes).map_err(|e| not(format!("truncated or corrupt: {e}")))?;
+        let ckpt: Checkpoint =
+            rmp_serde::from_slice(&bytes).map_err(|e| not(format!("truncated or corrupt: {e}")))?;
         if ckpt.state_mean.len() != ckpt.state_dim || ckpt.state_std.len() != ckpt.state_dim {
             return Err(not("state mean/std do not match state_dim".into()));
         }
@@ -181,12 +188,20 @@ fn not_io(path: &Path, detail: String) -> TrainError {
 
 /// `.NAME.pdt-tmp-PID` beside `path`.
 pub(crate) fn tmp_sibling(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     path.with_file_name(format!(".{name}.pdt-tmp-{}", std::process::id()))
 }
 
 /// The model shape of a run: the config's section plus the dims the data fixes.
-pub fn model_config(cfg: &TrainConfig, state_dim: usize, act_dim: usize, max_ep_len: usize) -> PdtConfig {
+pub fn model_config(
+    cfg: &TrainConfig,
+    state_dim: usize,
+    act_dim: usize,
+    max_ep_len: usize,
+) -> PdtConfig {
     let m = &cfg.model;
     PdtConfig::new(state_dim, act_dim)
         .with_max_ep_len(max_ep_len)
@@ -203,9 +218,12 @@ pub fn model_config(cfg: &TrainConfig, state_dim: usize, act_dim: usize, max_ep_
 pub fn weights_bytes(model: &Pdt) -> Result<Vec<u8>> {
     let err = |e: String| not_io(Path::new("<weights>"), e);
     let mut store = SafetensorsStore::from_bytes(None);
-    model.save_into(&mut store).map_err(|e| err(e.to_string()))?;
+    model
+        .save_into(&mut store)
+        .map_err(|e| err(e.to_string()))?;
     let bytes = store.get_bytes().map_err(|e| err(e.to_string()))?;
-    canonical_safetensors(&bytes).ok_or_else(|| err("burn-store wrote malformed safetensors".into()))
+    canonical_safetensors(&bytes)
+        .ok_or_else(|| err("burn-store wrote malformed safetensors".into()))
 }
 
 /// Rewrites a safetensors header with sorted keys (burn-store fills `__metadata__` from a

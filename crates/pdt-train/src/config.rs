@@ -88,7 +88,9 @@ impl FromStr for Freeze {
             "none" => Ok(Freeze::None),
             "attention" => Ok(Freeze::Attention),
             "attention-mlp" => Ok(Freeze::AttentionMlp),
-            _ => Err(format!("unknown freeze '{s}' (none, attention, attention-mlp)")),
+            _ => Err(format!(
+                "unknown freeze '{s}' (none, attention, attention-mlp)"
+            )),
         }
     }
 }
@@ -240,7 +242,8 @@ mod tests {
 
     #[test]
     fn toml_sets_fields_and_keeps_defaults() {
-        let cfg: TrainConfig = toml::from_str("[model]\nn_layer = 2\n[train]\nlr = 3e-4\n").unwrap();
+        let cfg: TrainConfig =
+            toml::from_str("[model]\nn_layer = 2\n[train]\nlr = 3e-4\n").unwrap();
         assert_eq!(cfg.model.n_layer, 2);
         assert_eq!(cfg.train.lr, 3e-4);
         assert_eq!(cfg.train.batch_size, 64);
@@ -252,9 +255,23 @@ mod tests {
     #[test]
     fn defaults_are_the_spec() {
         let c = TrainConfig::default();
-        assert_eq!((c.model.embed_dim, c.model.n_layer, c.model.n_head, c.model.context), (128, 3, 1, 20));
-        assert_eq!((c.train.lr, c.train.weight_decay, c.train.warmup_steps), (1e-4, 1e-4, 10_000));
-        assert_eq!((c.train.grad_clip, c.train.batch_size, c.model.rtg_bins), (0.25, 64, 64));
+        assert_eq!(
+            (
+                c.model.embed_dim,
+                c.model.n_layer,
+                c.model.n_head,
+                c.model.context
+            ),
+            (128, 3, 1, 20)
+        );
+        assert_eq!(
+            (c.train.lr, c.train.weight_decay, c.train.warmup_steps),
+            (1e-4, 1e-4, 10_000)
+        );
+        assert_eq!(
+            (c.train.grad_clip, c.train.batch_size, c.model.rtg_bins),
+            (0.25, 64, 64)
+        );
         c.validate().unwrap();
     }
 }

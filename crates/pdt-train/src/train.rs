@@ -11,13 +11,15 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 use pdt_data::{Dataset, EnvId, RewardFreeDataset, Subset};
-use pdt_model::{Pdt, RtgMode};
+use pdt_model::{DropoutKey, Pdt, RtgMode};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins};
-use crate::checkpoint::{Checkpoint, DatasetIdentity, FORMAT, Kind, VERSION, model_config, weights_bytes};
+use crate::checkpoint::{
+    Checkpoint, DatasetIdentity, FORMAT, Kind, VERSION, model_config, weights_bytes,
+};
 use crate::config::{Freeze, TrainConfig};
 use crate::error::{Result, TrainError};
 
@@ -99,7 +101,10 @@ pub fn pretrain(
     observer: &dyn Observer,
 ) -> Result<Summary> {
     cfg.validate()?;
-    assert!(matches!(kind, Kind::Pretrain | Kind::Bc), "pretrain runs are reward-free");
+    assert!(
+        matches!(kind, Kind::Pretrain | Kind::Bc),
+        "pretrain runs are reward-free"
+    );
     let info = data.info();
     let max_ep_len = info.max_trajectory_length.max(info.env.max_episode_steps());
     let pool = Pool::reward_free(data);
@@ -161,7 +166,11 @@ pub fn finetune(
     device: &Device,
     observer: &dyn Observer,
 ) -> Result<Summary> {
-    let kind = if init.is_some() { Kind::Finetune } else { Kind::Dt };
+    let kind = if init.is_some() {
+        Kind::Finetune
+    } else {
+        Kind::Dt
+    };
     let m = data.manifest();
     let mut cfg = cfg.clone();
     let (max_ep_len, norm, pretrained_from) = match init {
@@ -181,7 +190,11 @@ pub fn finetune(
             }
             // The weights fix the model's shape.
             cfg.model = ckpt.config.model.clone();
-            (ckpt.max_ep_len, ckpt.normalizer(), Some(ckpt.weights_sha256()))
+            (
+                ckpt.max_ep_len,
+                ckpt.normalizer(),
+                Some(ckpt.weights_sha256()),
+            )
         }
         None => {
             let (mean, std) = data.state_mean_std();
@@ -232,7 +245,11 @@ pub fn finetune(
         // DT is trained on actions only, as in Chen et al.; PDT adds the RTG head (Eq. 2).
         rtg_loss: kind == Kind::Finetune && cfg.finetune.rtg_head,
         init: init.map(|(c, p)| (c, p.to_path_buf())),
-        freeze: if kind == Kind::Finetune { cfg.finetune.freeze } else { Freeze::None },
+        freeze: if kind == Kind::Finetune {
+            cfg.finetune.freeze
+        } else {
+            Freeze::None
+        },
         opts,
         device,
         observer,
@@ -259,7 +276,9 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     let cfg = &s.base.config;
     let t = &cfg.train;
     if opts.out.exists() && !opts.resume && !opts.force {
-        return Err(TrainError::Data(pdt_data::DataError::OutputExists { path: opts.out.clone() }));
+        return Err(TrainError::Data(pdt_data::DataError::OutputExists {
+            path: opts.out.clone(),
+        }));
     }
     if s.pool.n_steps() == 0 {
         return Err(TrainError::BadSetting {
@@ -279,7 +298,9 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     let mut model = match (&resume, &s.init) {
         (Some(c), _) => c.load_model(s.device, &opts.out)?,
         (None, Some((c, path))) => c.load_model(s.device, path)?,
-        (None, None) => model_config(cfg, s.base.state_dim, s.base.act_dim, s.base.max_ep_len).init(s.device),
+        (None, None) => {
+            model_config(cfg, s.base.state_dim, s.base.act_dim, s.base.max_ep_len).init(s.device)
+        }
     };
     model = match s.freeze {
         Freeze::None => model,
@@ -336,7 +357,11 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     let mut durations = Vec::new();
     let mut last = (f32::NAN, None);
     let mut window = (Instant::now(), 0u64);
-    let save = |model: &Pdt, optim: &burn::optim::ModuleOptimizer, step: u64, rng: &ChaCha8Rng| -> Result<()> {
+    let save = |model: &Pdt,
+                optim: &burn::optim::ModuleOptimizer,
+                step: u64,
+                rng: &ChaCha8Rng|
+     -> Result<()> {
         let ckpt = Checkpoint {
             step,
             sampler_word_pos: rng.get_word_pos().to_string(),
@@ -353,7 +378,17 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     for step in step0..t.steps {
         let step_started = Instant::now();
         let batch = s.pool.sample(&mut rng, &shape, &norm);
-        let (loss, loss_action, loss_rtg) = losses(&model, &batch, s.mode, s.rtg_loss, cfg.finetune.rtg_weight, s.device);
+        // Dropout masks are keyed by (seed, step): a resumed run draws what the uninterrupted one would.
+        let key = DropoutKey(t.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step);
+        let (loss, loss_action, loss_rtg) = losses(
+            &model,
+            &batch,
+            s.mode,
+            s.rtg_loss,
+            cfg.finetune.rtg_weight,
+            key,
+            s.device,
+        );
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         let (grads, grad_norm) = clip_global_norm(&model, grads, t.grad_clip as f32);
         // Linear warm-up, as the DT reference's LambdaLR.
@@ -365,7 +400,11 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         if !la.is_finite() || lr_loss.is_some_and(|l| !l.is_finite()) {
             return Err(TrainError::Diverged {
                 step,
-                loss: if la.is_finite() { lr_loss.unwrap_or(f32::NAN) } else { la },
+                loss: if la.is_finite() {
+                    lr_loss.unwrap_or(f32::NAN)
+                } else {
+                    la
+                },
             });
         }
         durations.push(step_started.elapsed().as_secs_f64());
@@ -421,7 +460,11 @@ fn resume_from(out: &Path, base: &Checkpoint) -> Result<Checkpoint> {
         detail,
     };
     if c.kind != base.kind {
-        return Err(mismatch(format!("cannot resume a {} run as {}", c.kind.name(), base.kind.name())));
+        return Err(mismatch(format!(
+            "cannot resume a {} run as {}",
+            c.kind.name(),
+            base.kind.name()
+        )));
     }
     let mut theirs = c.config.clone();
     let mut ours = base.config.clone();
@@ -432,7 +475,9 @@ fn resume_from(out: &Path, base: &Checkpoint) -> Result<Checkpoint> {
         cfg.train.save_every = 1;
     }
     if theirs != ours {
-        return Err(mismatch("its config differs from this run's (only --steps may change on --resume)".into()));
+        return Err(mismatch(
+            "its config differs from this run's (only --steps may change on --resume)".into(),
+        ));
     }
     if c.dataset.source_sha256 != base.dataset.source_sha256 {
         return Err(mismatch("it was trained on other data".into()));
@@ -447,10 +492,11 @@ fn losses(
     mode: RtgMode,
     rtg_loss: bool,
     rtg_weight: f64,
+    key: DropoutKey,
     device: &Device,
 ) -> (Tensor<1>, Tensor<1>, Option<Tensor<1>>) {
     let (b, k, act) = (batch.b, batch.k, batch.act);
-    let inputs = batch.inputs(device);
+    let inputs = batch.inputs(device, Some(key));
     let target = inputs.actions.clone(); // (B, K, act)
     let real = inputs.real.clone().float(); // (B, K)
     let n_real = real.clone().sum(); // (1)
@@ -464,11 +510,16 @@ fn losses(
     }
     let bins = out.rtg_logits.dims()[2];
     let logp = log_softmax(out.rtg_logits, 2); // (B, K, bins)
-    let target_bin = Tensor::<3, Int>::from_data(TensorData::new(batch.rtg_bin.clone(), [b, k, 1]), device); // (B, K, 1)
+    let target_bin =
+        Tensor::<3, Int>::from_data(TensorData::new(batch.rtg_bin.clone(), [b, k, 1]), device); // (B, K, 1)
     debug_assert!(batch.rtg_bin.iter().all(|&i| (i as usize) < bins));
     let nll = -logp.gather(2, target_bin).reshape([b, k]); // (B, K)
     let loss_rtg = (nll * real).sum() / n_real; // (1)
-    (loss_action.clone() + loss_rtg.clone() * rtg_weight, loss_action, Some(loss_rtg))
+    (
+        loss_action.clone() + loss_rtg.clone() * rtg_weight,
+        loss_action,
+        Some(loss_rtg),
+    )
 }
 
 /// Scales every gradient by `max / norm` when the global L2 norm exceeds `max` (PyTorch's
@@ -509,7 +560,10 @@ fn clip_global_norm(model: &Pdt, mut grads: GradientsParams, max: f32) -> (Gradi
     if norm > max {
         // PyTorch's clip coefficient, eps included.
         let k = max / (norm + 1e-6);
-        model.visit(&mut Scale { grads: &mut grads, k });
+        model.visit(&mut Scale {
+            grads: &mut grads,
+            k,
+        });
     }
     (grads, norm)
 }

@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
 use pdt_data::{Dataset, EnvId, RewardFreeDataset, synthetic};
-use pdt_train::{Checkpoint, Freeze, Kind, RunOptions, TrainConfig, TrainError, finetune, pretrain};
+use pdt_train::{
+    Checkpoint, Freeze, Kind, RunOptions, TrainConfig, TrainError, finetune, pretrain,
+};
 
 /// The backend RNG is process-global: runs in one test binary must not interleave.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -30,7 +32,14 @@ fn tiny(steps: u64) -> TrainConfig {
 }
 
 fn dataset(dir: &Path, name: &str, seed: u32) -> PathBuf {
-    synthetic::write_dataset(dir, name, &synthetic::d4rl_like(40, 4, 2, seed), EnvId::Hopper, 64 << 20).unwrap()
+    synthetic::write_dataset(
+        dir,
+        name,
+        &synthetic::d4rl_like(40, 4, 2, seed),
+        EnvId::Hopper,
+        64 << 20,
+    )
+    .unwrap()
 }
 
 fn device() -> Device {
@@ -50,7 +59,15 @@ fn same_seed_gives_identical_weights_and_another_seed_does_not() {
         let mut cfg = tiny(12);
         cfg.train.seed = seed;
         let out = tmp.path().join(name);
-        let s = pretrain(&data, &cfg, Kind::Pretrain, &RunOptions::new(&out), &device(), &()).unwrap();
+        let s = pretrain(
+            &data,
+            &cfg,
+            Kind::Pretrain,
+            &RunOptions::new(&out),
+            &device(),
+            &(),
+        )
+        .unwrap();
         assert_eq!(s.weights_sha256, sha(&out));
         s.weights_sha256
     };
@@ -65,15 +82,25 @@ fn pretraining_ignores_rewards() {
     let src = synthetic::d4rl_like(40, 4, 2, 3);
     let mut scrambled = src.clone();
     scrambled.rewards.reverse();
-    scrambled.rewards.iter_mut().for_each(|r| *r = *r * -7.0 + 3.0);
+    scrambled
+        .rewards
+        .iter_mut()
+        .for_each(|r| *r = *r * -7.0 + 3.0);
     let a = synthetic::write_dataset(tmp.path(), "a", &src, EnvId::Hopper, 64 << 20).unwrap();
     let b = synthetic::write_dataset(tmp.path(), "b", &scrambled, EnvId::Hopper, 64 << 20).unwrap();
     let cfg = tiny(10);
     let train = |dir: &Path, out: &str| {
         let data = RewardFreeDataset::open(dir).unwrap();
-        pretrain(&data, &cfg, Kind::Pretrain, &RunOptions::new(tmp.path().join(out)), &device(), &())
-            .unwrap()
-            .weights_sha256
+        pretrain(
+            &data,
+            &cfg,
+            Kind::Pretrain,
+            &RunOptions::new(tmp.path().join(out)),
+            &device(),
+            &(),
+        )
+        .unwrap()
+        .weights_sha256
     };
     assert_eq!(train(&a, "a.mpk"), train(&b, "b.mpk"));
     // Fine-tuning does read rewards: the same two datasets now give different weights.
@@ -82,9 +109,16 @@ fn pretraining_ignores_rewards() {
         let data = Dataset::open(dir).unwrap();
         let init = Some((&pre, tmp.path().join("a.mpk")));
         let init = init.as_ref().map(|(c, p)| (*c, p.as_path()));
-        finetune(&data, init, &cfg, &RunOptions::new(tmp.path().join(out)), &device(), &())
-            .unwrap()
-            .weights_sha256
+        finetune(
+            &data,
+            init,
+            &cfg,
+            &RunOptions::new(tmp.path().join(out)),
+            &device(),
+            &(),
+        )
+        .unwrap()
+        .weights_sha256
     };
     assert_ne!(tune(&a, "fa.mpk"), tune(&b, "fb.mpk"));
 }
@@ -96,32 +130,66 @@ fn every_kind_of_run_learns_its_targets() {
     let dir = dataset(tmp.path(), "d", 1);
     let first_and_last = |run_dir: &Path| {
         let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
-        let rows: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        let rows: Vec<serde_json::Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
         let get = |r: &serde_json::Value, k: &str| r[k].as_f64();
         let (a, b) = (&rows[0], &rows[rows.len() - 1]);
-        for key in ["step", "loss_action", "lr", "grad_norm", "steps_per_s", "wall_time"] {
+        for key in [
+            "step",
+            "loss_action",
+            "lr",
+            "grad_norm",
+            "steps_per_s",
+            "wall_time",
+        ] {
             assert!(get(a, key).is_some(), "metrics lack {key}: {a}");
         }
-        (get(a, "loss_action").unwrap(), get(b, "loss_action").unwrap(), get(a, "loss_rtg"), get(b, "loss_rtg"))
+        (
+            get(a, "loss_action").unwrap(),
+            get(b, "loss_action").unwrap(),
+            get(a, "loss_rtg"),
+            get(b, "loss_rtg"),
+        )
     };
     let pool = RewardFreeDataset::open(&dir).unwrap();
     let pre_out = tmp.path().join("pre.mpk");
     let cfg = tiny(150);
-    pretrain(&pool, &cfg, Kind::Pretrain, &RunOptions::new(&pre_out), &device(), &()).unwrap();
+    pretrain(
+        &pool,
+        &cfg,
+        Kind::Pretrain,
+        &RunOptions::new(&pre_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     let (a0, a1, _, _) = first_and_last(&pre_out.with_extension("run"));
     assert!(a1 < 0.7 * a0, "pre-training action MSE {a0} -> {a1}");
 
     let data = Dataset::open(&dir).unwrap();
     let pre = Checkpoint::read(&pre_out).unwrap();
     let ft_out = tmp.path().join("ft.mpk");
-    let s = finetune(&data, Some((&pre, &pre_out)), &cfg, &RunOptions::new(&ft_out), &device(), &()).unwrap();
+    let s = finetune(
+        &data,
+        Some((&pre, &pre_out)),
+        &cfg,
+        &RunOptions::new(&ft_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     let (_, _, r0, r1) = first_and_last(&ft_out.with_extension("run"));
     let (r0, r1) = (r0.unwrap(), r1.unwrap());
     // ln(8) = 2.08 is the uniform guess; the labelled returns-to-go are learnable from the state.
     assert!(r1 < 0.9 * r0, "fine-tuning RTG cross-entropy {r0} -> {r1}");
     let ft = Checkpoint::read(&ft_out).unwrap();
     assert_eq!(ft.kind, Kind::Finetune);
-    assert_eq!(ft.pretrained_from.as_deref(), Some(pre.weights_sha256().as_str()));
+    assert_eq!(
+        ft.pretrained_from.as_deref(),
+        Some(pre.weights_sha256().as_str())
+    );
     assert_eq!(ft.dataset.labelled.as_ref().map(Vec::len), Some(10));
     assert!(ft.rtg_range.is_some() && pre.rtg_range.is_none());
     assert_eq!(s.loss_rtg.is_some(), true);
@@ -133,7 +201,15 @@ fn every_kind_of_run_learns_its_targets() {
     assert!(d1 < 0.7 * d0, "DT action MSE {d0} -> {d1}");
 
     let bc_out = tmp.path().join("bc.mpk");
-    let s = pretrain(&pool, &cfg, Kind::Bc, &RunOptions::new(&bc_out), &device(), &()).unwrap();
+    let s = pretrain(
+        &pool,
+        &cfg,
+        Kind::Bc,
+        &RunOptions::new(&bc_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     assert_eq!(s.kind, Kind::Bc);
     assert!(s.steps_per_s > 0.0 && s.n_params > 0);
 }
@@ -144,24 +220,46 @@ fn bad_checkpoints_are_refused_with_their_path() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = dataset(tmp.path(), "d", 2);
     let out = tmp.path().join("pre.mpk");
-    pretrain(&RewardFreeDataset::open(&dir).unwrap(), &tiny(3), Kind::Pretrain, &RunOptions::new(&out), &device(), &())
-        .unwrap();
+    pretrain(
+        &RewardFreeDataset::open(&dir).unwrap(),
+        &tiny(3),
+        Kind::Pretrain,
+        &RunOptions::new(&out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     let bytes = std::fs::read(&out).unwrap();
 
     let cut = tmp.path().join("cut.mpk");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let err = Checkpoint::read(&cut).unwrap_err().to_string();
-    assert!(err.contains("cut.mpk") && err.contains("truncated"), "{err}");
+    assert!(
+        err.contains("cut.mpk") && err.contains("truncated"),
+        "{err}"
+    );
 
     let foreign = tmp.path().join("foreign.mpk");
-    std::fs::write(&foreign, rmp_serde::to_vec_named(&serde_json::json!({"format": "other", "version": 1})).unwrap())
-        .unwrap();
+    std::fs::write(
+        &foreign,
+        rmp_serde::to_vec_named(&serde_json::json!({"format": "other", "version": 1})).unwrap(),
+    )
+    .unwrap();
     let err = Checkpoint::read(&foreign).unwrap_err().to_string();
-    assert!(err.contains("foreign.mpk") && err.contains("format 'other'"), "{err}");
+    assert!(
+        err.contains("foreign.mpk") && err.contains("format 'other'"),
+        "{err}"
+    );
 
     // A checkpoint for obs 4 / act 2 on data with obs 5 / act 3.
-    let other = synthetic::write_dataset(tmp.path(), "o", &synthetic::d4rl_like(20, 5, 3, 0), EnvId::Hopper, 1 << 20)
-        .unwrap();
+    let other = synthetic::write_dataset(
+        tmp.path(),
+        "o",
+        &synthetic::d4rl_like(20, 5, 3, 0),
+        EnvId::Hopper,
+        1 << 20,
+    )
+    .unwrap();
     let pre = Checkpoint::read(&out).unwrap();
     let err = finetune(
         &Dataset::open(&other).unwrap(),
@@ -176,8 +274,15 @@ fn bad_checkpoints_are_refused_with_their_path() {
     assert!(err.to_string().contains("obs 4 / act 2"), "{err}");
 
     // An existing output is kept unless --force or --resume.
-    let err = pretrain(&RewardFreeDataset::open(&dir).unwrap(), &tiny(3), Kind::Pretrain, &RunOptions::new(&out), &device(), &())
-        .unwrap_err();
+    let err = pretrain(
+        &RewardFreeDataset::open(&dir).unwrap(),
+        &tiny(3),
+        Kind::Pretrain,
+        &RunOptions::new(&out),
+        &device(),
+        &(),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("--force"), "{err}");
 }
 
@@ -187,14 +292,38 @@ fn resume_continues_from_the_saved_step() {
     let tmp = tempfile::tempdir().unwrap();
     let data = RewardFreeDataset::open(dataset(tmp.path(), "d", 4)).unwrap();
     let out = tmp.path().join("pre.mpk");
-    pretrain(&data, &tiny(10), Kind::Pretrain, &RunOptions::new(&out), &device(), &()).unwrap();
+    pretrain(
+        &data,
+        &tiny(10),
+        Kind::Pretrain,
+        &RunOptions::new(&out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     let mut opts = RunOptions::new(&out);
     opts.resume = true;
     let s = pretrain(&data, &tiny(16), Kind::Pretrain, &opts, &device(), &()).unwrap();
     assert_eq!((s.resumed_from, s.steps), (10, 16));
     assert_eq!(Checkpoint::read(&out).unwrap().step, 16);
     let lines = std::fs::read_to_string(out.with_extension("run").join("metrics.jsonl")).unwrap();
-    assert!(lines.lines().count() >= 3, "metrics are appended on resume: {lines}");
+    assert!(
+        lines.lines().count() >= 3,
+        "metrics are appended on resume: {lines}"
+    );
+    // Sampler position, optimizer state and dropout keys all carry over: stopping at step 10
+    // and resuming gives the weights of one uninterrupted run.
+    let straight = tmp.path().join("straight.mpk");
+    let s2 = pretrain(
+        &data,
+        &tiny(16),
+        Kind::Pretrain,
+        &RunOptions::new(&straight),
+        &device(),
+        &(),
+    )
+    .unwrap();
+    assert_eq!(s.weights_sha256, s2.weights_sha256);
     // A different model cannot resume this checkpoint.
     let mut other = tiny(20);
     other.model.embed_dim = 8;
@@ -208,14 +337,28 @@ fn frozen_attention_stays_put_while_the_rest_trains() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = dataset(tmp.path(), "d", 5);
     let pre_out = tmp.path().join("pre.mpk");
-    pretrain(&RewardFreeDataset::open(&dir).unwrap(), &tiny(5), Kind::Pretrain, &RunOptions::new(&pre_out), &device(), &())
-        .unwrap();
+    pretrain(
+        &RewardFreeDataset::open(&dir).unwrap(),
+        &tiny(5),
+        Kind::Pretrain,
+        &RunOptions::new(&pre_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     let pre = Checkpoint::read(&pre_out).unwrap();
     let mut cfg = tiny(5);
     cfg.finetune.freeze = Freeze::Attention;
     let ft_out = tmp.path().join("ft.mpk");
-    finetune(&Dataset::open(&dir).unwrap(), Some((&pre, &pre_out)), &cfg, &RunOptions::new(&ft_out), &device(), &())
-        .unwrap();
+    finetune(
+        &Dataset::open(&dir).unwrap(),
+        Some((&pre, &pre_out)),
+        &cfg,
+        &RunOptions::new(&ft_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     let tensors = |c: &Checkpoint| {
         let n = u64::from_le_bytes(c.weights[..8].try_into().unwrap()) as usize;
         let header: serde_json::Value = serde_json::from_slice(&c.weights[8..8 + n]).unwrap();
@@ -227,7 +370,10 @@ fn frozen_attention_stays_put_while_the_rest_trains() {
             .filter(|(k, _)| *k != "__metadata__")
             .map(|(k, v)| {
                 let off = v["data_offsets"].as_array().unwrap();
-                let (a, b) = (off[0].as_u64().unwrap() as usize, off[1].as_u64().unwrap() as usize);
+                let (a, b) = (
+                    off[0].as_u64().unwrap() as usize,
+                    off[1].as_u64().unwrap() as usize,
+                );
                 (k.clone(), data[a..b].to_vec())
             })
             .collect::<std::collections::BTreeMap<_, _>>()
@@ -238,6 +384,12 @@ fn frozen_attention_stays_put_while_the_rest_trains() {
             assert_eq!(w, &after[name], "{name} is frozen");
         }
     }
-    assert_ne!(before["blocks.0.mlp.c_fc.weight"], after["blocks.0.mlp.c_fc.weight"]);
-    assert_ne!(before["predict_action.weight"], after["predict_action.weight"]);
+    assert_ne!(
+        before["blocks.0.mlp.c_fc.weight"],
+        after["blocks.0.mlp.c_fc.weight"]
+    );
+    assert_ne!(
+        before["predict_action.weight"],
+        after["predict_action.weight"]
+    );
 }
