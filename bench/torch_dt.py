@@ -9,7 +9,8 @@ Model: tokens (s_t, R_t, a_t) per timestep; Linear embeddings of state, RTG (1 -
 plus a learned timestep embedding added to all three; LayerNorm over the stacked sequence;
 dropout; GPT-2 pre-LN blocks with hand-written causal attention under the same boolean mask as
 `attention_mask` in model.rs (causal + padded keys + RTG key columns in pre-training),
-masked_fill(-1e9), softmax, attention dropout; 4x MLP with tanh-GELU; ln_f; an action head
+masked_fill(-1e9), softmax, attention dropout; 4x MLP with GELU (exact erf form by default, as
+model.rs since it dropped the tanh approximation; --gelu tanh for GPT-2's); ln_f; an action head
 (Linear + tanh) read at R_t and an RTG head (Linear -> bins) read at s_t. Pre-training: RTG
 inputs are zeros and RTG keys are masked.
 
@@ -50,6 +51,8 @@ def parse_args(argv=None):
     ap.add_argument("--n-head", type=int, default=1)
     ap.add_argument("--rtg-bins", type=int, default=64)
     ap.add_argument("--dropout", type=float, default=0.1)
+    ap.add_argument("--gelu", choices=("exact", "tanh"), default="exact",
+                    help="exact: erf form, as model.rs (Gelu::new()); tanh: GPT-2's approximation")
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--grad-clip", type=float, default=0.25)
@@ -106,23 +109,24 @@ class CausalSelfAttention(nn.Module):
 
 
 class Mlp(nn.Module):
-    def __init__(self, d: int, dropout: float):
+    def __init__(self, d: int, dropout: float, gelu: str = "exact"):
         super().__init__()
         self.c_fc = nn.Linear(d, 4 * d)
         self.c_proj = nn.Linear(4 * d, d)
         self.dropout = nn.Dropout(dropout)
+        self.approximate = "tanh" if gelu == "tanh" else "none"
 
     def forward(self, x):
-        return self.dropout(self.c_proj(F.gelu(self.c_fc(x), approximate="tanh")))
+        return self.dropout(self.c_proj(F.gelu(self.c_fc(x), approximate=self.approximate)))
 
 
 class Block(nn.Module):
-    def __init__(self, d: int, n_head: int, dropout: float):
+    def __init__(self, d: int, n_head: int, dropout: float, gelu: str = "exact"):
         super().__init__()
         self.ln_1 = nn.LayerNorm(d)  # eps 1e-5, as burn's default
         self.attn = CausalSelfAttention(d, n_head, dropout)
         self.ln_2 = nn.LayerNorm(d)
-        self.mlp = Mlp(d, dropout)
+        self.mlp = Mlp(d, dropout, gelu)
 
     def forward(self, x, blocked):
         x = x + self.attn(self.ln_1(x), blocked)
@@ -145,7 +149,7 @@ def attention_mask(real, masked_rtg: bool, n_head: int):
 
 class Pdt(nn.Module):
     def __init__(self, state_dim, act_dim, max_ep_len=1000, embed_dim=128, n_layer=3, n_head=1,
-                 dropout=0.1, rtg_bins=64):
+                 dropout=0.1, rtg_bins=64, gelu="exact"):
         super().__init__()
         d = embed_dim
         self.embed_timestep = nn.Embedding(max_ep_len, d)
@@ -154,7 +158,7 @@ class Pdt(nn.Module):
         self.embed_action = nn.Linear(act_dim, d)
         self.embed_ln = nn.LayerNorm(d)
         self.drop = nn.Dropout(dropout)
-        self.blocks = nn.ModuleList([Block(d, n_head, dropout) for _ in range(n_layer)])
+        self.blocks = nn.ModuleList([Block(d, n_head, dropout, gelu) for _ in range(n_layer)])
         self.ln_f = nn.LayerNorm(d)
         self.predict_action = nn.Linear(d, act_dim)
         self.predict_rtg = nn.Linear(d, rtg_bins)
@@ -224,7 +228,7 @@ def main(args) -> int:
     rng = np.random.default_rng(args.seed)
 
     model = Pdt(args.state_dim, args.act_dim, args.max_ep_len, args.embed_dim, args.n_layer,
-                args.n_head, args.dropout, args.rtg_bins)
+                args.n_head, args.dropout, args.rtg_bins, args.gelu)
     model.train()
     n_params = sum(p.numel() for p in model.parameters())
     want = expected_n_params(args.state_dim, args.act_dim, args.max_ep_len, args.embed_dim,
@@ -276,6 +280,7 @@ def main(args) -> int:
         "mkl": torch.backends.mkl.is_available(),
         "mkldnn": torch.backends.mkldnn.is_available(),
         "omp_num_threads_env": os.environ.get("OMP_NUM_THREADS"),
+        "gelu": args.gelu,
         "batch_in_timed_region": True,
     }
     if args.json:

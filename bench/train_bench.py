@@ -33,7 +33,9 @@ import platform
 import statistics
 import subprocess
 import sys
+import resource
 import tempfile
+import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -112,15 +114,26 @@ def torch_info() -> dict:
     return json.loads(proc.stdout)
 
 
+def cpu_sample() -> tuple[float, float, float]:
+    """(wall s, CPU seconds busy on the whole machine, CPU seconds of our finished children), to
+    tell afterwards how much of the machine something else used during the benchmark."""
+    with open("/proc/stat") as f:
+        fields = [int(x) for x in f.readline().split()[1:]]
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    busy = (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")  # user..steal, no guest double count
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.monotonic(), busy, ru.ru_utime + ru.ru_stime
+
+
 def report(res: dict) -> str:
     t = res["torch"]
     lines = [
         f"pdt pretrain vs eager PyTorch {t['version']} (MKL {t['mkl']}, oneDNN/mkldnn {t['mkldnn']}, "
         f"CPU capability {t['cpu_capability']}; torch.get_num_threads() by default = {t['default_num_threads']}), "
-        f"{res['n_params']} parameters, batch 64 x K 20, {res['steps']} steps per run "
+        f"{res['n_params']} parameters, torch GELU {'/'.join(res['torch_gelu'])}, batch 64 x K 20, "
+        f"{res['steps']} steps per run "
         f"(median after the first {res['timing_warmup']}), {res['repeats']} repeats, "
-        f"os.cpu_count() = {res['cpu_count']}, load average before {res['loadavg_before'][0]:.2f}, "
-        f"after {res['loadavg_after'][0]:.2f}",
+        f"os.cpu_count() = {res['cpu_count']}; other processes used {res['other_cpu_cores']:.2f} cores on average",
         "",
         "| threads | pdt steps/s | torch steps/s | pdt / torch | pdt runs | torch runs |",
         "|---:|---:|---:|---:|---|---|",
@@ -131,9 +144,9 @@ def report(res: dict) -> str:
             f"{row['ratio']:.2f} | {', '.join(f'{x:.2f}' for x in row['pdt_runs'])} | "
             f"{', '.join(f'{x:.2f}' for x in row['torch_runs'])} |"
         )
-    if res["loadavg_before"][0] > 0.5:
-        lines += ["", f"warning: the machine was busy (load average {res['loadavg_before'][0]:.2f}) "
-                      "when the benchmark started; numbers are not trustworthy"]
+    if res["other_cpu_cores"] > 0.1:
+        lines += ["", f"warning: other processes kept {res['other_cpu_cores']:.2f} cores busy on average "
+                      "during the benchmark; the numbers are not trustworthy"]
     return "\n".join(lines)
 
 
@@ -157,6 +170,7 @@ def main(argv=None) -> int:
     tinfo = torch_info()
     log(f"pdt={pdt}  torch={tinfo['version']}  cpu_count={os.cpu_count()}")
     loadavg_before = os.getloadavg()
+    sample_before = cpu_sample()
     runs = {n: {"pdt": [], "torch": [], "pdt_json": [], "torch_json": []} for n in threads}
     with tempfile.TemporaryDirectory(prefix="pdt-train-bench-") as tmp:
         for rep in range(args.repeats):
@@ -169,6 +183,9 @@ def main(argv=None) -> int:
                 log(f"repeat {rep + 1}/{args.repeats}, {n} thread(s): pdt {runs[n]['pdt'][-1]:.2f} steps/s, "
                     f"torch {runs[n]['torch'][-1]:.2f} steps/s")
     loadavg_after = os.getloadavg()
+    sample_after = cpu_sample()
+    wall = sample_after[0] - sample_before[0]
+    other = (sample_after[1] - sample_before[1]) - (sample_after[2] - sample_before[2])
 
     n_pdt = {r["n_params"] for n in threads for r in runs[n]["pdt_json"]}
     n_torch = {r["n_params"] for n in threads for r in runs[n]["torch_json"]}
@@ -197,9 +214,13 @@ def main(argv=None) -> int:
         "cpu_count": os.cpu_count(),
         "loadavg_before": loadavg_before,
         "loadavg_after": loadavg_after,
+        "wall_s": wall,
+        # Machine-wide busy CPU time not spent by the benchmark's own children, per second.
+        "other_cpu_cores": max(other, 0.0) / wall,
         "platform": platform.platform(),
         "python": platform.python_version(),
         "torch": tinfo,
+        "torch_gelu": sorted({r["gelu"] for n in threads for r in runs[n]["torch_json"]}),
         "rows": rows,
     }
     table = report(res)

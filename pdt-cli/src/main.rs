@@ -12,6 +12,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// Pre-trained Decision Transformers for semi-supervised offline RL: convert D4RL data, pre-train
 /// on reward-free logs, fine-tune on a few labelled trajectories (MuJoCo evaluation lands next).
 #[derive(Parser, Debug)]

@@ -248,7 +248,7 @@ impl PdtConfig {
 }
 
 /// Replaces random `ParamId`s by ids hashed from each parameter's path (`blocks.0.attn.c_attn.weight`),
-/// materialising the lazily initialised tensors in traversal order.
+/// materialising the lazily initialised tensors in traversal order, and zeroes Linear biases.
 #[derive(Default)]
 struct PathIds {
     path: Vec<String>,
@@ -265,6 +265,11 @@ impl ModuleMapper for PathIds {
 
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let (_, value, mapper) = param.consume();
+        // burn's Linear draws its bias from the weight initializer; GPT-2 starts biases at zero.
+        let value = match self.path.last().map(String::as_str) {
+            Some("bias") => value.zeros_like(),
+            _ => value,
+        };
         // FNV-1a: stable across runs and platforms, unlike std's hasher.
         let key = self.path.join(".");
         let id = key.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {

@@ -309,3 +309,33 @@ fn dropout_masks_depend_on_the_key_only() {
     // Different call sites of one step get different masks.
     assert_ne!(DropoutKey(7).at(0), DropoutKey(7).at(1));
 }
+
+#[test]
+fn biases_start_at_zero_and_every_parameter_has_its_own_id() {
+    use burn::module::{ModuleVisitor, Param};
+    #[derive(Default)]
+    struct Collect {
+        ids: Vec<burn::module::ParamId>,
+        sums: Vec<(usize, f32)>,
+    }
+    impl ModuleVisitor for Collect {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            self.ids.push(p.id);
+            let v: Vec<f32> = p.val().into_data().try_to_vec().unwrap();
+            self.sums.push((D, v.iter().map(|x| x.abs()).sum()));
+        }
+    }
+    let (model, _) = tiny();
+    let mut c = Collect::default();
+    model.visit(&mut c);
+    let mut ids = c.ids.clone();
+    ids.sort_by_key(|id| id.val());
+    ids.dedup();
+    assert_eq!(ids.len(), c.ids.len(), "parameter ids collide");
+    let bias: Vec<f32> = model.blocks[0].attn.c_attn.bias.as_ref().unwrap().val().into_data().try_to_vec().unwrap();
+    assert!(bias.iter().all(|&b| b == 0.0), "Linear biases start at zero");
+    let head: Vec<f32> = model.predict_rtg.bias.as_ref().unwrap().val().into_data().try_to_vec().unwrap();
+    assert!(head.iter().all(|&b| b == 0.0));
+    // Every 2-D weight is random, not zero.
+    assert!(c.sums.iter().filter(|(d, _)| *d == 2).all(|&(_, s)| s > 0.0));
+}
