@@ -266,8 +266,12 @@ impl ModuleMapper for PathIds {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let (_, value, mapper) = param.consume();
         // burn's Linear draws its bias from the weight initializer; GPT-2 starts biases at zero.
+        // The fresh tensor must stay a trainable leaf like the one it replaces.
         let value = match self.path.last().map(String::as_str) {
-            Some("bias") => value.zeros_like(),
+            Some("bias") => {
+                let trainable = value.is_require_grad();
+                value.zeros_like().set_require_grad(trainable)
+            }
             _ => value,
         };
         // FNV-1a: stable across runs and platforms, unlike std's hasher.

@@ -332,10 +332,35 @@ fn biases_start_at_zero_and_every_parameter_has_its_own_id() {
     ids.sort_by_key(|id| id.val());
     ids.dedup();
     assert_eq!(ids.len(), c.ids.len(), "parameter ids collide");
-    let bias: Vec<f32> = model.blocks[0].attn.c_attn.bias.as_ref().unwrap().val().into_data().try_to_vec().unwrap();
-    assert!(bias.iter().all(|&b| b == 0.0), "Linear biases start at zero");
-    let head: Vec<f32> = model.predict_rtg.bias.as_ref().unwrap().val().into_data().try_to_vec().unwrap();
+    let bias: Vec<f32> = model.blocks[0]
+        .attn
+        .c_attn
+        .bias
+        .as_ref()
+        .unwrap()
+        .val()
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    assert!(
+        bias.iter().all(|&b| b == 0.0),
+        "Linear biases start at zero"
+    );
+    let head: Vec<f32> = model
+        .predict_rtg
+        .bias
+        .as_ref()
+        .unwrap()
+        .val()
+        .into_data()
+        .try_to_vec()
+        .unwrap();
     assert!(head.iter().all(|&b| b == 0.0));
     // Every 2-D weight is random, not zero.
-    assert!(c.sums.iter().filter(|(d, _)| *d == 2).all(|&(_, s)| s > 0.0));
+    assert!(
+        c.sums
+            .iter()
+            .filter(|(d, _)| *d == 2)
+            .all(|&(_, s)| s > 0.0)
+    );
 }

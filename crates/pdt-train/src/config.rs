@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Result, TrainError};
 
 /// Everything a run depends on besides the data.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
     pub model: ModelSection,
@@ -138,16 +138,6 @@ impl Default for FinetuneSection {
     }
 }
 
-impl Default for TrainConfig {
-    fn default() -> Self {
-        TrainConfig {
-            model: ModelSection::default(),
-            train: TrainSection::default(),
-            finetune: FinetuneSection::default(),
-        }
-    }
-}
-
 impl TrainConfig {
     /// Reads a TOML file; missing fields keep their defaults, unknown ones are errors.
     pub fn from_toml_file(path: &Path) -> Result<Self> {
@@ -175,7 +165,7 @@ impl TrainConfig {
         if m.context == 0 {
             return bad("model.context", "must be at least 1");
         }
-        if m.n_head == 0 || m.embed_dim % m.n_head != 0 {
+        if m.n_head == 0 || !m.embed_dim.is_multiple_of(m.n_head) {
             return bad("model.n_head", "must divide model.embed_dim");
         }
         if m.n_layer == 0 {
@@ -193,7 +183,7 @@ impl TrainConfig {
         if !(t.lr > 0.0 && t.lr.is_finite()) {
             return bad("train.lr", "must be a positive number");
         }
-        if !(t.grad_clip > 0.0) {
+        if t.grad_clip.is_nan() || t.grad_clip <= 0.0 {
             return bad("train.grad_clip", "must be positive");
         }
         if t.log_every == 0 || t.save_every == 0 {

@@ -192,7 +192,7 @@ fn every_kind_of_run_learns_its_targets() {
     );
     assert_eq!(ft.dataset.labelled.as_ref().map(Vec::len), Some(10));
     assert!(ft.rtg_range.is_some() && pre.rtg_range.is_none());
-    assert_eq!(s.loss_rtg.is_some(), true);
+    assert!(s.loss_rtg.is_some());
 
     let dt_out = tmp.path().join("dt.mpk");
     let s = finetune(&data, None, &cfg, &RunOptions::new(&dt_out), &device(), &()).unwrap();
