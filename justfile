@@ -19,7 +19,8 @@ default:
 setup:
     @scripts/setup.sh
 
-# Run the main job on a small dataset: convert -> inspect -> export -> convert again.
+# Run the main job on a small dataset: convert, pre-train reward-free, fine-tune on 10 labelled
+# trajectories, train the Decision Transformer baseline on the same 10, and show the results.
 demo: setup
     cargo build --quiet -p pdt-cli
     {{python}} scripts/demo_hdf5.py out/demo/hopper-medium-v2.hdf5
@@ -28,6 +29,10 @@ demo: setup
     {{pdt}} export out/demo/hopper-medium -o out/demo/exported.hdf5 --force
     {{pdt}} convert out/demo/exported.hdf5 -o out/demo/round-trip --env hopper --force --json \
         | {{python}} -c 'import json,sys; a=json.load(open("out/demo/hopper-medium/manifest.json")); b=json.load(sys.stdin); print("round trip lossless:", a["content_sha256"] == b["content_sha256"])'
+    {{pdt}} pretrain --data out/demo/hopper-medium --steps 300 --config configs/demo.toml --out out/demo/pre.mpk --force
+    {{pdt}} finetune --checkpoint out/demo/pre.mpk --data out/demo/hopper-medium --trajectories 10 --steps 300 --config configs/demo.toml --out out/demo/ft.mpk --force
+    {{pdt}} train dt --data out/demo/hopper-medium --trajectories 10 --steps 300 --config configs/demo.toml --out out/demo/dt.mpk --force
+    {{pdt}} checkpoint out/demo/ft.mpk
 
 # Every test: Rust unit and integration tests, then the Python end-to-end tests.
 test: setup
