@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use burn::prelude::*;
 use clap::{Args, Subcommand};
 use pdt_data::{Dataset, RewardFreeDataset};
+use pdt_model::DeviceChoice;
 use pdt_train::{Checkpoint, Freeze, Kind, RunOptions, Summary, TrainConfig, parse_steps};
 use serde::Serialize;
 
@@ -41,6 +42,9 @@ pub struct Common {
     /// Compute threads (default: every core). Results are reproducible for a given count.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Where to train: cpu, or cuda / wgpu in a pdt built with that cargo feature.
+    #[arg(long, default_value = "cpu")]
+    pub device: DeviceChoice,
     /// Continue from --out if it exists (same config; --steps may grow).
     #[arg(long)]
     pub resume: bool,
@@ -109,8 +113,10 @@ fn set_threads(cfg: &mut TrainConfig) -> Result<()> {
     Ok(())
 }
 
-fn device() -> Device {
-    Device::flex().autodiff()
+impl Common {
+    fn device(&self) -> Result<Device> {
+        self.device.device(true).map_err(anyhow::Error::msg)
+    }
 }
 
 #[derive(Args, Debug)]
@@ -138,7 +144,7 @@ fn reward_free(common: &Common, mut cfg: TrainConfig, kind: Kind) -> Result<()> 
     set_threads(&mut cfg)?;
     let data = RewardFreeDataset::open(&common.data)?;
     let bar = TrainBar::new(kind.name());
-    let summary = pdt_train::pretrain(&data, &cfg, kind, &common.run_options(), &device(), &bar)?;
+    let summary = pdt_train::pretrain(&data, &cfg, kind, &common.run_options(), &common.device()?, &bar)?;
     drop(bar);
     report(&summary, common.json)
 }
@@ -212,7 +218,7 @@ fn labelled(
     };
     let bar = TrainBar::new(kind.name());
     let init = init.map(|(c, p)| (c, p.as_path()));
-    let summary = pdt_train::finetune(&data, init, &cfg, &common.run_options(), &device(), &bar)?;
+    let summary = pdt_train::finetune(&data, init, &cfg, &common.run_options(), &common.device()?, &bar)?;
     drop(bar);
     report(&summary, common.json)
 }

@@ -177,5 +177,8 @@ def test_bad_training_inputs_fail_in_one_line(env, run, tmp_path):
     bad_heads = tmp_path / "heads.toml"
     bad_heads.write_text("[model]\nembed_dim = 10\nn_head = 3\n")
     assert_clean_error(run("pretrain", "--data", data, "--steps", "5", "--out", tmp_path / "h.mpk", "--config", bad_heads), "n_head")
+    assert_clean_error(
+        run("pretrain", "--data", data, "--steps", "5", "--out", tmp_path / "g.mpk", "--device", "cuda"), "--features cuda"
+    )
     proc = run("pretrain", "--data", data, "--steps", "ten", "--out", tmp_path / "s.mpk")
     assert proc.returncode != 0 and "ten" in proc.stderr

@@ -13,6 +13,9 @@
 //! let out = model.forward(inputs, RtgMode::Masked); // pre-training: rewards invisible
 //! ```
 
+pub mod device;
 pub mod model;
+
+pub use device::DeviceChoice;
 
 pub use model::{DropoutKey, Inputs, Outputs, Pdt, PdtConfig, RtgMode, attention_mask};
