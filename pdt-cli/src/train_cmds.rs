@@ -144,7 +144,14 @@ fn reward_free(common: &Common, mut cfg: TrainConfig, kind: Kind) -> Result<()> 
     set_threads(&mut cfg)?;
     let data = RewardFreeDataset::open(&common.data)?;
     let bar = TrainBar::new(kind.name());
-    let summary = pdt_train::pretrain(&data, &cfg, kind, &common.run_options(), &common.device()?, &bar)?;
+    let summary = pdt_train::pretrain(
+        &data,
+        &cfg,
+        kind,
+        &common.run_options(),
+        &common.device()?,
+        &bar,
+    )?;
     drop(bar);
     report(&summary, common.json)
 }
@@ -218,7 +225,14 @@ fn labelled(
     };
     let bar = TrainBar::new(kind.name());
     let init = init.map(|(c, p)| (c, p.as_path()));
-    let summary = pdt_train::finetune(&data, init, &cfg, &common.run_options(), &common.device()?, &bar)?;
+    let summary = pdt_train::finetune(
+        &data,
+        init,
+        &cfg,
+        &common.run_options(),
+        &common.device()?,
+        &bar,
+    )?;
     drop(bar);
     report(&summary, common.json)
 }

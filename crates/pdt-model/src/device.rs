@@ -50,7 +50,9 @@ impl DeviceChoice {
 
 #[cfg(not(all(feature = "cuda", feature = "wgpu")))]
 fn missing(feature: &str) -> String {
-    format!("this pdt was built without the {feature} device; rebuild it with `cargo build --release -p pdt-cli --features {feature}`")
+    format!(
+        "this pdt was built without the {feature} device; rebuild it with `cargo build --release -p pdt-cli --features {feature}`"
+    )
 }
 
 #[cfg(test)]
@@ -63,6 +65,11 @@ mod tests {
         assert!(!DeviceChoice::Cpu.device(false).unwrap().is_autodiff());
         assert!("tpu".parse::<DeviceChoice>().is_err());
         #[cfg(not(feature = "cuda"))]
-        assert!(DeviceChoice::Cuda.device(true).unwrap_err().contains("--features cuda"));
+        assert!(
+            DeviceChoice::Cuda
+                .device(true)
+                .unwrap_err()
+                .contains("--features cuda")
+        );
     }
 }

@@ -89,6 +89,30 @@ pub struct Checkpoint {
 }
 
 impl Checkpoint {
+    /// A checkpoint of a run that has not started: no weights, no optimizer state, step 0.
+    /// Callers fill in the dims and statistics of their data.
+    pub fn fresh(kind: Kind, config: TrainConfig, dataset: DatasetIdentity) -> Checkpoint {
+        Checkpoint {
+            format: FORMAT.into(),
+            version: VERSION,
+            kind,
+            config,
+            state_dim: 0,
+            act_dim: 0,
+            max_ep_len: 0,
+            step: 0,
+            dataset,
+            pretrained_from: None,
+            state_mean: Vec::new(),
+            state_std: Vec::new(),
+            rtg_scale: 1.0,
+            rtg_range: None,
+            sampler_word_pos: "0".into(),
+            optimizer: Vec::new(),
+            weights: Vec::new(),
+        }
+    }
+
     /// The model's shape.
     pub fn model_config(&self) -> PdtConfig {
         model_config(&self.config, self.state_dim, self.act_dim, self.max_ep_len)

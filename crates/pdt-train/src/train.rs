@@ -17,9 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins};
-use crate::checkpoint::{
-    Checkpoint, DatasetIdentity, FORMAT, Kind, VERSION, model_config, weights_bytes,
-};
+use crate::checkpoint::{Checkpoint, DatasetIdentity, Kind, model_config, weights_bytes};
 use crate::config::{Freeze, TrainConfig};
 use crate::error::{Result, TrainError};
 
@@ -119,29 +117,23 @@ pub fn pretrain(
         RtgMode::Visible
     };
     let base = Checkpoint {
-        format: FORMAT.into(),
-        version: VERSION,
-        kind,
-        config: cfg.clone(),
         state_dim: info.obs_dim,
         act_dim: info.act_dim,
         max_ep_len,
-        step: 0,
-        dataset: DatasetIdentity {
-            env: info.env,
-            source_sha256: info.source_sha256.clone(),
-            n_trajectories: info.n_trajectories,
-            n_transitions: info.n_transitions,
-            labelled: None,
-        },
-        pretrained_from: None,
         state_mean: norm.mean.clone(),
         state_std: norm.std.clone(),
         rtg_scale: info.env.rtg_scale(),
-        rtg_range: None,
-        sampler_word_pos: "0".into(),
-        optimizer: Vec::new(),
-        weights: Vec::new(),
+        ..Checkpoint::fresh(
+            kind,
+            cfg.clone(),
+            DatasetIdentity {
+                env: info.env,
+                source_sha256: info.source_sha256.clone(),
+                n_trajectories: info.n_trajectories,
+                n_transitions: info.n_transitions,
+                labelled: None,
+            },
+        )
     };
     run(Setup {
         base,
@@ -214,29 +206,25 @@ pub fn finetune(
     let pool = Pool::labelled(&labelled);
     let env: EnvId = m.env;
     let base = Checkpoint {
-        format: FORMAT.into(),
-        version: VERSION,
-        kind,
-        config: cfg.clone(),
         state_dim: m.obs_dim,
         act_dim: m.act_dim,
         max_ep_len,
-        step: 0,
-        dataset: DatasetIdentity {
-            env,
-            source_sha256: m.source_sha256.clone(),
-            n_trajectories: m.n_trajectories,
-            n_transitions: m.n_transitions,
-            labelled: Some(labelled.indices().to_vec()),
-        },
         pretrained_from,
         state_mean: norm.mean.clone(),
         state_std: norm.std.clone(),
         rtg_scale: env.rtg_scale(),
         rtg_range: pool.rtg_range(),
-        sampler_word_pos: "0".into(),
-        optimizer: Vec::new(),
-        weights: Vec::new(),
+        ..Checkpoint::fresh(
+            kind,
+            cfg.clone(),
+            DatasetIdentity {
+                env,
+                source_sha256: m.source_sha256.clone(),
+                n_trajectories: m.n_trajectories,
+                n_transitions: m.n_transitions,
+                labelled: Some(labelled.indices().to_vec()),
+            },
+        )
     };
     run(Setup {
         base,
