@@ -279,10 +279,10 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         false => None,
     };
 
-    // Same seed, same thread count -> same weights: the backend RNG drives init and dropout,
-    // a ChaCha8 stream drives batches.
+    // Same seed, same thread count -> same weights: the seeded backend RNG drives the
+    // initialisation, a ChaCha8 stream the batches, and (seed, step) keys the dropout masks.
     let step0 = resume.as_ref().map_or(0, |c| c.step);
-    s.device.seed(t.seed.wrapping_add(step0));
+    s.device.seed(t.seed);
     let mut model = match (&resume, &s.init) {
         (Some(c), _) => c.load_model(s.device, &opts.out)?,
         (None, Some((c, path))) => c.load_model(s.device, path)?,
