@@ -23,20 +23,22 @@ pub struct Common {
     /// `config.toml`) goes beside it as `NAME.run/` unless --run-dir says otherwise.
     #[arg(long)]
     pub out: PathBuf,
-    /// Optimisation steps: 2500, 100k, 1m.
+    /// Optimisation steps: 2500, 100k, 1m (default 100k).
     #[arg(long, value_parser = parse_steps)]
     pub steps: Option<u64>,
     /// A TOML file with any of the config's fields ([model], [train], [finetune]).
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Seed of the initialisation, the batches and the dropout masks (default 0).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Contexts per step (default 64).
     #[arg(long)]
     pub batch_size: Option<usize>,
-    /// Peak learning rate (after warm-up).
+    /// Peak learning rate, reached after warm-up (default 1e-4).
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Warm-up steps of the learning rate.
+    /// Steps of linear learning-rate warm-up (default 10k).
     #[arg(long, value_parser = parse_steps)]
     pub warmup_steps: Option<u64>,
     /// Compute threads (default: every core). Results are reproducible for a given count.
