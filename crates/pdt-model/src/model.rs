@@ -1,6 +1,6 @@
 //! The Pre-trained Decision Transformer of "Semi-supervised offline reinforcement learning with
 //! pre-trained decision transformers" (paper §3.2), on a Decision Transformer (Chen et al. 2021)
-//! body. Read top-down like nanoGPT: attention, MLP, block, config, model, masks.
+//! body. Read top-down like nanoGPT: dropout, attention, MLP, block, config, model, masks.
 //!
 //! Tokens per timestep t, in this order: `s_t`, `R_t`, `a_t` (SPEC.md §1). The action head
 //! reads the output at `R_t` (it has seen `s_<=t`, `R_<=t`, `a_<t`); the RTG head reads the
@@ -19,7 +19,8 @@ use rayon::prelude::*;
 /// every key masked (a padded query) stays finite instead of turning into NaN.
 const MASKED: f32 = -1.0e9;
 
-/// GPT-2's initialisation: N(0, 0.02) weights, zero biases.
+/// GPT-2's initialisation: N(0, 0.02) weights (burn applies it to biases too; `PathIds`
+/// zeroes them afterwards, as GPT-2 does).
 fn gpt2_init() -> Initializer {
     Initializer::Normal {
         mean: 0.0,
