@@ -263,6 +263,14 @@ pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progre
     Ok(size)
 }
 
+/// Writes `bytes` to `path` under a temporary sibling name, renamed into place when complete
+/// (what every pdt output does; used for checkpoints too).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let staging = Staging::new(path)?;
+    std::fs::write(&staging.tmp, bytes).map_err(|e| DataError::io(&staging.tmp, e))?;
+    staging.commit()
+}
+
 fn refuse_existing(out: &Path, force: bool) -> Result<()> {
     if out.exists() && !force {
         return Err(DataError::OutputExists {

@@ -97,7 +97,8 @@ pub fn read_d4rl(path: &Path) -> Result<SourceFile> {
     })
 }
 
-pub(crate) fn hex(bytes: &[u8]) -> String {
+/// Lower-case hex of a digest (how pdt prints every sha256).
+pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 

@@ -28,8 +28,8 @@ mod shard;
 pub mod synthetic;
 mod values;
 
-pub use convert::{ConvertOptions, ConvertReport, ExportOptions, convert, export};
-pub use d4rl::{D4rlFile, SourceFile, Steps, WriteOptions, read_d4rl, write_d4rl};
+pub use convert::{ConvertOptions, ConvertReport, ExportOptions, convert, export, write_atomic};
+pub use d4rl::{D4rlFile, SourceFile, Steps, WriteOptions, hex, read_d4rl, write_d4rl};
 pub use dataset::{
     Dataset, LabelledSubset, RewardFreeDataset, RewardFreeInfo, StateActions, Subset, Trajectory,
 };

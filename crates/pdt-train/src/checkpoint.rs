@@ -3,7 +3,7 @@
 //! RTG bins, optimizer state) and the weights as safetensors bytes, which PyTorch users can
 //! read with `safetensors.torch.load`. Written to a temporary name and renamed.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::prelude::*;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
@@ -135,7 +135,7 @@ impl Checkpoint {
 
     /// sha256 of the weights alone: two runs that learned the same weights share it.
     pub fn weights_sha256(&self) -> String {
-        hex(&Sha256::digest(&self.weights))
+        pdt_data::hex(&Sha256::digest(&self.weights))
     }
 
     /// Builds the model and loads the weights into it.
@@ -197,26 +197,12 @@ impl Checkpoint {
     /// Writes atomically: a temporary sibling, then a rename.
     pub fn write(&self, path: &Path) -> Result<()> {
         let bytes = rmp_serde::to_vec_named(self).map_err(|e| not_io(path, e.to_string()))?;
-        let tmp = tmp_sibling(path);
-        std::fs::write(&tmp, &bytes).map_err(|e| TrainError::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            TrainError::io(path, e)
-        })
+        Ok(pdt_data::write_atomic(path, &bytes)?)
     }
 }
 
 fn not_io(path: &Path, detail: String) -> TrainError {
     TrainError::io(path, std::io::Error::other(detail))
-}
-
-/// `.NAME.pdt-tmp-PID` beside `path`.
-pub(crate) fn tmp_sibling(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    path.with_file_name(format!(".{name}.pdt-tmp-{}", std::process::id()))
 }
 
 /// The model shape of a run: the config's section plus the dims the data fixes.
@@ -265,8 +251,4 @@ fn canonical_safetensors(bytes: &[u8]) -> Option<Vec<u8>> {
     out.extend_from_slice(&json);
     out.extend_from_slice(&bytes[8 + n..]);
     Some(out)
-}
-
-pub(crate) fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }

@@ -349,7 +349,7 @@ fn run(s: Setup<'_>) -> Result<Summary> {
                 optim: &burn::optim::ModuleOptimizer,
                 step: u64,
                 rng: &ChaCha8Rng|
-     -> Result<()> {
+     -> Result<String> {
         let ckpt = Checkpoint {
             step,
             sampler_word_pos: rng.get_word_pos().to_string(),
@@ -360,7 +360,8 @@ fn run(s: Setup<'_>) -> Result<Summary> {
             weights: weights_bytes(model)?,
             ..s.base.clone()
         };
-        ckpt.write(&opts.out)
+        ckpt.write(&opts.out)?;
+        Ok(ckpt.weights_sha256())
     };
 
     for step in step0..t.steps {
@@ -418,13 +419,12 @@ fn run(s: Setup<'_>) -> Result<Summary> {
             save(&model, &optim, done, &rng)?;
         }
     }
-    save(&model, &optim, t.steps.max(step0), &rng)?;
+    let weights_sha256 = save(&model, &optim, t.steps.max(step0), &rng)?;
 
     let warm = (durations.len() / 10).min(10);
     let mut after: Vec<f64> = durations[warm..].to_vec();
     after.sort_by(f64::total_cmp);
     let median = after.get(after.len() / 2).copied().unwrap_or(f64::NAN);
-    let weights_sha256 = Checkpoint::read(&opts.out)?.weights_sha256();
     Ok(Summary {
         kind: s.base.kind,
         checkpoint: opts.out.clone(),
