@@ -18,4 +18,4 @@ pub mod model;
 
 pub use device::DeviceChoice;
 
-pub use model::{DropoutKey, Inputs, Outputs, Pdt, PdtConfig, RtgMode, attention_mask};
+pub use model::{DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, RtgMode, attention_mask};

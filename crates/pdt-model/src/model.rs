@@ -105,14 +105,10 @@ impl CausalSelfAttention {
         }
     }
 
-    /// # Shapes
-    /// - `x`: `[B, T, d]`; `blocked`: `[B, n_head, T, T]`, true where a query may not see a key.
-    fn forward(
-        &self,
-        x: Tensor<3>,
-        blocked: Tensor<4, Bool>,
-        key: Option<DropoutKey>,
-    ) -> Tensor<3> {
+    /// Queries, keys and values, split by head.
+    ///
+    /// `x`: `[B, T, d]` -> three `[B, nh, T, hs]`.
+    fn qkv(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [b, t, d] = x.dims();
         let hs = d / self.n_head;
         let qkv = self.c_attn.forward(x); // (B, T, 3d)
@@ -121,14 +117,42 @@ impl CausalSelfAttention {
         let q = qkv.clone().slice(s![0..1]).squeeze_dim::<4>(0); // (B, nh, T, hs)
         let k = qkv.clone().slice(s![1..2]).squeeze_dim::<4>(0); // (B, nh, T, hs)
         let v = qkv.slice(s![2..3]).squeeze_dim::<4>(0); // (B, nh, T, hs)
+        (q, k, v)
+    }
 
-        let att = q.matmul(k.transpose()) * (1.0 / (hs as f64).sqrt()); // (B, nh, T, T)
-        let att = att.mask_fill(blocked, MASKED); // (B, nh, T, T)
-        let att = softmax(att, 3); // (B, nh, T, T)
-        let att = dropout(att, self.dropout, key.map(|k| k.at(0))); // (B, nh, T, T)
-        let y = att.matmul(v); // (B, nh, T, hs)
-        let y = y.swap_dims(1, 2).reshape([b, t, d]); // (B, T, d)
-        dropout(self.c_proj.forward(y), self.dropout, key.map(|k| k.at(1))) // (B, T, d)
+    /// Attention of `Tq` queries over `Tk` keys, then the output projection.
+    ///
+    /// # Shapes
+    /// - `q`: `[B, nh, Tq, hs]`; `k`, `v`: `[B, nh, Tk, hs]`;
+    /// - `blocked`: `[B, nh, Tq, Tk]`, true where a query may not see a key; -> `[B, Tq, d]`.
+    fn attend(
+        &self,
+        q: Tensor<4>,
+        k: Tensor<4>,
+        v: Tensor<4>,
+        blocked: Tensor<4, Bool>,
+        key: Option<DropoutKey>,
+    ) -> Tensor<3> {
+        let [b, nh, tq, hs] = q.dims();
+        let att = q.matmul(k.transpose()) * (1.0 / (hs as f64).sqrt()); // (B, nh, Tq, Tk)
+        let att = att.mask_fill(blocked, MASKED); // (B, nh, Tq, Tk)
+        let att = softmax(att, 3); // (B, nh, Tq, Tk)
+        let att = dropout(att, self.dropout, key.map(|k| k.at(0))); // (B, nh, Tq, Tk)
+        let y = att.matmul(v); // (B, nh, Tq, hs)
+        let y = y.swap_dims(1, 2).reshape([b, tq, nh * hs]); // (B, Tq, d)
+        dropout(self.c_proj.forward(y), self.dropout, key.map(|k| k.at(1))) // (B, Tq, d)
+    }
+
+    /// # Shapes
+    /// - `x`: `[B, T, d]`; `blocked`: `[B, n_head, T, T]`, true where a query may not see a key.
+    fn forward(
+        &self,
+        x: Tensor<3>,
+        blocked: Tensor<4, Bool>,
+        key: Option<DropoutKey>,
+    ) -> Tensor<3> {
+        let (q, k, v) = self.qkv(x); // (B, nh, T, hs) each
+        self.attend(q, k, v, blocked, key) // (B, T, d)
     }
 }
 
@@ -191,6 +215,31 @@ impl Block {
                 .attn
                 .forward(self.ln_1.forward(x), blocked, key.map(|k| k.at(0))); // (B, T, d)
         x.clone() + self.mlp.forward(self.ln_2.forward(x), key.map(|k| k.at(1))) // (B, T, d)
+    }
+
+    /// [`Block::forward`] at evaluation over new tokens whose earlier keys and values are
+    /// `past` (none in the first pass); returns the output and this call's full keys/values.
+    ///
+    /// # Shapes
+    /// - `x`: `[B, Tn, d]`; `past`: two `[B, nh, Tp, hs]`; `blocked`: `[B, nh, Tn, Tp + Tn]`;
+    /// - -> `[B, Tn, d]` and two `[B, nh, Tp + Tn, hs]`.
+    fn forward_cached(
+        &self,
+        x: Tensor<3>,
+        past: Option<&(Tensor<4>, Tensor<4>)>,
+        blocked: Tensor<4, Bool>,
+    ) -> (Tensor<3>, (Tensor<4>, Tensor<4>)) {
+        let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone())); // (B, nh, Tn, hs) each
+        let (k, v) = match past {
+            Some((pk, pv)) => (
+                Tensor::cat(vec![pk.clone(), k], 2), // (B, nh, Tp + Tn, hs)
+                Tensor::cat(vec![pv.clone(), v], 2), // (B, nh, Tp + Tn, hs)
+            ),
+            None => (k, v),
+        };
+        let x = x + self.attn.attend(q, k.clone(), v.clone(), blocked, None); // (B, Tn, d)
+        let x = x.clone() + self.mlp.forward(self.ln_2.forward(x), None); // (B, Tn, d)
+        (x, (k, v))
     }
 }
 
@@ -360,39 +409,39 @@ impl Pdt {
         self
     }
 
-    /// # Shapes
-    /// Every input is `[B, K, ...]` with `K <= context`; see [`Inputs`] and [`Outputs`].
-    pub fn forward(&self, inputs: Inputs, mode: RtgMode) -> Outputs {
-        let Inputs {
-            states,
-            actions,
-            rtg,
-            timesteps,
-            real,
-            dropout: key,
-        } = inputs;
-        let [b, k, _] = states.dims();
-        let device = states.device();
+    /// The token sequence `s_0 R_0 a_0 s_1 ...` after embedding, LayerNorm and dropout, and the
+    /// timestep embedding (which the evaluation's second pass adds to its `R_t` token).
+    ///
+    /// Inputs `[B, K, ...]` -> `[B, 3K, d]` and `[B, K, d]`.
+    fn embed(&self, inputs: &Inputs, mode: RtgMode) -> (Tensor<3>, Tensor<3>) {
+        let [b, k, _] = inputs.states.dims();
         let d = self.embed_ln.gamma.dims()[0];
         // Pre-training never looks at the RTG values it was given.
         let rtg = match mode {
-            RtgMode::Masked => Tensor::<3>::zeros([b, k, 1], &device),
-            RtgMode::Visible => rtg,
+            RtgMode::Masked => Tensor::<3>::zeros([b, k, 1], &inputs.states.device()),
+            RtgMode::Visible => inputs.rtg.clone(),
         };
-
-        let time = self.embed_timestep.forward(timesteps); // (B, K, d)
-        let s = self.embed_state.forward(states) + time.clone(); // (B, K, d)
+        let time = self.embed_timestep.forward(inputs.timesteps.clone()); // (B, K, d)
+        let s = self.embed_state.forward(inputs.states.clone()) + time.clone(); // (B, K, d)
         let r = self.embed_rtg.forward(rtg) + time.clone(); // (B, K, d)
-        let a = self.embed_action.forward(actions) + time; // (B, K, d)
+        let a = self.embed_action.forward(inputs.actions.clone()) + time.clone(); // (B, K, d)
         let x = Tensor::stack::<4>(vec![s, r, a], 2).reshape([b, 3 * k, d]); // (B, 3K, d): s_0 R_0 a_0 s_1 ...
-        let x = dropout(self.embed_ln.forward(x), self.dropout, key.map(|k| k.at(0))); // (B, 3K, d)
+        let key = inputs.dropout.map(|k| k.at(0));
+        (dropout(self.embed_ln.forward(x), self.dropout, key), time) // (B, 3K, d), (B, K, d)
+    }
 
-        let blocked = attention_mask(
-            real,
-            mode,
-            self.blocks.first().map_or(1, |bl| bl.attn.n_head),
-        ); // (B, nh, 3K, 3K)
-        let mut x = x;
+    fn n_head(&self) -> usize {
+        self.blocks.first().map_or(1, |bl| bl.attn.n_head)
+    }
+
+    /// # Shapes
+    /// Every input is `[B, K, ...]` with `K <= context`; see [`Inputs`] and [`Outputs`].
+    pub fn forward(&self, inputs: Inputs, mode: RtgMode) -> Outputs {
+        let [b, k, _] = inputs.states.dims();
+        let d = self.embed_ln.gamma.dims()[0];
+        let (mut x, _) = self.embed(&inputs, mode); // (B, 3K, d)
+        let key = inputs.dropout;
+        let blocked = attention_mask(inputs.real, mode, self.n_head()); // (B, nh, 3K, 3K)
         for (l, block) in self.blocks.iter().enumerate() {
             x = block.forward(x, blocked.clone(), key.map(|k| k.at(1 + l as u64))); // (B, 3K, d)
         }
@@ -405,6 +454,73 @@ impl Pdt {
             rtg_logits: self.predict_rtg.forward(at_s),       // (B, K, rtg_bins)
         }
     }
+
+    /// Evaluation, first pass (paper §3.2.3): the RTG logits at `s_t`, the last step of the
+    /// context. The last step's `R_t` and `a_t` inputs are placeholders nothing reads (causality),
+    /// and the keys and values up to `s_t` are kept so [`Pdt::action_pass`] runs only `R_t`.
+    ///
+    /// Inputs `[B, K, ...]` (dropout ignored) -> `[B, rtg_bins]` and the cache.
+    pub fn rtg_pass(&self, inputs: Inputs, mode: RtgMode) -> (Tensor<2>, KvCache) {
+        let [b, k, _] = inputs.states.dims();
+        let d = self.embed_ln.gamma.dims()[0];
+        let t = 3 * k - 2; // tokens up to and including s_t
+        let inputs = Inputs {
+            dropout: None,
+            ..inputs
+        };
+        let (x, time) = self.embed(&inputs, mode); // (B, 3K, d), (B, K, d)
+        let mut x = x.slice(s![.., 0..t, ..]); // (B, T, d)
+        let blocked = attention_mask(inputs.real, mode, self.n_head()); // (B, nh, 3K, 3K)
+        let prefix_blocked = blocked.clone().slice(s![.., .., 0..t, 0..t]); // (B, nh, T, T)
+        let mut layers = Vec::with_capacity(self.blocks.len());
+        for block in &self.blocks {
+            let (y, kv) = block.forward_cached(x, None, prefix_blocked.clone()); // (B, T, d)
+            x = y;
+            layers.push(kv);
+        }
+        let at_s = self
+            .ln_f
+            .forward(x.slice(s![.., t - 1..t, ..]))
+            .reshape([b, d]); // (B, d)
+        let cache = KvCache {
+            layers,
+            time: time.slice(s![.., k - 1..k, ..]), // (B, 1, d)
+            blocked: blocked.slice(s![.., .., t..t + 1, 0..t + 1]), // (B, nh, 1, T + 1)
+            mode,
+        };
+        (self.predict_rtg.forward(at_s), cache) // (B, rtg_bins)
+    }
+
+    /// Evaluation, second pass: the action `a_t` with `rtg` (`[B, 1]`, divided by `rtg_scale`)
+    /// as `R_t`, from the first pass's cache. -> `[B, act_dim]`.
+    pub fn action_pass(&self, cache: &KvCache, rtg: Tensor<2>) -> Tensor<2> {
+        let [b, _] = rtg.dims();
+        let d = self.embed_ln.gamma.dims()[0];
+        let rtg = match cache.mode {
+            RtgMode::Masked => rtg.zeros_like(),
+            RtgMode::Visible => rtg,
+        };
+        let r = self.embed_rtg.forward(rtg.reshape([b, 1, 1])) + cache.time.clone(); // (B, 1, d)
+        let mut x = self.embed_ln.forward(r); // (B, 1, d)
+        for (block, past) in self.blocks.iter().zip(&cache.layers) {
+            x = block.forward_cached(x, Some(past), cache.blocked.clone()).0; // (B, 1, d)
+        }
+        let at_r = self.ln_f.forward(x).reshape([b, d]); // (B, d)
+        self.predict_action.forward(at_r).tanh() // (B, act_dim)
+    }
+}
+
+/// What [`Pdt::rtg_pass`] leaves for [`Pdt::action_pass`]: every layer's keys and values of the
+/// tokens up to `s_t`, the timestep embedding of step t, and which keys `R_t` may see.
+#[derive(Clone, Debug)]
+pub struct KvCache {
+    /// Per layer, keys and values `[B, nh, 3K - 2, hs]`.
+    layers: Vec<(Tensor<4>, Tensor<4>)>,
+    /// `[B, 1, d]`.
+    time: Tensor<3>,
+    /// `[B, nh, 1, 3K - 1]`.
+    blocked: Tensor<4, Bool>,
+    mode: RtgMode,
 }
 
 /// True where query i may not attend to key j: j > i (causal), j is a padded step, or, in

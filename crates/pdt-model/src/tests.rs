@@ -364,3 +364,45 @@ fn biases_start_at_zero_and_every_parameter_has_its_own_id() {
             .all(|&(_, s)| s > 0.0)
     );
 }
+
+/// The evaluation passes equal the training forward at the last step of every context length,
+/// with and without padding, in both modes: the cache is a shortcut, not a second model.
+#[test]
+fn two_pass_evaluation_matches_the_full_forward() {
+    let (model, device) = tiny();
+    let raw = Raw::new();
+    let close = |a: &[f32], b: &[f32], what: &str| {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 1e-5, "{what}: {x} vs {y}");
+        }
+    };
+    for mode in [RtgMode::Masked, RtgMode::Visible] {
+        let full = model.forward(raw.inputs(&device), mode);
+        let actions: Vec<f32> = full.action.into_data().try_to_vec().unwrap();
+        let logits: Vec<f32> = full.rtg_logits.into_data().try_to_vec().unwrap();
+        let (rtg_logits, cache) = model.rtg_pass(raw.inputs(&device), mode);
+        let rtg_logits: Vec<f32> = rtg_logits.into_data().try_to_vec().unwrap();
+        let last_rtg: Vec<f32> = (0..B).map(|i| raw.rtg[at(i, K - 1)]).collect();
+        let rtg = Tensor::<2>::from_data(TensorData::new(last_rtg, [B, 1]), &device);
+        let action: Vec<f32> = model
+            .action_pass(&cache, rtg)
+            .into_data()
+            .try_to_vec()
+            .unwrap();
+        for i in 0..B {
+            let bins = 7;
+            let last = at(i, K - 1);
+            close(
+                &rtg_logits[i * bins..(i + 1) * bins],
+                &logits[last * bins..(last + 1) * bins],
+                "rtg logits",
+            );
+            close(
+                &action[i * A..(i + 1) * A],
+                &actions[last * A..(last + 1) * A],
+                "action",
+            );
+        }
+    }
+}
