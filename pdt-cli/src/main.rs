@@ -4,6 +4,7 @@
 //! summaries (or `--json`) on stdout, and turns every error into one line and a non-zero exit.
 
 mod data_cmds;
+mod env_cmds;
 mod progress;
 mod train_cmds;
 
@@ -41,6 +42,9 @@ enum Command {
     Train(train_cmds::Baseline),
     /// Show what a checkpoint holds.
     Checkpoint(train_cmds::CheckpointArgs),
+    /// The MuJoCo environments: list them, or replay recorded actions.
+    #[command(subcommand)]
+    Env(env_cmds::EnvCommand),
 }
 
 fn main() -> ExitCode {
@@ -70,6 +74,7 @@ fn main() -> ExitCode {
         Command::Finetune(args) => train_cmds::finetune(args),
         Command::Train(which) => train_cmds::baseline(which),
         Command::Checkpoint(args) => train_cmds::checkpoint(args),
+        Command::Env(cmd) => env_cmds::run(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

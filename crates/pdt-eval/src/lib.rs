@@ -1,4 +1,20 @@
 //! # pdt-eval
 //!
-//! MuJoCo environments stepped through mujoco-rs, rollouts and D4RL scores (issue 4). The
-//! only crate allowed `unsafe`, at its FFI boundary. Empty until that issue lands.
+//! Evaluation in real MuJoCo (3.17, stepped through mujoco-rs), SPEC.md §2-§3:
+//! - [`env`]: HalfCheetah, Hopper, Walker2d (gymnasium v4/v5 semantics, bit-exact) and
+//!   [`maze`]: D4RL's maze2d, behind one gymnasium-shaped [`Environment`] trait;
+//! - [`rollout`]: PDT (RTG sampled from the RTG head, paper Eq. 3) and DT (fixed target) rollouts,
+//!   all episodes side by side with one batched model call per step and cached keys/values;
+//! - [`record`]: every step of a rollout as MCAP with Foxglove-friendly topics.
+//!
+//! This is the only crate with `unsafe`, at its FFI boundary (MuJoCo's log handler); the
+//! physics goes through mujoco-rs's safe wrappers. The MuJoCo library and gymnasium's robot XMLs
+//! come from the Python wheels `just setup` installs; nothing is downloaded.
+
+pub mod env;
+pub mod error;
+pub mod maze;
+
+pub use env::{EnvName, Environment, Robot, Step, Version, assets_dir, make, make_env};
+pub use error::{EvalError, Result};
+pub use maze::{Maze, MazeLayout};

@@ -1,0 +1,538 @@
+//! The environments, in gymnasium's shape: `reset(seed) -> obs`, `step(action) -> (obs,
+//! reward, terminated, truncated)`, `set_state(qpos, qvel)`. Locomotion follows gymnasium's
+//! MuJoCo envs line for line (SPEC.md §3; a conformance test replays gymnasium's own rollouts);
+//! maze2d follows D4RL's point-maze (see [`crate::maze`]).
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Once};
+
+use mujoco_rs::prelude::*;
+use pdt_data::EnvId;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+use crate::error::{EvalError, Result};
+use crate::maze::{Maze, MazeLayout};
+
+/// gymnasium's v4 and v5 locomotion envs differ in the walker's XML and in whether the step that
+/// falls over still earns the healthy reward (v4 does, as D4RL's gym-v3 data does).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Version {
+    V4,
+    V5,
+}
+
+/// An environment pdt can simulate: the data family plus, for locomotion, the gymnasium version.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EnvName {
+    pub id: EnvId,
+    pub version: Version,
+}
+
+impl EnvName {
+    /// Accepts pdt's names (`hopper`, `hopper-v5`), gymnasium ids (`Hopper-v4`,
+    /// `HalfCheetah-v5`) and D4RL names (`hopper-medium-replay-v2`, `maze2d-umaze-v1`).
+    pub fn parse(name: &str) -> Result<EnvName> {
+        let lower = name.to_ascii_lowercase();
+        let unknown = || EvalError::UnknownEnv {
+            name: name.to_string(),
+            known: "halfcheetah, hopper, walker2d (each -v4 or -v5), maze2d-umaze, \
+                    maze2d-medium, maze2d-large"
+                .into(),
+        };
+        let id = EnvId::guess_from_file_name(&lower).ok_or_else(unknown)?;
+        if id == EnvId::Kitchen {
+            return Err(EvalError::Unsupported {
+                env: name.into(),
+                what: "kitchen needs the Franka kitchen scene, which pdt does not simulate".into(),
+            });
+        }
+        // `-v5` selects gymnasium v5; D4RL's `-v2` (and everything else) means v4.
+        let version = if lower.ends_with("-v5") {
+            Version::V5
+        } else {
+            Version::V4
+        };
+        Ok(EnvName { id, version })
+    }
+
+    pub fn is_maze(self) -> bool {
+        matches!(
+            self.id,
+            EnvId::Maze2dUmaze | EnvId::Maze2dMedium | EnvId::Maze2dLarge
+        )
+    }
+
+    /// The gymnasium id (`Hopper-v4`) or D4RL id (`maze2d-umaze-v1`).
+    pub fn display(self) -> String {
+        let v = match self.version {
+            Version::V4 => "v4",
+            Version::V5 => "v5",
+        };
+        match self.id {
+            EnvId::Halfcheetah => format!("HalfCheetah-{v}"),
+            EnvId::Hopper => format!("Hopper-{v}"),
+            EnvId::Walker2d => format!("Walker2d-{v}"),
+            other => format!("{}-v1", other.name()),
+        }
+    }
+}
+
+/// What one `step` returns (gymnasium's tuple without `info`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Step {
+    pub obs: Vec<f64>,
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+}
+
+/// One environment in gymnasium's shape.
+pub trait Environment: Send {
+    /// The env's name (`Hopper-v4`).
+    fn name(&self) -> String;
+    fn obs_dim(&self) -> usize;
+    fn act_dim(&self) -> usize;
+    /// Seconds per `step` (timestep x frame skip).
+    fn dt(&self) -> f64;
+    /// Steps after which an episode is truncated.
+    fn max_episode_steps(&self) -> usize;
+    /// Starts an episode. `Some(seed)` reseeds the reset noise; `None` continues its stream.
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f64>;
+    /// Advances one step. Errors on a wrong-length or non-finite action, on MuJoCo instability
+    /// warnings, and after the episode ended.
+    fn step(&mut self, action: &[f32]) -> Result<Step>;
+    /// Sets the physics state and returns the observation it gives (gymnasium's `set_state`,
+    /// then `_get_obs`).
+    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>>;
+    fn qpos(&self) -> Vec<f64>;
+    fn qvel(&self) -> Vec<f64>;
+}
+
+/// Builds an environment by name (see [`EnvName::parse`]).
+pub fn make(name: &str) -> Result<Box<dyn Environment>> {
+    make_env(EnvName::parse(name)?)
+}
+
+pub fn make_env(name: EnvName) -> Result<Box<dyn Environment>> {
+    Ok(match name.id {
+        EnvId::Halfcheetah => Box::new(Locomotion::new(Robot::HalfCheetah, name.version)?),
+        EnvId::Hopper => Box::new(Locomotion::new(Robot::Hopper, name.version)?),
+        EnvId::Walker2d => Box::new(Locomotion::new(Robot::Walker2d, name.version)?),
+        EnvId::Maze2dUmaze => Box::new(Maze::new(MazeLayout::Umaze)?),
+        EnvId::Maze2dMedium => Box::new(Maze::new(MazeLayout::Medium)?),
+        EnvId::Maze2dLarge => Box::new(Maze::new(MazeLayout::Large)?),
+        EnvId::Kitchen => {
+            return Err(EvalError::Unsupported {
+                env: "kitchen".into(),
+                what: "no simulator".into(),
+            });
+        }
+    })
+}
+
+/// The directory with gymnasium's robot XMLs: `PDT_ASSETS`, else the gymnasium wheel installed
+/// beside the MuJoCo library this binary was linked against.
+pub fn assets_dir() -> Result<PathBuf> {
+    let mut looked = Vec::new();
+    let candidates = std::env::var_os("PDT_ASSETS")
+        .map(PathBuf::from)
+        .into_iter()
+        .chain(std::iter::once(PathBuf::from(env!("PDT_BUILD_ASSETS"))));
+    for dir in candidates {
+        if dir.join("hopper.xml").is_file() {
+            return Ok(dir);
+        }
+        looked.push(dir.display().to_string());
+    }
+    Err(EvalError::AssetsMissing {
+        looked: format!("looked in {}", looked.join(", ")),
+    })
+}
+
+/// MuJoCo prints warnings to stdout and writes MUJOCO_LOG.TXT by default. pdt reads the warning
+/// counters instead (and fails the episode), and turns a fatal error into one stderr line.
+pub(crate) fn quiet_mujoco() {
+    static ONCE: Once = Once::new();
+    fn handler(message: &MjLogMessage) {
+        if message.level() == MjtLogLevel::mjLOG_ERROR {
+            eprintln!("error: MuJoCo: {}", message.subject());
+        }
+    }
+    ONCE.call_once(|| {
+        // SAFETY: `Once` runs this before the first model load of the process; pdt loads models
+        // only through `load_model`, which calls this first, so no other thread is inside
+        // MuJoCo while the handler is installed.
+        unsafe { mujoco_rs::logging::set_log_handler(handler) };
+    });
+}
+
+pub(crate) fn load_model(path: &Path) -> Result<Arc<MjModel>> {
+    quiet_mujoco();
+    MjModel::from_xml(path)
+        .map(Arc::new)
+        .map_err(|e| EvalError::Model {
+            path: path.to_path_buf(),
+            detail: e.to_string(),
+        })
+}
+
+pub(crate) fn load_model_str(name: &str, xml: &str) -> Result<Arc<MjModel>> {
+    quiet_mujoco();
+    MjModel::from_xml_string(xml)
+        .map(Arc::new)
+        .map_err(|e| EvalError::Model {
+            path: PathBuf::from(name),
+            detail: e.to_string(),
+        })
+}
+
+/// Simulation state shared by every env: MuJoCo data, reset noise, the step counter and the
+/// warning counters seen so far.
+pub(crate) struct Sim {
+    pub data: MjData<Arc<MjModel>>,
+    pub init_qpos: Vec<f64>,
+    pub init_qvel: Vec<f64>,
+    pub rng: ChaCha8Rng,
+    pub elapsed: usize,
+    pub done: bool,
+    warnings: Vec<i32>,
+}
+
+/// The warnings that mean the physics blew up (MuJoCo resets the state when they fire).
+const INSTABILITY: [(MjtWarning, &str); 3] = [
+    (MjtWarning::mjWARN_BADQACC, "NaN, Inf or huge value in qacc"),
+    (MjtWarning::mjWARN_BADQVEL, "NaN, Inf or huge value in qvel"),
+    (MjtWarning::mjWARN_BADQPOS, "NaN, Inf or huge value in qpos"),
+];
+
+impl Sim {
+    pub fn new(model: Arc<MjModel>) -> Sim {
+        let data = MjData::new(model);
+        let init_qpos = data.qpos().to_vec();
+        let init_qvel = data.qvel().to_vec();
+        let warnings = Self::counts(&data);
+        Sim {
+            data,
+            init_qpos,
+            init_qvel,
+            rng: ChaCha8Rng::seed_from_u64(0),
+            elapsed: 0,
+            done: false,
+            warnings,
+        }
+    }
+
+    fn counts(data: &MjData<Arc<MjModel>>) -> Vec<i32> {
+        INSTABILITY
+            .iter()
+            .map(|(w, _)| data.warning()[*w as usize].number)
+            .collect()
+    }
+
+    pub fn nq(&self) -> usize {
+        self.data.qpos().len()
+    }
+
+    pub fn nv(&self) -> usize {
+        self.data.qvel().len()
+    }
+
+    pub fn timestep(&self) -> f64 {
+        self.data.model().ffi().opt.timestep
+    }
+
+    /// gymnasium's `reset`: `mj_resetData`, a new episode, optionally a new noise stream.
+    pub fn begin(&mut self, seed: Option<u64>) {
+        if let Some(seed) = seed {
+            self.rng = ChaCha8Rng::seed_from_u64(seed);
+        }
+        self.data.reset();
+        self.warnings = Self::counts(&self.data);
+        self.elapsed = 0;
+        self.done = false;
+    }
+
+    pub fn uniform(&mut self, n: usize, scale: f64) -> Vec<f64> {
+        (0..n)
+            .map(|_| self.rng.random_range(-scale..scale))
+            .collect()
+    }
+
+    pub fn normal(&mut self, n: usize, scale: f64) -> Vec<f64> {
+        (0..n)
+            .map(|_| {
+                let z: f64 = self.rng.sample(StandardNormal);
+                scale * z
+            })
+            .collect()
+    }
+
+    /// gymnasium's `set_state`: copy, then `mj_forward`.
+    pub fn set_state(&mut self, env: &str, qpos: &[f64], qvel: &[f64]) -> Result<()> {
+        let (nq, nv) = (self.nq(), self.nv());
+        if qpos.len() != nq || qvel.len() != nv {
+            return Err(EvalError::StateLength {
+                env: env.into(),
+                got_q: qpos.len(),
+                got_v: qvel.len(),
+                nq,
+                nv,
+            });
+        }
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.forward();
+        Ok(())
+    }
+
+    /// Checks an action before it reaches MuJoCo.
+    pub fn check_action(&self, env: &str, action: &[f32]) -> Result<()> {
+        if self.done {
+            return Err(EvalError::EpisodeOver { env: env.into() });
+        }
+        let want = self.data.ctrl().len();
+        if action.len() != want {
+            return Err(EvalError::ActionLength {
+                env: env.into(),
+                got: action.len(),
+                want,
+            });
+        }
+        if let Some((index, &value)) = action.iter().enumerate().find(|(_, a)| !a.is_finite()) {
+            return Err(EvalError::NonFiniteAction {
+                env: env.into(),
+                index,
+                value,
+            });
+        }
+        Ok(())
+    }
+
+    /// `ctrl = action`, `frame_skip` x `mj_step`, then `mj_rnePostConstraint` (gymnasium's
+    /// `_step_mujoco_simulation`), failing the episode if MuJoCo flagged instability.
+    pub fn simulate(
+        &mut self,
+        env: &str,
+        action: &[f32],
+        frame_skip: usize,
+        rne: bool,
+    ) -> Result<()> {
+        for (c, &a) in self.data.ctrl_mut().iter_mut().zip(action) {
+            *c = f64::from(a);
+        }
+        for _ in 0..frame_skip {
+            self.data.step();
+        }
+        if rne {
+            self.data.rne_post_constraint();
+        }
+        self.elapsed += 1;
+        let now = Self::counts(&self.data);
+        if let Some(i) = (0..now.len()).find(|&i| now[i] > self.warnings[i]) {
+            self.done = true;
+            return Err(EvalError::Unstable {
+                env: env.into(),
+                warning: INSTABILITY[i].1.into(),
+                step: self.elapsed,
+            });
+        }
+        Ok(())
+    }
+
+    /// gymnasium's `TimeLimit`, and no more steps once an episode ended.
+    pub fn finish(&mut self, terminated: bool, max_steps: usize) -> bool {
+        let truncated = self.elapsed >= max_steps;
+        self.done = terminated || truncated;
+        truncated
+    }
+}
+
+/// The three locomotion robots.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Robot {
+    HalfCheetah,
+    Hopper,
+    Walker2d,
+}
+
+/// HalfCheetah, Hopper and Walker2d as gymnasium 1.4.0 defines them (v4 and v5).
+pub struct Locomotion {
+    robot: Robot,
+    version: Version,
+    sim: Sim,
+    frame_skip: usize,
+}
+
+impl Locomotion {
+    pub fn new(robot: Robot, version: Version) -> Result<Locomotion> {
+        let xml = match (robot, version) {
+            (Robot::HalfCheetah, _) => "half_cheetah.xml",
+            (Robot::Hopper, _) => "hopper.xml",
+            (Robot::Walker2d, Version::V4) => "walker2d.xml",
+            (Robot::Walker2d, Version::V5) => "walker2d_v5.xml",
+        };
+        let model = load_model(&assets_dir()?.join(xml))?;
+        let frame_skip = match robot {
+            Robot::HalfCheetah => 5,
+            Robot::Hopper | Robot::Walker2d => 4,
+        };
+        Ok(Locomotion {
+            robot,
+            version,
+            sim: Sim::new(model),
+            frame_skip,
+        })
+    }
+
+    fn obs(&self) -> Vec<f64> {
+        let qpos = self.sim.data.qpos();
+        let qvel = self.sim.data.qvel();
+        let clip = self.robot != Robot::HalfCheetah;
+        qpos[1..]
+            .iter()
+            .copied()
+            .chain(
+                qvel.iter()
+                    .map(|&v| if clip { v.clamp(-10.0, 10.0) } else { v }),
+            )
+            .collect()
+    }
+
+    fn is_healthy(&self) -> bool {
+        let qpos = self.sim.data.qpos();
+        let (z, angle) = (qpos[1], qpos[2]);
+        match self.robot {
+            Robot::HalfCheetah => true,
+            Robot::Hopper => {
+                let state_ok = qpos[2..]
+                    .iter()
+                    .chain(self.sim.data.qvel())
+                    .all(|&x| -100.0 < x && x < 100.0);
+                state_ok && 0.7 < z && z < f64::INFINITY && -0.2 < angle && angle < 0.2
+            }
+            Robot::Walker2d => 0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0,
+        }
+    }
+
+    fn ctrl_cost_weight(&self) -> f32 {
+        match self.robot {
+            Robot::HalfCheetah => 0.1,
+            Robot::Hopper | Robot::Walker2d => 1e-3,
+        }
+    }
+}
+
+impl Environment for Locomotion {
+    fn name(&self) -> String {
+        let id = match self.robot {
+            Robot::HalfCheetah => EnvId::Halfcheetah,
+            Robot::Hopper => EnvId::Hopper,
+            Robot::Walker2d => EnvId::Walker2d,
+        };
+        EnvName {
+            id,
+            version: self.version,
+        }
+        .display()
+    }
+
+    fn obs_dim(&self) -> usize {
+        self.sim.nq() - 1 + self.sim.nv()
+    }
+
+    fn act_dim(&self) -> usize {
+        self.sim.data.ctrl().len()
+    }
+
+    fn dt(&self) -> f64 {
+        self.sim.timestep() * self.frame_skip as f64
+    }
+
+    fn max_episode_steps(&self) -> usize {
+        1000
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {
+        self.sim.begin(seed);
+        let (nq, nv) = (self.sim.nq(), self.sim.nv());
+        let (qpos, qvel) = match self.robot {
+            Robot::HalfCheetah => {
+                let noise = self.sim.uniform(nq, 0.1);
+                let vnoise = self.sim.normal(nv, 0.1);
+                (noise, vnoise)
+            }
+            Robot::Hopper | Robot::Walker2d => {
+                let noise = self.sim.uniform(nq, 5e-3);
+                let vnoise = self.sim.uniform(nv, 5e-3);
+                (noise, vnoise)
+            }
+        };
+        let qpos: Vec<f64> = self
+            .sim
+            .init_qpos
+            .iter()
+            .zip(&qpos)
+            .map(|(a, b)| a + b)
+            .collect();
+        let qvel: Vec<f64> = self
+            .sim
+            .init_qvel
+            .iter()
+            .zip(&qvel)
+            .map(|(a, b)| a + b)
+            .collect();
+        // Lengths come from the model itself, so this cannot fail.
+        let name = self.name();
+        let _ = self.sim.set_state(&name, &qpos, &qvel);
+        self.obs()
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Step> {
+        let name = self.name();
+        self.sim.check_action(&name, action)?;
+        let x_before = self.sim.data.qpos()[0];
+        self.sim.simulate(&name, action, self.frame_skip, true)?;
+        let x_after = self.sim.data.qpos()[0];
+        let x_velocity = (x_after - x_before) / self.dt();
+        // numpy computes `w * sum(square(a))` in float32 for a float32 action, summing in order.
+        let squares = action.iter().fold(0.0f32, |s, &a| s + a * a);
+        let ctrl_cost = f64::from(self.ctrl_cost_weight() * squares);
+        let forward_reward = x_velocity;
+        let healthy = self.is_healthy();
+        let (reward, terminated) = match self.robot {
+            Robot::HalfCheetah => (forward_reward - ctrl_cost, false),
+            Robot::Hopper | Robot::Walker2d => {
+                let healthy_reward = match self.version {
+                    Version::V4 => 1.0,
+                    Version::V5 => f64::from(u8::from(healthy)),
+                };
+                ((forward_reward + healthy_reward) - ctrl_cost, !healthy)
+            }
+        };
+        let truncated = self.sim.finish(terminated, self.max_episode_steps());
+        Ok(Step {
+            obs: self.obs(),
+            reward,
+            terminated,
+            truncated,
+        })
+    }
+
+    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>> {
+        let name = self.name();
+        self.sim.set_state(&name, qpos, qvel)?;
+        self.sim.done = false;
+        Ok(self.obs())
+    }
+
+    fn qpos(&self) -> Vec<f64> {
+        self.sim.data.qpos().to_vec()
+    }
+
+    fn qvel(&self) -> Vec<f64> {
+        self.sim.data.qvel().to_vec()
+    }
+}

@@ -1,0 +1,60 @@
+use std::path::PathBuf;
+
+/// Everything pdt-eval can fail at, each with what and where.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(
+        "robot XMLs not found ({looked}): run `just setup`, or set PDT_ASSETS to the \
+         gymnasium/envs/mujoco/assets directory of gymnasium==1.4.0"
+    )]
+    AssetsMissing { looked: String },
+    #[error("{path}: MuJoCo could not load the model: {detail}")]
+    Model { path: PathBuf, detail: String },
+    #[error("unknown env '{name}' (known: {known})")]
+    UnknownEnv { name: String, known: String },
+    #[error("{env}: {what}")]
+    Unsupported { env: String, what: String },
+    #[error("{env}: action has {got} values, the env takes {want}")]
+    ActionLength {
+        env: String,
+        got: usize,
+        want: usize,
+    },
+    #[error("{env}: action {index} is {value} (a diverged model?)")]
+    NonFiniteAction {
+        env: String,
+        index: usize,
+        value: f32,
+    },
+    #[error("{env}: qpos has {got_q} values and qvel {got_v}; the model has nq {nq}, nv {nv}")]
+    StateLength {
+        env: String,
+        got_q: usize,
+        got_v: usize,
+        nq: usize,
+        nv: usize,
+    },
+    #[error("{env}: MuJoCo reports the simulation unstable ({warning}) at step {step}")]
+    Unstable {
+        env: String,
+        warning: String,
+        step: usize,
+    },
+    #[error("{env}: step() after the episode ended (reset first)")]
+    EpisodeOver { env: String },
+    #[error("checkpoint {path}: {detail}")]
+    Checkpoint { path: PathBuf, detail: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: writing the recording: {detail}")]
+    Record { path: PathBuf, detail: String },
+    #[error(transparent)]
+    Train(#[from] pdt_train::TrainError),
+    #[error(transparent)]
+    Data(#[from] pdt_data::DataError),
+}
+
+pub type Result<T> = std::result::Result<T, EvalError>;

@@ -1,0 +1,120 @@
+//! The environments' contract beyond gymnasium conformance (tests/py/test_env_conformance.py):
+//! seeded resets, bad actions, MuJoCo instability, maze2d rewards and time limits.
+
+use pdt_eval::{EvalError, make};
+
+#[test]
+fn the_same_seed_gives_the_same_episode_start() {
+    for name in ["halfcheetah", "hopper-v5", "walker2d", "maze2d-medium"] {
+        let mut a = make(name).unwrap();
+        let mut b = make(name).unwrap();
+        assert_eq!(a.reset(Some(5)), b.reset(Some(5)), "{name}");
+        assert_ne!(
+            a.reset(Some(5)),
+            a.reset(Some(6)),
+            "{name}: the seed must matter"
+        );
+        let obs = a.reset(None);
+        assert_eq!(obs.len(), a.obs_dim());
+    }
+}
+
+#[test]
+fn wrong_length_and_nan_actions_are_refused_before_mujoco_sees_them() {
+    let mut env = make("hopper").unwrap();
+    env.reset(Some(0));
+    let before = env.qpos();
+    match env.step(&[0.0, 0.0]) {
+        Err(EvalError::ActionLength {
+            got: 2, want: 3, ..
+        }) => {}
+        other => panic!("{other:?}"),
+    }
+    match env.step(&[0.0, f32::NAN, 0.0]) {
+        Err(EvalError::NonFiniteAction { index: 1, .. }) => {}
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        env.qpos(),
+        before,
+        "a refused action must not step the physics"
+    );
+    assert!(env.step(&[0.0, 0.0, 0.0]).is_ok());
+}
+
+#[test]
+fn exploding_physics_fails_the_episode_instead_of_continuing() {
+    let mut env = make("hopper").unwrap();
+    env.reset(Some(0));
+    let qpos = env.qpos();
+    env.set_state(&qpos, &[1e12; 6]).unwrap();
+    let err = env.step(&[0.0; 3]).unwrap_err();
+    assert!(matches!(err, EvalError::Unstable { step: 1, .. }), "{err}");
+    assert!(err.to_string().contains("unstable"), "{err}");
+    assert!(matches!(
+        env.step(&[0.0; 3]),
+        Err(EvalError::EpisodeOver { .. })
+    ));
+    // A reset starts over cleanly.
+    env.reset(Some(0));
+    assert!(env.step(&[0.0; 3]).is_ok());
+}
+
+#[test]
+fn locomotion_episodes_end_by_falling_and_v4_pays_the_falling_step() {
+    // v4 and v5 Hopper share the XML, so the same actions give the same fall.
+    let fall = |name: &str| {
+        let mut env = make(name).unwrap();
+        env.reset(Some(1));
+        let mut steps = 0;
+        loop {
+            // Full torque one way topples the hopper long before the time limit.
+            let s = env.step(&[1.0, -1.0, 1.0]).unwrap();
+            steps += 1;
+            if s.terminated || s.truncated {
+                break (s, steps);
+            }
+        }
+    };
+    let (v4, n4) = fall("Hopper-v4");
+    let (v5, n5) = fall("Hopper-v5");
+    assert!(v4.terminated && !v4.truncated && n4 < 1000, "{n4}");
+    assert_eq!((n4, &v4.obs), (n5, &v5.obs));
+    // v4 still pays the healthy reward on the step that falls; v5 does not.
+    assert_eq!(v4.reward - v5.reward, 1.0);
+}
+
+#[test]
+fn maze2d_pays_one_within_half_a_cell_of_the_goal_and_truncates() {
+    let mut env = make("maze2d-umaze-v1").unwrap();
+    env.reset(Some(0));
+    env.set_state(&[1.1, 1.0], &[0.0, 0.0]).unwrap();
+    assert_eq!(env.step(&[0.0, 0.0]).unwrap().reward, 1.0);
+    env.set_state(&[3.0, 3.0], &[0.0, 0.0]).unwrap();
+    assert_eq!(env.step(&[0.0, 0.0]).unwrap().reward, 0.0);
+
+    env.reset(Some(0));
+    let mut n = 0;
+    loop {
+        // Out-of-range actions are clipped, not refused (D4RL's maze2d clips them).
+        let s = env.step(&[3.0, -3.0]).unwrap();
+        n += 1;
+        assert!(!s.terminated);
+        assert!(s.obs[2].abs() <= 5.0 + 1.0 && s.obs[3].abs() <= 5.0 + 1.0);
+        if s.truncated {
+            break;
+        }
+    }
+    assert_eq!(n, 300);
+}
+
+#[test]
+fn unknown_and_unsimulated_envs_are_named() {
+    let e = make("ant").err().unwrap().to_string();
+    assert!(
+        e.contains("unknown env 'ant'") && e.contains("hopper"),
+        "{e}"
+    );
+    let e = make("kitchen-partial-v0").err().unwrap().to_string();
+    assert!(e.contains("kitchen"), "{e}");
+}

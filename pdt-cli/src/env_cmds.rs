@@ -1,0 +1,152 @@
+//! `pdt env list|replay`: the simulated environments, and replaying recorded actions from
+//! recorded states (how the conformance test compares pdt with gymnasium).
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use pdt_eval::EnvName;
+use serde::{Deserialize, Serialize};
+
+use crate::out;
+
+#[derive(Subcommand, Debug)]
+pub enum EnvCommand {
+    /// The environments pdt simulates, with their dimensions and episode lengths.
+    List(ListArgs),
+    /// Replay recorded actions from recorded initial states and print what pdt's env returns.
+    ///
+    /// Input JSON: {"env": "Hopper-v4", "episodes": [{"qpos": [..], "qvel": [..],
+    /// "actions": [[..], ..]}]}. Output JSON: per episode "obs0", "obs", "rewards",
+    /// "terminated", "truncated", and "error" if the env refused a step.
+    Replay(ReplayArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ListArgs {
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct ReplayArgs {
+    /// The recorded episodes (JSON, as above).
+    pub file: PathBuf,
+}
+
+#[derive(Deserialize)]
+struct Recorded {
+    env: String,
+    episodes: Vec<RecordedEpisode>,
+}
+
+#[derive(Deserialize)]
+struct RecordedEpisode {
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    actions: Vec<Vec<f32>>,
+}
+
+#[derive(Serialize)]
+struct Replayed {
+    obs0: Vec<f64>,
+    obs: Vec<Vec<f64>>,
+    rewards: Vec<f64>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    error: Option<String>,
+}
+
+pub fn run(cmd: EnvCommand) -> Result<()> {
+    match cmd {
+        EnvCommand::List(args) => list(args),
+        EnvCommand::Replay(args) => replay(args),
+    }
+}
+
+fn list(args: ListArgs) -> Result<()> {
+    let names = [
+        "HalfCheetah-v4",
+        "HalfCheetah-v5",
+        "Hopper-v4",
+        "Hopper-v5",
+        "Walker2d-v4",
+        "Walker2d-v5",
+        "maze2d-umaze",
+        "maze2d-medium",
+        "maze2d-large",
+    ];
+    let mut rows = Vec::new();
+    for name in names {
+        let env = pdt_eval::make(name)?;
+        rows.push(serde_json::json!({
+            "env": env.name(),
+            "obs_dim": env.obs_dim(),
+            "act_dim": env.act_dim(),
+            "dt": env.dt(),
+            "max_episode_steps": env.max_episode_steps(),
+        }));
+    }
+    if args.json {
+        return out(&serde_json::to_string_pretty(&rows)?);
+    }
+    let mut text = format!(
+        "{:<18} {:>4} {:>4} {:>7} {:>10}\n",
+        "env", "obs", "act", "dt", "max steps"
+    );
+    for r in &rows {
+        text += &format!(
+            "{:<18} {:>4} {:>4} {:>7} {:>10}\n",
+            r["env"].as_str().unwrap_or_default(),
+            r["obs_dim"].to_string(),
+            r["act_dim"].to_string(),
+            r["dt"].to_string(),
+            r["max_episode_steps"].to_string()
+        );
+    }
+    out(&text)
+}
+
+fn replay(args: ReplayArgs) -> Result<()> {
+    let text = std::fs::read_to_string(&args.file)
+        .with_context(|| format!("reading {}", args.file.display()))?;
+    let rec: Recorded = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a recorded-episodes JSON", args.file.display()))?;
+    let name = EnvName::parse(&rec.env)?;
+    let mut env = pdt_eval::make_env(name)?;
+    let mut episodes = Vec::new();
+    for ep in rec.episodes {
+        // gymnasium's reset: mj_resetData, then set_state.
+        env.reset(Some(0));
+        let obs0 = env.set_state(&ep.qpos, &ep.qvel)?;
+        let mut r = Replayed {
+            obs0,
+            obs: Vec::new(),
+            rewards: Vec::new(),
+            terminated: Vec::new(),
+            truncated: Vec::new(),
+            error: None,
+        };
+        for a in &ep.actions {
+            match env.step(a) {
+                Ok(step) => {
+                    r.obs.push(step.obs);
+                    r.rewards.push(step.reward);
+                    r.terminated.push(step.terminated);
+                    r.truncated.push(step.truncated);
+                }
+                Err(e) => {
+                    r.error = Some(e.to_string());
+                    break;
+                }
+            }
+        }
+        episodes.push(r);
+    }
+    out(&serde_json::to_string(&serde_json::json!({
+        "env": env.name(),
+        "episodes": episodes,
+    }))?)
+}
