@@ -14,7 +14,11 @@
 pub mod env;
 pub mod error;
 pub mod maze;
+pub mod rollout;
 
 pub use env::{EnvName, Environment, Robot, Step, Version, assets_dir, make, make_env};
 pub use error::{EvalError, Result};
 pub use maze::{Maze, MazeLayout};
+pub use rollout::{
+    EpisodeResult, EvalOptions, Evaluation, Mode, Policy, StepRecord, rollout_reference,
+};

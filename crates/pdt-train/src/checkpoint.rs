@@ -56,6 +56,10 @@ pub struct DatasetIdentity {
     pub n_transitions: usize,
     /// Indices of the labelled trajectories (fine-tuning and DT only).
     pub labelled: Option<Vec<usize>>,
+    /// The best trajectory return of the whole dataset (fine-tuning and DT only; pre-training
+    /// never reads returns), for the paper's dataset-normalized score.
+    #[serde(default)]
+    pub best_return: Option<f64>,
 }
 
 /// A checkpoint file's contents.

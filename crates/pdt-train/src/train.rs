@@ -132,6 +132,7 @@ pub fn pretrain(
                 n_trajectories: info.n_trajectories,
                 n_transitions: info.n_transitions,
                 labelled: None,
+                best_return: None,
             },
         )
     };
@@ -223,6 +224,7 @@ pub fn finetune(
                 n_trajectories: m.n_trajectories,
                 n_transitions: m.n_transitions,
                 labelled: Some(labelled.indices().to_vec()),
+                best_return: Some(m.returns.max),
             },
         )
     };

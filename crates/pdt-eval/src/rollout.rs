@@ -1,0 +1,556 @@
+//! Rollouts of a checkpoint in its environment (SPEC.md §2).
+//!
+//! Every step: (1) from the context up to `s_t`, the RTG head's logits; PDT draws N bins from
+//! the softmax and takes the largest value as `R_t` (paper Eq. 3), DT uses its target return,
+//! decremented by each reward; (2) with `R_t` in the context, the action. Contexts keep the last
+//! K steps.
+//!
+//! The fast path runs the episodes side by side: one batched model call per pass for all live
+//! episodes (they are always at the same step), the action pass reusing the RTG pass's keys and
+//! values ([`Pdt::action_pass`]), and the environments stepped in parallel with rayon.
+//! [`rollout_reference`] is the plain one-episode, two-full-forwards loop the fast path is
+//! tested against.
+
+use std::path::Path;
+use std::time::Instant;
+
+use burn::prelude::*;
+use pdt_model::{Inputs, Pdt, RtgMode};
+use pdt_train::{Checkpoint, Kind, Normalizer, RtgBins};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::env::{EnvName, Environment, make_env};
+use crate::error::{EvalError, Result};
+
+/// How `R_t` is chosen.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Mode {
+    /// Sample `samples` bins from the RTG head, keep the largest (paper Eq. 3).
+    Pdt { samples: usize },
+    /// A fixed target return, decremented by each reward (the Decision Transformer).
+    Dt { target: f64 },
+}
+
+/// A checkpoint ready to act: the model on the CPU plus what turns observations into inputs.
+pub struct Policy {
+    model: Pdt,
+    device: Device,
+    norm: Normalizer,
+    bins: Option<RtgBins>,
+    rtg_scale: f32,
+    /// Masked for checkpoints trained without rewards (pre-training, BC).
+    rtg_mode: RtgMode,
+    context: usize,
+    max_ep_len: usize,
+    pub state_dim: usize,
+    pub act_dim: usize,
+    /// The env of the checkpoint's dataset.
+    pub env: pdt_data::EnvId,
+    /// The best trajectory return of the fine-tuning data, for the dataset-normalized score.
+    pub best_return: Option<f64>,
+    pub kind: Kind,
+}
+
+impl Policy {
+    /// Loads a checkpoint's model for evaluation (on the CPU, dropout off).
+    pub fn from_checkpoint(ckpt: &Checkpoint, path: &Path) -> Result<Policy> {
+        let device = Device::flex();
+        let model = ckpt.load_model(&device, path)?;
+        let rtg_mode = match ckpt.kind {
+            Kind::Pretrain | Kind::Bc => RtgMode::Masked,
+            Kind::Finetune | Kind::Dt => RtgMode::Visible,
+        };
+        // A fine-tuned model without RTG head training still uses RTG inputs (the DT ablation).
+        let bins = if ckpt.config.finetune.rtg_head {
+            ckpt.rtg_bins()
+        } else {
+            None
+        };
+        Ok(Policy {
+            model,
+            device,
+            norm: ckpt.normalizer(),
+            bins,
+            rtg_scale: ckpt.rtg_scale,
+            rtg_mode,
+            context: ckpt.config.model.context,
+            max_ep_len: ckpt.max_ep_len,
+            state_dim: ckpt.state_dim,
+            act_dim: ckpt.act_dim,
+            env: ckpt.dataset.env,
+            best_return: ckpt.dataset.best_return,
+            kind: ckpt.kind,
+        })
+    }
+
+    /// The mode a checkpoint is evaluated in when none is asked for: PDT where an RTG head was
+    /// trained, else DT with the dataset's best return as target (or 0 for reward-free models,
+    /// which ignore it).
+    pub fn default_mode(&self, samples: usize) -> Mode {
+        match (self.rtg_mode, self.bins) {
+            (RtgMode::Visible, Some(_)) => Mode::Pdt { samples },
+            _ => Mode::Dt {
+                target: self.best_return.unwrap_or(0.0),
+            },
+        }
+    }
+
+    fn check(&self, env: &dyn Environment, mode: Mode, path: &Path) -> Result<()> {
+        if (env.obs_dim(), env.act_dim()) != (self.state_dim, self.act_dim) {
+            return Err(EvalError::Checkpoint {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "the model is for obs {} / act {}, {} has obs {} / act {}",
+                    self.state_dim,
+                    self.act_dim,
+                    env.name(),
+                    env.obs_dim(),
+                    env.act_dim()
+                ),
+            });
+        }
+        if let Mode::Pdt { samples } = mode {
+            if self.bins.is_none() || self.rtg_mode == RtgMode::Masked {
+                return Err(EvalError::Checkpoint {
+                    path: path.to_path_buf(),
+                    detail: format!(
+                        "a {} checkpoint has no trained RTG head: use --mode dt",
+                        self.kind.name()
+                    ),
+                });
+            }
+            if samples == 0 {
+                return Err(EvalError::Checkpoint {
+                    path: path.to_path_buf(),
+                    detail: "--rtg-samples must be at least 1".into(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Model inputs for the last `k` steps of each history (all the same length).
+    fn inputs(&self, hist: &[&History]) -> Inputs {
+        let b = hist.len();
+        let len = hist[0].states.len() / self.state_dim;
+        let k = len.min(self.context);
+        let (s, a) = (self.state_dim, self.act_dim);
+        let mut states = Vec::with_capacity(b * k * s);
+        let mut actions = Vec::with_capacity(b * k * a);
+        let mut rtg = Vec::with_capacity(b * k);
+        let mut timesteps = Vec::with_capacity(b * k);
+        for h in hist {
+            let from = len - k;
+            states.extend_from_slice(&h.states[from * s..]);
+            // a_t and R_t of the newest step are placeholders the passes never read.
+            actions.extend_from_slice(&h.actions[from * a..]);
+            actions.extend(std::iter::repeat_n(0.0, a));
+            rtg.extend_from_slice(&h.rtg[from..]);
+            rtg.push(0.0);
+            timesteps.extend((from..len).map(|t| t.min(self.max_ep_len - 1) as i64));
+        }
+        let dev = &self.device;
+        Inputs {
+            states: Tensor::from_data(TensorData::new(states, [b, k, s]), dev),
+            actions: Tensor::from_data(TensorData::new(actions, [b, k, a]), dev),
+            rtg: Tensor::from_data(TensorData::new(rtg, [b, k, 1]), dev),
+            timesteps: Tensor::from_data(TensorData::new(timesteps, [b, k]), dev),
+            real: Tensor::from_data(TensorData::new(vec![true; b * k], [b, k]), dev),
+            dropout: None,
+        }
+    }
+
+    /// `R_t` (raw return units) for each history, from its RTG logits or its DT target.
+    fn choose_rtg(
+        &self,
+        logits: Option<Vec<f32>>,
+        hist: &mut [&mut History],
+        mode: Mode,
+    ) -> Vec<f64> {
+        match (mode, logits, self.bins) {
+            (Mode::Pdt { samples }, Some(logits), Some(bins)) => {
+                let n = bins.n;
+                hist.iter_mut()
+                    .zip(logits.chunks(n))
+                    .map(|(h, l)| f64::from(bins.centre(max_of_samples(l, samples, &mut h.rng))))
+                    .collect()
+            }
+            _ => hist.iter().map(|h| h.target).collect(),
+        }
+    }
+}
+
+/// The largest of `n` bins drawn from `softmax(logits)` (paper Eq. 3).
+fn max_of_samples(logits: &[f32], n: usize, rng: &mut ChaCha8Rng) -> usize {
+    let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut cdf: Vec<f64> = logits
+        .iter()
+        .map(|&l| f64::from(l - top).exp())
+        .scan(0.0, |acc, p| {
+            *acc += p;
+            Some(*acc)
+        })
+        .collect();
+    let total = cdf.last().copied().unwrap_or(1.0);
+    cdf.iter_mut().for_each(|c| *c /= total);
+    (0..n)
+        .map(|_| {
+            let u: f64 = rng.random();
+            cdf.partition_point(|&c| c <= u).min(logits.len() - 1)
+        })
+        .max()
+        .unwrap_or(0)
+}
+
+/// One episode's history: normalized states, actions and the scaled `R_t` fed at each step.
+struct History {
+    states: Vec<f32>,
+    actions: Vec<f32>,
+    rtg: Vec<f32>,
+    /// DT: the return still to collect.
+    target: f64,
+    rng: ChaCha8Rng,
+}
+
+/// What happened in one episode.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpisodeResult {
+    #[serde(rename = "return")]
+    pub ret: f64,
+    pub length: usize,
+    /// Why the episode stopped early (MuJoCo instability, a non-finite action), if it did.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub failure: Option<String>,
+}
+
+/// One step of one episode, for `--record`.
+#[derive(Clone, Debug)]
+pub struct StepRecord {
+    pub episode: usize,
+    pub t: usize,
+    pub time: f64,
+    pub qpos: Vec<f64>,
+    pub qvel: Vec<f64>,
+    pub obs: Vec<f64>,
+    pub action: Vec<f32>,
+    pub reward: f64,
+    pub return_to_go: f64,
+}
+
+/// Settings of one evaluation.
+#[derive(Clone, Debug)]
+pub struct EvalOptions {
+    pub env: EnvName,
+    pub episodes: usize,
+    pub seed: u64,
+    pub mode: Mode,
+    /// Stop every episode after this many steps (default: the env's limit).
+    pub max_steps: Option<usize>,
+    /// Keep every step for `--record`.
+    pub record: bool,
+}
+
+/// The outcome of an evaluation.
+#[derive(Clone, Debug)]
+pub struct Evaluation {
+    pub env: String,
+    pub episodes: Vec<EpisodeResult>,
+    pub env_steps: usize,
+    pub seconds: f64,
+    pub steps: Vec<StepRecord>,
+    /// Every action taken, per episode (for tests comparing paths).
+    pub actions: Vec<Vec<Vec<f32>>>,
+}
+
+/// The seeds of episode `i`: its reset and its RTG sampling stream.
+fn episode_seeds(seed: u64, i: usize) -> (u64, u64) {
+    (
+        seed.wrapping_add(i as u64),
+        seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (0xA5A5_0000 + i as u64),
+    )
+}
+
+struct Live {
+    env: Box<dyn Environment>,
+    hist: History,
+    obs: Vec<f64>,
+    ret: f64,
+    len: usize,
+    done: bool,
+    failure: Option<String>,
+    actions: Vec<Vec<f32>>,
+}
+
+impl Policy {
+    fn start(&self, opts: &EvalOptions, i: usize) -> Result<Live> {
+        let mut env = make_env(opts.env)?;
+        let (reset_seed, rng_seed) = episode_seeds(opts.seed, i);
+        let obs = env.reset(Some(reset_seed));
+        let mut hist = History {
+            states: Vec::new(),
+            actions: Vec::new(),
+            rtg: Vec::new(),
+            target: match opts.mode {
+                Mode::Dt { target } => target,
+                Mode::Pdt { .. } => 0.0,
+            },
+            rng: ChaCha8Rng::seed_from_u64(rng_seed),
+        };
+        self.push_state(&mut hist, &obs);
+        Ok(Live {
+            env,
+            hist,
+            obs,
+            ret: 0.0,
+            len: 0,
+            done: false,
+            failure: None,
+            actions: Vec::new(),
+        })
+    }
+
+    fn push_state(&self, hist: &mut History, obs: &[f64]) {
+        let raw: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+        let mut s = vec![0.0; self.state_dim];
+        self.norm.apply(&raw, &mut s);
+        hist.states.extend_from_slice(&s);
+    }
+
+    /// Steps one live episode with its chosen `R_t` and action.
+    fn advance(
+        &self,
+        live: &mut Live,
+        r_t: f64,
+        action: Vec<f32>,
+        limit: usize,
+        record: Option<&mut Vec<StepRecord>>,
+        episode: usize,
+    ) {
+        let t = live.len;
+        live.hist.rtg.push((r_t / f64::from(self.rtg_scale)) as f32);
+        live.hist.actions.extend_from_slice(&action);
+        match live.env.step(&action) {
+            Ok(step) => {
+                live.ret += step.reward;
+                live.len += 1;
+                live.hist.target -= step.reward;
+                if let Some(rec) = record {
+                    rec.push(StepRecord {
+                        episode,
+                        t,
+                        time: t as f64 * live.env.dt(),
+                        qpos: live.env.qpos(),
+                        qvel: live.env.qvel(),
+                        obs: live.obs.clone(),
+                        action: action.clone(),
+                        reward: step.reward,
+                        return_to_go: r_t,
+                    });
+                }
+                live.obs = step.obs;
+                live.done = step.terminated || step.truncated || live.len >= limit;
+                if !live.done {
+                    let obs = live.obs.clone();
+                    self.push_state(&mut live.hist, &obs);
+                }
+            }
+            Err(e) => {
+                live.failure = Some(e.to_string());
+                live.done = true;
+            }
+        }
+        live.actions.push(action);
+    }
+
+    /// The fast path: all episodes side by side, one batched model call per pass.
+    pub fn evaluate(&self, opts: &EvalOptions, path: &Path) -> Result<Evaluation> {
+        let started = Instant::now();
+        let mut live: Vec<Live> = (0..opts.episodes)
+            .map(|i| self.start(opts, i))
+            .collect::<Result<_>>()?;
+        if let Some(first) = live.first() {
+            self.check(first.env.as_ref(), opts.mode, path)?;
+        }
+        let limit = opts
+            .max_steps
+            .unwrap_or(usize::MAX)
+            .min(live.first().map_or(0, |l| l.env.max_episode_steps()));
+        let mut records = Vec::new();
+        loop {
+            let idx: Vec<usize> = (0..live.len()).filter(|&i| !live[i].done).collect();
+            if idx.is_empty() {
+                break;
+            }
+            let hist: Vec<&History> = idx.iter().map(|&i| &live[i].hist).collect();
+            let inputs = self.inputs(&hist);
+            let (logits, cache) = self.model.rtg_pass(inputs, self.rtg_mode); // (B, bins)
+            let logits = matches!(opts.mode, Mode::Pdt { .. })
+                .then(|| logits.into_data().try_to_vec::<f32>().unwrap_or_default());
+            let mut hist: Vec<&mut History> = Vec::with_capacity(idx.len());
+            for (i, l) in live.iter_mut().enumerate() {
+                if idx.contains(&i) {
+                    hist.push(&mut l.hist);
+                }
+            }
+            let r_t = self.choose_rtg(logits, &mut hist, opts.mode);
+            let scaled: Vec<f32> = r_t
+                .iter()
+                .map(|r| (r / f64::from(self.rtg_scale)) as f32)
+                .collect();
+            let rtg = Tensor::<2>::from_data(TensorData::new(scaled, [idx.len(), 1]), &self.device);
+            let actions: Vec<f32> = self
+                .model
+                .action_pass(&cache, rtg) // (B, act_dim)
+                .into_data()
+                .try_to_vec()
+                .unwrap_or_default();
+            let a = self.act_dim;
+            let mut batch: Vec<(usize, &mut Live)> = live
+                .iter_mut()
+                .enumerate()
+                .filter(|(i, _)| idx.contains(i))
+                .collect();
+            let mut per_ep: Vec<Vec<StepRecord>> = vec![Vec::new(); batch.len()];
+            batch
+                .par_iter_mut()
+                .zip(per_ep.par_iter_mut())
+                .enumerate()
+                .for_each(|(j, ((ep, l), rec))| {
+                    let action = actions[j * a..(j + 1) * a].to_vec();
+                    self.advance(l, r_t[j], action, limit, opts.record.then_some(rec), *ep);
+                });
+            records.extend(per_ep.into_iter().flatten());
+        }
+        Ok(self.finish(opts, live, records, started))
+    }
+
+    fn finish(
+        &self,
+        opts: &EvalOptions,
+        live: Vec<Live>,
+        steps: Vec<StepRecord>,
+        started: Instant,
+    ) -> Evaluation {
+        let env = live
+            .first()
+            .map_or_else(|| opts.env.display(), |l| l.env.name());
+        let env_steps = live.iter().map(|l| l.len).sum();
+        let (episodes, actions) = live
+            .into_iter()
+            .map(|l| {
+                (
+                    EpisodeResult {
+                        ret: l.ret,
+                        length: l.len,
+                        failure: l.failure,
+                    },
+                    l.actions,
+                )
+            })
+            .unzip();
+        Evaluation {
+            env,
+            episodes,
+            env_steps,
+            seconds: started.elapsed().as_secs_f64(),
+            steps,
+            actions,
+        }
+    }
+}
+
+/// The reference path: one episode at a time, two full forward passes per step over a
+/// left-padded K-step context, exactly as the public Decision Transformer loops do. Slow; it
+/// exists so tests can hold the fast path to it.
+pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Result<Evaluation> {
+    let started = Instant::now();
+    let mut all = Vec::new();
+    for i in 0..opts.episodes {
+        let mut l = policy.start(opts, i)?;
+        policy.check(l.env.as_ref(), opts.mode, path)?;
+        let limit = opts
+            .max_steps
+            .unwrap_or(usize::MAX)
+            .min(l.env.max_episode_steps());
+        while !l.done {
+            let inputs = policy.padded_inputs(&l.hist);
+            let k = policy.context;
+            let out = policy.model.forward(inputs, policy.rtg_mode);
+            let logits: Vec<f32> = out
+                .rtg_logits
+                .slice(s![.., k - 1..k, ..])
+                .into_data()
+                .try_to_vec()
+                .unwrap_or_default();
+            let logits = matches!(opts.mode, Mode::Pdt { .. }).then_some(logits);
+            let r_t = policy.choose_rtg(logits, &mut [&mut l.hist], opts.mode)[0];
+            // Second full pass with R_t in place.
+            let mut hist2 = History {
+                states: l.hist.states.clone(),
+                actions: l.hist.actions.clone(),
+                rtg: l.hist.rtg.clone(),
+                target: 0.0,
+                rng: ChaCha8Rng::seed_from_u64(0),
+            };
+            hist2.rtg.push((r_t / f64::from(policy.rtg_scale)) as f32);
+            let inputs = policy.padded_inputs_with_rtg(&hist2);
+            let out = policy.model.forward(inputs, policy.rtg_mode);
+            let action: Vec<f32> = out
+                .action
+                .slice(s![.., k - 1..k, ..])
+                .into_data()
+                .try_to_vec()
+                .unwrap_or_default();
+            policy.advance(&mut l, r_t, action, limit, None, i);
+        }
+        all.push(l);
+    }
+    Ok(policy.finish(opts, all, Vec::new(), started))
+}
+
+impl Policy {
+    /// A `[1, K]` context left-padded with zeros; the newest `R_t`, `a_t` are zero.
+    fn padded_inputs(&self, h: &History) -> Inputs {
+        let mut h2 = History {
+            states: h.states.clone(),
+            actions: h.actions.clone(),
+            rtg: h.rtg.clone(),
+            target: 0.0,
+            rng: ChaCha8Rng::seed_from_u64(0),
+        };
+        h2.rtg.push(0.0);
+        self.padded_inputs_with_rtg(&h2)
+    }
+
+    /// As [`Policy::padded_inputs`], with the newest `R_t` already in `h.rtg`.
+    fn padded_inputs_with_rtg(&self, h: &History) -> Inputs {
+        let (s, a, k) = (self.state_dim, self.act_dim, self.context);
+        let len = h.states.len() / s;
+        let n = len.min(k);
+        let pad = k - n;
+        let from = len - n;
+        let mut states = vec![0.0; pad * s];
+        states.extend_from_slice(&h.states[from * s..]);
+        let mut actions = vec![0.0; pad * a];
+        actions.extend_from_slice(&h.actions[from * a..]);
+        actions.resize(k * a, 0.0);
+        let mut rtg = vec![0.0; pad];
+        rtg.extend_from_slice(&h.rtg[from..]);
+        let mut timesteps = vec![0i64; pad];
+        timesteps.extend((from..len).map(|t| t.min(self.max_ep_len - 1) as i64));
+        let mut real = vec![false; pad];
+        real.extend(std::iter::repeat_n(true, n));
+        let dev = &self.device;
+        Inputs {
+            states: Tensor::from_data(TensorData::new(states, [1, k, s]), dev),
+            actions: Tensor::from_data(TensorData::new(actions, [1, k, a]), dev),
+            rtg: Tensor::from_data(TensorData::new(rtg, [1, k, 1]), dev),
+            timesteps: Tensor::from_data(TensorData::new(timesteps, [1, k]), dev),
+            real: Tensor::from_data(TensorData::new(real, [1, k]), dev),
+            dropout: None,
+        }
+    }
+}

@@ -1,0 +1,137 @@
+//! The batched, cached rollout against the plain one-episode, two-full-forwards loop, on real
+//! MuJoCo with a randomly initialised model (what is compared is the machinery, not skill).
+
+use std::path::Path;
+
+use burn::prelude::*;
+use pdt_data::EnvId;
+use pdt_eval::{EnvName, EvalOptions, Mode, Policy, Version, rollout_reference};
+use pdt_train::{Checkpoint, DatasetIdentity, Kind, TrainConfig, weights_bytes};
+
+fn checkpoint(kind: Kind, env: EnvId, obs: usize, act: usize) -> Checkpoint {
+    let mut cfg = TrainConfig::default();
+    cfg.model.context = 4;
+    cfg.model.embed_dim = 16;
+    cfg.model.n_layer = 2;
+    cfg.model.n_head = 2;
+    cfg.model.rtg_bins = 8;
+    let mut ckpt = Checkpoint::fresh(
+        kind,
+        cfg,
+        DatasetIdentity {
+            env,
+            source_sha256: "test".into(),
+            n_trajectories: 1,
+            n_transitions: 1,
+            labelled: None,
+            best_return: Some(300.0),
+        },
+    );
+    ckpt.state_dim = obs;
+    ckpt.act_dim = act;
+    ckpt.max_ep_len = 1000;
+    ckpt.state_mean = vec![0.1; obs];
+    ckpt.state_std = vec![0.9; obs];
+    ckpt.rtg_scale = 100.0;
+    ckpt.rtg_range = Some((-50.0, 400.0));
+    let device = Device::flex();
+    device.seed(3);
+    let model = ckpt.model_config().init(&device);
+    ckpt.weights = weights_bytes(&model).unwrap();
+    ckpt
+}
+
+fn opts(env: EnvName, mode: Mode) -> EvalOptions {
+    EvalOptions {
+        env,
+        episodes: 3,
+        seed: 11,
+        mode,
+        max_steps: Some(25),
+        record: false,
+    }
+}
+
+fn assert_same_actions(a: &pdt_eval::Evaluation, b: &pdt_eval::Evaluation) {
+    assert_eq!(a.actions.len(), b.actions.len());
+    for (ea, eb) in a.actions.iter().zip(&b.actions) {
+        assert_eq!(ea.len(), eb.len(), "episode lengths");
+        for (x, y) in ea.iter().flatten().zip(eb.iter().flatten()) {
+            assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+        }
+    }
+    for (x, y) in a.episodes.iter().zip(&b.episodes) {
+        assert_eq!(x.length, y.length);
+        assert!(
+            (x.ret - y.ret).abs() < 1e-3 * (1.0 + x.ret.abs()),
+            "{} vs {}",
+            x.ret,
+            y.ret
+        );
+    }
+}
+
+#[test]
+fn the_fast_path_chooses_the_reference_loops_actions() {
+    let hopper = EnvName {
+        id: EnvId::Hopper,
+        version: Version::V4,
+    };
+    let path = Path::new("test.mpk");
+    let ckpt = checkpoint(Kind::Finetune, EnvId::Hopper, 11, 3);
+    let policy = Policy::from_checkpoint(&ckpt, path).unwrap();
+    for mode in [Mode::Pdt { samples: 50 }, Mode::Dt { target: 250.0 }] {
+        let fast = policy.evaluate(&opts(hopper, mode), path).unwrap();
+        let slow = rollout_reference(&policy, &opts(hopper, mode), path).unwrap();
+        assert!(
+            fast.env_steps > 3 * 4,
+            "the context window must slide: {}",
+            fast.env_steps
+        );
+        assert_same_actions(&fast, &slow);
+    }
+    // Reward-free checkpoints run with RTG masked (and refuse PDT mode).
+    let pre = checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3);
+    let policy = Policy::from_checkpoint(&pre, path).unwrap();
+    let mode = Mode::Dt { target: 0.0 };
+    let fast = policy.evaluate(&opts(hopper, mode), path).unwrap();
+    let slow = rollout_reference(&policy, &opts(hopper, mode), path).unwrap();
+    assert_same_actions(&fast, &slow);
+    let err = policy
+        .evaluate(&opts(hopper, Mode::Pdt { samples: 10 }), path)
+        .unwrap_err();
+    assert!(err.to_string().contains("--mode dt"), "{err}");
+}
+
+#[test]
+fn evaluation_is_reproducible_and_seeded() {
+    let path = Path::new("test.mpk");
+    let env = EnvName::parse("maze2d-umaze").unwrap();
+    let ckpt = checkpoint(Kind::Finetune, EnvId::Maze2dUmaze, 4, 2);
+    let policy = Policy::from_checkpoint(&ckpt, path).unwrap();
+    let mode = Mode::Pdt { samples: 20 };
+    let a = policy.evaluate(&opts(env, mode), path).unwrap();
+    let b = policy.evaluate(&opts(env, mode), path).unwrap();
+    assert_eq!(a.actions, b.actions);
+    let mut other = opts(env, mode);
+    other.seed = 12;
+    assert_ne!(policy.evaluate(&other, path).unwrap().actions, a.actions);
+}
+
+#[test]
+fn a_checkpoint_for_other_dims_is_refused_with_both_shapes() {
+    let path = Path::new("walker.mpk");
+    let ckpt = checkpoint(Kind::Finetune, EnvId::Walker2d, 17, 6);
+    let policy = Policy::from_checkpoint(&ckpt, path).unwrap();
+    let hopper = EnvName::parse("hopper").unwrap();
+    let err = policy
+        .evaluate(&opts(hopper, Mode::Dt { target: 1.0 }), path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("walker.mpk")
+            && err.contains("obs 17 / act 6")
+            && err.contains("obs 11 / act 3"),
+        "{err}"
+    );
+}
