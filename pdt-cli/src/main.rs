@@ -5,6 +5,7 @@
 
 mod data_cmds;
 mod env_cmds;
+mod eval_cmds;
 mod progress;
 mod train_cmds;
 
@@ -17,7 +18,7 @@ use clap::{Parser, Subcommand};
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// Pre-trained Decision Transformers for semi-supervised offline RL: convert D4RL data, pre-train
-/// on reward-free logs, fine-tune on a few labelled trajectories (MuJoCo evaluation lands next).
+/// on reward-free logs, fine-tune on a few labelled trajectories, evaluate in MuJoCo.
 #[derive(Parser, Debug)]
 #[command(name = "pdt", version, propagate_version = true)]
 struct Cli {
@@ -42,6 +43,8 @@ enum Command {
     Train(train_cmds::Baseline),
     /// Show what a checkpoint holds.
     Checkpoint(train_cmds::CheckpointArgs),
+    /// Roll a checkpoint out in MuJoCo: returns, D4RL- and dataset-normalized scores.
+    Eval(eval_cmds::EvalArgs),
     /// The MuJoCo environments: list them, or replay recorded actions.
     #[command(subcommand)]
     Env(env_cmds::EnvCommand),
@@ -75,6 +78,7 @@ fn main() -> ExitCode {
         Command::Train(which) => train_cmds::baseline(which),
         Command::Checkpoint(args) => train_cmds::checkpoint(args),
         Command::Env(cmd) => env_cmds::run(cmd),
+        Command::Eval(args) => eval_cmds::eval(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -71,6 +71,17 @@ impl TrainBar {
     }
 }
 
+impl TrainBar {
+    /// A line above the bar (the bar redraws below it).
+    pub fn println(&self, line: &str) {
+        if self.bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bar.println(line);
+        }
+    }
+}
+
 impl pdt_train::Observer for TrainBar {
     fn start(&self, done: u64, total: u64) {
         self.bar.set_length(total);

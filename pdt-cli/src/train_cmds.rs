@@ -6,10 +6,12 @@ use anyhow::{Context, Result};
 use burn::prelude::*;
 use clap::{Args, Subcommand};
 use pdt_data::{Dataset, RewardFreeDataset};
+use pdt_eval::Policy;
 use pdt_model::DeviceChoice;
 use pdt_train::{Checkpoint, Freeze, Kind, RunOptions, Summary, TrainConfig, parse_steps};
 use serde::Serialize;
 
+use crate::eval_cmds::{EvalFlags, evaluate};
 use crate::out;
 use crate::progress::TrainBar;
 
@@ -103,7 +105,13 @@ impl Common {
 
 /// Sizes the global thread pool before any parallel work, and records the count in the config.
 fn set_threads(cfg: &mut TrainConfig) -> Result<()> {
-    let n = match cfg.train.threads {
+    cfg.train.threads = size_pool(cfg.train.threads)?;
+    Ok(())
+}
+
+/// Sizes rayon's global pool (0 = every core) and returns the count.
+pub(crate) fn size_pool(threads: usize) -> Result<usize> {
+    let n = match threads {
         0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
         n => n,
     };
@@ -111,8 +119,7 @@ fn set_threads(cfg: &mut TrainConfig) -> Result<()> {
         .num_threads(n)
         .build_global()
         .context("cannot size the thread pool")?;
-    cfg.train.threads = n;
-    Ok(())
+    Ok(n)
 }
 
 impl Common {
@@ -176,6 +183,85 @@ pub struct FinetuneArgs {
     /// Ablation: train actions only and evaluate with a fixed target return.
     #[arg(long)]
     pub no_rtg_head: bool,
+    #[command(flatten)]
+    pub protocol: Protocol,
+}
+
+/// The paper's protocol (4.1.2): evaluate after every epoch, report the mean of the last five.
+#[derive(Args, Debug)]
+pub struct Protocol {
+    /// Rollouts in MuJoCo after each epoch (0: no evaluation).
+    #[arg(long, default_value_t = 0)]
+    pub eval_episodes: usize,
+    /// Epochs; with --steps-per-epoch this sets the run length (epochs x steps per epoch).
+    #[arg(long, requires = "steps_per_epoch")]
+    pub epochs: Option<u64>,
+    /// Optimisation steps per epoch.
+    #[arg(long, value_parser = parse_steps, requires = "epochs")]
+    pub steps_per_epoch: Option<u64>,
+    #[command(flatten)]
+    pub eval: EvalFlags,
+}
+
+/// Evaluates each epoch's weights in MuJoCo while the bar keeps drawing.
+struct EpochEval<'a> {
+    bar: &'a TrainBar,
+    protocol: &'a Protocol,
+    out: PathBuf,
+    seed: u64,
+}
+
+impl pdt_train::Observer for EpochEval<'_> {
+    fn start(&self, done: u64, total: u64) {
+        self.bar.start(done, total);
+    }
+
+    fn step(&self, m: &pdt_train::StepMetrics) {
+        self.bar.step(m);
+    }
+
+    fn epoch(
+        &self,
+        epoch: u64,
+        snapshot: &Checkpoint,
+    ) -> std::result::Result<Option<serde_json::Value>, String> {
+        let policy = Policy::from_checkpoint(snapshot, &self.out).map_err(|e| e.to_string())?;
+        let seed = self.seed.wrapping_mul(1000).wrapping_add(epoch);
+        let (summary, _) = evaluate(
+            &policy,
+            &self.protocol.eval,
+            self.protocol.eval_episodes,
+            seed,
+            false,
+            &self.out,
+        )
+        .map_err(|e| format!("{e:#}"))?;
+        self.bar.println(&format!(
+            "epoch {epoch}: return {:.1} +- {:.1}, D4RL-normalized {:.1}",
+            summary.return_mean, summary.return_std, summary.d4rl_normalized_mean
+        ));
+        let mut v = serde_json::to_value(&summary).map_err(|e| e.to_string())?;
+        v["epoch"] = epoch.into();
+        Ok(Some(v))
+    }
+}
+
+/// The paper's reported score: the mean over the last five epochs.
+fn last_five(epochs: &[serde_json::Value]) -> Option<serde_json::Value> {
+    let tail = &epochs[epochs.len().saturating_sub(5)..];
+    if tail.is_empty() {
+        return None;
+    }
+    let mean = |key: &str| -> Option<f64> {
+        let v: Vec<f64> = tail.iter().filter_map(|e| e[key].as_f64()).collect();
+        (v.len() == tail.len()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    };
+    Some(serde_json::json!({
+        "epochs_averaged": tail.len(),
+        "return_mean": mean("return_mean"),
+        "d4rl_normalized_mean": mean("d4rl_normalized_mean"),
+        "dataset_normalized_mean": mean("dataset_normalized_mean"),
+    }))
 }
 
 /// Which trajectories carry rewards.
@@ -209,8 +295,57 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     if args.no_rtg_head {
         cfg.finetune.rtg_head = false;
     }
+    let p = &args.protocol;
+    let mut opts = args.common.run_options();
+    if let (Some(e), Some(n)) = (p.epochs, p.steps_per_epoch) {
+        if e == 0 || n == 0 {
+            anyhow::bail!("--epochs and --steps-per-epoch must be at least 1");
+        }
+        if args.common.steps.is_some_and(|s| s != e * n) {
+            anyhow::bail!("--steps disagrees with --epochs x --steps-per-epoch ({e} x {n})");
+        }
+        cfg.train.steps = e * n;
+    }
+    if p.eval_episodes > 0 {
+        opts.epoch_steps = Some(p.steps_per_epoch.unwrap_or(cfg.train.steps));
+    }
     let pre = Checkpoint::read(&args.checkpoint)?;
-    labelled(&args.common, cfg, Some((&pre, &args.checkpoint)))
+    let bar = TrainBar::new(Kind::Finetune.name());
+    let observer = EpochEval {
+        bar: &bar,
+        protocol: p,
+        out: args.common.out.clone(),
+        seed: cfg.train.seed,
+    };
+    set_threads(&mut cfg)?;
+    let data = Dataset::open(&args.common.data)?;
+    let summary = pdt_train::finetune(
+        &data,
+        Some((&pre, args.checkpoint.as_path())),
+        &cfg,
+        &opts,
+        &args.common.device()?,
+        &observer,
+    )?;
+    drop(bar);
+    let score = last_five(&summary.epochs);
+    if args.common.json {
+        let mut v = serde_json::to_value(&summary)?;
+        if let Some(score) = score {
+            v["score"] = score;
+        }
+        return out(&serde_json::to_string_pretty(&v)?);
+    }
+    report(&summary, false)?;
+    if let Some(score) = score {
+        out(&format!(
+            "score (mean of the last {} epochs): return {:.2}, D4RL-normalized {:.2}",
+            score["epochs_averaged"],
+            score["return_mean"].as_f64().unwrap_or(f64::NAN),
+            score["d4rl_normalized_mean"].as_f64().unwrap_or(f64::NAN)
+        ))?;
+    }
+    Ok(())
 }
 
 fn labelled(

@@ -14,11 +14,14 @@
 pub mod env;
 pub mod error;
 pub mod maze;
+pub mod record;
 pub mod rollout;
 
 pub use env::{EnvName, Environment, Robot, Step, Version, assets_dir, make, make_env};
 pub use error::{EvalError, Result};
 pub use maze::{Maze, MazeLayout};
+pub use record::write_recording;
 pub use rollout::{
-    EpisodeResult, EvalOptions, Evaluation, Mode, Policy, StepRecord, rollout_reference,
+    EpisodeResult, EvalOptions, EvalSummary, Evaluation, Mode, Policy, StepRecord,
+    rollout_reference,
 };

@@ -332,18 +332,20 @@ impl Policy {
         let t = live.len;
         live.hist.rtg.push((r_t / f64::from(self.rtg_scale)) as f32);
         live.hist.actions.extend_from_slice(&action);
+        // The physics state the action was taken in, for the recording.
+        let state = record.as_ref().map(|_| (live.env.qpos(), live.env.qvel()));
         match live.env.step(&action) {
             Ok(step) => {
                 live.ret += step.reward;
                 live.len += 1;
                 live.hist.target -= step.reward;
-                if let Some(rec) = record {
+                if let (Some(rec), Some((qpos, qvel))) = (record, state) {
                     rec.push(StepRecord {
                         episode,
                         t,
                         time: t as f64 * live.env.dt(),
-                        qpos: live.env.qpos(),
-                        qvel: live.env.qvel(),
+                        qpos,
+                        qvel,
                         obs: live.obs.clone(),
                         action: action.clone(),
                         reward: step.reward,
@@ -551,6 +553,58 @@ impl Policy {
             timesteps: Tensor::from_data(TensorData::new(timesteps, [1, k]), dev),
             real: Tensor::from_data(TensorData::new(real, [1, k]), dev),
             dropout: None,
+        }
+    }
+}
+
+/// What `pdt eval --json` prints (and each fine-tuning epoch records).
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalSummary {
+    pub env: String,
+    pub mode: String,
+    pub episodes: Vec<EpisodeResult>,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub length_mean: f64,
+    pub d4rl_normalized_mean: f64,
+    /// Return / the best trajectory return of the dataset; null when the checkpoint does not
+    /// know it (reward-free checkpoints).
+    pub dataset_normalized_mean: Option<f64>,
+    pub failures: usize,
+    pub env_steps: usize,
+    pub env_steps_per_s: f64,
+}
+
+impl Evaluation {
+    pub fn summary(
+        &self,
+        env: pdt_data::EnvId,
+        best_return: Option<f64>,
+        mode: Mode,
+    ) -> EvalSummary {
+        let n = self.episodes.len().max(1) as f64;
+        let mean = self.episodes.iter().map(|e| e.ret).sum::<f64>() / n;
+        let var = self
+            .episodes
+            .iter()
+            .map(|e| (e.ret - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        EvalSummary {
+            env: self.env.clone(),
+            mode: match mode {
+                Mode::Pdt { samples } => format!("pdt (max of {samples} RTG samples)"),
+                Mode::Dt { target } => format!("dt (target return {target})"),
+            },
+            episodes: self.episodes.clone(),
+            return_mean: mean,
+            return_std: var.sqrt(),
+            length_mean: self.episodes.iter().map(|e| e.length as f64).sum::<f64>() / n,
+            d4rl_normalized_mean: env.reference().normalize(mean),
+            dataset_normalized_mean: best_return.filter(|b| *b > 0.0).map(|b| mean / b),
+            failures: self.episodes.iter().filter(|e| e.failure.is_some()).count(),
+            env_steps: self.env_steps,
+            env_steps_per_s: self.env_steps as f64 / self.seconds.max(1e-9),
         }
     }
 }

@@ -24,6 +24,9 @@ pub enum TrainError {
     #[error("{}: {detail}", path.display())]
     Mismatch { path: PathBuf, detail: String },
 
+    #[error("epoch {epoch}: {detail}")]
+    Epoch { epoch: u64, detail: String },
+
     #[error("training diverged at step {step}: the loss is {loss}")]
     Diverged { step: u64, loss: f32 },
 }

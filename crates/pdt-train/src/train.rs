@@ -39,6 +39,17 @@ pub struct StepMetrics {
 pub trait Observer {
     fn start(&self, _done: u64, _total: u64) {}
     fn step(&self, _m: &StepMetrics) {}
+    /// At the end of each epoch ([`RunOptions::epoch_steps`]; the paper's fine-tuning protocol)
+    /// with the weights so far. What it returns (say, evaluation scores) is written to
+    /// `metrics.jsonl` as `{"epoch", "step", "eval"}` and kept in [`Summary::epochs`]; an error
+    /// stops the run.
+    fn epoch(
+        &self,
+        _epoch: u64,
+        _snapshot: &Checkpoint,
+    ) -> std::result::Result<Option<serde_json::Value>, String> {
+        Ok(None)
+    }
 }
 
 impl Observer for () {}
@@ -54,6 +65,8 @@ pub struct RunOptions {
     pub resume: bool,
     /// Replace an existing `out` (without `resume`).
     pub force: bool,
+    /// Call [`Observer::epoch`] every this many steps.
+    pub epoch_steps: Option<u64>,
 }
 
 impl RunOptions {
@@ -66,6 +79,7 @@ impl RunOptions {
             run_dir,
             resume: false,
             force: false,
+            epoch_steps: None,
         }
     }
 }
@@ -86,6 +100,9 @@ pub struct Summary {
     pub n_params: usize,
     pub weights_sha256: String,
     pub wall_time: f64,
+    /// What [`Observer::epoch`] returned at each epoch of this invocation.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub epochs: Vec<serde_json::Value>,
 }
 
 /// Reward-free runs: PDT pre-training and the BC baseline. They read `RewardFreeDataset`
@@ -345,6 +362,7 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     };
     s.observer.start(step0, t.steps);
     let mut durations = Vec::new();
+    let mut epochs = Vec::new();
     let mut last = (f32::NAN, None);
     let mut window = (Instant::now(), 0u64);
     let save = |model: &Pdt,
@@ -420,6 +438,23 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         if done % t.save_every == 0 && done != t.steps {
             save(&model, &optim, done, &rng)?;
         }
+        if let Some(every) = opts.epoch_steps.filter(|&e| e > 0 && done % e == 0) {
+            let snapshot = Checkpoint {
+                step: done,
+                weights: weights_bytes(&model)?,
+                ..s.base.clone()
+            };
+            let epoch = done / every;
+            match s.observer.epoch(epoch, &snapshot) {
+                Ok(Some(v)) => {
+                    let line = serde_json::json!({"epoch": epoch, "step": done, "eval": v});
+                    writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
+                    epochs.push(v);
+                }
+                Ok(None) => {}
+                Err(detail) => return Err(TrainError::Epoch { epoch, detail }),
+            }
+        }
     }
     let weights_sha256 = save(&model, &optim, t.steps.max(step0), &rng)?;
 
@@ -439,6 +474,7 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         n_params: model.num_params(),
         weights_sha256,
         wall_time: started.elapsed().as_secs_f64(),
+        epochs,
     })
 }
 
