@@ -108,7 +108,9 @@ pub fn evaluate(
         max_steps: flags.max_steps,
         record,
     };
-    let ev = policy.evaluate(&opts, path)?;
+    let bar = crate::progress::EvalBar::new(episodes);
+    let ev = policy.evaluate_with(&opts, path, &|t, live| bar.update(t, live))?;
+    drop(bar);
     Ok((ev.summary(env.id, policy.best_return, mode), ev))
 }
 
@@ -119,14 +121,6 @@ pub fn eval(args: EvalArgs) -> Result<()> {
     size_pool(args.threads)?;
     let ckpt = Checkpoint::read(&args.checkpoint)?;
     let policy = Policy::from_checkpoint(&ckpt, &args.checkpoint)?;
-    if !args.json {
-        eprintln!(
-            "evaluating {} ({} checkpoint) for {} episodes...",
-            args.checkpoint.display(),
-            ckpt.kind.name(),
-            args.episodes
-        );
-    }
     let (summary, ev) = evaluate(
         &policy,
         &args.flags,

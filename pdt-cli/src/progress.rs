@@ -106,3 +106,33 @@ impl Drop for TrainBar {
         self.bar.finish_and_clear();
     }
 }
+
+/// Evaluation progress: the step all live episodes are at, and how many are still running.
+pub struct EvalBar {
+    bar: ProgressBar,
+    episodes: usize,
+}
+
+impl EvalBar {
+    pub fn new(episodes: usize) -> Self {
+        let bar = ProgressBar::new_spinner();
+        let style = ProgressStyle::with_template("{spinner} eval {msg} {elapsed_precise}")
+            .unwrap_or_else(|_| ProgressStyle::default_spinner());
+        bar.set_style(style);
+        EvalBar { bar, episodes }
+    }
+
+    pub fn update(&self, t: usize, live: usize) {
+        self.bar.set_message(format!(
+            "step {t}, {live}/{} episodes running",
+            self.episodes
+        ));
+        self.bar.tick();
+    }
+}
+
+impl Drop for EvalBar {
+    fn drop(&mut self) {
+        self.bar.finish_and_clear();
+    }
+}

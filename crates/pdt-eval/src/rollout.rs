@@ -369,6 +369,16 @@ impl Policy {
 
     /// The fast path: all episodes side by side, one batched model call per pass.
     pub fn evaluate(&self, opts: &EvalOptions, path: &Path) -> Result<Evaluation> {
+        self.evaluate_with(opts, path, &|_, _| {})
+    }
+
+    /// [`Policy::evaluate`], calling `progress(step, live_episodes)` before every step.
+    pub fn evaluate_with(
+        &self,
+        opts: &EvalOptions,
+        path: &Path,
+        progress: &dyn Fn(usize, usize),
+    ) -> Result<Evaluation> {
         let started = Instant::now();
         let mut live: Vec<Live> = (0..opts.episodes)
             .map(|i| self.start(opts, i))
@@ -386,6 +396,7 @@ impl Policy {
             if idx.is_empty() {
                 break;
             }
+            progress(live[idx[0]].len, idx.len());
             let hist: Vec<&History> = idx.iter().map(|&i| &live[i].hist).collect();
             let inputs = self.inputs(&hist);
             let (logits, cache) = self.model.rtg_pass(inputs, self.rtg_mode); // (B, bins)
