@@ -40,9 +40,9 @@ test: setup
     cargo test --workspace
     {{python}} -m pytest tests/py -q
 
-# Benchmarks against the Python reference (`just bench convert`, `just bench train`); not tests.
+# Benchmarks against the Python references (`just bench convert`, `train`, `eval`); not tests.
 bench what="convert": setup
-    if [ "{{what}}" = train ]; then bench/setup_bench.sh; fi
+    if [ "{{what}}" != convert ]; then bench/setup_bench.sh; fi
     cargo build --release -p pdt-cli
     {{python}} bench/{{what}}_bench.py --pdt {{root}}/target/release/pdt
 

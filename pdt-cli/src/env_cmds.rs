@@ -20,6 +20,22 @@ pub enum EnvCommand {
     /// "actions": [[..], ..]}]}. Output JSON: per episode "obs0", "obs", "rewards",
     /// "terminated", "truncated", and "error" if the env refused a step.
     Replay(ReplayArgs),
+    /// Time raw stepping with uniform random actions on one thread (resetting at episode ends).
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// The environment (hopper, HalfCheetah-v5, maze2d-umaze, ...).
+    pub env: String,
+    /// Steps to time.
+    #[arg(long, default_value_t = 100_000)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -63,6 +79,7 @@ pub fn run(cmd: EnvCommand) -> Result<()> {
     match cmd {
         EnvCommand::List(args) => list(args),
         EnvCommand::Replay(args) => replay(args),
+        EnvCommand::Bench(args) => bench(args),
     }
 }
 
@@ -149,4 +166,41 @@ fn replay(args: ReplayArgs) -> Result<()> {
         "env": env.name(),
         "episodes": episodes,
     }))?)
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    use rand::{RngExt, SeedableRng};
+    let mut env = pdt_eval::make(&args.env)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
+    let n = env.act_dim();
+    env.reset(Some(args.seed));
+    let mut episodes = 1;
+    let started = std::time::Instant::now();
+    for _ in 0..args.steps {
+        let a: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let s = env.step(&a)?;
+        if s.terminated || s.truncated {
+            env.reset(None);
+            episodes += 1;
+        }
+    }
+    let secs = started.elapsed().as_secs_f64();
+    let v = serde_json::json!({
+        "env": env.name(),
+        "steps": args.steps,
+        "episodes": episodes,
+        "seconds": secs,
+        "steps_per_s": args.steps as f64 / secs.max(1e-9),
+    });
+    if args.json {
+        return out(&v.to_string());
+    }
+    out(&format!(
+        "{}: {} steps ({} episodes) in {:.2} s: {:.0} steps/s",
+        v["env"].as_str().unwrap_or_default(),
+        args.steps,
+        episodes,
+        secs,
+        args.steps as f64 / secs.max(1e-9)
+    ))
 }

@@ -163,6 +163,27 @@ impl Policy {
         }
     }
 
+    /// Both passes for one group of histories: `R_t` (raw units) and the actions, flattened.
+    fn act_batch(&self, group: &mut [&mut History], mode: Mode) -> (Vec<f64>, Vec<f32>) {
+        let refs: Vec<&History> = group.iter().map(|h| &**h).collect();
+        let (logits, cache) = self.model.rtg_pass(self.inputs(&refs), self.rtg_mode); // (B, bins)
+        let logits = matches!(mode, Mode::Pdt { .. })
+            .then(|| logits.into_data().try_to_vec::<f32>().unwrap_or_default());
+        let r_t = self.choose_rtg(logits, group, mode);
+        let scaled: Vec<f32> = r_t
+            .iter()
+            .map(|r| (r / f64::from(self.rtg_scale)) as f32)
+            .collect();
+        let rtg = Tensor::<2>::from_data(TensorData::new(scaled, [group.len(), 1]), &self.device);
+        let actions = self
+            .model
+            .action_pass(&cache, rtg) // (B, act_dim)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap_or_default();
+        (r_t, actions)
+    }
+
     /// `R_t` (raw return units) for each history, from its RTG logits or its DT target.
     fn choose_rtg(
         &self,
@@ -397,29 +418,25 @@ impl Policy {
                 break;
             }
             progress(live[idx[0]].len, idx.len());
-            let hist: Vec<&History> = idx.iter().map(|&i| &live[i].hist).collect();
-            let inputs = self.inputs(&hist);
-            let (logits, cache) = self.model.rtg_pass(inputs, self.rtg_mode); // (B, bins)
-            let logits = matches!(opts.mode, Mode::Pdt { .. })
-                .then(|| logits.into_data().try_to_vec::<f32>().unwrap_or_default());
-            let mut hist: Vec<&mut History> = Vec::with_capacity(idx.len());
-            for (i, l) in live.iter_mut().enumerate() {
-                if idx.contains(&i) {
-                    hist.push(&mut l.hist);
-                }
-            }
-            let r_t = self.choose_rtg(logits, &mut hist, opts.mode);
-            let scaled: Vec<f32> = r_t
-                .iter()
-                .map(|r| (r / f64::from(self.rtg_scale)) as f32)
+            // One model call per thread, each over a contiguous group of the live episodes:
+            // small tensors scale badly across threads inside one op, whole passes scale well.
+            // The grouping depends only on the thread count, so results do too.
+            let groups = rayon::current_num_threads().clamp(1, idx.len());
+            let chunk = idx.len().div_ceil(groups);
+            let mut hist: Vec<&mut History> = live
+                .iter_mut()
+                .filter(|l| !l.done)
+                .map(|l| &mut l.hist)
                 .collect();
-            let rtg = Tensor::<2>::from_data(TensorData::new(scaled, [idx.len(), 1]), &self.device);
-            let actions: Vec<f32> = self
-                .model
-                .action_pass(&cache, rtg) // (B, act_dim)
-                .into_data()
-                .try_to_vec()
-                .unwrap_or_default();
+            let per_group: Vec<(Vec<f64>, Vec<f32>)> = hist
+                .par_chunks_mut(chunk)
+                .map(|group| self.act_batch(group, opts.mode))
+                .collect();
+            let (mut r_t, mut actions) = (Vec::new(), Vec::new());
+            for (r, a) in per_group {
+                r_t.extend(r);
+                actions.extend(a);
+            }
             let a = self.act_dim;
             let mut batch: Vec<(usize, &mut Live)> = live
                 .iter_mut()

@@ -219,17 +219,29 @@ impl Block {
 
     /// [`Block::forward`] at evaluation over new tokens whose earlier keys and values are
     /// `past` (none in the first pass); returns the output and this call's full keys/values.
+    /// With `last_only`, only the last token's output is computed (every token's keys and
+    /// values still are): the last layer of the RTG pass needs nothing else.
     ///
     /// # Shapes
     /// - `x`: `[B, Tn, d]`; `past`: two `[B, nh, Tp, hs]`; `blocked`: `[B, nh, Tn, Tp + Tn]`;
-    /// - -> `[B, Tn, d]` and two `[B, nh, Tp + Tn, hs]`.
+    /// - -> `[B, Tn, d]` (`[B, 1, d]` with `last_only`) and two `[B, nh, Tp + Tn, hs]`.
     fn forward_cached(
         &self,
         x: Tensor<3>,
         past: Option<&(Tensor<4>, Tensor<4>)>,
         blocked: Tensor<4, Bool>,
+        last_only: bool,
     ) -> (Tensor<3>, (Tensor<4>, Tensor<4>)) {
         let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone())); // (B, nh, Tn, hs) each
+        let [_, _, tn, _] = q.dims();
+        let (x, q, blocked) = match last_only {
+            true => (
+                x.slice(s![.., tn - 1..tn, ..]),           // (B, 1, d)
+                q.slice(s![.., .., tn - 1..tn, ..]),       // (B, nh, 1, hs)
+                blocked.slice(s![.., .., tn - 1..tn, ..]), // (B, nh, 1, Tp + Tn)
+            ),
+            false => (x, q, blocked),
+        };
         let (k, v) = match past {
             Some((pk, pv)) => (
                 Tensor::cat(vec![pk.clone(), k], 2), // (B, nh, Tp + Tn, hs)
@@ -473,14 +485,17 @@ impl Pdt {
         let blocked = attention_mask(inputs.real, mode, self.n_head()); // (B, nh, 3K, 3K)
         let prefix_blocked = blocked.clone().slice(s![.., .., 0..t, 0..t]); // (B, nh, T, T)
         let mut layers = Vec::with_capacity(self.blocks.len());
-        for block in &self.blocks {
-            let (y, kv) = block.forward_cached(x, None, prefix_blocked.clone()); // (B, T, d)
+        let n = self.blocks.len();
+        for (l, block) in self.blocks.iter().enumerate() {
+            // (B, T, d); the last layer only at s_t: (B, 1, d)
+            let (y, kv) = block.forward_cached(x, None, prefix_blocked.clone(), l + 1 == n);
             x = y;
             layers.push(kv);
         }
+        let [_, tx, _] = x.dims();
         let at_s = self
             .ln_f
-            .forward(x.slice(s![.., t - 1..t, ..]))
+            .forward(x.slice(s![.., tx - 1..tx, ..]))
             .reshape([b, d]); // (B, d)
         let cache = KvCache {
             layers,
@@ -503,7 +518,9 @@ impl Pdt {
         let r = self.embed_rtg.forward(rtg.reshape([b, 1, 1])) + cache.time.clone(); // (B, 1, d)
         let mut x = self.embed_ln.forward(r); // (B, 1, d)
         for (block, past) in self.blocks.iter().zip(&cache.layers) {
-            x = block.forward_cached(x, Some(past), cache.blocked.clone()).0; // (B, 1, d)
+            x = block
+                .forward_cached(x, Some(past), cache.blocked.clone(), false)
+                .0; // (B, 1, d)
         }
         let at_r = self.ln_f.forward(x).reshape([b, d]); // (B, d)
         self.predict_action.forward(at_r).tanh() // (B, act_dim)

@@ -1,0 +1,150 @@
+#!/usr/bin/env python3
+"""Benchmark `pdt eval` against the Python evaluation loop of the public DT repositories
+(bench/torch_eval.py), and raw MuJoCo stepping against gymnasium (`just bench eval`).
+
+    python bench/eval_bench.py [--pdt target/release/pdt] [--episodes 10] [--threads 2]
+                               [--repeats 1] [--env-steps 20000] [--json]
+
+1. Writes (once, under target/bench/) a HalfCheetah-shaped D4RL HDF5 file (obs 17, act 6,
+   random values), converts it, and trains a default-size model for 2 steps with
+   `pdt train dt` (the weights' values do not change the cost of a rollout; HalfCheetah never
+   terminates, so every episode is 1000 steps).
+2. Policy + env, same machine, same thread count, interleaved:
+     pdt eval --checkpoint C --episodes 10 --mode pdt --threads N --json   (env_steps_per_s)
+     python bench/torch_eval.py --checkpoint C --episodes 10 --threads N   (same weights)
+3. Raw stepping, one thread, uniform random actions: `pdt env bench ENV --steps S` against a
+   gymnasium loop of the same length, for HalfCheetah, Hopper and Walker2d (v4).
+Prints markdown tables with the ratios; --json puts the numbers on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CACHE = ROOT / "target" / "bench"
+
+
+def log(*a):
+    print(*a, file=sys.stderr, flush=True)
+
+
+def run_json(cmd, env=None) -> dict:
+    p = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        sys.exit(f"error: {' '.join(map(str, cmd))} failed:\n{p.stderr}")
+    return json.loads(p.stdout)
+
+
+def checkpoint(pdt: Path) -> Path:
+    import h5py
+
+    CACHE.mkdir(parents=True, exist_ok=True)
+    ckpt = CACHE / "eval-halfcheetah-dt.mpk"
+    if ckpt.exists():
+        return ckpt
+    src = CACHE / "halfcheetah-medium-v2.hdf5"
+    rng = np.random.default_rng(0)
+    n, T = 20, 1000
+    with h5py.File(src, "w") as f:
+        f["observations"] = rng.normal(size=(n * T, 17)).astype(np.float32)
+        f["actions"] = rng.uniform(-1, 1, size=(n * T, 6)).astype(np.float32)
+        f["rewards"] = rng.normal(4.0, 1.0, size=n * T).astype(np.float32)
+        f["terminals"] = np.zeros(n * T, bool)
+        timeouts = np.zeros(n * T, bool)
+        timeouts[T - 1 :: T] = True
+        f["timeouts"] = timeouts
+    data = CACHE / "eval-halfcheetah"
+    run_json([pdt, "convert", src, "-o", data, "--env", "halfcheetah", "--force", "--json"])
+    run_json([pdt, "train", "dt", "--data", data, "--trajectories", "all", "--steps", "2",
+              "--warmup-steps", "1", "--out", ckpt, "--force", "--json"])
+    return ckpt
+
+
+def gym_steps_per_s(env_id: str, steps: int) -> float:
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        if term or trunc:
+            env.reset()
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--pdt", default=str(ROOT / "target" / "release" / "pdt"))
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--threads", default="2", help="comma-separated thread counts")
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--env-steps", type=int, default=20000)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    pdt = Path(args.pdt)
+    ckpt = checkpoint(pdt)
+    threads = [int(t) for t in args.threads.split(",")]
+
+    policy = {t: {"pdt": [], "torch": []} for t in threads}
+    for rep in range(args.repeats):
+        for t in threads:
+            env = dict(os.environ, OMP_NUM_THREADS=str(t), MKL_NUM_THREADS=str(t))
+            sides = ["pdt", "torch"] if rep % 2 == 0 else ["torch", "pdt"]
+            for side in sides:
+                if side == "pdt":
+                    r = run_json([pdt, "eval", "--checkpoint", ckpt, "--episodes", args.episodes,
+                                  "--mode", "pdt", "--threads", t, "--json"], env)
+                else:
+                    r = run_json([sys.executable, ROOT / "bench" / "torch_eval.py", "--checkpoint", ckpt,
+                                  "--episodes", args.episodes, "--threads", t, "--json"], env)
+                    if r["unloaded"] or r["unexpected"]:
+                        sys.exit(f"error: torch model did not take the checkpoint's weights: {r}")
+                policy[t][side].append(r["env_steps_per_s"])
+                log(f"repeat {rep} threads {t} {side}: {r['env_steps_per_s']:.0f} env-steps/s")
+
+    raw = {}
+    for env_id, name in [("HalfCheetah-v4", "halfcheetah"), ("Hopper-v4", "hopper"), ("Walker2d-v4", "walker2d")]:
+        ours = run_json([pdt, "env", "bench", name, "--steps", args.env_steps, "--json"])["steps_per_s"]
+        theirs = gym_steps_per_s(env_id, args.env_steps)
+        raw[env_id] = {"pdt": ours, "gymnasium": theirs, "ratio": ours / theirs}
+
+    med = lambda xs: float(np.median(xs))  # noqa: E731
+    result = {
+        "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "episodes": args.episodes,
+        "policy": {str(t): {"pdt": med(v["pdt"]), "torch": med(v["torch"]),
+                            "ratio": med(v["pdt"]) / med(v["torch"])} for t, v in policy.items()},
+        "raw_env": raw,
+    }
+    table = [f"HalfCheetah-v4, {args.episodes} episodes x 1000 steps, policy + env (env-steps/s, median of {args.repeats})",
+             "", "| threads | pdt eval | Python DT loop | pdt/Python |", "|---|---|---|---|"]
+    for t, v in result["policy"].items():
+        table.append(f"| {t} | {v['pdt']:.0f} | {v['torch']:.0f} | {v['ratio']:.1f}x |")
+    table += ["", f"Raw stepping, 1 thread, random actions, {args.env_steps} steps (steps/s)", "",
+              "| env | pdt | gymnasium | pdt/gymnasium |", "|---|---|---|---|"]
+    for e, v in raw.items():
+        table.append(f"| {e} | {v['pdt']:.0f} | {v['gymnasium']:.0f} | {v['ratio']:.1f}x |")
+    text = "\n".join(table)
+    if args.json:
+        log(text)
+        print(json.dumps(result))
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
