@@ -10,7 +10,12 @@ const K: usize = 5;
 const S: usize = 3;
 const A: usize = 2;
 
+/// The backend RNG is process-global: every test that initialises a model holds this, so
+/// parallel tests never interleave their draws with the seeded one.
+static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn tiny() -> (Pdt, Device) {
+    let _guard = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     let cfg = PdtConfig::new(S, A)
         .with_max_ep_len(50)
@@ -224,7 +229,10 @@ fn action_head_reads_r_t_and_rtg_head_reads_s_t() {
 #[test]
 fn default_config_has_the_decision_transformer_size() {
     let device = Device::flex();
-    let model = PdtConfig::new(11, 3).init(&device);
+    let model = {
+        let _guard = RNG.lock().unwrap_or_else(|e| e.into_inner());
+        PdtConfig::new(11, 3).init(&device)
+    };
     let (d, l) = (128, 3);
     let block =
         2 * (2 * d) + (d * 3 * d + 3 * d) + (d * d + d) + (d * 4 * d + 4 * d) + (4 * d * d + d);
@@ -235,9 +243,7 @@ fn default_config_has_the_decision_transformer_size() {
 
 #[test]
 fn the_same_seed_gives_the_same_weights() {
-    // The backend RNG is process-global: hold a lock so parallel tests don't interleave draws.
-    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _guard = LOCK.lock().unwrap();
+    let _guard = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     let cfg = PdtConfig::new(4, 2)
         .with_embed_dim(8)
