@@ -3,6 +3,7 @@
 //! A thin shell over the crates: it parses flags, draws progress bars on stderr, prints
 //! summaries (or `--json`) on stdout, and turns every error into one line and a non-zero exit.
 
+mod collect_cmds;
 mod data_cmds;
 mod env_cmds;
 mod eval_cmds;
@@ -28,6 +29,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Record a D4RL-style dataset in MuJoCo (ARS behaviour policies; maze2d's waypoint controller).
+    Collect(collect_cmds::CollectArgs),
     /// Convert a D4RL HDF5 file into a pdt dataset directory (MCAP shards + manifest.json).
     Convert(data_cmds::ConvertArgs),
     /// Show what a converted dataset holds.
@@ -70,6 +73,7 @@ fn main() -> ExitCode {
     }));
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Collect(args) => collect_cmds::collect(args),
         Command::Convert(args) => data_cmds::convert(args),
         Command::Inspect(args) => data_cmds::inspect(args),
         Command::Export(args) => data_cmds::export(args),

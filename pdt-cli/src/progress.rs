@@ -72,6 +72,12 @@ impl TrainBar {
 }
 
 impl TrainBar {
+    /// Position and message, for work that is not a training run (ARS steps).
+    pub fn set(&self, pos: u64, msg: &str) {
+        self.bar.set_position(pos);
+        self.bar.set_message(msg.to_string());
+    }
+
     /// A line above the bar (the bar redraws below it).
     pub fn println(&self, line: &str) {
         if self.bar.is_hidden() {

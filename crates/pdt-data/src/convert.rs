@@ -265,6 +265,17 @@ pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progre
 
 /// Writes `bytes` to `path` under a temporary sibling name, renamed into place when complete
 /// (what every pdt output does; used for checkpoints too).
+/// Writes a D4RL HDF5 file under a temporary name, renamed into place when complete.
+pub fn write_d4rl_atomic(
+    path: &Path,
+    data: &crate::D4rlFile,
+    opts: crate::WriteOptions,
+) -> Result<()> {
+    let staging = Staging::new(path)?;
+    crate::write_d4rl(&staging.tmp, data, opts)?;
+    staging.commit()
+}
+
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let staging = Staging::new(path)?;
     std::fs::write(&staging.tmp, bytes).map_err(|e| DataError::io(&staging.tmp, e))?;

@@ -28,7 +28,9 @@ mod shard;
 pub mod synthetic;
 mod values;
 
-pub use convert::{ConvertOptions, ConvertReport, ExportOptions, convert, export, write_atomic};
+pub use convert::{
+    ConvertOptions, ConvertReport, ExportOptions, convert, export, write_atomic, write_d4rl_atomic,
+};
 pub use d4rl::{D4rlFile, SourceFile, Steps, WriteOptions, hex, read_d4rl, write_d4rl};
 pub use dataset::{
     Dataset, LabelledSubset, RewardFreeDataset, RewardFreeInfo, StateActions, Subset, Trajectory,

@@ -11,6 +11,8 @@
 //! physics goes through mujoco-rs's safe wrappers. The MuJoCo library and gymnasium's robot XMLs
 //! come from the Python wheels `just setup` installs; nothing is downloaded.
 
+pub mod ars;
+pub mod collect;
 pub mod env;
 pub mod error;
 pub mod maze;

@@ -146,6 +146,17 @@ impl Maze {
         self.goal
     }
 
+    /// Moves the goal (D4RL's `set_target`; dataset collection draws new goals).
+    pub fn set_goal(&mut self, goal: [f64; 2]) {
+        self.goal = goal;
+    }
+
+    /// Starts a new time limit without touching the physics (a goal change in a stream).
+    pub fn restart_clock(&mut self) {
+        self.sim.elapsed = 0;
+        self.sim.done = false;
+    }
+
     fn obs(&self) -> Vec<f64> {
         self.sim
             .data

@@ -1,0 +1,370 @@
+//! `pdt collect`: D4RL-style datasets regenerated in real MuJoCo (SPEC.md §6), written in the
+//! D4RL HDF5 layout so `pdt convert` takes them exactly like downloaded files.
+//!
+//! - Locomotion: behaviour policies from [`crate::ars`]. `random` = uniform actions; `medium` =
+//!   the ARS policy nearest a third of the expert's evaluated return; `expert` = the best
+//!   evaluated policy; `medium-replay` = every training rollout up to the medium policy;
+//!   `medium-expert` = medium and expert episodes, half each. Medium and expert episodes add
+//!   Gaussian action noise (default 0.1), as D4RL's stochastic SAC policies vary their actions.
+//! - maze2d: D4RL's waypoint controller (PD law `10 (waypoint - pos) - vel`, clipped to
+//!   [-1, 1], waypoints by breadth-first search over the maze's cells), one long stream, a new
+//!   goal drawn when the current one is reached or after the env's episode length.
+//!   Two D4RL quirks are kept on purpose: `timeouts` marks goal changes (not episode ends), and
+//!   the reward is computed from the *current* state (1 within 0.5 of the goal). One is not:
+//!   D4RL's script does not advance its recorded state after a goal change, so its next
+//!   transition starts from a stale state; pdt always records the true state, so every
+//!   transition replays.
+
+use std::collections::{BTreeMap, VecDeque};
+
+use pdt_data::{D4rlFile, InfoColumn, MetaArray, MetaNode, Steps, Values};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::ars::{ArsRun, LinearPolicy, Transition, rollout};
+use crate::env::{EnvName, Environment, make_env};
+use crate::error::{EvalError, Result};
+use crate::maze::{Maze, MazeLayout};
+
+/// D4RL's dataset qualities.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Quality {
+    Random,
+    Medium,
+    MediumReplay,
+    Expert,
+    MediumExpert,
+}
+
+impl Quality {
+    pub fn name(self) -> &'static str {
+        match self {
+            Quality::Random => "random",
+            Quality::Medium => "medium",
+            Quality::MediumReplay => "medium-replay",
+            Quality::Expert => "expert",
+            Quality::MediumExpert => "medium-expert",
+        }
+    }
+}
+
+/// Episodes of a behaviour policy, as transitions.
+pub fn policy_episodes(
+    env: EnvName,
+    policy: &LinearPolicy,
+    episodes: usize,
+    seed: u64,
+    action_noise: f64,
+) -> Result<Vec<Vec<Transition>>> {
+    use rayon::prelude::*;
+    (0..episodes)
+        .into_par_iter()
+        .map(|i| {
+            let mut e = make_env(env)?;
+            let s = seed.wrapping_mul(1_000_003).wrapping_add(i as u64);
+            let noise = (action_noise > 0.0).then_some((action_noise, s ^ 0xACE));
+            Ok(rollout(e.as_mut(), policy, None, s, 0.0, true, noise).transitions)
+        })
+        .collect()
+}
+
+/// Uniform random actions in [-1, 1].
+pub fn random_episodes(env: EnvName, episodes: usize, seed: u64) -> Result<Vec<Vec<Transition>>> {
+    let mut e = make_env(env)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::new();
+    for i in 0..episodes {
+        let mut obs = e.reset(Some(seed.wrapping_add(i as u64)));
+        let mut ep = Vec::new();
+        loop {
+            let action: Vec<f32> = (0..e.act_dim())
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let (qpos, qvel) = (e.qpos(), e.qvel());
+            let Ok(step) = e.step(&action) else { break };
+            let done = step.terminated || step.truncated;
+            ep.push(Transition {
+                obs: obs.clone(),
+                qpos,
+                qvel,
+                action,
+                reward: step.reward,
+                next_obs: step.obs.clone(),
+                terminated: step.terminated,
+                truncated: step.truncated,
+            });
+            obs = step.obs;
+            if done {
+                break;
+            }
+        }
+        out.push(ep);
+    }
+    Ok(out)
+}
+
+/// The cells of a maze a point at `pos` (qpos coordinates) is in: walls of cell (i, j) span
+/// qpos (i - 0.7 .. i + 0.3) because of D4RL's 0.2 body offset.
+fn cell_of(pos: [f64; 2]) -> (usize, usize) {
+    let c = |x: f64| (x + 0.2).round().max(0.0) as usize;
+    (c(pos[0]), c(pos[1]))
+}
+
+/// Breadth-first shortest path over free cells, from `from` to `to` (both included).
+fn plan(layout: MazeLayout, from: (usize, usize), to: (usize, usize)) -> Vec<(usize, usize)> {
+    let rows = layout.rows();
+    let free = |(i, j): (usize, usize)| {
+        rows.get(i)
+            .and_then(|r| r.as_bytes().get(j))
+            .is_some_and(|&c| c != b'#')
+    };
+    let mut prev: BTreeMap<(usize, usize), (usize, usize)> = BTreeMap::new();
+    let mut queue = VecDeque::from([from]);
+    prev.insert(from, from);
+    while let Some(c) = queue.pop_front() {
+        if c == to {
+            break;
+        }
+        let (i, j) = c;
+        for n in [
+            (i + 1, j),
+            (i.wrapping_sub(1), j),
+            (i, j + 1),
+            (i, j.wrapping_sub(1)),
+        ] {
+            if free(n) && !prev.contains_key(&n) {
+                prev.insert(n, c);
+                queue.push_back(n);
+            }
+        }
+    }
+    let mut path = vec![to];
+    let mut c = to;
+    while c != from {
+        match prev.get(&c) {
+            Some(&p) => {
+                path.push(p);
+                c = p;
+            }
+            None => return vec![to],
+        }
+    }
+    path.reverse();
+    path
+}
+
+/// maze2d's waypoint controller over a stream of `steps` transitions.
+pub fn maze_stream(
+    layout: MazeLayout,
+    steps: usize,
+    seed: u64,
+) -> Result<(Vec<Transition>, Vec<[f64; 2]>)> {
+    let mut env = Maze::new(layout)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6A7E);
+    let mut starts = layout.cells(b'O');
+    starts.extend(layout.cells(b'G'));
+    let new_goal = |rng: &mut ChaCha8Rng| {
+        let (i, j) = starts[rng.random_range(0..starts.len())];
+        [
+            i as f64 + rng.random_range(-0.1..0.1),
+            j as f64 + rng.random_range(-0.1..0.1),
+        ]
+    };
+    let max_steps = layout.max_episode_steps();
+    let mut goal = new_goal(&mut rng);
+    env.set_goal(goal);
+    let mut obs = env.reset(Some(seed));
+    let mut waypoints = Vec::new();
+    let mut ts = 0;
+    let (mut out, mut goals) = (Vec::with_capacity(steps), Vec::with_capacity(steps));
+    while out.len() < steps {
+        let pos = [obs[0], obs[1]];
+        let vel = [obs[2], obs[3]];
+        if ts == 0 {
+            waypoints = plan(layout, cell_of(pos), cell_of(goal))
+                .into_iter()
+                .skip(1)
+                .map(|(i, j)| [i as f64, j as f64])
+                .collect::<Vec<_>>();
+            waypoints.pop();
+            waypoints.push(goal);
+        }
+        while waypoints.len() > 1 && dist(pos, waypoints[0]) < 0.3 {
+            waypoints.remove(0);
+        }
+        let target = waypoints.first().copied().unwrap_or(goal);
+        let action: Vec<f32> = (0..2)
+            .map(|d| (10.0 * (target[d] - pos[d]) - vel[d]).clamp(-1.0, 1.0) as f32)
+            .collect();
+        let reached = dist(pos, goal) < 0.1;
+        ts += 1;
+        let change = reached || ts >= max_steps;
+        let (qpos, qvel) = (env.qpos(), env.qvel());
+        let step = env.step(&action)?;
+        // D4RL's reward: from the current state, not the next one.
+        let reward = if dist(pos, goal) <= 0.5 { 1.0 } else { 0.0 };
+        out.push(Transition {
+            obs: obs.clone(),
+            qpos,
+            qvel,
+            action,
+            reward,
+            next_obs: step.obs.clone(),
+            terminated: false,
+            truncated: change,
+        });
+        goals.push(goal);
+        obs = step.obs;
+        if change {
+            goal = new_goal(&mut rng);
+            env.set_goal(goal);
+            env.restart_clock();
+            ts = 0;
+        }
+    }
+    Ok((out, goals))
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+fn scalar(v: Values) -> MetaNode {
+    MetaNode::Array(MetaArray {
+        shape: Vec::new(),
+        values: v,
+    })
+}
+
+/// A policy's parameters as a `metadata/policy` group.
+pub fn policy_metadata(p: &LinearPolicy, eval_return: f64) -> MetaNode {
+    let arr = |shape: Vec<u64>, v: &[f64]| {
+        MetaNode::Array(MetaArray {
+            shape,
+            values: Values::F64(v.to_vec()),
+        })
+    };
+    MetaNode::Group(BTreeMap::from([
+        (
+            "weights".to_string(),
+            arr(vec![p.act_dim as u64, p.obs_dim as u64], &p.weights),
+        ),
+        (
+            "obs_mean".to_string(),
+            arr(vec![p.obs_dim as u64], &p.obs_mean),
+        ),
+        (
+            "obs_std".to_string(),
+            arr(vec![p.obs_dim as u64], &p.obs_std),
+        ),
+        (
+            "eval_return".to_string(),
+            scalar(Values::F64(vec![eval_return])),
+        ),
+    ]))
+}
+
+/// Transitions -> the D4RL layout: observations, actions, rewards, terminals, timeouts,
+/// next_observations, infos/qpos, infos/qvel (float64, so replays are exact), optional
+/// infos/goal, and the metadata tree.
+pub fn to_d4rl(
+    episodes: &[Vec<Transition>],
+    goals: Option<&[[f64; 2]]>,
+    metadata: BTreeMap<String, MetaNode>,
+) -> Result<D4rlFile> {
+    let all: Vec<&Transition> = episodes.iter().flatten().collect();
+    let Some(first) = all.first() else {
+        return Err(EvalError::Unsupported {
+            env: "collect".into(),
+            what: "no transitions were collected".into(),
+        });
+    };
+    let (obs_dim, act_dim) = (first.obs.len(), first.action.len());
+    let (nq, nv) = (first.qpos.len(), first.qvel.len());
+    let mut steps = Steps {
+        obs_dim,
+        act_dim,
+        observations: Vec::with_capacity(all.len() * obs_dim),
+        actions: Vec::with_capacity(all.len() * act_dim),
+        terminals: Vec::with_capacity(all.len()),
+        timeouts: Vec::with_capacity(all.len()),
+        next_observations: Some(Vec::with_capacity(all.len() * obs_dim)),
+        infos: Vec::new(),
+    };
+    let mut rewards = Vec::with_capacity(all.len());
+    let (mut qpos, mut qvel) = (Vec::new(), Vec::new());
+    for t in &all {
+        steps.observations.extend(t.obs.iter().map(|&x| x as f32));
+        steps.actions.extend_from_slice(&t.action);
+        steps.terminals.push(t.terminated);
+        steps.timeouts.push(t.truncated);
+        if let Some(n) = steps.next_observations.as_mut() {
+            n.extend(t.next_obs.iter().map(|&x| x as f32));
+        }
+        rewards.push(t.reward as f32);
+        qpos.extend_from_slice(&t.qpos);
+        qvel.extend_from_slice(&t.qvel);
+    }
+    steps.infos.push(InfoColumn {
+        name: "qpos".into(),
+        step_shape: vec![nq as u32],
+        values: Values::F64(qpos),
+    });
+    steps.infos.push(InfoColumn {
+        name: "qvel".into(),
+        step_shape: vec![nv as u32],
+        values: Values::F64(qvel),
+    });
+    if let Some(goals) = goals {
+        steps.infos.push(InfoColumn {
+            name: "goal".into(),
+            step_shape: vec![2],
+            values: Values::F64(goals.iter().flatten().copied().collect()),
+        });
+    }
+    Ok(D4rlFile {
+        steps,
+        rewards,
+        metadata,
+        ignored_keys: Vec::new(),
+    })
+}
+
+/// The metadata every collected file carries.
+pub fn base_metadata(
+    env: &str,
+    quality: &str,
+    algorithm: &str,
+    seed: u64,
+) -> BTreeMap<String, MetaNode> {
+    BTreeMap::from([
+        (
+            "algorithm".to_string(),
+            scalar(Values::Str(vec![algorithm.to_string()])),
+        ),
+        (
+            "env".to_string(),
+            scalar(Values::Str(vec![env.to_string()])),
+        ),
+        (
+            "quality".to_string(),
+            scalar(Values::Str(vec![quality.to_string()])),
+        ),
+        ("seed".to_string(), scalar(Values::I64(vec![seed as i64]))),
+        (
+            "generator".to_string(),
+            scalar(Values::Str(vec![format!(
+                "pdt {}",
+                env!("CARGO_PKG_VERSION")
+            )])),
+        ),
+    ])
+}
+
+/// The snapshot a quality uses.
+pub fn pick(run: &ArsRun, quality: Quality) -> &crate::ars::Snapshot {
+    match quality {
+        Quality::Expert => run.expert(),
+        _ => run.medium(),
+    }
+}
