@@ -19,20 +19,20 @@ default:
 setup:
     @scripts/setup.sh
 
-# Run the main job on a small dataset: convert, pre-train reward-free, fine-tune on 10 labelled
-# trajectories, train the Decision Transformer baseline on the same 10, and show the results.
+# Run the main job on the shipped hopper pool (datasets/): export it to D4RL HDF5 and convert it
+# back, pre-train reward-free, fine-tune on 10 labelled trajectories, train the Decision
+# Transformer on the same 10, evaluate both in MuJoCo, and print the comparison.
 demo: setup
     cargo build --quiet -p pdt-cli
-    {{python}} scripts/demo_hdf5.py out/demo/hopper-medium-v2.hdf5
-    {{pdt}} convert out/demo/hopper-medium-v2.hdf5 -o out/demo/hopper-medium --force
-    {{pdt}} inspect out/demo/hopper-medium --verify
-    {{pdt}} export out/demo/hopper-medium -o out/demo/exported.hdf5 --force
-    {{pdt}} convert out/demo/exported.hdf5 -o out/demo/round-trip --env hopper --force --json \
-        | {{python}} -c 'import json,sys; a=json.load(open("out/demo/hopper-medium/manifest.json")); b=json.load(sys.stdin); print("round trip lossless:", a["content_sha256"] == b["content_sha256"])'
-    {{pdt}} pretrain --data out/demo/hopper-medium --steps 300 --config configs/demo.toml --out out/demo/pre.mpk --force
-    {{pdt}} finetune --checkpoint out/demo/pre.mpk --data out/demo/hopper-medium --trajectories 10 --steps 300 --config configs/demo.toml --out out/demo/ft.mpk --force
-    {{pdt}} train dt --data out/demo/hopper-medium --trajectories 10 --steps 300 --config configs/demo.toml --out out/demo/dt.mpk --force
-    {{pdt}} checkpoint out/demo/ft.mpk
+    mkdir -p out/demo
+    {{pdt}} export datasets/hopper-medium-replay -o out/demo/hopper-medium-replay-v2.hdf5 --force
+    {{pdt}} convert out/demo/hopper-medium-replay-v2.hdf5 -o out/demo/hopper-mr --force
+    {{pdt}} pretrain --data out/demo/hopper-mr --steps 1500 --config configs/demo.toml --out out/demo/pre.mpk --force
+    {{pdt}} finetune --checkpoint out/demo/pre.mpk --data out/demo/hopper-mr --trajectories 10 --steps 800 --config configs/demo.toml --out out/demo/ft.mpk --force
+    {{pdt}} train dt --data out/demo/hopper-mr --trajectories 10 --steps 800 --config configs/demo.toml --out out/demo/dt.mpk --force
+    {{pdt}} eval --checkpoint out/demo/ft.mpk --episodes 10 --json > out/demo/eval-pdt.json
+    {{pdt}} eval --checkpoint out/demo/dt.mpk --episodes 10 --target-return 3600 --json > out/demo/eval-dt.json
+    {{python}} scripts/demo_table.py "PDT (pre-train + 10 traj.)=out/demo/eval-pdt.json" "DT (10 traj.)=out/demo/eval-dt.json"
 
 # Every test: Rust unit and integration tests, then the Python end-to-end tests.
 test: setup

@@ -63,8 +63,9 @@ impl Policy {
             Kind::Pretrain | Kind::Bc => RtgMode::Masked,
             Kind::Finetune | Kind::Dt => RtgMode::Visible,
         };
-        // A fine-tuned model without RTG head training still uses RTG inputs (the DT ablation).
-        let bins = if ckpt.config.finetune.rtg_head {
+        // Only PDT fine-tuning trains the RTG head; the DT baseline and the `--no-rtg-head`
+        // ablation use RTG inputs with a fixed target instead.
+        let bins = if ckpt.kind == Kind::Finetune && ckpt.config.finetune.rtg_head {
             ckpt.rtg_bins()
         } else {
             None
