@@ -5,7 +5,8 @@
 //!   [`maze`]: D4RL's maze2d, behind one gymnasium-shaped [`Environment`] trait;
 //! - [`rollout`]: PDT (RTG sampled from the RTG head, paper Eq. 3) and DT (fixed target) rollouts,
 //!   all episodes side by side with one batched model call per step and cached keys/values;
-//! - [`record`]: every step of a rollout as MCAP with Foxglove-friendly topics.
+//! - [`record`]: every step of a rollout as MCAP with Foxglove-friendly topics;
+//! - [`ars`] and [`collect`]: behaviour policies and D4RL-style datasets (`pdt collect`).
 //!
 //! This is the only crate with `unsafe`, at its FFI boundary (MuJoCo's log handler); the
 //! physics goes through mujoco-rs's safe wrappers. The MuJoCo library and gymnasium's robot XMLs
