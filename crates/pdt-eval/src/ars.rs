@@ -185,20 +185,35 @@ pub fn rollout(
     record: bool,
     action_noise: Option<(f64, u64)>,
 ) -> Rollout {
+    let mut noise_rng = action_noise.map(|(sigma, s)| (sigma, ChaCha8Rng::seed_from_u64(s)));
+    let mut act = |obs: &[f64]| {
+        let mut action = policy.act(obs, perturb);
+        if let Some((sigma, rng)) = noise_rng.as_mut() {
+            for a in &mut action {
+                let z: f64 = StandardNormal.sample(rng);
+                *a = (f64::from(*a) + *sigma * z).clamp(-1.0, 1.0) as f32;
+            }
+        }
+        action
+    };
+    rollout_with(env, &mut act, seed, alive_bonus, record)
+}
+
+/// Runs one episode with actions from `act(obs)`, from a reset with `seed`.
+pub fn rollout_with(
+    env: &mut dyn Environment,
+    act: &mut dyn FnMut(&[f64]) -> Vec<f32>,
+    seed: u64,
+    alive_bonus: f64,
+    record: bool,
+) -> Rollout {
     let mut obs = env.reset(Some(seed));
     let mut stats = Stats::new(obs.len());
-    let mut noise_rng = action_noise.map(|(_, s)| ChaCha8Rng::seed_from_u64(s));
     let (mut ret, mut train_ret, mut steps) = (0.0, 0.0, 0);
     let mut transitions = Vec::new();
     loop {
         stats.push(&obs);
-        let mut action = policy.act(&obs, perturb);
-        if let (Some((sigma, _)), Some(rng)) = (action_noise, noise_rng.as_mut()) {
-            for a in &mut action {
-                let z: f64 = StandardNormal.sample(rng);
-                *a = (f64::from(*a) + sigma * z).clamp(-1.0, 1.0) as f32;
-            }
-        }
+        let action = act(&obs);
         let (qpos, qvel) = if record {
             (env.qpos(), env.qvel())
         } else {

@@ -21,7 +21,7 @@ use pdt_data::{D4rlFile, InfoColumn, MetaArray, MetaNode, Steps, Values};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::ars::{ArsRun, LinearPolicy, Transition, rollout};
+use crate::ars::{ArsRun, LinearPolicy, Transition, rollout, rollout_with};
 use crate::env::{EnvName, Environment, make_env};
 use crate::error::{EvalError, Result};
 use crate::maze::{Maze, MazeLayout};
@@ -72,35 +72,13 @@ pub fn policy_episodes(
 pub fn random_episodes(env: EnvName, episodes: usize, seed: u64) -> Result<Vec<Vec<Transition>>> {
     let mut e = make_env(env)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut out = Vec::new();
-    for i in 0..episodes {
-        let mut obs = e.reset(Some(seed.wrapping_add(i as u64)));
-        let mut ep = Vec::new();
-        loop {
-            let action: Vec<f32> = (0..e.act_dim())
-                .map(|_| rng.random_range(-1.0..1.0))
-                .collect();
-            let (qpos, qvel) = (e.qpos(), e.qvel());
-            let Ok(step) = e.step(&action) else { break };
-            let done = step.terminated || step.truncated;
-            ep.push(Transition {
-                obs: obs.clone(),
-                qpos,
-                qvel,
-                action,
-                reward: step.reward,
-                next_obs: step.obs.clone(),
-                terminated: step.terminated,
-                truncated: step.truncated,
-            });
-            obs = step.obs;
-            if done {
-                break;
-            }
-        }
-        out.push(ep);
-    }
-    Ok(out)
+    let n = e.act_dim();
+    let mut act = |_: &[f64]| (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    Ok((0..episodes)
+        .map(|i| {
+            rollout_with(e.as_mut(), &mut act, seed.wrapping_add(i as u64), 0.0, true).transitions
+        })
+        .collect())
 }
 
 /// The cells of a maze a point at `pos` (qpos coordinates) is in: walls of cell (i, j) span
