@@ -11,25 +11,19 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-import fixtures as fx
 from pdtlib import check_ok
 from test_bad_input import assert_clean_error
-from test_train import TINY
+from test_train import env  # noqa: F401  (the module-scoped dataset fixture)
 
 HOPPER_REF = (-20.272305, 3234.3)
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory, pdt):
+def trained(env, pdt):
+    """test_train's converted hopper-like dataset and tiny config, pre-trained and fine-tuned."""
     import pdtlib
 
-    d = tmp_path_factory.mktemp("eval")
-    src = d / "hopper-medium-v2.hdf5"
-    fx.write_medium_like(src, n_traj=30, seed=7)
-    data = d / "data"
-    check_ok(pdtlib.run_pdt(pdt, "convert", src, "-o", data))
-    cfg = d / "tiny.toml"
-    cfg.write_text(TINY)
+    d, data, cfg = env
     pre = d / "pre.mpk"
     check_ok(pdtlib.run_pdt(pdt, "pretrain", "--data", data, "--steps", "10", "--out", pre, "--config", cfg))
     ft = d / "ft.mpk"

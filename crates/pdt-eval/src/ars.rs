@@ -350,6 +350,15 @@ pub fn train(
             .collect();
         rets.iter().sum::<f64>() / rets.len() as f64
     };
+    let snapshot = |policy: &LinearPolicy,
+                    eval_envs: &mut Vec<Box<dyn Environment>>,
+                    iteration,
+                    env_steps| Snapshot {
+        iteration,
+        env_steps,
+        eval_return: evaluate(policy, eval_envs, iteration),
+        policy: policy.clone(),
+    };
     while env_steps < cfg.budget_steps && stop_after.is_none_or(|s| iteration < s) {
         let deltas: Vec<Vec<f64>> = (0..cfg.directions)
             .map(|_| (0..n_w).map(|_| StandardNormal.sample(&mut rng)).collect())
@@ -404,13 +413,7 @@ pub fn train(
         policy.obs_std = stats.std();
         iteration += 1;
         if iteration % cfg.eval_every == 0 {
-            let eval_return = evaluate(&policy, &mut eval_envs, iteration);
-            snapshots.push(Snapshot {
-                iteration,
-                env_steps,
-                eval_return,
-                policy: policy.clone(),
-            });
+            snapshots.push(snapshot(&policy, &mut eval_envs, iteration, env_steps));
             let best = snapshots
                 .iter()
                 .map(|s| s.eval_return)
@@ -419,13 +422,7 @@ pub fn train(
         }
     }
     if snapshots.is_empty() {
-        let eval_return = evaluate(&policy, &mut eval_envs, iteration);
-        snapshots.push(Snapshot {
-            iteration,
-            env_steps,
-            eval_return,
-            policy: policy.clone(),
-        });
+        snapshots.push(snapshot(&policy, &mut eval_envs, iteration, env_steps));
     }
     Ok((
         ArsRun {
