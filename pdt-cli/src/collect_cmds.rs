@@ -104,12 +104,13 @@ fn ars_run(
         cfg.budget_steps
     );
     let path = cache.join(key);
-    if let Ok(text) = std::fs::read_to_string(&path) {
-        if let Ok(run) = serde_json::from_str::<ArsRun>(&text) {
-            if &run.config == cfg && run.seed == seed {
-                return Ok(run);
-            }
-        }
+    // A missing or unreadable cache entry just means training again.
+    if let Ok(text) = std::fs::read_to_string(&path)
+        && let Ok(run) = serde_json::from_str::<ArsRun>(&text)
+        && &run.config == cfg
+        && run.seed == seed
+    {
+        return Ok(run);
     }
     let bar = crate::progress::TrainBar::new("ars");
     pdt_train::Observer::start(&bar, 0, cfg.budget_steps);

@@ -412,7 +412,7 @@ pub fn train(
         policy.obs_mean = stats.mean.clone();
         policy.obs_std = stats.std();
         iteration += 1;
-        if iteration % cfg.eval_every == 0 {
+        if iteration.is_multiple_of(cfg.eval_every) {
             snapshots.push(snapshot(&policy, &mut eval_envs, iteration, env_steps));
             let best = snapshots
                 .iter()
