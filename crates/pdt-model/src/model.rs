@@ -43,6 +43,15 @@ fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
 pub struct DropoutKey(pub u64);
 
 impl DropoutKey {
+    /// The key of one slice of a data-parallel batch (slice 0 keeps the step's key).
+    pub fn at_part(self, part: u64) -> DropoutKey {
+        if part == 0 {
+            self
+        } else {
+            self.at(0x5A5A_0000 + part)
+        }
+    }
+
     /// The key of one call site (an embedding, a block's attention, ...).
     fn at(self, site: u64) -> DropoutKey {
         DropoutKey(splitmix64(

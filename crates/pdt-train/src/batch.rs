@@ -191,6 +191,31 @@ impl HostBatch {
         }
     }
 
+    /// Up to `parts` contiguous slices of the batch's contexts (fewer when the batch is smaller).
+    pub fn split(&self, parts: usize) -> Vec<HostBatch> {
+        let parts = parts.clamp(1, self.b.max(1));
+        let per = self.b.div_ceil(parts);
+        (0..self.b)
+            .step_by(per)
+            .map(|from| {
+                let to = (from + per).min(self.b);
+                let rows = |v: &[f32], w: usize| v[from * self.k * w..to * self.k * w].to_vec();
+                HostBatch {
+                    b: to - from,
+                    k: self.k,
+                    obs: self.obs,
+                    act: self.act,
+                    states: rows(&self.states, self.obs),
+                    actions: rows(&self.actions, self.act),
+                    rtg: rows(&self.rtg, 1),
+                    rtg_bin: self.rtg_bin[from * self.k..to * self.k].to_vec(),
+                    timesteps: self.timesteps[from * self.k..to * self.k].to_vec(),
+                    real: self.real[from * self.k..to * self.k].to_vec(),
+                }
+            })
+            .collect()
+    }
+
     /// The model's inputs on `device`, with dropout keyed by `dropout` (training) or off.
     pub fn inputs(&self, device: &Device, dropout: Option<DropoutKey>) -> Inputs {
         let (b, k) = (self.b, self.k);

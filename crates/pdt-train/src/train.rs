@@ -14,6 +14,7 @@ use pdt_data::{Dataset, EnvId, RewardFreeDataset, Subset};
 use pdt_model::{DropoutKey, Pdt, RtgMode};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins};
@@ -389,23 +390,49 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         let batch = s.pool.sample(&mut rng, &shape, &norm);
         // Dropout masks are keyed by (seed, step): a resumed run draws what the uninterrupted one would.
         let key = DropoutKey(t.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step);
-        let (loss, loss_action, loss_rtg) = losses(
-            &model,
-            &batch,
-            s.mode,
-            s.rtg_loss,
-            cfg.finetune.rtg_weight,
-            key,
-            s.device,
-        );
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        // Data parallel over the thread pool: each thread runs forward and backward on a
+        // contiguous slice of the batch (small tensors split badly inside one op), and the
+        // gradients are summed. Each slice's loss is normalised by the whole batch's count, so
+        // the sum is the full batch's gradient. The slicing depends only on the thread count.
+        let n_real = batch.real.iter().filter(|&&r| r).count().max(1) as f32;
+        let parts = batch.split(rayon::current_num_threads());
+        let results: Vec<(GradientsParams, f32, Option<f32>)> = parts
+            .par_iter()
+            .enumerate()
+            .map(|(g, part)| {
+                // burn's autodiff tape is shared through the parameters' nodes: each slice gets
+                // fresh leaves (same ids, same values) so the backward passes stay separate.
+                let model = model.clone().map(&mut FreshLeaves);
+                let (loss, la, lr) = losses(
+                    &model,
+                    part,
+                    s.mode,
+                    s.rtg_loss,
+                    cfg.finetune.rtg_weight,
+                    key.at_part(g as u64),
+                    n_real,
+                    s.device,
+                );
+                let grads = GradientsParams::from_grads(loss.backward(), &model);
+                (
+                    grads,
+                    la.into_scalar::<f32>(),
+                    lr.map(|l| l.into_scalar::<f32>()),
+                )
+            })
+            .collect();
+        let mut results = results.into_iter();
+        let (mut grads, mut la, mut lr_loss) = results.next().expect("at least one part");
+        for (g, a, r) in results {
+            grads = add_grads(&model, grads, g);
+            la += a;
+            lr_loss = lr_loss.zip(r).map(|(x, y)| x + y);
+        }
         let (grads, grad_norm) = clip_global_norm(&model, grads, t.grad_clip as f32);
         // Linear warm-up, as the DT reference's LambdaLR.
         let lr = t.lr * ((step + 1) as f64 / t.warmup_steps.max(1) as f64).min(1.0);
         model = optim.step(lr, model, grads);
 
-        let la = loss_action.into_scalar::<f32>();
-        let lr_loss = loss_rtg.map(|l| l.into_scalar::<f32>());
         if !la.is_finite() || lr_loss.is_some_and(|l| !l.is_finite()) {
             return Err(TrainError::Diverged {
                 step,
@@ -512,6 +539,9 @@ fn resume_from(out: &Path, base: &Checkpoint) -> Result<Checkpoint> {
 }
 
 /// `(total, action MSE, RTG cross-entropy)`, each averaged over real (unpadded) steps.
+/// The losses of `batch` (a slice of the step's batch), each a sum over the slice's real steps
+/// divided by `n_real`, the whole batch's count, so slices' losses and gradients add up.
+#[allow(clippy::too_many_arguments)]
 fn losses(
     model: &Pdt,
     batch: &HostBatch,
@@ -519,18 +549,18 @@ fn losses(
     rtg_loss: bool,
     rtg_weight: f64,
     key: DropoutKey,
+    n_real: f32,
     device: &Device,
 ) -> (Tensor<1>, Tensor<1>, Option<Tensor<1>>) {
     let (b, k, act) = (batch.b, batch.k, batch.act);
     let inputs = batch.inputs(device, Some(key));
     let target = inputs.actions.clone(); // (B, K, act)
     let real = inputs.real.clone().float(); // (B, K)
-    let n_real = real.clone().sum(); // (1)
     let out = model.forward(inputs, mode);
 
     let err = out.action - target; // (B, K, act)
     let se = (err.clone() * err).sum_dim(2).reshape([b, k]); // (B, K)
-    let loss_action = (se * real.clone()).sum() / (n_real.clone() * act as f32); // (1)
+    let loss_action = (se * real.clone()).sum() / (n_real * act as f32); // (1)
     if !rtg_loss {
         return (loss_action.clone(), loss_action, None);
     }
@@ -546,6 +576,39 @@ fn losses(
         loss_action,
         Some(loss_rtg),
     )
+}
+
+/// The same parameters (ids and values) as new autodiff leaves, trainable where they were.
+struct FreshLeaves;
+
+impl burn::module::ModuleMapper for FreshLeaves {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, value, mapper) = param.consume();
+        let trainable = value.is_require_grad();
+        Param::from_mapped_value(id, value.detach().set_require_grad(trainable), mapper)
+    }
+}
+
+/// `a + b`, parameter by parameter.
+fn add_grads(model: &Pdt, mut a: GradientsParams, mut b: GradientsParams) -> GradientsParams {
+    struct Add<'a> {
+        a: &'a mut GradientsParams,
+        b: &'a mut GradientsParams,
+    }
+    impl ModuleVisitor for Add<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            match (self.a.remove::<D>(p.id), self.b.remove::<D>(p.id)) {
+                (Some(x), Some(y)) => self.a.register::<D>(p.id, x + y),
+                (Some(x), None) | (None, Some(x)) => self.a.register::<D>(p.id, x),
+                (None, None) => {}
+            }
+        }
+    }
+    model.visit(&mut Add {
+        a: &mut a,
+        b: &mut b,
+    });
+    a
 }
 
 /// Scales every gradient by `max / norm` when the global L2 norm exceeds `max` (PyTorch's

@@ -393,3 +393,61 @@ fn frozen_attention_stays_put_while_the_rest_trains() {
         after["predict_action.weight"]
     );
 }
+
+/// The data-parallel step (one batch slice per thread, gradients summed) trains the same model
+/// as one thread does: without dropout, 1, 2 and 3 slices give the same weights up to float
+/// rounding (the slices' losses are normalised by the whole batch, so their sum is its loss).
+#[test]
+fn batch_slices_per_thread_sum_to_the_whole_batch_gradient() {
+    let _g = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let data = RewardFreeDataset::open(dataset(tmp.path(), "d", 6)).unwrap();
+    let weights = |threads: usize| {
+        let mut cfg = tiny(8);
+        cfg.model.dropout = 0.0;
+        let out = tmp.path().join(format!("t{threads}.mpk"));
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            pretrain(
+                &data,
+                &cfg,
+                Kind::Pretrain,
+                &RunOptions::new(&out),
+                &device(),
+                &(),
+            )
+        })
+        .unwrap();
+        let c = Checkpoint::read(&out).unwrap();
+        (c.weights_sha256(), weights_f32(&c))
+    };
+    let (sha1, w1) = weights(1);
+    for threads in [2, 3] {
+        let (sha, w) = weights(threads);
+        assert_ne!(
+            sha, sha1,
+            "{threads} slices should differ in rounding at least"
+        );
+        let worst = w1
+            .iter()
+            .zip(&w)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 1e-4,
+            "{threads} threads: largest weight difference {worst}"
+        );
+    }
+}
+
+/// Every weight of a checkpoint, in safetensors order.
+fn weights_f32(c: &Checkpoint) -> Vec<f32> {
+    let n = u64::from_le_bytes(c.weights[..8].try_into().unwrap()) as usize;
+    c.weights[8 + n..]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect()
+}
