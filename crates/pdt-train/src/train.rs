@@ -402,9 +402,15 @@ fn run(s: Setup<'_>) -> Result<Summary> {
             .map(|(g, part)| {
                 // burn's autodiff tape is shared through the parameters' nodes: each slice gets
                 // fresh leaves (same ids, same values) so the backward passes stay separate.
-                let model = model.clone().map(&mut FreshLeaves);
+                let fresh;
+                let model = if parts.len() == 1 {
+                    &model
+                } else {
+                    fresh = model.clone().map(&mut FreshLeaves);
+                    &fresh
+                };
                 let (loss, la, lr) = losses(
-                    &model,
+                    model,
                     part,
                     s.mode,
                     s.rtg_loss,
@@ -413,7 +419,7 @@ fn run(s: Setup<'_>) -> Result<Summary> {
                     n_real,
                     s.device,
                 );
-                let grads = GradientsParams::from_grads(loss.backward(), &model);
+                let grads = GradientsParams::from_grads(loss.backward(), model);
                 (
                     grads,
                     la.into_scalar::<f32>(),
