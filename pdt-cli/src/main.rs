@@ -48,7 +48,7 @@ enum Command {
     Checkpoint(train_cmds::CheckpointArgs),
     /// Roll a checkpoint out in MuJoCo: returns, D4RL- and dataset-normalized scores.
     Eval(eval_cmds::EvalArgs),
-    /// The MuJoCo environments: list them, or replay recorded actions.
+    /// The MuJoCo environments: list them, replay recorded actions, time raw stepping.
     #[command(subcommand)]
     Env(env_cmds::EnvCommand),
 }
