@@ -310,6 +310,25 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         opts.epoch_steps = Some(p.steps_per_epoch.unwrap_or(cfg.train.steps));
     }
     let pre = Checkpoint::read(&args.checkpoint)?;
+    // Only a config that has a [model] table asks for a shape (the rest is defaults).
+    let asks_for_shape = args.common.config.as_ref().is_some_and(|p| {
+        std::fs::read_to_string(p).is_ok_and(|t| t.lines().any(|l| l.trim() == "[model]"))
+    });
+    if asks_for_shape && cfg.model != pre.config.model {
+        // The weights fix the shape; say so rather than silently train another model.
+        eprintln!(
+            "warning: ignoring [model] from {}: fine-tuning keeps {}'s model ({} layers x {}, K {}, {} RTG bins)",
+            args.common
+                .config
+                .as_ref()
+                .map_or(String::new(), |p| p.display().to_string()),
+            args.checkpoint.display(),
+            pre.config.model.n_layer,
+            pre.config.model.embed_dim,
+            pre.config.model.context,
+            pre.config.model.rtg_bins
+        );
+    }
     let bar = TrainBar::new(Kind::Finetune.name());
     let observer = EpochEval {
         bar: &bar,

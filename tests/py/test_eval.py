@@ -116,3 +116,27 @@ def test_bad_eval_inputs_fail_in_one_line(trained, run, tmp_path):
     assert_clean_error(run("eval", "--checkpoint", cut), "cut.mpk")
     assert_clean_error(run("eval", "--checkpoint", tmp_path / "missing.mpk"), "missing.mpk")
     assert_clean_error(run("eval", "--checkpoint", ft, "--episodes", "0"), "--episodes")
+
+
+def test_finetune_says_when_it_ignores_a_configs_model_shape(trained, run, tmp_path):
+    d, data, cfg, pre, ft = trained
+    other = tmp_path / "wider.toml"
+    other.write_text(TINY_WIDER)
+    proc = run("finetune", "--checkpoint", pre, "--data", data, "--trajectories", "10", "--steps", "2",
+               "--config", other, "--out", tmp_path / "w.mpk")
+    check_ok(proc)
+    assert "warning: ignoring [model]" in proc.stderr and "16" in proc.stderr
+    # The same shape, or no [model] table at all, says nothing.
+    proc = run("finetune", "--checkpoint", pre, "--data", data, "--trajectories", "10", "--steps", "2",
+               "--config", cfg, "--out", tmp_path / "s.mpk")
+    check_ok(proc)
+    assert "warning" not in proc.stderr
+
+
+TINY_WIDER = """
+[model]
+embed_dim = 32
+[train]
+batch_size = 8
+warmup_steps = 2
+"""
