@@ -372,7 +372,8 @@ pub struct RewardFreeDataset {
 }
 
 impl RewardFreeDataset {
-    /// Loads a converted directory, skipping the reward column of every message.
+    /// Loads a converted directory, skipping the reward, next-observation and info columns of
+    /// every message (it hands out states and actions only).
     pub fn open(dir: impl AsRef<Path>) -> Result<RewardFreeDataset> {
         let loaded = load(dir.as_ref(), false)?;
         Ok(Self::from_parts(

@@ -337,19 +337,27 @@ fn decode_into(msg: &[u8], out: &mut Decoded) -> Result<(), String> {
     }
     s.terminals = b.flags(t)?;
     s.timeouts = b.flags(t)?;
-    s.next_observations = if flags & FLAG_NEXT_OBS != 0 {
-        Some(b.f32s(t * o)?)
-    } else {
-        None
+    // A reward-free dataset hands out states and actions only: its next observations and infos
+    // are skipped like its rewards (bounds still checked), which keeps pre-training lean.
+    let lean = out.rewards.is_none();
+    s.next_observations = match (flags & FLAG_NEXT_OBS != 0, lean) {
+        (true, false) => Some(b.f32s(t * o)?),
+        (true, true) => {
+            b.column(t * o, 4)?;
+            None
+        }
+        (false, _) => None,
     };
     for (name, dtype, step_shape) in infos {
         let per_step: usize = step_shape.iter().map(|&d| d as usize).product();
         let bytes = b.column(t * per_step, dtype.size())?;
-        s.infos.push(InfoColumn {
-            name,
-            step_shape,
-            values: decode_values(dtype, bytes),
-        });
+        if !lean {
+            s.infos.push(InfoColumn {
+                name,
+                step_shape,
+                values: decode_values(dtype, bytes),
+            });
+        }
     }
     if b.pos != msg.len() {
         return Err(format!("{} bytes after the last column", msg.len() - b.pos));
@@ -586,6 +594,9 @@ mod tests {
         decoded.push_message(&buf).unwrap();
         assert!(decoded.rewards.is_none());
         assert_eq!(decoded.steps.actions, s.actions);
+        // Reward-free decoding keeps states and actions only.
+        assert!(s.next_observations.is_some() && !s.infos.is_empty());
+        assert!(decoded.steps.next_observations.is_none() && decoded.steps.infos.is_empty());
     }
 
     #[test]
