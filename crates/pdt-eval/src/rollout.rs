@@ -171,10 +171,7 @@ impl Policy {
         let logits = matches!(mode, Mode::Pdt { .. })
             .then(|| logits.into_data().try_to_vec::<f32>().unwrap_or_default());
         let r_t = self.choose_rtg(logits, group, mode);
-        let scaled: Vec<f32> = r_t
-            .iter()
-            .map(|r| (r / f64::from(self.rtg_scale)) as f32)
-            .collect();
+        let scaled: Vec<f32> = r_t.iter().map(|&r| self.scaled(r)).collect();
         let rtg = Tensor::<2>::from_data(TensorData::new(scaled, [group.len(), 1]), &self.device);
         let actions = self
             .model
@@ -183,6 +180,11 @@ impl Policy {
             .try_to_vec::<f32>()
             .unwrap_or_default();
         (r_t, actions)
+    }
+
+    /// A return-to-go as the model takes it: divided by `rtg_scale`.
+    fn scaled(&self, r: f64) -> f32 {
+        (r / f64::from(self.rtg_scale)) as f32
     }
 
     /// `R_t` (raw return units) for each history, from its RTG logits or its DT target.
@@ -352,7 +354,7 @@ impl Policy {
         episode: usize,
     ) {
         let t = live.len;
-        live.hist.rtg.push((r_t / f64::from(self.rtg_scale)) as f32);
+        live.hist.rtg.push(self.scaled(r_t));
         live.hist.actions.extend_from_slice(&action);
         // The physics state the action was taken in, for the recording.
         let state = record.as_ref().map(|_| (live.env.qpos(), live.env.qvel()));
@@ -414,16 +416,16 @@ impl Policy {
             .min(live.first().map_or(0, |l| l.env.max_episode_steps()));
         let mut records = Vec::new();
         loop {
-            let idx: Vec<usize> = (0..live.len()).filter(|&i| !live[i].done).collect();
-            if idx.is_empty() {
+            let n_live = live.iter().filter(|l| !l.done).count();
+            let Some(first) = live.iter().find(|l| !l.done) else {
                 break;
-            }
-            progress(live[idx[0]].len, idx.len());
+            };
+            progress(first.len, n_live);
             // One model call per thread, each over a contiguous group of the live episodes:
             // small tensors scale badly across threads inside one op, whole passes scale well.
             // The grouping depends only on the thread count, so results do too.
-            let groups = rayon::current_num_threads().clamp(1, idx.len());
-            let chunk = idx.len().div_ceil(groups);
+            let groups = rayon::current_num_threads().clamp(1, n_live);
+            let chunk = n_live.div_ceil(groups);
             let mut hist: Vec<&mut History> = live
                 .iter_mut()
                 .filter(|l| !l.done)
@@ -442,7 +444,7 @@ impl Policy {
             let mut batch: Vec<(usize, &mut Live)> = live
                 .iter_mut()
                 .enumerate()
-                .filter(|(i, _)| idx.contains(i))
+                .filter(|(_, l)| !l.done)
                 .collect();
             let mut per_ep: Vec<Vec<StepRecord>> = vec![Vec::new(); batch.len()];
             batch
@@ -507,9 +509,10 @@ pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Re
             .unwrap_or(usize::MAX)
             .min(l.env.max_episode_steps());
         while !l.done {
-            let inputs = policy.padded_inputs(&l.hist);
             let k = policy.context;
-            let out = policy.model.forward(inputs, policy.rtg_mode);
+            let out = policy
+                .model
+                .forward(policy.padded_inputs(&l.hist, 0.0), policy.rtg_mode);
             let logits: Vec<f32> = out
                 .rtg_logits
                 .slice(s![.., k - 1..k, ..])
@@ -519,15 +522,7 @@ pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Re
             let logits = matches!(opts.mode, Mode::Pdt { .. }).then_some(logits);
             let r_t = policy.choose_rtg(logits, &mut [&mut l.hist], opts.mode)[0];
             // Second full pass with R_t in place.
-            let mut hist2 = History {
-                states: l.hist.states.clone(),
-                actions: l.hist.actions.clone(),
-                rtg: l.hist.rtg.clone(),
-                target: 0.0,
-                rng: ChaCha8Rng::seed_from_u64(0),
-            };
-            hist2.rtg.push((r_t / f64::from(policy.rtg_scale)) as f32);
-            let inputs = policy.padded_inputs_with_rtg(&hist2);
+            let inputs = policy.padded_inputs(&l.hist, policy.scaled(r_t));
             let out = policy.model.forward(inputs, policy.rtg_mode);
             let action: Vec<f32> = out
                 .action
@@ -543,21 +538,9 @@ pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Re
 }
 
 impl Policy {
-    /// A `[1, K]` context left-padded with zeros; the newest `R_t`, `a_t` are zero.
-    fn padded_inputs(&self, h: &History) -> Inputs {
-        let mut h2 = History {
-            states: h.states.clone(),
-            actions: h.actions.clone(),
-            rtg: h.rtg.clone(),
-            target: 0.0,
-            rng: ChaCha8Rng::seed_from_u64(0),
-        };
-        h2.rtg.push(0.0);
-        self.padded_inputs_with_rtg(&h2)
-    }
-
-    /// As [`Policy::padded_inputs`], with the newest `R_t` already in `h.rtg`.
-    fn padded_inputs_with_rtg(&self, h: &History) -> Inputs {
+    /// A `[1, K]` context left-padded with zeros, with `r_t` (scaled) as the newest `R_t` and a
+    /// zero placeholder as the newest `a_t`.
+    fn padded_inputs(&self, h: &History, r_t: f32) -> Inputs {
         let (s, a, k) = (self.state_dim, self.act_dim, self.context);
         let len = h.states.len() / s;
         let n = len.min(k);
@@ -570,6 +553,7 @@ impl Policy {
         actions.resize(k * a, 0.0);
         let mut rtg = vec![0.0; pad];
         rtg.extend_from_slice(&h.rtg[from..]);
+        rtg.push(r_t);
         let mut timesteps = vec![0i64; pad];
         timesteps.extend((from..len).map(|t| t.min(self.max_ep_len - 1) as i64));
         let mut real = vec![false; pad];
