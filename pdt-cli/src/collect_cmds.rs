@@ -5,9 +5,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
-use pdt_eval::EnvName;
 use pdt_eval::ars::{self, ArsConfig, ArsRun};
 use pdt_eval::collect::{self, Quality};
+use pdt_eval::{EnvName, MazeLayout};
 
 use crate::out;
 use crate::train_cmds::size_pool;
@@ -146,12 +146,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
     let env = EnvName::parse(&args.env)?;
     let name = env.display();
     let q = quality(args.quality);
-    let (episodes, goals, meta, policy_return) = if env.is_maze() {
-        let layout = match env.id {
-            pdt_data::EnvId::Maze2dUmaze => pdt_eval::MazeLayout::Umaze,
-            pdt_data::EnvId::Maze2dMedium => pdt_eval::MazeLayout::Medium,
-            _ => pdt_eval::MazeLayout::Large,
-        };
+    let (episodes, goals, meta, policy_return) = if let Some(layout) = MazeLayout::of(env.id) {
         let n = args.steps.unwrap_or(100_000) as usize;
         let (stream, goals) = collect::maze_stream(layout, n, args.seed)?;
         let meta = collect::base_metadata(

@@ -59,10 +59,7 @@ impl EnvName {
     }
 
     pub fn is_maze(self) -> bool {
-        matches!(
-            self.id,
-            EnvId::Maze2dUmaze | EnvId::Maze2dMedium | EnvId::Maze2dLarge
-        )
+        MazeLayout::of(self.id).is_some()
     }
 
     /// The gymnasium id (`Hopper-v4`) or D4RL id (`maze2d-umaze-v1`).
@@ -117,14 +114,14 @@ pub fn make(name: &str) -> Result<Box<dyn Environment>> {
 }
 
 pub fn make_env(name: EnvName) -> Result<Box<dyn Environment>> {
+    if let Some(layout) = MazeLayout::of(name.id) {
+        return Ok(Box::new(Maze::new(layout)?));
+    }
     Ok(match name.id {
         EnvId::Halfcheetah => Box::new(Locomotion::new(Robot::HalfCheetah, name.version)?),
         EnvId::Hopper => Box::new(Locomotion::new(Robot::Hopper, name.version)?),
         EnvId::Walker2d => Box::new(Locomotion::new(Robot::Walker2d, name.version)?),
-        EnvId::Maze2dUmaze => Box::new(Maze::new(MazeLayout::Umaze)?),
-        EnvId::Maze2dMedium => Box::new(Maze::new(MazeLayout::Medium)?),
-        EnvId::Maze2dLarge => Box::new(Maze::new(MazeLayout::Large)?),
-        EnvId::Kitchen => {
+        EnvId::Maze2dUmaze | EnvId::Maze2dMedium | EnvId::Maze2dLarge | EnvId::Kitchen => {
             return Err(EvalError::Unsupported {
                 env: "kitchen".into(),
                 what: "no simulator".into(),
@@ -285,6 +282,8 @@ impl Sim {
         self.data.qpos_mut().copy_from_slice(qpos);
         self.data.qvel_mut().copy_from_slice(qvel);
         self.data.forward();
+        // A new state is a new chance to step, even after the episode ended.
+        self.done = false;
         Ok(())
     }
 
@@ -362,6 +361,8 @@ pub enum Robot {
 pub struct Locomotion {
     robot: Robot,
     version: Version,
+    /// `Hopper-v4`: fixed, and needed by every error message, so built once.
+    name: String,
     sim: Sim,
     frame_skip: usize,
 }
@@ -379,9 +380,15 @@ impl Locomotion {
             Robot::HalfCheetah => 5,
             Robot::Hopper | Robot::Walker2d => 4,
         };
+        let id = match robot {
+            Robot::HalfCheetah => EnvId::Halfcheetah,
+            Robot::Hopper => EnvId::Hopper,
+            Robot::Walker2d => EnvId::Walker2d,
+        };
         Ok(Locomotion {
             robot,
             version,
+            name: EnvName { id, version }.display(),
             sim: Sim::new(model),
             frame_skip,
         })
@@ -427,16 +434,7 @@ impl Locomotion {
 
 impl Environment for Locomotion {
     fn name(&self) -> String {
-        let id = match self.robot {
-            Robot::HalfCheetah => EnvId::Halfcheetah,
-            Robot::Hopper => EnvId::Hopper,
-            Robot::Walker2d => EnvId::Walker2d,
-        };
-        EnvName {
-            id,
-            version: self.version,
-        }
-        .display()
+        self.name.clone()
     }
 
     fn obs_dim(&self) -> usize {
@@ -470,31 +468,21 @@ impl Environment for Locomotion {
                 (noise, vnoise)
             }
         };
-        let qpos: Vec<f64> = self
-            .sim
-            .init_qpos
-            .iter()
-            .zip(&qpos)
-            .map(|(a, b)| a + b)
-            .collect();
-        let qvel: Vec<f64> = self
-            .sim
-            .init_qvel
-            .iter()
-            .zip(&qvel)
-            .map(|(a, b)| a + b)
-            .collect();
+        let plus = |base: &[f64], noise: &[f64]| -> Vec<f64> {
+            base.iter().zip(noise).map(|(a, b)| a + b).collect()
+        };
+        let qpos = plus(&self.sim.init_qpos, &qpos);
+        let qvel = plus(&self.sim.init_qvel, &qvel);
         // Lengths come from the model itself, so this cannot fail.
-        let name = self.name();
-        let _ = self.sim.set_state(&name, &qpos, &qvel);
+        let _ = self.sim.set_state(&self.name, &qpos, &qvel);
         self.obs()
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {
-        let name = self.name();
-        self.sim.check_action(&name, action)?;
+        self.sim.check_action(&self.name, action)?;
         let x_before = self.sim.data.qpos()[0];
-        self.sim.simulate(&name, action, self.frame_skip, true)?;
+        self.sim
+            .simulate(&self.name, action, self.frame_skip, true)?;
         let x_after = self.sim.data.qpos()[0];
         let x_velocity = (x_after - x_before) / self.dt();
         // numpy computes `w * sum(square(a))` in float32 for a float32 action, summing in order.
@@ -522,9 +510,7 @@ impl Environment for Locomotion {
     }
 
     fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>> {
-        let name = self.name();
-        self.sim.set_state(&name, qpos, qvel)?;
-        self.sim.done = false;
+        self.sim.set_state(&self.name, qpos, qvel)?;
         Ok(self.obs())
     }
 

@@ -20,6 +20,17 @@ pub enum MazeLayout {
 }
 
 impl MazeLayout {
+    /// The maze of a maze2d env, `None` for every other env.
+    pub fn of(id: pdt_data::EnvId) -> Option<MazeLayout> {
+        use pdt_data::EnvId;
+        match id {
+            EnvId::Maze2dUmaze => Some(MazeLayout::Umaze),
+            EnvId::Maze2dMedium => Some(MazeLayout::Medium),
+            EnvId::Maze2dLarge => Some(MazeLayout::Large),
+            _ => None,
+        }
+    }
+
     pub fn rows(self) -> &'static [&'static str] {
         match self {
             MazeLayout::Umaze => &["#####", "#GOO#", "###O#", "#OOO#", "#####"],
@@ -229,7 +240,6 @@ impl Environment for Maze {
 
     fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>> {
         self.sim.set_state(self.layout.name(), qpos, qvel)?;
-        self.sim.done = false;
         Ok(self.obs())
     }
 
