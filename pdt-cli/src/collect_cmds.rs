@@ -114,7 +114,7 @@ fn ars_run(
     }
     let bar = crate::progress::TrainBar::new("ars");
     pdt_train::Observer::start(&bar, 0, cfg.budget_steps);
-    let (run, _) = ars::train(env, seed, cfg, None, None, &|it, steps, best| {
+    let (run, _) = ars::train(env, seed, cfg, None, false, &|it, steps, best| {
         bar.set(
             steps,
             &format!("iteration {it}, best eval return {best:.0}"),
@@ -190,7 +190,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
                     args.seed,
                     &cfg,
                     Some(medium.iteration),
-                    Some(medium.iteration),
+                    true,
                     &|_, _, _| {},
                 )?;
                 match args.episodes {
@@ -229,16 +229,10 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         };
         meta.insert(
             "policy".into(),
-            collect::policy_metadata(
-                &collect::pick(&run, q).policy,
-                collect::pick(&run, q).eval_return,
-            ),
+            collect::policy_metadata(collect::pick(&run, q)),
         );
         if q == Quality::MediumExpert {
-            meta.insert(
-                "expert_policy".into(),
-                collect::policy_metadata(&expert.policy, expert.eval_return),
-            );
+            meta.insert("expert_policy".into(), collect::policy_metadata(&expert));
         }
         (
             eps,

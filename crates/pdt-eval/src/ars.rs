@@ -302,14 +302,15 @@ fn rollout_seed(seed: u64, iteration: usize, k: usize) -> u64 {
         .wrapping_add(k as u64)
 }
 
-/// Trains ARS. `keep_until` (an iteration) records every training rollout up to and including
-/// it (medium-replay); `progress(iteration, env_steps, best)` reports along the way.
+/// Trains ARS for the budget or `stop_after` iterations. With `record`, every training rollout
+/// comes back as transitions (medium-replay); `progress(iteration, env_steps, best)` reports
+/// along the way.
 pub fn train(
     env: EnvName,
     seed: u64,
     cfg: &ArsConfig,
     stop_after: Option<usize>,
-    keep_until: Option<usize>,
+    record: bool,
     progress: &(dyn Fn(usize, u64, f64) + Sync),
 ) -> Result<(ArsRun, Vec<Vec<Transition>>)> {
     let started = std::time::Instant::now();
@@ -363,7 +364,6 @@ pub fn train(
         let deltas: Vec<Vec<f64>> = (0..cfg.directions)
             .map(|_| (0..n_w).map(|_| StandardNormal.sample(&mut rng)).collect())
             .collect();
-        let record = keep_until.is_some_and(|k| iteration <= k);
         let results: Vec<Rollout> = envs
             .par_iter_mut()
             .enumerate()

@@ -214,8 +214,9 @@ fn scalar(v: Values) -> MetaNode {
     })
 }
 
-/// A policy's parameters as a `metadata/policy` group.
-pub fn policy_metadata(p: &LinearPolicy, eval_return: f64) -> MetaNode {
+/// A snapshot's policy parameters and evaluated return as a `metadata/policy` group.
+pub fn policy_metadata(snapshot: &crate::ars::Snapshot) -> MetaNode {
+    let (p, eval_return) = (&snapshot.policy, snapshot.eval_return);
     let arr = |shape: Vec<u64>, v: &[f64]| {
         MetaNode::Array(MetaArray {
             shape,
