@@ -112,7 +112,7 @@ fn ars_run(
     {
         return Ok(run);
     }
-    let bar = crate::progress::TrainBar::new("ars");
+    let bar = pdt_progress::TrainBar::new("ars");
     pdt_train::Observer::start(&bar, 0, cfg.budget_steps);
     let (run, _) = ars::train(env, seed, cfg, None, false, &|it, steps, best| {
         bar.set(

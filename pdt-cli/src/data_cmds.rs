@@ -1,6 +1,6 @@
 //! `pdt convert`, `pdt inspect`, `pdt export`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -9,7 +9,7 @@ use pdt_data::{ConvertOptions, Dataset, EnvId, ExportOptions, Manifest, WriteOpt
 use serde::Serialize;
 
 use crate::out;
-use crate::progress::Bars;
+use pdt_progress::Bars;
 
 fn parse_env(s: &str) -> Result<EnvId, String> {
     s.parse::<EnvId>().map_err(|e| e.to_string())
@@ -72,26 +72,9 @@ pub fn convert(args: ConvertArgs) -> Result<()> {
     let seconds = started.elapsed().as_secs_f64();
     let m = &report.manifest;
     if args.json {
-        #[derive(Serialize)]
-        struct Summary<'a> {
-            input: &'a Path,
-            output: &'a Path,
-            seconds: f64,
-            source_bytes: u64,
-            output_bytes: u64,
-            ignored_keys: &'a [String],
-            #[serde(flatten)]
-            summary: InspectSummary<'a>,
-        }
-        return out(&serde_json::to_string_pretty(&Summary {
-            input: &args.input,
-            output: &args.out,
-            seconds,
-            source_bytes: report.source_bytes,
-            output_bytes: report.output_bytes,
-            ignored_keys: &report.ignored_keys,
-            summary: InspectSummary::new(m),
-        })?);
+        return out(&serde_json::to_string_pretty(
+            &report.to_json(&args.input, &args.out, seconds),
+        )?);
     }
     let mut text = format!(
         "converted {} -> {} in {seconds:.2} s\n{}",
@@ -168,60 +151,6 @@ fn describe(m: &Manifest) -> String {
     )
 }
 
-/// The machine-readable summary of a dataset (`pdt inspect --json`).
-#[derive(Serialize)]
-struct InspectSummary<'a> {
-    env: EnvId,
-    n_trajectories: usize,
-    n_transitions: usize,
-    obs_dim: usize,
-    act_dim: usize,
-    #[serde(rename = "return")]
-    returns: pdt_data::ReturnStats,
-    d4rl_normalized_return: pdt_data::ReturnStats,
-    truncated_trajectories: usize,
-    max_trajectory_length: usize,
-    has_next_observations: bool,
-    infos: &'a [pdt_data::InfoSpec],
-    metadata_keys: &'a [String],
-    reference: pdt_data::ReferenceScores,
-    source_file: &'a str,
-    source_sha256: &'a str,
-    content_sha256: &'a str,
-    shards: usize,
-    shard_bytes: u64,
-}
-
-impl<'a> InspectSummary<'a> {
-    fn new(m: &'a Manifest) -> Self {
-        let norm = |x: f64| m.reference.normalize(x);
-        InspectSummary {
-            env: m.env,
-            n_trajectories: m.n_trajectories,
-            n_transitions: m.n_transitions,
-            obs_dim: m.obs_dim,
-            act_dim: m.act_dim,
-            returns: m.returns,
-            d4rl_normalized_return: pdt_data::ReturnStats {
-                min: norm(m.returns.min),
-                mean: norm(m.returns.mean),
-                max: norm(m.returns.max),
-            },
-            truncated_trajectories: m.truncated_trajectories,
-            max_trajectory_length: m.max_trajectory_length,
-            has_next_observations: m.has_next_observations,
-            infos: &m.infos,
-            metadata_keys: &m.metadata_keys,
-            reference: m.reference,
-            source_file: &m.source_file,
-            source_sha256: &m.source_sha256,
-            content_sha256: &m.content_sha256,
-            shards: m.shards.len(),
-            shard_bytes: m.shards.iter().map(|s| s.bytes).sum(),
-        }
-    }
-}
-
 #[derive(Args, Debug)]
 #[command(
     after_help = "Examples:\n  pdt inspect data/hopper-mr\n  pdt inspect data/hopper-mr --verify --json"
@@ -281,12 +210,12 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         #[derive(Serialize)]
         struct Json<'a> {
             #[serde(flatten)]
-            summary: InspectSummary<'a>,
+            summary: pdt_data::ManifestSummary<'a>,
             #[serde(skip_serializing_if = "Option::is_none")]
             verify: Option<Verify>,
         }
         return out(&serde_json::to_string_pretty(&Json {
-            summary: InspectSummary::new(&manifest),
+            summary: manifest.summary(),
             verify,
         })?);
     }

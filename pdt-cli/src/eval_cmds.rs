@@ -1,10 +1,10 @@
 //! `pdt eval`: roll a checkpoint out in MuJoCo and score it (SPEC.md §2).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use clap::{Args, ValueEnum};
-use pdt_eval::{EnvName, EvalOptions, EvalSummary, Mode, Policy};
+use pdt_eval::{EvalRequest, EvalSummary, ModeChoice, Policy, eval_json};
 use pdt_train::Checkpoint;
 
 use crate::out;
@@ -65,80 +65,45 @@ pub struct EvalArgs {
 }
 
 impl EvalFlags {
-    /// The env and mode for `policy`, from the flags and the checkpoint.
-    pub fn resolve(&self, policy: &Policy) -> Result<(EnvName, Mode)> {
-        let env = match &self.env {
-            Some(name) => EnvName::parse(name)?,
-            None => EnvName::parse(policy.env.name())?,
-        };
-        let mode = match self.mode {
-            None => match self.target_return {
-                Some(target) => Mode::Dt { target },
-                None => policy.default_mode(self.rtg_samples),
-            },
-            Some(ModeArg::Pdt) => Mode::Pdt {
-                samples: self.rtg_samples,
-            },
-            Some(ModeArg::Dt) => match self.target_return.or(policy.best_return) {
-                Some(target) => Mode::Dt { target },
-                None => bail!(
-                    "--mode dt needs --target-return (the checkpoint does not know its data's best return)"
-                ),
-            },
-        };
-        Ok((env, mode))
+    /// The request these flags make, for `episodes` episodes.
+    pub fn request(&self, episodes: usize) -> EvalRequest {
+        EvalRequest {
+            env: self.env.clone(),
+            mode: self.mode.map(|m| match m {
+                ModeArg::Pdt => ModeChoice::Pdt,
+                ModeArg::Dt => ModeChoice::Dt,
+            }),
+            target_return: self.target_return,
+            rtg_samples: self.rtg_samples,
+            max_steps: self.max_steps,
+            episodes,
+        }
     }
-}
-
-/// Runs an evaluation and scores it.
-pub fn evaluate(
-    policy: &Policy,
-    flags: &EvalFlags,
-    episodes: usize,
-    seed: u64,
-    record: bool,
-    path: &Path,
-) -> Result<(EvalSummary, pdt_eval::Evaluation)> {
-    let (env, mode) = flags.resolve(policy)?;
-    let opts = EvalOptions {
-        env,
-        episodes,
-        seed,
-        mode,
-        max_steps: flags.max_steps,
-        record,
-    };
-    let bar = crate::progress::EvalBar::new(episodes);
-    let ev = policy.evaluate_with(&opts, path, &|t, live| bar.update(t, live))?;
-    drop(bar);
-    Ok((ev.summary(env.id, policy.best_return, mode), ev))
 }
 
 pub fn eval(args: EvalArgs) -> Result<()> {
-    if args.episodes == 0 {
-        bail!("--episodes must be at least 1");
-    }
     size_pool(args.threads)?;
     let ckpt = Checkpoint::read(&args.checkpoint)?;
     let policy = Policy::from_checkpoint(&ckpt, &args.checkpoint)?;
-    let (summary, ev) = evaluate(
+    let bar = pdt_progress::EvalBar::new(args.episodes);
+    let (summary, ev) = args.flags.request(args.episodes).run(
         &policy,
-        &args.flags,
-        args.episodes,
         args.seed,
         args.record.is_some(),
         &args.checkpoint,
+        &|t, live| bar.update(t, live),
     )?;
+    drop(bar);
     if let Some(path) = &args.record {
         pdt_eval::write_recording(path, &summary.env, &ev.steps)?;
     }
     if args.json {
-        let mut v = serde_json::to_value(&summary)?;
-        v["checkpoint"] = args.checkpoint.display().to_string().into();
-        v["seed"] = args.seed.into();
-        if let Some(p) = &args.record {
-            v["record"] = p.display().to_string().into();
-        }
+        let v = eval_json(
+            &summary,
+            &args.checkpoint,
+            args.seed,
+            args.record.as_deref(),
+        );
         return out(&serde_json::to_string_pretty(&v)?);
     }
     out(&table(&summary))

@@ -7,7 +7,6 @@ mod collect_cmds;
 mod data_cmds;
 mod env_cmds;
 mod eval_cmds;
-mod progress;
 mod train_cmds;
 
 use std::io::Write;

@@ -6,14 +6,14 @@ use anyhow::{Context, Result};
 use burn::prelude::*;
 use clap::{Args, Subcommand};
 use pdt_data::{Dataset, RewardFreeDataset};
-use pdt_eval::Policy;
+use pdt_eval::{EpochEval, last_five, plan_epochs, train_json};
 use pdt_model::DeviceChoice;
 use pdt_train::{Checkpoint, Freeze, Kind, RunOptions, Summary, TrainConfig, parse_steps};
 use serde::Serialize;
 
-use crate::eval_cmds::{EvalFlags, evaluate};
+use crate::eval_cmds::EvalFlags;
 use crate::out;
-use crate::progress::TrainBar;
+use pdt_progress::TrainBar;
 
 /// Flags every training command shares; each overrides the `--config` file.
 #[derive(Args, Debug)]
@@ -203,67 +203,6 @@ pub struct Protocol {
     pub eval: EvalFlags,
 }
 
-/// Evaluates each epoch's weights in MuJoCo while the bar keeps drawing.
-struct EpochEval<'a> {
-    bar: &'a TrainBar,
-    protocol: &'a Protocol,
-    out: PathBuf,
-    seed: u64,
-}
-
-impl pdt_train::Observer for EpochEval<'_> {
-    fn start(&self, done: u64, total: u64) {
-        self.bar.start(done, total);
-    }
-
-    fn step(&self, m: &pdt_train::StepMetrics) {
-        self.bar.step(m);
-    }
-
-    fn epoch(
-        &self,
-        epoch: u64,
-        snapshot: &Checkpoint,
-    ) -> std::result::Result<Option<serde_json::Value>, String> {
-        let policy = Policy::from_checkpoint(snapshot, &self.out).map_err(|e| e.to_string())?;
-        let seed = self.seed.wrapping_mul(1000).wrapping_add(epoch);
-        let (summary, _) = evaluate(
-            &policy,
-            &self.protocol.eval,
-            self.protocol.eval_episodes,
-            seed,
-            false,
-            &self.out,
-        )
-        .map_err(|e| format!("{e:#}"))?;
-        self.bar.println(&format!(
-            "epoch {epoch}: return {:.1} +- {:.1}, D4RL-normalized {:.1}",
-            summary.return_mean, summary.return_std, summary.d4rl_normalized_mean
-        ));
-        let mut v = serde_json::to_value(&summary).map_err(|e| e.to_string())?;
-        v["epoch"] = epoch.into();
-        Ok(Some(v))
-    }
-}
-
-/// The paper's reported score: the mean over the last five epochs.
-fn last_five(epochs: &[serde_json::Value]) -> Option<serde_json::Value> {
-    let tail = &epochs[epochs.len().saturating_sub(5)..];
-    if tail.is_empty() {
-        return None;
-    }
-    let mean = |key: &str| -> Option<f64> {
-        let v: Vec<f64> = tail.iter().filter_map(|e| e[key].as_f64()).collect();
-        (v.len() == tail.len()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-    };
-    Some(serde_json::json!({
-        "epochs_averaged": tail.len(),
-        "return_mean": mean("return_mean"),
-        "d4rl_normalized_mean": mean("d4rl_normalized_mean"),
-        "dataset_normalized_mean": mean("dataset_normalized_mean"),
-    }))
-}
-
 /// Which trajectories carry rewards.
 #[derive(Args, Debug)]
 pub struct Labelled {
@@ -297,18 +236,13 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     }
     let p = &args.protocol;
     let mut opts = args.common.run_options();
-    if let (Some(e), Some(n)) = (p.epochs, p.steps_per_epoch) {
-        if e == 0 || n == 0 {
-            anyhow::bail!("--epochs and --steps-per-epoch must be at least 1");
-        }
-        if args.common.steps.is_some_and(|s| s != e * n) {
-            anyhow::bail!("--steps disagrees with --epochs x --steps-per-epoch ({e} x {n})");
-        }
-        cfg.train.steps = e * n;
-    }
-    if p.eval_episodes > 0 {
-        opts.epoch_steps = Some(p.steps_per_epoch.unwrap_or(cfg.train.steps));
-    }
+    plan_epochs(
+        &mut cfg,
+        &mut opts,
+        p.eval_episodes,
+        p.epochs.zip(p.steps_per_epoch),
+        args.common.steps,
+    )?;
     let pre = Checkpoint::read(&args.checkpoint)?;
     // Only a config that has a [model] table asks for a shape (the rest is defaults).
     let asks_for_shape = args.common.config.as_ref().is_some_and(|p| {
@@ -330,11 +264,14 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         );
     }
     let bar = TrainBar::new(Kind::Finetune.name());
+    let request = p.eval.request(p.eval_episodes);
     let observer = EpochEval {
-        bar: &bar,
-        protocol: p,
-        out: args.common.out.clone(),
+        inner: &bar,
+        request: &request,
+        out: &args.common.out,
         seed: cfg.train.seed,
+        report: &|line| bar.println(line),
+        progress: &|_, _| true,
     };
     set_threads(&mut cfg)?;
     let data = Dataset::open(&args.common.data)?;
@@ -347,14 +284,10 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         &observer,
     )?;
     drop(bar);
-    let score = last_five(&summary.epochs);
     if args.common.json {
-        let mut v = serde_json::to_value(&summary)?;
-        if let Some(score) = score {
-            v["score"] = score;
-        }
-        return out(&serde_json::to_string_pretty(&v)?);
+        return out(&serde_json::to_string_pretty(&train_json(&summary))?);
     }
+    let score = last_five(&summary.epochs);
     report(&summary, false)?;
     if let Some(score) = score {
         out(&format!(

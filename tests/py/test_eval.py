@@ -104,7 +104,7 @@ def test_finetune_protocol_evaluates_every_epoch_and_averages_the_last_five(trai
     evals = [r for r in rows if "eval" in r]
     assert [r["step"] for r in evals] == [3, 6, 9, 12, 15, 18]
     assert_clean_error(run("finetune", "--checkpoint", pre, "--data", data, "--config", cfg, "--epochs", "2",
-                           "--steps-per-epoch", "3", "--steps", "7", "--out", d / "x.mpk"), "--steps disagrees")
+                           "--steps-per-epoch", "3", "--steps", "7", "--out", d / "x.mpk"), "steps disagrees")
 
 
 def test_bad_eval_inputs_fail_in_one_line(trained, run, tmp_path):
@@ -115,7 +115,7 @@ def test_bad_eval_inputs_fail_in_one_line(trained, run, tmp_path):
     cut.write_bytes(ft.read_bytes()[:1000])
     assert_clean_error(run("eval", "--checkpoint", cut), "cut.mpk")
     assert_clean_error(run("eval", "--checkpoint", tmp_path / "missing.mpk"), "missing.mpk")
-    assert_clean_error(run("eval", "--checkpoint", ft, "--episodes", "0"), "--episodes")
+    assert_clean_error(run("eval", "--checkpoint", ft, "--episodes", "0"), "episodes must be at least 1")
 
 
 def test_finetune_says_when_it_ignores_a_configs_model_shape(trained, run, tmp_path):

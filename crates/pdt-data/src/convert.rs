@@ -48,6 +48,28 @@ pub struct ConvertReport {
     pub metadata_arrays: usize,
 }
 
+impl ConvertReport {
+    /// What `pdt convert --json` prints and `pdt.convert` returns: the paths, sizes and time,
+    /// then the dataset's [`Manifest::summary`].
+    pub fn to_json(&self, input: &Path, output: &Path, seconds: f64) -> serde_json::Value {
+        let mut v = serde_json::json!({
+            "input": input,
+            "output": output,
+            "seconds": seconds,
+            "source_bytes": self.source_bytes,
+            "output_bytes": self.output_bytes,
+            "ignored_keys": self.ignored_keys,
+        });
+        if let (Some(o), Ok(serde_json::Value::Object(m))) = (
+            v.as_object_mut(),
+            serde_json::to_value(self.manifest.summary()),
+        ) {
+            o.extend(m);
+        }
+        v
+    }
+}
+
 /// Converts a D4RL HDF5 file into a pdt dataset directory at `out`.
 pub fn convert(
     input: &Path,
@@ -63,6 +85,7 @@ pub fn convert(
         bytes,
     } = read_d4rl(input)?;
     progress.advance(1);
+    check_cancelled(progress, out)?;
 
     let steps = &data.steps;
     let spans = split_trajectories(&steps.terminals, &steps.timeouts);
@@ -76,6 +99,7 @@ pub fn convert(
             buf
         })
         .collect();
+    check_cancelled(progress, out)?;
     let attachment = metadata_bytes(&data.metadata);
 
     // Group trajectories into shards of about `shard_bytes`.
@@ -186,6 +210,7 @@ pub fn convert(
     let manifest_path = staging.tmp.join(MANIFEST);
     std::fs::write(&manifest_path, manifest.to_json())
         .map_err(|e| DataError::io(&manifest_path, e))?;
+    check_cancelled(progress, out)?;
     staging.commit()?;
 
     Ok(ConvertReport {
@@ -252,6 +277,7 @@ pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progre
     progress.stage("reading dataset", 1);
     let dataset = Dataset::open(dir)?;
     progress.advance(1);
+    check_cancelled(progress, out)?;
     progress.stage("writing HDF5", 1);
     let staging = Staging::new(out)?;
     write_d4rl(&staging.tmp, &dataset.to_d4rl(), opts.hdf5)?;
@@ -263,8 +289,6 @@ pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progre
     Ok(size)
 }
 
-/// Writes `bytes` to `path` under a temporary sibling name, renamed into place when complete
-/// (what every pdt output does; used for checkpoints too).
 /// Writes a D4RL HDF5 file under a temporary name, renamed into place when complete.
 pub fn write_d4rl_atomic(
     path: &Path,
@@ -276,10 +300,22 @@ pub fn write_d4rl_atomic(
     staging.commit()
 }
 
+/// Writes `bytes` to `path` under a temporary sibling name, renamed into place when complete
+/// (what every pdt output does; used for checkpoints too).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let staging = Staging::new(path)?;
     std::fs::write(&staging.tmp, bytes).map_err(|e| DataError::io(&staging.tmp, e))?;
     staging.commit()
+}
+
+/// Ends the work early when the user asked to stop; the staging directory, if any, goes too.
+fn check_cancelled(progress: &dyn Progress, out: &Path) -> Result<()> {
+    if progress.cancelled() {
+        return Err(DataError::Interrupted {
+            path: out.to_path_buf(),
+        });
+    }
+    Ok(())
 }
 
 fn refuse_existing(out: &Path, force: bool) -> Result<()> {

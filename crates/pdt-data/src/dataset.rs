@@ -206,6 +206,11 @@ impl Dataset {
         (0..self.len()).map(|i| self.get(i).expect("index in range"))
     }
 
+    /// The rows of [`Dataset::steps`] trajectory `i` spans (to slice its infos).
+    pub fn step_range(&self, i: usize) -> Option<std::ops::Range<usize>> {
+        self.spans.get(i).map(|s| s.range())
+    }
+
     /// Per-dimension mean and population std of the states.
     pub fn state_mean_std(&self) -> (&[f32], &[f32]) {
         (&self.manifest.state_mean, &self.manifest.state_std)

@@ -57,7 +57,7 @@ pub enum DataError {
     #[error("{}: the file holds no transitions", path.display())]
     Empty { path: PathBuf },
 
-    #[error("{} already exists (pass --force to replace it)", path.display())]
+    #[error("{} already exists (pass --force, or force=True in Python, to replace it)", path.display())]
     OutputExists { path: PathBuf },
 
     #[error("{}: not a pdt dataset ({detail})", path.display())]
@@ -74,6 +74,9 @@ pub enum DataError {
 
     #[error("{}: cannot write HDF5 ({detail})", path.display())]
     Hdf5Write { path: PathBuf, detail: String },
+
+    #[error("{}: interrupted; nothing was written", path.display())]
+    Interrupted { path: PathBuf },
 }
 
 impl DataError {

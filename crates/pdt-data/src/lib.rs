@@ -37,7 +37,7 @@ pub use dataset::{
 };
 pub use env::{EnvId, ReferenceScores, UnknownEnv};
 pub use error::{DataError, Result};
-pub use manifest::{InfoSpec, MANIFEST, Manifest, ReturnStats, ShardEntry};
+pub use manifest::{InfoSpec, MANIFEST, Manifest, ManifestSummary, ReturnStats, ShardEntry};
 pub use shard::{ENCODING, METADATA_ATTACHMENT, Span, TOPIC, split_trajectories};
 pub use values::{DType, InfoColumn, MetaArray, MetaNode, Values};
 
@@ -47,6 +47,11 @@ pub trait Progress: Sync {
     fn stage(&self, _name: &str, _total: u64) {}
     /// `n` more units of the current stage are done.
     fn advance(&self, _n: u64) {}
+    /// True once the user asked to stop (Ctrl-C in Python); the work then ends with
+    /// [`DataError::Interrupted`] and leaves no output behind.
+    fn cancelled(&self) -> bool {
+        false
+    }
 }
 
 impl Progress for () {}

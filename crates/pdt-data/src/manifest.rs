@@ -113,3 +113,59 @@ impl Manifest {
         serde_json::to_string_pretty(self).unwrap_or_default()
     }
 }
+
+/// The machine-readable summary of a dataset (`pdt inspect --json`).
+#[derive(Serialize)]
+pub struct ManifestSummary<'a> {
+    pub env: EnvId,
+    pub n_trajectories: usize,
+    pub n_transitions: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    #[serde(rename = "return")]
+    pub returns: ReturnStats,
+    pub d4rl_normalized_return: ReturnStats,
+    pub truncated_trajectories: usize,
+    pub max_trajectory_length: usize,
+    pub has_next_observations: bool,
+    pub infos: &'a [InfoSpec],
+    pub metadata_keys: &'a [String],
+    pub reference: ReferenceScores,
+    pub source_file: &'a str,
+    pub source_sha256: &'a str,
+    pub content_sha256: &'a str,
+    pub shards: usize,
+    pub shard_bytes: u64,
+}
+
+impl Manifest {
+    /// What `pdt inspect --json` prints (and `pdt.Dataset.info` returns).
+    pub fn summary(&self) -> ManifestSummary<'_> {
+        let m = self;
+        let norm = |x: f64| m.reference.normalize(x);
+        ManifestSummary {
+            env: m.env,
+            n_trajectories: m.n_trajectories,
+            n_transitions: m.n_transitions,
+            obs_dim: m.obs_dim,
+            act_dim: m.act_dim,
+            returns: m.returns,
+            d4rl_normalized_return: ReturnStats {
+                min: norm(m.returns.min),
+                mean: norm(m.returns.mean),
+                max: norm(m.returns.max),
+            },
+            truncated_trajectories: m.truncated_trajectories,
+            max_trajectory_length: m.max_trajectory_length,
+            has_next_observations: m.has_next_observations,
+            infos: &m.infos,
+            metadata_keys: &m.metadata_keys,
+            reference: m.reference,
+            source_file: &m.source_file,
+            source_sha256: &m.source_sha256,
+            content_sha256: &m.content_sha256,
+            shards: m.shards.len(),
+            shard_bytes: m.shards.iter().map(|s| s.bytes).sum(),
+        }
+    }
+}

@@ -94,6 +94,8 @@ pub trait Environment: Send {
     fn act_dim(&self) -> usize;
     /// Seconds per `step` (timestep x frame skip).
     fn dt(&self) -> f64;
+    /// The action space: per-dimension lower and upper bounds (the actuators' control ranges).
+    fn action_bounds(&self) -> (Vec<f64>, Vec<f64>);
     /// Steps after which an episode is truncated.
     fn max_episode_steps(&self) -> usize;
     /// Starts an episode. `Some(seed)` reseeds the reset noise; `None` continues its stream.
@@ -130,13 +132,26 @@ pub fn make_env(name: EnvName) -> Result<Box<dyn Environment>> {
     })
 }
 
-/// The directory with gymnasium's robot XMLs: `PDT_ASSETS`, else the gymnasium wheel installed
-/// beside the MuJoCo library this binary was linked against.
+/// Where a host program found the robot XMLs (the Python package: the installed gymnasium).
+static HOST_ASSETS: std::sync::Mutex<Option<PathBuf>> = std::sync::Mutex::new(None);
+
+/// Tells [`assets_dir`] where the host program found gymnasium's robot XMLs.
+pub fn set_assets_dir(dir: PathBuf) {
+    if let Ok(mut slot) = HOST_ASSETS.lock() {
+        *slot = Some(dir);
+    }
+}
+
+/// The directory with gymnasium's robot XMLs: `PDT_ASSETS`, else the one the host set
+/// ([`set_assets_dir`]), else the gymnasium wheel installed beside the MuJoCo library this
+/// binary was linked against.
 pub fn assets_dir() -> Result<PathBuf> {
     let mut looked = Vec::new();
+    let host = HOST_ASSETS.lock().ok().and_then(|d| d.clone());
     let candidates = std::env::var_os("PDT_ASSETS")
         .map(PathBuf::from)
         .into_iter()
+        .chain(host)
         .chain(std::iter::once(PathBuf::from(env!("PDT_BUILD_ASSETS"))));
     for dir in candidates {
         if dir.join("hopper.xml").is_file() {
@@ -239,6 +254,16 @@ impl Sim {
 
     pub fn timestep(&self) -> f64 {
         self.data.model().ffi().opt.timestep
+    }
+
+    /// The actuators' control ranges: gymnasium's action space.
+    pub fn ctrl_range(&self) -> (Vec<f64>, Vec<f64>) {
+        self.data
+            .model()
+            .actuator_ctrlrange()
+            .iter()
+            .map(|r| (r[0], r[1]))
+            .unzip()
     }
 
     /// gymnasium's `reset`: `mj_resetData`, a new episode, optionally a new noise stream.
@@ -447,6 +472,10 @@ impl Environment for Locomotion {
 
     fn dt(&self) -> f64 {
         self.sim.timestep() * self.frame_skip as f64
+    }
+
+    fn action_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        self.sim.ctrl_range()
     }
 
     fn max_episode_steps(&self) -> usize {

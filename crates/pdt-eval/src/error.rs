@@ -4,8 +4,9 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
     #[error(
-        "robot XMLs not found ({looked}): run `just setup`, or set PDT_ASSETS to the \
-         gymnasium/envs/mujoco/assets directory of gymnasium==1.4.0"
+        "robot XMLs not found ({looked}): install gymnasium==1.4.0 (`just setup`; in Python \
+         `pip install 'pdt-py[gym]'`), or set PDT_ASSETS to its gymnasium/envs/mujoco/assets \
+         directory"
     )]
     AssetsMissing { looked: String },
     #[error("{path}: MuJoCo could not load the model: {detail}")]
@@ -42,6 +43,10 @@ pub enum EvalError {
     },
     #[error("{env}: step() after the episode ended (reset first)")]
     EpisodeOver { env: String },
+    #[error("{0}")]
+    Request(String),
+    #[error("evaluation interrupted at step {step}")]
+    Interrupted { step: usize },
     #[error("checkpoint {path}: {detail}")]
     Checkpoint { path: PathBuf, detail: String },
     #[error("{path}: {source}")]

@@ -196,6 +196,10 @@ impl Environment for Maze {
         self.sim.timestep()
     }
 
+    fn action_bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        self.sim.ctrl_range()
+    }
+
     fn max_episode_steps(&self) -> usize {
         self.layout.max_episode_steps()
     }

@@ -34,6 +34,15 @@ pub enum Mode {
     Dt { target: f64 },
 }
 
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Mode::Pdt { samples } => write!(f, "pdt (max of {samples} RTG samples)"),
+            Mode::Dt { target } => write!(f, "dt (target return {target})"),
+        }
+    }
+}
+
 /// A checkpoint ready to act: the model on the CPU plus what turns observations into inputs.
 pub struct Policy {
     model: Pdt,
@@ -113,6 +122,10 @@ impl Policy {
                 ),
             });
         }
+        self.check_mode(mode, path)
+    }
+
+    fn check_mode(&self, mode: Mode, path: &Path) -> Result<()> {
         if let Mode::Pdt { samples } = mode {
             if self.bins.is_none() || self.rtg_mode == RtgMode::Masked {
                 return Err(EvalError::Checkpoint {
@@ -229,6 +242,83 @@ fn max_of_samples(logits: &[f32], n: usize, rng: &mut ChaCha8Rng) -> usize {
         .unwrap_or(0)
 }
 
+/// One episode driven by the caller's own environment loop (Python's `Policy.act`): the
+/// caller steps its env and hands back each observation with the reward the last action earned.
+pub struct Episode {
+    hist: History,
+    mode: Mode,
+    started: bool,
+}
+
+impl Episode {
+    /// Steps acted so far.
+    pub fn len(&self) -> usize {
+        self.hist.rtg.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.hist.rtg.is_empty()
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+}
+
+impl Policy {
+    /// A new episode in `mode`. Its RTG sampling stream is that of episode 0 of
+    /// [`Policy::evaluate`] with the same `seed`, so a loop over an env reset with `seed` takes
+    /// the same actions.
+    pub fn episode(&self, mode: Mode, seed: u64, path: &Path) -> Result<Episode> {
+        self.check_mode(mode, path)?;
+        Ok(Episode {
+            hist: self.history(mode, episode_seeds(seed, 0).1),
+            mode,
+            started: false,
+        })
+    }
+
+    /// The action for observation `obs`; `reward` is what the previous action earned (ignored
+    /// at the first step).
+    pub fn act(&self, ep: &mut Episode, obs: &[f64], reward: f64) -> Result<Vec<f32>> {
+        if obs.len() != self.state_dim {
+            return Err(EvalError::Request(format!(
+                "the observation has {} values, the policy takes {}",
+                obs.len(),
+                self.state_dim
+            )));
+        }
+        if let Some(i) = obs.iter().position(|x| !x.is_finite()) {
+            return Err(EvalError::Request(format!(
+                "observation {i} is {}",
+                obs[i]
+            )));
+        }
+        if ep.started {
+            ep.hist.target -= reward;
+        }
+        ep.started = true;
+        self.push_state(&mut ep.hist, obs);
+        let (r_t, action) = self.act_batch(&mut [&mut ep.hist], ep.mode);
+        ep.hist.rtg.push(self.scaled(r_t[0]));
+        ep.hist.actions.extend_from_slice(&action);
+        Ok(action)
+    }
+
+    fn history(&self, mode: Mode, rng_seed: u64) -> History {
+        History {
+            states: Vec::new(),
+            actions: Vec::new(),
+            rtg: Vec::new(),
+            target: match mode {
+                Mode::Dt { target } => target,
+                Mode::Pdt { .. } => 0.0,
+            },
+            rng: ChaCha8Rng::seed_from_u64(rng_seed),
+        }
+    }
+}
+
 /// One episode's history: normalized states, actions and the scaled `R_t` fed at each step.
 struct History {
     states: Vec<f32>,
@@ -313,16 +403,7 @@ impl Policy {
         let mut env = make_env(opts.env)?;
         let (reset_seed, rng_seed) = episode_seeds(opts.seed, i);
         let obs = env.reset(Some(reset_seed));
-        let mut hist = History {
-            states: Vec::new(),
-            actions: Vec::new(),
-            rtg: Vec::new(),
-            target: match opts.mode {
-                Mode::Dt { target } => target,
-                Mode::Pdt { .. } => 0.0,
-            },
-            rng: ChaCha8Rng::seed_from_u64(rng_seed),
-        };
+        let mut hist = self.history(opts.mode, rng_seed);
         self.push_state(&mut hist, &obs);
         Ok(Live {
             env,
@@ -393,15 +474,16 @@ impl Policy {
 
     /// The fast path: all episodes side by side, one batched model call per pass.
     pub fn evaluate(&self, opts: &EvalOptions, path: &Path) -> Result<Evaluation> {
-        self.evaluate_with(opts, path, &|_, _| {})
+        self.evaluate_with(opts, path, &|_, _| true)
     }
 
-    /// [`Policy::evaluate`], calling `progress(step, live_episodes)` before every step.
+    /// [`Policy::evaluate`], calling `progress(step, live_episodes)` before every step; when it
+    /// returns false the evaluation stops with [`EvalError::Interrupted`].
     pub fn evaluate_with(
         &self,
         opts: &EvalOptions,
         path: &Path,
-        progress: &dyn Fn(usize, usize),
+        progress: &dyn Fn(usize, usize) -> bool,
     ) -> Result<Evaluation> {
         let started = Instant::now();
         let mut live: Vec<Live> = (0..opts.episodes)
@@ -420,7 +502,9 @@ impl Policy {
             let Some(first) = live.iter().find(|l| !l.done) else {
                 break;
             };
-            progress(first.len, n_live);
+            if !progress(first.len, n_live) {
+                return Err(EvalError::Interrupted { step: first.len });
+            }
             // One model call per thread, each over a contiguous group of the live episodes:
             // small tensors scale badly across threads inside one op, whole passes scale well.
             // The grouping depends only on the thread count, so results do too.
@@ -605,10 +689,7 @@ impl Evaluation {
             / n;
         EvalSummary {
             env: self.env.clone(),
-            mode: match mode {
-                Mode::Pdt { samples } => format!("pdt (max of {samples} RTG samples)"),
-                Mode::Dt { target } => format!("dt (target return {target})"),
-            },
+            mode: mode.to_string(),
             episodes: self.episodes.clone(),
             return_mean: mean,
             return_std: var.sqrt(),

@@ -152,6 +152,43 @@ impl TrainConfig {
         toml::to_string(self).unwrap_or_default()
     }
 
+    /// Sets one field by name, `n_layer` or `model.n_layer` (field names are unique across the
+    /// sections), from a JSON value; Python's keyword arguments arrive this way. Step counts
+    /// also take strings (`"100k"`).
+    pub fn set(&mut self, key: &str, value: serde_json::Value) -> Result<()> {
+        let bad = |why: String| TrainError::BadSetting {
+            field: key.into(),
+            why,
+        };
+        let mut tree = serde_json::to_value(&*self).map_err(|e| bad(e.to_string()))?;
+        let (section, field) = match key.split_once('.') {
+            Some((section, field)) => (section.to_string(), field),
+            None => {
+                let owner = ["model", "train", "finetune"]
+                    .into_iter()
+                    .find(|s| tree[s].get(key).is_some());
+                match owner {
+                    Some(s) => (s.to_string(), key),
+                    None => return Err(bad(format!("no such setting (known: {})", known(&tree)))),
+                }
+            }
+        };
+        let value = match (field, value) {
+            ("steps" | "warmup_steps" | "log_every" | "save_every", serde_json::Value::String(v)) => {
+                parse_steps(&v).map_err(bad)?.into()
+            }
+            // `trajectories=10` reads as naturally as `"10"` or `"all"`.
+            ("trajectories", serde_json::Value::Number(n)) => n.to_string().into(),
+            (_, v) => v,
+        };
+        match tree.get_mut(&section).and_then(|s| s.get_mut(field)) {
+            Some(slot) => *slot = value,
+            None => return Err(bad(format!("no such setting (known: {})", known(&tree)))),
+        }
+        *self = serde_json::from_value(tree).map_err(|e| bad(e.to_string()))?;
+        Ok(())
+    }
+
     /// Refuses settings no run can use, with the field's name.
     pub fn validate(&self) -> Result<()> {
         let m = &self.model;
@@ -200,6 +237,19 @@ impl TrainConfig {
     }
 }
 
+/// Every field name, for the error that names an unknown one.
+fn known(tree: &serde_json::Value) -> String {
+    let mut names: Vec<&str> = tree
+        .as_object()
+        .into_iter()
+        .flat_map(|o| o.values())
+        .filter_map(|s| s.as_object())
+        .flat_map(|s| s.keys().map(String::as_str))
+        .collect();
+    names.sort_unstable();
+    names.join(", ")
+}
+
 /// Parses step counts the way people write them: `100k`, `1m`, `2500`, `1_000`.
 pub fn parse_steps(s: &str) -> std::result::Result<u64, String> {
     let t = s.trim().to_ascii_lowercase().replace('_', "");
@@ -240,6 +290,26 @@ mod tests {
         let back: TrainConfig = toml::from_str(&cfg.to_toml()).unwrap();
         assert_eq!(back, cfg);
         assert!(toml::from_str::<TrainConfig>("[model]\nlayers = 2\n").is_err());
+    }
+
+    #[test]
+    fn set_finds_the_section_and_checks_the_type() {
+        let mut c = TrainConfig::default();
+        c.set("n_layer", 2.into()).unwrap();
+        c.set("train.lr", 3e-4.into()).unwrap();
+        c.set("steps", "2.5k".into()).unwrap();
+        c.set("trajectories", 25.into()).unwrap();
+        c.set("freeze", "attention-mlp".into()).unwrap();
+        assert_eq!(c.model.n_layer, 2);
+        assert_eq!(c.train.lr, 3e-4);
+        assert_eq!(c.train.steps, 2500);
+        assert_eq!(c.finetune.trajectories, "25");
+        assert_eq!(c.finetune.freeze, Freeze::AttentionMlp);
+        let unknown = c.set("layers", 2.into()).unwrap_err().to_string();
+        assert!(unknown.contains("layers") && unknown.contains("n_layer"), "{unknown}");
+        let wrong = c.set("batch_size", "many".into()).unwrap_err().to_string();
+        assert!(wrong.contains("batch_size"), "{wrong}");
+        assert_eq!(c.train.batch_size, 64, "a refused value changes nothing");
     }
 
     #[test]

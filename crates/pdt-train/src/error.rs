@@ -29,6 +29,9 @@ pub enum TrainError {
 
     #[error("training diverged at step {step}: the loss is {loss}")]
     Diverged { step: u64, loss: f32 },
+
+    #[error("interrupted at step {step}: {} holds the weights so far; resume continues the run", path.display())]
+    Interrupted { step: u64, path: PathBuf },
 }
 
 impl TrainError {

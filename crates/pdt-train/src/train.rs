@@ -51,6 +51,12 @@ pub trait Observer {
     ) -> std::result::Result<Option<serde_json::Value>, String> {
         Ok(None)
     }
+    /// Checked before every step: true stops the run (Ctrl-C in Python). The weights so far
+    /// are saved to the checkpoint, which `resume` continues, and the run ends with
+    /// [`TrainError::Interrupted`].
+    fn cancelled(&self) -> bool {
+        false
+    }
 }
 
 impl Observer for () {}
@@ -386,6 +392,13 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     };
 
     for step in step0..t.steps {
+        if s.observer.cancelled() {
+            save(&model, &optim, step, &rng)?;
+            return Err(TrainError::Interrupted {
+                step,
+                path: opts.out.clone(),
+            });
+        }
         let step_started = Instant::now();
         let batch = s.pool.sample(&mut rng, &shape, &norm);
         // Dropout masks are keyed by (seed, step): a resumed run draws what the uninterrupted one would.

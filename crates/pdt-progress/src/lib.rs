@@ -1,5 +1,9 @@
-//! Progress bars for long work, on stderr (hidden when stderr is not a terminal, so logs
-//! and tests see only the final summary).
+//! # pdt-progress
+//!
+//! Progress bars for pdt's long work, on stderr, shared by the `pdt` binary and the Python
+//! package: [`Bars`] for a [`pdt_data::Progress`] report (convert, export), [`TrainBar`] for a
+//! training run ([`pdt_train::Observer`]), [`EvalBar`] for rollouts. They are hidden when stderr
+//! is not a terminal, so logs and tests see only the final summary.
 
 use std::sync::Mutex;
 
@@ -128,12 +132,14 @@ impl EvalBar {
         EvalBar { bar, episodes }
     }
 
-    pub fn update(&self, t: usize, live: usize) {
+    /// Shows the step and the live episodes; always true (go on), as an eval progress callback.
+    pub fn update(&self, t: usize, live: usize) -> bool {
         self.bar.set_message(format!(
             "step {t}, {live}/{} episodes running",
             self.episodes
         ));
         self.bar.tick();
+        true
     }
 }
 

@@ -1,0 +1,668 @@
+"""pdt: Pre-trained Decision Transformers for semi-supervised offline RL.
+
+Pre-train once on reward-free logs, fine-tune on a few reward-labelled trajectories, and score
+the result in real MuJoCo. This package is a thin layer over pdt's Rust crates (the same code
+as the ``pdt`` command line), so the summaries it returns are the CLI's ``--json`` objects::
+
+    import pdt
+
+    pdt.convert("hopper-medium-replay-v2.hdf5", "data/hopper-mr")
+    pdt.pretrain("data/hopper-mr", "pre.mpk", steps="100k")
+    pdt.finetune("pre.mpk", "data/hopper-mr", "ft.mpk", trajectories=10, steps=5000)
+    print(pdt.evaluate("ft.mpk", episodes=10)["d4rl_normalized_mean"])
+
+Conventions follow gymnasium and d3rlpy: ``make_env(id)`` gives ``reset(seed=) -> (obs, info)``
+and ``step(a) -> (obs, reward, terminated, truncated, info)``; a ``Dataset`` holds trajectories
+of numpy arrays; ``Policy.act(obs, reward)`` drives a checkpoint from your own loop.
+
+Long calls release the GIL and draw a progress bar on stderr when it is a terminal; Ctrl-C
+stops them cleanly (no half-written output; an interrupted training run keeps its checkpoint
+for ``resume=True``). Bad input raises ``ValueError``, ``FileNotFoundError``,
+``FileExistsError`` or ``pdt.PdtError`` with the CLI's one-line message.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterator, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from . import _pdt
+from ._pdt import PdtError, __version__
+
+__all__ = [
+    "Box",
+    "Dataset",
+    "Env",
+    "LabelledSubset",
+    "PdtError",
+    "Policy",
+    "Trajectory",
+    "convert",
+    "evaluate",
+    "export",
+    "finetune",
+    "make_env",
+    "pretrain",
+    "train_bc",
+    "train_dt",
+    "__version__",
+]
+
+PathLike = Union[str, "os.PathLike[str]"]
+Steps = Union[int, str]
+
+
+def _use_installed_gymnasium_assets() -> None:
+    """Points pdt at the robot XMLs of the installed gymnasium (without importing it)."""
+    spec = importlib.util.find_spec("gymnasium")
+    if spec is None or not spec.submodule_search_locations:
+        return
+    assets = Path(list(spec.submodule_search_locations)[0]) / "envs" / "mujoco" / "assets"
+    if (assets / "hopper.xml").is_file():
+        _pdt.set_assets_dir(str(assets))
+
+
+_use_installed_gymnasium_assets()
+
+
+def _path(p: Any, what: str) -> str:
+    if isinstance(p, (Dataset, LabelledSubset)):
+        p = p.path
+    try:
+        return os.fspath(p)
+    except TypeError:
+        raise TypeError(f"{what} must be a path (str or os.PathLike), not {type(p).__name__}") from None
+
+
+def _opt_path(p: Any, what: str) -> Optional[str]:
+    return None if p is None else _path(p, what)
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, os.PathLike):
+        return os.fspath(v)
+    raise TypeError(f"settings: cannot pass a {type(v).__name__}")
+
+
+# --------------------------------------------------------------------------------------------
+# Data
+
+
+def convert(
+    src: PathLike,
+    out: PathLike,
+    env: Optional[str] = None,
+    *,
+    force: bool = False,
+    shard_mib: int = 64,
+    threads: int = 0,
+) -> dict:
+    """Converts a D4RL HDF5 file into a pdt dataset directory (MCAP shards + manifest.json).
+
+    ``env`` is halfcheetah, hopper, walker2d, maze2d-umaze, maze2d-medium, maze2d-large or
+    kitchen; guessed from the file name when omitted. Returns ``pdt convert --json``'s summary
+    (paths, sizes, seconds, trajectories, returns, ...). The output appears only when complete;
+    it must not exist unless ``force``.
+    """
+    return json.loads(
+        _pdt.convert(_path(src, "src"), _path(out, "out"), env, force, shard_mib, threads)
+    )
+
+
+def export(dataset: Union[PathLike, "Dataset"], out: PathLike, *, force: bool = False) -> int:
+    """Writes a pdt dataset back to a D4RL HDF5 file (for any other D4RL tool); returns its size
+    in bytes."""
+    return _pdt.export(_path(dataset, "dataset"), _path(out, "out"), force)
+
+
+class Trajectory:
+    """One trajectory: numpy arrays of ``observations`` [T, obs_dim], ``actions`` [T, act_dim],
+    ``rewards`` [T], ``returns_to_go`` [T] (R_t, summed in float64), ``terminals`` and
+    ``timeouts`` [T] (bool), ``next_observations`` (or None) and ``infos`` (a dict of arrays
+    [T, ...], as in the source file)."""
+
+    __slots__ = (
+        "index",
+        "observations",
+        "actions",
+        "rewards",
+        "returns_to_go",
+        "terminals",
+        "timeouts",
+        "next_observations",
+        "truncated",
+        "infos",
+    )
+
+    def __init__(self, fields: dict):
+        self.index: int = fields["index"]
+        self.observations: np.ndarray = fields["observations"]
+        self.actions: np.ndarray = fields["actions"]
+        self.rewards: np.ndarray = fields["rewards"]
+        self.returns_to_go: np.ndarray = fields["returns_to_go"]
+        self.terminals: np.ndarray = fields["terminals"]
+        self.timeouts: np.ndarray = fields["timeouts"]
+        self.next_observations: Optional[np.ndarray] = fields.get("next_observations")
+        #: The source stream ended inside this trajectory (no terminal or timeout closed it).
+        self.truncated: bool = fields["truncated"]
+        self.infos: dict = fields["infos"]
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    @property
+    def total_return(self) -> float:
+        """The undiscounted return (summed in float64)."""
+        return float(self.returns_to_go[0]) if len(self) else 0.0
+
+    def __repr__(self) -> str:
+        return f"Trajectory(index={self.index}, len={len(self)}, return={self.total_return:.2f})"
+
+
+class Dataset:
+    """A dataset directory written by ``pdt.convert`` / ``pdt convert``, loaded into memory
+    (every shard checked against the manifest). ``len(ds)`` trajectories; ``ds[i]`` is a
+    :class:`Trajectory`."""
+
+    def __init__(self, path: PathLike):
+        self.path: str = _path(path, "path")
+        self._ds = _pdt._Dataset(self.path)
+        #: ``pdt inspect --json``: env, dims, counts, returns, reference scores, hashes.
+        self.info: dict = json.loads(self._ds.info())
+
+    def __len__(self) -> int:
+        return len(self._ds)
+
+    def __getitem__(self, i: int) -> Trajectory:
+        n = len(self)
+        if not isinstance(i, (int, np.integer)):
+            raise TypeError(f"trajectory indices are integers, not {type(i).__name__}")
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"trajectory {i} out of range (the dataset has {n})")
+        return Trajectory(self._ds.trajectory(int(i)))
+
+    def __iter__(self) -> Iterator[Trajectory]:
+        return (self[i] for i in range(len(self)))
+
+    @property
+    def env(self) -> str:
+        return self.info["env"]
+
+    @property
+    def obs_dim(self) -> int:
+        return self.info["obs_dim"]
+
+    @property
+    def act_dim(self) -> int:
+        return self.info["act_dim"]
+
+    @property
+    def state_mean(self) -> np.ndarray:
+        return self._ds.state_mean_std()[0]
+
+    @property
+    def state_std(self) -> np.ndarray:
+        return self._ds.state_mean_std()[1]
+
+    def labelled_subset(self, n: Union[int, str] = 10, seed: int = 0) -> "LabelledSubset":
+        """The ``n`` trajectories (or ``"all"``) whose rewards fine-tuning reads: a seeded
+        uniform sample, the same one ``finetune(trajectories=n, subset_seed=seed)`` uses."""
+        return LabelledSubset(self, self._ds.labelled_indices(str(n), seed))
+
+    def __repr__(self) -> str:
+        return (
+            f"Dataset({self.path!r}: {self.env}, {len(self)} trajectories, "
+            f"{self.info['n_transitions']} transitions)"
+        )
+
+
+class LabelledSubset:
+    """A seeded subset of a :class:`Dataset` (``indices`` into it, in dataset order)."""
+
+    def __init__(self, dataset: Dataset, indices: Sequence[int]):
+        self.dataset = dataset
+        self.indices: list = list(indices)
+
+    @property
+    def path(self) -> str:
+        return self.dataset.path
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, k: int) -> Trajectory:
+        return self.dataset[self.indices[k]]
+
+    def __iter__(self) -> Iterator[Trajectory]:
+        return (self.dataset[i] for i in self.indices)
+
+    def __repr__(self) -> str:
+        return f"LabelledSubset({len(self)} of {len(self.dataset)} trajectories)"
+
+
+# --------------------------------------------------------------------------------------------
+# Training
+
+
+def _train(
+    kind: str,
+    data: Any,
+    out: PathLike,
+    settings: dict,
+    *,
+    checkpoint: Optional[PathLike] = None,
+    config: Optional[PathLike] = None,
+    resume: bool = False,
+    force: bool = False,
+    run_dir: Optional[PathLike] = None,
+    **protocol: Any,
+) -> dict:
+    settings = {k: v for k, v in settings.items() if v is not None}
+    summary = _pdt.train(
+        kind,
+        _path(data, "data"),
+        _path(out, "out"),
+        json.dumps(settings, default=_jsonable),
+        checkpoint=_opt_path(checkpoint, "checkpoint"),
+        config=_opt_path(config, "config"),
+        resume=resume,
+        force=force,
+        run_dir=_opt_path(run_dir, "run_dir"),
+        **protocol,
+    )
+    return json.loads(summary)
+
+
+_TRAIN_DOC = """
+    Settings are the config's fields by name, as in a ``--config`` TOML file: ``seed``,
+    ``batch_size``, ``lr``, ``warmup_steps``, ``threads``, ``weight_decay``, ``grad_clip``,
+    ``log_every``, ``save_every``, ``n_layer``, ``embed_dim``, ``n_head``, ``context``,
+    ``dropout``, ``rtg_bins``, ... (``model.n_layer`` works too); an unknown name is a
+    ``ValueError`` that lists the known ones. ``steps`` takes 2500, "100k" or "1m". ``config``
+    is a TOML file applied before the settings. The checkpoint ``out`` must not exist unless
+    ``force``; ``resume`` continues it. ``metrics.jsonl`` and ``config.toml`` go to ``run_dir``
+    (default: ``out`` with the extension ``.run``).
+
+    Returns the summary ``pdt ... --json`` prints: kind, checkpoint, steps, losses, steps/s,
+    weights sha256, ...
+"""
+
+
+def pretrain(
+    data: Union[PathLike, Dataset],
+    out: PathLike,
+    steps: Optional[Steps] = None,
+    *,
+    config: Optional[PathLike] = None,
+    resume: bool = False,
+    force: bool = False,
+    run_dir: Optional[PathLike] = None,
+    **settings: Any,
+) -> dict:
+    """Pre-trains on the reward-free data: RTG tokens zeroed and masked, action loss only
+    (``rtg_mask=False`` is the paper's Table 2 ablation). The rewards are never read.
+    """
+    return _train(
+        "pretrain",
+        data,
+        out,
+        {"steps": steps, **settings},
+        config=config,
+        resume=resume,
+        force=force,
+        run_dir=run_dir,
+    )
+
+
+def finetune(
+    checkpoint: PathLike,
+    data: Union[PathLike, Dataset],
+    out: PathLike,
+    trajectories: Optional[Union[int, str]] = None,
+    steps: Optional[Steps] = None,
+    *,
+    config: Optional[PathLike] = None,
+    eval_episodes: int = 0,
+    epochs: Optional[int] = None,
+    steps_per_epoch: Optional[int] = None,
+    env: Optional[str] = None,
+    mode: Optional[str] = None,
+    target_return: Optional[float] = None,
+    rtg_samples: int = 250,
+    max_steps: Optional[int] = None,
+    resume: bool = False,
+    force: bool = False,
+    run_dir: Optional[PathLike] = None,
+    **settings: Any,
+) -> dict:
+    """Fine-tunes a pre-trained checkpoint on ``trajectories`` labelled trajectories (a number
+    or "all"; ``subset_seed`` picks them): action MSE plus the RTG head's cross-entropy (paper
+    Eq. 2). ``freeze`` ("none", "attention", "attention-mlp") leaves parameters unchanged
+    (Figure 4); ``rtg_head=False`` is the "w/o RTG prediction" ablation. The model's shape is
+    the checkpoint's.
+
+    The paper's protocol: ``eval_episodes`` > 0 evaluates in MuJoCo after every epoch
+    (``epochs`` x ``steps_per_epoch`` steps; one epoch without them) with ``env``, ``mode``,
+    ``target_return``, ``rtg_samples`` and ``max_steps`` as :func:`evaluate` takes them, and
+    the summary's ``score`` is the mean of the last five epochs.
+    """
+    return _train(
+        "finetune",
+        data,
+        out,
+        {"trajectories": trajectories, "steps": steps, **settings},
+        checkpoint=checkpoint,
+        config=config,
+        resume=resume,
+        force=force,
+        run_dir=run_dir,
+        eval_episodes=eval_episodes,
+        epochs=epochs,
+        steps_per_epoch=steps_per_epoch,
+        env=env,
+        mode=mode,
+        target_return=target_return,
+        rtg_samples=rtg_samples,
+        max_steps=max_steps,
+    )
+
+
+def train_dt(
+    data: Union[PathLike, Dataset],
+    out: PathLike,
+    trajectories: Optional[Union[int, str]] = None,
+    steps: Optional[Steps] = None,
+    *,
+    config: Optional[PathLike] = None,
+    resume: bool = False,
+    force: bool = False,
+    run_dir: Optional[PathLike] = None,
+    **settings: Any,
+) -> dict:
+    """The Decision Transformer baseline: the same model from scratch on the labelled subset
+    only (actions loss, as Chen et al.)."""
+    return _train(
+        "dt",
+        data,
+        out,
+        {"trajectories": trajectories, "steps": steps, **settings},
+        config=config,
+        resume=resume,
+        force=force,
+        run_dir=run_dir,
+    )
+
+
+def train_bc(
+    data: Union[PathLike, Dataset],
+    out: PathLike,
+    steps: Optional[Steps] = None,
+    *,
+    config: Optional[PathLike] = None,
+    resume: bool = False,
+    force: bool = False,
+    run_dir: Optional[PathLike] = None,
+    **settings: Any,
+) -> dict:
+    """Behavioural cloning baseline: actions only, on the whole reward-free data."""
+    return _train(
+        "bc",
+        data,
+        out,
+        {"steps": steps, **settings},
+        config=config,
+        resume=resume,
+        force=force,
+        run_dir=run_dir,
+    )
+
+
+for _f in (pretrain, finetune, train_dt, train_bc):
+    _f.__doc__ = (_f.__doc__ or "") + _TRAIN_DOC
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation
+
+
+def evaluate(
+    checkpoint: PathLike,
+    env: Optional[str] = None,
+    episodes: int = 10,
+    seed: int = 0,
+    *,
+    mode: Optional[str] = None,
+    target_return: Optional[float] = None,
+    rtg_samples: int = 250,
+    max_steps: Optional[int] = None,
+    threads: int = 0,
+    record: Optional[PathLike] = None,
+) -> dict:
+    """Rolls a checkpoint out in MuJoCo, all episodes side by side; ``pdt eval --json``'s dict.
+
+    ``env`` defaults to the checkpoint's dataset env (gymnasium v4; "hopper-v5" for v5).
+    ``mode`` "pdt" takes R_t as the largest of ``rtg_samples`` bins drawn from the RTG head
+    (paper Eq. 3); "dt" uses ``target_return`` decremented by each reward (default: the best
+    return of the fine-tuning data). Episode i resets with seed + i. ``record`` writes every step
+    to an MCAP file (topics /joint_states, /observation, /action, /reward, /return_to_go).
+
+    The dict has ``return_mean``, ``return_std``, ``d4rl_normalized_mean``,
+    ``dataset_normalized_mean``, ``episodes`` (return, length, failure), ``env_steps_per_s``, ...
+    """
+    return json.loads(
+        _pdt.evaluate(
+            _path(checkpoint, "checkpoint"),
+            env,
+            episodes,
+            seed,
+            mode,
+            target_return,
+            rtg_samples,
+            max_steps,
+            threads,
+            _opt_path(record, "record"),
+        )
+    )
+
+
+class Policy:
+    """A checkpoint acting in your own environment loop::
+
+        policy = pdt.Policy.load("ft.mpk")
+        env = pdt.make_env("Hopper-v4")
+        obs, _ = env.reset(seed=0)
+        policy.reset(seed=0)
+        reward, done = 0.0, False
+        while not done:
+            action = policy.act(obs, reward)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+
+    With the same seed, this loop takes the actions ``pdt.evaluate(..., episodes=1, seed=0)``
+    takes.
+    """
+
+    def __init__(self, inner: Any, path: str):
+        self._p = inner
+        self.path = path
+        self.mode: Optional[str] = None
+
+    @classmethod
+    def load(cls, checkpoint: PathLike) -> "Policy":
+        """Loads a checkpoint (any kind) for acting on the CPU, dropout off."""
+        path = _path(checkpoint, "checkpoint")
+        return cls(_pdt._Policy(path), path)
+
+    def reset(
+        self,
+        *,
+        mode: Optional[str] = None,
+        target_return: Optional[float] = None,
+        rtg_samples: int = 250,
+        seed: int = 0,
+    ) -> None:
+        """Starts an episode (modes as in :func:`evaluate`); ``seed`` seeds the RTG sampling."""
+        self.mode = self._p.reset(mode, target_return, rtg_samples, seed)
+
+    def act(self, obs: Any, reward: float = 0.0) -> np.ndarray:
+        """The action (float32) for observation ``obs``; ``reward`` is what the previous action
+        earned (ignored at an episode's first step)."""
+        o = np.ascontiguousarray(obs, dtype=np.float64)
+        if o.ndim != 1:
+            raise ValueError(f"obs must be one observation (1-D), not shape {o.shape}")
+        return self._p.act(o, float(reward))
+
+    @property
+    def state_dim(self) -> int:
+        return self._p.state_dim
+
+    @property
+    def act_dim(self) -> int:
+        return self._p.act_dim
+
+    @property
+    def env(self) -> str:
+        """The env of the checkpoint's dataset."""
+        return self._p.env
+
+    @property
+    def kind(self) -> str:
+        """pretrain, finetune, dt or bc."""
+        return self._p.kind
+
+    @property
+    def best_return(self) -> Optional[float]:
+        return self._p.best_return
+
+    def __repr__(self) -> str:
+        return f"Policy({self.path!r}: {self.kind}, {self.env}, obs {self.state_dim}, act {self.act_dim})"
+
+
+# --------------------------------------------------------------------------------------------
+# Environments
+
+
+class Box:
+    """A stand-in for ``gymnasium.spaces.Box`` when gymnasium is not installed: ``low``,
+    ``high``, ``shape``, ``dtype``, ``sample()``, ``contains(x)``."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, dtype: Any):
+        self.dtype = np.dtype(dtype)
+        self.low = np.asarray(low, dtype=self.dtype)
+        self.high = np.asarray(high, dtype=self.dtype)
+        self.shape: Tuple[int, ...] = self.low.shape
+        self._rng = np.random.default_rng()
+
+    def seed(self, seed: Optional[int] = None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def sample(self) -> np.ndarray:
+        lo = np.where(np.isfinite(self.low), self.low, -1.0)
+        hi = np.where(np.isfinite(self.high), self.high, 1.0)
+        return self._rng.uniform(lo, hi).astype(self.dtype)
+
+    def contains(self, x: Any) -> bool:
+        x = np.asarray(x)
+        return x.shape == self.shape and bool(np.all(x >= self.low) and np.all(x <= self.high))
+
+    __contains__ = contains
+
+    def __repr__(self) -> str:
+        return f"Box({self.low.min()}, {self.high.max()}, {self.shape}, {self.dtype})"
+
+
+def _box(low: np.ndarray, high: np.ndarray, dtype: Any) -> Any:
+    try:
+        from gymnasium.spaces import Box as GymBox
+    except ImportError:
+        return Box(low, high, dtype)
+    return GymBox(low=np.asarray(low, dtype=dtype), high=np.asarray(high, dtype=dtype), dtype=dtype)
+
+
+class Env:
+    """A MuJoCo environment in gymnasium's shape, stepped by pdt's Rust code (bit-exact with
+    gymnasium 1.4.0 for HalfCheetah, Hopper and Walker2d v4/v5; D4RL's maze2d).
+
+    Actions are float32 (the action space's dtype); observations float64. ``info`` is empty.
+    """
+
+    def __init__(self, id: str):
+        self._env = _pdt._Env(id)
+        self.id: str = self._env.name
+        low, high = self._env.action_bounds()
+        self.action_space = _box(low, high, np.float32)
+        inf = np.full(self._env.obs_dim, np.inf)
+        self.observation_space = _box(-inf, inf, np.float64)
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None) -> Tuple[np.ndarray, dict]:
+        """Starts an episode; ``seed`` reseeds the reset noise (None continues its stream)."""
+        return self._env.reset(seed), {}
+
+    def step(self, action: Any) -> Tuple[np.ndarray, float, bool, bool, dict]:
+        """``(obs, reward, terminated, truncated, info)``. A wrong-length or non-finite action
+        is a ``ValueError`` and leaves the physics untouched; unstable physics (MuJoCo's
+        BADQACC etc.) is a ``pdt.PdtError``."""
+        a = np.ascontiguousarray(action, dtype=np.float32)
+        if a.ndim != 1:
+            a = a.reshape(-1) if a.size == self._env.act_dim else a
+        if a.ndim != 1:
+            raise ValueError(f"{self.id}: an action is 1-D, got shape {a.shape}")
+        obs, reward, terminated, truncated = self._env.step(a)
+        return obs, reward, terminated, truncated, {}
+
+    def set_state(self, qpos: Any, qvel: Any) -> np.ndarray:
+        """Sets the physics state (gymnasium's ``set_state``) and returns the observation."""
+        return self._env.set_state(
+            np.ascontiguousarray(qpos, dtype=np.float64), np.ascontiguousarray(qvel, dtype=np.float64)
+        )
+
+    @property
+    def qpos(self) -> np.ndarray:
+        return self._env.qpos()
+
+    @property
+    def qvel(self) -> np.ndarray:
+        return self._env.qvel()
+
+    @property
+    def dt(self) -> float:
+        """Seconds per step (timestep x frame skip)."""
+        return self._env.dt
+
+    @property
+    def max_episode_steps(self) -> int:
+        """Steps after which an episode is truncated (1000; maze2d 300/600/800)."""
+        return self._env.max_episode_steps
+
+    @property
+    def unwrapped(self) -> "Env":
+        return self
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> "Env":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"pdt.Env({self.id})"
+
+
+def make_env(id: str) -> Env:
+    """An environment by name: gymnasium's ("Hopper-v4", "HalfCheetah-v5", "Walker2d-v4"),
+    pdt's ("hopper", "walker2d-v5") or D4RL's ("hopper-medium-replay-v2", "maze2d-umaze-v1").
+    The locomotion robots need gymnasium==1.4.0's XMLs (``pip install 'pdt-py[gym]'``) or
+    ``PDT_ASSETS``."""
+    return Env(id)

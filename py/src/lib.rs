@@ -1,0 +1,900 @@
+//! # pdt-py
+//!
+//! `pdt._pdt`, the extension module behind `import pdt` (`py/python/pdt/__init__.py` is the
+//! public API and its documentation). Every function is a thin call into the crates, so Python
+//! and the `pdt` binary compute the same thing: the summaries are the CLI's `--json` objects
+//! (handed over as JSON text), the errors are the CLI's messages.
+//!
+//! Long calls ([`convert`], [`export`], [`train`], [`evaluate`]) run on a worker thread with the
+//! GIL released while the calling thread watches for Ctrl-C ([`run_blocking`]): a
+//! `KeyboardInterrupt` asks the work to stop at its next step, waits for it to clean up (no
+//! half-written outputs; an interrupted training run saves its checkpoint for `resume`), then
+//! raises. Progress bars are the CLI's, on stderr, and only when stderr is a terminal.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1};
+use pyo3::create_exception;
+use pyo3::exceptions::{
+    PyException, PyFileExistsError, PyFileNotFoundError, PyIndexError, PyValueError,
+};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList};
+
+use pdt_data::{ConvertOptions, DataError, Dataset, EnvId, ExportOptions, Values};
+use pdt_eval::{
+    EpochEval, Environment, Episode, EvalError, EvalRequest, ModeChoice, Policy, eval_json,
+    plan_epochs, train_json,
+};
+use pdt_train::{Checkpoint, Kind, Observer, RunOptions, TrainConfig, TrainError};
+
+create_exception!(
+    _pdt,
+    PdtError,
+    PyException,
+    "An error from pdt: a corrupt file, a checkpoint that does not fit, unstable physics."
+);
+
+// ---------------------------------------------------------------------------------------------
+// Errors: the crates' messages, raised as the Python exception a user would catch.
+
+/// Which Python exception a crate error becomes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Class {
+    Value,
+    NotFound,
+    Exists,
+    Interrupted,
+    Other,
+}
+
+/// A crate error on its way to Python.
+struct Failure {
+    class: Class,
+    message: String,
+}
+
+fn io_class(err: &std::io::Error) -> Class {
+    match err.kind() {
+        std::io::ErrorKind::NotFound => Class::NotFound,
+        _ => Class::Other,
+    }
+}
+
+fn data_class(e: &DataError) -> Class {
+    match e {
+        DataError::Io { err, .. } => io_class(err),
+        DataError::OutputExists { .. } => Class::Exists,
+        DataError::SubsetTooLarge { .. } | DataError::BadSubset(_) => Class::Value,
+        DataError::Interrupted { .. } => Class::Interrupted,
+        _ => Class::Other,
+    }
+}
+
+fn train_class(e: &TrainError) -> Class {
+    match e {
+        TrainError::Data(d) => data_class(d),
+        TrainError::Io { err, .. } => io_class(err),
+        TrainError::Config { .. } | TrainError::BadSetting { .. } => Class::Value,
+        TrainError::Interrupted { .. } => Class::Interrupted,
+        _ => Class::Other,
+    }
+}
+
+fn eval_class(e: &EvalError) -> Class {
+    match e {
+        EvalError::Data(d) => data_class(d),
+        EvalError::Train(t) => train_class(t),
+        EvalError::Io { source, .. } => io_class(source),
+        EvalError::AssetsMissing { .. } => Class::NotFound,
+        EvalError::UnknownEnv { .. }
+        | EvalError::Unsupported { .. }
+        | EvalError::ActionLength { .. }
+        | EvalError::NonFiniteAction { .. }
+        | EvalError::StateLength { .. }
+        | EvalError::Request(_) => Class::Value,
+        EvalError::Interrupted { .. } => Class::Interrupted,
+        _ => Class::Other,
+    }
+}
+
+impl From<DataError> for Failure {
+    fn from(e: DataError) -> Self {
+        Failure {
+            class: data_class(&e),
+            message: e.to_string(),
+        }
+    }
+}
+
+impl From<TrainError> for Failure {
+    fn from(e: TrainError) -> Self {
+        Failure {
+            class: train_class(&e),
+            message: e.to_string(),
+        }
+    }
+}
+
+impl From<EvalError> for Failure {
+    fn from(e: EvalError) -> Self {
+        Failure {
+            class: eval_class(&e),
+            message: e.to_string(),
+        }
+    }
+}
+
+impl Failure {
+    fn value(message: impl Into<String>) -> Self {
+        Failure {
+            class: Class::Value,
+            message: message.into(),
+        }
+    }
+}
+
+impl From<Failure> for PyErr {
+    fn from(f: Failure) -> PyErr {
+        match f.class {
+            Class::Value => PyValueError::new_err(f.message),
+            Class::NotFound => PyFileNotFoundError::new_err(f.message),
+            Class::Exists => PyFileExistsError::new_err(f.message),
+            Class::Interrupted => pyo3::exceptions::PyKeyboardInterrupt::new_err(f.message),
+            Class::Other => PdtError::new_err(f.message),
+        }
+    }
+}
+
+type Outcome<T> = std::result::Result<T, Failure>;
+
+// ---------------------------------------------------------------------------------------------
+// Long work: off the GIL, on a sized thread pool, stoppable with Ctrl-C.
+
+/// Threads for a call: `0` = every core.
+fn thread_count(threads: usize) -> usize {
+    match threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    }
+}
+
+/// Runs `work` on a worker thread inside a pool of `threads` threads, with the GIL released.
+/// The calling thread checks for signals every 50 ms; on Ctrl-C it sets the flag `work`
+/// watches, waits for the work to wind down, and raises `KeyboardInterrupt`.
+fn run_blocking<T: Send>(
+    py: Python<'_>,
+    threads: usize,
+    work: impl FnOnce(&AtomicBool) -> Outcome<T> + Send,
+) -> PyResult<T> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(thread_count(threads))
+        .build()
+        .map_err(|e| PdtError::new_err(format!("cannot start the thread pool: {e}")))?;
+    let stop = AtomicBool::new(false);
+    let (outcome, interrupt) = py.detach(|| {
+        let mut interrupt: Option<PyErr> = None;
+        let outcome = std::thread::scope(|s| {
+            let (done_tx, done_rx) = mpsc::channel::<()>();
+            let stop = &stop;
+            let pool = &pool;
+            let worker = s.spawn(move || {
+                let out = pool.install(|| work(stop));
+                let _ = done_tx.send(());
+                out
+            });
+            while let Err(mpsc::RecvTimeoutError::Timeout) =
+                done_rx.recv_timeout(Duration::from_millis(50))
+            {
+                if interrupt.is_none()
+                    && let Err(e) = Python::attach(|py| py.check_signals())
+                {
+                    stop.store(true, Ordering::SeqCst);
+                    interrupt = Some(e);
+                }
+            }
+            worker.join()
+        });
+        (outcome, interrupt)
+    });
+    if let Some(e) = interrupt {
+        return Err(e);
+    }
+    match outcome {
+        Ok(Ok(v)) => Ok(v),
+        Ok(Err(f)) => Err(f.into()),
+        Err(panic) => {
+            let msg = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            Err(PdtError::new_err(format!(
+                "internal error: {msg} (please report this)"
+            )))
+        }
+    }
+}
+
+/// Wraps a progress report or a training observer so it also answers "stop?".
+struct Stoppable<'a, T: ?Sized> {
+    inner: &'a T,
+    stop: &'a AtomicBool,
+}
+
+impl<T: pdt_data::Progress + ?Sized> pdt_data::Progress for Stoppable<'_, T> {
+    fn stage(&self, name: &str, total: u64) {
+        self.inner.stage(name, total);
+    }
+
+    fn advance(&self, n: u64) {
+        self.inner.advance(n);
+    }
+
+    fn cancelled(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
+impl<T: Observer + ?Sized> Observer for Stoppable<'_, T> {
+    fn start(&self, done: u64, total: u64) {
+        self.inner.start(done, total);
+    }
+
+    fn step(&self, m: &pdt_train::StepMetrics) {
+        self.inner.step(m);
+    }
+
+    fn cancelled(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
+fn to_json(v: &serde_json::Value) -> String {
+    v.to_string()
+}
+
+// ---------------------------------------------------------------------------------------------
+// Data.
+
+/// `pdt.convert`: a D4RL HDF5 file -> a pdt dataset directory; the CLI's `--json` summary.
+#[pyfunction]
+#[pyo3(signature = (src, out, env=None, force=false, shard_mib=64, threads=0))]
+fn convert(
+    py: Python<'_>,
+    src: PathBuf,
+    out: PathBuf,
+    env: Option<String>,
+    force: bool,
+    shard_mib: u64,
+    threads: usize,
+) -> PyResult<String> {
+    let env = match env {
+        Some(e) => e.parse::<EnvId>().map_err(|e| Failure::value(e.to_string()))?,
+        None => {
+            let name = src
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            EnvId::guess_from_file_name(&name).ok_or_else(|| {
+                Failure::value(format!(
+                    "cannot tell the env from the file name '{name}'; pass env= (one of: {})",
+                    EnvId::ALL.map(|e| e.name()).join(", ")
+                ))
+            })?
+        }
+    };
+    if shard_mib == 0 {
+        return Err(Failure::value("shard_mib must be at least 1").into());
+    }
+    let opts = ConvertOptions {
+        env,
+        force,
+        shard_bytes: shard_mib << 20,
+    };
+    run_blocking(py, threads, |stop| {
+        let started = Instant::now();
+        let bars = pdt_progress::Bars::new();
+        let progress = Stoppable { inner: &bars, stop };
+        let report = pdt_data::convert(&src, &out, &opts, &progress)?;
+        Ok(to_json(&report.to_json(
+            &src,
+            &out,
+            started.elapsed().as_secs_f64(),
+        )))
+    })
+}
+
+/// `pdt.export`: a pdt dataset directory -> a D4RL HDF5 file; returns its size in bytes.
+#[pyfunction]
+#[pyo3(signature = (dir, out, force=false))]
+fn export(py: Python<'_>, dir: PathBuf, out: PathBuf, force: bool) -> PyResult<u64> {
+    run_blocking(py, 0, |stop| {
+        let bars = pdt_progress::Bars::new();
+        let progress = Stoppable { inner: &bars, stop };
+        let opts = ExportOptions {
+            force,
+            ..ExportOptions::default()
+        };
+        Ok(pdt_data::export(&dir, &out, opts, &progress)?)
+    })
+}
+
+/// A converted dataset in memory (`pdt.Dataset` wraps it).
+#[pyclass(name = "_Dataset", module = "pdt._pdt", frozen)]
+struct PyDataset {
+    data: Dataset,
+}
+
+/// A flat column as a `[rows, *shape]` array.
+fn shaped<'py, T: numpy::Element>(
+    py: Python<'py>,
+    values: Vec<T>,
+    rows: usize,
+    shape: &[usize],
+) -> PyResult<Bound<'py, PyAny>> {
+    let mut dims = vec![rows];
+    dims.extend_from_slice(shape);
+    Ok(PyArray1::from_vec(py, values)
+        .reshape(dims)?
+        .into_any())
+}
+
+/// Rows `range` of an info column, as an array shaped `[rows, *step_shape]` (a list for
+/// strings).
+fn info_rows<'py>(
+    py: Python<'py>,
+    values: &Values,
+    step_shape: &[usize],
+    range: std::ops::Range<usize>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let per: usize = step_shape.iter().product();
+    let (a, b) = (range.start * per, range.end * per);
+    let rows = range.len();
+    macro_rules! arr {
+        ($v:expr) => {
+            shaped(py, $v[a..b].to_vec(), rows, step_shape)
+        };
+    }
+    match values {
+        Values::F32(v) => arr!(v),
+        Values::F64(v) => arr!(v),
+        Values::I8(v) => arr!(v),
+        Values::I16(v) => arr!(v),
+        Values::I32(v) => arr!(v),
+        Values::I64(v) => arr!(v),
+        Values::U8(v) => arr!(v),
+        Values::U16(v) => arr!(v),
+        Values::U32(v) => arr!(v),
+        Values::U64(v) => arr!(v),
+        Values::Bool(v) => arr!(v),
+        Values::Str(v) => Ok(PyList::new(py, &v[a..b])?.into_any()),
+    }
+}
+
+#[pymethods]
+impl PyDataset {
+    #[new]
+    fn open(py: Python<'_>, dir: PathBuf) -> PyResult<Self> {
+        let data = run_blocking(py, 0, |_| Ok(Dataset::open(&dir)?))?;
+        Ok(PyDataset { data })
+    }
+
+    fn __len__(&self) -> usize {
+        self.data.len()
+    }
+
+    /// The manifest's summary (`pdt inspect --json`), as JSON text.
+    fn info(&self) -> String {
+        serde_json::to_string(&self.data.manifest().summary()).unwrap_or_default()
+    }
+
+    /// The dataset's directory.
+    fn dir(&self) -> PathBuf {
+        self.data.dir().to_path_buf()
+    }
+
+    /// Per-dimension state mean and std (what checkpoints normalize with).
+    fn state_mean_std<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> (Bound<'py, PyArray1<f32>>, Bound<'py, PyArray1<f32>>) {
+        let (mean, std) = self.data.state_mean_std();
+        (PyArray1::from_slice(py, mean), PyArray1::from_slice(py, std))
+    }
+
+    /// Trajectory `i` as a dict of arrays.
+    fn trajectory<'py>(&self, py: Python<'py>, i: usize) -> PyResult<Bound<'py, PyDict>> {
+        let (Some(t), Some(range)) = (self.data.get(i), self.data.step_range(i)) else {
+            return Err(PyIndexError::new_err(format!(
+                "trajectory {i} out of range (the dataset has {})",
+                self.data.len()
+            )));
+        };
+        let s = &t.steps;
+        let n = t.len();
+        let d = PyDict::new(py);
+        d.set_item("index", i)?;
+        d.set_item(
+            "observations",
+            shaped(py, s.observations.to_vec(), n, &[s.obs_dim])?,
+        )?;
+        d.set_item("actions", shaped(py, s.actions.to_vec(), n, &[s.act_dim])?)?;
+        d.set_item("rewards", PyArray1::from_slice(py, t.rewards))?;
+        d.set_item("returns_to_go", PyArray1::from_vec(py, t.returns_to_go()))?;
+        d.set_item("terminals", PyArray1::from_slice(py, s.terminals))?;
+        d.set_item("timeouts", PyArray1::from_slice(py, s.timeouts))?;
+        if let Some(next) = s.next_observations {
+            d.set_item(
+                "next_observations",
+                shaped(py, next.to_vec(), n, &[s.obs_dim])?,
+            )?;
+        }
+        d.set_item("truncated", s.truncated)?;
+        let infos = PyDict::new(py);
+        for col in &self.data.steps().infos {
+            let shape: Vec<usize> = col.step_shape.iter().map(|&x| x as usize).collect();
+            infos.set_item(
+                &col.name,
+                info_rows(py, &col.values, &shape, range.clone())?,
+            )?;
+        }
+        d.set_item("infos", infos)?;
+        Ok(d)
+    }
+
+    /// The indices of a seeded labelled subset: `n` trajectories (`"all"` for every one),
+    /// exactly the ones `pdt finetune --trajectories n --subset-seed seed` trains on.
+    fn labelled_indices(&self, n: &str, seed: u64) -> PyResult<Vec<usize>> {
+        let subset: pdt_data::Subset = n.parse().map_err(Failure::from)?;
+        Ok(self
+            .data
+            .labelled(subset, seed)
+            .map_err(Failure::from)?
+            .indices()
+            .to_vec())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Training.
+
+/// One training run of any kind (`pdt.pretrain`, `pdt.finetune`, `pdt.train_dt`,
+/// `pdt.train_bc`): default config -> `config` file -> `settings` (a JSON object of field
+/// names, as [`TrainConfig::set`] takes them). Returns the CLI's `--json` summary.
+#[pyfunction]
+#[pyo3(signature = (
+    kind, data, out, settings, checkpoint=None, config=None, resume=false, force=false,
+    run_dir=None, eval_episodes=0, epochs=None, steps_per_epoch=None, env=None, mode=None,
+    target_return=None, rtg_samples=250, max_steps=None
+))]
+#[allow(clippy::too_many_arguments)]
+fn train(
+    py: Python<'_>,
+    kind: &str,
+    data: PathBuf,
+    out: PathBuf,
+    settings: &str,
+    checkpoint: Option<PathBuf>,
+    config: Option<PathBuf>,
+    resume: bool,
+    force: bool,
+    run_dir: Option<PathBuf>,
+    eval_episodes: usize,
+    epochs: Option<u64>,
+    steps_per_epoch: Option<u64>,
+    env: Option<String>,
+    mode: Option<String>,
+    target_return: Option<f64>,
+    rtg_samples: usize,
+    max_steps: Option<usize>,
+) -> PyResult<String> {
+    let kind = match kind {
+        "pretrain" => Kind::Pretrain,
+        "bc" => Kind::Bc,
+        "finetune" => Kind::Finetune,
+        "dt" => Kind::Dt,
+        other => return Err(Failure::value(format!("unknown run kind '{other}'")).into()),
+    };
+    let mut cfg = match &config {
+        Some(path) => TrainConfig::from_toml_file(path).map_err(Failure::from)?,
+        None => TrainConfig::default(),
+    };
+    let settings: serde_json::Map<String, serde_json::Value> = serde_json::from_str(settings)
+        .map_err(|e| Failure::value(format!("settings: {e}")))?;
+    for (key, value) in &settings {
+        cfg.set(key, value.clone()).map_err(Failure::from)?;
+    }
+    let steps_given = settings.contains_key("steps").then_some(cfg.train.steps);
+    let threads = thread_count(cfg.train.threads);
+    cfg.train.threads = threads;
+    let mut opts = RunOptions::new(&out);
+    if let Some(dir) = run_dir {
+        opts.run_dir = dir;
+    }
+    opts.resume = resume;
+    opts.force = force;
+    if !matches!(kind, Kind::Finetune) && (eval_episodes > 0 || epochs.is_some()) {
+        return Err(Failure::value(
+            "eval_episodes and epochs belong to finetune (the paper's protocol)",
+        )
+        .into());
+    }
+    if epochs.is_some() != steps_per_epoch.is_some() {
+        return Err(Failure::value("epochs and steps_per_epoch go together").into());
+    }
+    let request = EvalRequest {
+        env,
+        mode: mode
+            .as_deref()
+            .map(str::parse::<ModeChoice>)
+            .transpose()
+            .map_err(Failure::from)?,
+        target_return,
+        rtg_samples,
+        max_steps,
+        episodes: eval_episodes,
+    };
+    plan_epochs(
+        &mut cfg,
+        &mut opts,
+        eval_episodes,
+        epochs.zip(steps_per_epoch),
+        steps_given,
+    )
+    .map_err(Failure::from)?;
+    let init = match (kind, &checkpoint) {
+        (Kind::Finetune, Some(path)) => {
+            let pre = Checkpoint::read(path).map_err(Failure::from)?;
+            refuse_reshape(&settings, &cfg, &pre, path)?;
+            Some(pre)
+        }
+        (Kind::Finetune, None) => {
+            return Err(Failure::value("finetune needs the pre-trained checkpoint").into());
+        }
+        (_, Some(_)) => {
+            return Err(
+                Failure::value("only finetune starts from a checkpoint (resume=True continues a run)")
+                    .into(),
+            );
+        }
+        (_, None) => None,
+    };
+    run_blocking(py, threads, |stop| {
+        let device = pdt_model::DeviceChoice::Cpu
+            .device(true)
+            .map_err(Failure::value)?;
+        let bar = pdt_progress::TrainBar::new(kind.name());
+        let observer = Stoppable { inner: &bar, stop };
+        let summary = match kind {
+            Kind::Pretrain | Kind::Bc => {
+                let pool = pdt_data::RewardFreeDataset::open(&data)?;
+                pdt_train::pretrain(&pool, &cfg, kind, &opts, &device, &observer)?
+            }
+            Kind::Finetune | Kind::Dt => {
+                let labelled = Dataset::open(&data)?;
+                let protocol = EpochEval {
+                    inner: &observer,
+                    request: &request,
+                    out: &out,
+                    seed: cfg.train.seed,
+                    report: &|line| bar.println(line),
+                    progress: &|_, _| !stop.load(Ordering::Relaxed),
+                };
+                let init = init.as_ref().zip(checkpoint.as_deref());
+                pdt_train::finetune(&labelled, init, &cfg, &opts, &device, &protocol)?
+            }
+        };
+        drop(bar);
+        Ok(to_json(&train_json(&summary)))
+    })
+}
+
+/// Fine-tuning keeps the pre-trained model's shape; a keyword that asks for another one is an
+/// error rather than silently ignored.
+fn refuse_reshape(
+    settings: &serde_json::Map<String, serde_json::Value>,
+    cfg: &TrainConfig,
+    pre: &Checkpoint,
+    path: &Path,
+) -> Outcome<()> {
+    let asked = serde_json::to_value(&cfg.model).unwrap_or_default();
+    let has = serde_json::to_value(&pre.config.model).unwrap_or_default();
+    for key in settings.keys() {
+        let field = key.strip_prefix("model.").unwrap_or(key);
+        if let (Some(a), Some(h)) = (asked.get(field), has.get(field))
+            && a != h
+        {
+            return Err(Failure::value(format!(
+                "{field}={a}: fine-tuning keeps the model of {} ({field}={h})",
+                path.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Evaluation.
+
+/// `pdt.evaluate`: rollouts in MuJoCo; the CLI's `pdt eval --json` object.
+#[pyfunction]
+#[pyo3(signature = (
+    checkpoint, env=None, episodes=10, seed=0, mode=None, target_return=None, rtg_samples=250,
+    max_steps=None, threads=0, record=None
+))]
+#[allow(clippy::too_many_arguments)]
+fn evaluate(
+    py: Python<'_>,
+    checkpoint: PathBuf,
+    env: Option<String>,
+    episodes: usize,
+    seed: u64,
+    mode: Option<String>,
+    target_return: Option<f64>,
+    rtg_samples: usize,
+    max_steps: Option<usize>,
+    threads: usize,
+    record: Option<PathBuf>,
+) -> PyResult<String> {
+    let request = EvalRequest {
+        env,
+        mode: mode
+            .as_deref()
+            .map(str::parse::<ModeChoice>)
+            .transpose()
+            .map_err(Failure::from)?,
+        target_return,
+        rtg_samples,
+        max_steps,
+        episodes,
+    };
+    run_blocking(py, threads, |stop| {
+        let ckpt = Checkpoint::read(&checkpoint)?;
+        let policy = Policy::from_checkpoint(&ckpt, &checkpoint)?;
+        let bar = pdt_progress::EvalBar::new(episodes);
+        let (summary, ev) = request.run(
+            &policy,
+            seed,
+            record.is_some(),
+            &checkpoint,
+            &|t, live| bar.update(t, live) && !stop.load(Ordering::Relaxed),
+        )?;
+        drop(bar);
+        if let Some(path) = &record {
+            pdt_eval::write_recording(path, &summary.env, &ev.steps)?;
+        }
+        Ok(to_json(&eval_json(
+            &summary,
+            &checkpoint,
+            seed,
+            record.as_deref(),
+        )))
+    })
+}
+
+/// A checkpoint acting in the caller's own loop (`pdt.Policy` wraps it).
+#[pyclass(name = "_Policy", module = "pdt._pdt")]
+struct PyPolicy {
+    policy: Policy,
+    path: PathBuf,
+    episode: Option<Episode>,
+}
+
+#[pymethods]
+impl PyPolicy {
+    #[new]
+    fn load(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+        let policy = run_blocking(py, 1, |_| {
+            let ckpt = Checkpoint::read(&path)?;
+            Ok(Policy::from_checkpoint(&ckpt, &path)?)
+        })?;
+        Ok(PyPolicy {
+            policy,
+            path,
+            episode: None,
+        })
+    }
+
+    /// Starts an episode; returns the mode's description (`pdt (max of 250 RTG samples)`).
+    #[pyo3(signature = (mode=None, target_return=None, rtg_samples=250, seed=0))]
+    fn reset(
+        &mut self,
+        mode: Option<String>,
+        target_return: Option<f64>,
+        rtg_samples: usize,
+        seed: u64,
+    ) -> PyResult<String> {
+        let request = EvalRequest {
+            mode: mode
+                .as_deref()
+                .map(str::parse::<ModeChoice>)
+                .transpose()
+                .map_err(Failure::from)?,
+            target_return,
+            rtg_samples,
+            ..EvalRequest::default()
+        };
+        let (_, mode) = request.resolve(&self.policy).map_err(Failure::from)?;
+        self.episode = Some(
+            self.policy
+                .episode(mode, seed, &self.path)
+                .map_err(Failure::from)?,
+        );
+        Ok(mode.to_string())
+    }
+
+    /// The action for `obs`, given the reward the previous action earned.
+    fn act<'py>(
+        &mut self,
+        py: Python<'py>,
+        obs: PyReadonlyArray1<'py, f64>,
+        reward: f64,
+    ) -> PyResult<Bound<'py, PyArray1<f32>>> {
+        let obs = obs.as_slice()?.to_vec();
+        let Some(episode) = self.episode.as_mut() else {
+            return Err(Failure::value("call reset() before act()").into());
+        };
+        let policy = &self.policy;
+        let action = py
+            .detach(|| policy.act(episode, &obs, reward))
+            .map_err(Failure::from)?;
+        Ok(PyArray1::from_vec(py, action))
+    }
+
+    #[getter]
+    fn state_dim(&self) -> usize {
+        self.policy.state_dim
+    }
+
+    #[getter]
+    fn act_dim(&self) -> usize {
+        self.policy.act_dim
+    }
+
+    /// The env of the checkpoint's dataset (`hopper`).
+    #[getter]
+    fn env(&self) -> &'static str {
+        self.policy.env.name()
+    }
+
+    /// `pretrain`, `finetune`, `dt` or `bc`.
+    #[getter]
+    fn kind(&self) -> &'static str {
+        self.policy.kind.name()
+    }
+
+    /// The best trajectory return of the fine-tuning data (DT's default target).
+    #[getter]
+    fn best_return(&self) -> Option<f64> {
+        self.policy.best_return
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Environments.
+
+/// One MuJoCo environment (`pdt.make_env` wraps it in gymnasium's shape).
+// Not thread-safe, like a gymnasium env: pyo3 refuses use from another thread.
+#[pyclass(name = "_Env", module = "pdt._pdt", unsendable)]
+struct PyEnv {
+    env: Box<dyn Environment>,
+}
+
+#[pymethods]
+impl PyEnv {
+    #[new]
+    fn make(id: &str) -> PyResult<Self> {
+        Ok(PyEnv {
+            env: pdt_eval::make(id).map_err(Failure::from)?,
+        })
+    }
+
+    #[pyo3(signature = (seed=None))]
+    fn reset<'py>(&mut self, py: Python<'py>, seed: Option<u64>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_vec(py, self.env.reset(seed))
+    }
+
+    /// `(obs, reward, terminated, truncated)`.
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        action: PyReadonlyArray1<'py, f32>,
+    ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool, bool)> {
+        let step = self
+            .env
+            .step(action.as_slice()?)
+            .map_err(|e| match e {
+                // Stepping a finished episode is a usage error, as in gymnasium.
+                EvalError::EpisodeOver { .. } => Failure {
+                    class: Class::Other,
+                    message: e.to_string(),
+                },
+                e => Failure::from(e),
+            })?;
+        Ok((
+            PyArray1::from_vec(py, step.obs),
+            step.reward,
+            step.terminated,
+            step.truncated,
+        ))
+    }
+
+    fn set_state<'py>(
+        &mut self,
+        py: Python<'py>,
+        qpos: PyReadonlyArray1<'py, f64>,
+        qvel: PyReadonlyArray1<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let obs = self
+            .env
+            .set_state(qpos.as_slice()?, qvel.as_slice()?)
+            .map_err(Failure::from)?;
+        Ok(PyArray1::from_vec(py, obs))
+    }
+
+    fn qpos<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_vec(py, self.env.qpos())
+    }
+
+    fn qvel<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_vec(py, self.env.qvel())
+    }
+
+    fn action_bounds<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>) {
+        let (lo, hi) = self.env.action_bounds();
+        (PyArray1::from_vec(py, lo), PyArray1::from_vec(py, hi))
+    }
+
+    #[getter]
+    fn name(&self) -> String {
+        self.env.name()
+    }
+
+    #[getter]
+    fn obs_dim(&self) -> usize {
+        self.env.obs_dim()
+    }
+
+    #[getter]
+    fn act_dim(&self) -> usize {
+        self.env.act_dim()
+    }
+
+    #[getter]
+    fn dt(&self) -> f64 {
+        self.env.dt()
+    }
+
+    #[getter]
+    fn max_episode_steps(&self) -> usize {
+        self.env.max_episode_steps()
+    }
+}
+
+/// Where `import pdt` found gymnasium's robot XMLs (the installed gymnasium==1.4.0).
+#[pyfunction]
+fn set_assets_dir(dir: PathBuf) {
+    pdt_eval::set_assets_dir(dir);
+}
+
+#[pymodule]
+fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("PdtError", m.py().get_type::<PdtError>())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(convert, m)?)?;
+    m.add_function(wrap_pyfunction!(export, m)?)?;
+    m.add_function(wrap_pyfunction!(train, m)?)?;
+    m.add_function(wrap_pyfunction!(evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(set_assets_dir, m)?)?;
+    m.add_class::<PyDataset>()?;
+    m.add_class::<PyPolicy>()?;
+    m.add_class::<PyEnv>()?;
+    Ok(())
+}
