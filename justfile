@@ -34,11 +34,18 @@ demo: setup
     {{pdt}} eval --checkpoint out/demo/dt.mpk --episodes 10 --target-return 3600 --json > out/demo/eval-dt.json
     {{python}} scripts/demo_table.py "PDT (pre-train + 10 traj.)=out/demo/eval-pdt.json" "DT (10 traj.)=out/demo/eval-dt.json"
 
-# Every test: Rust unit and integration tests, then the Python end-to-end tests.
+# Every test: Rust unit and integration tests, the end-to-end tests of the binary, then the
+# Python package: `pip install ./py` into a fresh venv (target/py-venv) and its tests there.
 test: setup
     cargo build --workspace --all-targets
     cargo test --workspace
     {{python}} -m pytest tests/py -q
+    PDT_PY_PROFILE=dev scripts/py_venv.sh
+    target/py-venv/bin/python -m pytest py/tests -q
+
+# Install the Python package (`import pdt`) into .venv, release build, as `pip install ./py` does.
+py-install: setup
+    {{python}} -m pip install --disable-pip-version-check "./py[gym]"
 
 # Benchmarks against the Python references (`just bench convert`, `train`, `eval`); not tests.
 bench what="convert": setup

@@ -679,7 +679,9 @@ fn evaluate(
 /// A checkpoint acting in the caller's own loop (`pdt.Policy` wraps it).
 #[pyclass(name = "_Policy", module = "pdt._pdt")]
 struct PyPolicy {
-    policy: Policy,
+    // Boxed: the model holds 64-byte-aligned tensors, more than Python's allocator gives the
+    // object itself.
+    policy: Box<Policy>,
     path: PathBuf,
     episode: Option<Episode>,
 }
@@ -693,7 +695,7 @@ impl PyPolicy {
             Ok(Policy::from_checkpoint(&ckpt, &path)?)
         })?;
         Ok(PyPolicy {
-            policy,
+            policy: Box::new(policy),
             path,
             episode: None,
         })

@@ -131,7 +131,7 @@ impl Policy {
                 return Err(EvalError::Checkpoint {
                     path: path.to_path_buf(),
                     detail: format!(
-                        "a {} checkpoint has no trained RTG head: use --mode dt",
+                        "a {} checkpoint has no trained RTG head: evaluate it in dt mode (--mode dt)",
                         self.kind.name()
                     ),
                 });
@@ -139,7 +139,7 @@ impl Policy {
             if samples == 0 {
                 return Err(EvalError::Checkpoint {
                     path: path.to_path_buf(),
-                    detail: "--rtg-samples must be at least 1".into(),
+                    detail: "rtg samples must be at least 1".into(),
                 });
             }
         }

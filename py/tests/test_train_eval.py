@@ -1,0 +1,170 @@
+"""A tiny pre-train -> fine-tune -> evaluate through the package, the Policy loop, the errors,
+and Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import pdt
+from conftest import TINY
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, hopper_dataset):
+    d = tmp_path_factory.mktemp("run")
+    pre = pdt.pretrain(hopper_dataset, d / "pre.mpk", steps=20, seed=1, **TINY)
+    ft = pdt.finetune(d / "pre.mpk", pdt.Dataset(hopper_dataset), d / "ft.mpk", trajectories=5,
+                      steps=10, seed=1, batch_size=8, warmup_steps=5, log_every=5, threads=2)
+    return d, pre, ft
+
+
+def test_pretrain_and_finetune_return_the_clis_summaries(trained):
+    d, pre, ft = trained
+    assert pre["kind"] == "pretrain" and pre["steps"] == 20 and pre["loss_rtg"] is None
+    assert ft["kind"] == "finetune" and ft["steps"] == 10 and ft["loss_rtg"] > 0
+    for s in (pre, ft):
+        assert math.isfinite(s["loss_action"]) and len(s["weights_sha256"]) == 64
+        assert Path(s["checkpoint"]).is_file() and (Path(s["run_dir"]) / "metrics.jsonl").is_file()
+    lines = [json.loads(l) for l in (d / "pre.run" / "metrics.jsonl").read_text().splitlines()]
+    assert [l["step"] for l in lines] == [5, 10, 15, 20]
+
+
+def test_the_same_seed_gives_the_same_weights(tmp_path, hopper_dataset, trained):
+    _, pre, _ = trained
+    again = pdt.pretrain(hopper_dataset, tmp_path / "again.mpk", steps=20, seed=1, **TINY)
+    assert again["weights_sha256"] == pre["weights_sha256"]
+
+
+def test_evaluate_scores_rollouts_in_mujoco(trained, hopper_dataset):
+    d, _, _ = trained
+    ev = pdt.evaluate(d / "ft.mpk", episodes=2, seed=3, max_steps=40, threads=2)
+    assert ev["env"] == "Hopper-v4" and ev["mode"].startswith("pdt") and ev["seed"] == 3
+    returns = [e["return"] for e in ev["episodes"]]
+    assert len(returns) == 2 and all(0 < e["length"] <= 40 for e in ev["episodes"])
+    assert ev["return_mean"] == pytest.approx(np.mean(returns))
+    ref = pdt.Dataset(hopper_dataset).info["reference"]
+    assert ev["d4rl_normalized_mean"] == pytest.approx(
+        100 * (ev["return_mean"] - ref["min"]) / (ref["max"] - ref["min"]))
+    dt = pdt.evaluate(d / "ft.mpk", episodes=1, mode="dt", target_return=500, max_steps=20)
+    assert dt["mode"] == "dt (target return 500)"
+    v5 = pdt.evaluate(d / "pre.mpk", env="Hopper-v5", episodes=1, max_steps=20)
+    assert v5["env"] == "Hopper-v5"
+
+
+def test_a_policy_loop_takes_the_actions_evaluate_takes(trained):
+    d, _, _ = trained
+    ev = pdt.evaluate(d / "ft.mpk", episodes=1, seed=5, max_steps=60, threads=1)
+    policy = pdt.Policy.load(d / "ft.mpk")
+    assert (policy.state_dim, policy.act_dim, policy.env, policy.kind) == (11, 3, "hopper", "finetune")
+    env = pdt.make_env("Hopper-v4")
+    obs, _ = env.reset(seed=5)
+    policy.reset(seed=5)
+    assert policy.mode.startswith("pdt")
+    total, reward, steps = 0.0, 0.0, 0
+    while steps < 60:
+        action = policy.act(obs, reward)
+        assert action.dtype == np.float32 and action.shape == (3,)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total += reward
+        steps += 1
+        if terminated or truncated:
+            break
+    assert steps == ev["episodes"][0]["length"]
+    assert total == pytest.approx(ev["episodes"][0]["return"], abs=1e-9)
+
+
+def test_bad_settings_and_files_raise_clear_errors(tmp_path, trained, hopper_dataset):
+    d, _, _ = trained
+    with pytest.raises(ValueError, match="n_layers.*n_layer"):
+        pdt.pretrain(hopper_dataset, tmp_path / "x.mpk", steps=5, n_layers=2)
+    with pytest.raises(ValueError, match="batch_size"):
+        pdt.pretrain(hopper_dataset, tmp_path / "x.mpk", steps=5, batch_size=0)
+    with pytest.raises(ValueError, match="'ten' is not a step count"):
+        pdt.pretrain(hopper_dataset, tmp_path / "x.mpk", steps="ten")
+    with pytest.raises(ValueError, match="fine-tuning keeps the model"):
+        pdt.finetune(d / "pre.mpk", hopper_dataset, tmp_path / "x.mpk", steps=5, n_layer=4)
+    with pytest.raises(FileExistsError, match="force"):
+        pdt.pretrain(hopper_dataset, d / "pre.mpk", steps=5, **TINY)
+    with pytest.raises(FileNotFoundError, match="missing.mpk"):
+        pdt.evaluate(tmp_path / "missing.mpk")
+    (tmp_path / "cut.mpk").write_bytes((d / "ft.mpk").read_bytes()[:1000])
+    with pytest.raises(pdt.PdtError, match="truncated or corrupt"):
+        pdt.Policy.load(tmp_path / "cut.mpk")
+    with pytest.raises(pdt.PdtError, match="obs 11 / act 3.*maze2d"):
+        pdt.evaluate(d / "ft.mpk", env="maze2d-umaze", episodes=1)
+    with pytest.raises(ValueError, match="pdt or dt"):
+        pdt.evaluate(d / "ft.mpk", mode="greedy")
+    with pytest.raises(pdt.PdtError, match="no trained RTG head"):
+        pdt.evaluate(d / "pre.mpk", mode="pdt")
+    with pytest.raises(ValueError, match="episodes must be at least 1"):
+        pdt.evaluate(d / "ft.mpk", episodes=0)
+    policy = pdt.Policy.load(d / "ft.mpk")
+    with pytest.raises(ValueError, match="reset"):
+        policy.act(np.zeros(11))
+    policy.reset()
+    with pytest.raises(ValueError, match="11"):
+        policy.act(np.zeros(4))
+    with pytest.raises(ValueError, match="NaN"):
+        policy.act(np.full(11, np.nan))
+    assert not (tmp_path / "x.mpk").exists()
+
+
+def test_finetune_runs_the_papers_protocol(tmp_path, trained, hopper_dataset):
+    d, _, _ = trained
+    ft = pdt.finetune(d / "pre.mpk", hopper_dataset, tmp_path / "p.mpk", trajectories=5,
+                      eval_episodes=2, epochs=6, steps_per_epoch=2, max_steps=15, batch_size=8,
+                      threads=2)
+    assert ft["steps"] == 12 and len(ft["epochs"]) == 6
+    last = [e["return_mean"] for e in ft["epochs"][-5:]]
+    assert ft["score"]["epochs_averaged"] == 5
+    assert ft["score"]["return_mean"] == pytest.approx(np.mean(last))
+    with pytest.raises(ValueError, match="disagrees"):
+        pdt.finetune(d / "pre.mpk", hopper_dataset, tmp_path / "q.mpk", steps=7, epochs=6,
+                     steps_per_epoch=2, eval_episodes=1)
+
+
+INTERRUPTED = r"""
+import sys, pdt
+sys.path.insert(0, {tests!r})
+from conftest import TINY
+print("started", flush=True)
+try:
+    pdt.pretrain({data!r}, {out!r}, steps=1_000_000, **TINY)
+except KeyboardInterrupt as e:
+    print("interrupted:", e, flush=True)
+    sys.exit(3)
+"""
+
+
+def test_ctrl_c_stops_training_and_keeps_a_resumable_checkpoint(tmp_path, hopper_dataset):
+    out = tmp_path / "long.mpk"
+    script = INTERRUPTED.format(tests=str(Path(__file__).parent), data=str(hopper_dataset), out=str(out))
+    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    assert p.stdout.readline().strip() == "started"
+    metrics = tmp_path / "long.run" / "metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (metrics.is_file() and metrics.read_text().count("\n") >= 2):
+        time.sleep(0.2)
+    assert metrics.is_file(), "training never logged a step"
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 3, (stdout, stderr)
+    assert "interrupted" in stdout
+    ckpt = pdt.Policy.load(out)
+    assert ckpt.kind == "pretrain"
+    # The checkpoint holds the steps done so far and continues with resume=True.
+    done = json.loads(metrics.read_text().splitlines()[-1])["step"]
+    resumed = pdt.pretrain(hopper_dataset, out, steps=done + 10, resume=True, **TINY)
+    assert resumed["resumed_from"] >= done and resumed["steps"] == done + 10
+    assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".")] == []
