@@ -72,9 +72,11 @@ pub fn convert(args: ConvertArgs) -> Result<()> {
     let seconds = started.elapsed().as_secs_f64();
     let m = &report.manifest;
     if args.json {
-        return out(&serde_json::to_string_pretty(
-            &report.to_json(&args.input, &args.out, seconds),
-        )?);
+        return out(&serde_json::to_string_pretty(&report.to_json(
+            &args.input,
+            &args.out,
+            seconds,
+        ))?);
     }
     let mut text = format!(
         "converted {} -> {} in {seconds:.2} s\n{}",

@@ -26,7 +26,7 @@ use pyo3::types::{PyDict, PyList};
 
 use pdt_data::{ConvertOptions, DataError, Dataset, EnvId, ExportOptions, Values};
 use pdt_eval::{
-    EpochEval, Environment, Episode, EvalError, EvalRequest, ModeChoice, Policy, eval_json,
+    Environment, Episode, EpochEval, EvalError, EvalRequest, ModeChoice, Policy, eval_json,
     plan_epochs, train_json,
 };
 use pdt_train::{Checkpoint, Kind, Observer, RunOptions, TrainConfig, TrainError};
@@ -273,7 +273,9 @@ fn convert(
     threads: usize,
 ) -> PyResult<String> {
     let env = match env {
-        Some(e) => e.parse::<EnvId>().map_err(|e| Failure::value(e.to_string()))?,
+        Some(e) => e
+            .parse::<EnvId>()
+            .map_err(|e| Failure::value(e.to_string()))?,
         None => {
             let name = src
                 .file_name()
@@ -338,9 +340,7 @@ fn shaped<'py, T: numpy::Element>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let mut dims = vec![rows];
     dims.extend_from_slice(shape);
-    Ok(PyArray1::from_vec(py, values)
-        .reshape(dims)?
-        .into_any())
+    Ok(PyArray1::from_vec(py, values).reshape(dims)?.into_any())
 }
 
 /// Rows `range` of an info column, as an array shaped `[rows, *step_shape]` (a list for
@@ -403,7 +403,10 @@ impl PyDataset {
         py: Python<'py>,
     ) -> (Bound<'py, PyArray1<f32>>, Bound<'py, PyArray1<f32>>) {
         let (mean, std) = self.data.state_mean_std();
-        (PyArray1::from_slice(py, mean), PyArray1::from_slice(py, std))
+        (
+            PyArray1::from_slice(py, mean),
+            PyArray1::from_slice(py, std),
+        )
     }
 
     /// Trajectory `i` as a dict of arrays.
@@ -503,8 +506,8 @@ fn train(
         Some(path) => TrainConfig::from_toml_file(path).map_err(Failure::from)?,
         None => TrainConfig::default(),
     };
-    let settings: serde_json::Map<String, serde_json::Value> = serde_json::from_str(settings)
-        .map_err(|e| Failure::value(format!("settings: {e}")))?;
+    let settings: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_str(settings).map_err(|e| Failure::value(format!("settings: {e}")))?;
     for (key, value) in &settings {
         cfg.set(key, value.clone()).map_err(Failure::from)?;
     }
@@ -556,10 +559,10 @@ fn train(
             return Err(Failure::value("finetune needs the pre-trained checkpoint").into());
         }
         (_, Some(_)) => {
-            return Err(
-                Failure::value("only finetune starts from a checkpoint (resume=True continues a run)")
-                    .into(),
-            );
+            return Err(Failure::value(
+                "only finetune starts from a checkpoint (resume=True continues a run)",
+            )
+            .into());
         }
         (_, None) => None,
     };
@@ -656,13 +659,10 @@ fn evaluate(
         let ckpt = Checkpoint::read(&checkpoint)?;
         let policy = Policy::from_checkpoint(&ckpt, &checkpoint)?;
         let bar = pdt_progress::EvalBar::new(episodes);
-        let (summary, ev) = request.run(
-            &policy,
-            seed,
-            record.is_some(),
-            &checkpoint,
-            &|t, live| bar.update(t, live) && !stop.load(Ordering::Relaxed),
-        )?;
+        let (summary, ev) =
+            request.run(&policy, seed, record.is_some(), &checkpoint, &|t, live| {
+                bar.update(t, live) && !stop.load(Ordering::Relaxed)
+            })?;
         drop(bar);
         if let Some(path) = &record {
             pdt_eval::write_recording(path, &summary.env, &ev.steps)?;
@@ -806,17 +806,14 @@ impl PyEnv {
         py: Python<'py>,
         action: PyReadonlyArray1<'py, f32>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool, bool)> {
-        let step = self
-            .env
-            .step(action.as_slice()?)
-            .map_err(|e| match e {
-                // Stepping a finished episode is a usage error, as in gymnasium.
-                EvalError::EpisodeOver { .. } => Failure {
-                    class: Class::Other,
-                    message: e.to_string(),
-                },
-                e => Failure::from(e),
-            })?;
+        let step = self.env.step(action.as_slice()?).map_err(|e| match e {
+            // Stepping a finished episode is a usage error, as in gymnasium.
+            EvalError::EpisodeOver { .. } => Failure {
+                class: Class::Other,
+                message: e.to_string(),
+            },
+            e => Failure::from(e),
+        })?;
         Ok((
             PyArray1::from_vec(py, step.obs),
             step.reward,

@@ -265,6 +265,12 @@ mod tests {
     #[test]
     fn modes_parse_by_name() {
         assert_eq!("dt".parse::<ModeChoice>().unwrap(), ModeChoice::Dt);
-        assert!("ppo".parse::<ModeChoice>().unwrap_err().to_string().contains("pdt or dt"));
+        assert!(
+            "ppo"
+                .parse::<ModeChoice>()
+                .unwrap_err()
+                .to_string()
+                .contains("pdt or dt")
+        );
     }
 }

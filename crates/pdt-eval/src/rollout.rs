@@ -289,10 +289,7 @@ impl Policy {
             )));
         }
         if let Some(i) = obs.iter().position(|x| !x.is_finite()) {
-            return Err(EvalError::Request(format!(
-                "observation {i} is {}",
-                obs[i]
-            )));
+            return Err(EvalError::Request(format!("observation {i} is {}", obs[i])));
         }
         if ep.started {
             ep.hist.target -= reward;

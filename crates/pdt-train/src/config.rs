@@ -174,9 +174,10 @@ impl TrainConfig {
             }
         };
         let value = match (field, value) {
-            ("steps" | "warmup_steps" | "log_every" | "save_every", serde_json::Value::String(v)) => {
-                parse_steps(&v).map_err(bad)?.into()
-            }
+            (
+                "steps" | "warmup_steps" | "log_every" | "save_every",
+                serde_json::Value::String(v),
+            ) => parse_steps(&v).map_err(bad)?.into(),
             // `trajectories=10` reads as naturally as `"10"` or `"all"`.
             ("trajectories", serde_json::Value::Number(n)) => n.to_string().into(),
             (_, v) => v,
@@ -306,7 +307,10 @@ mod tests {
         assert_eq!(c.finetune.trajectories, "25");
         assert_eq!(c.finetune.freeze, Freeze::AttentionMlp);
         let unknown = c.set("layers", 2.into()).unwrap_err().to_string();
-        assert!(unknown.contains("layers") && unknown.contains("n_layer"), "{unknown}");
+        assert!(
+            unknown.contains("layers") && unknown.contains("n_layer"),
+            "{unknown}"
+        );
         let wrong = c.set("batch_size", "many".into()).unwrap_err().to_string();
         assert!(wrong.contains("batch_size"), "{wrong}");
         assert_eq!(c.train.batch_size, 64, "a refused value changes nothing");
