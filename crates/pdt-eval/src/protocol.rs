@@ -263,6 +263,25 @@ mod tests {
     }
 
     #[test]
+    fn epochs_set_the_run_length_and_the_evaluation_interval() {
+        let mut cfg = TrainConfig::default();
+        let mut opts = RunOptions::new("ft.mpk");
+        plan_epochs(&mut cfg, &mut opts, 10, Some((6, 500)), None).unwrap();
+        assert_eq!((cfg.train.steps, opts.epoch_steps), (3000, Some(500)));
+        // No epochs: one evaluation at the end of the run; no episodes: none.
+        let mut opts = RunOptions::new("ft.mpk");
+        cfg.train.steps = 700;
+        plan_epochs(&mut cfg, &mut opts, 5, None, Some(700)).unwrap();
+        assert_eq!(opts.epoch_steps, Some(700));
+        let mut opts = RunOptions::new("ft.mpk");
+        plan_epochs(&mut cfg, &mut opts, 0, None, None).unwrap();
+        assert_eq!(opts.epoch_steps, None);
+        let err = plan_epochs(&mut cfg, &mut opts, 1, Some((6, 2)), Some(7)).unwrap_err();
+        assert!(err.to_string().contains("6 x 2"), "{err}");
+        assert!(plan_epochs(&mut cfg, &mut opts, 1, Some((0, 2)), None).is_err());
+    }
+
+    #[test]
     fn modes_parse_by_name() {
         assert_eq!("dt".parse::<ModeChoice>().unwrap(), ModeChoice::Dt);
         assert!(

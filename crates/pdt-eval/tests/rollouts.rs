@@ -135,3 +135,38 @@ fn a_checkpoint_for_other_dims_is_refused_with_both_shapes() {
         "{err}"
     );
 }
+
+#[test]
+fn an_episode_driven_from_outside_takes_the_actions_evaluate_takes() {
+    let path = Path::new("test.mpk");
+    let ckpt = checkpoint(Kind::Finetune, EnvId::Hopper, 11, 3);
+    let policy = Policy::from_checkpoint(&ckpt, path).unwrap();
+    let hopper = EnvName::parse("hopper").unwrap();
+    for mode in [Mode::Pdt { samples: 30 }, Mode::Dt { target: 250.0 }] {
+        let mut one = opts(hopper, mode);
+        one.episodes = 1;
+        let reference = policy.evaluate(&one, path).unwrap();
+        // The caller's own loop: its env, reset with the evaluation's seed.
+        let mut env = pdt_eval::make_env(hopper).unwrap();
+        let mut obs = env.reset(Some(one.seed));
+        let mut episode = policy.episode(mode, one.seed, path).unwrap();
+        let (mut reward, mut actions) = (0.0, Vec::new());
+        while actions.len() < 25 {
+            let action = policy.act(&mut episode, &obs, reward).unwrap();
+            let step = env.step(&action).unwrap();
+            actions.push(action);
+            (obs, reward) = (step.obs, step.reward);
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+        assert_eq!(episode.len(), actions.len());
+        assert_eq!(actions, reference.actions[0], "{mode}");
+    }
+    let mut episode = policy.episode(Mode::Dt { target: 1.0 }, 0, path).unwrap();
+    let err = policy.act(&mut episode, &[0.0; 4], 0.0).unwrap_err();
+    assert!(err.to_string().contains("11"), "{err}");
+    let pre =
+        Policy::from_checkpoint(&checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3), path).unwrap();
+    assert!(pre.episode(Mode::Pdt { samples: 5 }, 0, path).is_err());
+}

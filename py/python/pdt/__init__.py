@@ -59,7 +59,10 @@ Steps = Union[int, str]
 
 def _use_installed_gymnasium_assets() -> None:
     """Points pdt at the robot XMLs of the installed gymnasium (without importing it)."""
-    spec = importlib.util.find_spec("gymnasium")
+    try:
+        spec = importlib.util.find_spec("gymnasium")
+    except (ImportError, ValueError):
+        return
     if spec is None or not spec.submodule_search_locations:
         return
     assets = Path(list(spec.submodule_search_locations)[0]) / "envs" / "mujoco" / "assets"
