@@ -42,23 +42,7 @@ pub struct ConvertArgs {
 }
 
 pub fn convert(args: ConvertArgs) -> Result<()> {
-    let env = match args.env {
-        Some(env) => env,
-        None => {
-            let name = args
-                .input
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            match EnvId::guess_from_file_name(&name) {
-                Some(env) => env,
-                None => bail!(
-                    "cannot tell the env from the file name '{name}'; pass --env (one of: {})",
-                    EnvId::ALL.map(|e| e.name()).join(", ")
-                ),
-            }
-        }
-    };
+    let env = pdt_data::env_for(&args.input, args.env)?;
     let opts = ConvertOptions {
         env,
         force: args.force,

@@ -111,10 +111,7 @@ fn set_threads(cfg: &mut TrainConfig) -> Result<()> {
 
 /// Sizes rayon's global pool (0 = every core) and returns the count.
 pub(crate) fn size_pool(threads: usize) -> Result<usize> {
-    let n = match threads {
-        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
-        n => n,
-    };
+    let n = pdt_train::thread_count(threads);
     rayon::ThreadPoolBuilder::new()
         .num_threads(n)
         .build_global()

@@ -29,7 +29,7 @@ use pdt_eval::{
     Environment, Episode, EpochEval, EvalError, EvalRequest, ModeChoice, Policy, eval_json,
     plan_epochs, train_json,
 };
-use pdt_train::{Checkpoint, Kind, Observer, RunOptions, TrainConfig, TrainError};
+use pdt_train::{Checkpoint, Kind, Observer, RunOptions, TrainConfig, TrainError, thread_count};
 
 create_exception!(
     _pdt,
@@ -68,7 +68,9 @@ fn data_class(e: &DataError) -> Class {
     match e {
         DataError::Io { err, .. } => io_class(err),
         DataError::OutputExists { .. } => Class::Exists,
-        DataError::SubsetTooLarge { .. } | DataError::BadSubset(_) => Class::Value,
+        DataError::SubsetTooLarge { .. }
+        | DataError::BadSubset(_)
+        | DataError::EnvNotGuessed { .. } => Class::Value,
         DataError::Interrupted { .. } => Class::Interrupted,
         _ => Class::Other,
     }
@@ -153,14 +155,6 @@ type Outcome<T> = std::result::Result<T, Failure>;
 
 // ---------------------------------------------------------------------------------------------
 // Long work: off the GIL, on a sized thread pool, stoppable with Ctrl-C.
-
-/// Threads for a call: `0` = every core.
-fn thread_count(threads: usize) -> usize {
-    match threads {
-        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
-        n => n,
-    }
-}
 
 /// Runs `work` on a worker thread inside a pool of `threads` threads, with the GIL released.
 /// The calling thread checks for signals every 50 ms; on Ctrl-C it sets the flag `work`
@@ -272,23 +266,11 @@ fn convert(
     shard_mib: u64,
     threads: usize,
 ) -> PyResult<String> {
-    let env = match env {
-        Some(e) => e
-            .parse::<EnvId>()
-            .map_err(|e| Failure::value(e.to_string()))?,
-        None => {
-            let name = src
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            EnvId::guess_from_file_name(&name).ok_or_else(|| {
-                Failure::value(format!(
-                    "cannot tell the env from the file name '{name}'; pass env= (one of: {})",
-                    EnvId::ALL.map(|e| e.name()).join(", ")
-                ))
-            })?
-        }
-    };
+    let env = env
+        .map(|e| e.parse::<EnvId>())
+        .transpose()
+        .map_err(|e| Failure::value(e.to_string()))?;
+    let env = pdt_data::env_for(&src, env).map_err(Failure::from)?;
     if shard_mib == 0 {
         return Err(Failure::value("shard_mib must be at least 1").into());
     }
@@ -529,18 +511,14 @@ fn train(
     if epochs.is_some() != steps_per_epoch.is_some() {
         return Err(Failure::value("epochs and steps_per_epoch go together").into());
     }
-    let request = EvalRequest {
+    let request = eval_request(
         env,
-        mode: mode
-            .as_deref()
-            .map(str::parse::<ModeChoice>)
-            .transpose()
-            .map_err(Failure::from)?,
+        mode,
         target_return,
         rtg_samples,
         max_steps,
-        episodes: eval_episodes,
-    };
+        eval_episodes,
+    )?;
     plan_epochs(
         &mut cfg,
         &mut opts,
@@ -623,6 +601,25 @@ fn refuse_reshape(
 // ---------------------------------------------------------------------------------------------
 // Evaluation.
 
+/// The evaluation request of Python's keyword arguments (`mode` by name: "pdt" or "dt").
+fn eval_request(
+    env: Option<String>,
+    mode: Option<String>,
+    target_return: Option<f64>,
+    rtg_samples: usize,
+    max_steps: Option<usize>,
+    episodes: usize,
+) -> Outcome<EvalRequest> {
+    Ok(EvalRequest {
+        env,
+        mode: mode.as_deref().map(str::parse::<ModeChoice>).transpose()?,
+        target_return,
+        rtg_samples,
+        max_steps,
+        episodes,
+    })
+}
+
 /// `pdt.evaluate`: rollouts in MuJoCo; the CLI's `pdt eval --json` object.
 #[pyfunction]
 #[pyo3(signature = (
@@ -643,18 +640,7 @@ fn evaluate(
     threads: usize,
     record: Option<PathBuf>,
 ) -> PyResult<String> {
-    let request = EvalRequest {
-        env,
-        mode: mode
-            .as_deref()
-            .map(str::parse::<ModeChoice>)
-            .transpose()
-            .map_err(Failure::from)?,
-        target_return,
-        rtg_samples,
-        max_steps,
-        episodes,
-    };
+    let request = eval_request(env, mode, target_return, rtg_samples, max_steps, episodes)?;
     run_blocking(py, threads, |stop| {
         let ckpt = Checkpoint::read(&checkpoint)?;
         let policy = Policy::from_checkpoint(&ckpt, &checkpoint)?;
@@ -710,16 +696,8 @@ impl PyPolicy {
         rtg_samples: usize,
         seed: u64,
     ) -> PyResult<String> {
-        let request = EvalRequest {
-            mode: mode
-                .as_deref()
-                .map(str::parse::<ModeChoice>)
-                .transpose()
-                .map_err(Failure::from)?,
-            target_return,
-            rtg_samples,
-            ..EvalRequest::default()
-        };
+        let episodes = EvalRequest::default().episodes;
+        let request = eval_request(None, mode, target_return, rtg_samples, None, episodes)?;
         let (_, mode) = request.resolve(&self.policy).map_err(Failure::from)?;
         self.episode = Some(
             self.policy

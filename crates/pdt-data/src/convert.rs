@@ -70,6 +70,19 @@ impl ConvertReport {
     }
 }
 
+/// The env of the D4RL file `input`: `env` when given, else guessed from the file name
+/// ([`EnvId::guess_from_file_name`]).
+pub fn env_for(input: &Path, env: Option<EnvId>) -> Result<EnvId> {
+    if let Some(env) = env {
+        return Ok(env);
+    }
+    let name = input
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    EnvId::guess_from_file_name(&name).ok_or(DataError::EnvNotGuessed { name })
+}
+
 /// Converts a D4RL HDF5 file into a pdt dataset directory at `out`.
 pub fn convert(
     input: &Path,

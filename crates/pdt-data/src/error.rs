@@ -75,6 +75,12 @@ pub enum DataError {
     #[error("{}: cannot write HDF5 ({detail})", path.display())]
     Hdf5Write { path: PathBuf, detail: String },
 
+    #[error(
+        "cannot tell the env from the file name '{name}'; pass --env, or env= in Python (one of: {})",
+        crate::EnvId::ALL.map(|e| e.name()).join(", ")
+    )]
+    EnvNotGuessed { name: String },
+
     #[error("{}: interrupted; nothing was written", path.display())]
     Interrupted { path: PathBuf },
 }

@@ -29,7 +29,8 @@ pub mod synthetic;
 mod values;
 
 pub use convert::{
-    ConvertOptions, ConvertReport, ExportOptions, convert, export, write_atomic, write_d4rl_atomic,
+    ConvertOptions, ConvertReport, ExportOptions, convert, env_for, export, write_atomic,
+    write_d4rl_atomic,
 };
 pub use d4rl::{D4rlFile, SourceFile, Steps, WriteOptions, hex, read_d4rl, write_d4rl};
 pub use dataset::{

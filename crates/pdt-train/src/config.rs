@@ -251,6 +251,14 @@ fn known(tree: &serde_json::Value) -> String {
     names.join(", ")
 }
 
+/// The thread count a `threads` setting means: `0` is every core.
+pub fn thread_count(threads: usize) -> usize {
+    match threads {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    }
+}
+
 /// Parses step counts the way people write them: `100k`, `1m`, `2500`, `1_000`.
 pub fn parse_steps(s: &str) -> std::result::Result<u64, String> {
     let t = s.trim().to_ascii_lowercase().replace('_', "");
