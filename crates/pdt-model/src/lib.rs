@@ -14,6 +14,7 @@
 //! ```
 
 pub mod device;
+pub mod fused;
 pub mod model;
 
 pub use device::DeviceChoice;

@@ -9,15 +9,12 @@
 
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::nn::{
-    Embedding, EmbeddingConfig, Gelu, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig,
+    Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig,
 };
 use burn::prelude::*;
-use burn::tensor::activation::softmax;
 use rayon::prelude::*;
 
-/// A score no softmax weight survives: `exp(MASKED - max)` is exactly 0 in f32, and a row with
-/// every key masked (a padded query) stays finite instead of turning into NaN.
-const MASKED: f32 = -1.0e9;
+use crate::fused;
 
 /// GPT-2's initialisation: N(0, 0.02) weights (burn applies it to biases too; `PathIds`
 /// zeroes them afterwards, as GPT-2 does).
@@ -120,7 +117,7 @@ impl CausalSelfAttention {
     fn qkv(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [b, t, d] = x.dims();
         let hs = d / self.n_head;
-        let qkv = self.c_attn.forward(x); // (B, T, 3d)
+        let qkv = fused::linear(&self.c_attn, x); // (B, T, 3d)
         let qkv = qkv.reshape([b, t, 3, self.n_head, hs]); // (B, T, 3, nh, hs)
         let qkv = qkv.permute([2, 0, 3, 1, 4]); // (3, B, nh, T, hs)
         let q = qkv.clone().slice(s![0..1]).squeeze_dim::<4>(0); // (B, nh, T, hs)
@@ -143,13 +140,16 @@ impl CausalSelfAttention {
         key: Option<DropoutKey>,
     ) -> Tensor<3> {
         let [b, nh, tq, hs] = q.dims();
-        let att = q.matmul(k.transpose()) * (1.0 / (hs as f64).sqrt()); // (B, nh, Tq, Tk)
-        let att = att.mask_fill(blocked, MASKED); // (B, nh, Tq, Tk)
-        let att = softmax(att, 3); // (B, nh, Tq, Tk)
+        let att = q.matmul(k.transpose()); // (B, nh, Tq, Tk)
+        let att = fused::masked_softmax(att, blocked, 1.0 / (hs as f64).sqrt()); // (B, nh, Tq, Tk)
         let att = dropout(att, self.dropout, key.map(|k| k.at(0))); // (B, nh, Tq, Tk)
         let y = att.matmul(v); // (B, nh, Tq, hs)
         let y = y.swap_dims(1, 2).reshape([b, tq, nh * hs]); // (B, Tq, d)
-        dropout(self.c_proj.forward(y), self.dropout, key.map(|k| k.at(1))) // (B, Tq, d)
+        dropout(
+            fused::linear(&self.c_proj, y),
+            self.dropout,
+            key.map(|k| k.at(1)),
+        ) // (B, Tq, d)
     }
 
     /// # Shapes
@@ -170,7 +170,6 @@ impl CausalSelfAttention {
 #[derive(Module, Debug)]
 pub struct Mlp {
     c_fc: Linear,
-    gelu: Gelu,
     c_proj: Linear,
     dropout: f64,
 }
@@ -180,7 +179,6 @@ impl Mlp {
         let d = cfg.embed_dim;
         Mlp {
             c_fc: linear(d, 4 * d, device),
-            gelu: Gelu::new(),
             c_proj: linear(4 * d, d, device),
             dropout: cfg.dropout,
         }
@@ -188,8 +186,8 @@ impl Mlp {
 
     /// `x`: `[B, T, d]` -> `[B, T, d]`.
     fn forward(&self, x: Tensor<3>, key: Option<DropoutKey>) -> Tensor<3> {
-        let h = self.gelu.forward(self.c_fc.forward(x)); // (B, T, 4d)
-        dropout(self.c_proj.forward(h), self.dropout, key) // (B, T, d)
+        let h = fused::linear_gelu(&self.c_fc, x); // (B, T, 4d)
+        dropout(fused::linear(&self.c_proj, h), self.dropout, key) // (B, T, d)
     }
 }
 
@@ -443,9 +441,9 @@ impl Pdt {
             RtgMode::Visible => inputs.rtg.clone(),
         };
         let time = self.embed_timestep.forward(inputs.timesteps.clone()); // (B, K, d)
-        let s = self.embed_state.forward(inputs.states.clone()) + time.clone(); // (B, K, d)
-        let r = self.embed_rtg.forward(rtg) + time.clone(); // (B, K, d)
-        let a = self.embed_action.forward(inputs.actions.clone()) + time.clone(); // (B, K, d)
+        let s = fused::linear(&self.embed_state, inputs.states.clone()) + time.clone(); // (B, K, d)
+        let r = fused::linear(&self.embed_rtg, rtg) + time.clone(); // (B, K, d)
+        let a = fused::linear(&self.embed_action, inputs.actions.clone()) + time.clone(); // (B, K, d)
         let x = Tensor::stack::<4>(vec![s, r, a], 2).reshape([b, 3 * k, d]); // (B, 3K, d): s_0 R_0 a_0 s_1 ...
         let key = inputs.dropout.map(|k| k.at(0));
         (dropout(self.embed_ln.forward(x), self.dropout, key), time) // (B, 3K, d), (B, K, d)
@@ -471,8 +469,8 @@ impl Pdt {
         let at_s = x.clone().slice(s![.., .., 0..1, ..]).reshape([b, k, d]); // (B, K, d) outputs at s_t
         let at_r = x.slice(s![.., .., 1..2, ..]).reshape([b, k, d]); // (B, K, d) outputs at R_t
         Outputs {
-            action: self.predict_action.forward(at_r).tanh(), // (B, K, act_dim)
-            rtg_logits: self.predict_rtg.forward(at_s),       // (B, K, rtg_bins)
+            action: fused::linear(&self.predict_action, at_r).tanh(), // (B, K, act_dim)
+            rtg_logits: fused::linear(&self.predict_rtg, at_s),       // (B, K, rtg_bins)
         }
     }
 
@@ -512,7 +510,7 @@ impl Pdt {
             blocked: blocked.slice(s![.., .., t..t + 1, 0..t + 1]), // (B, nh, 1, T + 1)
             mode,
         };
-        (self.predict_rtg.forward(at_s), cache) // (B, rtg_bins)
+        (fused::linear(&self.predict_rtg, at_s), cache) // (B, rtg_bins)
     }
 
     /// Evaluation, second pass: the action `a_t` with `rtg` (`[B, 1]`, divided by `rtg_scale`)
@@ -524,7 +522,7 @@ impl Pdt {
             RtgMode::Masked => rtg.zeros_like(),
             RtgMode::Visible => rtg,
         };
-        let r = self.embed_rtg.forward(rtg.reshape([b, 1, 1])) + cache.time.clone(); // (B, 1, d)
+        let r = fused::linear(&self.embed_rtg, rtg.reshape([b, 1, 1])) + cache.time.clone(); // (B, 1, d)
         let mut x = self.embed_ln.forward(r); // (B, 1, d)
         for (block, past) in self.blocks.iter().zip(&cache.layers) {
             x = block
@@ -532,7 +530,7 @@ impl Pdt {
                 .0; // (B, 1, d)
         }
         let at_r = self.ln_f.forward(x).reshape([b, d]); // (B, d)
-        self.predict_action.forward(at_r).tanh() // (B, act_dim)
+        fused::linear(&self.predict_action, at_r).tanh() // (B, act_dim)
     }
 }
 

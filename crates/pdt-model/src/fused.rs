@@ -1,0 +1,779 @@
+//! Fused CPU kernels where the training profile pointed (bench/NOTES.md, change 7).
+//!
+//! A `Linear` layer, optionally followed by GELU, as one differentiable op: [`linear`] and
+//! [`linear_gelu`]. On burn's Flex backend a matmul writes into a zeroed buffer that is then
+//! copied once more to fix its alignment, and the bias is a further pass over a fresh tensor;
+//! together with GELU's scalar `erf` that was about a third of a training step. Here the output
+//! buffer starts as the broadcast bias, faer's GEMM accumulates into it, GELU and its derivative
+//! are one vectorised pass (kept for the backward, so the backward multiplies once), and the
+//! backward runs three GEMM-shaped products straight into their buffers.
+//!
+//! Only the CPU (Flex) device in float32 takes this path; any other device or dtype runs
+//! burn's `Linear` and `Gelu`, so a GPU build is unaffected.
+
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::{Autodiff, NodeId};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::{BoolTensor, FloatTensor};
+use burn::backend::{Backend, DispatchDevice, Flex, TensorMetadata, backend_extension};
+use burn::nn::{Gelu, Linear};
+use burn::prelude::*;
+use burn::tensor::DType;
+use burn::tensor::activation::softmax;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+
+/// pdt's backend extension: `Linear` (+ GELU) forward and its backward pieces.
+#[backend_extension(Flex, Autodiff)]
+pub trait PdtOps: Backend {
+    /// `x @ w + b`, then GELU when `gelu`. `x`: `[..., k]`, `w`: `[k, n]`, `b`: `[n]` ->
+    /// `[..., n]`.
+    fn linear_act(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        gelu: bool,
+    ) -> FloatTensor<Self>;
+
+    /// `GELU(x @ w + b)` and GELU's derivative at `x @ w + b`, both `[..., n]`.
+    fn linear_gelu_train(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
+
+    /// `dy @ w^T`: `[..., n]` -> `[..., k]`.
+    fn linear_dx(w: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// `x^T @ dy` over every leading dim: -> `[k, n]`.
+    fn linear_dw(x: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// `dy` summed over every leading dim: -> `[n]`.
+    fn linear_db(dy: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// Softmax over the last dim of `scale * scores` where `blocked` is false; blocked entries
+    /// get weight 0, and a row with every entry blocked is all zeros. Both `[..., Tk]`.
+    fn masked_softmax(
+        scores: FloatTensor<Self>,
+        blocked: BoolTensor<Self>,
+        scale: f64,
+    ) -> FloatTensor<Self>;
+
+    /// The gradient of [`PdtOps::masked_softmax`]'s scores from its output `y` and `dy`.
+    fn masked_softmax_backward(
+        y: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        scale: f64,
+    ) -> FloatTensor<Self>;
+}
+
+/// A tensor's float32 elements in row-major order (copied only when it is a strided view).
+fn values(t: &FlexTensor) -> (FlexTensor, usize) {
+    let t = t.to_contiguous();
+    let start = t.layout().start_offset();
+    (t, start)
+}
+
+/// Runs `f` on the contiguous elements of `t`.
+fn with_f32<R>(t: &FlexTensor, f: impl FnOnce(&[f32]) -> R) -> R {
+    let (t, start) = values(t);
+    let n = t.shape().num_elements();
+    f(&t.storage::<f32>()[start..start + n])
+}
+
+fn tensor(v: Vec<f32>, shape: Shape) -> FlexTensor {
+    // `TensorData` keeps the vector's allocation: no copy, unlike `FlexTensor::empty`.
+    FlexTensor::from_data(TensorData::new(v, shape))
+}
+
+/// `shape` with its last dim replaced by `n`.
+fn with_last(shape: &Shape, n: usize) -> Shape {
+    let mut dims = shape.to_vec();
+    if let Some(last) = dims.last_mut() {
+        *last = n;
+    }
+    Shape::from(dims)
+}
+
+/// `[k, n]` of a weight.
+fn weight_dims(w: &FlexTensor) -> (usize, usize) {
+    let s = w.shape();
+    (s[0], s[1])
+}
+
+/// `x @ w + b` as a row-major `[m, n]` vector: the bias broadcast first, the product added.
+fn affine(x: &FlexTensor, w: &FlexTensor, b: &FlexTensor) -> Vec<f32> {
+    let (k, n) = weight_dims(w);
+    with_f32(x, |xs| {
+        with_f32(w, |ws| {
+            with_f32(b, |bs| {
+                let m = xs.len() / k;
+                let mut out = Vec::with_capacity(m * n);
+                for _ in 0..m {
+                    out.extend_from_slice(bs);
+                }
+                // Sequential on purpose: training and evaluation already run one slice of the
+                // batch per thread (pdt-train's data parallelism), as whole passes scale better
+                // than one small op split across threads.
+                matmul(
+                    MatMut::from_row_major_slice_mut(&mut out, m, n),
+                    Accum::Add,
+                    MatRef::from_row_major_slice(xs, m, k),
+                    MatRef::from_row_major_slice(ws, k, n),
+                    1.0f32,
+                    Par::Seq,
+                );
+                out
+            })
+        })
+    })
+}
+
+impl PdtOps for Flex {
+    fn linear_act(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        gelu: bool,
+    ) -> FloatTensor<Self> {
+        let mut y = affine(&x, &w, &b);
+        if gelu {
+            gelu_in_place(&mut y, None);
+        }
+        tensor(y, with_last(&x.shape(), weight_dims(&w).1))
+    }
+
+    fn linear_gelu_train(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let mut y = affine(&x, &w, &b);
+        let mut dgelu = vec![0f32; y.len()];
+        gelu_in_place(&mut y, Some(&mut dgelu));
+        let shape = with_last(&x.shape(), weight_dims(&w).1);
+        (tensor(y, shape.clone()), tensor(dgelu, shape))
+    }
+
+    fn linear_dx(w: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self> {
+        let (k, n) = weight_dims(&w);
+        let shape = with_last(&dy.shape(), k);
+        let dx = with_f32(&w, |ws| {
+            with_f32(&dy, |dys| {
+                let m = dys.len() / n;
+                let mut dx = vec![0f32; m * k];
+                matmul(
+                    MatMut::from_row_major_slice_mut(&mut dx, m, k),
+                    Accum::Replace,
+                    MatRef::from_row_major_slice(dys, m, n),
+                    MatRef::from_row_major_slice(ws, k, n).transpose(),
+                    1.0f32,
+                    Par::Seq,
+                );
+                dx
+            })
+        });
+        tensor(dx, shape)
+    }
+
+    fn linear_dw(x: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self> {
+        let shape = dy.shape();
+        let n = shape[shape.num_dims() - 1];
+        let k = {
+            let s = x.shape();
+            s[s.num_dims() - 1]
+        };
+        let dw = with_f32(&x, |xs| {
+            with_f32(&dy, |dys| {
+                let m = dys.len() / n;
+                let mut dw = vec![0f32; k * n];
+                matmul(
+                    MatMut::from_row_major_slice_mut(&mut dw, k, n),
+                    Accum::Replace,
+                    MatRef::from_row_major_slice(xs, m, k).transpose(),
+                    MatRef::from_row_major_slice(dys, m, n),
+                    1.0f32,
+                    Par::Seq,
+                );
+                dw
+            })
+        });
+        tensor(dw, Shape::new([k, n]))
+    }
+
+    fn linear_db(dy: FloatTensor<Self>) -> FloatTensor<Self> {
+        let shape = dy.shape();
+        let n = shape[shape.num_dims() - 1];
+        let db = with_f32(&dy, |dys| {
+            let mut db = vec![0f32; n];
+            for row in dys.chunks_exact(n) {
+                for (acc, &g) in db.iter_mut().zip(row) {
+                    *acc += g;
+                }
+            }
+            db
+        });
+        tensor(db, Shape::new([n]))
+    }
+
+    fn masked_softmax(
+        scores: FloatTensor<Self>,
+        blocked: BoolTensor<Self>,
+        scale: f64,
+    ) -> FloatTensor<Self> {
+        let shape = scores.shape();
+        assert_eq!(
+            shape,
+            blocked.shape(),
+            "masked_softmax: scores and mask differ in shape"
+        );
+        let tk = shape[shape.num_dims() - 1];
+        let (blocked, start) = values(&blocked);
+        let mask = &blocked.storage::<u8>()[start..start + shape.num_elements()];
+        let scale = scale as f32;
+        let y = with_f32(&scores, |ss| {
+            let mut y = vec![0f32; ss.len()];
+            pulp::Arch::new().dispatch(|| {
+                for ((s, m), y) in ss
+                    .chunks_exact(tk)
+                    .zip(mask.chunks_exact(tk))
+                    .zip(y.chunks_exact_mut(tk))
+                {
+                    let max = s.iter().zip(m).fold(f32::NEG_INFINITY, |acc, (&s, &m)| {
+                        if m == 0 { acc.max(s * scale) } else { acc }
+                    });
+                    if max == f32::NEG_INFINITY {
+                        continue; // every key blocked: the row stays zero
+                    }
+                    let mut sum = 0f32;
+                    for ((y, &s), &m) in y.iter_mut().zip(s).zip(m) {
+                        // The exponent is <= 0 by construction; blocked keys never reach exp.
+                        let e = exp_nonpositive((s * scale - max).min(0.0));
+                        *y = if m == 0 { e } else { 0.0 };
+                        sum += *y;
+                    }
+                    let inv = 1.0 / sum;
+                    for y in y.iter_mut() {
+                        *y *= inv;
+                    }
+                }
+            });
+            y
+        });
+        tensor(y, shape)
+    }
+
+    fn masked_softmax_backward(
+        y: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        scale: f64,
+    ) -> FloatTensor<Self> {
+        let shape = y.shape();
+        let tk = shape[shape.num_dims() - 1];
+        let scale = scale as f32;
+        let dx = with_f32(&y, |ys| {
+            with_f32(&dy, |dys| {
+                let mut dx = vec![0f32; ys.len()];
+                pulp::Arch::new().dispatch(|| {
+                    for ((y, dy), dx) in ys
+                        .chunks_exact(tk)
+                        .zip(dys.chunks_exact(tk))
+                        .zip(dx.chunks_exact_mut(tk))
+                    {
+                        // d(softmax)/ds: y (dy - sum(dy y)), times the scale.
+                        let dot: f32 = y.iter().zip(dy).map(|(y, dy)| y * dy).sum();
+                        for ((dx, &y), &dy) in dx.iter_mut().zip(y).zip(dy) {
+                            *dx = scale * y * (dy - dot);
+                        }
+                    }
+                });
+                dx
+            })
+        });
+        tensor(dx, shape)
+    }
+}
+
+impl<B: Backend + PdtOps, C: CheckpointStrategy> PdtOps for Autodiff<B, C> {
+    fn linear_act(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        gelu: bool,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct LinearBackward;
+
+        impl<B: Backend + PdtOps> Backward<B, 3> for LinearBackward {
+            /// The checkpointed `x` (for `dw`) and `w` (for `dx`), and GELU's derivative.
+            type State = (
+                Option<NodeId>,
+                Option<NodeId>,
+                Option<B::FloatTensorPrimitive>,
+            );
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 3>,
+                grads: &mut Gradients,
+                checkpointer: &mut Checkpointer,
+            ) {
+                let [node_x, node_w, node_b] = ops.parents;
+                let (x, w, dgelu) = ops.state;
+                let mut dy = grads.consume::<B>(&ops.node); // (..., n)
+                if let Some(dgelu) = dgelu {
+                    dy = B::float_mul(dy, dgelu); // (..., n), gradient before GELU
+                }
+                let x =
+                    x.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
+                let w =
+                    w.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
+                if let (Some(node), Some(w)) = (node_x, w) {
+                    grads.register::<B>(node.id, B::linear_dx(w, dy.clone())); // (..., k)
+                }
+                if let (Some(node), Some(x)) = (node_w, x) {
+                    grads.register::<B>(node.id, B::linear_dw(x, dy.clone())); // (k, n)
+                }
+                if let Some(node) = node_b {
+                    grads.register::<B>(node.id, B::linear_db(dy)); // (n)
+                }
+            }
+        }
+
+        let (x_tracked, w_tracked) = (x.is_tracked(), w.is_tracked());
+        match LinearBackward
+            .prepare::<C>([x.node(), w.node(), b.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                // x is only needed for the weight's gradient, and w only for the input's.
+                let x_state = w_tracked.then(|| prep.checkpoint(&x));
+                let w_state = x_tracked.then(|| prep.checkpoint(&w));
+                let (x, w, b) = (x.into_primitive(), w.into_primitive(), b.into_primitive());
+                let (y, dgelu) = match gelu {
+                    true => {
+                        let (y, dgelu) = B::linear_gelu_train(x, w, b);
+                        (y, Some(dgelu))
+                    }
+                    false => (B::linear_act(x, w, b, false), None),
+                };
+                prep.finish((x_state, w_state, dgelu), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::linear_act(
+                x.into_primitive(),
+                w.into_primitive(),
+                b.into_primitive(),
+                gelu,
+            )),
+        }
+    }
+
+    fn masked_softmax(
+        scores: FloatTensor<Self>,
+        blocked: BoolTensor<Self>,
+        scale: f64,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct SoftmaxBackward;
+
+        impl<B: Backend + PdtOps> Backward<B, 1> for SoftmaxBackward {
+            /// The softmax's output and the scale.
+            type State = (B::FloatTensorPrimitive, f64);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 1>,
+                grads: &mut Gradients,
+                _checkpointer: &mut Checkpointer,
+            ) {
+                let [node] = ops.parents;
+                let (y, scale) = ops.state;
+                let dy = grads.consume::<B>(&ops.node); // (..., Tk)
+                if let Some(node) = node {
+                    grads.register::<B>(node.id, B::masked_softmax_backward(y, dy, scale));
+                }
+            }
+        }
+
+        match SoftmaxBackward
+            .prepare::<C>([scores.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => {
+                let y = B::masked_softmax(scores.into_primitive(), blocked, scale);
+                prep.finish((y.clone(), scale), y)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::masked_softmax(scores.into_primitive(), blocked, scale))
+            }
+        }
+    }
+
+    fn masked_softmax_backward(
+        _y: FloatTensor<Self>,
+        _dy: FloatTensor<Self>,
+        _scale: f64,
+    ) -> FloatTensor<Self> {
+        unreachable!("the fused softmax's backward runs on the inner backend, never recorded")
+    }
+
+    fn linear_gelu_train(
+        _x: FloatTensor<Self>,
+        _w: FloatTensor<Self>,
+        _b: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        unreachable!("the fused linear's pieces run on the inner backend, never recorded")
+    }
+
+    fn linear_dx(_w: FloatTensor<Self>, _dy: FloatTensor<Self>) -> FloatTensor<Self> {
+        unreachable!("the fused linear's pieces run on the inner backend, never recorded")
+    }
+
+    fn linear_dw(_x: FloatTensor<Self>, _dy: FloatTensor<Self>) -> FloatTensor<Self> {
+        unreachable!("the fused linear's pieces run on the inner backend, never recorded")
+    }
+
+    fn linear_db(_dy: FloatTensor<Self>) -> FloatTensor<Self> {
+        unreachable!("the fused linear's pieces run on the inner backend, never recorded")
+    }
+}
+
+/// True when `device` is the CPU (Flex) backend, with or without autodiff.
+fn on_flex(device: &Device) -> bool {
+    matches!(
+        device.as_dispatch().clone().inner(),
+        DispatchDevice::Flex(_)
+    )
+}
+
+fn fused<const D: usize>(lin: &Linear, x: Tensor<D>, gelu: bool) -> Tensor<D> {
+    let fusable = on_flex(&x.device()) && x.dtype() == DType::F32 && D >= 2;
+    let Some(bias) = lin.bias.as_ref().filter(|_| fusable) else {
+        let y = lin.forward(x);
+        return if gelu { Gelu::new().forward(y) } else { y };
+    };
+    let y = <burn::backend::Dispatch as PdtOps>::linear_act(
+        x.into_dispatch(),
+        lin.weight.val().into_dispatch(),
+        bias.val().into_dispatch(),
+        gelu,
+    );
+    Tensor::from_dispatch(y)
+}
+
+/// `lin.forward(x)`, one fused op on the CPU. `x`: `[..., d_in]` -> `[..., d_out]`.
+pub fn linear<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
+    fused(lin, x, false)
+}
+
+/// `Gelu::new().forward(lin.forward(x))` (the exact, erf form), one fused op on the CPU.
+pub fn linear_gelu<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
+    fused(lin, x, true)
+}
+
+/// A score no softmax weight survives on the composed path: `exp(MASKED - max)` is exactly 0 in
+/// f32.
+const MASKED: f32 = -1.0e9;
+
+/// Attention weights: softmax over the last dim of `scale * scores`, where `blocked` (same
+/// shape) is true the weight is 0. A query with every key blocked (a padded step) gets all-zero
+/// weights on the CPU path and uniform ones elsewhere; either way no real output depends on it.
+pub fn masked_softmax<const D: usize>(
+    scores: Tensor<D>,
+    blocked: Tensor<D, Bool>,
+    scale: f64,
+) -> Tensor<D> {
+    if !(on_flex(&scores.device()) && scores.dtype() == DType::F32) {
+        return softmax((scores * scale).mask_fill(blocked, MASKED), D - 1);
+    }
+    let y = <burn::backend::Dispatch as PdtOps>::masked_softmax(
+        scores.into_dispatch(),
+        blocked.into_dispatch(),
+        scale,
+    );
+    Tensor::from_dispatch(y)
+}
+
+// ---------------------------------------------------------------------------------------------
+// GELU, vectorised. libm's scalar `erff` and `expf` made GELU and its backward cost as much as
+// the MLP's matmuls; these are branch-free polynomials the compiler vectorises, compiled for the
+// CPU found at run time (pulp's dispatch: AVX-512 here, AVX2 or SSE elsewhere).
+
+const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
+/// 1 / sqrt(2 pi).
+const INV_SQRT_2PI: f32 = 0.398_942_3;
+
+/// erf(x) to a few ulp: the rational approximation on [-4, 4] of Eigen's `generic_fast_erf`
+/// (erf(4) rounds to 1 in float32).
+#[inline(always)]
+fn erf(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let mut p = x2 * -2.726_142_3e-10 + 2.770_681_4e-8;
+    p = x2 * p + -2.101_024e-6;
+    p = x2 * p + -5.692_506_4e-5;
+    p = x2 * p + -7.349_906_3e-4;
+    p = x2 * p + -2.954_600_0e-3;
+    p = x2 * p + -1.609_603_3e-2;
+    p *= x;
+    let mut q = x2 * -1.456_607_2e-5 + -2.133_740_6e-4;
+    q = x2 * q + -1.682_827e-3;
+    q = x2 * q + -7.373_329_3e-3;
+    q = x2 * q + -1.426_474e-2;
+    p / q
+}
+
+/// e^x for x <= 0, to about 2 ulp (Cephes' `expf` reduction and polynomial); e^x underflows to 0
+/// below -87.
+#[inline(always)]
+fn exp_nonpositive(x: f32) -> f32 {
+    let x = x.max(-87.0);
+    // n = round(x / ln 2), by truncating x / ln 2 - 0.5 (x <= 0 here).
+    let n = (x * std::f32::consts::LOG2_E - 0.5) as i32;
+    let nf = n as f32;
+    let r = x - nf * 0.693_359_4 - nf * -2.121_944_4e-4; // x - n ln 2 in two parts
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5.000_000_1e-1;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((n + 127) as u32) << 23)
+}
+
+/// Replaces `v` by GELU(v); with `dgelu`, also writes GELU's derivative at the old `v`.
+fn gelu_in_place(v: &mut [f32], dgelu: Option<&mut [f32]>) {
+    let arch = pulp::Arch::new();
+    match dgelu {
+        None => arch.dispatch(|| {
+            for x in v.iter_mut() {
+                *x *= 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
+            }
+        }),
+        Some(d) => arch.dispatch(|| {
+            for (x, d) in v.iter_mut().zip(d.iter_mut()) {
+                let cdf = 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
+                let pdf = INV_SQRT_2PI * exp_nonpositive(-0.5 * *x * *x);
+                *d = cdf + *x * pdf;
+                *x *= cdf;
+            }
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::module::Param;
+    use burn::nn::LinearConfig;
+
+    use super::*;
+
+    fn wave(n: usize, k: f32) -> Vec<f32> {
+        (0..n)
+            .map(|i| ((i as f32 + k) * 0.37).sin() * 2.0 + 0.3)
+            .collect()
+    }
+
+    fn vec_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_to_vec::<f32>().expect("float32 data")
+    }
+
+    fn close(a: &[f32], b: &[f32], tol: f32, what: &str) {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!(
+                (x - y).abs() <= tol * (1.0 + y.abs()),
+                "{what}[{i}]: {x} vs {y}"
+            );
+        }
+    }
+
+    #[test]
+    fn erf_and_exp_match_f64_references() {
+        let mut worst = (0f64, 0f64);
+        for i in -20_000..=20_000 {
+            let x = i as f32 * 5e-4; // [-10, 10]
+            let exact_exp = (-(x as f64).abs()).exp();
+            let e = exp_nonpositive(-x.abs()) as f64;
+            worst.0 = worst.0.max((e - exact_exp).abs() / exact_exp.max(1e-30));
+            // erf from the f64 complementary series is overkill; its derivative is the exp.
+            let erf_ref = erf_f64(x as f64 * std::f64::consts::FRAC_1_SQRT_2);
+            worst.1 = worst.1.max((erf(x * FRAC_1_SQRT_2) as f64 - erf_ref).abs());
+        }
+        assert!(worst.0 < 1e-6, "exp relative error {}", worst.0);
+        assert!(worst.1 < 1e-6, "erf absolute error {}", worst.1);
+    }
+
+    /// erf by its Taylor series (|x| < 3) or its asymptotic continued fraction, in f64.
+    fn erf_f64(x: f64) -> f64 {
+        if x.abs() > 3.0 {
+            // erfc(x) ~ e^-x^2 / (x sqrt(pi)) (1 - 1/(2x^2) + 3/(4x^4) ...): ample beyond 3.
+            let z = x.abs();
+            let t = 1.0 - 1.0 / (2.0 * z * z) + 3.0 / (4.0 * z.powi(4)) - 15.0 / (8.0 * z.powi(6));
+            let erfc = (-z * z).exp() / (z * std::f64::consts::PI.sqrt()) * t;
+            return x.signum() * (1.0 - erfc);
+        }
+        let (mut term, mut sum) = (x, x);
+        for n in 1..200 {
+            term *= -x * x / n as f64;
+            sum += term / (2 * n + 1) as f64;
+        }
+        sum * 2.0 / std::f64::consts::PI.sqrt()
+    }
+
+    fn layer(d_in: usize, d_out: usize, device: &Device) -> Linear {
+        let mut lin = LinearConfig::new(d_in, d_out).init(device);
+        lin.weight = Param::from_tensor(Tensor::from_data(
+            TensorData::new(wave(d_in * d_out, 1.0), [d_in, d_out]),
+            device,
+        ));
+        lin.bias = Some(Param::from_tensor(Tensor::from_data(
+            TensorData::new(wave(d_out, 4.0), [d_out]),
+            device,
+        )));
+        lin
+    }
+
+    #[test]
+    fn fused_linear_and_gelu_match_burns_outputs_and_gradients() {
+        let device = Device::flex().autodiff();
+        let (b, t, d_in, d_out) = (2, 5, 6, 7);
+        for gelu in [false, true] {
+            let lin = layer(d_in, d_out, &device);
+            let x = Tensor::<3>::from_data(
+                TensorData::new(wave(b * t * d_in, 0.0), [b, t, d_in]),
+                &device,
+            )
+            .require_grad();
+            let w = Tensor::<3>::from_data(
+                TensorData::new(wave(b * t * d_out, 9.0), [b, t, d_out]),
+                &device,
+            );
+
+            let (fused, reference) = match gelu {
+                true => (
+                    linear_gelu(&lin, x.clone()),
+                    Gelu::new().forward(lin.forward(x.clone())),
+                ),
+                false => (linear(&lin, x.clone()), lin.forward(x.clone())),
+            };
+            let what = if gelu { "linear+gelu" } else { "linear" };
+            close(
+                &vec_of(fused.clone()),
+                &vec_of(reference.clone()),
+                1e-5,
+                what,
+            );
+
+            let gf = (fused * w.clone()).sum().backward();
+            let gr = (reference * w).sum().backward();
+            let grad = |t: Tensor<3>, g| vec_of(t.grad(g).expect("x has a gradient"));
+            close(&grad(x.clone(), &gf), &grad(x.clone(), &gr), 1e-4, "dx");
+            let weight = lin.weight.val();
+            let dw = |g| vec_of(weight.grad(g).expect("w has a gradient"));
+            close(&dw(&gf), &dw(&gr), 1e-4, "dw");
+            let bias = lin.bias.as_ref().expect("bias").val();
+            let db = |g| vec_of(bias.grad(g).expect("b has a gradient"));
+            close(&db(&gf), &db(&gr), 1e-4, "db");
+        }
+    }
+
+    #[test]
+    fn without_autodiff_and_on_strided_inputs_it_is_the_same_linear() {
+        let device = Device::flex();
+        let lin = layer(4, 3, &device);
+        // A transposed view: the fused op reads it in its logical order.
+        let x = Tensor::<2>::from_data(TensorData::new(wave(20, 2.0), [4, 5]), &device).transpose(); // (5, 4)
+        close(
+            &vec_of(linear(&lin, x.clone())),
+            &vec_of(lin.forward(x.clone())),
+            1e-6,
+            "eval",
+        );
+        let g = Gelu::new().forward(lin.forward(x.clone()));
+        close(&vec_of(linear_gelu(&lin, x)), &vec_of(g), 1e-5, "eval gelu");
+    }
+
+    #[test]
+    fn frozen_weights_get_no_gradient_and_inputs_still_do() {
+        let device = Device::flex().autodiff();
+        let lin = layer(3, 2, &device).no_grad();
+        let x =
+            Tensor::<2>::from_data(TensorData::new(wave(6, 0.5), [2, 3]), &device).require_grad();
+        let g = linear_gelu(&lin, x.clone()).sum().backward();
+        assert!(lin.weight.val().grad(&g).is_none());
+        let reference = Gelu::new().forward(lin.forward(x.clone())).sum().backward();
+        close(
+            &vec_of(x.grad(&g).expect("dx")),
+            &vec_of(x.grad(&reference).expect("dx")),
+            1e-4,
+            "dx",
+        );
+    }
+
+    #[test]
+    fn masked_softmax_matches_the_composed_softmax_and_its_gradient() {
+        let device = Device::flex().autodiff();
+        let (rows, tk) = (4, 7);
+        // Row 0 sees one key, row 3 none (a padded query), the others a causal prefix.
+        let blocked: Vec<bool> = (0..rows * tk)
+            .map(|i| {
+                let (r, c) = (i / tk, i % tk);
+                r == 3 || c > r + 2 * (r > 0) as usize
+            })
+            .collect();
+        let blocked =
+            Tensor::<3, Bool>::from_data(TensorData::new(blocked, [1, rows, tk]), &device);
+        let scores = Tensor::<3>::from_data(
+            TensorData::new(wave(rows * tk, 3.0), [1, rows, tk]),
+            &device,
+        )
+        .require_grad();
+        let w = Tensor::<3>::from_data(
+            TensorData::new(wave(rows * tk, 7.0), [1, rows, tk]),
+            &device,
+        );
+        let scale = 0.7;
+
+        let fused = masked_softmax(scores.clone(), blocked.clone(), scale);
+        let reference = softmax(
+            (scores.clone() * scale).mask_fill(blocked.clone(), MASKED),
+            2,
+        );
+        let (f, r) = (vec_of(fused.clone()), vec_of(reference.clone()));
+        close(&f[..3 * tk], &r[..3 * tk], 1e-6, "weights");
+        assert!(
+            f[3 * tk..].iter().all(|&v| v == 0.0),
+            "a fully blocked row is zero"
+        );
+        let blocked_weights = f
+            .iter()
+            .zip(vec_of(blocked.clone().float()))
+            .filter(|(_, b)| *b == 1.0);
+        assert!(
+            blocked_weights.into_iter().all(|(&v, _)| v == 0.0),
+            "blocked keys get no weight"
+        );
+
+        let gf = vec_of(
+            scores
+                .grad(&(fused * w.clone()).sum().backward())
+                .expect("grad"),
+        );
+        let gr = vec_of(
+            scores
+                .grad(&(reference * w).sum().backward())
+                .expect("grad"),
+        );
+        close(&gf[..3 * tk], &gr[..3 * tk], 1e-5, "d scores");
+        assert!(
+            gf[3 * tk..].iter().all(|&v| v == 0.0),
+            "nothing flows into a padded query"
+        );
+    }
+}
