@@ -25,6 +25,8 @@ use burn::tensor::activation::softmax;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
+use crate::model::{DropoutKey, splitmix64};
+
 /// pdt's backend extension: `Linear` (+ GELU) forward and its backward pieces.
 #[backend_extension(Flex, Autodiff)]
 pub trait PdtOps: Backend {
@@ -66,6 +68,36 @@ pub trait PdtOps: Backend {
         y: FloatTensor<Self>,
         dy: FloatTensor<Self>,
         scale: f64,
+    ) -> FloatTensor<Self>;
+    /// Causal self-attention's core on the fused projection `qkv` (`[B, T, 3d]`: q, k, v, each
+    /// split by head): softmax(q k^T / sqrt(hs)) with `blocked` (`[B, nh, T, T]`) weights zeroed
+    /// as [`PdtOps::masked_softmax`], dropout on the weights (probability `dropout`, masks keyed
+    /// by `key` as `model.rs`'s dropout), times v. -> `[B, T, d]`.
+    fn causal_attention(
+        qkv: FloatTensor<Self>,
+        blocked: BoolTensor<Self>,
+        n_head: usize,
+        dropout: f64,
+        key: u64,
+    ) -> FloatTensor<Self>;
+
+    /// [`PdtOps::causal_attention`] and its softmax weights before dropout (`[B, nh, T, T]`).
+    fn causal_attention_train(
+        qkv: FloatTensor<Self>,
+        blocked: BoolTensor<Self>,
+        n_head: usize,
+        dropout: f64,
+        key: u64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
+
+    /// The gradient of [`PdtOps::causal_attention`]'s `qkv` (`[B, T, 3d]`) for the output gradient `dy`.
+    fn causal_attention_backward(
+        qkv: FloatTensor<Self>,
+        probs: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        n_head: usize,
+        dropout: f64,
+        key: u64,
     ) -> FloatTensor<Self>;
 }
 
@@ -232,36 +264,8 @@ impl PdtOps for Flex {
         let tk = shape[shape.num_dims() - 1];
         let (blocked, start) = values(&blocked);
         let mask = &blocked.storage::<u8>()[start..start + shape.num_elements()];
-        let scale = scale as f32;
-        let y = with_f32(&scores, |ss| {
-            let mut y = vec![0f32; ss.len()];
-            pulp::Arch::new().dispatch(|| {
-                for ((s, m), y) in ss
-                    .chunks_exact(tk)
-                    .zip(mask.chunks_exact(tk))
-                    .zip(y.chunks_exact_mut(tk))
-                {
-                    let max = s.iter().zip(m).fold(f32::NEG_INFINITY, |acc, (&s, &m)| {
-                        if m == 0 { acc.max(s * scale) } else { acc }
-                    });
-                    if max == f32::NEG_INFINITY {
-                        continue; // every key blocked: the row stays zero
-                    }
-                    let mut sum = 0f32;
-                    for ((y, &s), &m) in y.iter_mut().zip(s).zip(m) {
-                        // The exponent is <= 0 by construction; blocked keys never reach exp.
-                        let e = exp_nonpositive((s * scale - max).min(0.0));
-                        *y = if m == 0 { e } else { 0.0 };
-                        sum += *y;
-                    }
-                    let inv = 1.0 / sum;
-                    for y in y.iter_mut() {
-                        *y *= inv;
-                    }
-                }
-            });
-            y
-        });
+        let mut y = with_f32(&scores, <[f32]>::to_vec);
+        softmax_rows(&mut y, mask, tk, scale as f32);
         tensor(y, shape)
     }
 
@@ -272,27 +276,57 @@ impl PdtOps for Flex {
     ) -> FloatTensor<Self> {
         let shape = y.shape();
         let tk = shape[shape.num_dims() - 1];
-        let scale = scale as f32;
-        let dx = with_f32(&y, |ys| {
-            with_f32(&dy, |dys| {
-                let mut dx = vec![0f32; ys.len()];
-                pulp::Arch::new().dispatch(|| {
-                    for ((y, dy), dx) in ys
-                        .chunks_exact(tk)
-                        .zip(dys.chunks_exact(tk))
-                        .zip(dx.chunks_exact_mut(tk))
-                    {
-                        // d(softmax)/ds: y (dy - sum(dy y)), times the scale.
-                        let dot: f32 = y.iter().zip(dy).map(|(y, dy)| y * dy).sum();
-                        for ((dx, &y), &dy) in dx.iter_mut().zip(y).zip(dy) {
-                            *dx = scale * y * (dy - dot);
-                        }
-                    }
-                });
-                dx
-            })
+        let mut dx = with_f32(&dy, <[f32]>::to_vec);
+        with_f32(&y, |ys| {
+            softmax_backward_rows(ys, &mut dx, tk, scale as f32)
         });
         tensor(dx, shape)
+    }
+
+    fn causal_attention(
+        qkv: FloatTensor<Self>,
+        blocked: BoolTensor<Self>,
+        n_head: usize,
+        dropout: f64,
+        key: u64,
+    ) -> FloatTensor<Self> {
+        Self::causal_attention_train(qkv, blocked, n_head, dropout, key).0
+    }
+
+    fn causal_attention_train(
+        qkv: FloatTensor<Self>,
+        blocked: BoolTensor<Self>,
+        n_head: usize,
+        dropout: f64,
+        key: u64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let heads = Heads::of(&qkv, n_head);
+        let (blocked, start) = values(&blocked);
+        let mask = &blocked.storage::<u8>()[start..start + heads.probs_len()];
+        let drop = DropMask::new(key, dropout);
+        let (y, probs) = with_f32(&qkv, |qkv| heads.forward(qkv, mask, drop));
+        (
+            tensor(y, Shape::new([heads.b, heads.t, heads.d()])),
+            tensor(probs, Shape::new([heads.b, n_head, heads.t, heads.t])),
+        )
+    }
+
+    fn causal_attention_backward(
+        qkv: FloatTensor<Self>,
+        probs: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        n_head: usize,
+        dropout: f64,
+        key: u64,
+    ) -> FloatTensor<Self> {
+        let heads = Heads::of(&qkv, n_head);
+        let drop = DropMask::new(key, dropout);
+        let dqkv = with_f32(&qkv, |qkv| {
+            with_f32(&probs, |probs| {
+                with_f32(&dy, |dy| heads.backward(qkv, probs, dy, drop))
+            })
+        });
+        tensor(dqkv, Shape::new([heads.b, heads.t, 3 * heads.d()]))
     }
 }
 
@@ -413,6 +447,79 @@ impl<B: Backend + PdtOps, C: CheckpointStrategy> PdtOps for Autodiff<B, C> {
         }
     }
 
+    fn causal_attention(
+        qkv: FloatTensor<Self>,
+        blocked: BoolTensor<Self>,
+        n_head: usize,
+        dropout: f64,
+        key: u64,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct AttentionBackward;
+
+        impl<B: Backend + PdtOps> Backward<B, 1> for AttentionBackward {
+            /// The checkpointed `qkv`, the softmax weights (before dropout), and the settings.
+            type State = (NodeId, B::FloatTensorPrimitive, usize, f64, u64);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 1>,
+                grads: &mut Gradients,
+                checkpointer: &mut Checkpointer,
+            ) {
+                let [node] = ops.parents;
+                let (qkv, probs, n_head, dropout, key) = ops.state;
+                let dy = grads.consume::<B>(&ops.node); // (B, T, d)
+                let qkv = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(qkv);
+                if let Some(node) = node {
+                    let dqkv = B::causal_attention_backward(qkv, probs, dy, n_head, dropout, key);
+                    grads.register::<B>(node.id, dqkv); // (B, T, 3d)
+                }
+            }
+        }
+
+        match AttentionBackward
+            .prepare::<C>([qkv.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let qkv_state = prep.checkpoint(&qkv);
+                let (y, probs) =
+                    B::causal_attention_train(qkv.into_primitive(), blocked, n_head, dropout, key);
+                prep.finish((qkv_state, probs, n_head, dropout, key), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::causal_attention(
+                qkv.into_primitive(),
+                blocked,
+                n_head,
+                dropout,
+                key,
+            )),
+        }
+    }
+
+    fn causal_attention_train(
+        _qkv: FloatTensor<Self>,
+        _blocked: BoolTensor<Self>,
+        _n_head: usize,
+        _dropout: f64,
+        _key: u64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        unreachable!("the fused attention's pieces run on the inner backend, never recorded")
+    }
+
+    fn causal_attention_backward(
+        _qkv: FloatTensor<Self>,
+        _probs: FloatTensor<Self>,
+        _dy: FloatTensor<Self>,
+        _n_head: usize,
+        _dropout: f64,
+        _key: u64,
+    ) -> FloatTensor<Self> {
+        unreachable!("the fused attention's pieces run on the inner backend, never recorded")
+    }
+
     fn masked_softmax_backward(
         _y: FloatTensor<Self>,
         _dy: FloatTensor<Self>,
@@ -473,6 +580,39 @@ pub fn linear<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
 /// `Gelu::new().forward(lin.forward(x))` (the exact, erf form), one fused op on the CPU.
 pub fn linear_gelu<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
     fused(lin, x, true)
+}
+
+/// Causal self-attention's core, one fused op on the CPU: `qkv` `[B, T, 3d]` (c_attn's output),
+/// `blocked` `[B, nh, T, T]` -> `[B, T, d]`, with dropout on the weights when `key` is given.
+/// `None` on other devices, where the caller runs the composed form.
+pub fn causal_attention(
+    qkv: Tensor<3>,
+    blocked: Tensor<4, Bool>,
+    n_head: usize,
+    dropout: f64,
+    key: Option<DropoutKey>,
+) -> Option<Tensor<3>> {
+    if !(on_flex(&qkv.device()) && qkv.dtype() == DType::F32) {
+        return None;
+    }
+    let [b, t, _] = qkv.dims();
+    assert_eq!(
+        blocked.dims(),
+        [b, n_head, t, t],
+        "attention: the mask's shape"
+    );
+    let (dropout, key) = match key {
+        Some(DropoutKey(key)) => (dropout, key),
+        None => (0.0, 0),
+    };
+    let y = <burn::backend::Dispatch as PdtOps>::causal_attention(
+        qkv.into_dispatch(),
+        blocked.into_dispatch(),
+        n_head,
+        dropout,
+        key,
+    );
+    Some(Tensor::from_dispatch(y))
 }
 
 /// A score no softmax weight survives on the composed path: `exp(MASKED - max)` is exactly 0 in
@@ -548,21 +688,284 @@ fn exp_nonpositive(x: f32) -> f32 {
 
 /// Replaces `v` by GELU(v); with `dgelu`, also writes GELU's derivative at the old `v`.
 fn gelu_in_place(v: &mut [f32], dgelu: Option<&mut [f32]>) {
-    let arch = pulp::Arch::new();
-    match dgelu {
-        None => arch.dispatch(|| {
-            for x in v.iter_mut() {
-                *x *= 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
+    pulp::Arch::new().dispatch(GeluKernel { v, dgelu });
+}
+
+// The kernels are `pulp::WithSimd` impls with `#[inline(always)]` bodies: pulp inlines those into
+// its AVX-512 / AVX2 entry points, so the loops are vectorised for the CPU found at run time. A
+// closure handed to `dispatch` is not inlined there and stays baseline SSE2 code (GELU took 6.7%
+// of a training step that way, bench/NOTES.md change 7).
+
+struct GeluKernel<'a> {
+    v: &'a mut [f32],
+    dgelu: Option<&'a mut [f32]>,
+}
+
+impl pulp::WithSimd for GeluKernel<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        match self.dgelu {
+            None => {
+                for x in self.v.iter_mut() {
+                    *x *= 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
+                }
             }
-        }),
-        Some(d) => arch.dispatch(|| {
-            for (x, d) in v.iter_mut().zip(d.iter_mut()) {
-                let cdf = 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
-                let pdf = INV_SQRT_2PI * exp_nonpositive(-0.5 * *x * *x);
-                *d = cdf + *x * pdf;
-                *x *= cdf;
+            Some(d) => {
+                for (x, d) in self.v.iter_mut().zip(d.iter_mut()) {
+                    let cdf = 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
+                    let pdf = INV_SQRT_2PI * exp_nonpositive(-0.5 * *x * *x);
+                    *d = cdf + *x * pdf;
+                    *x *= cdf;
+                }
             }
-        }),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Attention, per context and head: the T x T weights stay in one small buffer, q, k and v are
+// read in place from the fused projection, and nothing is permuted or sliced.
+
+/// Dropout's keep-or-zero multiplier for element `i` of a tensor, from the step's key: the
+/// element is kept when its hash, read as a fraction of 2^64, is at least `p`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct DropMask {
+    key: u64,
+    threshold: u64,
+    scale: f32,
+}
+
+impl DropMask {
+    /// `None` when nothing is dropped (`p == 0`).
+    pub(crate) fn new(key: u64, p: f64) -> Option<DropMask> {
+        (p > 0.0).then(|| DropMask {
+            key,
+            threshold: (p * 18_446_744_073_709_551_616.0) as u64,
+            scale: (1.0 / (1.0 - p)) as f32,
+        })
+    }
+
+    #[inline(always)]
+    pub(crate) fn at(&self, i: u64) -> f32 {
+        if splitmix64(self.key.wrapping_add(i)) >= self.threshold {
+            self.scale
+        } else {
+            0.0
+        }
+    }
+
+    /// `w * mask` for the `w.len()` elements from index `first`, into `out`.
+    fn apply(&self, w: &[f32], first: usize, out: &mut [f32]) {
+        out.copy_from_slice(w);
+        self.scale_in_place(out, first);
+    }
+
+    fn scale_in_place(&self, w: &mut [f32], first: usize) {
+        for (j, w) in w.iter_mut().enumerate() {
+            *w *= self.at((first + j) as u64);
+        }
+    }
+}
+
+/// The shape of one attention call.
+#[derive(Clone, Copy, Debug)]
+struct Heads {
+    b: usize,
+    t: usize,
+    nh: usize,
+    hs: usize,
+}
+
+impl Heads {
+    fn of(qkv: &FlexTensor, nh: usize) -> Heads {
+        let s = qkv.shape();
+        Heads {
+            b: s[0],
+            t: s[1],
+            nh,
+            hs: s[2] / 3 / nh,
+        }
+    }
+
+    fn d(&self) -> usize {
+        self.nh * self.hs
+    }
+
+    fn probs_len(&self) -> usize {
+        self.b * self.nh * self.t * self.t
+    }
+
+    /// `(y, probs)`: `y` `[B, T, d]`, the softmax weights `[B, nh, T, T]` before dropout.
+    fn forward(&self, qkv: &[f32], mask: &[u8], drop: Option<DropMask>) -> (Vec<f32>, Vec<f32>) {
+        let Heads { b, t, nh, hs } = *self;
+        let (d, tt) = (self.d(), t * t);
+        let scale = 1.0 / (hs as f32).sqrt();
+        let mut y = vec![0f32; b * t * d];
+        let mut probs = vec![0f32; self.probs_len()];
+        let mut dropped = vec![0f32; tt];
+        for bi in 0..b {
+            let ctx =
+                MatRef::from_row_major_slice(&qkv[bi * t * 3 * d..(bi + 1) * t * 3 * d], t, 3 * d);
+            let mut out =
+                MatMut::from_row_major_slice_mut(&mut y[bi * t * d..(bi + 1) * t * d], t, d);
+            for h in 0..nh {
+                let (q, k, v) = (
+                    ctx.subcols(h * hs, hs),         // (T, hs)
+                    ctx.subcols(d + h * hs, hs),     // (T, hs)
+                    ctx.subcols(2 * d + h * hs, hs), // (T, hs)
+                );
+                let first = (bi * nh + h) * tt;
+                let p = &mut probs[first..first + tt];
+                let scores = MatMut::from_row_major_slice_mut(p, t, t); // (T, T)
+                matmul(scores, Accum::Replace, q, k.transpose(), 1.0f32, Par::Seq);
+                softmax_rows(p, &mask[first..first + tt], t, scale);
+                let weights: &[f32] = match drop {
+                    Some(drop) => {
+                        drop.apply(p, first, &mut dropped);
+                        &dropped
+                    }
+                    None => p,
+                };
+                let w = MatRef::from_row_major_slice(weights, t, t); // (T, T)
+                matmul(
+                    out.as_mut().subcols_mut(h * hs, hs),
+                    Accum::Replace,
+                    w,
+                    v,
+                    1.0f32,
+                    Par::Seq,
+                );
+            }
+        }
+        (y, probs)
+    }
+
+    /// `dqkv` `[B, T, 3d]` from the output gradient `dy` `[B, T, d]`.
+    fn backward(&self, qkv: &[f32], probs: &[f32], dy: &[f32], drop: Option<DropMask>) -> Vec<f32> {
+        let Heads { b, t, nh, hs } = *self;
+        let (d, tt) = (self.d(), t * t);
+        let scale = 1.0 / (hs as f32).sqrt();
+        let mut dqkv = vec![0f32; b * t * 3 * d];
+        let (mut dropped, mut dw) = (vec![0f32; tt], vec![0f32; tt]);
+        for bi in 0..b {
+            let ctx =
+                MatRef::from_row_major_slice(&qkv[bi * t * 3 * d..(bi + 1) * t * 3 * d], t, 3 * d);
+            let dctx = &mut dqkv[bi * t * 3 * d..(bi + 1) * t * 3 * d];
+            let mut dctx = MatMut::from_row_major_slice_mut(dctx, t, 3 * d);
+            let dout = MatRef::from_row_major_slice(&dy[bi * t * d..(bi + 1) * t * d], t, d);
+            for h in 0..nh {
+                let (q, k, v) = (
+                    ctx.subcols(h * hs, hs),
+                    ctx.subcols(d + h * hs, hs),
+                    ctx.subcols(2 * d + h * hs, hs),
+                );
+                let dyh = dout.subcols(h * hs, hs); // (T, hs)
+                let first = (bi * nh + h) * tt;
+                let p = &probs[first..first + tt];
+                let weights: &[f32] = match drop {
+                    Some(drop) => {
+                        drop.apply(p, first, &mut dropped);
+                        &dropped
+                    }
+                    None => p,
+                };
+                let w = MatRef::from_row_major_slice(weights, t, t);
+                // dv = w^T dy; dw = dy v^T.
+                let dv = dctx.as_mut().subcols_mut(2 * d + h * hs, hs);
+                matmul(dv, Accum::Replace, w.transpose(), dyh, 1.0f32, Par::Seq);
+                let dwm = MatMut::from_row_major_slice_mut(&mut dw, t, t);
+                matmul(dwm, Accum::Replace, dyh, v.transpose(), 1.0f32, Par::Seq);
+                if let Some(drop) = drop {
+                    drop.scale_in_place(&mut dw, first);
+                }
+                softmax_backward_rows(p, &mut dw, t, scale); // dw is now d scores
+                let ds = MatRef::from_row_major_slice(&dw, t, t);
+                // dq = ds k; dk = ds^T q.
+                matmul(
+                    dctx.as_mut().subcols_mut(h * hs, hs),
+                    Accum::Replace,
+                    ds,
+                    k,
+                    1.0f32,
+                    Par::Seq,
+                );
+                let dk = dctx.as_mut().subcols_mut(d + h * hs, hs);
+                matmul(dk, Accum::Replace, ds.transpose(), q, 1.0f32, Par::Seq);
+            }
+        }
+        dqkv
+    }
+}
+
+/// In place, each row of `s` (`tk` wide) becomes softmax(scale * s) over its unblocked entries
+/// (`mask` 0); blocked entries become 0, and a fully blocked row all zeros.
+fn softmax_rows(s: &mut [f32], mask: &[u8], tk: usize, scale: f32) {
+    pulp::Arch::new().dispatch(SoftmaxKernel { s, mask, tk, scale });
+}
+
+struct SoftmaxKernel<'a> {
+    s: &'a mut [f32],
+    mask: &'a [u8],
+    tk: usize,
+    scale: f32,
+}
+
+impl pulp::WithSimd for SoftmaxKernel<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let (tk, scale) = (self.tk, self.scale);
+        for (s, m) in self.s.chunks_exact_mut(tk).zip(self.mask.chunks_exact(tk)) {
+            let max = s.iter().zip(m).fold(f32::NEG_INFINITY, |acc, (&s, &m)| {
+                if m == 0 { acc.max(s * scale) } else { acc }
+            });
+            if max == f32::NEG_INFINITY {
+                s.fill(0.0); // every key blocked
+                continue;
+            }
+            let mut sum = 0f32;
+            for (s, &m) in s.iter_mut().zip(m) {
+                // The exponent is <= 0 by construction; blocked keys never reach exp.
+                let e = exp_nonpositive((*s * scale - max).min(0.0));
+                *s = if m == 0 { e } else { 0.0 };
+                sum += *s;
+            }
+            let inv = 1.0 / sum;
+            for s in s.iter_mut() {
+                *s *= inv;
+            }
+        }
+    }
+}
+
+/// In place, `dy` becomes the gradient of the scores of [`softmax_rows`] with output `y`:
+/// scale * y (dy - sum(dy y)) per row.
+fn softmax_backward_rows(y: &[f32], dy: &mut [f32], tk: usize, scale: f32) {
+    pulp::Arch::new().dispatch(SoftmaxBackwardKernel { y, dy, tk, scale });
+}
+
+struct SoftmaxBackwardKernel<'a> {
+    y: &'a [f32],
+    dy: &'a mut [f32],
+    tk: usize,
+    scale: f32,
+}
+
+impl pulp::WithSimd for SoftmaxBackwardKernel<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let (tk, scale) = (self.tk, self.scale);
+        for (y, dy) in self.y.chunks_exact(tk).zip(self.dy.chunks_exact_mut(tk)) {
+            let dot: f32 = y.iter().zip(dy.iter()).map(|(y, dy)| y * dy).sum();
+            for (dy, &y) in dy.iter_mut().zip(y) {
+                *dy = scale * y * (*dy - dot);
+            }
+        }
     }
 }
 
@@ -775,5 +1178,86 @@ mod tests {
             gf[3 * tk..].iter().all(|&v| v == 0.0),
             "nothing flows into a padded query"
         );
+    }
+
+    /// The composed form of [`causal_attention`]: split, scores, masked softmax, dropout, sum.
+    fn composed_attention(
+        qkv: Tensor<3>,
+        blocked: Tensor<4, Bool>,
+        nh: usize,
+        drop: Option<DropMask>,
+    ) -> Tensor<3> {
+        let [b, t, d3] = qkv.dims();
+        let (d, hs) = (d3 / 3, d3 / 3 / nh);
+        let qkv = qkv.reshape([b, t, 3, nh, hs]).permute([2, 0, 3, 1, 4]); // (3, B, nh, T, hs)
+        let part = |i: usize| qkv.clone().slice(s![i..i + 1]).squeeze_dim::<4>(0); // (B, nh, T, hs)
+        let scores = part(0).matmul(part(1).transpose()) * (1.0 / (hs as f64).sqrt()); // (B, nh, T, T)
+        let mut w = softmax(scores.mask_fill(blocked, MASKED), 3); // (B, nh, T, T)
+        if let Some(drop) = drop {
+            let mask: Vec<f32> = (0..(b * nh * t * t) as u64).map(|i| drop.at(i)).collect();
+            w = w * Tensor::<4>::from_data(TensorData::new(mask, [b, nh, t, t]), &part(0).device());
+        }
+        w.matmul(part(2)).swap_dims(1, 2).reshape([b, t, d]) // (B, T, d)
+    }
+
+    #[test]
+    fn fused_attention_matches_the_composed_form_and_its_gradient() {
+        let device = Device::flex().autodiff();
+        let (b, t) = (2, 5);
+        for (nh, hs, p) in [(1, 4, 0.0), (2, 3, 0.0), (2, 3, 0.3)] {
+            let d = nh * hs;
+            // Causal, and context 1 cannot see key 1 (a blocked column, as the RTG mask's).
+            let blocked: Vec<bool> = (0..b * nh * t * t)
+                .map(|i| {
+                    let (bi, r, c) = (i / (nh * t * t), (i / t) % t, i % t);
+                    c > r || (bi == 1 && c == 1 && r > 1)
+                })
+                .collect();
+            let blocked =
+                Tensor::<4, Bool>::from_data(TensorData::new(blocked, [b, nh, t, t]), &device);
+            let qkv = Tensor::<3>::from_data(
+                TensorData::new(wave(b * t * 3 * d, 0.5), [b, t, 3 * d]),
+                &device,
+            )
+            .require_grad();
+            let w =
+                Tensor::<3>::from_data(TensorData::new(wave(b * t * d, 2.0), [b, t, d]), &device);
+            let key = (p > 0.0).then_some(DropoutKey(42));
+
+            let fused =
+                causal_attention(qkv.clone(), blocked.clone(), nh, p, key).expect("on the CPU");
+            let drop = key.and_then(|DropoutKey(k)| DropMask::new(k, p));
+            let reference = composed_attention(qkv.clone(), blocked, nh, drop);
+            let what = format!("nh {nh}, p {p}");
+            close(
+                &vec_of(fused.clone()),
+                &vec_of(reference.clone()),
+                1e-5,
+                &what,
+            );
+
+            let gf = vec_of(
+                qkv.grad(&(fused * w.clone()).sum().backward())
+                    .expect("grad"),
+            );
+            let gr = vec_of(qkv.grad(&(reference * w).sum().backward()).expect("grad"));
+            close(&gf, &gr, 1e-4, &format!("d qkv, {what}"));
+        }
+    }
+
+    #[test]
+    fn dropout_changes_the_fused_attention_and_the_key_decides_how() {
+        let device = Device::flex();
+        let (b, t, d) = (1, 4, 2);
+        let blocked = Tensor::<2, Bool>::tril_mask([t, t], 0, &device).reshape([b, 1, t, t]);
+        let qkv = Tensor::<3>::from_data(
+            TensorData::new(wave(b * t * 3 * d, 0.1), [b, t, 3 * d]),
+            &device,
+        );
+        let run =
+            |key| vec_of(causal_attention(qkv.clone(), blocked.clone(), 1, 0.5, key).expect("cpu"));
+        assert_eq!(run(Some(DropoutKey(1))), run(Some(DropoutKey(1))));
+        assert_ne!(run(Some(DropoutKey(1))), run(Some(DropoutKey(2))));
+        assert_ne!(run(Some(DropoutKey(1))), run(None));
     }
 }

@@ -14,7 +14,7 @@ use burn::nn::{
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use crate::fused;
+use crate::fused::{self, DropMask};
 
 /// GPT-2's initialisation: N(0, 0.02) weights (burn applies it to biases too; `PathIds`
 /// zeroes them afterwards, as GPT-2 does).
@@ -58,7 +58,7 @@ impl DropoutKey {
 }
 
 /// SplitMix64's finaliser: a fast, well-mixed 64-bit hash.
-fn splitmix64(mut z: u64) -> u64 {
+pub(crate) fn splitmix64(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
@@ -67,25 +67,13 @@ fn splitmix64(mut z: u64) -> u64 {
 
 /// Inverted dropout: zero each element with probability `p`, scale the rest by `1 / (1 - p)`.
 fn dropout<const D: usize>(x: Tensor<D>, p: f64, key: Option<DropoutKey>) -> Tensor<D> {
-    let Some(DropoutKey(key)) = key else {
+    let Some(mask) = key.and_then(|DropoutKey(key)| DropMask::new(key, p)) else {
         return x;
     };
-    if p == 0.0 {
-        return x;
-    }
     let shape = x.shape();
-    let scale = (1.0 / (1.0 - p)) as f32;
-    // Keep an element when its hash, read as a fraction of 2^64, is at least p.
-    let threshold = (p * 18_446_744_073_709_551_616.0) as u64;
     let mask: Vec<f32> = (0..shape.num_elements() as u64)
         .into_par_iter()
-        .map(|i| {
-            if splitmix64(key.wrapping_add(i)) >= threshold {
-                scale
-            } else {
-                0.0
-            }
-        })
+        .map(|i| mask.at(i))
         .collect();
     let mask = Tensor::<D>::from_data(TensorData::new(mask, shape), &x.device()); // same shape as x
     x * mask
@@ -115,9 +103,13 @@ impl CausalSelfAttention {
     ///
     /// `x`: `[B, T, d]` -> three `[B, nh, T, hs]`.
     fn qkv(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        let [b, t, d] = x.dims();
-        let hs = d / self.n_head;
-        let qkv = fused::linear(&self.c_attn, x); // (B, T, 3d)
+        self.split(fused::linear(&self.c_attn, x))
+    }
+
+    /// `qkv`: `[B, T, 3d]` -> three `[B, nh, T, hs]`.
+    fn split(&self, qkv: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+        let [b, t, d3] = qkv.dims();
+        let hs = d3 / 3 / self.n_head;
         let qkv = qkv.reshape([b, t, 3, self.n_head, hs]); // (B, T, 3, nh, hs)
         let qkv = qkv.permute([2, 0, 3, 1, 4]); // (3, B, nh, T, hs)
         let q = qkv.clone().slice(s![0..1]).squeeze_dim::<4>(0); // (B, nh, T, hs)
@@ -160,8 +152,16 @@ impl CausalSelfAttention {
         blocked: Tensor<4, Bool>,
         key: Option<DropoutKey>,
     ) -> Tensor<3> {
-        let (q, k, v) = self.qkv(x); // (B, nh, T, hs) each
-        self.attend(q, k, v, blocked, key) // (B, T, d)
+        let qkv = fused::linear(&self.c_attn, x); // (B, T, 3d)
+        let (n_head, p, weights_key) = (self.n_head, self.dropout, key.map(|k| k.at(0)));
+        match fused::causal_attention(qkv.clone(), blocked.clone(), n_head, p, weights_key) {
+            // The CPU: split, scores, softmax, dropout and the weighted sum as one op.
+            Some(y) => dropout(fused::linear(&self.c_proj, y), p, key.map(|k| k.at(1))), // (B, T, d)
+            None => {
+                let (q, k, v) = self.split(qkv); // (B, nh, T, hs) each
+                self.attend(q, k, v, blocked, key) // (B, T, d)
+            }
+        }
     }
 }
 
