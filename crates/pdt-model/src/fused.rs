@@ -18,7 +18,7 @@ use burn::backend::autodiff::{Autodiff, NodeId};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::{BoolTensor, FloatTensor};
 use burn::backend::{Backend, DispatchDevice, Flex, TensorMetadata, backend_extension};
-use burn::nn::{Gelu, Linear};
+use burn::nn::{Gelu, LayerNorm, Linear};
 use burn::prelude::*;
 use burn::tensor::DType;
 use burn::tensor::activation::softmax;
@@ -69,6 +69,22 @@ pub trait PdtOps: Backend {
         dy: FloatTensor<Self>,
         scale: f64,
     ) -> FloatTensor<Self>;
+    /// LayerNorm over the last dim: `(x - mean) / sqrt(var + eps) * gamma + beta`.
+    fn ln_forward(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+    ) -> FloatTensor<Self>;
+
+    /// `(dx, dgamma, dbeta)` of [`PdtOps::ln_forward`] for the output gradient `dy`.
+    fn ln_backward(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        eps: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
+
     /// Causal self-attention's core on the fused projection `qkv` (`[B, T, 3d]`: q, k, v, each
     /// split by head): softmax(q k^T / sqrt(hs)) with `blocked` (`[B, nh, T, T]`) weights zeroed
     /// as [`PdtOps::masked_softmax`], dropout on the weights (probability `dropout`, masks keyed
@@ -281,6 +297,48 @@ impl PdtOps for Flex {
             softmax_backward_rows(ys, &mut dx, tk, scale as f32)
         });
         tensor(dx, shape)
+    }
+
+    fn ln_forward(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+    ) -> FloatTensor<Self> {
+        <Self as burn::backend::ops::ModuleOps<Self>>::layer_norm(x, gamma, Some(beta), eps)
+    }
+
+    fn ln_backward(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        dy: FloatTensor<Self>,
+        eps: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        let shape = x.shape();
+        let d = gamma.shape().num_elements();
+        let (dx, dgamma, dbeta) = with_f32(&x, |xs| {
+            with_f32(&gamma, |gs| {
+                with_f32(&dy, |dys| {
+                    let mut out = (vec![0f32; xs.len()], vec![0f32; d], vec![0f32; d]);
+                    let kernel = LayerNormBackwardKernel {
+                        x: xs,
+                        gamma: gs,
+                        dy: dys,
+                        eps: eps as f32,
+                        dx: &mut out.0,
+                        dgamma: &mut out.1,
+                        dbeta: &mut out.2,
+                    };
+                    pulp::Arch::new().dispatch(kernel);
+                    out
+                })
+            })
+        });
+        (
+            tensor(dx, shape),
+            tensor(dgamma, Shape::new([d])),
+            tensor(dbeta, Shape::new([d])),
+        )
     }
 
     fn causal_attention(
@@ -499,6 +557,78 @@ impl<B: Backend + PdtOps, C: CheckpointStrategy> PdtOps for Autodiff<B, C> {
         }
     }
 
+    fn ln_forward(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        eps: f64,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct LayerNormBackward;
+
+        impl<B: Backend + PdtOps> Backward<B, 3> for LayerNormBackward {
+            /// The checkpointed `x` and `gamma`, and epsilon.
+            type State = (NodeId, NodeId, f64);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 3>,
+                grads: &mut Gradients,
+                checkpointer: &mut Checkpointer,
+            ) {
+                let [node_x, node_gamma, node_beta] = ops.parents;
+                let dy = grads.consume::<B>(&ops.node); // (..., d)
+                let (x, gamma, eps) = ops.state;
+                let x = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(x);
+                let gamma = checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(gamma);
+                let (dx, dgamma, dbeta) = B::ln_backward(x, gamma, dy, eps);
+                if let Some(node) = node_x {
+                    grads.register::<B>(node.id, dx); // (..., d)
+                }
+                if let Some(node) = node_gamma {
+                    grads.register::<B>(node.id, dgamma); // (d)
+                }
+                if let Some(node) = node_beta {
+                    grads.register::<B>(node.id, dbeta); // (d)
+                }
+            }
+        }
+
+        match LayerNormBackward
+            .prepare::<C>([x.node(), gamma.node(), beta.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let (x_state, gamma_state) = (prep.checkpoint(&x), prep.checkpoint(&gamma));
+                let (x, gamma, beta) = (
+                    x.into_primitive(),
+                    gamma.into_primitive(),
+                    beta.into_primitive(),
+                );
+                prep.finish(
+                    (x_state, gamma_state, eps),
+                    B::ln_forward(x, gamma, beta, eps),
+                )
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::ln_forward(
+                x.into_primitive(),
+                gamma.into_primitive(),
+                beta.into_primitive(),
+                eps,
+            )),
+        }
+    }
+
+    fn ln_backward(
+        _x: FloatTensor<Self>,
+        _gamma: FloatTensor<Self>,
+        _dy: FloatTensor<Self>,
+        _eps: f64,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
+        unreachable!("the LayerNorm backward runs on the inner backend, never recorded")
+    }
+
     fn causal_attention_train(
         _qkv: FloatTensor<Self>,
         _blocked: BoolTensor<Self>,
@@ -580,6 +710,26 @@ pub fn linear<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
 /// `Gelu::new().forward(lin.forward(x))` (the exact, erf form), one fused op on the CPU.
 pub fn linear_gelu<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
     fused(lin, x, true)
+}
+
+/// `burn::nn::LayerNormConfig`'s default epsilon, which every LayerNorm of the model uses (the
+/// module keeps its own private; the tests check they agree).
+const LN_EPS: f64 = 1e-5;
+
+/// `ln.forward(x)`, one op with a one-pass backward on the CPU (burn's autodiff records
+/// LayerNorm as about ten elementwise ops and walks twice as many back).
+pub fn layer_norm<const D: usize>(ln: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
+    let fusable = on_flex(&x.device()) && x.dtype() == DType::F32;
+    let Some(beta) = ln.beta.as_ref().filter(|_| fusable) else {
+        return ln.forward(x);
+    };
+    let y = <burn::backend::Dispatch as PdtOps>::ln_forward(
+        x.into_dispatch(),
+        ln.gamma.val().into_dispatch(),
+        beta.val().into_dispatch(),
+        LN_EPS,
+    );
+    Tensor::from_dispatch(y)
 }
 
 /// Causal self-attention's core, one fused op on the CPU: `qkv` `[B, T, 3d]` (c_attn's output),
@@ -969,6 +1119,63 @@ impl pulp::WithSimd for SoftmaxBackwardKernel<'_> {
     }
 }
 
+/// LayerNorm's backward, one pass per row: with `g = dy * gamma` and `xhat` the normalised
+/// row, `dx = rstd (g - mean(g) - xhat mean(g xhat))`; `dgamma` and `dbeta` sum `dy xhat` and
+/// `dy` over rows.
+struct LayerNormBackwardKernel<'a> {
+    x: &'a [f32],
+    gamma: &'a [f32],
+    dy: &'a [f32],
+    eps: f32,
+    dx: &'a mut [f32],
+    dgamma: &'a mut [f32],
+    dbeta: &'a mut [f32],
+}
+
+/// A sum the compiler vectorises: 16 lanes accumulate, then fold (float addition is not
+/// associative, so a plain `.sum()` stays one scalar chain).
+#[inline(always)]
+fn lane_sum(v: impl Iterator<Item = f32>) -> f32 {
+    let mut acc = [0f32; 16];
+    for (i, x) in v.enumerate() {
+        acc[i % 16] += x;
+    }
+    acc.iter().sum()
+}
+
+impl pulp::WithSimd for LayerNormBackwardKernel<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let d = self.gamma.len();
+        let n = d as f32;
+        let mut xhat = vec![0f32; d];
+        let mut g = vec![0f32; d];
+        let rows = self
+            .x
+            .chunks_exact(d)
+            .zip(self.dy.chunks_exact(d))
+            .zip(self.dx.chunks_exact_mut(d));
+        for ((x, dy), dx) in rows {
+            let mean = lane_sum(x.iter().copied()) / n;
+            let var = lane_sum(x.iter().map(|&v| (v - mean) * (v - mean))) / n;
+            let rstd = 1.0 / (var + self.eps).sqrt();
+            for i in 0..d {
+                xhat[i] = (x[i] - mean) * rstd;
+                g[i] = dy[i] * self.gamma[i];
+                self.dgamma[i] += dy[i] * xhat[i];
+                self.dbeta[i] += dy[i];
+            }
+            let mean_g = lane_sum(g.iter().copied()) / n;
+            let mean_gx = lane_sum(g.iter().zip(&xhat).map(|(g, x)| g * x)) / n;
+            for i in 0..d {
+                dx[i] = rstd * (g[i] - mean_g - xhat[i] * mean_gx);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use burn::module::Param;
@@ -1259,5 +1466,51 @@ mod tests {
         assert_eq!(run(Some(DropoutKey(1))), run(Some(DropoutKey(1))));
         assert_ne!(run(Some(DropoutKey(1))), run(Some(DropoutKey(2))));
         assert_ne!(run(Some(DropoutKey(1))), run(None));
+    }
+
+    #[test]
+    fn fused_layer_norm_matches_burns_outputs_and_gradients() {
+        let device = Device::flex().autodiff();
+        let d = 20; // more than one 16-lane chunk
+        let mut ln = burn::nn::LayerNormConfig::new(d).init(&device);
+        ln.gamma = Param::from_tensor(Tensor::from_data(
+            TensorData::new(wave(d, 1.0), [d]),
+            &device,
+        ));
+        ln.beta = Some(Param::from_tensor(Tensor::from_data(
+            TensorData::new(wave(d, 4.0), [d]),
+            &device,
+        )));
+        let x = Tensor::<3>::from_data(TensorData::new(wave(2 * 4 * d, 0.0), [2, 4, d]), &device)
+            .require_grad();
+        let w = Tensor::<3>::from_data(TensorData::new(wave(2 * 4 * d, 9.0), [2, 4, d]), &device);
+
+        let fused = layer_norm(&ln, x.clone()); // (2, 4, d)
+        let reference = ln.forward(x.clone()); // (2, 4, d)
+        close(
+            &vec_of(fused.clone()),
+            &vec_of(reference.clone()),
+            1e-5,
+            "y",
+        );
+
+        let gf = (fused * w.clone()).sum().backward();
+        let gr = (reference * w).sum().backward();
+        let grad = |g| vec_of(x.grad(g).expect("dx"));
+        close(&grad(&gf), &grad(&gr), 1e-4, "dx");
+        let gamma = ln.gamma.val();
+        close(
+            &vec_of(gamma.grad(&gf).expect("dg")),
+            &vec_of(gamma.grad(&gr).expect("dg")),
+            1e-4,
+            "dgamma",
+        );
+        let beta = ln.beta.as_ref().expect("beta").val();
+        close(
+            &vec_of(beta.grad(&gf).expect("db")),
+            &vec_of(beta.grad(&gr).expect("db")),
+            1e-4,
+            "dbeta",
+        );
     }
 }

@@ -218,10 +218,15 @@ impl Block {
         key: Option<DropoutKey>,
     ) -> Tensor<3> {
         let x = x.clone()
+            + self.attn.forward(
+                fused::layer_norm(&self.ln_1, x),
+                blocked,
+                key.map(|k| k.at(0)),
+            ); // (B, T, d)
+        x.clone()
             + self
-                .attn
-                .forward(self.ln_1.forward(x), blocked, key.map(|k| k.at(0))); // (B, T, d)
-        x.clone() + self.mlp.forward(self.ln_2.forward(x), key.map(|k| k.at(1))) // (B, T, d)
+                .mlp
+                .forward(fused::layer_norm(&self.ln_2, x), key.map(|k| k.at(1))) // (B, T, d)
     }
 
     /// [`Block::forward`] at evaluation over new tokens whose earlier keys and values are
@@ -239,7 +244,7 @@ impl Block {
         blocked: Tensor<4, Bool>,
         last_only: bool,
     ) -> (Tensor<3>, (Tensor<4>, Tensor<4>)) {
-        let (q, k, v) = self.attn.qkv(self.ln_1.forward(x.clone())); // (B, nh, Tn, hs) each
+        let (q, k, v) = self.attn.qkv(fused::layer_norm(&self.ln_1, x.clone())); // (B, nh, Tn, hs) each
         let [_, _, tn, _] = q.dims();
         let (x, q, blocked) = match last_only {
             true => (
@@ -257,7 +262,7 @@ impl Block {
             None => (k, v),
         };
         let x = x + self.attn.attend(q, k.clone(), v.clone(), blocked, None); // (B, Tn, d)
-        let x = x.clone() + self.mlp.forward(self.ln_2.forward(x), None); // (B, Tn, d)
+        let x = x.clone() + self.mlp.forward(fused::layer_norm(&self.ln_2, x), None); // (B, Tn, d)
         (x, (k, v))
     }
 }
@@ -446,7 +451,10 @@ impl Pdt {
         let a = fused::linear(&self.embed_action, inputs.actions.clone()) + time.clone(); // (B, K, d)
         let x = Tensor::stack::<4>(vec![s, r, a], 2).reshape([b, 3 * k, d]); // (B, 3K, d): s_0 R_0 a_0 s_1 ...
         let key = inputs.dropout.map(|k| k.at(0));
-        (dropout(self.embed_ln.forward(x), self.dropout, key), time) // (B, 3K, d), (B, K, d)
+        (
+            dropout(fused::layer_norm(&self.embed_ln, x), self.dropout, key),
+            time,
+        ) // (B, 3K, d), (B, K, d)
     }
 
     fn n_head(&self) -> usize {
@@ -464,7 +472,7 @@ impl Pdt {
         for (l, block) in self.blocks.iter().enumerate() {
             x = block.forward(x, blocked.clone(), key.map(|k| k.at(1 + l as u64))); // (B, 3K, d)
         }
-        let x = self.ln_f.forward(x).reshape([b, k, 3, d]); // (B, K, 3, d)
+        let x = fused::layer_norm(&self.ln_f, x).reshape([b, k, 3, d]); // (B, K, 3, d)
 
         let at_s = x.clone().slice(s![.., .., 0..1, ..]).reshape([b, k, d]); // (B, K, d) outputs at s_t
         let at_r = x.slice(s![.., .., 1..2, ..]).reshape([b, k, d]); // (B, K, d) outputs at R_t
@@ -500,10 +508,7 @@ impl Pdt {
             layers.push(kv);
         }
         let [_, tx, _] = x.dims();
-        let at_s = self
-            .ln_f
-            .forward(x.slice(s![.., tx - 1..tx, ..]))
-            .reshape([b, d]); // (B, d)
+        let at_s = fused::layer_norm(&self.ln_f, x.slice(s![.., tx - 1..tx, ..])).reshape([b, d]); // (B, d)
         let cache = KvCache {
             layers,
             time: time.slice(s![.., k - 1..k, ..]), // (B, 1, d)
@@ -523,13 +528,13 @@ impl Pdt {
             RtgMode::Visible => rtg,
         };
         let r = fused::linear(&self.embed_rtg, rtg.reshape([b, 1, 1])) + cache.time.clone(); // (B, 1, d)
-        let mut x = self.embed_ln.forward(r); // (B, 1, d)
+        let mut x = fused::layer_norm(&self.embed_ln, r); // (B, 1, d)
         for (block, past) in self.blocks.iter().zip(&cache.layers) {
             x = block
                 .forward_cached(x, Some(past), cache.blocked.clone(), false)
                 .0; // (B, 1, d)
         }
-        let at_r = self.ln_f.forward(x).reshape([b, d]); // (B, d)
+        let at_r = fused::layer_norm(&self.ln_f, x).reshape([b, d]); // (B, d)
         fused::linear(&self.predict_action, at_r).tanh() // (B, act_dim)
     }
 }
