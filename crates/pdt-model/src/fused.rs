@@ -151,28 +151,50 @@ fn weight_dims(w: &FlexTensor) -> (usize, usize) {
     (s[0], s[1])
 }
 
-/// `x @ w + b` as a row-major `[m, n]` vector: the bias broadcast first, the product added.
-fn affine(x: &FlexTensor, w: &FlexTensor, b: &FlexTensor) -> Vec<f32> {
+/// Rows per GEMM when an epilogue follows: the block's output (512 x 4d floats, 1 MiB at
+/// d = 128) is still in L2 when GELU reads it back.
+const EPILOGUE_ROWS: usize = 512;
+
+/// `x @ w + b` as a row-major `[m, n]` vector: the bias broadcast first, the product added, then
+/// `epilogue` on each block of rows while it is in cache (one block without an epilogue).
+fn affine(
+    x: &FlexTensor,
+    w: &FlexTensor,
+    b: &FlexTensor,
+    mut epilogue: Option<&mut dyn FnMut(&mut [f32])>,
+) -> Vec<f32> {
     let (k, n) = weight_dims(w);
     with_f32(x, |xs| {
         with_f32(w, |ws| {
             with_f32(b, |bs| {
                 let m = xs.len() / k;
+                let block = if epilogue.is_some() {
+                    EPILOGUE_ROWS
+                } else {
+                    m.max(1)
+                };
                 let mut out = Vec::with_capacity(m * n);
-                for _ in 0..m {
-                    out.extend_from_slice(bs);
+                for r0 in (0..m).step_by(block) {
+                    let rows = block.min(m - r0);
+                    for _ in 0..rows {
+                        out.extend_from_slice(bs);
+                    }
+                    let y = &mut out[r0 * n..];
+                    // Sequential on purpose: training and evaluation already run one slice of the
+                    // batch per thread (pdt-train's data parallelism), as whole passes scale
+                    // better than one small op split across threads.
+                    matmul(
+                        MatMut::from_row_major_slice_mut(y, rows, n),
+                        Accum::Add,
+                        MatRef::from_row_major_slice(&xs[r0 * k..(r0 + rows) * k], rows, k),
+                        MatRef::from_row_major_slice(ws, k, n),
+                        1.0f32,
+                        Par::Seq,
+                    );
+                    if let Some(f) = epilogue.as_mut() {
+                        f(y);
+                    }
                 }
-                // Sequential on purpose: training and evaluation already run one slice of the
-                // batch per thread (pdt-train's data parallelism), as whole passes scale better
-                // than one small op split across threads.
-                matmul(
-                    MatMut::from_row_major_slice_mut(&mut out, m, n),
-                    Accum::Add,
-                    MatRef::from_row_major_slice(xs, m, k),
-                    MatRef::from_row_major_slice(ws, k, n),
-                    1.0f32,
-                    Par::Seq,
-                );
                 out
             })
         })
@@ -186,10 +208,13 @@ impl PdtOps for Flex {
         b: FloatTensor<Self>,
         gelu: bool,
     ) -> FloatTensor<Self> {
-        let mut y = affine(&x, &w, &b);
-        if gelu {
-            gelu_in_place(&mut y, None);
-        }
+        let mut act = |y: &mut [f32]| gelu_in_place(y, None);
+        let y = affine(
+            &x,
+            &w,
+            &b,
+            gelu.then_some(&mut act as &mut dyn FnMut(&mut [f32])),
+        );
         tensor(y, with_last(&x.shape(), weight_dims(&w).1))
     }
 
@@ -198,10 +223,10 @@ impl PdtOps for Flex {
         w: FloatTensor<Self>,
         b: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
-        let mut y = affine(&x, &w, &b);
-        let mut dgelu = vec![0f32; y.len()];
-        gelu_in_place(&mut y, Some(&mut dgelu));
         let shape = with_last(&x.shape(), weight_dims(&w).1);
+        let mut dgelu = Vec::with_capacity(shape.num_elements());
+        let mut act = |y: &mut [f32]| gelu_in_place(y, Some(&mut dgelu));
+        let y = affine(&x, &w, &b, Some(&mut act));
         (tensor(y, shape.clone()), tensor(dgelu, shape))
     }
 
@@ -819,12 +844,16 @@ fn erf(x: f32) -> f32 {
 
 /// e^x for x <= 0, to about 2 ulp (Cephes' `expf` reduction and polynomial); e^x underflows to 0
 /// below -87.
+///
+/// No float-to-int `as` casts: Rust's saturating conversion does not vectorise (it became sixteen
+/// scalar `cvttss2si` per vector). Adding 1.5 * 2^23 rounds x / ln 2 to an integer n held in
+/// the low mantissa bits instead, and 2^n is built from those bits.
 #[inline(always)]
 fn exp_nonpositive(x: f32) -> f32 {
+    const SHIFT: f32 = 12_582_912.0; // 1.5 * 2^23
     let x = x.max(-87.0);
-    // n = round(x / ln 2), by truncating x / ln 2 - 0.5 (x <= 0 here).
-    let n = (x * std::f32::consts::LOG2_E - 0.5) as i32;
-    let nf = n as f32;
+    let shifted = x * std::f32::consts::LOG2_E + SHIFT;
+    let nf = shifted - SHIFT; // round(x / ln 2)
     let r = x - nf * 0.693_359_4 - nf * -2.121_944_4e-4; // x - n ln 2 in two parts
     let mut p = 1.987_569_1e-4f32;
     p = p * r + 1.398_199_9e-3;
@@ -833,11 +862,12 @@ fn exp_nonpositive(x: f32) -> f32 {
     p = p * r + 1.666_666_5e-1;
     p = p * r + 5.000_000_1e-1;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n + 127) as u32) << 23)
+    let n = shifted.to_bits().wrapping_sub(SHIFT.to_bits()); // n, two's complement
+    e * f32::from_bits(n.wrapping_add(127) << 23)
 }
 
-/// Replaces `v` by GELU(v); with `dgelu`, also writes GELU's derivative at the old `v`.
-fn gelu_in_place(v: &mut [f32], dgelu: Option<&mut [f32]>) {
+/// Replaces `v` by GELU(v); with `dgelu`, also appends GELU's derivative at the old `v` to it.
+fn gelu_in_place(v: &mut [f32], dgelu: Option<&mut Vec<f32>>) {
     pulp::Arch::new().dispatch(GeluKernel { v, dgelu });
 }
 
@@ -848,7 +878,7 @@ fn gelu_in_place(v: &mut [f32], dgelu: Option<&mut [f32]>) {
 
 struct GeluKernel<'a> {
     v: &'a mut [f32],
-    dgelu: Option<&'a mut [f32]>,
+    dgelu: Option<&'a mut Vec<f32>>,
 }
 
 impl pulp::WithSimd for GeluKernel<'_> {
@@ -862,14 +892,13 @@ impl pulp::WithSimd for GeluKernel<'_> {
                     *x *= 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
                 }
             }
-            Some(d) => {
-                for (x, d) in self.v.iter_mut().zip(d.iter_mut()) {
-                    let cdf = 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
-                    let pdf = INV_SQRT_2PI * exp_nonpositive(-0.5 * *x * *x);
-                    *d = cdf + *x * pdf;
-                    *x *= cdf;
-                }
-            }
+            Some(d) => d.extend(self.v.iter_mut().map(|x| {
+                let cdf = 0.5 * (1.0 + erf(*x * FRAC_1_SQRT_2));
+                let pdf = INV_SQRT_2PI * exp_nonpositive(-0.5 * *x * *x);
+                let derivative = cdf + *x * pdf;
+                *x *= cdf;
+                derivative
+            })),
         }
     }
 }
@@ -913,8 +942,50 @@ impl DropMask {
     }
 
     fn scale_in_place(&self, w: &mut [f32], first: usize) {
-        for (j, w) in w.iter_mut().enumerate() {
-            *w *= self.at((first + j) as u64);
+        pulp::Arch::new().dispatch(DropKernel {
+            mask: *self,
+            w,
+            first: first as u64,
+            scale: true,
+        });
+    }
+
+    /// The multipliers of elements `0..n`.
+    pub(crate) fn values(&self, n: usize) -> Vec<f32> {
+        let mut w = vec![0f32; n];
+        pulp::Arch::new().dispatch(DropKernel {
+            mask: *self,
+            w: &mut w,
+            first: 0,
+            scale: false,
+        });
+        w
+    }
+}
+
+/// Writes (or, with `scale`, multiplies by) the dropout multipliers of `first..first + w.len()`.
+/// Vectorised, the 64-bit hash runs 8 lanes at a time (AVX-512) instead of one.
+struct DropKernel<'a> {
+    mask: DropMask,
+    w: &'a mut [f32],
+    first: u64,
+    scale: bool,
+}
+
+impl pulp::WithSimd for DropKernel<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let (mask, first) = (self.mask, self.first);
+        if self.scale {
+            for (j, w) in self.w.iter_mut().enumerate() {
+                *w *= mask.at(first + j as u64);
+            }
+        } else {
+            for (j, w) in self.w.iter_mut().enumerate() {
+                *w = mask.at(first + j as u64);
+            }
         }
     }
 }
@@ -1069,21 +1140,24 @@ impl pulp::WithSimd for SoftmaxKernel<'_> {
     fn with_simd<S: pulp::Simd>(self, _simd: S) {
         let (tk, scale) = (self.tk, self.scale);
         for (s, m) in self.s.chunks_exact_mut(tk).zip(self.mask.chunks_exact(tk)) {
-            let max = s.iter().zip(m).fold(f32::NEG_INFINITY, |acc, (&s, &m)| {
-                if m == 0 { acc.max(s * scale) } else { acc }
-            });
+            for (s, &m) in s.iter_mut().zip(m) {
+                *s = if m == 0 {
+                    *s * scale
+                } else {
+                    f32::NEG_INFINITY
+                };
+            }
+            let max = lane_max(s);
             if max == f32::NEG_INFINITY {
                 s.fill(0.0); // every key blocked
                 continue;
             }
-            let mut sum = 0f32;
             for (s, &m) in s.iter_mut().zip(m) {
-                // The exponent is <= 0 by construction; blocked keys never reach exp.
-                let e = exp_nonpositive((*s * scale - max).min(0.0));
+                // The exponent is <= 0 by construction; blocked keys get exactly 0.
+                let e = exp_nonpositive((*s - max).min(0.0));
                 *s = if m == 0 { e } else { 0.0 };
-                sum += *s;
             }
-            let inv = 1.0 / sum;
+            let inv = 1.0 / lane_sum(s);
             for s in s.iter_mut() {
                 *s *= inv;
             }
@@ -1111,7 +1185,7 @@ impl pulp::WithSimd for SoftmaxBackwardKernel<'_> {
     fn with_simd<S: pulp::Simd>(self, _simd: S) {
         let (tk, scale) = (self.tk, self.scale);
         for (y, dy) in self.y.chunks_exact(tk).zip(self.dy.chunks_exact_mut(tk)) {
-            let dot: f32 = y.iter().zip(dy.iter()).map(|(y, dy)| y * dy).sum();
+            let dot = lane_dot(y, dy);
             for (dy, &y) in dy.iter_mut().zip(y) {
                 *dy = scale * y * (*dy - dot);
             }
@@ -1132,15 +1206,50 @@ struct LayerNormBackwardKernel<'a> {
     dbeta: &'a mut [f32],
 }
 
-/// A sum the compiler vectorises: 16 lanes accumulate, then fold (float addition is not
-/// associative, so a plain `.sum()` stays one scalar chain).
+// Reductions the compiler vectorises: 16 lanes accumulate, then fold. (Float addition is not
+// associative, so a plain `.sum()` or `fold` stays one scalar chain.)
+
 #[inline(always)]
-fn lane_sum(v: impl Iterator<Item = f32>) -> f32 {
+fn lane_sum(v: &[f32]) -> f32 {
     let mut acc = [0f32; 16];
-    for (i, x) in v.enumerate() {
-        acc[i % 16] += x;
+    let mut chunks = v.chunks_exact(16);
+    for c in &mut chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a += x;
+        }
     }
-    acc.iter().sum()
+    acc.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()
+}
+
+#[inline(always)]
+fn lane_dot(u: &[f32], v: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let (mut cu, mut cv) = (u.chunks_exact(16), v.chunks_exact(16));
+    for (a, b) in (&mut cu).zip(&mut cv) {
+        for ((acc, &a), &b) in acc.iter_mut().zip(a).zip(b) {
+            *acc += a * b;
+        }
+    }
+    let rest: f32 = cu
+        .remainder()
+        .iter()
+        .zip(cv.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    acc.iter().sum::<f32>() + rest
+}
+
+#[inline(always)]
+fn lane_max(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 16];
+    let mut chunks = v.chunks_exact(16);
+    for c in &mut chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a = a.max(x);
+        }
+    }
+    let m = acc.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+    chunks.remainder().iter().fold(m, |m, &x| m.max(x))
 }
 
 impl pulp::WithSimd for LayerNormBackwardKernel<'_> {
@@ -1158,19 +1267,30 @@ impl pulp::WithSimd for LayerNormBackwardKernel<'_> {
             .zip(self.dy.chunks_exact(d))
             .zip(self.dx.chunks_exact_mut(d));
         for ((x, dy), dx) in rows {
-            let mean = lane_sum(x.iter().copied()) / n;
-            let var = lane_sum(x.iter().map(|&v| (v - mean) * (v - mean))) / n;
-            let rstd = 1.0 / (var + self.eps).sqrt();
-            for i in 0..d {
-                xhat[i] = (x[i] - mean) * rstd;
-                g[i] = dy[i] * self.gamma[i];
-                self.dgamma[i] += dy[i] * xhat[i];
-                self.dbeta[i] += dy[i];
+            let mean = lane_sum(x) / n;
+            for (c, &x) in xhat.iter_mut().zip(x) {
+                *c = x - mean;
             }
-            let mean_g = lane_sum(g.iter().copied()) / n;
-            let mean_gx = lane_sum(g.iter().zip(&xhat).map(|(g, x)| g * x)) / n;
-            for i in 0..d {
-                dx[i] = rstd * (g[i] - mean_g - xhat[i] * mean_gx);
+            let rstd = 1.0 / (lane_dot(&xhat, &xhat) / n + self.eps).sqrt();
+            for (((xh, g), &dy), &gamma) in
+                xhat.iter_mut().zip(g.iter_mut()).zip(dy).zip(self.gamma)
+            {
+                *xh *= rstd;
+                *g = dy * gamma;
+            }
+            for (((dg, db), &dy), &xh) in self
+                .dgamma
+                .iter_mut()
+                .zip(self.dbeta.iter_mut())
+                .zip(dy)
+                .zip(&xhat)
+            {
+                *dg += dy * xh;
+                *db += dy;
+            }
+            let (mean_g, mean_gx) = (lane_sum(&g) / n, lane_dot(&g, &xhat) / n);
+            for ((dx, &g), &xh) in dx.iter_mut().zip(&g).zip(&xhat) {
+                *dx = rstd * (g - mean_g - xh * mean_gx);
             }
         }
     }
@@ -1252,7 +1372,8 @@ mod tests {
     #[test]
     fn fused_linear_and_gelu_match_burns_outputs_and_gradients() {
         let device = Device::flex().autodiff();
-        let (b, t, d_in, d_out) = (2, 5, 6, 7);
+        // 600 rows: two blocks of the GELU epilogue (EPILOGUE_ROWS), the second one partial.
+        let (b, t, d_in, d_out) = (2, 300, 6, 7);
         for gelu in [false, true] {
             let lin = layer(d_in, d_out, &device);
             let x = Tensor::<3>::from_data(

@@ -12,7 +12,6 @@ use burn::nn::{
     Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig,
 };
 use burn::prelude::*;
-use rayon::prelude::*;
 
 use crate::fused::{self, DropMask};
 
@@ -71,10 +70,7 @@ fn dropout<const D: usize>(x: Tensor<D>, p: f64, key: Option<DropoutKey>) -> Ten
         return x;
     };
     let shape = x.shape();
-    let mask: Vec<f32> = (0..shape.num_elements() as u64)
-        .into_par_iter()
-        .map(|i| mask.at(i))
-        .collect();
+    let mask = mask.values(shape.num_elements());
     let mask = Tensor::<D>::from_data(TensorData::new(mask, shape), &x.device()); // same shape as x
     x * mask
 }
