@@ -46,6 +46,21 @@ pub trait PdtOps: Backend {
         b: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>);
 
+    /// `res + dropout(x @ w + b)`: a projection back onto the residual stream, with dropout
+    /// masks keyed by `key` over the output's elements as `model.rs`'s dropout (`dropout` 0:
+    /// none). `res`: `[..., n]`.
+    fn linear_residual(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        res: FloatTensor<Self>,
+        dropout: f64,
+        key: u64,
+    ) -> FloatTensor<Self>;
+
+    /// `dy` times [`PdtOps::linear_residual`]'s dropout multipliers.
+    fn dropout_scale(dy: FloatTensor<Self>, dropout: f64, key: u64) -> FloatTensor<Self>;
+
     /// `dy @ w^T`: `[..., n]` -> `[..., k]`.
     fn linear_dx(w: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self>;
 
@@ -228,6 +243,45 @@ impl PdtOps for Flex {
         let mut act = |y: &mut [f32]| gelu_in_place(y, Some(&mut dgelu));
         let y = affine(&x, &w, &b, Some(&mut act));
         (tensor(y, shape.clone()), tensor(dgelu, shape))
+    }
+
+    fn linear_residual(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        res: FloatTensor<Self>,
+        dropout: f64,
+        key: u64,
+    ) -> FloatTensor<Self> {
+        let shape = with_last(&x.shape(), weight_dims(&w).1);
+        assert_eq!(shape, res.shape(), "linear_residual: the residual's shape");
+        let drop = DropMask::new(key, dropout);
+        let y = with_f32(&res, |res| {
+            let mut first = 0;
+            let mut add = |y: &mut [f32]| {
+                let (start, len) = (first, y.len());
+                first += len;
+                let res = &res[start..start + len];
+                let kernel = ResidualKernel {
+                    y,
+                    res,
+                    drop,
+                    first: start as u64,
+                };
+                pulp::Arch::new().dispatch(kernel);
+            };
+            affine(&x, &w, &b, Some(&mut add))
+        });
+        tensor(y, shape)
+    }
+
+    fn dropout_scale(dy: FloatTensor<Self>, dropout: f64, key: u64) -> FloatTensor<Self> {
+        let shape = dy.shape();
+        let mut v = with_f32(&dy, <[f32]>::to_vec);
+        if let Some(drop) = DropMask::new(key, dropout) {
+            drop.scale_in_place(&mut v, 0);
+        }
+        tensor(v, shape)
     }
 
     fn linear_dx(w: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -683,6 +737,84 @@ impl<B: Backend + PdtOps, C: CheckpointStrategy> PdtOps for Autodiff<B, C> {
         unreachable!("the fused softmax's backward runs on the inner backend, never recorded")
     }
 
+    fn linear_residual(
+        x: FloatTensor<Self>,
+        w: FloatTensor<Self>,
+        b: FloatTensor<Self>,
+        res: FloatTensor<Self>,
+        dropout: f64,
+        key: u64,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct LinearResidualBackward;
+
+        impl<B: Backend + PdtOps> Backward<B, 4> for LinearResidualBackward {
+            /// The checkpointed `x` (for `dw`) and `w` (for `dx`), and the dropout's settings.
+            type State = (Option<NodeId>, Option<NodeId>, f64, u64);
+
+            fn backward(
+                self,
+                ops: Ops<Self::State, 4>,
+                grads: &mut Gradients,
+                checkpointer: &mut Checkpointer,
+            ) {
+                let [node_x, node_w, node_b, node_res] = ops.parents;
+                let (x, w, dropout, key) = ops.state;
+                let dy = grads.consume::<B>(&ops.node); // (..., n)
+                let dpre = B::dropout_scale(dy.clone(), dropout, key); // (..., n), before dropout
+                let x =
+                    x.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
+                let w =
+                    w.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
+                if let (Some(node), Some(w)) = (node_x, w) {
+                    grads.register::<B>(node.id, B::linear_dx(w, dpre.clone())); // (..., k)
+                }
+                if let (Some(node), Some(x)) = (node_w, x) {
+                    grads.register::<B>(node.id, B::linear_dw(x, dpre.clone())); // (k, n)
+                }
+                if let Some(node) = node_b {
+                    grads.register::<B>(node.id, B::linear_db(dpre)); // (n)
+                }
+                if let Some(node) = node_res {
+                    grads.register::<B>(node.id, dy); // (..., n)
+                }
+            }
+        }
+
+        let (x_tracked, w_tracked) = (x.is_tracked(), w.is_tracked());
+        match LinearResidualBackward
+            .prepare::<C>([x.node(), w.node(), b.node(), res.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let x_state = w_tracked.then(|| prep.checkpoint(&x));
+                let w_state = x_tracked.then(|| prep.checkpoint(&w));
+                let y = B::linear_residual(
+                    x.into_primitive(),
+                    w.into_primitive(),
+                    b.into_primitive(),
+                    res.into_primitive(),
+                    dropout,
+                    key,
+                );
+                prep.finish((x_state, w_state, dropout, key), y)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(B::linear_residual(
+                x.into_primitive(),
+                w.into_primitive(),
+                b.into_primitive(),
+                res.into_primitive(),
+                dropout,
+                key,
+            )),
+        }
+    }
+
+    fn dropout_scale(_dy: FloatTensor<Self>, _dropout: f64, _key: u64) -> FloatTensor<Self> {
+        unreachable!("the fused linear's pieces run on the inner backend, never recorded")
+    }
+
     fn linear_gelu_train(
         _x: FloatTensor<Self>,
         _w: FloatTensor<Self>,
@@ -730,6 +862,39 @@ fn fused<const D: usize>(lin: &Linear, x: Tensor<D>, gelu: bool) -> Tensor<D> {
 /// `lin.forward(x)`, one fused op on the CPU. `x`: `[..., d_in]` -> `[..., d_out]`.
 pub fn linear<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
     fused(lin, x, false)
+}
+
+/// Whether `t` takes the fused CPU kernels: on the Flex device, in float32.
+pub fn fusable<const D: usize>(t: &Tensor<D>) -> bool {
+    on_flex(&t.device()) && t.dtype() == DType::F32
+}
+
+/// `res + dropout(lin.forward(h))` (dropout with masks keyed by `key`; none without one), one
+/// fused op. Only where [`fusable`]; `lin` must have a bias.
+pub fn linear_residual<const D: usize>(
+    lin: &Linear,
+    h: Tensor<D>,
+    res: Tensor<D>,
+    dropout: f64,
+    key: Option<DropoutKey>,
+) -> Tensor<D> {
+    let (dropout, key) = match key {
+        Some(DropoutKey(key)) => (dropout, key),
+        None => (0.0, 0),
+    };
+    let y = <burn::backend::Dispatch as PdtOps>::linear_residual(
+        h.into_dispatch(),
+        lin.weight.val().into_dispatch(),
+        lin.bias
+            .as_ref()
+            .expect("pdt's linear layers have biases")
+            .val()
+            .into_dispatch(),
+        res.into_dispatch(),
+        dropout,
+        key,
+    );
+    Tensor::from_dispatch(y)
 }
 
 /// `Gelu::new().forward(lin.forward(x))` (the exact, erf form), one fused op on the CPU.
@@ -985,6 +1150,35 @@ impl pulp::WithSimd for DropKernel<'_> {
         } else {
             for (j, w) in self.w.iter_mut().enumerate() {
                 *w = mask.at(first + j as u64);
+            }
+        }
+    }
+}
+
+/// `y = res + mask * y` for elements `first..first + y.len()` of the output (`y + res` without
+/// dropout).
+struct ResidualKernel<'a> {
+    y: &'a mut [f32],
+    res: &'a [f32],
+    drop: Option<DropMask>,
+    first: u64,
+}
+
+impl pulp::WithSimd for ResidualKernel<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        match self.drop {
+            Some(mask) => {
+                for (j, (y, &r)) in self.y.iter_mut().zip(self.res).enumerate() {
+                    *y = r + mask.at(self.first + j as u64) * *y;
+                }
+            }
+            None => {
+                for (y, &r) in self.y.iter_mut().zip(self.res) {
+                    *y += r;
+                }
             }
         }
     }
@@ -1633,5 +1827,79 @@ mod tests {
             1e-4,
             "dbeta",
         );
+    }
+
+    #[test]
+    fn linear_residual_matches_the_composed_form_and_its_gradients() {
+        let device = Device::flex().autodiff();
+        // 600 rows: the residual is added per block of the epilogue, the second one partial.
+        let (b, t, d_in, d_out) = (2, 300, 5, 3);
+        for key in [None, Some(DropoutKey(7))] {
+            let lin = layer(d_in, d_out, &device);
+            let h = Tensor::<3>::from_data(
+                TensorData::new(wave(b * t * d_in, 0.0), [b, t, d_in]),
+                &device,
+            )
+            .require_grad();
+            let res = Tensor::<3>::from_data(
+                TensorData::new(wave(b * t * d_out, 3.0), [b, t, d_out]),
+                &device,
+            )
+            .require_grad();
+            let w = Tensor::<3>::from_data(
+                TensorData::new(wave(b * t * d_out, 9.0), [b, t, d_out]),
+                &device,
+            );
+            let p = 0.25;
+
+            let fused = linear_residual(&lin, h.clone(), res.clone(), p, key);
+            let projected = lin.forward(h.clone());
+            let reference = match key.and_then(|DropoutKey(k)| DropMask::new(k, p)) {
+                Some(mask) => {
+                    let m = Tensor::<3>::from_data(
+                        TensorData::new(mask.values(b * t * d_out), [b, t, d_out]),
+                        &device,
+                    );
+                    res.clone() + projected * m
+                }
+                None => res.clone() + projected,
+            };
+            let what = format!("dropout {key:?}");
+            close(
+                &vec_of(fused.clone()),
+                &vec_of(reference.clone()),
+                1e-5,
+                &what,
+            );
+
+            let gf = (fused * w.clone()).sum().backward();
+            let gr = (reference * w).sum().backward();
+            close(
+                &vec_of(h.grad(&gf).expect("dh")),
+                &vec_of(h.grad(&gr).expect("dh")),
+                1e-4,
+                "dh",
+            );
+            close(
+                &vec_of(res.grad(&gf).expect("dres")),
+                &vec_of(res.grad(&gr).expect("dres")),
+                1e-6,
+                "dres",
+            );
+            let weight = lin.weight.val();
+            close(
+                &vec_of(weight.grad(&gf).expect("dw")),
+                &vec_of(weight.grad(&gr).expect("dw")),
+                1e-4,
+                "dw",
+            );
+            let bias = lin.bias.as_ref().expect("bias").val();
+            close(
+                &vec_of(bias.grad(&gf).expect("db")),
+                &vec_of(bias.grad(&gr).expect("db")),
+                1e-4,
+                "db",
+            );
+        }
     }
 }

@@ -114,7 +114,7 @@ impl CausalSelfAttention {
         (q, k, v)
     }
 
-    /// Attention of `Tq` queries over `Tk` keys, then the output projection.
+    /// Attention of `Tq` queries over `Tk` keys: the heads' outputs, before the projection.
     ///
     /// # Shapes
     /// - `q`: `[B, nh, Tq, hs]`; `k`, `v`: `[B, nh, Tk, hs]`;
@@ -130,35 +130,52 @@ impl CausalSelfAttention {
         let [b, nh, tq, hs] = q.dims();
         let att = q.matmul(k.transpose()); // (B, nh, Tq, Tk)
         let att = fused::masked_softmax(att, blocked, 1.0 / (hs as f64).sqrt()); // (B, nh, Tq, Tk)
-        let att = dropout(att, self.dropout, key.map(|k| k.at(0))); // (B, nh, Tq, Tk)
+        let att = dropout(att, self.dropout, key); // (B, nh, Tq, Tk)
         let y = att.matmul(v); // (B, nh, Tq, hs)
-        let y = y.swap_dims(1, 2).reshape([b, tq, nh * hs]); // (B, Tq, d)
-        dropout(
-            fused::linear(&self.c_proj, y),
-            self.dropout,
-            key.map(|k| k.at(1)),
-        ) // (B, Tq, d)
+        y.swap_dims(1, 2).reshape([b, tq, nh * hs]) // (B, Tq, d)
     }
 
+    /// `residual + attention(x)`, with dropout on the attention weights and on the projection.
+    ///
     /// # Shapes
-    /// - `x`: `[B, T, d]`; `blocked`: `[B, n_head, T, T]`, true where a query may not see a key.
+    /// - `x`, `residual`: `[B, T, d]`; `blocked`: `[B, n_head, T, T]`, true where a query may not
+    ///   see a key; -> `[B, T, d]`.
     fn forward(
         &self,
         x: Tensor<3>,
+        residual: Tensor<3>,
         blocked: Tensor<4, Bool>,
         key: Option<DropoutKey>,
     ) -> Tensor<3> {
         let qkv = fused::linear(&self.c_attn, x); // (B, T, 3d)
         let (n_head, p, weights_key) = (self.n_head, self.dropout, key.map(|k| k.at(0)));
-        match fused::causal_attention(qkv.clone(), blocked.clone(), n_head, p, weights_key) {
-            // The CPU: split, scores, softmax, dropout and the weighted sum as one op.
-            Some(y) => dropout(fused::linear(&self.c_proj, y), p, key.map(|k| k.at(1))), // (B, T, d)
+        // On the CPU: split, scores, softmax, dropout and the weighted sum as one op.
+        let y = match fused::causal_attention(qkv.clone(), blocked.clone(), n_head, p, weights_key)
+        {
+            Some(y) => y, // (B, T, d)
             None => {
                 let (q, k, v) = self.split(qkv); // (B, nh, T, hs) each
-                self.attend(q, k, v, blocked, key) // (B, T, d)
+                self.attend(q, k, v, blocked, weights_key) // (B, T, d)
             }
-        }
+        };
+        project(&self.c_proj, y, residual, p, key.map(|k| k.at(1))) // (B, T, d)
     }
+}
+
+/// `residual + dropout(lin(h))`, the way back onto the residual stream: one fused op on the CPU.
+///
+/// `h`: `[B, T, d_in]`, `residual`: `[B, T, d]` -> `[B, T, d]`.
+fn project(
+    lin: &Linear,
+    h: Tensor<3>,
+    residual: Tensor<3>,
+    p: f64,
+    key: Option<DropoutKey>,
+) -> Tensor<3> {
+    if fused::fusable(&h) && lin.bias.is_some() {
+        return fused::linear_residual(lin, h, residual, p, key); // (B, T, d)
+    }
+    residual + dropout(lin.forward(h), p, key) // (B, T, d)
 }
 
 /// The 4x MLP with GELU (the exact erf form: one fused pass each way on Flex, where the tanh
@@ -180,10 +197,10 @@ impl Mlp {
         }
     }
 
-    /// `x`: `[B, T, d]` -> `[B, T, d]`.
-    fn forward(&self, x: Tensor<3>, key: Option<DropoutKey>) -> Tensor<3> {
+    /// `residual + mlp(x)`; `x`, `residual`: `[B, T, d]` -> `[B, T, d]`.
+    fn forward(&self, x: Tensor<3>, residual: Tensor<3>, key: Option<DropoutKey>) -> Tensor<3> {
         let h = fused::linear_gelu(&self.c_fc, x); // (B, T, 4d)
-        dropout(fused::linear(&self.c_proj, h), self.dropout, key) // (B, T, d)
+        project(&self.c_proj, h, residual, self.dropout, key) // (B, T, d)
     }
 }
 
@@ -213,16 +230,10 @@ impl Block {
         blocked: Tensor<4, Bool>,
         key: Option<DropoutKey>,
     ) -> Tensor<3> {
-        let x = x.clone()
-            + self.attn.forward(
-                fused::layer_norm(&self.ln_1, x),
-                blocked,
-                key.map(|k| k.at(0)),
-            ); // (B, T, d)
-        x.clone()
-            + self
-                .mlp
-                .forward(fused::layer_norm(&self.ln_2, x), key.map(|k| k.at(1))) // (B, T, d)
+        let ln_1 = fused::layer_norm(&self.ln_1, x.clone()); // (B, T, d)
+        let x = self.attn.forward(ln_1, x, blocked, key.map(|k| k.at(0))); // (B, T, d)
+        let ln_2 = fused::layer_norm(&self.ln_2, x.clone()); // (B, T, d)
+        self.mlp.forward(ln_2, x, key.map(|k| k.at(1))) // (B, T, d)
     }
 
     /// [`Block::forward`] at evaluation over new tokens whose earlier keys and values are
@@ -257,8 +268,11 @@ impl Block {
             ),
             None => (k, v),
         };
-        let x = x + self.attn.attend(q, k.clone(), v.clone(), blocked, None); // (B, Tn, d)
-        let x = x.clone() + self.mlp.forward(fused::layer_norm(&self.ln_2, x), None); // (B, Tn, d)
+        let y = self.attn.attend(q, k.clone(), v.clone(), blocked, None); // (B, Tn, d)
+        let x = project(&self.attn.c_proj, y, x, 0.0, None); // (B, Tn, d)
+        let x = self
+            .mlp
+            .forward(fused::layer_norm(&self.ln_2, x.clone()), x, None); // (B, Tn, d)
         (x, (k, v))
     }
 }
