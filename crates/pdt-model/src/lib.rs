@@ -3,6 +3,8 @@
 //! The masked-causal Decision Transformer of PDT on burn (SPEC.md §1), in one file read
 //! top-down: [`model`]. The device is a run-time choice (`Device::flex()` on CPU; burn's CUDA or
 //! wgpu devices with the `cuda` / `wgpu` features), so nothing here names a backend.
+//! On the CPU the model's pieces run as pdt's own fused ops with handwritten backwards
+//! ([`fused`]); every other device runs burn's.
 //!
 //! ```no_run
 //! use burn::prelude::*;

@@ -178,8 +178,8 @@ fn project(
     residual + dropout(lin.forward(h), p, key) // (B, T, d)
 }
 
-/// The 4x MLP with GELU (the exact erf form: one fused pass each way on Flex, where the tanh
-/// approximation costs six; the two differ by under 1e-3).
+/// The 4x MLP with GELU (the exact erf form, as PyTorch's default; on the CPU it is fused into
+/// `c_fc`'s output).
 #[derive(Module, Debug)]
 pub struct Mlp {
     c_fc: Linear,
