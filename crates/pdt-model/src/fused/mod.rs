@@ -15,6 +15,7 @@
 //! Element loops are `pulp::WithSimd` kernels, vectorised for the CPU found at run time. Only
 //! the CPU (Flex) device in float32 takes these paths; any other device runs burn's own ops, so
 //! a GPU build is unaffected. Dropout masks are the same counter hash as `model.rs`'s dropout.
+
 use burn::backend::tensor::{BoolTensor, FloatTensor};
 use burn::backend::{Backend, DispatchDevice, backend_extension};
 use burn::nn::{Gelu, LayerNorm, Linear};
@@ -32,7 +33,7 @@ mod tests;
 
 pub(crate) use kernels::DropMask;
 
-/// pdt's backend extension: `Linear` (+ GELU) forward and its backward pieces.
+/// pdt's backend extension: the fused forward ops and the pieces of their backward passes.
 #[backend_extension(Flex, Autodiff)]
 pub trait PdtOps: Backend {
     /// `x @ w + b`, then GELU when `gelu`. `x`: `[..., k]`, `w`: `[k, n]`, `b`: `[n]` ->
@@ -136,6 +137,7 @@ pub trait PdtOps: Backend {
         key: u64,
     ) -> FloatTensor<Self>;
 }
+
 /// True when `device` is the CPU (Flex) backend, with or without autodiff.
 fn on_flex(device: &Device) -> bool {
     matches!(
@@ -145,8 +147,7 @@ fn on_flex(device: &Device) -> bool {
 }
 
 fn fused<const D: usize>(lin: &Linear, x: Tensor<D>, gelu: bool) -> Tensor<D> {
-    let fusable = on_flex(&x.device()) && x.dtype() == DType::F32 && D >= 2;
-    let Some(bias) = lin.bias.as_ref().filter(|_| fusable) else {
+    let Some(bias) = lin.bias.as_ref().filter(|_| D >= 2 && fusable(&x)) else {
         let y = lin.forward(x);
         return if gelu { Gelu::new().forward(y) } else { y };
     };
@@ -209,8 +210,7 @@ const LN_EPS: f64 = 1e-5;
 /// `ln.forward(x)`, one op with a one-pass backward on the CPU (burn's autodiff records
 /// LayerNorm as about ten elementwise ops and walks twice as many back).
 pub fn layer_norm<const D: usize>(ln: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
-    let fusable = on_flex(&x.device()) && x.dtype() == DType::F32;
-    let Some(beta) = ln.beta.as_ref().filter(|_| fusable) else {
+    let Some(beta) = ln.beta.as_ref().filter(|_| fusable(&x)) else {
         return ln.forward(x);
     };
     let y = <burn::backend::Dispatch as PdtOps>::ln_forward(
@@ -232,7 +232,7 @@ pub fn causal_attention(
     dropout: f64,
     key: Option<DropoutKey>,
 ) -> Option<Tensor<3>> {
-    if !(on_flex(&qkv.device()) && qkv.dtype() == DType::F32) {
+    if !fusable(&qkv) {
         return None;
     }
     let [b, t, _] = qkv.dims();
@@ -267,7 +267,7 @@ pub fn masked_softmax<const D: usize>(
     blocked: Tensor<D, Bool>,
     scale: f64,
 ) -> Tensor<D> {
-    if !(on_flex(&scores.device()) && scores.dtype() == DType::F32) {
+    if !fusable(&scores) {
         return softmax((scores * scale).mask_fill(blocked, MASKED), D - 1);
     }
     let y = <burn::backend::Dispatch as PdtOps>::masked_softmax(
