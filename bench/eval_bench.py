@@ -6,8 +6,8 @@
                                [--repeats 1] [--env-steps 20000] [--json]
 
 1. Writes (once, under target/bench/) a HalfCheetah-shaped D4RL HDF5 file (obs 17, act 6,
-   random values), converts it, and trains a default-size model for 2 steps with
-   `pdt train dt` (the weights' values do not change the cost of a rollout; HalfCheetah never
+   random values), converts it, and trains a default-size model for 2 steps each with
+   `pdt pretrain` and `pdt finetune` (the weights' values do not change the cost of a rollout; HalfCheetah never
    terminates, so every episode is 1000 steps).
 2. Policy + env, same machine, same thread count, interleaved:
      pdt eval --checkpoint C --episodes 10 --mode pdt --threads N --json   (env_steps_per_s)
@@ -49,7 +49,7 @@ def checkpoint(pdt: Path) -> Path:
     import h5py
 
     CACHE.mkdir(parents=True, exist_ok=True)
-    ckpt = CACHE / "eval-halfcheetah-dt.mpk"
+    ckpt = CACHE / "eval-halfcheetah-ft.mpk"
     if ckpt.exists():
         return ckpt
     src = CACHE / "halfcheetah-medium-v2.hdf5"
@@ -65,8 +65,13 @@ def checkpoint(pdt: Path) -> Path:
         f["timeouts"] = timeouts
     data = CACHE / "eval-halfcheetah"
     run_json([pdt, "convert", src, "-o", data, "--env", "halfcheetah", "--force", "--json"])
-    run_json([pdt, "train", "dt", "--data", data, "--trajectories", "all", "--steps", "2",
-              "--warmup-steps", "1", "--out", ckpt, "--force", "--json"])
+    # PDT mode samples RTGs from the RTG head, which only fine-tuning trains (pdt eval refuses
+    # a DT checkpoint there): pre-train and fine-tune for 2 steps each.
+    pre = CACHE / "eval-halfcheetah-pre.mpk"
+    run_json([pdt, "pretrain", "--data", data, "--steps", "2", "--warmup-steps", "1",
+              "--out", pre, "--force", "--json"])
+    run_json([pdt, "finetune", "--checkpoint", pre, "--data", data, "--trajectories", "all",
+              "--steps", "2", "--warmup-steps", "1", "--out", ckpt, "--force", "--json"])
     return ckpt
 
 
