@@ -10,6 +10,29 @@ use burn::backend::tensor::{BoolTensor, FloatTensor};
 
 use super::PdtOps;
 
+/// The gradients of `x @ w + b` for `dy`, the output's gradient before any epilogue: `dx`, `dw`
+/// and `db` for those of `[x, w, b]` that are tracked (their node ids), from the checkpointed
+/// `(x, w)`.
+fn register_linear<B: Backend + PdtOps>(
+    grads: &mut Gradients,
+    checkpointer: &mut Checkpointer,
+    [node_x, node_w, node_b]: [Option<NodeId>; 3],
+    (x, w): (Option<NodeId>, Option<NodeId>),
+    dy: B::FloatTensorPrimitive,
+) {
+    let x = x.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
+    let w = w.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
+    if let (Some(node), Some(w)) = (node_x, w) {
+        grads.register::<B>(node, B::linear_dx(w, dy.clone())); // (..., k)
+    }
+    if let (Some(node), Some(x)) = (node_w, x) {
+        grads.register::<B>(node, B::linear_dw(x, dy.clone())); // (k, n)
+    }
+    if let Some(node) = node_b {
+        grads.register::<B>(node, B::linear_db(dy)); // (n)
+    }
+}
+
 impl<B: Backend + PdtOps, C: CheckpointStrategy> PdtOps for Autodiff<B, C> {
     fn linear_act(
         x: FloatTensor<Self>,
@@ -40,19 +63,8 @@ impl<B: Backend + PdtOps, C: CheckpointStrategy> PdtOps for Autodiff<B, C> {
                 if let Some(dgelu) = dgelu {
                     dy = B::float_mul(dy, dgelu); // (..., n), gradient before GELU
                 }
-                let x =
-                    x.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
-                let w =
-                    w.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
-                if let (Some(node), Some(w)) = (node_x, w) {
-                    grads.register::<B>(node.id, B::linear_dx(w, dy.clone())); // (..., k)
-                }
-                if let (Some(node), Some(x)) = (node_w, x) {
-                    grads.register::<B>(node.id, B::linear_dw(x, dy.clone())); // (k, n)
-                }
-                if let Some(node) = node_b {
-                    grads.register::<B>(node.id, B::linear_db(dy)); // (n)
-                }
+                let parents = [node_x, node_w, node_b].map(|n| n.map(|n| n.id));
+                register_linear::<B>(grads, checkpointer, parents, (x, w), dy);
             }
         }
 
@@ -305,22 +317,11 @@ impl<B: Backend + PdtOps, C: CheckpointStrategy> PdtOps for Autodiff<B, C> {
                 let (x, w, dropout, key) = ops.state;
                 let dy = grads.consume::<B>(&ops.node); // (..., n)
                 let dpre = B::dropout_scale(dy.clone(), dropout, key); // (..., n), before dropout
-                let x =
-                    x.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
-                let w =
-                    w.map(|id| checkpointer.retrieve_node_output::<B::FloatTensorPrimitive>(id));
-                if let (Some(node), Some(w)) = (node_x, w) {
-                    grads.register::<B>(node.id, B::linear_dx(w, dpre.clone())); // (..., k)
-                }
-                if let (Some(node), Some(x)) = (node_w, x) {
-                    grads.register::<B>(node.id, B::linear_dw(x, dpre.clone())); // (k, n)
-                }
-                if let Some(node) = node_b {
-                    grads.register::<B>(node.id, B::linear_db(dpre)); // (n)
-                }
                 if let Some(node) = node_res {
                     grads.register::<B>(node.id, dy); // (..., n)
                 }
+                let parents = [node_x, node_w, node_b].map(|n| n.map(|n| n.id));
+                register_linear::<B>(grads, checkpointer, parents, (x, w), dpre);
             }
         }
 

@@ -41,6 +41,19 @@ fn with_last(shape: &Shape, n: usize) -> Shape {
     Shape::from(dims)
 }
 
+fn last_dim(shape: &Shape) -> usize {
+    shape[shape.num_dims() - 1]
+}
+
+/// `lhs @ rhs` into a new row-major buffer.
+fn product(lhs: MatRef<f32>, rhs: MatRef<f32>) -> Vec<f32> {
+    let (m, n) = (lhs.nrows(), rhs.ncols());
+    let mut out = vec![0f32; m * n];
+    let dst = MatMut::from_row_major_slice_mut(&mut out, m, n);
+    matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, Par::Seq);
+    out
+}
+
 /// `[k, n]` of a weight.
 fn weight_dims(w: &FlexTensor) -> (usize, usize) {
     let s = w.shape();
@@ -154,11 +167,13 @@ impl PdtOps for Flex {
     }
 
     fn dropout_scale(dy: FloatTensor<Self>, dropout: f64, key: u64) -> FloatTensor<Self> {
+        // Without dropout the gradient passes through: no copy.
+        let Some(drop) = DropMask::new(key, dropout) else {
+            return dy;
+        };
         let shape = dy.shape();
         let mut v = with_f32(&dy, <[f32]>::to_vec);
-        if let Some(drop) = DropMask::new(key, dropout) {
-            drop.scale_in_place(&mut v, 0);
-        }
+        drop.scale_in_place(&mut v, 0);
         tensor(v, shape)
     }
 
@@ -167,50 +182,29 @@ impl PdtOps for Flex {
         let shape = with_last(&dy.shape(), k);
         let dx = with_f32(&w, |ws| {
             with_f32(&dy, |dys| {
-                let m = dys.len() / n;
-                let mut dx = vec![0f32; m * k];
-                matmul(
-                    MatMut::from_row_major_slice_mut(&mut dx, m, k),
-                    Accum::Replace,
-                    MatRef::from_row_major_slice(dys, m, n),
-                    MatRef::from_row_major_slice(ws, k, n).transpose(),
-                    1.0f32,
-                    Par::Seq,
-                );
-                dx
+                let dy = MatRef::from_row_major_slice(dys, dys.len() / n, n); // (m, n)
+                product(dy, MatRef::from_row_major_slice(ws, k, n).transpose()) // (m, k)
             })
         });
         tensor(dx, shape)
     }
 
     fn linear_dw(x: FloatTensor<Self>, dy: FloatTensor<Self>) -> FloatTensor<Self> {
-        let shape = dy.shape();
-        let n = shape[shape.num_dims() - 1];
-        let k = {
-            let s = x.shape();
-            s[s.num_dims() - 1]
-        };
+        let (k, n) = (last_dim(&x.shape()), last_dim(&dy.shape()));
         let dw = with_f32(&x, |xs| {
             with_f32(&dy, |dys| {
-                let m = dys.len() / n;
-                let mut dw = vec![0f32; k * n];
-                matmul(
-                    MatMut::from_row_major_slice_mut(&mut dw, k, n),
-                    Accum::Replace,
-                    MatRef::from_row_major_slice(xs, m, k).transpose(),
-                    MatRef::from_row_major_slice(dys, m, n),
-                    1.0f32,
-                    Par::Seq,
-                );
-                dw
+                let x = MatRef::from_row_major_slice(xs, xs.len() / k, k); // (m, k)
+                product(
+                    x.transpose(),
+                    MatRef::from_row_major_slice(dys, dys.len() / n, n),
+                ) // (k, n)
             })
         });
         tensor(dw, Shape::new([k, n]))
     }
 
     fn linear_db(dy: FloatTensor<Self>) -> FloatTensor<Self> {
-        let shape = dy.shape();
-        let n = shape[shape.num_dims() - 1];
+        let n = last_dim(&dy.shape());
         let db = with_f32(&dy, |dys| {
             let mut db = vec![0f32; n];
             for row in dys.chunks_exact(n) {
@@ -234,7 +228,7 @@ impl PdtOps for Flex {
             blocked.shape(),
             "masked_softmax: scores and mask differ in shape"
         );
-        let tk = shape[shape.num_dims() - 1];
+        let tk = last_dim(&shape);
         let (blocked, start) = values(&blocked);
         let mask = &blocked.storage::<u8>()[start..start + shape.num_elements()];
         let mut y = with_f32(&scores, <[f32]>::to_vec);
@@ -248,7 +242,7 @@ impl PdtOps for Flex {
         scale: f64,
     ) -> FloatTensor<Self> {
         let shape = y.shape();
-        let tk = shape[shape.num_dims() - 1];
+        let tk = last_dim(&shape);
         let mut dx = with_f32(&dy, <[f32]>::to_vec);
         with_f32(&y, |ys| {
             softmax_backward_rows(ys, &mut dx, tk, scale as f32)

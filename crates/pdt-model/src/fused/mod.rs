@@ -165,6 +165,14 @@ pub fn linear<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
     fused(lin, x, false)
 }
 
+/// The extension's dropout arguments: probability and key, probability 0 without a key.
+fn dropout_args(dropout: f64, key: Option<DropoutKey>) -> (f64, u64) {
+    match key {
+        Some(DropoutKey(key)) => (dropout, key),
+        None => (0.0, 0),
+    }
+}
+
 /// Whether `t` takes the fused CPU kernels: on the Flex device, in float32.
 pub fn fusable<const D: usize>(t: &Tensor<D>) -> bool {
     on_flex(&t.device()) && t.dtype() == DType::F32
@@ -179,10 +187,7 @@ pub fn linear_residual<const D: usize>(
     dropout: f64,
     key: Option<DropoutKey>,
 ) -> Tensor<D> {
-    let (dropout, key) = match key {
-        Some(DropoutKey(key)) => (dropout, key),
-        None => (0.0, 0),
-    };
+    let (dropout, key) = dropout_args(dropout, key);
     let y = <burn::backend::Dispatch as PdtOps>::linear_residual(
         h.into_dispatch(),
         lin.weight.val().into_dispatch(),
@@ -241,10 +246,7 @@ pub fn causal_attention(
         [b, n_head, t, t],
         "attention: the mask's shape"
     );
-    let (dropout, key) = match key {
-        Some(DropoutKey(key)) => (dropout, key),
-        None => (0.0, 0),
-    };
+    let (dropout, key) = dropout_args(dropout, key);
     let y = <burn::backend::Dispatch as PdtOps>::causal_attention(
         qkv.into_dispatch(),
         blocked.into_dispatch(),
