@@ -20,8 +20,9 @@ setup:
     @scripts/setup.sh
 
 # Run the main job on the shipped hopper pool (datasets/): export it to D4RL HDF5 and convert it
-# back, pre-train reward-free, fine-tune on 10 labelled trajectories, train the Decision
-# Transformer on the same 10, evaluate both in MuJoCo, and print the comparison.
+# back, pre-train reward-free, fine-tune on 10 labelled trajectories (with the RTG head, and
+# without it: the paper's ablation), train the Decision Transformer on the same 10, evaluate all
+# three in MuJoCo, and print the comparison.
 demo: setup
     cargo build --quiet -p pdt-cli
     mkdir -p out/demo
@@ -29,10 +30,12 @@ demo: setup
     {{pdt}} convert out/demo/hopper-medium-replay-v2.hdf5 -o out/demo/hopper-mr --force
     {{pdt}} pretrain --data out/demo/hopper-mr --steps 1500 --config configs/demo.toml --out out/demo/pre.mpk --force
     {{pdt}} finetune --checkpoint out/demo/pre.mpk --data out/demo/hopper-mr --trajectories 10 --steps 800 --config configs/demo.toml --out out/demo/ft.mpk --force
+    {{pdt}} finetune --checkpoint out/demo/pre.mpk --data out/demo/hopper-mr --trajectories 10 --steps 800 --config configs/demo.toml --no-rtg-head --out out/demo/ft-no-rtg.mpk --force
     {{pdt}} train dt --data out/demo/hopper-mr --trajectories 10 --steps 800 --config configs/demo.toml --out out/demo/dt.mpk --force
     {{pdt}} eval --checkpoint out/demo/ft.mpk --episodes 10 --json > out/demo/eval-pdt.json
+    {{pdt}} eval --checkpoint out/demo/ft-no-rtg.mpk --episodes 10 --target-return 3600 --json > out/demo/eval-no-rtg.json
     {{pdt}} eval --checkpoint out/demo/dt.mpk --episodes 10 --target-return 3600 --json > out/demo/eval-dt.json
-    {{python}} scripts/demo_table.py "PDT (pre-train + 10 traj.)=out/demo/eval-pdt.json" "DT (10 traj.)=out/demo/eval-dt.json"
+    {{python}} scripts/demo_table.py "PDT (pre-train + 10 traj.)=out/demo/eval-pdt.json" "PDT w/o RTG head=out/demo/eval-no-rtg.json" "DT (10 traj.)=out/demo/eval-dt.json"
 
 # Every test: Rust unit and integration tests, the end-to-end tests of the binary, then the
 # Python package: `pip install ./py` into a fresh venv (target/py-venv) and its tests there.

@@ -8,7 +8,9 @@ use clap::{Args, Subcommand};
 use pdt_data::{Dataset, RewardFreeDataset};
 use pdt_eval::{EpochEval, last_five, plan_epochs, train_json};
 use pdt_model::DeviceChoice;
-use pdt_train::{Checkpoint, Freeze, Kind, RunOptions, Summary, TrainConfig, parse_steps};
+use pdt_train::{
+    Checkpoint, Freeze, Kind, RtgGradient, RunOptions, Summary, TrainConfig, parse_steps,
+};
 use serde::Serialize;
 
 use crate::eval_cmds::EvalFlags;
@@ -180,6 +182,15 @@ pub struct FinetuneArgs {
     /// Ablation: train actions only and evaluate with a fixed target return.
     #[arg(long)]
     pub no_rtg_head: bool,
+    /// Weight of the RTG cross-entropy in the loss (paper Eq. 2; see docs/SCIENCE.md).
+    #[arg(long)]
+    pub rtg_weight: Option<f64>,
+    /// How the RTG loss's gradient reaches the weights: joint (Eq. 2 as written, one clipped
+    /// sum), clip-each (each loss clipped on its own), normalized (the RTG gradient rescaled to
+    /// the action gradient's norm x --rtg-weight), detached (the RTG head alone learns from
+    /// it; the trunk from the actions). docs/SCIENCE.md has the study behind the default.
+    #[arg(long)]
+    pub rtg_gradient: Option<RtgGradient>,
     #[command(flatten)]
     pub protocol: Protocol,
 }
@@ -231,6 +242,12 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     if args.no_rtg_head {
         cfg.finetune.rtg_head = false;
     }
+    if let Some(w) = args.rtg_weight {
+        cfg.finetune.rtg_weight = w;
+    }
+    if let Some(g) = args.rtg_gradient {
+        cfg.finetune.rtg_gradient = g;
+    }
     let p = &args.protocol;
     let mut opts = args.common.run_options();
     plan_epochs(
@@ -281,6 +298,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         &observer,
     )?;
     drop(bar);
+    warn_if_action_loss_grew(&summary);
     if args.common.json {
         return out(&serde_json::to_string_pretty(&train_json(&summary))?);
     }
@@ -359,6 +377,16 @@ pub fn baseline(which: Baseline) -> Result<()> {
             let cfg = common.config()?;
             reward_free(&common, cfg, Kind::Bc)
         }
+    }
+}
+
+/// Fine-tuning that unlearns its actions says so: the pre-trained skill is being lost.
+fn warn_if_action_loss_grew(s: &Summary) {
+    if let (true, Some(a), Some(b)) = (s.action_loss_grew(), s.loss_action_early, s.loss_action_late) {
+        eprintln!(
+            "warning: the action loss grew during fine-tuning ({a:.4} -> {b:.4}, first vs last fifth of the logged steps); \
+             another loss is crowding it out of the trunk (try --rtg-gradient detached or a smaller --rtg-weight; docs/SCIENCE.md)"
+        );
     }
 }
 

@@ -187,6 +187,7 @@ pub fn eval_json(
 /// protocol's `score` ([`last_five`]) when epochs were evaluated.
 pub fn train_json(summary: &pdt_train::Summary) -> serde_json::Value {
     let mut v = serde_json::to_value(summary).unwrap_or_default();
+    v["action_loss_grew"] = summary.action_loss_grew().into();
     if let Some(score) = last_five(&summary.epochs) {
         v["score"] = score;
     }

@@ -474,6 +474,13 @@ impl Pdt {
     /// # Shapes
     /// Every input is `[B, K, ...]` with `K <= context`; see [`Inputs`] and [`Outputs`].
     pub fn forward(&self, inputs: Inputs, mode: RtgMode) -> Outputs {
+        self.forward_with(inputs, mode, false)
+    }
+
+    /// [`Pdt::forward`], with `detach_rtg`: the RTG head reads the trunk's output through a
+    /// stop-gradient, so the RTG loss trains the head alone and the trunk learns from the
+    /// actions only (fine-tuning's `rtg_gradient = "detached"`, docs/SCIENCE.md).
+    pub fn forward_with(&self, inputs: Inputs, mode: RtgMode, detach_rtg: bool) -> Outputs {
         let [b, k, _] = inputs.states.dims();
         let d = self.embed_ln.gamma.dims()[0];
         let (mut x, _) = self.embed(&inputs, mode); // (B, 3K, d)
@@ -488,8 +495,17 @@ impl Pdt {
         let at_r = x.slice(s![.., .., 1..2, ..]).reshape([b, k, d]); // (B, K, d) outputs at R_t
         Outputs {
             action: fused::linear(&self.predict_action, at_r).tanh(), // (B, K, act_dim)
-            rtg_logits: fused::linear(&self.predict_rtg, at_s),       // (B, K, rtg_bins)
+            rtg_logits: fused::linear(&self.predict_rtg, if detach_rtg { at_s.detach() } else { at_s }), // (B, K, rtg_bins)
         }
+    }
+
+    /// The RTG head's parameters (weight, bias): the only ones the RTG loss reaches when it
+    /// is detached from the trunk.
+    pub fn rtg_head_ids(&self) -> Vec<ParamId> {
+        let head = &self.predict_rtg;
+        std::iter::once(head.weight.id)
+            .chain(head.bias.as_ref().map(|b| b.id))
+            .collect()
     }
 
     /// Evaluation, first pass (paper §3.2.3): the RTG logits at `s_t`, the last step of the

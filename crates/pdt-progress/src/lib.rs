@@ -100,12 +100,20 @@ impl pdt_train::Observer for TrainBar {
 
     fn step(&self, m: &pdt_train::StepMetrics) {
         self.bar.set_position(m.step);
-        let rtg = m
-            .loss_rtg
-            .map(|l| format!(" ce {l:.3}"))
-            .unwrap_or_default();
+        // Each loss with its own gradient norm, so an RTG loss that swamps the action loss
+        // shows at once (docs/SCIENCE.md).
+        let rtg = match (m.loss_rtg, m.grad_norm_rtg) {
+            (Some(l), Some(g)) => format!(" ce {l:.3} |g| {g:.3}"),
+            (Some(l), None) => format!(" ce {l:.3}"),
+            _ => String::new(),
+        };
+        let ga = if m.grad_norm_action.is_finite() {
+            format!(" |g| {:.3}", m.grad_norm_action)
+        } else {
+            String::new()
+        };
         self.bar.set_message(format!(
-            "mse {:.4}{rtg} {:.2} steps/s",
+            "mse {:.4}{ga}{rtg} {:.2} steps/s",
             m.loss_action, m.steps_per_s
         ));
     }

@@ -69,6 +69,46 @@ pub struct FinetuneSection {
     /// maze2d table's "w/o RTG prediction" ablation.
     pub rtg_head: bool,
     pub rtg_weight: f64,
+    /// How the RTG loss's gradient reaches the weights (docs/SCIENCE.md has the study).
+    pub rtg_gradient: RtgGradient,
+}
+
+/// How fine-tuning combines the action loss's gradient `g_a` with the RTG loss's `g_r`
+/// (`w` = `rtg_weight`, `c` = `grad_clip`). The cross-entropy's gradient is about a hundred
+/// times the action MSE's; in one jointly clipped sum it steers the shared trunk alone and the
+/// action loss rises (docs/SCIENCE.md).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RtgGradient {
+    /// Paper Eq. 2 as written: `clip(g_a + w g_r, c)`, one backward pass.
+    Joint,
+    /// `clip(g_a, c) + w clip(g_r, c)`: each loss clipped on its own (two backward passes).
+    ClipEach,
+    /// `clip(g_a + w |g_a|/|g_r| g_r, c)`: the RTG gradient rescaled to the action gradient's
+    /// norm, so `w` is the ratio of the two (two backward passes).
+    Normalized,
+    /// The RTG head reads the trunk through a stop-gradient: the trunk and action head get
+    /// `clip(g_a, c)`, the RTG head `clip(w g_r, c)` (one backward pass). The action path
+    /// trains exactly as with `rtg_head = false`.
+    Detached,
+}
+
+impl RtgGradient {
+    pub const NAMES: &str = "joint, clip-each, normalized, detached";
+}
+
+impl FromStr for RtgGradient {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "joint" => Ok(RtgGradient::Joint),
+            "clip-each" => Ok(RtgGradient::ClipEach),
+            "normalized" => Ok(RtgGradient::Normalized),
+            "detached" => Ok(RtgGradient::Detached),
+            _ => Err(format!("unknown rtg gradient '{s}' ({})", RtgGradient::NAMES)),
+        }
+    }
 }
 
 /// Which parameters fine-tuning leaves alone (paper Figure 4).
@@ -134,6 +174,7 @@ impl Default for FinetuneSection {
             freeze: Freeze::None,
             rtg_head: true,
             rtg_weight: 1.0,
+            rtg_gradient: RtgGradient::Joint,
         }
     }
 }
@@ -223,6 +264,10 @@ impl TrainConfig {
         }
         if t.grad_clip.is_nan() || t.grad_clip <= 0.0 {
             return bad("train.grad_clip", "must be positive");
+        }
+        let w = self.finetune.rtg_weight;
+        if !(w >= 0.0 && w.is_finite()) {
+            return bad("finetune.rtg_weight", "must be a non-negative number");
         }
         if t.log_every == 0 || t.save_every == 0 {
             return bad("train.log_every / train.save_every", "must be at least 1");

@@ -6,7 +6,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
@@ -19,7 +19,7 @@ use serde::Serialize;
 
 use crate::batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins};
 use crate::checkpoint::{Checkpoint, DatasetIdentity, Kind, model_config, weights_bytes};
-use crate::config::{Freeze, TrainConfig};
+use crate::config::{Freeze, RtgGradient, TrainConfig};
 use crate::error::{Result, TrainError};
 
 /// One line of `metrics.jsonl`.
@@ -30,7 +30,13 @@ pub struct StepMetrics {
     /// Cross-entropy of the RTG bin; `null` when the run does not train the RTG head.
     pub loss_rtg: Option<f32>,
     pub lr: f64,
+    /// Global norm of the gradient the optimizer got, before clipping.
     pub grad_norm: f32,
+    /// Norm of the action loss's gradient alone, before clipping.
+    pub grad_norm_action: f32,
+    /// Norm of the RTG loss's gradient alone (unweighted, before clipping); `null` without an
+    /// RTG loss.
+    pub grad_norm_rtg: Option<f32>,
     pub steps_per_s: f64,
     /// Seconds since the run started.
     pub wall_time: f64,
@@ -104,12 +110,25 @@ pub struct Summary {
     pub steps_per_s: f64,
     pub loss_action: f32,
     pub loss_rtg: Option<f32>,
+    /// Mean action loss over the first and the last fifth of the logged steps of this
+    /// invocation (`null` with fewer than 4 logged steps): fine-tuning should not end higher
+    /// than it started ([`Summary::action_loss_grew`]).
+    pub loss_action_early: Option<f32>,
+    pub loss_action_late: Option<f32>,
     pub n_params: usize,
     pub weights_sha256: String,
     pub wall_time: f64,
     /// What [`Observer::epoch`] returned at each epoch of this invocation.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub epochs: Vec<serde_json::Value>,
+}
+
+impl Summary {
+    /// True when the action loss ended more than 10% above where it started: the sign that
+    /// another loss is crowding it out of the shared trunk (docs/SCIENCE.md).
+    pub fn action_loss_grew(&self) -> bool {
+        matches!((self.loss_action_early, self.loss_action_late), (Some(a), Some(b)) if b > 1.1 * a)
+    }
 }
 
 /// Reward-free runs: PDT pre-training and the BC baseline. They read `RewardFreeDataset`
@@ -371,6 +390,7 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     let mut durations = Vec::new();
     let mut epochs = Vec::new();
     let mut last = (f32::NAN, None);
+    let mut logged_action = Vec::new();
     let mut window = (Instant::now(), 0u64);
     let save = |model: &Pdt,
                 optim: &burn::optim::ModuleOptimizer,
@@ -403,51 +423,74 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         let batch = s.pool.sample(&mut rng, &shape, &norm);
         // Dropout masks are keyed by (seed, step): a resumed run draws what the uninterrupted one would.
         let key = DropoutKey(t.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step);
-        // Data parallel over the thread pool: each thread runs forward and backward on a
-        // contiguous slice of the batch (small tensors split badly inside one op), and the
-        // gradients are summed. Each slice's loss is normalised by the whole batch's count, so
-        // the sum is the full batch's gradient. The slicing depends only on the thread count.
         let n_real = batch.real.iter().filter(|&&r| r).count().max(1) as f32;
         let parts = batch.split(rayon::current_num_threads());
-        let results: Vec<(GradientsParams, f32, Option<f32>)> = parts
-            .par_iter()
-            .enumerate()
-            .map(|(g, part)| {
-                // burn's autodiff tape is shared through the parameters' nodes: each slice gets
-                // fresh leaves (same ids, same values) so the backward passes stay separate.
-                let fresh;
-                let model = if parts.len() == 1 {
-                    &model
+        let log_now = (step + 1) % t.log_every == 0 || step + 1 == t.steps;
+        let pass = |terms: Terms| {
+            backward(
+                &model, &parts, s.mode, terms, key, n_real, s.device,
+            )
+        };
+        let c = t.grad_clip as f32;
+        let w = cfg.finetune.rtg_weight;
+        let (grads, la, lr_loss, norms) = match (s.rtg_loss, cfg.finetune.rtg_gradient) {
+            (false, _) => {
+                let p = pass(Terms::ACTION);
+                let n = grad_norm(&model, &p.grads, &|_| true);
+                let grads = scale_grads(&model, p.grads, &|_| clip_coef(n, c));
+                (grads, p.loss_action, None, (n, n, None))
+            }
+            (true, RtgGradient::Joint) => {
+                let p = pass(Terms::joint(w, false));
+                let n = grad_norm(&model, &p.grads, &|_| true);
+                // Each loss's own norm costs two more passes: only on the steps that are logged.
+                let (na, nr) = if log_now {
+                    let a = pass(Terms::ACTION);
+                    let r = pass(Terms::RTG);
+                    (
+                        grad_norm(&model, &a.grads, &|_| true),
+                        Some(grad_norm(&model, &r.grads, &|_| true)),
+                    )
                 } else {
-                    fresh = model.clone().map(&mut FreshLeaves);
-                    &fresh
+                    (f32::NAN, None)
                 };
-                let (loss, la, lr) = losses(
-                    model,
-                    part,
-                    s.mode,
-                    s.rtg_loss,
-                    cfg.finetune.rtg_weight,
-                    key.at_part(g as u64),
-                    n_real,
-                    s.device,
+                let grads = scale_grads(&model, p.grads, &|_| clip_coef(n, c));
+                (grads, p.loss_action, p.loss_rtg, (n, na, nr))
+            }
+            (true, RtgGradient::Detached) => {
+                // The gradients meet no shared parameter: the head's are the RTG loss's.
+                let p = pass(Terms::joint(1.0, true));
+                let head = model.rtg_head_ids();
+                let in_head = |id: ParamId| head.contains(&id);
+                let na = grad_norm(&model, &p.grads, &|id| !in_head(id));
+                let nr = grad_norm(&model, &p.grads, &in_head);
+                let (ka, kr) = (clip_coef(na, c), clip_coef(w as f32 * nr, c) * w as f32);
+                let grads = scale_grads(&model, p.grads, &|id| if in_head(id) { kr } else { ka });
+                let n = na.hypot(w as f32 * nr);
+                (grads, p.loss_action, p.loss_rtg, (n, na, Some(nr)))
+            }
+            (true, rule @ (RtgGradient::ClipEach | RtgGradient::Normalized)) => {
+                let a = pass(Terms::ACTION);
+                let r = pass(Terms::RTG);
+                let na = grad_norm(&model, &a.grads, &|_| true);
+                let nr = grad_norm(&model, &r.grads, &|_| true);
+                let (la, lr_loss) = (a.loss_action, r.loss_rtg);
+                let (ka, kr) = match rule {
+                    RtgGradient::ClipEach => (clip_coef(na, c), w as f32 * clip_coef(nr, c)),
+                    _ => (1.0, w as f32 * na / nr.max(1e-12)),
+                };
+                let sum = add_grads(
+                    &model,
+                    scale_grads(&model, a.grads, &|_| ka),
+                    scale_grads(&model, r.grads, &|_| kr),
                 );
-                let grads = GradientsParams::from_grads(loss.backward(), model);
-                (
-                    grads,
-                    la.into_scalar::<f32>(),
-                    lr.map(|l| l.into_scalar::<f32>()),
-                )
-            })
-            .collect();
-        let mut results = results.into_iter();
-        let (mut grads, mut la, mut lr_loss) = results.next().expect("at least one part");
-        for (g, a, r) in results {
-            grads = add_grads(&model, grads, g);
-            la += a;
-            lr_loss = lr_loss.zip(r).map(|(x, y)| x + y);
-        }
-        let (grads, grad_norm) = clip_global_norm(&model, grads, t.grad_clip as f32);
+                let n = grad_norm(&model, &sum, &|_| true);
+                let k = if rule == RtgGradient::ClipEach { 1.0 } else { clip_coef(n, c) };
+                let grads = scale_grads(&model, sum, &|_| k);
+                (grads, la, lr_loss, (n, na, Some(nr)))
+            }
+        };
+        let grad_norm = norms.0;
         // Linear warm-up, as the DT reference's LambdaLR.
         let lr = t.lr * ((step + 1) as f64 / t.warmup_steps.max(1) as f64).min(1.0);
         model = optim.step(lr, model, grads);
@@ -473,12 +516,15 @@ fn run(s: Setup<'_>) -> Result<Summary> {
                 loss_rtg: lr_loss,
                 lr,
                 grad_norm,
+                grad_norm_action: norms.1,
+                grad_norm_rtg: norms.2,
                 steps_per_s: window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9),
                 wall_time: started.elapsed().as_secs_f64(),
             };
             let line = serde_json::to_string(&m).unwrap_or_default();
             writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
             s.observer.step(&m);
+            logged_action.push(la);
             window = (Instant::now(), 0);
         }
         if done % t.save_every == 0 && done != t.steps {
@@ -517,6 +563,8 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         steps_per_s: 1.0 / median,
         loss_action: last.0,
         loss_rtg: last.1,
+        loss_action_early: early_late(&logged_action).map(|e| e.0),
+        loss_action_late: early_late(&logged_action).map(|e| e.1),
         n_params: model.num_params(),
         weights_sha256,
         wall_time: started.elapsed().as_secs_f64(),
@@ -557,16 +605,108 @@ fn resume_from(out: &Path, base: &Checkpoint) -> Result<Checkpoint> {
     Ok(c)
 }
 
-/// `(total, action MSE, RTG cross-entropy)`, each averaged over real (unpadded) steps.
-/// The losses of `batch` (a slice of the step's batch), each a sum over the slice's real steps
-/// divided by `n_real`, the whole batch's count, so slices' losses and gradients add up.
+/// The mean of the first and the last fifth of `xs` (at least one value each); `None` for
+/// fewer than 4 values.
+fn early_late(xs: &[f32]) -> Option<(f32, f32)> {
+    if xs.len() < 4 {
+        return None;
+    }
+    let k = (xs.len() / 5).max(1);
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    Some((mean(&xs[..k]), mean(&xs[xs.len() - k..])))
+}
+
+/// What one backward pass differentiates.
+#[derive(Clone, Copy, Debug)]
+struct Terms {
+    action: bool,
+    /// The RTG cross-entropy's weight; `None` leaves it out.
+    rtg: Option<f64>,
+    /// The RTG head reads the trunk through a stop-gradient.
+    detach_rtg: bool,
+}
+
+impl Terms {
+    const ACTION: Terms = Terms {
+        action: true,
+        rtg: None,
+        detach_rtg: false,
+    };
+    const RTG: Terms = Terms {
+        action: false,
+        rtg: Some(1.0),
+        detach_rtg: false,
+    };
+
+    fn joint(rtg_weight: f64, detach_rtg: bool) -> Terms {
+        Terms {
+            action: true,
+            rtg: Some(rtg_weight),
+            detach_rtg,
+        }
+    }
+}
+
+/// The gradients of one pass and the losses it saw (each summed over the step's batch).
+struct Pass {
+    grads: GradientsParams,
+    loss_action: f32,
+    loss_rtg: Option<f32>,
+}
+
+/// Forward and backward over the step's batch, data parallel over the thread pool: each thread
+/// runs a contiguous slice of the batch (small tensors split badly inside one op), and the
+/// gradients are summed. Each slice's loss is normalised by the whole batch's count, so the sum
+/// is the full batch's gradient. The slicing depends only on the thread count.
 #[allow(clippy::too_many_arguments)]
+fn backward(
+    model: &Pdt,
+    parts: &[HostBatch],
+    mode: RtgMode,
+    terms: Terms,
+    key: DropoutKey,
+    n_real: f32,
+    device: &Device,
+) -> Pass {
+    let results: Vec<Pass> = parts
+        .par_iter()
+        .enumerate()
+        .map(|(g, part)| {
+            // burn's autodiff tape is shared through the parameters' nodes: each slice gets
+            // fresh leaves (same ids, same values) so the backward passes stay separate.
+            let fresh;
+            let model = if parts.len() == 1 {
+                model
+            } else {
+                fresh = model.clone().map(&mut FreshLeaves);
+                &fresh
+            };
+            let (loss, la, lr) = losses(model, part, mode, terms, key.at_part(g as u64), n_real, device);
+            Pass {
+                grads: GradientsParams::from_grads(loss.backward(), model),
+                loss_action: la.into_scalar::<f32>(),
+                loss_rtg: lr.map(|l| l.into_scalar::<f32>()),
+            }
+        })
+        .collect();
+    let mut results = results.into_iter();
+    let mut total = results.next().expect("at least one part");
+    for p in results {
+        total.grads = add_grads(model, total.grads, p.grads);
+        total.loss_action += p.loss_action;
+        total.loss_rtg = total.loss_rtg.zip(p.loss_rtg).map(|(x, y)| x + y);
+    }
+    total
+}
+
+/// `(differentiated, action MSE, RTG cross-entropy)`, the losses of `batch` (a slice of the
+/// step's batch), each a sum over the slice's real steps divided by `n_real`, the whole batch's
+/// count, so slices' losses and gradients add up.
 fn losses(
     model: &Pdt,
     batch: &HostBatch,
     mode: RtgMode,
-    rtg_loss: bool,
-    rtg_weight: f64,
+    terms: Terms,
     key: DropoutKey,
     n_real: f32,
     device: &Device,
@@ -575,14 +715,14 @@ fn losses(
     let inputs = batch.inputs(device, Some(key));
     let target = inputs.actions.clone(); // (B, K, act)
     let real = inputs.real.clone().float(); // (B, K)
-    let out = model.forward(inputs, mode);
+    let out = model.forward_with(inputs, mode, terms.detach_rtg);
 
     let err = out.action - target; // (B, K, act)
     let se = (err.clone() * err).sum_dim(2).reshape([b, k]); // (B, K)
     let loss_action = (se * real.clone()).sum() / (n_real * act as f32); // (1)
-    if !rtg_loss {
+    let Some(rtg_weight) = terms.rtg else {
         return (loss_action.clone(), loss_action, None);
-    }
+    };
     let bins = out.rtg_logits.dims()[2];
     let logp = log_softmax(out.rtg_logits, 2); // (B, K, bins)
     let target_bin =
@@ -590,11 +730,12 @@ fn losses(
     debug_assert!(batch.rtg_bin.iter().all(|&i| (i as usize) < bins));
     let nll = -logp.gather(2, target_bin).reshape([b, k]); // (B, K)
     let loss_rtg = (nll * real).sum() / n_real; // (1)
-    (
-        loss_action.clone() + loss_rtg.clone() * rtg_weight,
-        loss_action,
-        Some(loss_rtg),
-    )
+    // Eq. 2: the action term plus the (weighted) RTG term.
+    let total = match terms.action {
+        true => loss_action.clone() + loss_rtg.clone() * rtg_weight,
+        false => loss_rtg.clone() * rtg_weight,
+    };
+    (total, loss_action.detach(), Some(loss_rtg.detach()))
 }
 
 /// The same parameters (ids and values) as new autodiff leaves, trainable where they were.
@@ -630,15 +771,18 @@ fn add_grads(model: &Pdt, mut a: GradientsParams, mut b: GradientsParams) -> Gra
     a
 }
 
-/// Scales every gradient by `max / norm` when the global L2 norm exceeds `max` (PyTorch's
-/// `clip_grad_norm_`; burn's own clipping works per tensor). Returns the norm before clipping.
-fn clip_global_norm(model: &Pdt, mut grads: GradientsParams, max: f32) -> (GradientsParams, f32) {
+/// The L2 norm of the gradients of the parameters `keep` selects.
+fn grad_norm(model: &Pdt, grads: &GradientsParams, keep: &dyn Fn(ParamId) -> bool) -> f32 {
     struct SquaredNorm<'a> {
         grads: &'a GradientsParams,
+        keep: &'a dyn Fn(ParamId) -> bool,
         total: Option<Tensor<1>>,
     }
     impl ModuleVisitor for SquaredNorm<'_> {
         fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            if !(self.keep)(p.id) {
+                return;
+            }
             if let Some(g) = self.grads.get::<D>(p.id) {
                 let sq = (g.clone() * g).sum();
                 self.total = Some(match self.total.take() {
@@ -648,30 +792,42 @@ fn clip_global_norm(model: &Pdt, mut grads: GradientsParams, max: f32) -> (Gradi
             }
         }
     }
-    struct Scale<'a> {
-        grads: &'a mut GradientsParams,
-        k: f32,
-    }
-    impl ModuleVisitor for Scale<'_> {
-        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
-            if let Some(g) = self.grads.remove::<D>(p.id) {
-                self.grads.register::<D>(p.id, g * self.k);
-            }
-        }
-    }
     let mut sq = SquaredNorm {
-        grads: &grads,
+        grads,
+        keep,
         total: None,
     };
     model.visit(&mut sq);
-    let norm = sq.total.map_or(0.0, |t| t.sqrt().into_scalar::<f32>());
-    if norm > max {
-        // PyTorch's clip coefficient, eps included.
-        let k = max / (norm + 1e-6);
-        model.visit(&mut Scale {
-            grads: &mut grads,
-            k,
-        });
+    sq.total.map_or(0.0, |t| t.sqrt().into_scalar::<f32>())
+}
+
+/// PyTorch's `clip_grad_norm_` coefficient (eps included): what brings a gradient of norm
+/// `norm` down to `max`, or 1 when it is already within (burn's own clipping works per tensor).
+fn clip_coef(norm: f32, max: f32) -> f32 {
+    if norm > max { max / (norm + 1e-6) } else { 1.0 }
+}
+
+/// Each parameter's gradient times `k(id)`; a factor of exactly 1 leaves a gradient untouched.
+fn scale_grads(
+    model: &Pdt,
+    mut grads: GradientsParams,
+    k: &dyn Fn(ParamId) -> f32,
+) -> GradientsParams {
+    struct Scale<'a> {
+        grads: &'a mut GradientsParams,
+        k: &'a dyn Fn(ParamId) -> f32,
     }
-    (grads, norm)
+    impl ModuleVisitor for Scale<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+            let k = (self.k)(p.id);
+            if k == 1.0 {
+                return;
+            }
+            if let Some(g) = self.grads.remove::<D>(p.id) {
+                self.grads.register::<D>(p.id, g * k);
+            }
+        }
+    }
+    model.visit(&mut Scale { grads: &mut grads, k });
+    grads
 }

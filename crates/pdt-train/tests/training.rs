@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 use pdt_data::{Dataset, EnvId, RewardFreeDataset, synthetic};
 use pdt_train::{
-    Checkpoint, Freeze, Kind, RunOptions, TrainConfig, TrainError, finetune, pretrain,
+    Checkpoint, Freeze, Kind, RtgGradient, RunOptions, TrainConfig, TrainError, finetune,
+    pretrain,
 };
 
 /// The backend RNG is process-global: runs in one test binary must not interleave.
@@ -450,4 +451,104 @@ fn weights_f32(c: &Checkpoint) -> Vec<f32> {
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
         .collect()
+}
+
+/// Every weight of a checkpoint by parameter path (`predict_rtg.weight`), from the safetensors
+/// header.
+fn named_weights(c: &Checkpoint) -> std::collections::BTreeMap<String, Vec<f32>> {
+    let n = u64::from_le_bytes(c.weights[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&c.weights[8..8 + n]).unwrap();
+    let data = &c.weights[8 + n..];
+    header
+        .into_iter()
+        .filter(|(k, _)| k != "__metadata__")
+        .map(|(k, v)| {
+            let o = &v["data_offsets"];
+            let (a, b) = (o[0].as_u64().unwrap() as usize, o[1].as_u64().unwrap() as usize);
+            let w = data[a..b]
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                .collect();
+            (k, w)
+        })
+        .collect()
+}
+
+#[test]
+fn detached_rtg_loss_trains_the_action_path_exactly_as_without_the_rtg_head() {
+    let _g = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = dataset(tmp.path(), "d", 3);
+    let pool = RewardFreeDataset::open(&dir).unwrap();
+    let pre_out = tmp.path().join("pre.mpk");
+    let cfg = tiny(20);
+    pretrain(&pool, &cfg, Kind::Pretrain, &RunOptions::new(&pre_out), &device(), &()).unwrap();
+    let pre = Checkpoint::read(&pre_out).unwrap();
+    let data = Dataset::open(&dir).unwrap();
+    let run = |name: &str, edit: &dyn Fn(&mut TrainConfig)| {
+        let mut cfg = tiny(30);
+        edit(&mut cfg);
+        let out = tmp.path().join(name);
+        finetune(&data, Some((&pre, &pre_out)), &cfg, &RunOptions::new(&out), &device(), &())
+            .unwrap();
+        named_weights(&Checkpoint::read(&out).unwrap())
+    };
+    let detached = run("det.mpk", &|c| c.finetune.rtg_gradient = RtgGradient::Detached);
+    let no_head = run("none.mpk", &|c| c.finetune.rtg_head = false);
+    let joint = run("joint.mpk", &|c| c.finetune.rtg_gradient = RtgGradient::Joint);
+    let pre_w = named_weights(&pre);
+    for (name, w) in &detached {
+        if name.starts_with("predict_rtg") {
+            assert_ne!(w, &no_head[name], "{name}: the RTG head learns");
+        } else {
+            assert_eq!(w, &no_head[name], "{name}: the action path is the same");
+        }
+    }
+    let moved = |a: &Vec<f32>, b: &Vec<f32>| a.iter().zip(b).any(|(x, y)| x != y);
+    assert!(
+        moved(&joint["blocks.0.attn.c_attn.weight"], &detached["blocks.0.attn.c_attn.weight"]),
+        "the joint rule lets the RTG loss into the trunk"
+    );
+    assert!(moved(&detached["blocks.0.attn.c_attn.weight"], &pre_w["blocks.0.attn.c_attn.weight"]));
+}
+
+#[test]
+fn every_rtg_gradient_rule_logs_both_losses_and_their_gradient_norms() {
+    let _g = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = dataset(tmp.path(), "d", 4);
+    let pool = RewardFreeDataset::open(&dir).unwrap();
+    let pre_out = tmp.path().join("pre.mpk");
+    pretrain(&pool, &tiny(10), Kind::Pretrain, &RunOptions::new(&pre_out), &device(), &())
+        .unwrap();
+    let pre = Checkpoint::read(&pre_out).unwrap();
+    let data = Dataset::open(&dir).unwrap();
+    for rule in [
+        RtgGradient::Joint,
+        RtgGradient::ClipEach,
+        RtgGradient::Normalized,
+        RtgGradient::Detached,
+    ] {
+        let mut cfg = tiny(20);
+        cfg.finetune.rtg_gradient = rule;
+        let out = tmp.path().join(format!("{rule:?}.mpk"));
+        let s = finetune(&data, Some((&pre, &pre_out)), &cfg, &RunOptions::new(&out), &device(), &())
+            .unwrap();
+        assert!(s.loss_action_early.is_some() && s.loss_action_late.is_some(), "{rule:?}");
+        let text = std::fs::read_to_string(out.with_extension("run").join("metrics.jsonl")).unwrap();
+        for line in text.lines() {
+            let m: serde_json::Value = serde_json::from_str(line).unwrap();
+            let (g, ga, gr) = (
+                m["grad_norm"].as_f64().unwrap(),
+                m["grad_norm_action"].as_f64().unwrap(),
+                m["grad_norm_rtg"].as_f64().unwrap(),
+            );
+            assert!(ga > 0.0 && gr > 0.0 && g > 0.0, "{rule:?}: {m}");
+            if rule == RtgGradient::Joint {
+                // rtg_weight 1: the sum's norm is within the triangle of the parts'.
+                assert!(g <= (ga + gr) * 1.0001 && g >= (ga - gr).abs() * 0.9999, "{m}");
+            }
+        }
+    }
 }

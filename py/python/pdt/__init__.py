@@ -26,6 +26,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Iterator, Optional, Sequence, Tuple, Union
 
@@ -350,15 +351,17 @@ def finetune(
     """Fine-tunes a pre-trained checkpoint on ``trajectories`` labelled trajectories (a number
     or "all"; ``subset_seed`` picks them): action MSE plus the RTG head's cross-entropy (paper
     Eq. 2). ``freeze`` ("none", "attention", "attention-mlp") leaves parameters unchanged
-    (Figure 4); ``rtg_head=False`` is the "w/o RTG prediction" ablation. The model's shape is
-    the checkpoint's.
+    (Figure 4); ``rtg_head=False`` is the "w/o RTG prediction" ablation. ``rtg_weight`` and
+    ``rtg_gradient`` ("joint", "clip-each", "normalized", "detached") set how the RTG loss's
+    gradient joins the action loss's (docs/SCIENCE.md). The model's shape is the checkpoint's.
+    A ``UserWarning`` says when the action loss grew over the run.
 
     The paper's protocol: ``eval_episodes`` > 0 evaluates in MuJoCo after every epoch
     (``epochs`` x ``steps_per_epoch`` steps; one epoch without them) with ``env``, ``mode``,
     ``target_return``, ``rtg_samples`` and ``max_steps`` as :func:`evaluate` takes them, and
     the summary's ``score`` is the mean of the last five epochs.
     """
-    return _train(
+    summary = _train(
         "finetune",
         data,
         out,
@@ -377,6 +380,14 @@ def finetune(
         rtg_samples=rtg_samples,
         max_steps=max_steps,
     )
+    if summary.get("action_loss_grew"):
+        early, late = summary["loss_action_early"], summary["loss_action_late"]
+        warnings.warn(
+            f"the action loss grew during fine-tuning ({early:.4f} -> {late:.4f}); another loss is "
+            "crowding it out of the trunk (try rtg_gradient='detached' or a smaller rtg_weight)",
+            stacklevel=2,
+        )
+    return summary
 
 
 def train_dt(

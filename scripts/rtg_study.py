@@ -1,0 +1,214 @@
+#!/usr/bin/env python3
+"""The fine-tuning study of docs/SCIENCE.md: what keeps the pre-trained action skill while the
+RTG head learns. Every number in that page comes from this script.
+
+    python scripts/rtg_study.py --pdt target/release/pdt --out out/study data
+    python scripts/rtg_study.py --pdt target/release/pdt --out out/study tune
+    python scripts/rtg_study.py --pdt target/release/pdt --out out/study confirm
+    python scripts/rtg_study.py --out out/study table tune
+
+Each cell (dataset, labelled trajectories, subset seed, variant) is one `pdt finetune` (or
+`pdt train dt`) and one `pdt eval`, appended as a JSON line to OUT/results.jsonl; cells
+already there are skipped, so a stopped study resumes. Cells run two at a time, one thread each
+(the numbers are reproducible for that thread count).
+"""
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+CONFIG = "configs/demo.toml"
+PRETRAIN_STEPS = 4000
+FINETUNE_STEPS = 2000
+EPISODES = 10
+SEEDS = (0, 1, 2)
+# DT's fixed targets: Chen et al.'s for hopper (as issue 12 measured), halfcheetah and walker2d.
+TARGET = {"hopper": 3600, "halfcheetah": 6000, "walker2d": 5000}
+
+# name -> `pdt collect` arguments; `None`: the dataset shipped in datasets/.
+DATASETS = {
+    "hopper-medium": ["hopper", "--quality", "medium", "--episodes", "50", "--seed", "1"],
+    "halfcheetah-medium-expert": ["halfcheetah", "--quality", "medium-expert", "--episodes", "50", "--seed", "1"],
+    "halfcheetah-medium": ["halfcheetah", "--quality", "medium", "--episodes", "100", "--seed", "2"],
+    "walker2d-medium": ["walker2d", "--quality", "medium", "--episodes", "100", "--seed", "2"],
+    "hopper-medium-replay": None,
+}
+TUNE = ["hopper-medium", "halfcheetah-medium-expert"]
+CONFIRM = ["halfcheetah-medium", "walker2d-medium", "hopper-medium-replay"]
+
+# variant -> (what trains, extra training flags, evaluation flags). `{target}` is the env's.
+VARIANTS = {
+    "dt": ("dt", [], ["--target-return", "{target}"]),
+    "no-rtg-head": ("ft", ["--no-rtg-head"], ["--mode", "dt", "--target-return", "{target}"]),
+    "joint-w1": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "1"], []),
+    "joint-w1-dt-eval": ("same:joint-w1", [], ["--mode", "dt", "--target-return", "{target}"]),
+    "joint-w0.1": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "0.1"], []),
+    "joint-w0.01": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "0.01"], []),
+    "joint-w0.001": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "0.001"], []),
+    "clip-each": ("ft", ["--rtg-gradient", "clip-each", "--rtg-weight", "1"], []),
+    "normalized-w1": ("ft", ["--rtg-gradient", "normalized", "--rtg-weight", "1"], []),
+    "normalized-w0.1": ("ft", ["--rtg-gradient", "normalized", "--rtg-weight", "0.1"], []),
+    "detached": ("ft", ["--rtg-gradient", "detached", "--rtg-weight", "1"], []),
+    "detached-n1": ("same:detached", [], ["--rtg-samples", "1"]),
+    "detached-n10": ("same:detached", [], ["--rtg-samples", "10"]),
+    "detached-n50": ("same:detached", [], ["--rtg-samples", "50"]),
+    "detached-dt-eval": ("same:detached", [], ["--mode", "dt", "--target-return", "{target}"]),
+    "detached-lr1e-4": ("ft", ["--rtg-gradient", "detached", "--lr", "1e-4"], []),
+    "detached-warmup500": ("ft", ["--rtg-gradient", "detached", "--warmup-steps", "500"], []),
+    "normalized-w1-lr1e-4": ("ft", ["--rtg-gradient", "normalized", "--lr", "1e-4"], []),
+}
+TUNE_VARIANTS = list(VARIANTS)
+CONFIRM_VARIANTS = ["dt", "no-rtg-head", "joint-w1"]  # + the chosen default, by --variants
+
+lock = threading.Lock()
+
+
+def run(cmd, log):
+    with open(log, "a") as f:
+        f.write("$ " + " ".join(map(str, cmd)) + "\n")
+        f.flush()
+        r = subprocess.run(list(map(str, cmd)), stdout=subprocess.PIPE, stderr=f, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"{cmd[1]} failed (exit {r.returncode}); see {log}")
+    return r.stdout
+
+
+def env_of(name):
+    return name.split("-")[0]
+
+
+def data(args):
+    out = Path(args.out)
+    (out / "data").mkdir(parents=True, exist_ok=True)
+    for name, collect in DATASETS.items():
+        d = out / "data" / name
+        if d.exists():
+            continue
+        if collect is None:
+            run([args.pdt, "export", f"datasets/{name}", "-o", out / f"{name}-v2.hdf5", "--force"], out / "log.txt")
+        else:
+            run([args.pdt, "collect", *collect, "-o", out / f"{name}-v2.hdf5", "--force"], out / "log.txt")
+        run([args.pdt, "convert", out / f"{name}-v2.hdf5", "-o", d, "--force"], out / "log.txt")
+        info = json.loads(run([args.pdt, "inspect", d, "--json"], out / "log.txt"))
+        print(name, info["n_trajectories"], "trajectories", info["n_transitions"], "transitions",
+              "D4RL-normalized mean", round(info["d4rl_normalized_return"]["mean"], 1), flush=True)
+
+
+def pretrain(args, name):
+    out = Path(args.out)
+    ck = out / "pre" / f"{name}.mpk"
+    if not ck.exists():
+        ck.parent.mkdir(parents=True, exist_ok=True)
+        run([args.pdt, "pretrain", "--data", out / "data" / name, "--steps", PRETRAIN_STEPS,
+             "--config", CONFIG, "--threads", "1", "--out", ck, "--force"], out / "log.txt")
+    return ck
+
+
+def done_cells(out):
+    p = Path(out) / "results.jsonl"
+    if not p.exists():
+        return set()
+    return {(r["dataset"], r["n"], r["seed"], r["variant"]) for r in map(json.loads, p.read_text().splitlines())}
+
+
+def cell(args, name, n, seed, variant):
+    out = Path(args.out)
+    what, train_flags, eval_flags = VARIANTS[variant]
+    target = TARGET[env_of(name)]
+    log = out / "logs" / f"{name}-{n}-{seed}-{variant}.txt"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    if what.startswith("same:"):
+        ck = out / "ckpt" / f"{name}-{n}-{seed}-{what[5:]}.mpk"
+        if not ck.exists():
+            cell(args, name, n, seed, what[5:])
+        train = None
+    else:
+        ck = out / "ckpt" / f"{name}-{n}-{seed}-{variant}.mpk"
+        ck.parent.mkdir(parents=True, exist_ok=True)
+        common = ["--data", out / "data" / name, "--trajectories", n, "--subset-seed", seed,
+                  "--steps", FINETUNE_STEPS, "--config", CONFIG, "--threads", "1",
+                  "--out", ck, "--force", "--json", *train_flags]
+        if what == "dt":
+            cmd = [args.pdt, "train", "dt", *common]
+        else:
+            cmd = [args.pdt, "finetune", "--checkpoint", pretrain(args, name), *common]
+        train = json.loads(run(cmd, log))
+    ev = json.loads(run([args.pdt, "eval", "--checkpoint", ck, "--episodes", EPISODES, "--threads", "1",
+                         "--json", *[f.format(target=target) for f in eval_flags]], log))
+    row = {"dataset": name, "n": n, "seed": seed, "variant": variant,
+           "d4rl": ev["d4rl_normalized_mean"], "return": ev["return_mean"],
+           "mode": ev.get("mode")}
+    if train is not None:
+        row.update(loss_action=train["loss_action"], loss_rtg=train.get("loss_rtg"),
+                   loss_action_early=train.get("loss_action_early"),
+                   loss_action_late=train.get("loss_action_late"))
+    with lock:
+        with open(out / "results.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+    print(f"{name:28} n={n:<3} seed={seed} {variant:22} D4RL {row['d4rl']:6.1f}", flush=True)
+
+
+def grid(args, datasets, sizes, variants):
+    done = done_cells(args.out)
+    for name in datasets:
+        pretrain(args, name)
+    todo = [(d, n, s, v) for d in datasets for n in sizes for v in variants for s in SEEDS
+            if (d, n, s, v) not in done]
+    # Evaluation-only variants wait for the checkpoint they read: run the trained ones first.
+    todo.sort(key=lambda c: VARIANTS[c[3]][0].startswith("same:"))
+    with ThreadPoolExecutor(args.jobs) as pool:
+        for f in [pool.submit(cell, args, *c) for c in todo]:
+            f.result()
+
+
+def table(args, which):
+    rows = [json.loads(l) for l in (Path(args.out) / "results.jsonl").read_text().splitlines()]
+    datasets = TUNE if which == "tune" else CONFIRM
+    rows = [r for r in rows if r["dataset"] in datasets]
+    variants = [v for v in VARIANTS if any(r["variant"] == v for r in rows)]
+    cols = sorted({(r["dataset"], r["n"]) for r in rows}, key=lambda c: (datasets.index(c[0]), c[1]))
+    print("| variant | " + " | ".join(f"{d} {n}" for d, n in cols) + " | mean |")
+    print("|---|" + "---:|" * (len(cols) + 1))
+    for v in variants:
+        cells, allv = [], []
+        for d, n in cols:
+            xs = [r["d4rl"] for r in rows if (r["dataset"], r["n"], r["variant"]) == (d, n, v)]
+            allv += xs
+            cells.append(f"{statistics.mean(xs):.1f} ± {statistics.pstdev(xs):.1f} ({len(xs)})" if xs else "")
+        mean = f"**{statistics.mean(allv):.1f}**" if allv else ""
+        print(f"| {v} | " + " | ".join(cells) + f" | {mean} |")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("stage", choices=["data", "tune", "confirm", "table"])
+    p.add_argument("which", nargs="?", default="tune")
+    p.add_argument("--pdt", default="target/release/pdt")
+    p.add_argument("--out", default="out/study")
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--variants", default=None, help="comma-separated variants (default: the stage's)")
+    p.add_argument("--sizes", default=None, help="comma-separated label sizes")
+    p.add_argument("--datasets", default=None)
+    args = p.parse_args()
+    args.pdt = os.path.abspath(args.pdt)
+    pick = lambda s, default: s.split(",") if s else default
+    if args.stage == "data":
+        data(args)
+    elif args.stage == "tune":
+        grid(args, pick(args.datasets, TUNE), [int(x) for x in pick(args.sizes, ["10"])],
+             pick(args.variants, TUNE_VARIANTS))
+    elif args.stage == "confirm":
+        grid(args, pick(args.datasets, CONFIRM), [int(x) for x in pick(args.sizes, ["10", "25"])],
+             pick(args.variants, CONFIRM_VARIANTS))
+    else:
+        table(args, args.which)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
