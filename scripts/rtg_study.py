@@ -46,6 +46,10 @@ CONFIRM = ["halfcheetah-medium", "walker2d-medium", "hopper-medium-replay"]
 VARIANTS = {
     "dt": ("dt", [], ["--target-return", "{target}"]),
     "no-rtg-head": ("ft", ["--no-rtg-head"], ["--mode", "dt", "--target-return", "{target}"]),
+    # The same checkpoints with `pdt eval`'s default DT target: the dataset's best trajectory
+    # return (Chen et al.'s targets are far above what these datasets reach).
+    "dt-best": ("same:dt", [], ["--mode", "dt"]),
+    "no-rtg-head-best": ("same:no-rtg-head", [], ["--mode", "dt"]),
     "joint-w1": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "1"], []),
     "joint-w1-dt-eval": ("same:joint-w1", [], ["--mode", "dt", "--target-return", "{target}"]),
     "joint-w0.1": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "0.1"], []),
@@ -62,6 +66,9 @@ VARIANTS = {
     "detached-lr1e-4": ("ft", ["--rtg-gradient", "detached", "--lr", "1e-4"], []),
     "detached-warmup500": ("ft", ["--rtg-gradient", "detached", "--warmup-steps", "500"], []),
     "normalized-w1-lr1e-4": ("ft", ["--rtg-gradient", "normalized", "--lr", "1e-4"], []),
+    # The bin count is part of the model's shape, so these pre-train their own checkpoint.
+    "detached-bins16": ("ft:bins16", ["--rtg-gradient", "detached"], []),
+    "detached-bins64": ("ft:bins64", ["--rtg-gradient", "detached"], []),
 }
 TUNE_VARIANTS = list(VARIANTS)
 CONFIRM_VARIANTS = ["dt", "no-rtg-head", "joint-w1"]  # + the chosen default, by --variants
@@ -100,13 +107,22 @@ def data(args):
               "D4RL-normalized mean", round(info["d4rl_normalized_return"]["mean"], 1), flush=True)
 
 
-def pretrain(args, name):
+def pretrain(args, name, bins=None):
+    """The pre-trained checkpoint of `name` (with `bins` RTG bins instead of CONFIG's)."""
     out = Path(args.out)
+    config = CONFIG
     ck = out / "pre" / f"{name}.mpk"
-    if not ck.exists():
-        ck.parent.mkdir(parents=True, exist_ok=True)
-        run([args.pdt, "pretrain", "--data", out / "data" / name, "--steps", PRETRAIN_STEPS,
-             "--config", CONFIG, "--threads", "1", "--out", ck, "--force"], out / "log.txt")
+    if bins is not None:
+        ck = out / "pre" / f"{name}-bins{bins}.mpk"
+        config = out / f"bins{bins}.toml"
+        text = Path(CONFIG).read_text().replace("rtg_bins = 32", f"rtg_bins = {bins}")
+        assert f"rtg_bins = {bins}" in text
+        config.write_text(text)
+    with lock:
+        if not ck.exists():
+            ck.parent.mkdir(parents=True, exist_ok=True)
+            run([args.pdt, "pretrain", "--data", out / "data" / name, "--steps", PRETRAIN_STEPS,
+                 "--config", config, "--threads", "1", "--out", ck, "--force"], out / "log.txt")
     return ck
 
 
@@ -137,7 +153,8 @@ def cell(args, name, n, seed, variant):
         if what == "dt":
             cmd = [args.pdt, "train", "dt", *common]
         else:
-            cmd = [args.pdt, "finetune", "--checkpoint", pretrain(args, name), *common]
+            bins = int(what[len("ft:bins"):]) if what.startswith("ft:bins") else None
+            cmd = [args.pdt, "finetune", "--checkpoint", pretrain(args, name, bins), *common]
         train = json.loads(run(cmd, log))
     ev = json.loads(run([args.pdt, "eval", "--checkpoint", ck, "--episodes", EPISODES, "--threads", "1",
                          "--json", *[f.format(target=target) for f in eval_flags]], log))
@@ -173,16 +190,39 @@ def table(args, which):
     rows = [r for r in rows if r["dataset"] in datasets]
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in rows)]
     cols = sorted({(r["dataset"], r["n"]) for r in rows}, key=lambda c: (datasets.index(c[0]), c[1]))
+    # Mean and population std over subset seeds per column; the last column is the mean of the
+    # columns' means (every dataset and size counts once), shown once every seed of every column
+    # is in.
     print("| variant | " + " | ".join(f"{d} {n}" for d, n in cols) + " | mean |")
     print("|---|" + "---:|" * (len(cols) + 1))
     for v in variants:
-        cells, allv = [], []
+        cells, means, complete = [], [], True
         for d, n in cols:
             xs = [r["d4rl"] for r in rows if (r["dataset"], r["n"], r["variant"]) == (d, n, v)]
-            allv += xs
-            cells.append(f"{statistics.mean(xs):.1f} ± {statistics.pstdev(xs):.1f} ({len(xs)})" if xs else "")
-        mean = f"**{statistics.mean(allv):.1f}**" if allv else ""
+            complete &= len(xs) == len(SEEDS)
+            if xs:
+                means.append(statistics.mean(xs))
+                cells.append(f"{means[-1]:.1f} ± {statistics.pstdev(xs):.1f}")
+            else:
+                cells.append("")
+        mean = f"**{statistics.mean(means):.1f}**" if complete else "(incomplete)"
         print(f"| {v} | " + " | ".join(cells) + f" | {mean} |")
+    # The training side of the same runs: action MSE over the first and the last fifth of the
+    # logged steps, and the final RTG cross-entropy (ln B = 3.47 is a uniform guess over 32 bins).
+    print("\n| variant | " + " | ".join(f"{d} {n}: action MSE early -> late, RTG CE" for d, n in cols) + " |")
+    print("|---|" + "---:|" * len(cols))
+    for v in variants:
+        cells = []
+        for d, n in cols:
+            xs = [r for r in rows if (r["dataset"], r["n"], r["variant"]) == (d, n, v) and r.get("loss_action_early")]
+            if not xs:
+                cells.append("")
+                continue
+            m = lambda k: statistics.mean(r[k] for r in xs)
+            ce = f", {m('loss_rtg'):.2f}" if xs[0].get("loss_rtg") is not None else ""
+            cells.append(f"{m('loss_action_early'):.4f} -> {m('loss_action_late'):.4f}{ce}")
+        if any(cells):
+            print(f"| {v} | " + " | ".join(cells) + " |")
 
 
 def main():

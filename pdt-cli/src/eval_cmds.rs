@@ -32,7 +32,7 @@ pub struct EvalFlags {
     #[arg(long)]
     pub target_return: Option<f64>,
     /// PDT mode: bins drawn from the RTG head each step; the largest is used.
-    #[arg(long, default_value_t = 250)]
+    #[arg(long, default_value_t = pdt_eval::DEFAULT_RTG_SAMPLES)]
     pub rtg_samples: usize,
     /// Stop each episode after this many steps (default: the env's limit).
     #[arg(long)]

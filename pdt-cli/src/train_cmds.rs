@@ -182,13 +182,13 @@ pub struct FinetuneArgs {
     /// Ablation: train actions only and evaluate with a fixed target return.
     #[arg(long)]
     pub no_rtg_head: bool,
-    /// Weight of the RTG cross-entropy in the loss (paper Eq. 2; see docs/SCIENCE.md).
+    /// Weight of the RTG cross-entropy in the loss (paper Eq. 2; default 1; docs/SCIENCE.md).
     #[arg(long)]
     pub rtg_weight: Option<f64>,
     /// How the RTG loss's gradient reaches the weights: joint (Eq. 2 as written, one clipped
     /// sum), clip-each (each loss clipped on its own), normalized (the RTG gradient rescaled to
     /// the action gradient's norm x --rtg-weight), detached (the RTG head alone learns from
-    /// it; the trunk from the actions). docs/SCIENCE.md has the study behind the default.
+    /// it; the trunk from the actions; the default). docs/SCIENCE.md has the study behind it.
     #[arg(long)]
     pub rtg_gradient: Option<RtgGradient>,
     #[command(flatten)]
@@ -382,7 +382,11 @@ pub fn baseline(which: Baseline) -> Result<()> {
 
 /// Fine-tuning that unlearns its actions says so: the pre-trained skill is being lost.
 fn warn_if_action_loss_grew(s: &Summary) {
-    if let (true, Some(a), Some(b)) = (s.action_loss_grew(), s.loss_action_early, s.loss_action_late) {
+    if let (true, Some(a), Some(b)) = (
+        s.action_loss_grew(),
+        s.loss_action_early,
+        s.loss_action_late,
+    ) {
         eprintln!(
             "warning: the action loss grew during fine-tuning ({a:.4} -> {b:.4}, first vs last fifth of the logged steps); \
              another loss is crowding it out of the trunk (try --rtg-gradient detached or a smaller --rtg-weight; docs/SCIENCE.md)"

@@ -454,7 +454,7 @@ impl PyDataset {
 #[pyo3(signature = (
     kind, data, out, settings, checkpoint=None, config=None, resume=false, force=false,
     run_dir=None, eval_episodes=0, epochs=None, steps_per_epoch=None, env=None, mode=None,
-    target_return=None, rtg_samples=250, max_steps=None
+    target_return=None, rtg_samples=None, max_steps=None
 ))]
 #[allow(clippy::too_many_arguments)]
 fn train(
@@ -474,7 +474,7 @@ fn train(
     env: Option<String>,
     mode: Option<String>,
     target_return: Option<f64>,
-    rtg_samples: usize,
+    rtg_samples: Option<usize>,
     max_steps: Option<usize>,
 ) -> PyResult<String> {
     let kind = match kind {
@@ -601,12 +601,13 @@ fn refuse_reshape(
 // ---------------------------------------------------------------------------------------------
 // Evaluation.
 
-/// The evaluation request of Python's keyword arguments (`mode` by name: "pdt" or "dt").
+/// The evaluation request of Python's keyword arguments (`mode` by name: "pdt" or "dt";
+/// `rtg_samples` None: [`pdt_eval::DEFAULT_RTG_SAMPLES`]).
 fn eval_request(
     env: Option<String>,
     mode: Option<String>,
     target_return: Option<f64>,
-    rtg_samples: usize,
+    rtg_samples: Option<usize>,
     max_steps: Option<usize>,
     episodes: usize,
 ) -> Outcome<EvalRequest> {
@@ -614,7 +615,7 @@ fn eval_request(
         env,
         mode: mode.as_deref().map(str::parse::<ModeChoice>).transpose()?,
         target_return,
-        rtg_samples,
+        rtg_samples: rtg_samples.unwrap_or(pdt_eval::DEFAULT_RTG_SAMPLES),
         max_steps,
         episodes,
     })
@@ -623,7 +624,7 @@ fn eval_request(
 /// `pdt.evaluate`: rollouts in MuJoCo; the CLI's `pdt eval --json` object.
 #[pyfunction]
 #[pyo3(signature = (
-    checkpoint, env=None, episodes=10, seed=0, mode=None, target_return=None, rtg_samples=250,
+    checkpoint, env=None, episodes=10, seed=0, mode=None, target_return=None, rtg_samples=None,
     max_steps=None, threads=0, record=None
 ))]
 #[allow(clippy::too_many_arguments)]
@@ -635,7 +636,7 @@ fn evaluate(
     seed: u64,
     mode: Option<String>,
     target_return: Option<f64>,
-    rtg_samples: usize,
+    rtg_samples: Option<usize>,
     max_steps: Option<usize>,
     threads: usize,
     record: Option<PathBuf>,
@@ -687,13 +688,13 @@ impl PyPolicy {
         })
     }
 
-    /// Starts an episode; returns the mode's description (`pdt (max of 250 RTG samples)`).
-    #[pyo3(signature = (mode=None, target_return=None, rtg_samples=250, seed=0))]
+    /// Starts an episode; returns the mode's description (`pdt (max of 10 RTG samples)`).
+    #[pyo3(signature = (mode=None, target_return=None, rtg_samples=None, seed=0))]
     fn reset(
         &mut self,
         mode: Option<String>,
         target_return: Option<f64>,
-        rtg_samples: usize,
+        rtg_samples: Option<usize>,
         seed: u64,
     ) -> PyResult<String> {
         let episodes = EvalRequest::default().episodes;
@@ -865,6 +866,7 @@ fn set_assets_dir(dir: PathBuf) {
 fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PdtError", m.py().get_type::<PdtError>())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("DEFAULT_RTG_SAMPLES", pdt_eval::DEFAULT_RTG_SAMPLES)?;
     m.add_function(wrap_pyfunction!(convert, m)?)?;
     m.add_function(wrap_pyfunction!(export, m)?)?;
     m.add_function(wrap_pyfunction!(train, m)?)?;

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,23 @@ def test_pretrain_and_finetune_return_the_clis_summaries(trained):
     assert [l["step"] for l in lines] == [5, 10, 15, 20]
 
 
+def test_finetune_warns_when_the_action_loss_grows(tmp_path, hopper_dataset):
+    # configs/demo.toml's model, pre-trained enough to act, then fine-tuned with Eq. 2 summed as
+    # one gradient (docs/SCIENCE.md): the cross-entropy takes the trunk and the action loss rises.
+    demo = dict(n_layer=2, embed_dim=64, context=10, rtg_bins=32, batch_size=32, log_every=10,
+                threads=2)
+    pdt.pretrain(hopper_dataset, tmp_path / "pre.mpk", steps=300, lr=3e-4, warmup_steps=50, **demo)
+    tune = dict(trajectories=10, steps=200, lr=1e-3, warmup_steps=10, **demo)
+    with pytest.warns(UserWarning, match="action loss grew"):
+        s = pdt.finetune(tmp_path / "pre.mpk", hopper_dataset, tmp_path / "joint.mpk",
+                         rtg_gradient="joint", rtg_weight=10.0, **tune)
+    assert s["action_loss_grew"] and s["loss_action_late"] > 1.1 * s["loss_action_early"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = pdt.finetune(tmp_path / "pre.mpk", hopper_dataset, tmp_path / "default.mpk", **tune)
+    assert not s["action_loss_grew"]
+
+
 def test_the_same_seed_gives_the_same_weights(tmp_path, hopper_dataset, trained):
     _, pre, _ = trained
     again = pdt.pretrain(hopper_dataset, tmp_path / "again.mpk", steps=20, seed=1, **TINY)
@@ -48,7 +66,9 @@ def test_the_same_seed_gives_the_same_weights(tmp_path, hopper_dataset, trained)
 def test_evaluate_scores_rollouts_in_mujoco(trained, hopper_dataset):
     d, _, _ = trained
     ev = pdt.evaluate(d / "ft.mpk", episodes=2, seed=3, max_steps=40, threads=2)
-    assert ev["env"] == "Hopper-v4" and ev["mode"].startswith("pdt") and ev["seed"] == 3
+    assert ev["env"] == "Hopper-v4" and ev["seed"] == 3
+    # The sample count is the extension's one default, not a number repeated in Python.
+    assert ev["mode"] == f"pdt (max of {pdt.DEFAULT_RTG_SAMPLES} RTG samples)"
     returns = [e["return"] for e in ev["episodes"]]
     assert len(returns) == 2 and all(0 < e["length"] <= 40 for e in ev["episodes"])
     assert ev["return_mean"] == pytest.approx(np.mean(returns))

@@ -182,3 +182,32 @@ def test_bad_training_inputs_fail_in_one_line(env, run, tmp_path):
     )
     proc = run("pretrain", "--data", data, "--steps", "ten", "--out", tmp_path / "s.mpk")
     assert proc.returncode != 0 and "ten" in proc.stderr
+
+
+def test_finetune_rtg_gradient_flags_metrics_and_errors(env, run):
+    d, data, cfg = env
+    pre = d / "pre-rule.mpk"
+    check_ok(run("pretrain", "--data", data, "--steps", "10", "--out", pre, "--config", cfg))
+    for rule in ["joint", "clip-each", "normalized", "detached"]:
+        ft = d / f"ft-{rule}.mpk"
+        proc = run(
+            "finetune", "--checkpoint", pre, "--data", data, "--trajectories", "10", "--steps", "20",
+            "--out", ft, "--config", cfg, "--rtg-gradient", rule, "--rtg-weight", "0.5", "--json",
+        )
+        check_ok(proc)
+        s = json.loads(proc.stdout)
+        assert s["loss_action_early"] > 0 and s["loss_action_late"] > 0
+        assert isinstance(s["action_loss_grew"], bool)
+        c = read_checkpoint(ft)["config"]["finetune"]
+        assert (c["rtg_gradient"], c["rtg_weight"]) == (rule, 0.5)
+        rows = [json.loads(line) for line in (d / f"ft-{rule}.run" / "metrics.jsonl").read_text().splitlines()]
+        assert all(r["grad_norm_action"] > 0 and r["grad_norm_rtg"] > 0 for r in rows), rows
+    # The default is the study's (docs/SCIENCE.md).
+    check_ok(run("finetune", "--checkpoint", pre, "--data", data, "--steps", "5", "--out", d / "ft-default.mpk", "--config", cfg))
+    assert read_checkpoint(d / "ft-default.mpk")["config"]["finetune"]["rtg_gradient"] == "detached"
+
+    proc = run("finetune", "--checkpoint", pre, "--data", data, "--steps", "5", "--out", d / "x.mpk", "--config", cfg, "--rtg-gradient", "sideways")
+    assert proc.returncode != 0 and "sideways" in proc.stderr and "detached" in proc.stderr
+    proc = run("finetune", "--checkpoint", pre, "--data", data, "--steps", "5", "--out", d / "x.mpk", "--config", cfg, "--rtg-weight=-1")
+    assert_clean_error(proc, "rtg_weight")
+    assert not (d / "x.mpk").exists()

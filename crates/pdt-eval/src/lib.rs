@@ -33,6 +33,6 @@ pub use protocol::{
 };
 pub use record::write_recording;
 pub use rollout::{
-    Episode, EpisodeResult, EvalOptions, EvalSummary, Evaluation, Mode, Policy, StepRecord,
-    rollout_reference,
+    DEFAULT_RTG_SAMPLES, Episode, EpisodeResult, EvalOptions, EvalSummary, Evaluation, Mode,
+    Policy, StepRecord, rollout_reference,
 };

@@ -57,7 +57,7 @@ impl Default for EvalRequest {
             env: None,
             mode: None,
             target_return: None,
-            rtg_samples: 250,
+            rtg_samples: crate::DEFAULT_RTG_SAMPLES,
             max_steps: None,
             episodes: 10,
         }

@@ -25,6 +25,10 @@ use serde::Serialize;
 use crate::env::{EnvName, Environment, make_env};
 use crate::error::{EvalError, Result};
 
+/// PDT mode's N: bins drawn from the RTG head each step, the largest kept (paper Eq. 3 gives
+/// "e.g. N = 250"; docs/SCIENCE.md measured 10 best on the tuning data).
+pub const DEFAULT_RTG_SAMPLES: usize = 10;
+
 /// How `R_t` is chosen.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Mode {

@@ -495,7 +495,10 @@ impl Pdt {
         let at_r = x.slice(s![.., .., 1..2, ..]).reshape([b, k, d]); // (B, K, d) outputs at R_t
         Outputs {
             action: fused::linear(&self.predict_action, at_r).tanh(), // (B, K, act_dim)
-            rtg_logits: fused::linear(&self.predict_rtg, if detach_rtg { at_s.detach() } else { at_s }), // (B, K, rtg_bins)
+            rtg_logits: fused::linear(
+                &self.predict_rtg,
+                if detach_rtg { at_s.detach() } else { at_s },
+            ), // (B, K, rtg_bins)
         }
     }
 

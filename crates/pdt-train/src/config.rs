@@ -74,7 +74,7 @@ pub struct FinetuneSection {
 }
 
 /// How fine-tuning combines the action loss's gradient `g_a` with the RTG loss's `g_r`
-/// (`w` = `rtg_weight`, `c` = `grad_clip`). The cross-entropy's gradient is about a hundred
+/// (`w` = `rtg_weight`, `c` = `grad_clip`). The cross-entropy's gradient is tens of
 /// times the action MSE's; in one jointly clipped sum it steers the shared trunk alone and the
 /// action loss rises (docs/SCIENCE.md).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -106,7 +106,10 @@ impl FromStr for RtgGradient {
             "clip-each" => Ok(RtgGradient::ClipEach),
             "normalized" => Ok(RtgGradient::Normalized),
             "detached" => Ok(RtgGradient::Detached),
-            _ => Err(format!("unknown rtg gradient '{s}' ({})", RtgGradient::NAMES)),
+            _ => Err(format!(
+                "unknown rtg gradient '{s}' ({})",
+                RtgGradient::NAMES
+            )),
         }
     }
 }
@@ -174,7 +177,8 @@ impl Default for FinetuneSection {
             freeze: Freeze::None,
             rtg_head: true,
             rtg_weight: 1.0,
-            rtg_gradient: RtgGradient::Joint,
+            // Chosen by docs/SCIENCE.md's rule on its tuning data (the paper's Eq. 2 is `Joint`).
+            rtg_gradient: RtgGradient::Detached,
         }
     }
 }
@@ -388,6 +392,11 @@ mod tests {
         assert_eq!(
             (c.train.grad_clip, c.train.batch_size, c.model.rtg_bins),
             (0.25, 64, 64)
+        );
+        // docs/SCIENCE.md's study chose these (the paper's Eq. 2 as written is `joint`).
+        assert_eq!(
+            (c.finetune.rtg_weight, c.finetune.rtg_gradient),
+            (1.0, RtgGradient::Detached)
         );
         c.validate().unwrap();
     }

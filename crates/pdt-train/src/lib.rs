@@ -27,7 +27,8 @@ mod train;
 pub use batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins, STATE_STD_EPS};
 pub use checkpoint::{Checkpoint, DatasetIdentity, Kind, model_config, weights_bytes};
 pub use config::{
-    FinetuneSection, Freeze, ModelSection, RtgGradient, TrainConfig, TrainSection, parse_steps, thread_count,
+    FinetuneSection, Freeze, ModelSection, RtgGradient, TrainConfig, TrainSection, parse_steps,
+    thread_count,
 };
 pub use error::{Result, TrainError};
 pub use train::{Observer, RunOptions, StepMetrics, Summary, finetune, pretrain};

@@ -426,71 +426,16 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         let n_real = batch.real.iter().filter(|&&r| r).count().max(1) as f32;
         let parts = batch.split(rayon::current_num_threads());
         let log_now = (step + 1) % t.log_every == 0 || step + 1 == t.steps;
-        let pass = |terms: Terms| {
-            backward(
-                &model, &parts, s.mode, terms, key, n_real, s.device,
-            )
-        };
-        let c = t.grad_clip as f32;
-        let w = cfg.finetune.rtg_weight;
-        let (grads, la, lr_loss, norms) = match (s.rtg_loss, cfg.finetune.rtg_gradient) {
-            (false, _) => {
-                let p = pass(Terms::ACTION);
-                let n = grad_norm(&model, &p.grads, &|_| true);
-                let grads = scale_grads(&model, p.grads, &|_| clip_coef(n, c));
-                (grads, p.loss_action, None, (n, n, None))
-            }
-            (true, RtgGradient::Joint) => {
-                let p = pass(Terms::joint(w, false));
-                let n = grad_norm(&model, &p.grads, &|_| true);
-                // Each loss's own norm costs two more passes: only on the steps that are logged.
-                let (na, nr) = if log_now {
-                    let a = pass(Terms::ACTION);
-                    let r = pass(Terms::RTG);
-                    (
-                        grad_norm(&model, &a.grads, &|_| true),
-                        Some(grad_norm(&model, &r.grads, &|_| true)),
-                    )
-                } else {
-                    (f32::NAN, None)
-                };
-                let grads = scale_grads(&model, p.grads, &|_| clip_coef(n, c));
-                (grads, p.loss_action, p.loss_rtg, (n, na, nr))
-            }
-            (true, RtgGradient::Detached) => {
-                // The gradients meet no shared parameter: the head's are the RTG loss's.
-                let p = pass(Terms::joint(1.0, true));
-                let head = model.rtg_head_ids();
-                let in_head = |id: ParamId| head.contains(&id);
-                let na = grad_norm(&model, &p.grads, &|id| !in_head(id));
-                let nr = grad_norm(&model, &p.grads, &in_head);
-                let (ka, kr) = (clip_coef(na, c), clip_coef(w as f32 * nr, c) * w as f32);
-                let grads = scale_grads(&model, p.grads, &|id| if in_head(id) { kr } else { ka });
-                let n = na.hypot(w as f32 * nr);
-                (grads, p.loss_action, p.loss_rtg, (n, na, Some(nr)))
-            }
-            (true, rule @ (RtgGradient::ClipEach | RtgGradient::Normalized)) => {
-                let a = pass(Terms::ACTION);
-                let r = pass(Terms::RTG);
-                let na = grad_norm(&model, &a.grads, &|_| true);
-                let nr = grad_norm(&model, &r.grads, &|_| true);
-                let (la, lr_loss) = (a.loss_action, r.loss_rtg);
-                let (ka, kr) = match rule {
-                    RtgGradient::ClipEach => (clip_coef(na, c), w as f32 * clip_coef(nr, c)),
-                    _ => (1.0, w as f32 * na / nr.max(1e-12)),
-                };
-                let sum = add_grads(
-                    &model,
-                    scale_grads(&model, a.grads, &|_| ka),
-                    scale_grads(&model, r.grads, &|_| kr),
-                );
-                let n = grad_norm(&model, &sum, &|_| true);
-                let k = if rule == RtgGradient::ClipEach { 1.0 } else { clip_coef(n, c) };
-                let grads = scale_grads(&model, sum, &|_| k);
-                (grads, la, lr_loss, (n, na, Some(nr)))
-            }
-        };
-        let grad_norm = norms.0;
+        let pass = |terms: Terms| backward(&model, &parts, s.mode, terms, key, n_real, s.device);
+        let rule = s.rtg_loss.then_some(cfg.finetune.rtg_gradient);
+        let (grads, la, lr_loss, norms) = step_gradient(
+            &model,
+            rule,
+            cfg.finetune.rtg_weight as f32,
+            t.grad_clip as f32,
+            log_now,
+            &pass,
+        );
         // Linear warm-up, as the DT reference's LambdaLR.
         let lr = t.lr * ((step + 1) as f64 / t.warmup_steps.max(1) as f64).min(1.0);
         model = optim.step(lr, model, grads);
@@ -515,9 +460,9 @@ fn run(s: Setup<'_>) -> Result<Summary> {
                 loss_action: la,
                 loss_rtg: lr_loss,
                 lr,
-                grad_norm,
-                grad_norm_action: norms.1,
-                grad_norm_rtg: norms.2,
+                grad_norm: norms.total,
+                grad_norm_action: norms.action,
+                grad_norm_rtg: norms.rtg,
                 steps_per_s: window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9),
                 wall_time: started.elapsed().as_secs_f64(),
             };
@@ -647,6 +592,113 @@ impl Terms {
     }
 }
 
+/// Norms (before clipping) of the gradient the optimizer gets and of each loss's own.
+#[derive(Clone, Copy, Debug)]
+struct GradNorms {
+    total: f32,
+    /// NaN on the steps where the `joint` rule does not compute it (those not logged).
+    action: f32,
+    rtg: Option<f32>,
+}
+
+/// One step's clipped gradient, with the action and RTG losses, from the backward passes that
+/// `rule` needs (`None`: no RTG loss); `w` is `rtg_weight`, `c` the clip norm. The rules are
+/// [`RtgGradient`]'s; docs/SCIENCE.md compares them.
+fn step_gradient(
+    model: &Pdt,
+    rule: Option<RtgGradient>,
+    w: f32,
+    c: f32,
+    log_now: bool,
+    pass: &dyn Fn(Terms) -> Pass,
+) -> (GradientsParams, f32, Option<f32>, GradNorms) {
+    let all = |_: ParamId| true;
+    match rule {
+        None => {
+            let p = pass(Terms::ACTION);
+            let n = grad_norm(model, &p.grads, &all);
+            let grads = scale_grads(model, p.grads, &|_| clip_coef(n, c));
+            let norms = GradNorms {
+                total: n,
+                action: n,
+                rtg: None,
+            };
+            (grads, p.loss_action, None, norms)
+        }
+        Some(RtgGradient::Joint) => {
+            let p = pass(Terms::joint(f64::from(w), false));
+            let n = grad_norm(model, &p.grads, &all);
+            // Each loss's own norm costs two more passes: only on the steps that are logged.
+            let (action, rtg) = match log_now {
+                true => (
+                    grad_norm(model, &pass(Terms::ACTION).grads, &all),
+                    Some(grad_norm(model, &pass(Terms::RTG).grads, &all)),
+                ),
+                false => (f32::NAN, None),
+            };
+            let grads = scale_grads(model, p.grads, &|_| clip_coef(n, c));
+            (
+                grads,
+                p.loss_action,
+                p.loss_rtg,
+                GradNorms {
+                    total: n,
+                    action,
+                    rtg,
+                },
+            )
+        }
+        Some(RtgGradient::Detached) => {
+            // The two losses reach disjoint parameters: the RTG head's gradient is g_r's.
+            let p = pass(Terms::joint(1.0, true));
+            let head = model.rtg_head_ids();
+            let in_head = |id: ParamId| head.contains(&id);
+            let na = grad_norm(model, &p.grads, &|id| !in_head(id));
+            let nr = grad_norm(model, &p.grads, &in_head);
+            let (ka, kr) = (clip_coef(na, c), w * clip_coef(w * nr, c));
+            let grads = scale_grads(model, p.grads, &|id| if in_head(id) { kr } else { ka });
+            let norms = GradNorms {
+                total: na.hypot(w * nr),
+                action: na,
+                rtg: Some(nr),
+            };
+            (grads, p.loss_action, p.loss_rtg, norms)
+        }
+        Some(rule @ (RtgGradient::ClipEach | RtgGradient::Normalized)) => {
+            let (a, r) = (pass(Terms::ACTION), pass(Terms::RTG));
+            let na = grad_norm(model, &a.grads, &all);
+            let nr = grad_norm(model, &r.grads, &all);
+            let (ka, kr) = match rule {
+                RtgGradient::ClipEach => (clip_coef(na, c), w * clip_coef(nr, c)),
+                _ => (1.0, w * na / nr.max(1e-12)),
+            };
+            let sum = add_grads(
+                model,
+                scale_grads(model, a.grads, &|_| ka),
+                scale_grads(model, r.grads, &|_| kr),
+            );
+            let n = grad_norm(model, &sum, &all);
+            // clip-each has clipped its parts; normalized clips the sum.
+            let k = if rule == RtgGradient::ClipEach {
+                1.0
+            } else {
+                clip_coef(n, c)
+            };
+            let grads = scale_grads(model, sum, &|_| k);
+            (
+                grads,
+                a.loss_action,
+                r.loss_rtg,
+                GradNorms {
+                    total: n,
+                    action: na,
+                    rtg: Some(nr),
+                },
+            )
+        }
+    }
+}
+
 /// The gradients of one pass and the losses it saw (each summed over the step's batch).
 struct Pass {
     grads: GradientsParams,
@@ -681,7 +733,15 @@ fn backward(
                 fresh = model.clone().map(&mut FreshLeaves);
                 &fresh
             };
-            let (loss, la, lr) = losses(model, part, mode, terms, key.at_part(g as u64), n_real, device);
+            let (loss, la, lr) = losses(
+                model,
+                part,
+                mode,
+                terms,
+                key.at_part(g as u64),
+                n_real,
+                device,
+            );
             Pass {
                 grads: GradientsParams::from_grads(loss.backward(), model),
                 loss_action: la.into_scalar::<f32>(),
@@ -828,6 +888,9 @@ fn scale_grads(
             }
         }
     }
-    model.visit(&mut Scale { grads: &mut grads, k });
+    model.visit(&mut Scale {
+        grads: &mut grads,
+        k,
+    });
     grads
 }

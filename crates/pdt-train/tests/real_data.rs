@@ -5,7 +5,9 @@ use std::path::PathBuf;
 
 use burn::prelude::*;
 use pdt_data::{Dataset, RewardFreeDataset};
-use pdt_train::{Checkpoint, Kind, RtgGradient, RunOptions, Summary, TrainConfig, finetune, pretrain};
+use pdt_train::{
+    Checkpoint, Kind, RtgGradient, RunOptions, Summary, TrainConfig, finetune, pretrain,
+};
 
 fn hopper_pool() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../datasets/hopper-medium-replay")
@@ -31,12 +33,22 @@ fn demo(steps: u64) -> TrainConfig {
 fn fine_tuning_with_the_default_rule_does_not_unlearn_the_actions() {
     let tmp = tempfile::tempdir().unwrap();
     let device = Device::flex().autodiff();
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
     pool.install(|| {
         let pre_out = tmp.path().join("pre.mpk");
         let free = RewardFreeDataset::open(hopper_pool()).unwrap();
-        pretrain(&free, &demo(500), Kind::Pretrain, &RunOptions::new(&pre_out), &device, &())
-            .unwrap();
+        pretrain(
+            &free,
+            &demo(500),
+            Kind::Pretrain,
+            &RunOptions::new(&pre_out),
+            &device,
+            &(),
+        )
+        .unwrap();
         let pre = Checkpoint::read(&pre_out).unwrap();
         let data = Dataset::open(hopper_pool()).unwrap();
         let run = |name: &str, rule: Option<RtgGradient>| -> Summary {
@@ -45,11 +57,21 @@ fn fine_tuning_with_the_default_rule_does_not_unlearn_the_actions() {
                 cfg.finetune.rtg_gradient = r;
             }
             let out = tmp.path().join(name);
-            finetune(&data, Some((&pre, &pre_out)), &cfg, &RunOptions::new(&out), &device, &())
-                .unwrap()
+            finetune(
+                &data,
+                Some((&pre, &pre_out)),
+                &cfg,
+                &RunOptions::new(&out),
+                &device,
+                &(),
+            )
+            .unwrap()
         };
         let default = run("default.mpk", None);
-        let (early, late) = (default.loss_action_early.unwrap(), default.loss_action_late.unwrap());
+        let (early, late) = (
+            default.loss_action_early.unwrap(),
+            default.loss_action_late.unwrap(),
+        );
         assert!(
             late <= early && !default.action_loss_grew(),
             "default fine-tuning: action MSE {early} -> {late} on the labelled trajectories"

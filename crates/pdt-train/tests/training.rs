@@ -6,8 +6,7 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 use pdt_data::{Dataset, EnvId, RewardFreeDataset, synthetic};
 use pdt_train::{
-    Checkpoint, Freeze, Kind, RtgGradient, RunOptions, TrainConfig, TrainError, finetune,
-    pretrain,
+    Checkpoint, Freeze, Kind, RtgGradient, RunOptions, TrainConfig, TrainError, finetune, pretrain,
 };
 
 /// The backend RNG is process-global: runs in one test binary must not interleave.
@@ -171,11 +170,31 @@ fn every_kind_of_run_learns_its_targets() {
 
     let data = Dataset::open(&dir).unwrap();
     let pre = Checkpoint::read(&pre_out).unwrap();
-    let ft_out = tmp.path().join("ft.mpk");
-    let s = finetune(
+    // Under the default rule the RTG head is a linear read-out of features the action loss
+    // shapes, and learns slowly; under `joint` the trunk learns returns too (docs/SCIENCE.md).
+    let detached_out = tmp.path().join("ft-detached.mpk");
+    finetune(
         &data,
         Some((&pre, &pre_out)),
         &cfg,
+        &RunOptions::new(&detached_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
+    let (_, _, r0, r1) = first_and_last(&detached_out.with_extension("run"));
+    let (r0, r1) = (r0.unwrap(), r1.unwrap());
+    assert!(
+        r1 < r0,
+        "detached fine-tuning RTG cross-entropy {r0} -> {r1}"
+    );
+    let ft_out = tmp.path().join("ft.mpk");
+    let mut joint = cfg.clone();
+    joint.finetune.rtg_gradient = RtgGradient::Joint;
+    let s = finetune(
+        &data,
+        Some((&pre, &pre_out)),
+        &joint,
         &RunOptions::new(&ft_out),
         &device(),
         &(),
@@ -184,7 +203,10 @@ fn every_kind_of_run_learns_its_targets() {
     let (_, _, r0, r1) = first_and_last(&ft_out.with_extension("run"));
     let (r0, r1) = (r0.unwrap(), r1.unwrap());
     // ln(8) = 2.08 is the uniform guess; the labelled returns-to-go are learnable from the state.
-    assert!(r1 < 0.9 * r0, "fine-tuning RTG cross-entropy {r0} -> {r1}");
+    assert!(
+        r1 < 0.9 * r0,
+        "joint fine-tuning RTG cross-entropy {r0} -> {r1}"
+    );
     let ft = Checkpoint::read(&ft_out).unwrap();
     assert_eq!(ft.kind, Kind::Finetune);
     assert_eq!(
@@ -465,7 +487,10 @@ fn named_weights(c: &Checkpoint) -> std::collections::BTreeMap<String, Vec<f32>>
         .filter(|(k, _)| k != "__metadata__")
         .map(|(k, v)| {
             let o = &v["data_offsets"];
-            let (a, b) = (o[0].as_u64().unwrap() as usize, o[1].as_u64().unwrap() as usize);
+            let (a, b) = (
+                o[0].as_u64().unwrap() as usize,
+                o[1].as_u64().unwrap() as usize,
+            );
             let w = data[a..b]
                 .chunks_exact(4)
                 .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
@@ -483,20 +508,39 @@ fn detached_rtg_loss_trains_the_action_path_exactly_as_without_the_rtg_head() {
     let pool = RewardFreeDataset::open(&dir).unwrap();
     let pre_out = tmp.path().join("pre.mpk");
     let cfg = tiny(20);
-    pretrain(&pool, &cfg, Kind::Pretrain, &RunOptions::new(&pre_out), &device(), &()).unwrap();
+    pretrain(
+        &pool,
+        &cfg,
+        Kind::Pretrain,
+        &RunOptions::new(&pre_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     let pre = Checkpoint::read(&pre_out).unwrap();
     let data = Dataset::open(&dir).unwrap();
     let run = |name: &str, edit: &dyn Fn(&mut TrainConfig)| {
         let mut cfg = tiny(30);
         edit(&mut cfg);
         let out = tmp.path().join(name);
-        finetune(&data, Some((&pre, &pre_out)), &cfg, &RunOptions::new(&out), &device(), &())
-            .unwrap();
+        finetune(
+            &data,
+            Some((&pre, &pre_out)),
+            &cfg,
+            &RunOptions::new(&out),
+            &device(),
+            &(),
+        )
+        .unwrap();
         named_weights(&Checkpoint::read(&out).unwrap())
     };
-    let detached = run("det.mpk", &|c| c.finetune.rtg_gradient = RtgGradient::Detached);
+    let detached = run("det.mpk", &|c| {
+        c.finetune.rtg_gradient = RtgGradient::Detached
+    });
     let no_head = run("none.mpk", &|c| c.finetune.rtg_head = false);
-    let joint = run("joint.mpk", &|c| c.finetune.rtg_gradient = RtgGradient::Joint);
+    let joint = run("joint.mpk", &|c| {
+        c.finetune.rtg_gradient = RtgGradient::Joint
+    });
     let pre_w = named_weights(&pre);
     for (name, w) in &detached {
         if name.starts_with("predict_rtg") {
@@ -507,10 +551,16 @@ fn detached_rtg_loss_trains_the_action_path_exactly_as_without_the_rtg_head() {
     }
     let moved = |a: &Vec<f32>, b: &Vec<f32>| a.iter().zip(b).any(|(x, y)| x != y);
     assert!(
-        moved(&joint["blocks.0.attn.c_attn.weight"], &detached["blocks.0.attn.c_attn.weight"]),
+        moved(
+            &joint["blocks.0.attn.c_attn.weight"],
+            &detached["blocks.0.attn.c_attn.weight"]
+        ),
         "the joint rule lets the RTG loss into the trunk"
     );
-    assert!(moved(&detached["blocks.0.attn.c_attn.weight"], &pre_w["blocks.0.attn.c_attn.weight"]));
+    assert!(moved(
+        &detached["blocks.0.attn.c_attn.weight"],
+        &pre_w["blocks.0.attn.c_attn.weight"]
+    ));
 }
 
 #[test]
@@ -520,8 +570,15 @@ fn every_rtg_gradient_rule_logs_both_losses_and_their_gradient_norms() {
     let dir = dataset(tmp.path(), "d", 4);
     let pool = RewardFreeDataset::open(&dir).unwrap();
     let pre_out = tmp.path().join("pre.mpk");
-    pretrain(&pool, &tiny(10), Kind::Pretrain, &RunOptions::new(&pre_out), &device(), &())
-        .unwrap();
+    pretrain(
+        &pool,
+        &tiny(10),
+        Kind::Pretrain,
+        &RunOptions::new(&pre_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
     let pre = Checkpoint::read(&pre_out).unwrap();
     let data = Dataset::open(&dir).unwrap();
     for rule in [
@@ -533,10 +590,21 @@ fn every_rtg_gradient_rule_logs_both_losses_and_their_gradient_norms() {
         let mut cfg = tiny(20);
         cfg.finetune.rtg_gradient = rule;
         let out = tmp.path().join(format!("{rule:?}.mpk"));
-        let s = finetune(&data, Some((&pre, &pre_out)), &cfg, &RunOptions::new(&out), &device(), &())
-            .unwrap();
-        assert!(s.loss_action_early.is_some() && s.loss_action_late.is_some(), "{rule:?}");
-        let text = std::fs::read_to_string(out.with_extension("run").join("metrics.jsonl")).unwrap();
+        let s = finetune(
+            &data,
+            Some((&pre, &pre_out)),
+            &cfg,
+            &RunOptions::new(&out),
+            &device(),
+            &(),
+        )
+        .unwrap();
+        assert!(
+            s.loss_action_early.is_some() && s.loss_action_late.is_some(),
+            "{rule:?}"
+        );
+        let text =
+            std::fs::read_to_string(out.with_extension("run").join("metrics.jsonl")).unwrap();
         for line in text.lines() {
             let m: serde_json::Value = serde_json::from_str(line).unwrap();
             let (g, ga, gr) = (
@@ -547,7 +615,10 @@ fn every_rtg_gradient_rule_logs_both_losses_and_their_gradient_norms() {
             assert!(ga > 0.0 && gr > 0.0 && g > 0.0, "{rule:?}: {m}");
             if rule == RtgGradient::Joint {
                 // rtg_weight 1: the sum's norm is within the triangle of the parts'.
-                assert!(g <= (ga + gr) * 1.0001 && g >= (ga - gr).abs() * 0.9999, "{m}");
+                assert!(
+                    g <= (ga + gr) * 1.0001 && g >= (ga - gr).abs() * 0.9999,
+                    "{m}"
+                );
             }
         }
     }

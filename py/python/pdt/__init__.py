@@ -33,9 +33,10 @@ from typing import Any, Iterator, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from . import _pdt
-from ._pdt import PdtError, __version__
+from ._pdt import DEFAULT_RTG_SAMPLES, PdtError, __version__
 
 __all__ = [
+    "DEFAULT_RTG_SAMPLES",
     "Box",
     "Dataset",
     "Env",
@@ -341,7 +342,7 @@ def finetune(
     env: Optional[str] = None,
     mode: Optional[str] = None,
     target_return: Optional[float] = None,
-    rtg_samples: int = 250,
+    rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
     resume: bool = False,
     force: bool = False,
@@ -456,7 +457,7 @@ def evaluate(
     *,
     mode: Optional[str] = None,
     target_return: Optional[float] = None,
-    rtg_samples: int = 250,
+    rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
     threads: int = 0,
     record: Optional[PathLike] = None,
@@ -465,7 +466,7 @@ def evaluate(
 
     ``env`` defaults to the checkpoint's dataset env (gymnasium v4; "hopper-v5" for v5).
     ``mode`` "pdt" takes R_t as the largest of ``rtg_samples`` bins drawn from the RTG head
-    (paper Eq. 3); "dt" uses ``target_return`` decremented by each reward (default: the best
+    (paper Eq. 3; None: ``pdt.DEFAULT_RTG_SAMPLES``, docs/SCIENCE.md); "dt" uses ``target_return`` decremented by each reward (default: the best
     return of the fine-tuning data). Episode i resets with seed + i. ``record`` writes every step
     to an MCAP file (topics /joint_states, /observation, /action, /reward, /return_to_go).
 
@@ -521,7 +522,7 @@ class Policy:
         *,
         mode: Optional[str] = None,
         target_return: Optional[float] = None,
-        rtg_samples: int = 250,
+        rtg_samples: Optional[int] = None,
         seed: int = 0,
     ) -> None:
         """Starts an episode (modes as in :func:`evaluate`); ``seed`` seeds the RTG sampling."""

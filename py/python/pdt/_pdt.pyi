@@ -6,6 +6,7 @@ import numpy as np
 import numpy.typing as npt
 
 __version__: str
+DEFAULT_RTG_SAMPLES: int
 
 class PdtError(Exception):
     """An error from pdt: a corrupt file, a checkpoint that does not fit, unstable physics."""
@@ -30,7 +31,7 @@ def train(
     env: Optional[str] = None,
     mode: Optional[str] = None,
     target_return: Optional[float] = None,
-    rtg_samples: int = 250,
+    rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
 ) -> str: ...
 def evaluate(
@@ -40,7 +41,7 @@ def evaluate(
     seed: int = 0,
     mode: Optional[str] = None,
     target_return: Optional[float] = None,
-    rtg_samples: int = 250,
+    rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
     threads: int = 0,
     record: Optional[str] = None,
@@ -62,7 +63,7 @@ class _Policy:
         self,
         mode: Optional[str] = None,
         target_return: Optional[float] = None,
-        rtg_samples: int = 250,
+        rtg_samples: Optional[int] = None,
         seed: int = 0,
     ) -> str: ...
     def act(self, obs: npt.NDArray[np.float64], reward: float) -> npt.NDArray[np.float32]: ...
