@@ -156,6 +156,9 @@ def cell(args, name, n, seed, variant):
             bins = int(what[len("ft:bins"):]) if what.startswith("ft:bins") else None
             cmd = [args.pdt, "finetune", "--checkpoint", pretrain(args, name, bins), *common]
         train = json.loads(run(cmd, log))
+    # Every variant names its N: the study's baseline is the paper's 250, whatever pdt's default.
+    if "--mode" not in eval_flags and "--rtg-samples" not in eval_flags:
+        eval_flags = [*eval_flags, "--rtg-samples", "250"]
     ev = json.loads(run([args.pdt, "eval", "--checkpoint", ck, "--episodes", EPISODES, "--threads", "1",
                          "--json", *[f.format(target=target) for f in eval_flags]], log))
     row = {"dataset": name, "n": n, "seed": seed, "variant": variant,

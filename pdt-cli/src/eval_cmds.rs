@@ -31,7 +31,8 @@ pub struct EvalFlags {
     /// DT mode's target return (default: the best trajectory return of the fine-tuning data).
     #[arg(long)]
     pub target_return: Option<f64>,
-    /// PDT mode: bins drawn from the RTG head each step; the largest is used.
+    /// PDT mode: bins drawn from the RTG head each step; the largest is used (the paper's
+    /// example is 250; docs/SCIENCE.md measured the default).
     #[arg(long, default_value_t = pdt_eval::DEFAULT_RTG_SAMPLES)]
     pub rtg_samples: usize,
     /// Stop each episode after this many steps (default: the env's limit).

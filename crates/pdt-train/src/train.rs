@@ -354,7 +354,16 @@ fn run(s: Setup<'_>) -> Result<Summary> {
                 path: opts.out.clone(),
                 detail: format!("optimizer state: {e}"),
             })?;
-        rng.set_word_pos(c.sampler_word_pos.parse().unwrap_or(0));
+        // A position that does not parse would silently restart the batch stream, and the
+        // resumed run would no longer be the uninterrupted one.
+        let pos = c
+            .sampler_word_pos
+            .parse()
+            .map_err(|_| TrainError::NotACheckpoint {
+                path: opts.out.clone(),
+                detail: format!("sampler position '{}' is not a number", c.sampler_word_pos),
+            })?;
+        rng.set_word_pos(pos);
     }
 
     std::fs::create_dir_all(&opts.run_dir).map_err(|e| TrainError::io(&opts.run_dir, e))?;

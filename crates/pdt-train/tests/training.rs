@@ -347,6 +347,23 @@ fn resume_continues_from_the_saved_step() {
     )
     .unwrap();
     assert_eq!(s.weights_sha256, s2.weights_sha256);
+    // A corrupt sampler position is refused, not read as 0 (a silently restarted batch stream).
+    let mut corrupt = Checkpoint::read(&out).unwrap();
+    corrupt.sampler_word_pos = "12x".into();
+    let bad = tmp.path().join("bad.mpk");
+    corrupt.write(&bad).unwrap();
+    let mut bad_opts = RunOptions::new(&bad);
+    bad_opts.resume = true;
+    let err = pretrain(&data, &tiny(20), Kind::Pretrain, &bad_opts, &device(), &()).unwrap_err();
+    assert!(
+        err.to_string().contains("bad.mpk") && err.to_string().contains("'12x'"),
+        "{err}"
+    );
+    assert_eq!(
+        Checkpoint::read(&bad).unwrap().step,
+        16,
+        "the refused checkpoint is untouched"
+    );
     // A different model cannot resume this checkpoint.
     let mut other = tiny(20);
     other.model.embed_dim = 8;
