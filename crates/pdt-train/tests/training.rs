@@ -517,17 +517,15 @@ fn named_weights(c: &Checkpoint) -> std::collections::BTreeMap<String, Vec<f32>>
         .collect()
 }
 
-#[test]
-fn detached_rtg_loss_trains_the_action_path_exactly_as_without_the_rtg_head() {
-    let _g = serial();
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = dataset(tmp.path(), "d", 3);
+/// A synthetic dataset in `tmp` pre-trained for `steps`: the checkpoint's path, the checkpoint,
+/// and the labelled view of the same data.
+fn pretrained(tmp: &Path, seed: u32, steps: u64) -> (PathBuf, Checkpoint, Dataset) {
+    let dir = dataset(tmp, "d", seed);
     let pool = RewardFreeDataset::open(&dir).unwrap();
-    let pre_out = tmp.path().join("pre.mpk");
-    let cfg = tiny(20);
+    let pre_out = tmp.join("pre.mpk");
     pretrain(
         &pool,
-        &cfg,
+        &tiny(steps),
         Kind::Pretrain,
         &RunOptions::new(&pre_out),
         &device(),
@@ -535,7 +533,14 @@ fn detached_rtg_loss_trains_the_action_path_exactly_as_without_the_rtg_head() {
     )
     .unwrap();
     let pre = Checkpoint::read(&pre_out).unwrap();
-    let data = Dataset::open(&dir).unwrap();
+    (pre_out, pre, Dataset::open(&dir).unwrap())
+}
+
+#[test]
+fn detached_rtg_loss_trains_the_action_path_exactly_as_without_the_rtg_head() {
+    let _g = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let (pre_out, pre, data) = pretrained(tmp.path(), 3, 20);
     let run = |name: &str, edit: &dyn Fn(&mut TrainConfig)| {
         let mut cfg = tiny(30);
         edit(&mut cfg);
@@ -584,20 +589,7 @@ fn detached_rtg_loss_trains_the_action_path_exactly_as_without_the_rtg_head() {
 fn every_rtg_gradient_rule_logs_both_losses_and_their_gradient_norms() {
     let _g = serial();
     let tmp = tempfile::tempdir().unwrap();
-    let dir = dataset(tmp.path(), "d", 4);
-    let pool = RewardFreeDataset::open(&dir).unwrap();
-    let pre_out = tmp.path().join("pre.mpk");
-    pretrain(
-        &pool,
-        &tiny(10),
-        Kind::Pretrain,
-        &RunOptions::new(&pre_out),
-        &device(),
-        &(),
-    )
-    .unwrap();
-    let pre = Checkpoint::read(&pre_out).unwrap();
-    let data = Dataset::open(&dir).unwrap();
+    let (pre_out, pre, data) = pretrained(tmp.path(), 4, 10);
     for rule in [
         RtgGradient::Joint,
         RtgGradient::ClipEach,
