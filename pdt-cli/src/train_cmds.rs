@@ -298,7 +298,10 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         &observer,
     )?;
     drop(bar);
-    warn_if_action_loss_grew(&summary);
+    // Fine-tuning that unlearns its actions says so: the pre-trained skill is being lost.
+    if let Some(w) = summary.action_loss_warning() {
+        eprintln!("warning: {w}");
+    }
     if args.common.json {
         return out(&serde_json::to_string_pretty(&train_json(&summary))?);
     }
@@ -377,20 +380,6 @@ pub fn baseline(which: Baseline) -> Result<()> {
             let cfg = common.config()?;
             reward_free(&common, cfg, Kind::Bc)
         }
-    }
-}
-
-/// Fine-tuning that unlearns its actions says so: the pre-trained skill is being lost.
-fn warn_if_action_loss_grew(s: &Summary) {
-    if let (true, Some(a), Some(b)) = (
-        s.action_loss_grew(),
-        s.loss_action_early,
-        s.loss_action_late,
-    ) {
-        eprintln!(
-            "warning: the action loss grew during fine-tuning ({a:.4} -> {b:.4}, first vs last fifth of the logged steps); \
-             another loss is crowding it out of the trunk (try --rtg-gradient detached or a smaller --rtg-weight; docs/SCIENCE.md)"
-        );
     }
 }
 

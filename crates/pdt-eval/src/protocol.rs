@@ -188,6 +188,7 @@ pub fn eval_json(
 pub fn train_json(summary: &pdt_train::Summary) -> serde_json::Value {
     let mut v = serde_json::to_value(summary).unwrap_or_default();
     v["action_loss_grew"] = summary.action_loss_grew().into();
+    v["action_loss_warning"] = summary.action_loss_warning().into();
     if let Some(score) = last_five(&summary.epochs) {
         v["score"] = score;
     }

@@ -129,6 +129,19 @@ impl Summary {
     pub fn action_loss_grew(&self) -> bool {
         matches!((self.loss_action_early, self.loss_action_late), (Some(a), Some(b)) if b > 1.1 * a)
     }
+
+    /// What the CLI prints and Python warns when [`Summary::action_loss_grew`].
+    pub fn action_loss_warning(&self) -> Option<String> {
+        let (a, b) = self.loss_action_early.zip(self.loss_action_late)?;
+        self.action_loss_grew().then(|| {
+            format!(
+                "the action loss grew during fine-tuning ({a:.4} -> {b:.4}, first vs last fifth of \
+                 the logged steps); another loss is crowding it out of the trunk (try \
+                 --rtg-gradient detached, rtg_gradient=\"detached\" in Python, or a smaller \
+                 rtg_weight; docs/SCIENCE.md)"
+            )
+        })
+    }
 }
 
 /// Reward-free runs: PDT pre-training and the BC baseline. They read `RewardFreeDataset`
@@ -508,6 +521,7 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     let mut after: Vec<f64> = durations[warm..].to_vec();
     after.sort_by(f64::total_cmp);
     let median = after.get(after.len() / 2).copied().unwrap_or(f64::NAN);
+    let early_late = early_late(&logged_action);
     Ok(Summary {
         kind: s.base.kind,
         checkpoint: opts.out.clone(),
@@ -517,8 +531,8 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         steps_per_s: 1.0 / median,
         loss_action: last.0,
         loss_rtg: last.1,
-        loss_action_early: early_late(&logged_action).map(|e| e.0),
-        loss_action_late: early_late(&logged_action).map(|e| e.1),
+        loss_action_early: early_late.map(|e| e.0),
+        loss_action_late: early_late.map(|e| e.1),
         n_params: model.num_params(),
         weights_sha256,
         wall_time: started.elapsed().as_secs_f64(),

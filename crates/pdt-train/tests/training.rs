@@ -170,43 +170,37 @@ fn every_kind_of_run_learns_its_targets() {
 
     let data = Dataset::open(&dir).unwrap();
     let pre = Checkpoint::read(&pre_out).unwrap();
+    // Fine-tunes under `rule`; the summary and the first and last logged RTG cross-entropy.
+    let tune = |name: &str, rule: RtgGradient| {
+        let mut c = cfg.clone();
+        c.finetune.rtg_gradient = rule;
+        let out = tmp.path().join(name);
+        let s = finetune(
+            &data,
+            Some((&pre, &pre_out)),
+            &c,
+            &RunOptions::new(&out),
+            &device(),
+            &(),
+        )
+        .unwrap();
+        let (_, _, r0, r1) = first_and_last(&out.with_extension("run"));
+        (s, r0.unwrap(), r1.unwrap())
+    };
     // Under the default rule the RTG head is a linear read-out of features the action loss
     // shapes, and learns slowly; under `joint` the trunk learns returns too (docs/SCIENCE.md).
-    let detached_out = tmp.path().join("ft-detached.mpk");
-    finetune(
-        &data,
-        Some((&pre, &pre_out)),
-        &cfg,
-        &RunOptions::new(&detached_out),
-        &device(),
-        &(),
-    )
-    .unwrap();
-    let (_, _, r0, r1) = first_and_last(&detached_out.with_extension("run"));
-    let (r0, r1) = (r0.unwrap(), r1.unwrap());
+    let (_, r0, r1) = tune("ft-detached.mpk", RtgGradient::Detached);
     assert!(
         r1 < r0,
         "detached fine-tuning RTG cross-entropy {r0} -> {r1}"
     );
-    let ft_out = tmp.path().join("ft.mpk");
-    let mut joint = cfg.clone();
-    joint.finetune.rtg_gradient = RtgGradient::Joint;
-    let s = finetune(
-        &data,
-        Some((&pre, &pre_out)),
-        &joint,
-        &RunOptions::new(&ft_out),
-        &device(),
-        &(),
-    )
-    .unwrap();
-    let (_, _, r0, r1) = first_and_last(&ft_out.with_extension("run"));
-    let (r0, r1) = (r0.unwrap(), r1.unwrap());
+    let (s, r0, r1) = tune("ft.mpk", RtgGradient::Joint);
     // ln(8) = 2.08 is the uniform guess; the labelled returns-to-go are learnable from the state.
     assert!(
         r1 < 0.9 * r0,
         "joint fine-tuning RTG cross-entropy {r0} -> {r1}"
     );
+    let ft_out = tmp.path().join("ft.mpk");
     let ft = Checkpoint::read(&ft_out).unwrap();
     assert_eq!(ft.kind, Kind::Finetune);
     assert_eq!(

@@ -381,13 +381,8 @@ def finetune(
         rtg_samples=rtg_samples,
         max_steps=max_steps,
     )
-    if summary.get("action_loss_grew"):
-        early, late = summary["loss_action_early"], summary["loss_action_late"]
-        warnings.warn(
-            f"the action loss grew during fine-tuning ({early:.4f} -> {late:.4f}); another loss is "
-            "crowding it out of the trunk (try rtg_gradient='detached' or a smaller rtg_weight)",
-            stacklevel=2,
-        )
+    if summary.get("action_loss_warning"):
+        warnings.warn(summary["action_loss_warning"], stacklevel=2)
     return summary
 
 
@@ -466,8 +461,9 @@ def evaluate(
 
     ``env`` defaults to the checkpoint's dataset env (gymnasium v4; "hopper-v5" for v5).
     ``mode`` "pdt" takes R_t as the largest of ``rtg_samples`` bins drawn from the RTG head
-    (paper Eq. 3; None: ``pdt.DEFAULT_RTG_SAMPLES``, docs/SCIENCE.md); "dt" uses ``target_return`` decremented by each reward (default: the best
-    return of the fine-tuning data). Episode i resets with seed + i. ``record`` writes every step
+    (paper Eq. 3; None: ``pdt.DEFAULT_RTG_SAMPLES``, docs/SCIENCE.md); "dt" uses
+    ``target_return`` decremented by each reward (default: the best return of the fine-tuning
+    data). Episode i resets with seed + i. ``record`` writes every step
     to an MCAP file (topics /joint_states, /observation, /action, /reward, /return_to_go).
 
     The dict has ``return_mean``, ``return_std``, ``d4rl_normalized_mean``,
