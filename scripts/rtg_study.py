@@ -71,7 +71,10 @@ VARIANTS = {
     "detached-bins64": ("ft:bins64", ["--rtg-gradient", "detached"], []),
 }
 TUNE_VARIANTS = list(VARIANTS)
-CONFIRM_VARIANTS = ["dt", "no-rtg-head", "joint-w1"]  # + the chosen default, by --variants
+# The baselines, the old default (joint-w1) and the chosen one (detached-n10), with detached at
+# the paper's N = 250 beside it.
+CONFIRM_VARIANTS = ["dt", "no-rtg-head", "joint-w1", "detached", "detached-n10", "dt-best",
+                    "no-rtg-head-best"]
 
 lock = threading.Lock()
 
