@@ -1,4 +1,4 @@
-//! Puts the MuJoCo library's directories (found by pdt-eval's build script) into the binary's
+//! Puts the MuJoCo library's directories (found by pdt-env's build script) into the binary's
 //! rpath, so `pdt` runs without `LD_LIBRARY_PATH`.
 fn main() {
     if let Ok(rpath) = std::env::var("DEP_PDT_MUJOCO_RPATH") {

@@ -34,7 +34,7 @@ pub struct ConvertArgs {
     #[arg(long)]
     pub force: bool,
     /// Start a new shard after this many MiB of (uncompressed) trajectories.
-    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = pdt_data::DEFAULT_SHARD_MIB, value_parser = clap::value_parser!(u64).range(1..))]
     pub shard_mib: u64,
     /// Print the summary as one JSON object.
     #[arg(long)]
@@ -44,9 +44,9 @@ pub struct ConvertArgs {
 pub fn convert(args: ConvertArgs) -> Result<()> {
     let env = pdt_data::env_for(&args.input, args.env)?;
     let opts = ConvertOptions {
-        env,
         force: args.force,
         shard_bytes: args.shard_mib << 20,
+        ..ConvertOptions::new(env)
     };
     let started = Instant::now();
     let report = {
@@ -269,6 +269,7 @@ pub fn export(args: ExportArgs) -> Result<()> {
     let opts = ExportOptions {
         force: args.force,
         hdf5: WriteOptions { gzip: args.gzip },
+        ..ExportOptions::default()
     };
     let size = {
         let bars = Bars::new();

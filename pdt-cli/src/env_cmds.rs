@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use pdt_eval::EnvName;
+use pdt_env::EnvName;
 use serde::{Deserialize, Serialize};
 
 use crate::out;
@@ -97,7 +97,7 @@ fn list(args: ListArgs) -> Result<()> {
     ];
     let mut rows = Vec::new();
     for name in names {
-        let env = pdt_eval::make(name)?;
+        let env = pdt_env::make(name)?;
         rows.push(serde_json::json!({
             "env": env.name(),
             "obs_dim": env.obs_dim(),
@@ -132,7 +132,7 @@ fn replay(args: ReplayArgs) -> Result<()> {
     let rec: Recorded = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a recorded-episodes JSON", args.file.display()))?;
     let name = EnvName::parse(&rec.env)?;
-    let mut env = pdt_eval::make_env(name)?;
+    let mut env = pdt_env::make_env(name)?;
     let mut episodes = Vec::new();
     for ep in rec.episodes {
         // gymnasium's reset: mj_resetData, then set_state.
@@ -170,7 +170,7 @@ fn replay(args: ReplayArgs) -> Result<()> {
 
 fn bench(args: BenchArgs) -> Result<()> {
     use rand::{RngExt, SeedableRng};
-    let mut env = pdt_eval::make(&args.env)?;
+    let mut env = pdt_env::make(&args.env)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let n = env.act_dim();
     env.reset(Some(args.seed));

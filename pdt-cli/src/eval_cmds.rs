@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clap::{Args, ValueEnum};
-use pdt_eval::{EvalRequest, EvalSummary, ModeChoice, Policy, eval_json};
-use pdt_train::Checkpoint;
+use pdt_eval::{EvalRequest, EvalSummary, ModeChoice, Policy};
+use pdt_lab::{Cancel, eval_json};
 
 use crate::out;
 use crate::train_cmds::size_pool;
@@ -48,7 +48,7 @@ pub struct EvalArgs {
     #[command(flatten)]
     pub flags: EvalFlags,
     /// Episodes, run side by side.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = pdt_eval::DEFAULT_EPISODES)]
     pub episodes: usize,
     /// Episode i resets with seed + i; the RTG sampling streams derive from it too.
     #[arg(long, default_value_t = 0)]
@@ -84,8 +84,7 @@ impl EvalFlags {
 
 pub fn eval(args: EvalArgs) -> Result<()> {
     size_pool(args.threads)?;
-    let ckpt = Checkpoint::read(&args.checkpoint)?;
-    let policy = Policy::from_checkpoint(&ckpt, &args.checkpoint)?;
+    let policy = Policy::read(&args.checkpoint)?;
     let bar = pdt_progress::EvalBar::new(args.episodes);
     let (summary, ev) = args.flags.request(args.episodes).run(
         &policy,
@@ -93,6 +92,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         args.record.is_some(),
         &args.checkpoint,
         &|t, live| bar.update(t, live),
+        &Cancel::default(),
     )?;
     drop(bar);
     if let Some(path) = &args.record {

@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use burn::prelude::*;
 use clap::{Args, Subcommand};
-use pdt_data::{Dataset, RewardFreeDataset};
-use pdt_eval::{EpochEval, last_five, plan_epochs, train_json};
+use pdt_data::{Dataset, RewardFreeDataset, Subset};
+use pdt_lab::{EpochEval, Score, plan_epochs, train_json};
 use pdt_model::DeviceChoice;
 use pdt_train::{
     Checkpoint, Freeze, Kind, RtgGradient, RunOptions, Summary, TrainConfig, parse_steps,
@@ -216,7 +216,7 @@ pub struct Protocol {
 pub struct Labelled {
     /// Labelled trajectories to train on: a number (10, 25) or all.
     #[arg(long)]
-    pub trajectories: Option<String>,
+    pub trajectories: Option<Subset>,
     /// Seed of the labelled subset's sample.
     #[arg(long)]
     pub subset_seed: Option<u64>,
@@ -224,8 +224,8 @@ pub struct Labelled {
 
 impl Labelled {
     fn apply(&self, cfg: &mut TrainConfig) {
-        if let Some(t) = &self.trajectories {
-            cfg.finetune.trajectories = t.clone();
+        if let Some(t) = self.trajectories {
+            cfg.finetune.trajectories = t;
         }
         if let Some(s) = self.subset_seed {
             cfg.finetune.subset_seed = s;
@@ -256,13 +256,15 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         p.eval_episodes,
         p.epochs.zip(p.steps_per_epoch),
         args.common.steps,
-    )?;
+    )
+    .map_err(anyhow::Error::msg)?;
     let pre = Checkpoint::read(&args.checkpoint)?;
     // Only a config that has a [model] table asks for a shape (the rest is defaults).
     let asks_for_shape = args.common.config.as_ref().is_some_and(|p| {
         std::fs::read_to_string(p).is_ok_and(|t| t.lines().any(|l| l.trim() == "[model]"))
     });
-    if asks_for_shape && cfg.model != pre.config.model {
+    let pre_model = &pre.config().model;
+    if asks_for_shape && cfg.model != *pre_model {
         // The weights fix the shape; say so rather than silently train another model.
         eprintln!(
             "warning: ignoring [model] from {}: fine-tuning keeps {}'s model ({} layers x {}, K {}, {} RTG bins)",
@@ -271,10 +273,10 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
                 .as_ref()
                 .map_or(String::new(), |p| p.display().to_string()),
             args.checkpoint.display(),
-            pre.config.model.n_layer,
-            pre.config.model.embed_dim,
-            pre.config.model.context,
-            pre.config.model.rtg_bins
+            pre_model.n_layer,
+            pre_model.embed_dim,
+            pre_model.context,
+            pre_model.rtg_bins
         );
     }
     let bar = TrainBar::new(Kind::Finetune.name());
@@ -285,7 +287,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         out: &args.common.out,
         seed: cfg.train.seed,
         report: &|line| bar.println(line),
-        progress: &|_, _| true,
+        cancel: &opts.cancel,
     };
     set_threads(&mut cfg)?;
     let data = Dataset::open(&args.common.data)?;
@@ -305,14 +307,11 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     if args.common.json {
         return out(&serde_json::to_string_pretty(&train_json(&summary))?);
     }
-    let score = last_five(&summary.epochs);
     report(&summary, false)?;
-    if let Some(score) = score {
+    if let Some(score) = Score::last_five(&summary.epochs) {
         out(&format!(
             "score (mean of the last {} epochs): return {:.2}, D4RL-normalized {:.2}",
-            score["epochs_averaged"],
-            score["return_mean"].as_f64().unwrap_or(f64::NAN),
-            score["d4rl_normalized_mean"].as_f64().unwrap_or(f64::NAN)
+            score.epochs_averaged, score.return_mean, score.d4rl_normalized_mean
         ))?;
     }
     Ok(())
@@ -383,7 +382,7 @@ pub fn baseline(which: Baseline) -> Result<()> {
     }
 }
 
-fn report(s: &Summary, json: bool) -> Result<()> {
+fn report<E: Serialize>(s: &Summary<E>, json: bool) -> Result<()> {
     if json {
         return out(&serde_json::to_string_pretty(s)?);
     }
@@ -418,7 +417,7 @@ pub struct CheckpointArgs {
 struct CheckpointInfo<'a> {
     kind: Kind,
     step: u64,
-    env: pdt_data::EnvId,
+    env: &'a str,
     state_dim: usize,
     act_dim: usize,
     max_ep_len: usize,
@@ -439,29 +438,30 @@ pub fn checkpoint(args: CheckpointArgs) -> Result<()> {
     let c = Checkpoint::read(&args.file)?;
     let model = c.load_model(&Device::flex(), &args.file)?;
     let info = CheckpointInfo {
-        kind: c.kind,
+        kind: c.artifact.kind,
         step: c.step,
-        env: c.dataset.env,
-        state_dim: c.state_dim,
-        act_dim: c.act_dim,
-        max_ep_len: c.max_ep_len,
+        env: &c.artifact.dataset.env,
+        state_dim: c.artifact.state_dim,
+        act_dim: c.artifact.act_dim,
+        max_ep_len: c.artifact.max_ep_len,
         n_params: model.num_params(),
-        weights_sha256: c.weights_sha256(),
-        weights_bytes: c.weights.len(),
+        weights_sha256: c.artifact.weights_sha256(),
+        weights_bytes: c.artifact.weights.len(),
         optimizer_bytes: c.optimizer.len(),
-        dataset: &c.dataset,
-        pretrained_from: &c.pretrained_from,
-        rtg_scale: c.rtg_scale,
-        rtg_range: c.rtg_range,
-        state_mean: &c.state_mean,
-        state_std: &c.state_std,
-        config: &c.config,
+        dataset: &c.artifact.dataset,
+        pretrained_from: &c.artifact.pretrained_from,
+        rtg_scale: c.artifact.rtg_scale,
+        rtg_range: c.artifact.rtg_range,
+        state_mean: &c.artifact.state_mean,
+        state_std: &c.artifact.state_std,
+        config: c.config(),
     };
     if args.json {
         return out(&serde_json::to_string_pretty(&info)?);
     }
-    let m = &c.config.model;
+    let m = &c.config().model;
     let labelled = c
+        .artifact
         .dataset
         .labelled
         .as_ref()
@@ -472,7 +472,7 @@ pub fn checkpoint(args: CheckpointArgs) -> Result<()> {
          data         {} obs {} act {}, {} trajectories ({labelled}); source sha256 {}\n\
          rtg          scale {}{}\nweights      sha256 {} ({} bytes safetensors)",
         args.file.display(),
-        c.kind.name(),
+        c.artifact.kind.name(),
         c.step,
         m.n_layer,
         m.embed_dim,
@@ -480,16 +480,17 @@ pub fn checkpoint(args: CheckpointArgs) -> Result<()> {
         m.context,
         m.rtg_bins,
         info.n_params,
-        c.dataset.env,
-        c.state_dim,
-        c.act_dim,
-        c.dataset.n_trajectories,
-        &c.dataset.source_sha256[..16.min(c.dataset.source_sha256.len())],
-        c.rtg_scale,
-        c.rtg_range
+        c.artifact.dataset.env,
+        c.artifact.state_dim,
+        c.artifact.act_dim,
+        c.artifact.dataset.n_trajectories,
+        &c.artifact.dataset.source_sha256[..16.min(c.artifact.dataset.source_sha256.len())],
+        c.artifact.rtg_scale,
+        c.artifact
+            .rtg_range
             .map(|(lo, hi)| format!(", bins over [{lo:.1}, {hi:.1}]"))
             .unwrap_or_default(),
         info.weights_sha256,
-        c.weights.len()
+        c.artifact.weights.len()
     ))
 }

@@ -12,7 +12,6 @@
 //! raises. Progress bars are the CLI's, on stderr, and only when stderr is a terminal.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -24,12 +23,12 @@ use pyo3::exceptions::{
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use pdt_data::{ConvertOptions, DataError, Dataset, EnvId, ExportOptions, Values};
-use pdt_eval::{
-    Environment, Episode, EpochEval, EvalError, EvalRequest, ModeChoice, Policy, eval_json,
-    plan_epochs, train_json,
-};
-use pdt_train::{Checkpoint, Kind, Observer, RunOptions, TrainConfig, TrainError, thread_count};
+use pdt_data::{Cancel, ConvertOptions, DataError, Dataset, EnvId, ExportOptions, Values};
+use pdt_env::{EnvError, Environment};
+use pdt_eval::{Episode, EvalError, EvalRequest, ModeChoice, Policy};
+use pdt_lab::{EpochEval, eval_json, plan_epochs, train_json};
+use pdt_model::ArtifactError;
+use pdt_train::{Checkpoint, Kind, RunOptions, TrainConfig, TrainError, thread_count};
 
 create_exception!(
     _pdt,
@@ -76,9 +75,29 @@ fn data_class(e: &DataError) -> Class {
     }
 }
 
+fn artifact_class(e: &ArtifactError) -> Class {
+    match e {
+        ArtifactError::Io { err, .. } => io_class(err),
+        _ => Class::Other,
+    }
+}
+
+fn env_class(e: &EnvError) -> Class {
+    match e {
+        EnvError::AssetsMissing { .. } => Class::NotFound,
+        EnvError::UnknownEnv { .. }
+        | EnvError::Unsupported { .. }
+        | EnvError::ActionLength { .. }
+        | EnvError::NonFiniteAction { .. }
+        | EnvError::StateLength { .. } => Class::Value,
+        _ => Class::Other,
+    }
+}
+
 fn train_class(e: &TrainError) -> Class {
     match e {
         TrainError::Data(d) => data_class(d),
+        TrainError::Artifact(a) => artifact_class(a),
         TrainError::Io { err, .. } => io_class(err),
         TrainError::Config { .. } | TrainError::BadSetting { .. } => Class::Value,
         TrainError::Interrupted { .. } => Class::Interrupted,
@@ -89,15 +108,10 @@ fn train_class(e: &TrainError) -> Class {
 fn eval_class(e: &EvalError) -> Class {
     match e {
         EvalError::Data(d) => data_class(d),
-        EvalError::Train(t) => train_class(t),
+        EvalError::Artifact(a) => artifact_class(a),
+        EvalError::Env(e) => env_class(e),
         EvalError::Io { source, .. } => io_class(source),
-        EvalError::AssetsMissing { .. } => Class::NotFound,
-        EvalError::UnknownEnv { .. }
-        | EvalError::Unsupported { .. }
-        | EvalError::ActionLength { .. }
-        | EvalError::NonFiniteAction { .. }
-        | EvalError::StateLength { .. }
-        | EvalError::Request(_) => Class::Value,
+        EvalError::Request(_) => Class::Value,
         EvalError::Interrupted { .. } => Class::Interrupted,
         _ => Class::Other,
     }
@@ -116,6 +130,24 @@ impl From<TrainError> for Failure {
     fn from(e: TrainError) -> Self {
         Failure {
             class: train_class(&e),
+            message: e.to_string(),
+        }
+    }
+}
+
+impl From<EnvError> for Failure {
+    fn from(e: EnvError) -> Self {
+        Failure {
+            class: env_class(&e),
+            message: e.to_string(),
+        }
+    }
+}
+
+impl From<ArtifactError> for Failure {
+    fn from(e: ArtifactError) -> Self {
+        Failure {
+            class: artifact_class(&e),
             message: e.to_string(),
         }
     }
@@ -157,18 +189,19 @@ type Outcome<T> = std::result::Result<T, Failure>;
 // Long work: off the GIL, on a sized thread pool, stoppable with Ctrl-C.
 
 /// Runs `work` on a worker thread inside a pool of `threads` threads, with the GIL released.
-/// The calling thread checks for signals every 50 ms; on Ctrl-C it sets the flag `work`
-/// watches, waits for the work to wind down, and raises `KeyboardInterrupt`.
+/// The calling thread checks for signals every 50 ms; on Ctrl-C it cancels the [`Cancel`]
+/// `work` hands its long operations, waits for the work to wind down, and raises
+/// `KeyboardInterrupt`.
 fn run_blocking<T: Send>(
     py: Python<'_>,
     threads: usize,
-    work: impl FnOnce(&AtomicBool) -> Outcome<T> + Send,
+    work: impl FnOnce(&Cancel) -> Outcome<T> + Send,
 ) -> PyResult<T> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(thread_count(threads))
         .build()
         .map_err(|e| PdtError::new_err(format!("cannot start the thread pool: {e}")))?;
-    let stop = AtomicBool::new(false);
+    let stop = Cancel::default();
     let (outcome, interrupt) = py.detach(|| {
         let mut interrupt: Option<PyErr> = None;
         let outcome = std::thread::scope(|s| {
@@ -186,7 +219,7 @@ fn run_blocking<T: Send>(
                 if interrupt.is_none()
                     && let Err(e) = Python::attach(|py| py.check_signals())
                 {
-                    stop.store(true, Ordering::SeqCst);
+                    stop.cancel();
                     interrupt = Some(e);
                 }
             }
@@ -210,40 +243,6 @@ fn run_blocking<T: Send>(
                 "internal error: {msg} (please report this)"
             )))
         }
-    }
-}
-
-/// Wraps a progress report or a training observer so it also answers "stop?".
-struct Stoppable<'a, T: ?Sized> {
-    inner: &'a T,
-    stop: &'a AtomicBool,
-}
-
-impl<T: pdt_data::Progress + ?Sized> pdt_data::Progress for Stoppable<'_, T> {
-    fn stage(&self, name: &str, total: u64) {
-        self.inner.stage(name, total);
-    }
-
-    fn advance(&self, n: u64) {
-        self.inner.advance(n);
-    }
-
-    fn cancelled(&self) -> bool {
-        self.stop.load(Ordering::Relaxed)
-    }
-}
-
-impl<T: Observer + ?Sized> Observer for Stoppable<'_, T> {
-    fn start(&self, done: u64, total: u64) {
-        self.inner.start(done, total);
-    }
-
-    fn step(&self, m: &pdt_train::StepMetrics) {
-        self.inner.step(m);
-    }
-
-    fn cancelled(&self) -> bool {
-        self.stop.load(Ordering::Relaxed)
     }
 }
 
@@ -274,16 +273,16 @@ fn convert(
     if shard_mib == 0 {
         return Err(Failure::value("shard_mib must be at least 1").into());
     }
-    let opts = ConvertOptions {
-        env,
-        force,
-        shard_bytes: shard_mib << 20,
-    };
     run_blocking(py, threads, |stop| {
+        let opts = ConvertOptions {
+            force,
+            shard_bytes: shard_mib << 20,
+            cancel: stop.clone(),
+            ..ConvertOptions::new(env)
+        };
         let started = Instant::now();
         let bars = pdt_progress::Bars::new();
-        let progress = Stoppable { inner: &bars, stop };
-        let report = pdt_data::convert(&src, &out, &opts, &progress)?;
+        let report = pdt_data::convert(&src, &out, &opts, &bars)?;
         Ok(to_json(&report.to_json(
             &src,
             &out,
@@ -298,12 +297,12 @@ fn convert(
 fn export(py: Python<'_>, dir: PathBuf, out: PathBuf, force: bool) -> PyResult<u64> {
     run_blocking(py, 0, |stop| {
         let bars = pdt_progress::Bars::new();
-        let progress = Stoppable { inner: &bars, stop };
         let opts = ExportOptions {
             force,
+            cancel: stop.clone(),
             ..ExportOptions::default()
         };
-        Ok(pdt_data::export(&dir, &out, opts, &progress)?)
+        Ok(pdt_data::export(&dir, &out, opts, &bars)?)
     })
 }
 
@@ -526,7 +525,7 @@ fn train(
         epochs.zip(steps_per_epoch),
         steps_given,
     )
-    .map_err(Failure::from)?;
+    .map_err(Failure::value)?;
     let init = match (kind, &checkpoint) {
         (Kind::Finetune, Some(path)) => {
             let pre = Checkpoint::read(path).map_err(Failure::from)?;
@@ -549,28 +548,35 @@ fn train(
             .device(true)
             .map_err(Failure::value)?;
         let bar = pdt_progress::TrainBar::new(kind.name());
-        let observer = Stoppable { inner: &bar, stop };
+        let opts = RunOptions {
+            cancel: stop.clone(),
+            ..opts.clone()
+        };
         let summary = match kind {
             Kind::Pretrain | Kind::Bc => {
                 let pool = pdt_data::RewardFreeDataset::open(&data)?;
-                pdt_train::pretrain(&pool, &cfg, kind, &opts, &device, &observer)?
+                train_json(&pdt_train::pretrain(
+                    &pool, &cfg, kind, &opts, &device, &bar,
+                )?)
             }
             Kind::Finetune | Kind::Dt => {
                 let labelled = Dataset::open(&data)?;
                 let protocol = EpochEval {
-                    inner: &observer,
+                    inner: &bar,
                     request: &request,
                     out: &out,
                     seed: cfg.train.seed,
                     report: &|line| bar.println(line),
-                    progress: &|_, _| !stop.load(Ordering::Relaxed),
+                    cancel: stop,
                 };
                 let init = init.as_ref().zip(checkpoint.as_deref());
-                pdt_train::finetune(&labelled, init, &cfg, &opts, &device, &protocol)?
+                train_json(&pdt_train::finetune(
+                    &labelled, init, &cfg, &opts, &device, &protocol,
+                )?)
             }
         };
         drop(bar);
-        Ok(to_json(&train_json(&summary)))
+        Ok(to_json(&summary))
     })
 }
 
@@ -583,7 +589,7 @@ fn refuse_reshape(
     path: &Path,
 ) -> Outcome<()> {
     let asked = serde_json::to_value(&cfg.model).unwrap_or_default();
-    let has = serde_json::to_value(&pre.config.model).unwrap_or_default();
+    let has = serde_json::to_value(&pre.config().model).unwrap_or_default();
     for key in settings.keys() {
         let field = key.strip_prefix("model.").unwrap_or(key);
         if let (Some(a), Some(h)) = (asked.get(field), has.get(field))
@@ -643,13 +649,16 @@ fn evaluate(
 ) -> PyResult<String> {
     let request = eval_request(env, mode, target_return, rtg_samples, max_steps, episodes)?;
     run_blocking(py, threads, |stop| {
-        let ckpt = Checkpoint::read(&checkpoint)?;
-        let policy = Policy::from_checkpoint(&ckpt, &checkpoint)?;
+        let policy = Policy::read(&checkpoint)?;
         let bar = pdt_progress::EvalBar::new(episodes);
-        let (summary, ev) =
-            request.run(&policy, seed, record.is_some(), &checkpoint, &|t, live| {
-                bar.update(t, live) && !stop.load(Ordering::Relaxed)
-            })?;
+        let (summary, ev) = request.run(
+            &policy,
+            seed,
+            record.is_some(),
+            &checkpoint,
+            &|t, live| bar.update(t, live),
+            stop,
+        )?;
         drop(bar);
         if let Some(path) = &record {
             pdt_eval::write_recording(path, &summary.env, &ev.steps)?;
@@ -677,10 +686,7 @@ struct PyPolicy {
 impl PyPolicy {
     #[new]
     fn load(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
-        let policy = run_blocking(py, 1, |_| {
-            let ckpt = Checkpoint::read(&path)?;
-            Ok(Policy::from_checkpoint(&ckpt, &path)?)
-        })?;
+        let policy = run_blocking(py, 1, |_| Ok(Policy::read(&path)?))?;
         Ok(PyPolicy {
             policy: Box::new(policy),
             path,
@@ -719,9 +725,9 @@ impl PyPolicy {
         let Some(episode) = self.episode.as_mut() else {
             return Err(Failure::value("call reset() before act()").into());
         };
-        let policy = &self.policy;
+        let (policy, path) = (&self.policy, &self.path);
         let action = py
-            .detach(|| policy.act(episode, &obs, reward))
+            .detach(|| policy.act(episode, &obs, reward, path))
             .map_err(Failure::from)?;
         Ok(PyArray1::from_vec(py, action))
     }
@@ -770,7 +776,7 @@ impl PyEnv {
     #[new]
     fn make(id: &str) -> PyResult<Self> {
         Ok(PyEnv {
-            env: pdt_eval::make(id).map_err(Failure::from)?,
+            env: pdt_env::make(id).map_err(Failure::from)?,
         })
     }
 
@@ -787,7 +793,7 @@ impl PyEnv {
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool, bool)> {
         let step = self.env.step(action.as_slice()?).map_err(|e| match e {
             // Stepping a finished episode is a usage error, as in gymnasium.
-            EvalError::EpisodeOver { .. } => Failure {
+            EnvError::EpisodeOver { .. } => Failure {
                 class: Class::Other,
                 message: e.to_string(),
             },
@@ -859,14 +865,22 @@ impl PyEnv {
 /// Where `import pdt` found gymnasium's robot XMLs (the installed gymnasium==1.4.0).
 #[pyfunction]
 fn set_assets_dir(dir: PathBuf) {
-    pdt_eval::set_assets_dir(dir);
+    pdt_env::set_assets_dir(dir);
 }
 
 #[pymodule]
 fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PdtError", m.py().get_type::<PdtError>())?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    // Python's signatures take their defaults from here, not from copies.
     m.add("DEFAULT_RTG_SAMPLES", pdt_eval::DEFAULT_RTG_SAMPLES)?;
+    m.add("DEFAULT_EPISODES", pdt_eval::DEFAULT_EPISODES)?;
+    m.add("DEFAULT_SHARD_MIB", pdt_data::DEFAULT_SHARD_MIB)?;
+    let trajectories = match pdt_train::TrainConfig::default().finetune.trajectories {
+        pdt_data::Subset::Count(n) => n.into_pyobject(m.py())?.into_any(),
+        pdt_data::Subset::All => "all".into_pyobject(m.py())?.into_any(),
+    };
+    m.add("DEFAULT_TRAJECTORIES", trajectories)?;
     m.add_function(wrap_pyfunction!(convert, m)?)?;
     m.add_function(wrap_pyfunction!(export, m)?)?;
     m.add_function(wrap_pyfunction!(train, m)?)?;

@@ -188,3 +188,43 @@ def test_ctrl_c_stops_training_and_keeps_a_resumable_checkpoint(tmp_path, hopper
     resumed = pdt.pretrain(hopper_dataset, out, steps=done + 10, resume=True, **TINY)
     assert resumed["resumed_from"] >= done and resumed["steps"] == done + 10
     assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".")] == []
+
+
+INTERRUPTED_EVAL = r"""
+import sys, pdt
+sys.path.insert(0, {tests!r})
+from conftest import TINY
+print("started", flush=True)
+try:
+    pdt.finetune({pre!r}, {data!r}, {out!r}, epochs=2, steps_per_epoch=5, eval_episodes=3000,
+                 **TINY)
+except KeyboardInterrupt as e:
+    print("interrupted:", e, flush=True)
+    sys.exit(3)
+"""
+
+
+def test_ctrl_c_during_an_epochs_evaluation_keeps_the_epoch(tmp_path, hopper_dataset):
+    pdt.pretrain(hopper_dataset, tmp_path / "pre.mpk", steps=5, **TINY)
+    out = tmp_path / "ft.mpk"
+    script = INTERRUPTED_EVAL.format(tests=str(Path(__file__).parent), pre=str(tmp_path / "pre.mpk"),
+                                     data=str(hopper_dataset), out=str(out))
+    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    assert p.stdout.readline().strip() == "started"
+    metrics = tmp_path / "ft.run" / "metrics.jsonl"
+    deadline = time.time() + 120
+    # Step 5 is logged just before epoch 1's evaluation (3000 episodes) starts.
+    while time.time() < deadline and not (metrics.is_file() and metrics.read_text().count("\n") >= 1):
+        time.sleep(0.05)
+    assert metrics.is_file(), "training never logged a step"
+    time.sleep(0.3)
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 3, (stdout, stderr)
+    assert "interrupted" in stdout
+    # The epoch's weights were saved; resuming evaluates epoch 1 again, then runs epoch 2.
+    assert pdt.Policy.load(out).kind == "finetune"
+    ft = pdt.finetune(tmp_path / "pre.mpk", hopper_dataset, out, epochs=2, steps_per_epoch=5,
+                      eval_episodes=2, max_steps=10, resume=True, **TINY)
+    assert ft["resumed_from"] == 5 and [e["epoch"] for e in ft["epochs"]] == [1, 2]

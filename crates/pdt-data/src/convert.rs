@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
+use crate::Cancel;
 use crate::Progress;
 use crate::d4rl::{SourceFile, WriteOptions, read_d4rl, write_d4rl};
 use crate::dataset::{Dataset, content_sha256, metadata_bytes};
@@ -17,6 +18,9 @@ use crate::manifest::{
 };
 use crate::shard::{ShardHeader, encode_trajectory, split_trajectories, write_shard};
 
+/// [`ConvertOptions::shard_bytes`]'s default: 64 MiB.
+pub const DEFAULT_SHARD_MIB: u64 = 64;
+
 /// Options of [`convert`].
 #[derive(Clone, Debug)]
 pub struct ConvertOptions {
@@ -25,6 +29,8 @@ pub struct ConvertOptions {
     pub force: bool,
     /// Start a new shard once a shard's messages reach this many bytes (uncompressed).
     pub shard_bytes: u64,
+    /// Once set, the work ends with [`DataError::Interrupted`] and leaves no output behind.
+    pub cancel: Cancel,
 }
 
 impl ConvertOptions {
@@ -32,7 +38,8 @@ impl ConvertOptions {
         ConvertOptions {
             env,
             force: false,
-            shard_bytes: 64 << 20,
+            shard_bytes: DEFAULT_SHARD_MIB << 20,
+            cancel: Cancel::default(),
         }
     }
 }
@@ -98,7 +105,7 @@ pub fn convert(
         bytes,
     } = read_d4rl(input)?;
     progress.advance(1);
-    check_cancelled(progress, out)?;
+    check_cancelled(&opts.cancel, out)?;
 
     let steps = &data.steps;
     let spans = split_trajectories(&steps.terminals, &steps.timeouts);
@@ -112,7 +119,7 @@ pub fn convert(
             buf
         })
         .collect();
-    check_cancelled(progress, out)?;
+    check_cancelled(&opts.cancel, out)?;
     let attachment = metadata_bytes(&data.metadata);
 
     // Group trajectories into shards of about `shard_bytes`.
@@ -223,7 +230,7 @@ pub fn convert(
     let manifest_path = staging.tmp.join(MANIFEST);
     std::fs::write(&manifest_path, manifest.to_json())
         .map_err(|e| DataError::io(&manifest_path, e))?;
-    check_cancelled(progress, out)?;
+    check_cancelled(&opts.cancel, out)?;
     staging.commit()?;
 
     Ok(ConvertReport {
@@ -278,10 +285,12 @@ fn mean_std(x: &[f32], dim: usize) -> (Vec<f32>, Vec<f32>) {
 }
 
 /// Options of [`export`].
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct ExportOptions {
     pub force: bool,
     pub hdf5: WriteOptions,
+    /// As [`ConvertOptions::cancel`].
+    pub cancel: Cancel,
 }
 
 /// Writes a pdt dataset back to a D4RL HDF5 file.
@@ -290,7 +299,7 @@ pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progre
     progress.stage("reading dataset", 1);
     let dataset = Dataset::open(dir)?;
     progress.advance(1);
-    check_cancelled(progress, out)?;
+    check_cancelled(&opts.cancel, out)?;
     progress.stage("writing HDF5", 1);
     let staging = Staging::new(out)?;
     write_d4rl(&staging.tmp, &dataset.to_d4rl(), opts.hdf5)?;
@@ -322,8 +331,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Ends the work early when the user asked to stop; the staging directory, if any, goes too.
-fn check_cancelled(progress: &dyn Progress, out: &Path) -> Result<()> {
-    if progress.cancelled() {
+fn check_cancelled(cancel: &Cancel, out: &Path) -> Result<()> {
+    if cancel.is_cancelled() {
         return Err(DataError::Interrupted {
             path: out.to_path_buf(),
         });

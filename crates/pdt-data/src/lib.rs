@@ -18,6 +18,7 @@
 //!
 //! The data flows one way: nothing here knows about models or environments.
 
+mod cancel;
 mod convert;
 mod d4rl;
 mod dataset;
@@ -28,9 +29,10 @@ mod shard;
 pub mod synthetic;
 mod values;
 
+pub use cancel::Cancel;
 pub use convert::{
-    ConvertOptions, ConvertReport, ExportOptions, convert, env_for, export, write_atomic,
-    write_d4rl_atomic,
+    ConvertOptions, ConvertReport, DEFAULT_SHARD_MIB, ExportOptions, convert, env_for, export,
+    write_atomic, write_d4rl_atomic,
 };
 pub use d4rl::{D4rlFile, SourceFile, Steps, WriteOptions, hex, read_d4rl, write_d4rl};
 pub use dataset::{
@@ -48,11 +50,6 @@ pub trait Progress: Sync {
     fn stage(&self, _name: &str, _total: u64) {}
     /// `n` more units of the current stage are done.
     fn advance(&self, _n: u64) {}
-    /// True once the user asked to stop (Ctrl-C in Python); the work then ends with
-    /// [`DataError::Interrupted`] and leaves no output behind.
-    fn cancelled(&self) -> bool {
-        false
-    }
 }
 
 impl Progress for () {}

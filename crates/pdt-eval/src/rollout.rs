@@ -15,19 +15,22 @@ use std::path::Path;
 use std::time::Instant;
 
 use burn::prelude::*;
-use pdt_model::{Inputs, Pdt, RtgMode};
-use pdt_train::{Checkpoint, Kind, Normalizer, RtgBins};
+use pdt_data::{Cancel, EnvId};
+use pdt_env::{EnvName, Environment, make_env};
+use pdt_model::{Artifact, Inputs, Kind, Normalizer, Pdt, PolicyConfig, RtgBins, RtgMode};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::env::{EnvName, Environment, make_env};
 use crate::error::{EvalError, Result};
 
 /// PDT mode's N: bins drawn from the RTG head each step, the largest kept (paper Eq. 3 gives
 /// "e.g. N = 250"; docs/SCIENCE.md measured 10 best on the tuning data).
 pub const DEFAULT_RTG_SAMPLES: usize = 10;
+
+/// Episodes an evaluation runs unless asked otherwise.
+pub const DEFAULT_EPISODES: usize = 10;
 
 /// How `R_t` is chosen.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -52,51 +55,56 @@ pub struct Policy {
     model: Pdt,
     device: Device,
     norm: Normalizer,
+    /// The trained RTG head's bins; `None` where no RTG head was trained.
     bins: Option<RtgBins>,
     rtg_scale: f32,
-    /// Masked for checkpoints trained without rewards (pre-training, BC).
+    /// As the model was trained: masked for reward-free checkpoints (pre-training, BC), visible
+    /// for fine-tuning, DT and `rtg_mask = false` pre-training.
     rtg_mode: RtgMode,
     context: usize,
     max_ep_len: usize,
     pub state_dim: usize,
     pub act_dim: usize,
     /// The env of the checkpoint's dataset.
-    pub env: pdt_data::EnvId,
+    pub env: EnvId,
     /// The best trajectory return of the fine-tuning data, for the dataset-normalized score.
     pub best_return: Option<f64>,
     pub kind: Kind,
 }
 
 impl Policy {
-    /// Loads a checkpoint's model for evaluation (on the CPU, dropout off).
-    pub fn from_checkpoint(ckpt: &Checkpoint, path: &Path) -> Result<Policy> {
+    /// Reads a checkpoint file as a policy.
+    pub fn read(path: &Path) -> Result<Policy> {
+        Policy::from_artifact(&Artifact::read(path)?, path)
+    }
+
+    /// Loads a checkpoint's model for evaluation (on the CPU, dropout off); `path` names it in
+    /// errors.
+    pub fn from_artifact<C: PolicyConfig>(a: &Artifact<C>, path: &Path) -> Result<Policy> {
         let device = Device::flex();
-        let model = ckpt.load_model(&device, path)?;
-        let rtg_mode = match ckpt.kind {
-            Kind::Pretrain | Kind::Bc => RtgMode::Masked,
-            Kind::Finetune | Kind::Dt => RtgMode::Visible,
-        };
-        // Only PDT fine-tuning trains the RTG head; the DT baseline and the `--no-rtg-head`
-        // ablation use RTG inputs with a fixed target instead.
-        let bins = if ckpt.kind == Kind::Finetune && ckpt.config.finetune.rtg_head {
-            ckpt.rtg_bins()
-        } else {
-            None
-        };
+        let model = a.load_model(&device, path)?;
+        let env = a
+            .dataset
+            .env
+            .parse::<EnvId>()
+            .map_err(|e| EvalError::Checkpoint {
+                path: path.to_path_buf(),
+                detail: format!("dataset env: {e}"),
+            })?;
         Ok(Policy {
             model,
             device,
-            norm: ckpt.normalizer(),
-            bins,
-            rtg_scale: ckpt.rtg_scale,
-            rtg_mode,
-            context: ckpt.config.model.context,
-            max_ep_len: ckpt.max_ep_len,
-            state_dim: ckpt.state_dim,
-            act_dim: ckpt.act_dim,
-            env: ckpt.dataset.env,
-            best_return: ckpt.dataset.best_return,
-            kind: ckpt.kind,
+            norm: a.normalizer(),
+            bins: a.trained_rtg_head(),
+            rtg_scale: a.rtg_scale,
+            rtg_mode: a.rtg_mode(),
+            context: a.config.model().context,
+            max_ep_len: a.max_ep_len,
+            state_dim: a.state_dim,
+            act_dim: a.act_dim,
+            env,
+            best_return: a.dataset.best_return,
+            kind: a.kind,
         })
     }
 
@@ -182,21 +190,23 @@ impl Policy {
     }
 
     /// Both passes for one group of histories: `R_t` (raw units) and the actions, flattened.
-    fn act_batch(&self, group: &mut [&mut History], mode: Mode) -> (Vec<f64>, Vec<f32>) {
+    fn act_batch(
+        &self,
+        group: &mut [&mut History],
+        mode: Mode,
+        path: &Path,
+    ) -> Result<(Vec<f64>, Vec<f32>)> {
         let refs: Vec<&History> = group.iter().map(|h| &**h).collect();
         let (logits, cache) = self.model.rtg_pass(self.inputs(&refs), self.rtg_mode); // (B, bins)
-        let logits = matches!(mode, Mode::Pdt { .. })
-            .then(|| logits.into_data().try_to_vec::<f32>().unwrap_or_default());
+        let logits = match mode {
+            Mode::Pdt { .. } => Some(values(logits, "RTG logits", path)?),
+            Mode::Dt { .. } => None,
+        };
         let r_t = self.choose_rtg(logits, group, mode);
         let scaled: Vec<f32> = r_t.iter().map(|&r| self.scaled(r)).collect();
         let rtg = Tensor::<2>::from_data(TensorData::new(scaled, [group.len(), 1]), &self.device);
-        let actions = self
-            .model
-            .action_pass(&cache, rtg) // (B, act_dim)
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap_or_default();
-        (r_t, actions)
+        let actions = self.model.action_pass(&cache, rtg); // (B, act_dim)
+        Ok((r_t, values(actions, "actions", path)?))
     }
 
     /// A return-to-go as the model takes it: divided by `rtg_scale`.
@@ -222,6 +232,18 @@ impl Policy {
             _ => hist.iter().map(|h| h.target).collect(),
         }
     }
+}
+
+/// A model output's values; a backend that cannot hand them over is an error, not an empty
+/// action.
+fn values<const D: usize>(t: Tensor<D>, what: &'static str, path: &Path) -> Result<Vec<f32>> {
+    t.into_data()
+        .try_to_vec::<f32>()
+        .map_err(|e| EvalError::Output {
+            path: path.to_path_buf(),
+            what,
+            detail: format!("{e:?}"),
+        })
 }
 
 /// The largest of `n` bins drawn from `softmax(logits)` (paper Eq. 3).
@@ -283,8 +305,8 @@ impl Policy {
     }
 
     /// The action for observation `obs`; `reward` is what the previous action earned (ignored
-    /// at the first step).
-    pub fn act(&self, ep: &mut Episode, obs: &[f64], reward: f64) -> Result<Vec<f32>> {
+    /// at the first step); `path` names the checkpoint in errors.
+    pub fn act(&self, ep: &mut Episode, obs: &[f64], reward: f64, path: &Path) -> Result<Vec<f32>> {
         if obs.len() != self.state_dim {
             return Err(EvalError::Request(format!(
                 "the observation has {} values, the policy takes {}",
@@ -300,7 +322,7 @@ impl Policy {
         }
         ep.started = true;
         self.push_state(&mut ep.hist, obs);
-        let (r_t, action) = self.act_batch(&mut [&mut ep.hist], ep.mode);
+        let (r_t, action) = self.act_batch(&mut [&mut ep.hist], ep.mode, path)?;
         ep.hist.rtg.push(self.scaled(r_t[0]));
         ep.hist.actions.extend_from_slice(&action);
         Ok(action)
@@ -366,6 +388,8 @@ pub struct EvalOptions {
     pub max_steps: Option<usize>,
     /// Keep every step for `--record`.
     pub record: bool,
+    /// Stops the evaluation with [`EvalError::Interrupted`].
+    pub cancel: Cancel,
 }
 
 /// The outcome of an evaluation.
@@ -475,16 +499,15 @@ impl Policy {
 
     /// The fast path: all episodes side by side, one batched model call per pass.
     pub fn evaluate(&self, opts: &EvalOptions, path: &Path) -> Result<Evaluation> {
-        self.evaluate_with(opts, path, &|_, _| true)
+        self.evaluate_with(opts, path, &|_, _| ())
     }
 
-    /// [`Policy::evaluate`], calling `progress(step, live_episodes)` before every step; when it
-    /// returns false the evaluation stops with [`EvalError::Interrupted`].
+    /// [`Policy::evaluate`], calling `progress(step, live_episodes)` before every step.
     pub fn evaluate_with(
         &self,
         opts: &EvalOptions,
         path: &Path,
-        progress: &dyn Fn(usize, usize) -> bool,
+        progress: &dyn Fn(usize, usize),
     ) -> Result<Evaluation> {
         let started = Instant::now();
         let mut live: Vec<Live> = (0..opts.episodes)
@@ -503,9 +526,10 @@ impl Policy {
             let Some(first) = live.iter().find(|l| !l.done) else {
                 break;
             };
-            if !progress(first.len, n_live) {
+            if opts.cancel.is_cancelled() {
                 return Err(EvalError::Interrupted { step: first.len });
             }
+            progress(first.len, n_live);
             // One model call per thread, each over a contiguous group of the live episodes:
             // small tensors scale badly across threads inside one op, whole passes scale well.
             // The grouping depends only on the thread count, so results do too.
@@ -518,8 +542,8 @@ impl Policy {
                 .collect();
             let per_group: Vec<(Vec<f64>, Vec<f32>)> = hist
                 .par_chunks_mut(chunk)
-                .map(|group| self.act_batch(group, opts.mode))
-                .collect();
+                .map(|group| self.act_batch(group, opts.mode, path))
+                .collect::<Result<_>>()?;
             let (mut r_t, mut actions) = (Vec::new(), Vec::new());
             for (r, a) in per_group {
                 r_t.extend(r);
@@ -598,23 +622,17 @@ pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Re
             let out = policy
                 .model
                 .forward(policy.padded_inputs(&l.hist, 0.0), policy.rtg_mode);
-            let logits: Vec<f32> = out
-                .rtg_logits
-                .slice(s![.., k - 1..k, ..])
-                .into_data()
-                .try_to_vec()
-                .unwrap_or_default();
+            let logits = values(
+                out.rtg_logits.slice(s![.., k - 1..k, ..]),
+                "RTG logits",
+                path,
+            )?;
             let logits = matches!(opts.mode, Mode::Pdt { .. }).then_some(logits);
             let r_t = policy.choose_rtg(logits, &mut [&mut l.hist], opts.mode)[0];
             // Second full pass with R_t in place.
             let inputs = policy.padded_inputs(&l.hist, policy.scaled(r_t));
             let out = policy.model.forward(inputs, policy.rtg_mode);
-            let action: Vec<f32> = out
-                .action
-                .slice(s![.., k - 1..k, ..])
-                .into_data()
-                .try_to_vec()
-                .unwrap_or_default();
+            let action = values(out.action.slice(s![.., k - 1..k, ..]), "actions", path)?;
             policy.advance(&mut l, r_t, action, limit, None, i);
         }
         all.push(l);
@@ -674,12 +692,7 @@ pub struct EvalSummary {
 }
 
 impl Evaluation {
-    pub fn summary(
-        &self,
-        env: pdt_data::EnvId,
-        best_return: Option<f64>,
-        mode: Mode,
-    ) -> EvalSummary {
+    pub fn summary(&self, env: EnvId, best_return: Option<f64>, mode: Mode) -> EvalSummary {
         let n = self.episodes.len().max(1) as f64;
         let mean = self.episodes.iter().map(|e| e.ret).sum::<f64>() / n;
         let var = self

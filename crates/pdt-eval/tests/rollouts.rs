@@ -5,21 +5,22 @@ use std::path::Path;
 
 use burn::prelude::*;
 use pdt_data::EnvId;
-use pdt_eval::{EnvName, EvalOptions, Mode, Policy, Version, rollout_reference};
-use pdt_train::{Checkpoint, DatasetIdentity, Kind, TrainConfig, weights_bytes};
+use pdt_env::{EnvName, Version};
+use pdt_eval::{EvalOptions, Mode, Policy, rollout_reference};
+use pdt_model::{Artifact, ConfigView, DatasetIdentity, Kind, weights_bytes};
 
-fn checkpoint(kind: Kind, env: EnvId, obs: usize, act: usize) -> Checkpoint {
-    let mut cfg = TrainConfig::default();
+fn checkpoint(kind: Kind, env: EnvId, obs: usize, act: usize) -> Artifact {
+    let mut cfg = ConfigView::default();
     cfg.model.context = 4;
     cfg.model.embed_dim = 16;
     cfg.model.n_layer = 2;
     cfg.model.n_head = 2;
     cfg.model.rtg_bins = 8;
-    let mut ckpt = Checkpoint::fresh(
+    let mut ckpt = Artifact::fresh(
         kind,
         cfg,
         DatasetIdentity {
-            env,
+            env: env.name().into(),
             source_sha256: "test".into(),
             n_trajectories: 1,
             n_transitions: 1,
@@ -49,6 +50,7 @@ fn opts(env: EnvName, mode: Mode) -> EvalOptions {
         mode,
         max_steps: Some(25),
         record: false,
+        cancel: Default::default(),
     }
 }
 
@@ -79,7 +81,7 @@ fn the_fast_path_chooses_the_reference_loops_actions() {
     };
     let path = Path::new("test.mpk");
     let ckpt = checkpoint(Kind::Finetune, EnvId::Hopper, 11, 3);
-    let policy = Policy::from_checkpoint(&ckpt, path).unwrap();
+    let policy = Policy::from_artifact(&ckpt, path).unwrap();
     for mode in [Mode::Pdt { samples: 50 }, Mode::Dt { target: 250.0 }] {
         let fast = policy.evaluate(&opts(hopper, mode), path).unwrap();
         let slow = rollout_reference(&policy, &opts(hopper, mode), path).unwrap();
@@ -92,7 +94,7 @@ fn the_fast_path_chooses_the_reference_loops_actions() {
     }
     // Reward-free checkpoints run with RTG masked (and refuse PDT mode).
     let pre = checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3);
-    let policy = Policy::from_checkpoint(&pre, path).unwrap();
+    let policy = Policy::from_artifact(&pre, path).unwrap();
     let mode = Mode::Dt { target: 0.0 };
     let fast = policy.evaluate(&opts(hopper, mode), path).unwrap();
     let slow = rollout_reference(&policy, &opts(hopper, mode), path).unwrap();
@@ -108,7 +110,7 @@ fn evaluation_is_reproducible_and_seeded() {
     let path = Path::new("test.mpk");
     let env = EnvName::parse("maze2d-umaze").unwrap();
     let ckpt = checkpoint(Kind::Finetune, EnvId::Maze2dUmaze, 4, 2);
-    let policy = Policy::from_checkpoint(&ckpt, path).unwrap();
+    let policy = Policy::from_artifact(&ckpt, path).unwrap();
     let mode = Mode::Pdt { samples: 20 };
     let a = policy.evaluate(&opts(env, mode), path).unwrap();
     let b = policy.evaluate(&opts(env, mode), path).unwrap();
@@ -122,7 +124,7 @@ fn evaluation_is_reproducible_and_seeded() {
 fn a_checkpoint_for_other_dims_is_refused_with_both_shapes() {
     let path = Path::new("walker.mpk");
     let ckpt = checkpoint(Kind::Finetune, EnvId::Walker2d, 17, 6);
-    let policy = Policy::from_checkpoint(&ckpt, path).unwrap();
+    let policy = Policy::from_artifact(&ckpt, path).unwrap();
     let hopper = EnvName::parse("hopper").unwrap();
     let err = policy
         .evaluate(&opts(hopper, Mode::Dt { target: 1.0 }), path)
@@ -140,19 +142,19 @@ fn a_checkpoint_for_other_dims_is_refused_with_both_shapes() {
 fn an_episode_driven_from_outside_takes_the_actions_evaluate_takes() {
     let path = Path::new("test.mpk");
     let ckpt = checkpoint(Kind::Finetune, EnvId::Hopper, 11, 3);
-    let policy = Policy::from_checkpoint(&ckpt, path).unwrap();
+    let policy = Policy::from_artifact(&ckpt, path).unwrap();
     let hopper = EnvName::parse("hopper").unwrap();
     for mode in [Mode::Pdt { samples: 30 }, Mode::Dt { target: 250.0 }] {
         let mut one = opts(hopper, mode);
         one.episodes = 1;
         let reference = policy.evaluate(&one, path).unwrap();
         // The caller's own loop: its env, reset with the evaluation's seed.
-        let mut env = pdt_eval::make_env(hopper).unwrap();
+        let mut env = pdt_env::make_env(hopper).unwrap();
         let mut obs = env.reset(Some(one.seed));
         let mut episode = policy.episode(mode, one.seed, path).unwrap();
         let (mut reward, mut actions) = (0.0, Vec::new());
         while actions.len() < 25 {
-            let action = policy.act(&mut episode, &obs, reward).unwrap();
+            let action = policy.act(&mut episode, &obs, reward, path).unwrap();
             let step = env.step(&action).unwrap();
             actions.push(action);
             (obs, reward) = (step.obs, step.reward);
@@ -164,9 +166,74 @@ fn an_episode_driven_from_outside_takes_the_actions_evaluate_takes() {
         assert_eq!(actions, reference.actions[0], "{mode}");
     }
     let mut episode = policy.episode(Mode::Dt { target: 1.0 }, 0, path).unwrap();
-    let err = policy.act(&mut episode, &[0.0; 4], 0.0).unwrap_err();
+    let err = policy.act(&mut episode, &[0.0; 4], 0.0, path).unwrap_err();
     assert!(err.to_string().contains("11"), "{err}");
     let pre =
-        Policy::from_checkpoint(&checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3), path).unwrap();
+        Policy::from_artifact(&checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3), path).unwrap();
     assert!(pre.episode(Mode::Pdt { samples: 5 }, 0, path).is_err());
+}
+
+#[test]
+fn a_pretrained_model_reads_returns_as_it_was_trained() {
+    // `rtg_mask = false` pre-training (paper Table 2) lets attention see the RTG tokens; its
+    // rollouts must too, so the target changes the actions. Masked, it cannot.
+    let path = Path::new("pre.mpk");
+    let hopper = EnvName::parse("hopper").unwrap();
+    for (rtg_mask, target_matters) in [(false, true), (true, false)] {
+        let mut a = checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3);
+        a.config.train.rtg_mask = rtg_mask;
+        let policy = Policy::from_artifact(&a, path).unwrap();
+        let low = policy
+            .evaluate(&opts(hopper, Mode::Dt { target: 0.0 }), path)
+            .unwrap();
+        let high = policy
+            .evaluate(&opts(hopper, Mode::Dt { target: 3000.0 }), path)
+            .unwrap();
+        assert_eq!(
+            low.actions != high.actions,
+            target_matters,
+            "rtg_mask {rtg_mask}"
+        );
+    }
+}
+
+#[test]
+fn a_checkpoint_written_before_the_artifact_split_still_acts() {
+    // Written by `pdt finetune` when pdt-train owned the checkpoint type (tiny model, 3 steps).
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../pdt-model/tests/fixtures/finetune-v1.mpk");
+    let policy = Policy::read(&path).unwrap();
+    assert_eq!(
+        (policy.kind, policy.env, policy.state_dim, policy.act_dim),
+        (Kind::Finetune, EnvId::Hopper, 11, 3)
+    );
+    let hopper = EnvName::parse("hopper").unwrap();
+    let mut o = opts(hopper, Mode::Pdt { samples: 10 });
+    (o.episodes, o.seed, o.max_steps) = (2, 0, Some(5));
+    let ev = policy.evaluate(&o, &path).unwrap();
+    // `pdt eval --episodes 2 --max-steps 5 --seed 0` gave 5.0088 on the day it was written.
+    let mean = ev.episodes.iter().map(|e| e.ret).sum::<f64>() / 2.0;
+    assert!((mean - 5.008764).abs() < 1e-3, "{mean}");
+}
+
+#[test]
+fn cancelling_stops_an_evaluation() {
+    let path = Path::new("test.mpk");
+    let policy = Policy::from_artifact(&checkpoint(Kind::Dt, EnvId::Hopper, 11, 3), path).unwrap();
+    let o = opts(
+        EnvName::parse("hopper").unwrap(),
+        Mode::Dt { target: 100.0 },
+    );
+    let cancel = o.cancel.clone();
+    let err = policy
+        .evaluate_with(&o, path, &|t, _| {
+            if t == 3 {
+                cancel.cancel();
+            }
+        })
+        .unwrap_err();
+    assert!(
+        matches!(err, pdt_eval::EvalError::Interrupted { step: 4 }),
+        "{err}"
+    );
 }

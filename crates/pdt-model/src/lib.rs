@@ -1,7 +1,9 @@
 //! # pdt-model
 //!
 //! The masked-causal Decision Transformer of PDT on burn (SPEC.md §1), in one file read
-//! top-down: [`model`]. The device is a run-time choice (`Device::flex()` on CPU; burn's CUDA or
+//! top-down: [`model`]; and the *policy artifact* every consumer of a checkpoint reads
+//! ([`artifact`]: the model's config and weights, the state normalizer, the RTG bins and scale,
+//! what kind of run made it and on which data). pdt-model depends on no other pdt crate. The device is a run-time choice (`Device::flex()` on CPU; burn's CUDA or
 //! wgpu devices with the `cuda` / `wgpu` features), so nothing here names a backend.
 //! On the CPU the model's pieces run as pdt's own fused ops with handwritten backwards
 //! ([`fused`]); every other device runs burn's.
@@ -15,10 +17,15 @@
 //! let out = model.forward(inputs, RtgMode::Masked); // pre-training: rewards invisible
 //! ```
 
+pub mod artifact;
 pub mod device;
 pub mod fused;
 pub mod model;
 
+pub use artifact::{
+    Artifact, ArtifactError, ConfigView, DatasetIdentity, Kind, ModelSection, Normalizer,
+    PolicyConfig, RtgBins, STATE_STD_EPS, weights_bytes,
+};
 pub use device::DeviceChoice;
 
 pub use model::{DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, RtgMode, attention_mask};

@@ -140,14 +140,13 @@ impl EvalBar {
         EvalBar { bar, episodes }
     }
 
-    /// Shows the step and the live episodes; always true (go on), as an eval progress callback.
-    pub fn update(&self, t: usize, live: usize) -> bool {
+    /// Shows the step and the live episodes (an eval progress callback).
+    pub fn update(&self, t: usize, live: usize) {
         self.bar.set_message(format!(
             "step {t}, {live}/{} episodes running",
             self.episodes
         ));
         self.bar.tick();
-        true
     }
 }
 

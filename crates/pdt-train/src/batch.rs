@@ -4,56 +4,9 @@
 
 use burn::prelude::*;
 use pdt_data::{LabelledSubset, RewardFreeDataset, StateActions};
-use pdt_model::{DropoutKey, Inputs};
+use pdt_model::{DropoutKey, Inputs, Normalizer, RtgBins};
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
-
-/// Added to the state std before dividing, as the DT reference code does.
-pub const STATE_STD_EPS: f32 = 1e-6;
-
-/// `(s - mean) / (std + eps)`, per dimension.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Normalizer {
-    pub mean: Vec<f32>,
-    pub std: Vec<f32>,
-}
-
-impl Normalizer {
-    pub fn apply(&self, s: &[f32], out: &mut [f32]) {
-        for (((o, &x), &m), &sd) in out.iter_mut().zip(s).zip(&self.mean).zip(&self.std) {
-            *o = (x - m) / (sd + STATE_STD_EPS);
-        }
-    }
-}
-
-/// `B` uniform bins over `[lo, hi]` of the fine-tuning data's returns-to-go (raw, unscaled).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct RtgBins {
-    pub lo: f32,
-    pub hi: f32,
-    pub n: usize,
-}
-
-impl RtgBins {
-    fn width(&self) -> f32 {
-        ((self.hi - self.lo) / self.n as f32).max(f32::MIN_POSITIVE)
-    }
-
-    /// The bin whose centre is nearest to `r`.
-    pub fn bin_of(&self, r: f32) -> usize {
-        let i = ((r - self.lo) / self.width()).floor();
-        (i.max(0.0) as usize).min(self.n - 1)
-    }
-
-    /// A bin's value: its centre.
-    pub fn centre(&self, i: usize) -> f32 {
-        self.lo + (i as f32 + 0.5) * self.width()
-    }
-
-    pub fn centres(&self) -> Vec<f32> {
-        (0..self.n).map(|i| self.centre(i)).collect()
-    }
-}
 
 /// The trajectories a run samples from.
 pub struct Pool<'a> {

@@ -5,6 +5,9 @@
 use std::path::Path;
 use std::str::FromStr;
 
+use pdt_data::Subset;
+pub use pdt_model::ModelSection;
+use pdt_model::PolicyConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
@@ -16,20 +19,6 @@ pub struct TrainConfig {
     pub model: ModelSection,
     pub train: TrainSection,
     pub finetune: FinetuneSection,
-}
-
-/// The transformer's shape (`pdt_model::PdtConfig` minus the dims the data fixes).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ModelSection {
-    /// K: timesteps of context.
-    pub context: usize,
-    pub embed_dim: usize,
-    pub n_layer: usize,
-    pub n_head: usize,
-    pub dropout: f64,
-    /// B: return-to-go bins of the RTG head.
-    pub rtg_bins: usize,
 }
 
 /// The optimisation loop.
@@ -61,7 +50,7 @@ pub struct TrainSection {
 #[serde(default, deny_unknown_fields)]
 pub struct FinetuneSection {
     /// Labelled trajectories: a number or `all`.
-    pub trajectories: String,
+    pub trajectories: Subset,
     /// Seed of the labelled subset's sample (separate from the training seed).
     pub subset_seed: u64,
     pub freeze: Freeze,
@@ -138,19 +127,6 @@ impl FromStr for Freeze {
     }
 }
 
-impl Default for ModelSection {
-    fn default() -> Self {
-        ModelSection {
-            context: 20,
-            embed_dim: 128,
-            n_layer: 3,
-            n_head: 1,
-            dropout: 0.1,
-            rtg_bins: 64,
-        }
-    }
-}
-
 impl Default for TrainSection {
     fn default() -> Self {
         TrainSection {
@@ -172,7 +148,7 @@ impl Default for TrainSection {
 impl Default for FinetuneSection {
     fn default() -> Self {
         FinetuneSection {
-            trajectories: "10".into(),
+            trajectories: Subset::Count(10),
             subset_seed: 0,
             freeze: Freeze::None,
             rtg_head: true,
@@ -180,6 +156,20 @@ impl Default for FinetuneSection {
             // Chosen by docs/SCIENCE.md's rule on its tuning data (the paper's Eq. 2 is `Joint`).
             rtg_gradient: RtgGradient::Detached,
         }
+    }
+}
+
+impl PolicyConfig for TrainConfig {
+    fn model(&self) -> &ModelSection {
+        &self.model
+    }
+
+    fn rtg_mask(&self) -> bool {
+        self.train.rtg_mask
+    }
+
+    fn rtg_head(&self) -> bool {
+        self.finetune.rtg_head
     }
 }
 
@@ -223,8 +213,6 @@ impl TrainConfig {
                 "steps" | "warmup_steps" | "log_every" | "save_every",
                 serde_json::Value::String(v),
             ) => parse_steps(&v).map_err(bad)?.into(),
-            // `trajectories=10` reads as naturally as `"10"` or `"all"`.
-            ("trajectories", serde_json::Value::Number(n)) => n.to_string().into(),
             (_, v) => v,
         };
         match tree.get_mut(&section).and_then(|s| s.get_mut(field)) {
@@ -276,13 +264,6 @@ impl TrainConfig {
         if t.log_every == 0 || t.save_every == 0 {
             return bad("train.log_every / train.save_every", "must be at least 1");
         }
-        self.finetune
-            .trajectories
-            .parse::<pdt_data::Subset>()
-            .map_err(|e| TrainError::BadSetting {
-                field: "finetune.trajectories".into(),
-                why: e.to_string(),
-            })?;
         Ok(())
     }
 }
@@ -348,6 +329,23 @@ mod tests {
         let back: TrainConfig = toml::from_str(&cfg.to_toml()).unwrap();
         assert_eq!(back, cfg);
         assert!(toml::from_str::<TrainConfig>("[model]\nlayers = 2\n").is_err());
+        // A count is a number or its text; `all` is a word.
+        for (text, want) in [
+            ("25", Subset::Count(25)),
+            ("\"25\"", Subset::Count(25)),
+            ("\"all\"", Subset::All),
+        ] {
+            let c: TrainConfig =
+                toml::from_str(&format!("[finetune]\ntrajectories = {text}\n")).unwrap();
+            assert_eq!(c.finetune.trajectories, want);
+        }
+        for bad in ["0", "\"some\"", "-3"] {
+            assert!(
+                toml::from_str::<TrainConfig>(&format!("[finetune]\ntrajectories = {bad}\n"))
+                    .is_err(),
+                "{bad}"
+            );
+        }
     }
 
     #[test]
@@ -361,7 +359,10 @@ mod tests {
         assert_eq!(c.model.n_layer, 2);
         assert_eq!(c.train.lr, 3e-4);
         assert_eq!(c.train.steps, 2500);
-        assert_eq!(c.finetune.trajectories, "25");
+        assert_eq!(c.finetune.trajectories, Subset::Count(25));
+        c.set("trajectories", "all".into()).unwrap();
+        assert_eq!(c.finetune.trajectories, Subset::All);
+        assert!(c.set("trajectories", 0.into()).is_err());
         assert_eq!(c.finetune.freeze, Freeze::AttentionMlp);
         let unknown = c.set("layers", 2.into()).unwrap_err().to_string();
         assert!(

@@ -18,14 +18,16 @@ pub enum TrainError {
     #[error("invalid setting {field}: {why}")]
     BadSetting { field: String, why: String },
 
-    #[error("{}: not a pdt checkpoint ({detail})", path.display())]
-    NotACheckpoint { path: PathBuf, detail: String },
+    /// Reading a checkpoint, or one that does not fit the run.
+    #[error(transparent)]
+    Artifact(#[from] pdt_model::ArtifactError),
 
-    #[error("{}: {detail}", path.display())]
-    Mismatch { path: PathBuf, detail: String },
-
-    #[error("epoch {epoch}: {detail}")]
-    Epoch { epoch: u64, detail: String },
+    #[error("epoch {epoch}: {detail} ({} holds the weights at the epoch's end; resume evaluates it again)", path.display())]
+    Epoch {
+        epoch: u64,
+        detail: String,
+        path: PathBuf,
+    },
 
     #[error("training diverged at step {step}: the loss is {loss}")]
     Diverged { step: u64, loss: f32 },
@@ -35,6 +37,22 @@ pub enum TrainError {
 }
 
 impl TrainError {
+    pub(crate) fn not_a_checkpoint(path: &std::path::Path, detail: String) -> Self {
+        pdt_model::ArtifactError::NotACheckpoint {
+            path: path.to_path_buf(),
+            detail,
+        }
+        .into()
+    }
+
+    pub(crate) fn mismatch(path: &std::path::Path, detail: String) -> Self {
+        pdt_model::ArtifactError::Mismatch {
+            path: path.to_path_buf(),
+            detail,
+        }
+        .into()
+    }
+
     pub(crate) fn io(path: impl Into<PathBuf>, err: std::io::Error) -> Self {
         TrainError::Io {
             path: path.into(),

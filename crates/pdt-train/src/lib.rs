@@ -24,11 +24,13 @@ mod config;
 mod error;
 mod train;
 
-pub use batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins, STATE_STD_EPS};
-pub use checkpoint::{Checkpoint, DatasetIdentity, Kind, model_config, weights_bytes};
+pub use batch::{BatchShape, HostBatch, Pool};
+pub use checkpoint::{Checkpoint, weights_bytes};
+// The kinds of run this crate trains, and what a checkpoint records of its data.
 pub use config::{
     FinetuneSection, Freeze, ModelSection, RtgGradient, TrainConfig, TrainSection, parse_steps,
     thread_count,
 };
 pub use error::{Result, TrainError};
+pub use pdt_model::{DatasetIdentity, Kind};
 pub use train::{Observer, RunOptions, StepMetrics, Summary, finetune, pretrain};

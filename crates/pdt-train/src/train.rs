@@ -10,15 +10,15 @@ use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
-use pdt_data::{Dataset, EnvId, RewardFreeDataset, Subset};
-use pdt_model::{DropoutKey, Pdt, RtgMode};
+use pdt_data::{Cancel, Dataset, EnvId, RewardFreeDataset};
+use pdt_model::{Artifact, DatasetIdentity, DropoutKey, Kind, Normalizer, Pdt, RtgMode};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::batch::{BatchShape, HostBatch, Normalizer, Pool, RtgBins};
-use crate::checkpoint::{Checkpoint, DatasetIdentity, Kind, model_config, weights_bytes};
+use crate::batch::{BatchShape, HostBatch, Pool};
+use crate::checkpoint::{Checkpoint, weights_bytes};
 use crate::config::{Freeze, RtgGradient, TrainConfig};
 use crate::error::{Result, TrainError};
 
@@ -42,26 +42,17 @@ pub struct StepMetrics {
     pub wall_time: f64,
 }
 
-/// Receives progress (the CLI draws a bar).
-pub trait Observer {
+/// Receives progress (the CLI draws a bar) and, at the end of each epoch, may evaluate the
+/// weights: `E` is what an epoch's evaluation gives back (pdt-lab's scores; `()` for none).
+pub trait Observer<E = ()> {
     fn start(&self, _done: u64, _total: u64) {}
     fn step(&self, _m: &StepMetrics) {}
     /// At the end of each epoch ([`RunOptions::epoch_steps`]; the paper's fine-tuning protocol)
-    /// with the weights so far. What it returns (say, evaluation scores) is written to
-    /// `metrics.jsonl` as `{"epoch", "step", "eval"}` and kept in [`Summary::epochs`]; an error
-    /// stops the run.
-    fn epoch(
-        &self,
-        _epoch: u64,
-        _snapshot: &Checkpoint,
-    ) -> std::result::Result<Option<serde_json::Value>, String> {
+    /// with the weights so far. What it returns is written to `metrics.jsonl` as
+    /// `{"epoch", "step", "eval"}` and kept in [`Summary::epochs`]. An error stops the run
+    /// after saving the checkpoint at this step; a resumed run evaluates this epoch first.
+    fn epoch(&self, _epoch: u64, _snapshot: &Checkpoint) -> std::result::Result<Option<E>, String> {
         Ok(None)
-    }
-    /// Checked before every step: true stops the run (Ctrl-C in Python). The weights so far
-    /// are saved to the checkpoint, which `resume` continues, and the run ends with
-    /// [`TrainError::Interrupted`].
-    fn cancelled(&self) -> bool {
-        false
     }
 }
 
@@ -80,6 +71,10 @@ pub struct RunOptions {
     pub force: bool,
     /// Call [`Observer::epoch`] every this many steps.
     pub epoch_steps: Option<u64>,
+    /// Checked before every step (and by the observer's evaluations): once set, the weights so
+    /// far are saved to the checkpoint, which `resume` continues, and the run ends with
+    /// [`TrainError::Interrupted`].
+    pub cancel: Cancel,
 }
 
 impl RunOptions {
@@ -93,13 +88,14 @@ impl RunOptions {
             resume: false,
             force: false,
             epoch_steps: None,
+            cancel: Cancel::default(),
         }
     }
 }
 
-/// What a finished run reports (`--json` prints it).
+/// What a finished run reports (`--json` prints it); `E` is an epoch's evaluation.
 #[derive(Clone, Debug, Serialize)]
-pub struct Summary {
+pub struct Summary<E = ()> {
     pub kind: Kind,
     pub checkpoint: PathBuf,
     pub run_dir: PathBuf,
@@ -120,10 +116,10 @@ pub struct Summary {
     pub wall_time: f64,
     /// What [`Observer::epoch`] returned at each epoch of this invocation.
     #[serde(skip_serializing_if = "Vec::is_empty")]
-    pub epochs: Vec<serde_json::Value>,
+    pub epochs: Vec<E>,
 }
 
-impl Summary {
+impl<E> Summary<E> {
     /// True when the action loss ended more than 10% above where it started: the sign that
     /// another loss is crowding it out of the shared trunk (docs/SCIENCE.md).
     pub fn action_loss_grew(&self) -> bool {
@@ -166,24 +162,18 @@ pub fn pretrain(
         mean: info.state_mean.clone(),
         std: info.state_std.clone(),
     };
-    // BC is the same reward-free model read as a policy; only pre-training may ablate the mask.
-    let mode = if kind == Kind::Bc || cfg.train.rtg_mask {
-        RtgMode::Masked
-    } else {
-        RtgMode::Visible
-    };
-    let base = Checkpoint {
+    let base = Checkpoint::fresh(Artifact {
         state_dim: info.obs_dim,
         act_dim: info.act_dim,
         max_ep_len,
         state_mean: norm.mean.clone(),
         state_std: norm.std.clone(),
         rtg_scale: info.env.rtg_scale(),
-        ..Checkpoint::fresh(
+        ..Artifact::fresh(
             kind,
             cfg.clone(),
             DatasetIdentity {
-                env: info.env,
+                env: info.env.name().into(),
                 source_sha256: info.source_sha256.clone(),
                 n_trajectories: info.n_trajectories,
                 n_transitions: info.n_transitions,
@@ -191,11 +181,11 @@ pub fn pretrain(
                 best_return: None,
             },
         )
-    };
+    });
     run(Setup {
+        mode: base.artifact.rtg_mode(),
         base,
         pool,
-        mode,
         rtg_loss: false,
         init: None,
         freeze: Freeze::None,
@@ -207,14 +197,14 @@ pub fn pretrain(
 
 /// Labelled runs: PDT fine-tuning (from `init`, a pre-trained checkpoint) and the DT baseline
 /// (`init` = `None`: from scratch).
-pub fn finetune(
+pub fn finetune<E: Serialize>(
     data: &Dataset,
     init: Option<(&Checkpoint, &Path)>,
     cfg: &TrainConfig,
     opts: &RunOptions,
     device: &Device,
-    observer: &dyn Observer,
-) -> Result<Summary> {
+    observer: &dyn Observer<E>,
+) -> Result<Summary<E>> {
     let kind = if init.is_some() {
         Kind::Finetune
     } else {
@@ -224,26 +214,23 @@ pub fn finetune(
     let mut cfg = cfg.clone();
     let (max_ep_len, norm, pretrained_from) = match init {
         Some((ckpt, path)) => {
-            if (ckpt.state_dim, ckpt.act_dim) != (m.obs_dim, m.act_dim) {
-                return Err(TrainError::Mismatch {
-                    path: path.to_path_buf(),
-                    detail: format!(
+            let a = &ckpt.artifact;
+            if (a.state_dim, a.act_dim) != (m.obs_dim, m.act_dim) {
+                return Err(TrainError::mismatch(
+                    path,
+                    format!(
                         "the checkpoint is for obs {} / act {}, the data {} has obs {} / act {}",
-                        ckpt.state_dim,
-                        ckpt.act_dim,
+                        a.state_dim,
+                        a.act_dim,
                         data.dir().display(),
                         m.obs_dim,
                         m.act_dim
                     ),
-                });
+                ));
             }
             // The weights fix the model's shape.
-            cfg.model = ckpt.config.model.clone();
-            (
-                ckpt.max_ep_len,
-                ckpt.normalizer(),
-                Some(ckpt.weights_sha256()),
-            )
+            cfg.model = a.config.model.clone();
+            (a.max_ep_len, a.normalizer(), Some(a.weights_sha256()))
         }
         None => {
             let (mean, std) = data.state_mean_std();
@@ -258,11 +245,10 @@ pub fn finetune(
         }
     };
     cfg.validate()?;
-    let subset: Subset = cfg.finetune.trajectories.parse()?;
-    let labelled = data.labelled(subset, cfg.finetune.subset_seed)?;
+    let labelled = data.labelled(cfg.finetune.trajectories, cfg.finetune.subset_seed)?;
     let pool = Pool::labelled(&labelled);
     let env: EnvId = m.env;
-    let base = Checkpoint {
+    let base = Checkpoint::fresh(Artifact {
         state_dim: m.obs_dim,
         act_dim: m.act_dim,
         max_ep_len,
@@ -271,11 +257,11 @@ pub fn finetune(
         state_std: norm.std.clone(),
         rtg_scale: env.rtg_scale(),
         rtg_range: pool.rtg_range(),
-        ..Checkpoint::fresh(
+        ..Artifact::fresh(
             kind,
             cfg.clone(),
             DatasetIdentity {
-                env,
+                env: env.name().into(),
                 source_sha256: m.source_sha256.clone(),
                 n_trajectories: m.n_trajectories,
                 n_transitions: m.n_transitions,
@@ -283,11 +269,11 @@ pub fn finetune(
                 best_return: Some(m.returns.max),
             },
         )
-    };
+    });
     run(Setup {
+        mode: base.artifact.rtg_mode(),
         base,
         pool,
-        mode: RtgMode::Visible,
         // DT is trained on actions only, as in Chen et al.; PDT adds the RTG head (Eq. 2).
         rtg_loss: kind == Kind::Finetune && cfg.finetune.rtg_head,
         init: init.map(|(c, p)| (c, p.to_path_buf())),
@@ -302,7 +288,7 @@ pub fn finetune(
     })
 }
 
-struct Setup<'a> {
+struct Setup<'a, E> {
     /// The checkpoint every save starts from (weights, optimizer and step filled in).
     base: Checkpoint,
     pool: Pool<'a>,
@@ -313,13 +299,13 @@ struct Setup<'a> {
     freeze: Freeze,
     opts: &'a RunOptions,
     device: &'a Device,
-    observer: &'a dyn Observer,
+    observer: &'a dyn Observer<E>,
 }
 
-fn run(s: Setup<'_>) -> Result<Summary> {
+fn run<E: Serialize>(s: Setup<'_, E>) -> Result<Summary<E>> {
     let started = Instant::now();
     let opts = s.opts;
-    let cfg = &s.base.config;
+    let cfg = &s.base.artifact.config;
     let t = &cfg.train;
     if opts.out.exists() && !opts.resume && !opts.force {
         return Err(TrainError::Data(pdt_data::DataError::OutputExists {
@@ -344,9 +330,7 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     let mut model = match (&resume, &s.init) {
         (Some(c), _) => c.load_model(s.device, &opts.out)?,
         (None, Some((c, path))) => c.load_model(s.device, path)?,
-        (None, None) => {
-            model_config(cfg, s.base.state_dim, s.base.act_dim, s.base.max_ep_len).init(s.device)
-        }
+        (None, None) => s.base.model_config().init(s.device),
     };
     model = match s.freeze {
         Freeze::None => model,
@@ -363,19 +347,17 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     if let Some(c) = &resume {
         optim = optim
             .from_bytes(burn::tensor::Bytes::from_bytes_vec(c.optimizer.clone()))
-            .map_err(|e| TrainError::NotACheckpoint {
-                path: opts.out.clone(),
-                detail: format!("optimizer state: {e}"),
+            .map_err(|e| {
+                TrainError::not_a_checkpoint(&opts.out, format!("optimizer state: {e}"))
             })?;
         // A position that does not parse would silently restart the batch stream, and the
         // resumed run would no longer be the uninterrupted one.
-        let pos = c
-            .sampler_word_pos
-            .parse()
-            .map_err(|_| TrainError::NotACheckpoint {
-                path: opts.out.clone(),
-                detail: format!("sampler position '{}' is not a number", c.sampler_word_pos),
-            })?;
+        let pos = c.sampler_word_pos.parse().map_err(|_| {
+            TrainError::not_a_checkpoint(
+                &opts.out,
+                format!("sampler position '{}' is not a number", c.sampler_word_pos),
+            )
+        })?;
         rng.set_word_pos(pos);
     }
 
@@ -391,23 +373,17 @@ fn run(s: Setup<'_>) -> Result<Summary> {
         .open(&metrics_path)
         .map_err(|e| TrainError::io(&metrics_path, e))?;
 
+    let a = &s.base.artifact;
     let shape = BatchShape {
         b: t.batch_size,
         k: cfg.model.context,
-        obs: s.base.state_dim,
-        act: s.base.act_dim,
-        max_ep_len: s.base.max_ep_len,
-        rtg_scale: s.base.rtg_scale,
-        bins: s.base.rtg_range.map(|(lo, hi)| RtgBins {
-            lo,
-            hi,
-            n: cfg.model.rtg_bins,
-        }),
+        obs: a.state_dim,
+        act: a.act_dim,
+        max_ep_len: a.max_ep_len,
+        rtg_scale: a.rtg_scale,
+        bins: a.rtg_bins(),
     };
-    let norm = Normalizer {
-        mean: s.base.state_mean.clone(),
-        std: s.base.state_std.clone(),
-    };
+    let norm = a.normalizer();
     s.observer.start(step0, t.steps);
     let mut durations = Vec::new();
     let mut epochs = Vec::new();
@@ -417,25 +393,68 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     let save = |model: &Pdt,
                 optim: &burn::optim::ModuleOptimizer,
                 step: u64,
-                rng: &ChaCha8Rng|
+                rng: &ChaCha8Rng,
+                pending_epoch: Option<u64>|
      -> Result<String> {
-        let ckpt = Checkpoint {
+        let mut ckpt = Checkpoint {
             step,
             sampler_word_pos: rng.get_word_pos().to_string(),
             optimizer: optim
                 .into_bytes()
                 .map_err(|e| TrainError::io(&opts.out, std::io::Error::other(e.to_string())))?
                 .to_vec(),
-            weights: weights_bytes(model)?,
+            pending_epoch,
             ..s.base.clone()
         };
+        ckpt.artifact.weights = weights_bytes(model)?;
         ckpt.write(&opts.out)?;
-        Ok(ckpt.weights_sha256())
+        Ok(ckpt.artifact.weights_sha256())
     };
+    // One epoch's evaluation. Whatever stops it (an unstable simulation, Ctrl-C), the weights
+    // are saved first, marked so that the resumed run evaluates this epoch again.
+    let evaluate = |model: &Pdt,
+                    optim: &burn::optim::ModuleOptimizer,
+                    rng: &ChaCha8Rng,
+                    done: u64,
+                    epoch: u64,
+                    metrics: &mut std::fs::File|
+     -> Result<Option<E>> {
+        let mut snapshot = Checkpoint {
+            step: done,
+            ..s.base.clone()
+        };
+        snapshot.artifact.weights = weights_bytes(model)?;
+        match s.observer.epoch(epoch, &snapshot) {
+            Ok(Some(v)) => {
+                let line = serde_json::json!({"epoch": epoch, "step": done, "eval": &v});
+                writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
+                Ok(Some(v))
+            }
+            Ok(None) => Ok(None),
+            Err(detail) => {
+                save(model, optim, done, rng, Some(epoch))?;
+                Err(match opts.cancel.is_cancelled() {
+                    true => TrainError::Interrupted {
+                        step: done,
+                        path: opts.out.clone(),
+                    },
+                    false => TrainError::Epoch {
+                        epoch,
+                        detail,
+                        path: opts.out.clone(),
+                    },
+                })
+            }
+        }
+    };
+    let every = opts.epoch_steps.filter(|&e| e > 0);
+    if let (Some(epoch), Some(_)) = (resume.as_ref().and_then(|c| c.pending_epoch), every) {
+        epochs.extend(evaluate(&model, &optim, &rng, step0, epoch, &mut metrics)?);
+    }
 
     for step in step0..t.steps {
-        if s.observer.cancelled() {
-            save(&model, &optim, step, &rng)?;
+        if opts.cancel.is_cancelled() {
+            save(&model, &optim, step, &rng, None)?;
             return Err(TrainError::Interrupted {
                 step,
                 path: opts.out.clone(),
@@ -494,28 +513,22 @@ fn run(s: Setup<'_>) -> Result<Summary> {
             logged_action.push(la);
             window = (Instant::now(), 0);
         }
-        if done % t.save_every == 0 && done != t.steps {
-            save(&model, &optim, done, &rng)?;
+        if let Some(every) = every.filter(|e| done % e == 0) {
+            epochs.extend(evaluate(
+                &model,
+                &optim,
+                &rng,
+                done,
+                done / every,
+                &mut metrics,
+            )?);
         }
-        if let Some(every) = opts.epoch_steps.filter(|&e| e > 0 && done % e == 0) {
-            let snapshot = Checkpoint {
-                step: done,
-                weights: weights_bytes(&model)?,
-                ..s.base.clone()
-            };
-            let epoch = done / every;
-            match s.observer.epoch(epoch, &snapshot) {
-                Ok(Some(v)) => {
-                    let line = serde_json::json!({"epoch": epoch, "step": done, "eval": v});
-                    writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
-                    epochs.push(v);
-                }
-                Ok(None) => {}
-                Err(detail) => return Err(TrainError::Epoch { epoch, detail }),
-            }
+        // After the epoch's evaluation, so a checkpoint at an epoch's end has been evaluated.
+        if done % t.save_every == 0 && done != t.steps {
+            save(&model, &optim, done, &rng, None)?;
         }
     }
-    let weights_sha256 = save(&model, &optim, t.steps.max(step0), &rng)?;
+    let weights_sha256 = save(&model, &optim, t.steps.max(step0), &rng, None)?;
 
     let warm = (durations.len() / 10).min(10);
     let mut after: Vec<f64> = durations[warm..].to_vec();
@@ -523,7 +536,7 @@ fn run(s: Setup<'_>) -> Result<Summary> {
     let median = after.get(after.len() / 2).copied().unwrap_or(f64::NAN);
     let early_late = early_late(&logged_action);
     Ok(Summary {
-        kind: s.base.kind,
+        kind: s.base.artifact.kind,
         checkpoint: opts.out.clone(),
         run_dir: opts.run_dir.clone(),
         steps: t.steps.max(step0),
@@ -543,18 +556,16 @@ fn run(s: Setup<'_>) -> Result<Summary> {
 /// Loads `out` to continue it, refusing a checkpoint of another kind or config.
 fn resume_from(out: &Path, base: &Checkpoint) -> Result<Checkpoint> {
     let c = Checkpoint::read(out)?;
-    let mismatch = |detail: String| TrainError::Mismatch {
-        path: out.to_path_buf(),
-        detail,
-    };
-    if c.kind != base.kind {
+    let mismatch = |detail: String| TrainError::mismatch(out, detail);
+    let (c_art, base) = (&c.artifact, &base.artifact);
+    if c_art.kind != base.kind {
         return Err(mismatch(format!(
             "cannot resume a {} run as {}",
-            c.kind.name(),
+            c_art.kind.name(),
             base.kind.name()
         )));
     }
-    let mut theirs = c.config.clone();
+    let mut theirs = c_art.config.clone();
     let mut ours = base.config.clone();
     // Only the length and the logging cadence may change on resume.
     for cfg in [&mut theirs, &mut ours] {
@@ -567,7 +578,7 @@ fn resume_from(out: &Path, base: &Checkpoint) -> Result<Checkpoint> {
             "its config differs from this run's (only --steps may change on --resume)".into(),
         ));
     }
-    if c.dataset.source_sha256 != base.dataset.source_sha256 {
+    if c_art.dataset.source_sha256 != base.dataset.source_sha256 {
         return Err(mismatch("it was trained on other data".into()));
     }
     Ok(c)

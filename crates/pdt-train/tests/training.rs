@@ -27,7 +27,7 @@ fn tiny(steps: u64) -> TrainConfig {
     cfg.train.warmup_steps = 5;
     cfg.train.log_every = 5;
     cfg.train.lr = 1e-3;
-    cfg.finetune.trajectories = "10".into();
+    cfg.finetune.trajectories = pdt_data::Subset::Count(10);
     cfg
 }
 
@@ -47,7 +47,7 @@ fn device() -> Device {
 }
 
 fn sha(path: &Path) -> String {
-    Checkpoint::read(path).unwrap().weights_sha256()
+    Checkpoint::read(path).unwrap().artifact.weights_sha256()
 }
 
 #[test]
@@ -202,13 +202,16 @@ fn every_kind_of_run_learns_its_targets() {
     );
     let ft_out = tmp.path().join("ft.mpk");
     let ft = Checkpoint::read(&ft_out).unwrap();
-    assert_eq!(ft.kind, Kind::Finetune);
+    assert_eq!(ft.artifact.kind, Kind::Finetune);
     assert_eq!(
-        ft.pretrained_from.as_deref(),
-        Some(pre.weights_sha256().as_str())
+        ft.artifact.pretrained_from.as_deref(),
+        Some(pre.artifact.weights_sha256().as_str())
     );
-    assert_eq!(ft.dataset.labelled.as_ref().map(Vec::len), Some(10));
-    assert!(ft.rtg_range.is_some() && pre.rtg_range.is_none());
+    assert_eq!(
+        ft.artifact.dataset.labelled.as_ref().map(Vec::len),
+        Some(10)
+    );
+    assert!(ft.artifact.rtg_range.is_some() && pre.artifact.rtg_range.is_none());
     assert!(s.loss_rtg.is_some());
 
     let dt_out = tmp.path().join("dt.mpk");
@@ -287,7 +290,13 @@ fn bad_checkpoints_are_refused_with_their_path() {
         &(),
     )
     .unwrap_err();
-    assert!(matches!(err, TrainError::Mismatch { .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            TrainError::Artifact(pdt_model::ArtifactError::Mismatch { .. })
+        ),
+        "{err}"
+    );
     assert!(err.to_string().contains("obs 4 / act 2"), "{err}");
 
     // An existing output is kept unless --force or --resume.
@@ -394,9 +403,10 @@ fn frozen_attention_stays_put_while_the_rest_trains() {
     )
     .unwrap();
     let tensors = |c: &Checkpoint| {
-        let n = u64::from_le_bytes(c.weights[..8].try_into().unwrap()) as usize;
-        let header: serde_json::Value = serde_json::from_slice(&c.weights[8..8 + n]).unwrap();
-        let data = &c.weights[8 + n..];
+        let n = u64::from_le_bytes(c.artifact.weights[..8].try_into().unwrap()) as usize;
+        let header: serde_json::Value =
+            serde_json::from_slice(&c.artifact.weights[8..8 + n]).unwrap();
+        let data = &c.artifact.weights[8 + n..];
         header
             .as_object()
             .unwrap()
@@ -456,7 +466,7 @@ fn batch_slices_per_thread_sum_to_the_whole_batch_gradient() {
         })
         .unwrap();
         let c = Checkpoint::read(&out).unwrap();
-        (c.weights_sha256(), weights_f32(&c))
+        (c.artifact.weights_sha256(), weights_f32(&c))
     };
     let (sha1, w1) = weights(1);
     for threads in [2, 3] {
@@ -479,8 +489,8 @@ fn batch_slices_per_thread_sum_to_the_whole_batch_gradient() {
 
 /// Every weight of a checkpoint, in safetensors order.
 fn weights_f32(c: &Checkpoint) -> Vec<f32> {
-    let n = u64::from_le_bytes(c.weights[..8].try_into().unwrap()) as usize;
-    c.weights[8 + n..]
+    let n = u64::from_le_bytes(c.artifact.weights[..8].try_into().unwrap()) as usize;
+    c.artifact.weights[8 + n..]
         .chunks_exact(4)
         .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
         .collect()
@@ -489,10 +499,10 @@ fn weights_f32(c: &Checkpoint) -> Vec<f32> {
 /// Every weight of a checkpoint by parameter path (`predict_rtg.weight`), from the safetensors
 /// header.
 fn named_weights(c: &Checkpoint) -> std::collections::BTreeMap<String, Vec<f32>> {
-    let n = u64::from_le_bytes(c.weights[..8].try_into().unwrap()) as usize;
+    let n = u64::from_le_bytes(c.artifact.weights[..8].try_into().unwrap()) as usize;
     let header: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_slice(&c.weights[8..8 + n]).unwrap();
-    let data = &c.weights[8 + n..];
+        serde_json::from_slice(&c.artifact.weights[8..8 + n]).unwrap();
+    let data = &c.artifact.weights[8 + n..];
     header
         .into_iter()
         .filter(|(k, _)| k != "__metadata__")
@@ -625,4 +635,118 @@ fn every_rtg_gradient_rule_logs_both_losses_and_their_gradient_norms() {
             }
         }
     }
+}
+
+/// An epoch observer that scores each epoch by its step, failing (or asking to stop) at one.
+struct Epochs {
+    fail_at: Option<u64>,
+    cancel: Option<pdt_data::Cancel>,
+    seen: std::cell::RefCell<Vec<u64>>,
+}
+
+impl pdt_train::Observer<u64> for Epochs {
+    fn epoch(&self, epoch: u64, snapshot: &Checkpoint) -> Result<Option<u64>, String> {
+        self.seen.borrow_mut().push(epoch);
+        if self.fail_at == Some(epoch) {
+            if let Some(c) = &self.cancel {
+                c.cancel();
+            }
+            return Err("the simulation went unstable".into());
+        }
+        Ok(Some(snapshot.step))
+    }
+}
+
+#[test]
+fn an_epoch_that_fails_saves_the_run_and_resume_evaluates_it_again() {
+    let _g = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let (pre_path, pre, data) = pretrained(tmp.path(), 9, 5);
+    let init = Some((&pre, pre_path.as_path()));
+    let mut cfg = tiny(12);
+    cfg.train.save_every = 1000;
+    let straight = tmp.path().join("straight.mpk");
+    let mut opts = RunOptions::new(&straight);
+    opts.epoch_steps = Some(4);
+    let all = Epochs {
+        fail_at: None,
+        cancel: None,
+        seen: Default::default(),
+    };
+    let s = finetune(&data, init, &cfg, &opts, &device(), &all).unwrap();
+    assert_eq!(s.epochs, vec![4, 8, 12]);
+
+    for cancelled in [false, true] {
+        let out = tmp.path().join(format!("ft-{cancelled}.mpk"));
+        let mut opts = RunOptions::new(&out);
+        opts.epoch_steps = Some(4);
+        let failing = Epochs {
+            fail_at: Some(2),
+            cancel: cancelled.then(|| opts.cancel.clone()),
+            seen: Default::default(),
+        };
+        let err = finetune(&data, init, &cfg, &opts, &device(), &failing).unwrap_err();
+        // Nothing since the last save is lost: the checkpoint holds the epoch's weights.
+        let saved = Checkpoint::read(&out).unwrap();
+        assert_eq!((saved.step, saved.pending_epoch), (8, Some(2)), "{err}");
+        match cancelled {
+            true => assert!(
+                matches!(err, TrainError::Interrupted { step: 8, .. }),
+                "{err}"
+            ),
+            false => assert!(
+                err.to_string()
+                    .contains("epoch 2: the simulation went unstable")
+                    && err.to_string().contains(&out.display().to_string()),
+                "{err}"
+            ),
+        }
+        // Resuming evaluates epoch 2 first, then goes on; the weights are the uninterrupted run's.
+        let mut again = RunOptions::new(&out);
+        (again.epoch_steps, again.resume) = (Some(4), true);
+        let fine = Epochs {
+            fail_at: None,
+            cancel: None,
+            seen: Default::default(),
+        };
+        let r = finetune(&data, init, &cfg, &again, &device(), &fine).unwrap();
+        assert_eq!((r.resumed_from, r.epochs.clone()), (8, vec![8, 12]));
+        assert_eq!(r.weights_sha256, s.weights_sha256);
+        assert_eq!(Checkpoint::read(&out).unwrap().pending_epoch, None);
+    }
+}
+
+#[test]
+fn a_checkpoint_written_before_the_artifact_split_reads_and_round_trips() {
+    // Written by `pdt finetune` when the checkpoint was one flat pdt-train struct.
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../pdt-model/tests/fixtures/finetune-v1.mpk");
+    let c = Checkpoint::read(&path).unwrap();
+    assert_eq!(
+        (c.artifact.kind, c.step, c.sampler_word_pos.as_str()),
+        (Kind::Finetune, 3, "12")
+    );
+    assert_eq!(
+        c.artifact.weights_sha256(),
+        "81973f13f27767c406fbbf7acf6b1e3136c1961869f1b9cacd5a262da4e8f837"
+    );
+    assert_eq!(c.config().finetune.trajectories, pdt_data::Subset::Count(3));
+    assert_eq!(
+        c.artifact.dataset.labelled.as_deref(),
+        Some(&[574, 623, 642][..])
+    );
+    assert_eq!(c.pending_epoch, None);
+    c.load_model(&Device::flex(), &path).unwrap();
+    // Written again by today's code, it reads back the same.
+    let tmp = tempfile::tempdir().unwrap();
+    let copy = tmp.path().join("copy.mpk");
+    c.write(&copy).unwrap();
+    let back = Checkpoint::read(&copy).unwrap();
+    assert_eq!(back.artifact.weights, c.artifact.weights);
+    assert_eq!(back.optimizer, c.optimizer);
+    assert_eq!(back.config(), c.config());
+    assert_eq!(
+        (back.artifact.state_mean.clone(), back.artifact.rtg_range),
+        (c.artifact.state_mean.clone(), c.artifact.rtg_range)
+    );
 }

@@ -33,10 +33,20 @@ from typing import Any, Iterator, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from . import _pdt
-from ._pdt import DEFAULT_RTG_SAMPLES, PdtError, __version__
+from ._pdt import (
+    DEFAULT_EPISODES,
+    DEFAULT_RTG_SAMPLES,
+    DEFAULT_SHARD_MIB,
+    DEFAULT_TRAJECTORIES,
+    PdtError,
+    __version__,
+)
 
 __all__ = [
+    "DEFAULT_EPISODES",
     "DEFAULT_RTG_SAMPLES",
+    "DEFAULT_SHARD_MIB",
+    "DEFAULT_TRAJECTORIES",
     "Box",
     "Dataset",
     "Env",
@@ -106,7 +116,7 @@ def convert(
     env: Optional[str] = None,
     *,
     force: bool = False,
-    shard_mib: int = 64,
+    shard_mib: int = DEFAULT_SHARD_MIB,
     threads: int = 0,
 ) -> dict:
     """Converts a D4RL HDF5 file into a pdt dataset directory (MCAP shards + manifest.json).
@@ -218,7 +228,9 @@ class Dataset:
     def state_std(self) -> np.ndarray:
         return self._ds.state_mean_std()[1]
 
-    def labelled_subset(self, n: Union[int, str] = 10, seed: int = 0) -> "LabelledSubset":
+    def labelled_subset(
+        self, n: Union[int, str] = DEFAULT_TRAJECTORIES, seed: int = 0
+    ) -> "LabelledSubset":
         """The ``n`` trajectories (or ``"all"``) whose rewards fine-tuning reads: a seeded
         uniform sample, the same one ``finetune(trajectories=n, subset_seed=seed)`` uses."""
         return LabelledSubset(self, self._ds.labelled_indices(str(n), seed))
@@ -447,7 +459,7 @@ for _f in (pretrain, finetune, train_dt, train_bc):
 def evaluate(
     checkpoint: PathLike,
     env: Optional[str] = None,
-    episodes: int = 10,
+    episodes: int = DEFAULT_EPISODES,
     seed: int = 0,
     *,
     mode: Optional[str] = None,

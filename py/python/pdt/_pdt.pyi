@@ -1,12 +1,15 @@
 """Type stubs of pdt's extension module (the public API is ``pdt``, in __init__.py)."""
 
-from typing import Optional, Tuple
+from typing import Optional, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
 
 __version__: str
 DEFAULT_RTG_SAMPLES: int
+DEFAULT_EPISODES: int
+DEFAULT_SHARD_MIB: int
+DEFAULT_TRAJECTORIES: Union[int, str]
 
 class PdtError(Exception):
     """An error from pdt: a corrupt file, a checkpoint that does not fit, unstable physics."""

@@ -22,12 +22,18 @@ pub enum MazeLayout {
 impl MazeLayout {
     /// The maze of a maze2d env, `None` for every other env.
     pub fn of(id: pdt_data::EnvId) -> Option<MazeLayout> {
+        [MazeLayout::Umaze, MazeLayout::Medium, MazeLayout::Large]
+            .into_iter()
+            .find(|l| l.id() == id)
+    }
+
+    /// The env family of this maze.
+    pub fn id(self) -> pdt_data::EnvId {
         use pdt_data::EnvId;
-        match id {
-            EnvId::Maze2dUmaze => Some(MazeLayout::Umaze),
-            EnvId::Maze2dMedium => Some(MazeLayout::Medium),
-            EnvId::Maze2dLarge => Some(MazeLayout::Large),
-            _ => None,
+        match self {
+            MazeLayout::Umaze => EnvId::Maze2dUmaze,
+            MazeLayout::Medium => EnvId::Maze2dMedium,
+            MazeLayout::Large => EnvId::Maze2dLarge,
         }
     }
 
@@ -60,12 +66,9 @@ impl MazeLayout {
         }
     }
 
+    /// D4RL's time limit, as the dataset's env records it.
     pub fn max_episode_steps(self) -> usize {
-        match self {
-            MazeLayout::Umaze => 300,
-            MazeLayout::Medium => 600,
-            MazeLayout::Large => 800,
-        }
+        self.id().max_episode_steps()
     }
 
     /// Cells `(row, column)` holding `tile`, in row-major order (numpy's `np.where` order).

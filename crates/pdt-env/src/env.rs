@@ -12,7 +12,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use crate::error::{EvalError, Result};
+use crate::error::{EnvError, Result};
 use crate::maze::{Maze, MazeLayout};
 
 /// gymnasium's v4 and v5 locomotion envs differ in the walker's XML and in whether the step that
@@ -36,7 +36,7 @@ impl EnvName {
     /// `HalfCheetah-v5`) and D4RL names (`hopper-medium-replay-v2`, `maze2d-umaze-v1`).
     pub fn parse(name: &str) -> Result<EnvName> {
         let lower = name.to_ascii_lowercase();
-        let unknown = || EvalError::UnknownEnv {
+        let unknown = || EnvError::UnknownEnv {
             name: name.to_string(),
             known: "halfcheetah, hopper, walker2d (each -v4 or -v5), maze2d-umaze, \
                     maze2d-medium, maze2d-large"
@@ -44,7 +44,7 @@ impl EnvName {
         };
         let id = EnvId::guess_from_file_name(&lower).ok_or_else(unknown)?;
         if id == EnvId::Kitchen {
-            return Err(EvalError::Unsupported {
+            return Err(EnvError::Unsupported {
                 env: name.into(),
                 what: "kitchen needs the Franka kitchen scene, which pdt does not simulate".into(),
             });
@@ -124,7 +124,7 @@ pub fn make_env(name: EnvName) -> Result<Box<dyn Environment>> {
         EnvId::Hopper => Box::new(Locomotion::new(Robot::Hopper, name.version)?),
         EnvId::Walker2d => Box::new(Locomotion::new(Robot::Walker2d, name.version)?),
         EnvId::Maze2dUmaze | EnvId::Maze2dMedium | EnvId::Maze2dLarge | EnvId::Kitchen => {
-            return Err(EvalError::Unsupported {
+            return Err(EnvError::Unsupported {
                 env: "kitchen".into(),
                 what: "no simulator".into(),
             });
@@ -159,7 +159,7 @@ pub fn assets_dir() -> Result<PathBuf> {
         }
         looked.push(dir.display().to_string());
     }
-    Err(EvalError::AssetsMissing {
+    Err(EnvError::AssetsMissing {
         looked: format!("looked in {}", looked.join(", ")),
     })
 }
@@ -185,7 +185,7 @@ pub(crate) fn load_model(path: &Path) -> Result<Arc<MjModel>> {
     quiet_mujoco();
     MjModel::from_xml(path)
         .map(Arc::new)
-        .map_err(|e| EvalError::Model {
+        .map_err(|e| EnvError::Model {
             path: path.to_path_buf(),
             detail: e.to_string(),
         })
@@ -195,7 +195,7 @@ pub(crate) fn load_model_str(name: &str, xml: &str) -> Result<Arc<MjModel>> {
     quiet_mujoco();
     MjModel::from_xml_string(xml)
         .map(Arc::new)
-        .map_err(|e| EvalError::Model {
+        .map_err(|e| EnvError::Model {
             path: PathBuf::from(name),
             detail: e.to_string(),
         })
@@ -296,7 +296,7 @@ impl Sim {
     pub fn set_state(&mut self, env: &str, qpos: &[f64], qvel: &[f64]) -> Result<()> {
         let (nq, nv) = (self.nq(), self.nv());
         if qpos.len() != nq || qvel.len() != nv {
-            return Err(EvalError::StateLength {
+            return Err(EnvError::StateLength {
                 env: env.into(),
                 got_q: qpos.len(),
                 got_v: qvel.len(),
@@ -315,18 +315,18 @@ impl Sim {
     /// Checks an action before it reaches MuJoCo.
     pub fn check_action(&self, env: &str, action: &[f32]) -> Result<()> {
         if self.done {
-            return Err(EvalError::EpisodeOver { env: env.into() });
+            return Err(EnvError::EpisodeOver { env: env.into() });
         }
         let want = self.data.ctrl().len();
         if action.len() != want {
-            return Err(EvalError::ActionLength {
+            return Err(EnvError::ActionLength {
                 env: env.into(),
                 got: action.len(),
                 want,
             });
         }
         if let Some((index, &value)) = action.iter().enumerate().find(|(_, a)| !a.is_finite()) {
-            return Err(EvalError::NonFiniteAction {
+            return Err(EnvError::NonFiniteAction {
                 env: env.into(),
                 index,
                 value,
@@ -357,7 +357,7 @@ impl Sim {
         let now = Self::counts(&self.data);
         if let Some(i) = (0..now.len()).find(|&i| now[i] > self.warnings[i]) {
             self.done = true;
-            return Err(EvalError::Unstable {
+            return Err(EnvError::Unstable {
                 env: env.into(),
                 warning: INSTABILITY[i].1.into(),
                 step: self.elapsed,
@@ -385,6 +385,7 @@ pub enum Robot {
 /// HalfCheetah, Hopper and Walker2d as gymnasium 1.4.0 defines them (v4 and v5).
 pub struct Locomotion {
     robot: Robot,
+    id: EnvId,
     version: Version,
     /// `Hopper-v4`: fixed, and needed by every error message, so built once.
     name: String,
@@ -412,6 +413,7 @@ impl Locomotion {
         };
         Ok(Locomotion {
             robot,
+            id,
             version,
             name: EnvName { id, version }.display(),
             sim: Sim::new(model),
@@ -479,7 +481,7 @@ impl Environment for Locomotion {
     }
 
     fn max_episode_steps(&self) -> usize {
-        1000
+        self.id.max_episode_steps()
     }
 
     fn reset(&mut self, seed: Option<u64>) -> Vec<f64> {

@@ -22,9 +22,9 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::ars::{ArsRun, LinearPolicy, Transition, rollout, rollout_with};
-use crate::env::{EnvName, Environment, make_env};
-use crate::error::{EvalError, Result};
-use crate::maze::{Maze, MazeLayout};
+use crate::error::{CollectError, Result};
+use pdt_env::{EnvName, Environment, make_env};
+use pdt_env::{Maze, MazeLayout};
 
 /// D4RL's dataset qualities.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -253,9 +253,8 @@ pub fn to_d4rl(
 ) -> Result<D4rlFile> {
     let all: Vec<&Transition> = episodes.iter().flatten().collect();
     let Some(first) = all.first() else {
-        return Err(EvalError::Unsupported {
+        return Err(CollectError::Empty {
             env: "collect".into(),
-            what: "no transitions were collected".into(),
         });
     };
     let (obs_dim, act_dim) = (first.obs.len(), first.action.len());

@@ -1,7 +1,7 @@
 //! The environments' contract beyond gymnasium conformance (tests/py/test_env_conformance.py):
 //! seeded resets, bad actions, MuJoCo instability, maze2d rewards and time limits.
 
-use pdt_eval::{EvalError, make};
+use pdt_env::{EnvError, make};
 
 #[test]
 fn the_same_seed_gives_the_same_episode_start() {
@@ -25,13 +25,13 @@ fn wrong_length_and_nan_actions_are_refused_before_mujoco_sees_them() {
     env.reset(Some(0));
     let before = env.qpos();
     match env.step(&[0.0, 0.0]) {
-        Err(EvalError::ActionLength {
+        Err(EnvError::ActionLength {
             got: 2, want: 3, ..
         }) => {}
         other => panic!("{other:?}"),
     }
     match env.step(&[0.0, f32::NAN, 0.0]) {
-        Err(EvalError::NonFiniteAction { index: 1, .. }) => {}
+        Err(EnvError::NonFiniteAction { index: 1, .. }) => {}
         other => panic!("{other:?}"),
     }
     assert_eq!(
@@ -49,11 +49,11 @@ fn exploding_physics_fails_the_episode_instead_of_continuing() {
     let qpos = env.qpos();
     env.set_state(&qpos, &[1e12; 6]).unwrap();
     let err = env.step(&[0.0; 3]).unwrap_err();
-    assert!(matches!(err, EvalError::Unstable { step: 1, .. }), "{err}");
+    assert!(matches!(err, EnvError::Unstable { step: 1, .. }), "{err}");
     assert!(err.to_string().contains("unstable"), "{err}");
     assert!(matches!(
         env.step(&[0.0; 3]),
-        Err(EvalError::EpisodeOver { .. })
+        Err(EnvError::EpisodeOver { .. })
     ));
     // A reset starts over cleanly.
     env.reset(Some(0));

@@ -12,8 +12,9 @@ use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::env::{EnvName, Environment, make_env};
-use crate::error::Result;
+use crate::error::{CollectError, Result};
+use pdt_data::Cancel;
+use pdt_env::{EnvName, Environment, make_env};
 
 /// ARS hyper-parameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -312,6 +313,7 @@ pub fn train(
     stop_after: Option<usize>,
     record: bool,
     progress: &(dyn Fn(usize, u64, f64) + Sync),
+    cancel: &Cancel,
 ) -> Result<(ArsRun, Vec<Vec<Transition>>)> {
     let started = std::time::Instant::now();
     let probe = make_env(env)?;
@@ -320,10 +322,10 @@ pub fn train(
     let alive = if cfg.subtract_alive_bonus { 1.0 } else { 0.0 };
     let mut envs: Vec<std::sync::Mutex<Box<dyn Environment>>> = (0..2 * cfg.directions)
         .map(|_| make_env(env).map(std::sync::Mutex::new))
-        .collect::<Result<_>>()?;
+        .collect::<std::result::Result<_, pdt_env::EnvError>>()?;
     let mut eval_envs: Vec<Box<dyn Environment>> = (0..cfg.eval_episodes.max(1))
         .map(|_| make_env(env))
-        .collect::<Result<_>>()?;
+        .collect::<std::result::Result<_, pdt_env::EnvError>>()?;
     let mut policy = LinearPolicy::zeros(obs_dim, act_dim);
     let mut stats = Stats::new(obs_dim);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -361,6 +363,9 @@ pub fn train(
         policy: policy.clone(),
     };
     while env_steps < cfg.budget_steps && stop_after.is_none_or(|s| iteration < s) {
+        if cancel.is_cancelled() {
+            return Err(CollectError::Interrupted { iteration });
+        }
         let deltas: Vec<Vec<f64>> = (0..cfg.directions)
             .map(|_| (0..n_w).map(|_| StandardNormal.sample(&mut rng)).collect())
             .collect();

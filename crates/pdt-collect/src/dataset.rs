@@ -1,0 +1,253 @@
+//! One collection request -> one D4RL dataset: what `pdt collect` does between parsing its
+//! arguments and printing its summary.
+
+use std::path::{Path, PathBuf};
+
+use pdt_data::{Cancel, D4rlFile};
+use pdt_env::{EnvName, MazeLayout};
+use serde::Serialize;
+
+use crate::ars::{self, ArsConfig, ArsRun, Transition};
+use crate::collect::{self, Quality};
+use crate::error::{CollectError, Result};
+
+/// What to collect.
+#[derive(Clone, Debug)]
+pub struct CollectRequest {
+    pub env: EnvName,
+    /// The behaviour policy (locomotion; maze2d always uses the waypoint controller).
+    pub quality: Quality,
+    /// Episodes to record (locomotion; default 100; medium-replay keeps every training rollout
+    /// unless set).
+    pub episodes: Option<usize>,
+    /// Transitions to record (maze2d's single stream; default 100k).
+    pub steps: Option<u64>,
+    /// Seed of the policy training, the resets and the noise.
+    pub seed: u64,
+    /// Gaussian noise added to medium and expert actions (D4RL's policies are stochastic).
+    pub action_noise: f64,
+    /// ARS's environment-step budget (default per robot).
+    pub budget_steps: Option<u64>,
+    /// Where trained ARS runs are cached ([`default_cache_dir`]).
+    pub policy_cache: PathBuf,
+    pub cancel: Cancel,
+}
+
+/// Hears about ARS training, the long part of a collection (the CLI draws a bar).
+pub trait CollectObserver: Sync {
+    /// ARS training starts, with this environment-step budget.
+    fn ars_start(&self, _budget_steps: u64) {}
+    fn ars_progress(&self, _iteration: usize, _env_steps: u64, _best_eval_return: f64) {}
+    /// Training finished and its run was cached at `cached`.
+    fn ars_trained(&self, _run: &ArsRun, _cached: &Path) {}
+}
+
+impl CollectObserver for () {}
+
+/// A collected dataset, ready to write.
+pub struct Collected {
+    pub file: D4rlFile,
+    pub summary: CollectSummary,
+}
+
+/// What `pdt collect --json` prints.
+#[derive(Clone, Debug, Serialize)]
+pub struct CollectSummary {
+    pub env: String,
+    pub quality: String,
+    /// Trajectories as `pdt convert` will split them (maze2d's stream splits at goal changes).
+    pub trajectories: usize,
+    pub transitions: usize,
+    pub return_mean: f64,
+    pub return_min: f64,
+    pub return_max: f64,
+    pub d4rl_normalized_mean: f64,
+    /// The evaluated returns of the ARS medium and expert policies (locomotion).
+    pub policy_eval_return: Option<PolicyReturns>,
+    pub seed: u64,
+}
+
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct PolicyReturns {
+    pub medium: f64,
+    pub expert: f64,
+}
+
+/// `$XDG_CACHE_HOME/pdt/ars`, else `~/.cache/pdt/ars`.
+pub fn default_cache_dir() -> PathBuf {
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(|| PathBuf::from(".cache"));
+    base.join("pdt").join("ars")
+}
+
+/// Collects the dataset `req` asks for.
+pub fn collect(req: &CollectRequest, observer: &dyn CollectObserver) -> Result<Collected> {
+    let env = req.env;
+    let name = env.display();
+    let q = req.quality;
+    let (episodes, goals, meta, policy_return) = if let Some(layout) = MazeLayout::of(env.id) {
+        let n = req.steps.unwrap_or(100_000) as usize;
+        let (stream, goals) = collect::maze_stream(layout, n, req.seed)?;
+        let meta = collect::base_metadata(
+            &name,
+            "waypoint-controller",
+            "D4RL waypoint controller (pdt)",
+            req.seed,
+        );
+        (vec![stream], Some(goals), meta, None)
+    } else if q == Quality::Random {
+        let n = req.episodes.unwrap_or(100);
+        let eps = collect::random_episodes(env, n, req.seed)?;
+        let meta = collect::base_metadata(&name, "random", "uniform random actions", req.seed);
+        (eps, None, meta, None)
+    } else {
+        let mut cfg = ArsConfig::for_env(env);
+        if let Some(b) = req.budget_steps {
+            cfg.budget_steps = b;
+        }
+        let run = ars_run(req, &cfg, observer)?;
+        let mut meta = collect::base_metadata(&name, q.name(), "ARS V2-t (pdt)", req.seed);
+        let (medium, expert) = (run.medium(), run.expert());
+        let n = req.episodes.unwrap_or(100);
+        let noisy =
+            |policy, n, seed| collect::policy_episodes(env, policy, n, seed, req.action_noise);
+        let eps = match q {
+            Quality::MediumReplay => {
+                // Re-run training up to the medium policy, keeping every rollout: the same seed
+                // replays the same run.
+                let (_, kept) = ars::train(
+                    env,
+                    req.seed,
+                    &cfg,
+                    Some(medium.iteration),
+                    true,
+                    &|_, _, _| {},
+                    &req.cancel,
+                )?;
+                subsample(kept, req.episodes)
+            }
+            Quality::Medium => noisy(&medium.policy, n, req.seed)?,
+            Quality::Expert => noisy(&expert.policy, n, req.seed)?,
+            Quality::MediumExpert => {
+                let mut e = noisy(&medium.policy, n / 2, req.seed)?;
+                e.extend(noisy(&expert.policy, n - n / 2, req.seed ^ 1)?);
+                e
+            }
+            Quality::Random => unreachable!("handled above"),
+        };
+        meta.insert(
+            "policy".into(),
+            collect::policy_metadata(collect::pick(&run, q)),
+        );
+        if q == Quality::MediumExpert {
+            meta.insert("expert_policy".into(), collect::policy_metadata(expert));
+        }
+        let returns = PolicyReturns {
+            medium: medium.eval_return,
+            expert: expert.eval_return,
+        };
+        (eps, None, meta, Some(returns))
+    };
+    let file = collect::to_d4rl(&episodes, goals.as_deref(), meta)?;
+    let quality = if env.is_maze() {
+        "waypoint-controller"
+    } else {
+        q.name()
+    };
+    let summary = summarize(&episodes, env, quality, policy_return, req.seed);
+    Ok(Collected { file, summary })
+}
+
+/// At most `n` of the replay's episodes, evenly spaced through training.
+fn subsample(kept: Vec<Vec<Transition>>, n: Option<usize>) -> Vec<Vec<Transition>> {
+    match n {
+        Some(n) if n < kept.len() => {
+            let stride = kept.len() as f64 / n as f64;
+            (0..n)
+                .map(|i| kept[(i as f64 * stride) as usize].clone())
+                .collect()
+        }
+        _ => kept,
+    }
+}
+
+/// The cached ARS run for the request's (env, seed, config), training it if needed.
+fn ars_run(
+    req: &CollectRequest,
+    cfg: &ArsConfig,
+    observer: &dyn CollectObserver,
+) -> Result<ArsRun> {
+    let key = format!(
+        "{}-seed{}-n{}-b{}-a{}-nu{}-s{}.json",
+        req.env.display(),
+        req.seed,
+        cfg.directions,
+        cfg.top,
+        cfg.step_size,
+        cfg.noise,
+        cfg.budget_steps
+    );
+    let cache = &req.policy_cache;
+    let path = cache.join(key);
+    // A missing or unreadable cache entry just means training again.
+    if let Ok(text) = std::fs::read_to_string(&path)
+        && let Ok(run) = serde_json::from_str::<ArsRun>(&text)
+        && &run.config == cfg
+        && run.seed == req.seed
+    {
+        return Ok(run);
+    }
+    observer.ars_start(cfg.budget_steps);
+    let (run, _) = ars::train(
+        req.env,
+        req.seed,
+        cfg,
+        None,
+        false,
+        &|it, steps, best| observer.ars_progress(it, steps, best),
+        &req.cancel,
+    )?;
+    let cache_err = |path: &Path, e: String| CollectError::Cache {
+        path: path.to_path_buf(),
+        detail: e,
+    };
+    std::fs::create_dir_all(cache).map_err(|e| cache_err(cache, e.to_string()))?;
+    let text = serde_json::to_string(&run).map_err(|e| cache_err(&path, e.to_string()))?;
+    pdt_data::write_atomic(&path, text.as_bytes())?;
+    observer.ars_trained(&run, &path);
+    Ok(run)
+}
+
+fn summarize(
+    episodes: &[Vec<Transition>],
+    env: EnvName,
+    quality: &str,
+    policy_eval_return: Option<PolicyReturns>,
+    seed: u64,
+) -> CollectSummary {
+    // Per trajectory as `pdt convert` will split them (maze2d's stream splits at goal changes).
+    let mut returns = Vec::new();
+    let mut acc = None;
+    for t in episodes.iter().flatten() {
+        *acc.get_or_insert(0.0) += t.reward;
+        if t.terminated || t.truncated {
+            returns.extend(acc.take());
+        }
+    }
+    returns.extend(acc);
+    let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+    CollectSummary {
+        env: env.display(),
+        quality: quality.into(),
+        trajectories: returns.len(),
+        transitions: episodes.iter().map(Vec::len).sum(),
+        return_mean: mean,
+        return_min: returns.iter().copied().fold(f64::INFINITY, f64::min),
+        return_max: returns.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        d4rl_normalized_mean: env.id.reference().normalize(mean),
+        policy_eval_return,
+        seed,
+    }
+}

@@ -1,0 +1,18 @@
+use std::path::PathBuf;
+
+/// Everything collecting a dataset can fail at, each with what and where.
+#[derive(Debug, thiserror::Error)]
+pub enum CollectError {
+    #[error(transparent)]
+    Env(#[from] pdt_env::EnvError),
+    #[error(transparent)]
+    Data(#[from] pdt_data::DataError),
+    #[error("{env}: no transitions were collected")]
+    Empty { env: String },
+    #[error("{}: {detail}", path.display())]
+    Cache { path: PathBuf, detail: String },
+    #[error("collection interrupted at ARS iteration {iteration}")]
+    Interrupted { iteration: usize },
+}
+
+pub type Result<T> = std::result::Result<T, CollectError>;

@@ -1,0 +1,21 @@
+//! # pdt-collect
+//!
+//! D4RL-style datasets regenerated in real MuJoCo (`pdt collect`, SPEC.md §6), written in the
+//! D4RL HDF5 layout so `pdt convert` takes them exactly like downloaded files:
+//! - [`ars`]: Augmented Random Search, the locomotion behaviour policies;
+//! - [`collect`]: rollouts of those policies, random actions and maze2d's waypoint controller,
+//!   as D4RL files with their metadata;
+//! - [`dataset`]: one request (env, quality, sizes, seed) -> a dataset: the behaviour policy chosen
+//!   by quality, the cache of trained ARS runs, medium-expert mixing, replay subsampling, and the
+//!   summary `pdt collect` prints.
+//!
+//! Depends on pdt-env and pdt-data only: behaviour policies are not models.
+
+pub mod ars;
+pub mod collect;
+pub mod dataset;
+pub mod error;
+
+pub use collect::Quality;
+pub use dataset::{CollectObserver, CollectRequest, CollectSummary, Collected, default_cache_dir};
+pub use error::{CollectError, Result};

@@ -1,0 +1,135 @@
+//! What a user asks of an evaluation ([`EvalRequest`]: env, mode, target, episodes), resolved
+//! against the policy; shared by `pdt eval`, fine-tuning's per-epoch evaluation and Python.
+
+use std::path::Path;
+use std::str::FromStr;
+
+use pdt_data::Cancel;
+use pdt_env::EnvName;
+
+use crate::error::{EvalError, Result};
+use crate::rollout::{EvalOptions, EvalSummary, Evaluation, Mode, Policy};
+
+/// How `R_t` is chosen, as asked for; [`EvalRequest::resolve`] turns it into a [`Mode`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ModeChoice {
+    /// The largest of `rtg_samples` bins drawn from the RTG head (paper Eq. 3).
+    Pdt,
+    /// The target return, decremented by each reward (the Decision Transformer).
+    Dt,
+}
+
+impl FromStr for ModeChoice {
+    type Err = EvalError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "pdt" => Ok(ModeChoice::Pdt),
+            "dt" => Ok(ModeChoice::Dt),
+            _ => Err(EvalError::Request(format!(
+                "unknown mode '{s}' (pdt or dt)"
+            ))),
+        }
+    }
+}
+
+/// What a user asks of an evaluation; what is left unset follows the checkpoint.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalRequest {
+    /// `hopper`, `Hopper-v5`, `maze2d-umaze`, ... (default: the checkpoint's dataset env, v4).
+    pub env: Option<String>,
+    /// Default: PDT when the checkpoint has a trained RTG head, else DT.
+    pub mode: Option<ModeChoice>,
+    /// DT's target (default: the best trajectory return of the fine-tuning data).
+    pub target_return: Option<f64>,
+    /// PDT: bins drawn from the RTG head each step.
+    pub rtg_samples: usize,
+    /// Stop each episode after this many steps (default: the env's limit).
+    pub max_steps: Option<usize>,
+    pub episodes: usize,
+}
+
+impl Default for EvalRequest {
+    fn default() -> Self {
+        EvalRequest {
+            env: None,
+            mode: None,
+            target_return: None,
+            rtg_samples: crate::DEFAULT_RTG_SAMPLES,
+            max_steps: None,
+            episodes: crate::DEFAULT_EPISODES,
+        }
+    }
+}
+
+impl EvalRequest {
+    /// The env and mode for `policy`.
+    pub fn resolve(&self, policy: &Policy) -> Result<(EnvName, Mode)> {
+        let env = EnvName::parse(self.env.as_deref().unwrap_or(policy.env.name()))?;
+        let mode = match self.mode {
+            None => match self.target_return {
+                Some(target) => Mode::Dt { target },
+                None => policy.default_mode(self.rtg_samples),
+            },
+            Some(ModeChoice::Pdt) => Mode::Pdt {
+                samples: self.rtg_samples,
+            },
+            Some(ModeChoice::Dt) => match self.target_return.or(policy.best_return) {
+                Some(target) => Mode::Dt { target },
+                None => {
+                    return Err(EvalError::Request(
+                        "dt mode needs a target return (the checkpoint does not know its data's \
+                         best return)"
+                            .into(),
+                    ));
+                }
+            },
+        };
+        Ok((env, mode))
+    }
+
+    /// Evaluates `policy` (loaded from `path`) and scores it. `progress(step, live)` runs before
+    /// every step; `cancel` stops the evaluation with [`EvalError::Interrupted`].
+    pub fn run(
+        &self,
+        policy: &Policy,
+        seed: u64,
+        record: bool,
+        path: &Path,
+        progress: &dyn Fn(usize, usize),
+        cancel: &Cancel,
+    ) -> Result<(EvalSummary, Evaluation)> {
+        if self.episodes == 0 {
+            return Err(EvalError::Request("episodes must be at least 1".into()));
+        }
+        let (env, mode) = self.resolve(policy)?;
+        let opts = EvalOptions {
+            env,
+            episodes: self.episodes,
+            seed,
+            mode,
+            max_steps: self.max_steps,
+            record,
+            cancel: cancel.clone(),
+        };
+        let ev = policy.evaluate_with(&opts, path, progress)?;
+        Ok((ev.summary(env.id, policy.best_return, mode), ev))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn modes_parse_by_name() {
+        assert_eq!("dt".parse::<ModeChoice>().unwrap(), ModeChoice::Dt);
+        assert!(
+            "ppo"
+                .parse::<ModeChoice>()
+                .unwrap_err()
+                .to_string()
+                .contains("pdt or dt")
+        );
+    }
+}

@@ -1,0 +1,257 @@
+//! The paper's fine-tuning protocol (4.1.2): the per-epoch evaluation of fine-tuning
+//! ([`EpochEval`]) and the score the paper reports, the mean over the last five epochs
+//! ([`Score`]); and the JSON summaries every front end shares.
+
+use std::path::Path;
+
+use pdt_data::Cancel;
+use pdt_eval::{EvalRequest, EvalSummary, Policy};
+use pdt_train::{Checkpoint, Observer, RunOptions, StepMetrics, Summary, TrainConfig};
+use serde::Serialize;
+
+/// One epoch's evaluation, as `metrics.jsonl` and the summaries hold it.
+#[derive(Clone, Debug, Serialize)]
+pub struct EpochScore {
+    pub epoch: u64,
+    #[serde(flatten)]
+    pub eval: EvalSummary,
+}
+
+/// The paper's reported score: the means over the last five epochs' evaluations (fewer when
+/// the run had fewer).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Score {
+    pub epochs_averaged: usize,
+    pub return_mean: f64,
+    pub d4rl_normalized_mean: f64,
+    /// `null` when the checkpoint does not know its data's best return.
+    pub dataset_normalized_mean: Option<f64>,
+}
+
+impl Score {
+    /// `None` without any evaluated epoch.
+    pub fn last_five(epochs: &[EpochScore]) -> Option<Score> {
+        let tail = &epochs[epochs.len().saturating_sub(5)..];
+        if tail.is_empty() {
+            return None;
+        }
+        let n = tail.len() as f64;
+        let mean =
+            |f: &dyn Fn(&EvalSummary) -> f64| tail.iter().map(|e| f(&e.eval)).sum::<f64>() / n;
+        let dataset: Option<Vec<f64>> = tail
+            .iter()
+            .map(|e| e.eval.dataset_normalized_mean)
+            .collect();
+        Some(Score {
+            epochs_averaged: tail.len(),
+            return_mean: mean(&|e| e.return_mean),
+            d4rl_normalized_mean: mean(&|e| e.d4rl_normalized_mean),
+            dataset_normalized_mean: dataset.map(|v| v.iter().sum::<f64>() / n),
+        })
+    }
+}
+
+/// Fine-tuning's observer under the paper's protocol: it passes steps on to `inner` (a progress
+/// bar) and evaluates each epoch's weights in MuJoCo.
+pub struct EpochEval<'a> {
+    pub inner: &'a dyn Observer,
+    pub request: &'a EvalRequest,
+    /// The run's checkpoint path, for error messages.
+    pub out: &'a Path,
+    /// The run's seed; epoch `e` evaluates with seed `1000 seed + e`.
+    pub seed: u64,
+    /// Receives one line per epoch (the CLI prints it above its bar).
+    pub report: &'a dyn Fn(&str),
+    /// Stops an epoch's evaluation: the run's [`RunOptions::cancel`].
+    pub cancel: &'a Cancel,
+}
+
+impl Observer<EpochScore> for EpochEval<'_> {
+    fn start(&self, done: u64, total: u64) {
+        self.inner.start(done, total);
+    }
+
+    fn step(&self, m: &StepMetrics) {
+        self.inner.step(m);
+    }
+
+    fn epoch(&self, epoch: u64, snapshot: &Checkpoint) -> Result<Option<EpochScore>, String> {
+        let policy =
+            Policy::from_artifact(&snapshot.artifact, self.out).map_err(|e| e.to_string())?;
+        let seed = self.seed.wrapping_mul(1000).wrapping_add(epoch);
+        let (eval, _) = self
+            .request
+            .run(&policy, seed, false, self.out, &|_, _| (), self.cancel)
+            .map_err(|e| e.to_string())?;
+        (self.report)(&format!(
+            "epoch {epoch}: return {:.1} +- {:.1}, D4RL-normalized {:.1}",
+            eval.return_mean, eval.return_std, eval.d4rl_normalized_mean
+        ));
+        Ok(Some(EpochScore { epoch, eval }))
+    }
+}
+
+/// What `pdt eval --json` prints and `pdt.evaluate` returns: the summary, the checkpoint, the
+/// seed and the recording, if any.
+#[derive(Serialize)]
+struct EvalJson<'a> {
+    #[serde(flatten)]
+    summary: &'a EvalSummary,
+    checkpoint: String,
+    seed: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    record: Option<String>,
+}
+
+pub fn eval_json(
+    summary: &EvalSummary,
+    checkpoint: &Path,
+    seed: u64,
+    record: Option<&Path>,
+) -> serde_json::Value {
+    serde_json::to_value(EvalJson {
+        summary,
+        checkpoint: checkpoint.display().to_string(),
+        seed,
+        record: record.map(|p| p.display().to_string()),
+    })
+    .unwrap_or_default()
+}
+
+/// What `pdt finetune --json` prints and `pdt.finetune` returns: the run's summary, with the
+/// protocol's `score` ([`Score::last_five`]) when epochs were evaluated.
+#[derive(Serialize)]
+struct TrainJson<'a, E> {
+    #[serde(flatten)]
+    summary: &'a Summary<E>,
+    action_loss_grew: bool,
+    action_loss_warning: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    score: Option<Score>,
+}
+
+pub fn train_json<E: Serialize + AsEpoch>(summary: &Summary<E>) -> serde_json::Value {
+    let epochs: Vec<EpochScore> = summary
+        .epochs
+        .iter()
+        .filter_map(AsEpoch::score)
+        .cloned()
+        .collect();
+    serde_json::to_value(TrainJson {
+        summary,
+        action_loss_grew: summary.action_loss_grew(),
+        action_loss_warning: summary.action_loss_warning(),
+        score: Score::last_five(&epochs),
+    })
+    .unwrap_or_default()
+}
+
+/// An epoch result that may carry an evaluation: runs without the protocol (`()`) carry none.
+pub trait AsEpoch {
+    fn score(&self) -> Option<&EpochScore>;
+}
+
+impl AsEpoch for () {
+    fn score(&self) -> Option<&EpochScore> {
+        None
+    }
+}
+
+impl AsEpoch for EpochScore {
+    fn score(&self) -> Option<&EpochScore> {
+        Some(self)
+    }
+}
+
+/// Fits the paper's protocol into a fine-tuning run: `epochs` = (E, N) makes the run E x N
+/// steps (refusing an explicit `steps` that disagrees), and `eval_episodes` > 0 evaluates after
+/// every epoch (after the whole run when no epochs are given).
+pub fn plan_epochs(
+    cfg: &mut TrainConfig,
+    opts: &mut RunOptions,
+    eval_episodes: usize,
+    epochs: Option<(u64, u64)>,
+    steps: Option<u64>,
+) -> Result<(), String> {
+    if let Some((e, n)) = epochs {
+        if e == 0 || n == 0 {
+            return Err("epochs and steps per epoch must be at least 1".into());
+        }
+        if steps.is_some_and(|s| s != e * n) {
+            return Err(format!(
+                "steps disagrees with epochs x steps per epoch ({e} x {n})"
+            ));
+        }
+        cfg.train.steps = e * n;
+    }
+    if eval_episodes > 0 {
+        opts.epoch_steps = Some(epochs.map_or(cfg.train.steps, |(_, n)| n));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn epoch(e: u64, ret: f64, dataset: Option<f64>) -> EpochScore {
+        EpochScore {
+            epoch: e,
+            eval: EvalSummary {
+                env: "Hopper-v4".into(),
+                mode: "dt".into(),
+                episodes: Vec::new(),
+                return_mean: ret,
+                return_std: 0.0,
+                length_mean: 0.0,
+                d4rl_normalized_mean: 10.0 * ret,
+                dataset_normalized_mean: dataset,
+                failures: 0,
+                env_steps: 0,
+                env_steps_per_s: 0.0,
+            },
+        }
+    }
+
+    #[test]
+    fn the_score_averages_the_last_five_epochs() {
+        let epochs: Vec<EpochScore> = (1..=7).map(|e| epoch(e, e as f64, None)).collect();
+        let s = Score::last_five(&epochs).unwrap();
+        assert_eq!(s.epochs_averaged, 5);
+        assert_eq!(s.return_mean, 5.0);
+        assert_eq!(s.d4rl_normalized_mean, 50.0);
+        assert!(s.dataset_normalized_mean.is_none());
+        assert_eq!(Score::last_five(&epochs[..2]).unwrap().return_mean, 1.5);
+        assert!(Score::last_five(&[]).is_none());
+        let known: Vec<EpochScore> = (1..=2).map(|e| epoch(e, 1.0, Some(e as f64))).collect();
+        assert_eq!(
+            Score::last_five(&known).unwrap().dataset_normalized_mean,
+            Some(1.5)
+        );
+        // The JSON keeps the flat shape every reader knows.
+        let v = serde_json::to_value(&epochs[0]).unwrap();
+        assert_eq!(
+            (v["epoch"].as_u64(), v["return_mean"].as_f64()),
+            (Some(1), Some(1.0))
+        );
+    }
+
+    #[test]
+    fn epochs_set_the_run_length_and_the_evaluation_interval() {
+        let mut cfg = TrainConfig::default();
+        let mut opts = RunOptions::new("ft.mpk");
+        plan_epochs(&mut cfg, &mut opts, 10, Some((6, 500)), None).unwrap();
+        assert_eq!((cfg.train.steps, opts.epoch_steps), (3000, Some(500)));
+        // No epochs: one evaluation at the end of the run; no episodes: none.
+        let mut opts = RunOptions::new("ft.mpk");
+        cfg.train.steps = 700;
+        plan_epochs(&mut cfg, &mut opts, 5, None, Some(700)).unwrap();
+        assert_eq!(opts.epoch_steps, Some(700));
+        let mut opts = RunOptions::new("ft.mpk");
+        plan_epochs(&mut cfg, &mut opts, 0, None, None).unwrap();
+        assert_eq!(opts.epoch_steps, None);
+        let err = plan_epochs(&mut cfg, &mut opts, 1, Some((6, 2)), Some(7)).unwrap_err();
+        assert!(err.contains("6 x 2"), "{err}");
+        assert!(plan_epochs(&mut cfg, &mut opts, 1, Some((0, 2)), None).is_err());
+    }
+}

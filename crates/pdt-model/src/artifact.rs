@@ -1,0 +1,469 @@
+//! The policy artifact: the part of a `.mpk` checkpoint that acting needs, and the one reader
+//! of the file format every consumer shares.
+//!
+//! A checkpoint is one MessagePack map (written by pdt-train): the artifact's fields below, plus
+//! the training state (`step`, the sampler's position, the optimizer) that only `--resume`
+//! reads. [`Artifact::read`] skips that state, so evaluation never needs the trainer. The
+//! weights are safetensors bytes, which PyTorch users can read with `safetensors.torch.load`.
+//!
+//! The artifact is generic over the run's config `C`: pdt-train reads and writes its whole
+//! training config; a policy reads [`ConfigView`], just what acting depends on
+//! ([`PolicyConfig`]).
+
+use std::path::{Path, PathBuf};
+
+use burn::prelude::*;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use crate::model::{Pdt, PdtConfig, RtgMode};
+
+/// The value of `format` in every checkpoint.
+pub const FORMAT: &str = "pdt-checkpoint";
+/// The layout version pdt writes and reads.
+pub const VERSION: u32 = 1;
+
+/// Added to the state std before dividing, as the DT reference code does.
+pub const STATE_STD_EPS: f32 = 1e-6;
+
+/// Reading an artifact: one line naming the file.
+#[derive(Debug, thiserror::Error)]
+pub enum ArtifactError {
+    #[error("{}: {err}", path.display())]
+    Io { path: PathBuf, err: std::io::Error },
+
+    #[error("{}: not a pdt checkpoint ({detail})", path.display())]
+    NotACheckpoint { path: PathBuf, detail: String },
+
+    #[error("{}: {detail}", path.display())]
+    Mismatch { path: PathBuf, detail: String },
+}
+
+pub type Result<T, E = ArtifactError> = std::result::Result<T, E>;
+
+/// What produced the weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kind {
+    /// Reward-free pre-training (PDT stage 1).
+    Pretrain,
+    /// Fine-tuning a pre-trained model on labelled trajectories (PDT stage 2).
+    Finetune,
+    /// The Decision Transformer baseline: from scratch on the labelled trajectories.
+    Dt,
+    /// Behavioural cloning baseline: action-only on the whole reward-free data.
+    Bc,
+}
+
+impl Kind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Kind::Pretrain => "pretrain",
+            Kind::Finetune => "finetune",
+            Kind::Dt => "dt",
+            Kind::Bc => "bc",
+        }
+    }
+
+    /// How a model of this kind reads return-to-go tokens, in training and in every rollout.
+    /// BC is a reward-free model read as a policy; only pre-training may ablate the mask
+    /// (`rtg_mask` false, paper Table 2).
+    pub fn rtg_mode(self, rtg_mask: bool) -> RtgMode {
+        match self {
+            Kind::Pretrain if !rtg_mask => RtgMode::Visible,
+            Kind::Pretrain | Kind::Bc => RtgMode::Masked,
+            Kind::Finetune | Kind::Dt => RtgMode::Visible,
+        }
+    }
+}
+
+/// Which data the model was trained on. The model does not interpret it; pdt-data's names
+/// (`env`) and hashes are strings here.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetIdentity {
+    /// The env family's name (`hopper`, `maze2d-umaze`, ...).
+    pub env: String,
+    /// sha256 of the HDF5 file the dataset was converted from.
+    pub source_sha256: String,
+    pub n_trajectories: usize,
+    pub n_transitions: usize,
+    /// Indices of the labelled trajectories (fine-tuning and DT only).
+    pub labelled: Option<Vec<usize>>,
+    /// The best trajectory return of the whole dataset (fine-tuning and DT only; pre-training
+    /// never reads returns), for the paper's dataset-normalized score.
+    #[serde(default)]
+    pub best_return: Option<f64>,
+}
+
+/// `(s - mean) / (std + eps)`, per dimension.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Normalizer {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+impl Normalizer {
+    pub fn apply(&self, s: &[f32], out: &mut [f32]) {
+        for (((o, &x), &m), &sd) in out.iter_mut().zip(s).zip(&self.mean).zip(&self.std) {
+            *o = (x - m) / (sd + STATE_STD_EPS);
+        }
+    }
+}
+
+/// `B` uniform bins over `[lo, hi]` of the fine-tuning data's returns-to-go (raw, unscaled).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RtgBins {
+    pub lo: f32,
+    pub hi: f32,
+    pub n: usize,
+}
+
+impl RtgBins {
+    fn width(&self) -> f32 {
+        ((self.hi - self.lo) / self.n as f32).max(f32::MIN_POSITIVE)
+    }
+
+    /// The bin whose centre is nearest to `r`.
+    pub fn bin_of(&self, r: f32) -> usize {
+        let i = ((r - self.lo) / self.width()).floor();
+        (i.max(0.0) as usize).min(self.n - 1)
+    }
+
+    /// A bin's value: its centre.
+    pub fn centre(&self, i: usize) -> f32 {
+        self.lo + (i as f32 + 0.5) * self.width()
+    }
+
+    pub fn centres(&self) -> Vec<f32> {
+        (0..self.n).map(|i| self.centre(i)).collect()
+    }
+}
+
+/// The transformer's shape as a config file writes it: [`PdtConfig`] minus the dims the data
+/// fixes. Its defaults are [`PdtConfig`]'s.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelSection {
+    /// K: timesteps of context.
+    pub context: usize,
+    pub embed_dim: usize,
+    pub n_layer: usize,
+    pub n_head: usize,
+    pub dropout: f64,
+    /// B: return-to-go bins of the RTG head.
+    pub rtg_bins: usize,
+}
+
+impl Default for ModelSection {
+    fn default() -> Self {
+        let PdtConfig {
+            context,
+            embed_dim,
+            n_layer,
+            n_head,
+            dropout,
+            rtg_bins,
+            ..
+        } = PdtConfig::new(0, 0);
+        ModelSection {
+            context,
+            embed_dim,
+            n_layer,
+            n_head,
+            dropout,
+            rtg_bins,
+        }
+    }
+}
+
+impl ModelSection {
+    /// The model for data of these dims.
+    pub fn pdt_config(&self, state_dim: usize, act_dim: usize, max_ep_len: usize) -> PdtConfig {
+        PdtConfig::new(state_dim, act_dim)
+            .with_max_ep_len(max_ep_len)
+            .with_context(self.context)
+            .with_embed_dim(self.embed_dim)
+            .with_n_layer(self.n_layer)
+            .with_n_head(self.n_head)
+            .with_dropout(self.dropout)
+            .with_rtg_bins(self.rtg_bins)
+    }
+}
+
+/// What acting depends on in a run's config.
+pub trait PolicyConfig {
+    fn model(&self) -> &ModelSection;
+    /// Pre-training masked RTG keys in attention (`train.rtg_mask`).
+    fn rtg_mask(&self) -> bool;
+    /// Fine-tuning trained the RTG head (`finetune.rtg_head`).
+    fn rtg_head(&self) -> bool;
+}
+
+/// The part of a checkpoint's config a policy reads; every other field is skipped.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ConfigView {
+    pub model: ModelSection,
+    pub train: TrainView,
+    pub finetune: FinetuneView,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TrainView {
+    pub rtg_mask: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FinetuneView {
+    pub rtg_head: bool,
+}
+
+// A config written without these fields is one from before the switches: both were on.
+impl Default for TrainView {
+    fn default() -> Self {
+        TrainView { rtg_mask: true }
+    }
+}
+
+impl Default for FinetuneView {
+    fn default() -> Self {
+        FinetuneView { rtg_head: true }
+    }
+}
+
+impl PolicyConfig for ConfigView {
+    fn model(&self) -> &ModelSection {
+        &self.model
+    }
+
+    fn rtg_mask(&self) -> bool {
+        self.train.rtg_mask
+    }
+
+    fn rtg_head(&self) -> bool {
+        self.finetune.rtg_head
+    }
+}
+
+/// A checkpoint's weights and everything that turns observations into the model's inputs.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Artifact<C = ConfigView> {
+    pub format: String,
+    pub version: u32,
+    pub kind: Kind,
+    /// The run's config (pdt-train's whole config; a policy reads [`ConfigView`]).
+    pub config: C,
+    pub state_dim: usize,
+    pub act_dim: usize,
+    pub max_ep_len: usize,
+    pub dataset: DatasetIdentity,
+    /// `weights_sha256` of the checkpoint this one was fine-tuned from.
+    pub pretrained_from: Option<String>,
+    pub state_mean: Vec<f32>,
+    pub state_std: Vec<f32>,
+    /// Returns-to-go are divided by this before they enter the model.
+    pub rtg_scale: f32,
+    /// `(lo, hi)` of the uniform RTG bins (`config.model.rtg_bins` of them); `None` before any
+    /// reward was seen (pre-training, BC).
+    pub rtg_range: Option<(f32, f32)>,
+    /// safetensors bytes of the weights.
+    #[serde(with = "serde_bytes")]
+    pub weights: Vec<u8>,
+}
+
+impl<C> Artifact<C> {
+    /// An artifact of a run that has not started: no weights, no dims, no statistics.
+    pub fn fresh(kind: Kind, config: C, dataset: DatasetIdentity) -> Self {
+        Artifact {
+            format: FORMAT.into(),
+            version: VERSION,
+            kind,
+            config,
+            state_dim: 0,
+            act_dim: 0,
+            max_ep_len: 0,
+            dataset,
+            pretrained_from: None,
+            state_mean: Vec::new(),
+            state_std: Vec::new(),
+            rtg_scale: 1.0,
+            rtg_range: None,
+            weights: Vec::new(),
+        }
+    }
+
+    pub fn normalizer(&self) -> Normalizer {
+        Normalizer {
+            mean: self.state_mean.clone(),
+            std: self.state_std.clone(),
+        }
+    }
+
+    /// sha256 of the weights alone: two runs that learned the same weights share it.
+    pub fn weights_sha256(&self) -> String {
+        Sha256::digest(&self.weights)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect()
+    }
+}
+
+impl<C: PolicyConfig> Artifact<C> {
+    /// The model's shape.
+    pub fn model_config(&self) -> PdtConfig {
+        self.config
+            .model()
+            .pdt_config(self.state_dim, self.act_dim, self.max_ep_len)
+    }
+
+    /// How the model reads return-to-go tokens: the mode it was trained in.
+    pub fn rtg_mode(&self) -> RtgMode {
+        self.kind.rtg_mode(self.config.rtg_mask())
+    }
+
+    /// The RTG bins of the data (whenever rewards were seen).
+    pub fn rtg_bins(&self) -> Option<RtgBins> {
+        self.rtg_range.map(|(lo, hi)| RtgBins {
+            lo,
+            hi,
+            n: self.config.model().rtg_bins,
+        })
+    }
+
+    /// The bins of a *trained* RTG head: only PDT fine-tuning trains it; the DT baseline and
+    /// the `rtg_head = false` ablation take a fixed target instead.
+    pub fn trained_rtg_head(&self) -> Option<RtgBins> {
+        (self.kind == Kind::Finetune && self.config.rtg_head())
+            .then(|| self.rtg_bins())
+            .flatten()
+    }
+
+    /// Builds the model and loads the weights into it; `path` names the file in errors.
+    pub fn load_model(&self, device: &Device, path: &Path) -> Result<Pdt> {
+        let mut model = self.model_config().init(device);
+        let mut store = SafetensorsStore::from_bytes(Some(self.weights.clone()));
+        let result = model
+            .load_from(&mut store)
+            .map_err(|e| ArtifactError::NotACheckpoint {
+                path: path.to_path_buf(),
+                detail: format!("weights: {e}"),
+            })?;
+        if !result.missing.is_empty() || !result.errors.is_empty() || !result.unused.is_empty() {
+            return Err(ArtifactError::Mismatch {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "weights do not fit the config (missing {:?}, unused {:?}, errors {})",
+                    result.missing.iter().map(|m| &m.0).collect::<Vec<_>>(),
+                    result.unused,
+                    result.errors.len()
+                ),
+            });
+        }
+        Ok(model)
+    }
+}
+
+impl Artifact {
+    /// Reads a checkpoint's policy part (the training state is skipped).
+    pub fn read(path: &Path) -> Result<Artifact> {
+        decode(path, &read_bytes(path)?)
+    }
+}
+
+/// A checkpoint file's bytes.
+pub fn read_bytes(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| ArtifactError::Io {
+        path: path.to_path_buf(),
+        err: e,
+    })
+}
+
+/// Decodes checkpoint bytes as `T` (an [`Artifact`], or pdt-train's checkpoint that embeds
+/// one), checking the format and version first, so a file from another tool says so plainly.
+pub fn decode<T: serde::de::DeserializeOwned + AsRef<Artifact<C>>, C>(
+    path: &Path,
+    bytes: &[u8],
+) -> Result<T> {
+    let not = |detail: String| ArtifactError::NotACheckpoint {
+        path: path.to_path_buf(),
+        detail,
+    };
+    #[derive(Deserialize)]
+    struct Head {
+        format: String,
+        version: u32,
+    }
+    let head: Head =
+        rmp_serde::from_slice(bytes).map_err(|e| not(format!("truncated or corrupt: {e}")))?;
+    if head.format != FORMAT {
+        return Err(not(format!("format '{}'", head.format)));
+    }
+    if head.version != VERSION {
+        return Err(not(format!(
+            "version {} (this pdt reads version {VERSION})",
+            head.version
+        )));
+    }
+    let t: T =
+        rmp_serde::from_slice(bytes).map_err(|e| not(format!("truncated or corrupt: {e}")))?;
+    let a = t.as_ref();
+    if a.state_mean.len() != a.state_dim || a.state_std.len() != a.state_dim {
+        return Err(not("state mean/std do not match state_dim".into()));
+    }
+    Ok(t)
+}
+
+impl<C> AsRef<Artifact<C>> for Artifact<C> {
+    fn as_ref(&self) -> &Artifact<C> {
+        self
+    }
+}
+
+/// The safetensors bytes of a model's weights, in a canonical form: the same weights always
+/// give the same bytes (so `weights_sha256` identifies what was learned).
+pub fn weights_bytes(model: &Pdt) -> std::result::Result<Vec<u8>, String> {
+    let mut store = SafetensorsStore::from_bytes(None);
+    model.save_into(&mut store).map_err(|e| e.to_string())?;
+    let bytes = store.get_bytes().map_err(|e| e.to_string())?;
+    canonical_safetensors(&bytes).ok_or_else(|| "burn-store wrote malformed safetensors".into())
+}
+
+/// Rewrites a safetensors header with sorted keys (burn-store fills `__metadata__` from a
+/// HashMap, whose order changes from run to run). The data section is untouched: its offsets
+/// are relative to the end of the header.
+fn canonical_safetensors(bytes: &[u8]) -> Option<Vec<u8>> {
+    let n = usize::try_from(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?)).ok()?;
+    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..8 + n)?).ok()?;
+    // serde_json's map is a BTreeMap: keys come out sorted at every level.
+    let mut json = serde_json::to_vec(&header).ok()?;
+    // The format pads the header with spaces to keep the data 8-byte aligned.
+    json.resize(json.len().next_multiple_of(8), b' ');
+    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[8 + n..]);
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_model_section_defaults_are_the_models() {
+        let m = ModelSection::default();
+        assert_eq!(m.pdt_config(11, 3, 1000), PdtConfig::new(11, 3));
+    }
+
+    #[test]
+    fn the_rtg_mode_follows_the_kind_and_the_mask() {
+        assert_eq!(Kind::Pretrain.rtg_mode(true), RtgMode::Masked);
+        assert_eq!(Kind::Pretrain.rtg_mode(false), RtgMode::Visible);
+        assert_eq!(Kind::Bc.rtg_mode(false), RtgMode::Masked);
+        assert_eq!(Kind::Finetune.rtg_mode(true), RtgMode::Visible);
+        assert_eq!(Kind::Dt.rtg_mode(true), RtgMode::Visible);
+    }
+}
