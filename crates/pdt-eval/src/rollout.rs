@@ -61,6 +61,8 @@ pub struct Policy {
     /// As the model was trained: masked for reward-free checkpoints (pre-training, BC), visible
     /// for fine-tuning, DT and `rtg_mask = false` pre-training.
     rtg_mode: RtgMode,
+    /// False for reward-free checkpoints: their RTG inputs are zeros, as in training.
+    reads_returns: bool,
     context: usize,
     max_ep_len: usize,
     pub state_dim: usize,
@@ -98,6 +100,7 @@ impl Policy {
             bins: a.trained_rtg_head(),
             rtg_scale: a.rtg_scale,
             rtg_mode: a.rtg_mode(),
+            reads_returns: a.kind.reads_returns(),
             context: a.config.model().context,
             max_ep_len: a.max_ep_len,
             state_dim: a.state_dim,
@@ -209,9 +212,13 @@ impl Policy {
         Ok((r_t, values(actions, "actions", path)?))
     }
 
-    /// A return-to-go as the model takes it: divided by `rtg_scale`.
+    /// A return-to-go as the model takes it: divided by `rtg_scale` (zero for a model that was
+    /// never shown one).
     fn scaled(&self, r: f64) -> f32 {
-        (r / f64::from(self.rtg_scale)) as f32
+        match self.reads_returns {
+            true => (r / f64::from(self.rtg_scale)) as f32,
+            false => 0.0,
+        }
     }
 
     /// `R_t` (raw return units) for each history, from its RTG logits or its DT target.

@@ -175,26 +175,22 @@ fn an_episode_driven_from_outside_takes_the_actions_evaluate_takes() {
 
 #[test]
 fn a_pretrained_model_reads_returns_as_it_was_trained() {
-    // `rtg_mask = false` pre-training (paper Table 2) lets attention see the RTG tokens; its
-    // rollouts must too, so the target changes the actions. Masked, it cannot.
+    // `rtg_mask = false` pre-training (paper Table 2) lets attention see the (zero) RTG tokens;
+    // its rollouts must too, so they differ from the masked reading of the same weights. A
+    // reward-free model never saw a return: the target changes nothing either way.
     let path = Path::new("pre.mpk");
     let hopper = EnvName::parse("hopper").unwrap();
-    for (rtg_mask, target_matters) in [(false, true), (true, false)] {
+    let run = |rtg_mask: bool, target: f64| {
         let mut a = checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3);
         a.config.train.rtg_mask = rtg_mask;
         let policy = Policy::from_artifact(&a, path).unwrap();
-        let low = policy
-            .evaluate(&opts(hopper, Mode::Dt { target: 0.0 }), path)
-            .unwrap();
-        let high = policy
-            .evaluate(&opts(hopper, Mode::Dt { target: 3000.0 }), path)
-            .unwrap();
-        assert_eq!(
-            low.actions != high.actions,
-            target_matters,
-            "rtg_mask {rtg_mask}"
-        );
-    }
+        let o = opts(hopper, Mode::Dt { target });
+        policy.evaluate(&o, path).unwrap().actions
+    };
+    let (visible, masked) = (run(false, 0.0), run(true, 0.0));
+    assert_ne!(visible, masked, "an unmasked pre-training is read unmasked");
+    assert_eq!(visible, run(false, 3000.0), "RTG inputs stay zero");
+    assert_eq!(masked, run(true, 3000.0));
 }
 
 #[test]

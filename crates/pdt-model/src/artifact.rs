@@ -66,6 +66,12 @@ impl Kind {
         }
     }
 
+    /// Whether the model was trained on returns-to-go. Pre-training and BC never saw one: their
+    /// RTG inputs are zeros, whether masked or (`rtg_mask` false) visible.
+    pub fn reads_returns(self) -> bool {
+        matches!(self, Kind::Finetune | Kind::Dt)
+    }
+
     /// How a model of this kind reads return-to-go tokens, in training and in every rollout.
     /// BC is a reward-free model read as a policy; only pre-training may ablate the mask
     /// (`rtg_mask` false, paper Table 2).
