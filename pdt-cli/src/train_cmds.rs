@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use burn::prelude::*;
 use clap::{Args, Subcommand};
 use pdt_data::{Dataset, RewardFreeDataset, Subset};
-use pdt_lab::{EpochEval, Score, plan_epochs, train_json};
+use pdt_lab::{AsEpoch, EpochEval, Score, plan_epochs, train_json};
 use pdt_model::DeviceChoice;
 use pdt_train::{
     Checkpoint, Freeze, Kind, RtgGradient, RunOptions, Summary, TrainConfig, parse_steps,
@@ -304,11 +304,8 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     if let Some(w) = summary.action_loss_warning() {
         eprintln!("warning: {w}");
     }
-    if args.common.json {
-        return out(&serde_json::to_string_pretty(&train_json(&summary))?);
-    }
-    report(&summary, false)?;
-    if let Some(score) = Score::last_five(&summary.epochs) {
+    report(&summary, args.common.json)?;
+    if let Some(score) = Score::last_five(&summary.epochs).filter(|_| !args.common.json) {
         out(&format!(
             "score (mean of the last {} epochs): return {:.2}, D4RL-normalized {:.2}",
             score.epochs_averaged, score.return_mean, score.d4rl_normalized_mean
@@ -382,9 +379,9 @@ pub fn baseline(which: Baseline) -> Result<()> {
     }
 }
 
-fn report<E: Serialize>(s: &Summary<E>, json: bool) -> Result<()> {
+fn report<E: Serialize + AsEpoch>(s: &Summary<E>, json: bool) -> Result<()> {
     if json {
-        return out(&serde_json::to_string_pretty(s)?);
+        return out(&serde_json::to_string_pretty(&train_json(s))?);
     }
     let rtg = s
         .loss_rtg

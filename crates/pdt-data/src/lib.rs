@@ -16,7 +16,8 @@
 //! # Ok(()) }
 //! ```
 //!
-//! The data flows one way: nothing here knows about models or environments.
+//! The data flows one way: nothing here knows about models or environments. [`Cancel`], the
+//! one stop request of every long operation in pdt, lives here so every crate can take it.
 
 mod cancel;
 mod convert;

@@ -13,4 +13,4 @@
 pub mod protocol;
 
 pub use pdt_data::Cancel;
-pub use protocol::{EpochEval, EpochScore, Score, eval_json, plan_epochs, train_json};
+pub use protocol::{AsEpoch, EpochEval, EpochScore, Score, eval_json, plan_epochs, train_json};

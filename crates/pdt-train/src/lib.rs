@@ -1,7 +1,9 @@
 //! # pdt-train
 //!
 //! Pre-training on reward-free data, fine-tuning on a labelled subset, the DT and BC baselines
-//! (same model, same data path), and `.mpk` checkpoints.
+//! (same model, same data path), their config, and `.mpk` checkpoints: pdt-model's policy
+//! artifact plus the training state `--resume` needs. Training knows nothing of environments:
+//! an [`Observer`] may evaluate each epoch (pdt-lab's protocol does).
 //!
 //! ```no_run
 //! use burn::prelude::*;
