@@ -159,28 +159,34 @@ sys.path.insert(0, {tests!r})
 from conftest import TINY
 print("started", flush=True)
 try:
-    pdt.pretrain({data!r}, {out!r}, steps=1_000_000, **TINY)
+    {call}
 except KeyboardInterrupt as e:
     print("interrupted:", e, flush=True)
     sys.exit(3)
 """
 
 
-def test_ctrl_c_stops_training_and_keeps_a_resumable_checkpoint(tmp_path, hopper_dataset):
-    out = tmp_path / "long.mpk"
-    script = INTERRUPTED.format(tests=str(Path(__file__).parent), data=str(hopper_dataset), out=str(out))
+def interrupt(call: str, metrics: Path, lines: int) -> None:
+    """Runs `call` in a child Python, sends it Ctrl-C once `metrics` has `lines` lines, and
+    checks that it raised KeyboardInterrupt."""
+    script = INTERRUPTED.format(tests=str(Path(__file__).parent), call=call)
     p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True)
     assert p.stdout.readline().strip() == "started"
-    metrics = tmp_path / "long.run" / "metrics.jsonl"
     deadline = time.time() + 120
-    while time.time() < deadline and not (metrics.is_file() and metrics.read_text().count("\n") >= 2):
-        time.sleep(0.2)
+    while time.time() < deadline and not (metrics.is_file() and metrics.read_text().count("\n") >= lines):
+        time.sleep(0.05)
     assert metrics.is_file(), "training never logged a step"
     p.send_signal(signal.SIGINT)
-    stdout, stderr = p.communicate(timeout=60)
+    stdout, stderr = p.communicate(timeout=120)
     assert p.returncode == 3, (stdout, stderr)
     assert "interrupted" in stdout
+
+
+def test_ctrl_c_stops_training_and_keeps_a_resumable_checkpoint(tmp_path, hopper_dataset):
+    out = tmp_path / "long.mpk"
+    metrics = tmp_path / "long.run" / "metrics.jsonl"
+    interrupt(f"pdt.pretrain({str(hopper_dataset)!r}, {str(out)!r}, steps=1_000_000, **TINY)", metrics, 2)
     ckpt = pdt.Policy.load(out)
     assert ckpt.kind == "pretrain"
     # The checkpoint holds the steps done so far and continues with resume=True.
@@ -190,41 +196,16 @@ def test_ctrl_c_stops_training_and_keeps_a_resumable_checkpoint(tmp_path, hopper
     assert [f.name for f in tmp_path.iterdir() if f.name.startswith(".")] == []
 
 
-INTERRUPTED_EVAL = r"""
-import sys, pdt
-sys.path.insert(0, {tests!r})
-from conftest import TINY
-print("started", flush=True)
-try:
-    pdt.finetune({pre!r}, {data!r}, {out!r}, epochs=2, steps_per_epoch=5, eval_episodes=3000,
-                 **TINY)
-except KeyboardInterrupt as e:
-    print("interrupted:", e, flush=True)
-    sys.exit(3)
-"""
-
-
-def test_ctrl_c_during_an_epochs_evaluation_keeps_the_epoch(tmp_path, hopper_dataset):
-    pdt.pretrain(hopper_dataset, tmp_path / "pre.mpk", steps=5, **TINY)
-    out = tmp_path / "ft.mpk"
-    script = INTERRUPTED_EVAL.format(tests=str(Path(__file__).parent), pre=str(tmp_path / "pre.mpk"),
-                                     data=str(hopper_dataset), out=str(out))
-    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
-    assert p.stdout.readline().strip() == "started"
-    metrics = tmp_path / "ft.run" / "metrics.jsonl"
-    deadline = time.time() + 120
-    # Step 5 is logged just before epoch 1's evaluation (3000 episodes) starts.
-    while time.time() < deadline and not (metrics.is_file() and metrics.read_text().count("\n") >= 1):
-        time.sleep(0.05)
-    assert metrics.is_file(), "training never logged a step"
-    time.sleep(0.3)
-    p.send_signal(signal.SIGINT)
-    stdout, stderr = p.communicate(timeout=120)
-    assert p.returncode == 3, (stdout, stderr)
-    assert "interrupted" in stdout
+def test_ctrl_c_during_an_epochs_evaluation_keeps_the_epoch(tmp_path):
+    # maze2d episodes never end early, so epoch 1's evaluation (500 x 300 steps) is long: step
+    # 5, the last line before it, is logged just before it starts.
+    maze = Path(__file__).parents[2] / "datasets" / "maze2d-umaze"
+    pre, out = tmp_path / "pre.mpk", tmp_path / "ft.mpk"
+    pdt.pretrain(maze, pre, steps=5, **TINY)
+    run = dict(epochs=2, steps_per_epoch=5)
+    interrupt(f"pdt.finetune({str(pre)!r}, {str(maze)!r}, {str(out)!r}, eval_episodes=500, "
+              f"**{run!r}, **TINY)", tmp_path / "ft.run" / "metrics.jsonl", 1)
     # The epoch's weights were saved; resuming evaluates epoch 1 again, then runs epoch 2.
     assert pdt.Policy.load(out).kind == "finetune"
-    ft = pdt.finetune(tmp_path / "pre.mpk", hopper_dataset, out, epochs=2, steps_per_epoch=5,
-                      eval_episodes=2, max_steps=10, resume=True, **TINY)
+    ft = pdt.finetune(pre, maze, out, eval_episodes=2, max_steps=10, resume=True, **run, **TINY)
     assert ft["resumed_from"] == 5 and [e["epoch"] for e in ft["epochs"]] == [1, 2]
