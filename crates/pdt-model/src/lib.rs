@@ -20,6 +20,7 @@
 pub mod artifact;
 pub mod device;
 pub mod fused;
+pub mod mlp;
 pub mod model;
 
 pub use artifact::{
@@ -28,4 +29,6 @@ pub use artifact::{
 };
 pub use device::DeviceChoice;
 
-pub use model::{DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, RtgMode, attention_mask};
+pub use model::{
+    DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, RtgMode, attention_mask, with_path_ids,
+};

@@ -331,10 +331,16 @@ impl PdtConfig {
     }
 }
 
+/// `m` with every parameter's id hashed from its path inside `m` (see [`PathIds`]): modules
+/// built apart (two critics) get distinct ids once joined and renamed as one.
+pub fn with_path_ids<M: Module>(m: M) -> M {
+    m.map(&mut PathIds::default())
+}
+
 /// Replaces random `ParamId`s by ids hashed from each parameter's path (`blocks.0.attn.c_attn.weight`),
 /// materialising the lazily initialised tensors in traversal order, and zeroes Linear biases.
 #[derive(Default)]
-struct PathIds {
+pub(crate) struct PathIds {
     path: Vec<String>,
 }
 

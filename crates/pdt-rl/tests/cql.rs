@@ -1,0 +1,150 @@
+//! CQL's critic loss against a plain per-state computation, and a short run on real data.
+
+use std::path::Path;
+
+use burn::prelude::*;
+use pdt_data::{Dataset, Subset};
+use pdt_rl::replay::BatchTensors;
+use pdt_rl::{Batch, CqlConfig, CqlLearner, CqlNets, Noise, Transitions, critic_loss};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+fn row(t: &Tensor<2>, i: usize) -> Tensor<2> {
+    let [_, d] = t.dims();
+    t.clone().slice(s![i..i + 1, 0..d])
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    f64::from(t.into_scalar::<f32>())
+}
+
+#[test]
+fn the_critic_loss_is_the_per_state_sum_written_out() {
+    let device = Device::flex();
+    device.seed(5);
+    let (b, n, obs, act) = (3, 2, 4, 3);
+    let cfg = CqlConfig {
+        hidden: 8,
+        layers: 2,
+        n_actions: n,
+        ..CqlConfig::default()
+    };
+    let nets = CqlNets::new(&cfg, obs, act, &device);
+    let v = |k: usize, len: usize| {
+        (0..len)
+            .map(|i| ((i * 7 + k) as f32 * 0.61).sin())
+            .collect::<Vec<f32>>()
+    };
+    let batch = Batch {
+        b,
+        obs_dim: obs,
+        act_dim: act,
+        s: v(1, b * obs),
+        a: v(2, b * act),
+        r: vec![1.0, -0.5, 2.0],
+        s2: v(3, b * obs),
+        done: vec![0.0, 1.0, 0.0],
+    };
+    let t: BatchTensors = batch.tensors(&device);
+    let noise = Noise::draw(&mut ChaCha8Rng::seed_from_u64(9), b, n, act, &device);
+    let (loss, stats) = critic_loss(&nets, &t, &noise, &cfg);
+
+    // One state at a time, each Q a separate forward, the log-sum-exp in f64.
+    let actor = &nets.actor;
+    let mut want = 0.0;
+    for q in [&nets.critics.q1, &nets.critics.q2] {
+        let (mut td, mut gap) = (0.0, 0.0);
+        for i in 0..b {
+            let (s, a, s2) = (row(&t.s, i), row(&t.a, i), row(&t.s2, i));
+            let (a2, _) = actor.sample(s2.clone(), row(&noise.next, i));
+            let q_next = scalar(nets.targets.q1.forward(s2.clone(), a2.clone()))
+                .min(scalar(nets.targets.q2.forward(s2.clone(), a2)));
+            let y = f64::from(batch.r[i]) + 0.99 * (1.0 - f64::from(batch.done[i])) * q_next;
+            let q_sa = scalar(q.forward(s.clone(), a));
+            td += (q_sa - y).powi(2) / b as f64;
+            let mut terms = Vec::new();
+            for j in 0..n {
+                let k = i * n + j;
+                terms.push(
+                    scalar(q.forward(s.clone(), row(&noise.rand_n, k))) + act as f64 * 2f64.ln(),
+                );
+                let (an, lpn) = actor.sample(s2.clone(), row(&noise.next_n, k));
+                terms.push(scalar(q.forward(s.clone(), an)) - scalar(lpn));
+                let (ac, lpc) = actor.sample(s.clone(), row(&noise.cur_n, k));
+                terms.push(scalar(q.forward(s.clone(), ac)) - scalar(lpc));
+            }
+            let m = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let lse = m + terms.iter().map(|x| (x - m).exp()).sum::<f64>().ln();
+            gap += (lse - q_sa) / b as f64;
+        }
+        want += td + cfg.cql_alpha * gap;
+    }
+    let got = scalar(loss);
+    assert!(
+        (got - want).abs() < 1e-4 * want.abs().max(1.0),
+        "{got} vs {want}"
+    );
+    assert!(stats.td_loss.is_finite() && stats.cql_gap.is_finite());
+}
+
+#[test]
+fn a_short_run_on_real_data_fits_q_and_stays_conservative() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../datasets/hopper-medium-replay");
+    let data = Dataset::open(&dir).unwrap();
+    let subset = data.labelled(Subset::Count(50), 0).unwrap();
+    let (mean, std) = data.state_mean_std();
+    let norm = pdt_model::Normalizer {
+        mean: mean.to_vec(),
+        std: std.iter().map(|s| s + 1e-3).collect(),
+    };
+    let replay = Transitions::from_labelled(&subset, &norm);
+    assert!(replay.len() > 1000);
+    let cfg = CqlConfig {
+        hidden: 64,
+        layers: 2,
+        n_actions: 4,
+        batch_size: 64,
+        actor_lr: 1e-3,
+        ..CqlConfig::default()
+    };
+    let device = Device::flex().autodiff();
+    let mut learner = CqlLearner::new(cfg.clone(), replay.obs_dim, replay.act_dim, 0, &device);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut log = Vec::new();
+    for _ in 0..1500 {
+        let batch = replay.sample(&mut rng, cfg.batch_size);
+        log.push(learner.update(&batch));
+    }
+    let mean = |xs: &[f32]| xs.iter().sum::<f32>() / xs.len() as f32;
+    let td: Vec<f32> = log.iter().map(|m| m.td_loss).collect();
+    assert!(
+        mean(&td[td.len() - 30..]) < mean(&td[..30]),
+        "the TD loss fell: {td:?}"
+    );
+    // Conservative: the data's actions are rated above uniform random ones.
+    let held = replay.sample(&mut rng, 512).tensors(&device);
+    let noise = Noise::draw(&mut rng, 512, 1, replay.act_dim, &device);
+    let q = &learner.nets.critics.q1;
+    let q_data = scalar(q.forward(held.s.clone(), held.a.clone()).mean());
+    let q_rand = scalar(q.forward(held.s.clone(), noise.rand_n.clone()).mean());
+    assert!(
+        q_data > q_rand,
+        "Q(s, a_data) {q_data} vs Q(s, a_rand) {q_rand}"
+    );
+    // The deterministic policy moved toward the data's actions.
+    let fresh = CqlNets::new(&cfg, replay.obs_dim, replay.act_dim, &device);
+    let mse = |a: Tensor<2>| scalar((a - held.a.clone()).powf_scalar(2.0).mean());
+    let (trained, untrained) = (
+        mse(learner.nets.actor.act(held.s.clone())),
+        mse(fresh.actor.act(held.s)),
+    );
+    eprintln!(
+        "td {} -> {}, q data {q_data} rand {q_rand}, action mse {untrained} -> {trained}",
+        mean(&td[..30]),
+        mean(&td[td.len() - 30..])
+    );
+    assert!(
+        trained < untrained,
+        "action MSE {trained} vs a fresh actor's {untrained}"
+    );
+}
