@@ -180,8 +180,10 @@ fn a_pretrained_model_reads_returns_as_it_was_trained() {
     // reward-free model never saw a return: the target changes nothing either way.
     let path = Path::new("pre.mpk");
     let hopper = EnvName::parse("hopper").unwrap();
+    // One set of weights for every reading (the backend RNG is shared by parallel tests).
+    let weights = checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3);
     let run = |rtg_mask: bool, target: f64| {
-        let mut a = checkpoint(Kind::Pretrain, EnvId::Hopper, 11, 3);
+        let mut a = weights.clone();
         a.config.train.rtg_mask = rtg_mask;
         let policy = Policy::from_artifact(&a, path).unwrap();
         let o = opts(hopper, Mode::Dt { target });

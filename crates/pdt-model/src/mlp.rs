@@ -121,6 +121,16 @@ impl Actor {
         self.gaussian(states).0.tanh() // (B, act)
     }
 
+    /// `log pi(a|s)` of given actions in (-1, 1), `[B, act]` -> `[B]` (clipped just inside the
+    /// interval, where atanh is finite): behaviour cloning's likelihood.
+    pub fn log_prob(&self, states: Tensor<2>, actions: Tensor<2>) -> Tensor<1> {
+        let (mean, log_std) = self.gaussian(states);
+        let a = actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6); // (B, act)
+        let u = ((a.clone() + 1.0) / (a.neg() + 1.0)).log() * 0.5; // (B, act): atanh(a)
+        let eps = (u - mean.clone()) / log_std.clone().exp(); // (B, act)
+        tanh_gaussian(mean, log_std, eps).1 // (B)
+    }
+
     /// A reparameterised sample from standard normal noise `eps` (`[B, act_dim]`, drawn by the
     /// caller from its seeded stream) and its log-probability under the squashed Gaussian.
     pub fn sample(&self, states: Tensor<2>, eps: Tensor<2>) -> (Tensor<2>, Tensor<1>) {
@@ -241,6 +251,30 @@ mod tests {
                 (got as f64 - want).abs() < 1e-4 * want.abs().max(1.0),
                 "{got} vs {want}"
             );
+        }
+    }
+
+    #[test]
+    fn the_log_prob_of_a_sample_is_the_samples() {
+        let device = Device::flex();
+        device.seed(2);
+        let actor = ActorConfig::new(4, 2).with_hidden(8).init(&device);
+        let s = Tensor::<2>::from_data(
+            TensorData::new(
+                (0..12).map(|i| i as f32 * 0.1).collect::<Vec<f32>>(),
+                [3, 4],
+            ),
+            &device,
+        );
+        let eps = Tensor::<2>::from_data(
+            TensorData::new(vec![0.3f32, -1.2, 0.8, 0.1, -0.4, 1.5], [3, 2]),
+            &device,
+        );
+        let (a, logp) = actor.sample(s.clone(), eps);
+        let again: Vec<f32> = actor.log_prob(s, a).into_data().try_to_vec().unwrap();
+        let logp: Vec<f32> = logp.into_data().try_to_vec().unwrap();
+        for (x, y) in logp.iter().zip(&again) {
+            assert!((x - y).abs() < 1e-3, "{x} vs {y}");
         }
     }
 

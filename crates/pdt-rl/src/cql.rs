@@ -21,7 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::replay::{Batch, BatchTensors};
+use crate::replay::{Batch, BatchTensors, PairBatch};
 
 /// CQL's settings; the defaults are CORL's for D4RL locomotion.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -231,17 +231,42 @@ pub fn critic_loss(
     (loss, stats)
 }
 
+/// CQL+BC's behaviour-cloning term: pairs of the reward-free pool and their weight.
+pub struct BcTerm<'a> {
+    pub pairs: &'a PairBatch,
+    pub weight: f64,
+}
+
 /// The actor loss `mean(alpha log pi(a~|s) - min_i Q_i(s, a~))` (alpha fixed) and the
 /// temperature loss `-mean(log_alpha (log pi + target_entropy))` (log pi fixed).
-pub fn actor_losses(nets: &CqlNets, s: Tensor<2>, eps: Tensor<2>) -> (Tensor<1>, Tensor<1>) {
+///
+/// With a [`BcTerm`] (CQL+BC), the actor loss is
+/// `lambda mean_L(alpha log pi(a~|s) - min_i Q_i(s, a~)) + w mean_U(-log pi(a|s))` with TD3+BC's
+/// `lambda = 2.5 / mean_L |min_i Q_i(s, a~)|` (fixed), so one weight serves every env's reward
+/// scale; the third value is the BC term's negative log-likelihood.
+pub fn actor_losses(
+    nets: &CqlNets,
+    s: Tensor<2>,
+    eps: Tensor<2>,
+    bc: Option<&BcTerm<'_>>,
+) -> (Tensor<1>, Tensor<1>, Option<Tensor<1>>) {
     let [_, act] = eps.dims();
+    let device = s.device();
     let (a, logp) = nets.actor.sample(s.clone(), eps); // (B, act), (B)
     let log_alpha = nets.log_alpha.get(); // (1)
     let alpha = log_alpha.clone().exp().detach(); // (1)
-    let actor = (logp.clone() * alpha - nets.critics.min(s, a)).mean(); // (1)
+    let q = nets.critics.min(s, a); // (B)
+    let sac = (logp.clone() * alpha - q.clone()).mean(); // (1)
     let target_entropy = -(act as f64);
     let temperature = (log_alpha * (logp.detach() + target_entropy)).mean().neg(); // (1)
-    (actor, temperature)
+    let Some(bc) = bc else {
+        return (sac, temperature, None);
+    };
+    let lambda = (q.abs().mean().detach() + 1e-6).recip() * 2.5; // (1)
+    let (s_u, a_u) = bc.pairs.tensors(&device); // (B_U, obs), (B_U, act)
+    let nll = nets.actor.log_prob(s_u, a_u).mean().neg(); // (1)
+    let actor = sac * lambda + nll.clone() * bc.weight; // (1)
+    (actor, temperature, Some(nll.detach()))
 }
 
 /// What one update reports.
@@ -253,6 +278,8 @@ pub struct UpdateMetrics {
     pub q_data: f32,
     pub actor_loss: f32,
     pub alpha: f32,
+    /// CQL+BC: the pool's negative log-likelihood under the policy.
+    pub bc_nll: Option<f32>,
 }
 
 /// CQL's nets, their three Adam optimizers and the seeded stream of batches and noise.
@@ -283,9 +310,15 @@ impl CqlLearner {
         }
     }
 
-    /// One update on `batch`: temperature, actor and critics from the same weights, then the
+    /// One CQL update on `batch`: temperature, actor and critics from the same weights, then the
     /// targets move toward the new critics.
     pub fn update(&mut self, batch: &Batch) -> UpdateMetrics {
+        self.update_with(batch, None)
+    }
+
+    /// [`CqlLearner::update`], with CQL+BC's behaviour-cloning term when `bc` is given: the
+    /// critics train on `batch` (the labelled subset) only.
+    pub fn update_with(&mut self, batch: &Batch, bc: Option<&BcTerm<'_>>) -> UpdateMetrics {
         let t = batch.tensors(&self.device);
         let noise = Noise::draw(
             &mut self.rng,
@@ -294,7 +327,8 @@ impl CqlLearner {
             batch.act_dim,
             &self.device,
         );
-        let (actor_loss, temperature) = actor_losses(&self.nets, t.s.clone(), noise.pi.clone());
+        let (actor_loss, temperature, bc_nll) =
+            actor_losses(&self.nets, t.s.clone(), noise.pi.clone(), bc);
         let (critic_loss, stats) = critic_loss(&self.nets, &t, &noise, &self.cfg);
         let actor_value = actor_loss.clone().into_scalar::<f32>();
 
@@ -321,6 +355,7 @@ impl CqlLearner {
             q_data: stats.q_data,
             actor_loss: actor_value,
             alpha: nets.log_alpha.get().exp().into_scalar::<f32>(),
+            bc_nll: bc_nll.map(|l| l.into_scalar::<f32>()),
         }
     }
 }

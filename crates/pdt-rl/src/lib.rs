@@ -1,15 +1,25 @@
 //! # pdt-rl
 //!
-//! The TD-learning baselines of the paper's Table 1, on burn: CQL(H) in CORL's formulation
-//! ([`cql`]), on transitions drawn from a labelled subset ([`replay`]). The actor and critic
+//! The TD-learning baselines of the paper's Table 1, on burn: CQL(H) in CORL's formulation and
+//! CQL+BC ([`cql`]), on transitions drawn from a labelled subset and, for CQL+BC's behaviour
+//! cloning, `(s, a)` pairs of the reward-free pool ([`replay`]).
+//!
+//! CQL+BC as pdt defines it (the paper: "CQL on the downstream dataset while regularizing the
+//! policy to imitate the actions in the pre-training dataset"): each step draws a batch of
+//! transitions from the labelled subset L and a batch of pairs from the whole reward-free pool
+//! U; the critics train on L only; the actor loss adds `bc_weight mean_U(-log pi(a|s))` to
+//! TD3+BC-scaled CQL actor loss. The actor and critic
 //! networks live in pdt-model (`pdt_model::mlp`), beside the transformer.
 //!
 //! What exists today: the losses, one update (temperature, actor, critics, Polyak targets) and
-//! the transitions it samples. The training loop with checkpoints, `pdt train cql`, CQL+BC and
+//! the data it samples. The training loop with checkpoints, `pdt train cql`, CQL+BC and
 //! evaluation in pdt-eval are still to come (issue 14).
 
 pub mod cql;
 pub mod replay;
 
-pub use cql::{CqlConfig, CqlLearner, CqlNets, Critics, Noise, UpdateMetrics, critic_loss};
-pub use replay::{Batch, Transitions};
+pub use cql::{
+    BcTerm, CqlConfig, CqlLearner, CqlNets, Critics, Noise, UpdateMetrics, actor_losses,
+    critic_loss,
+};
+pub use replay::{Batch, PairBatch, Pairs, Transitions};

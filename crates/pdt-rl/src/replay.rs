@@ -2,7 +2,7 @@
 //! batches of them.
 
 use burn::prelude::*;
-use pdt_data::LabelledSubset;
+use pdt_data::{LabelledSubset, RewardFreeDataset};
 use pdt_model::Normalizer;
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
@@ -127,5 +127,84 @@ impl Batch {
             s2: t2(&self.s2, o),
             done: t1(&self.done),
         }
+    }
+}
+
+/// The `(s, a)` pairs of a reward-free pool (CQL+BC's behaviour cloning term). Built from a
+/// [`RewardFreeDataset`], so no reward can reach it.
+#[derive(Clone, Debug)]
+pub struct Pairs {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    s: Vec<f32>,
+    a: Vec<f32>,
+}
+
+/// A batch of pairs: `s [B, obs]`, `a [B, act]` on the host.
+#[derive(Clone, Debug)]
+pub struct PairBatch {
+    pub b: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub s: Vec<f32>,
+    pub a: Vec<f32>,
+}
+
+impl Pairs {
+    pub fn from_reward_free(pool: &RewardFreeDataset, norm: &Normalizer) -> Pairs {
+        let info = pool.info();
+        let (obs_dim, act_dim) = (info.obs_dim, info.act_dim);
+        let mut out = Pairs {
+            obs_dim,
+            act_dim,
+            s: Vec::new(),
+            a: Vec::new(),
+        };
+        let mut buf = vec![0.0; obs_dim];
+        for st in pool.iter() {
+            for t in 0..st.len() {
+                norm.apply(st.observation(t), &mut buf);
+                out.s.extend_from_slice(&buf);
+                out.a.extend_from_slice(st.action(t));
+            }
+        }
+        out
+    }
+
+    pub fn len(&self) -> usize {
+        self.s.len() / self.obs_dim.max(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.s.is_empty()
+    }
+
+    /// `b` pairs drawn uniformly with replacement.
+    pub fn sample(&self, rng: &mut ChaCha8Rng, b: usize) -> PairBatch {
+        let (o, d) = (self.obs_dim, self.act_dim);
+        let mut batch = PairBatch {
+            b,
+            obs_dim: o,
+            act_dim: d,
+            s: Vec::with_capacity(b * o),
+            a: Vec::with_capacity(b * d),
+        };
+        for _ in 0..b {
+            let i = rng.random_range(0..self.len());
+            batch.s.extend_from_slice(&self.s[i * o..(i + 1) * o]);
+            batch.a.extend_from_slice(&self.a[i * d..(i + 1) * d]);
+        }
+        batch
+    }
+}
+
+impl PairBatch {
+    /// `s [B, obs]`, `a [B, act]`.
+    pub fn tensors(&self, device: &Device) -> (Tensor<2>, Tensor<2>) {
+        let (b, o, d) = (self.b, self.obs_dim, self.act_dim);
+        (
+            Tensor::from_data(TensorData::new(self.s.clone(), [b, o]), device),
+            Tensor::from_data(TensorData::new(self.a.clone(), [b, d]), device),
+        )
     }
 }

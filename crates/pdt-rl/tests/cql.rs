@@ -9,6 +9,13 @@ use pdt_rl::{Batch, CqlConfig, CqlLearner, CqlNets, Noise, Transitions, critic_l
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+/// The backend RNG that initialises the nets is process-global: tests must not interleave.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn row(t: &Tensor<2>, i: usize) -> Tensor<2> {
     let [_, d] = t.dims();
     t.clone().slice(s![i..i + 1, 0..d])
@@ -20,6 +27,7 @@ fn scalar(t: Tensor<1>) -> f64 {
 
 #[test]
 fn the_critic_loss_is_the_per_state_sum_written_out() {
+    let _g = serial();
     let device = Device::flex();
     device.seed(5);
     let (b, n, obs, act) = (3, 2, 4, 3);
@@ -89,6 +97,7 @@ fn the_critic_loss_is_the_per_state_sum_written_out() {
 
 #[test]
 fn a_short_run_on_real_data_fits_q_and_stays_conservative() {
+    let _g = serial();
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../datasets/hopper-medium-replay");
     let data = Dataset::open(&dir).unwrap();
     let subset = data.labelled(Subset::Count(50), 0).unwrap();
@@ -147,4 +156,94 @@ fn a_short_run_on_real_data_fits_q_and_stays_conservative() {
         trained < untrained,
         "action MSE {trained} vs a fresh actor's {untrained}"
     );
+}
+
+/// Every trained value of the nets, in order.
+fn weights(nets: &CqlNets) -> Vec<f32> {
+    struct All(Vec<f32>);
+    impl burn::module::ModuleVisitor for All {
+        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+            self.0.extend(p.val().into_data().iter::<f32>());
+        }
+    }
+    let mut all = All(Vec::new());
+    nets.actor.visit(&mut all);
+    nets.critics.visit(&mut all);
+    nets.log_alpha.visit(&mut all);
+    all.0
+}
+
+/// A synthetic dataset in the real format, and its labelled subset's normalizer.
+fn synthetic(dir: &Path, name: &str, rewards: impl Fn(&mut Vec<f32>)) -> std::path::PathBuf {
+    let mut file = pdt_data::synthetic::d4rl_like(30, 4, 2, 7);
+    rewards(&mut file.rewards);
+    pdt_data::synthetic::write_dataset(dir, name, &file, pdt_data::EnvId::Hopper, 64 << 20).unwrap()
+}
+
+fn tiny() -> CqlConfig {
+    CqlConfig {
+        hidden: 16,
+        layers: 2,
+        n_actions: 3,
+        batch_size: 16,
+        ..CqlConfig::default()
+    }
+}
+
+/// `steps` CQL+BC updates: transitions from `labelled`'s subset, pairs from `pool`'s
+/// reward-free view.
+fn cql_bc(labelled: &Path, pool: &Path, seed: u64, steps: usize) -> Vec<f32> {
+    let data = Dataset::open(labelled).unwrap();
+    let subset = data.labelled(Subset::Count(5), 0).unwrap();
+    let (mean, std) = data.state_mean_std();
+    let norm = pdt_model::Normalizer {
+        mean: mean.to_vec(),
+        std: std.to_vec(),
+    };
+    let replay = Transitions::from_labelled(&subset, &norm);
+    let pairs =
+        pdt_rl::Pairs::from_reward_free(&pdt_data::RewardFreeDataset::open(pool).unwrap(), &norm);
+    let cfg = tiny();
+    let device = Device::flex().autodiff();
+    let mut learner = CqlLearner::new(cfg.clone(), replay.obs_dim, replay.act_dim, seed, &device);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    for _ in 0..steps {
+        let batch = replay.sample(&mut rng, cfg.batch_size);
+        let u = pairs.sample(&mut rng, cfg.batch_size);
+        let m = learner.update_with(
+            &batch,
+            Some(&pdt_rl::BcTerm {
+                pairs: &u,
+                weight: 1.0,
+            }),
+        );
+        assert!(m.bc_nll.is_some_and(f32::is_finite));
+    }
+    weights(&learner.nets)
+}
+
+#[test]
+fn the_same_seed_gives_the_same_weights() {
+    let _g = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = synthetic(tmp.path(), "d", |_| {});
+    let a = cql_bc(&dir, &dir, 3, 5);
+    assert_eq!(a, cql_bc(&dir, &dir, 3, 5));
+    assert_ne!(a, cql_bc(&dir, &dir, 4, 5));
+}
+
+#[test]
+fn cql_bc_never_reads_the_pools_rewards() {
+    let _g = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let plain = synthetic(tmp.path(), "plain", |_| {});
+    let scrambled = synthetic(tmp.path(), "scrambled", |r| {
+        r.reverse();
+        r.iter_mut().for_each(|x| *x = *x * -7.0 + 3.0);
+    });
+    // The pool's rewards changed everywhere: the weights do not.
+    let base = cql_bc(&plain, &plain, 1, 5);
+    assert_eq!(base, cql_bc(&plain, &scrambled, 1, 5));
+    // The labelled subset's rewards are read: scrambling them changes the weights.
+    assert_ne!(base, cql_bc(&scrambled, &plain, 1, 5));
 }
