@@ -75,35 +75,43 @@ fn quality(q: QualityArg) -> Quality {
     }
 }
 
-/// The ARS bar and the line after training.
+/// The ARS bar (made only when ARS trains) and the line after training.
 struct ArsBar {
-    bar: pdt_progress::TrainBar,
+    bar: std::sync::OnceLock<pdt_progress::TrainBar>,
     quiet: bool,
 }
 
 impl pdt_collect::CollectObserver for ArsBar {
     fn ars_start(&self, budget_steps: u64) {
-        pdt_train::Observer::start(&self.bar, 0, budget_steps);
+        let bar = self.bar.get_or_init(|| pdt_progress::TrainBar::new("ars"));
+        pdt_train::Observer::start(bar, 0, budget_steps);
     }
 
     fn ars_progress(&self, iteration: usize, env_steps: u64, best: f64) {
-        self.bar.set(
-            env_steps,
-            &format!("iteration {iteration}, best eval return {best:.0}"),
-        );
+        if let Some(bar) = self.bar.get() {
+            bar.set(
+                env_steps,
+                &format!("iteration {iteration}, best eval return {best:.0}"),
+            );
+        }
     }
 
     fn ars_trained(&self, run: &ArsRun, cached: &std::path::Path) {
-        if !self.quiet {
-            self.bar.println(&format!(
-                "trained ARS on {} in {:.0} s ({} env steps): expert {:.1}, medium {:.1}; cached in {}",
-                run.env,
-                run.seconds,
-                run.env_steps,
-                run.expert().eval_return,
-                run.medium().eval_return,
-                cached.display()
-            ));
+        if self.quiet {
+            return;
+        }
+        let line = format!(
+            "trained ARS on {} in {:.0} s ({} env steps): expert {:.1}, medium {:.1}; cached in {}",
+            run.env,
+            run.seconds,
+            run.env_steps,
+            run.expert().eval_return,
+            run.medium().eval_return,
+            cached.display()
+        );
+        match self.bar.get() {
+            Some(bar) => bar.println(&line),
+            None => eprintln!("{line}"),
         }
     }
 }
@@ -126,7 +134,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         cancel: Default::default(),
     };
     let observer = ArsBar {
-        bar: pdt_progress::TrainBar::new("ars"),
+        bar: std::sync::OnceLock::new(),
         quiet: args.json,
     };
     let collected = pdt_collect::dataset::collect(&req, &observer)?;
