@@ -21,7 +21,7 @@ use pdt_model::{Artifact, Inputs, Kind, Normalizer, Pdt, PolicyConfig, RtgBins, 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::error::{EvalError, Result};
 
@@ -360,7 +360,7 @@ struct History {
 }
 
 /// What happened in one episode.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EpisodeResult {
     #[serde(rename = "return")]
     pub ret: f64,
@@ -681,7 +681,7 @@ impl Policy {
 }
 
 /// What `pdt eval --json` prints (and each fine-tuning epoch records).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalSummary {
     pub env: String,
     pub mode: String,

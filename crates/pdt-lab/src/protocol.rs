@@ -7,10 +7,10 @@ use std::path::Path;
 use pdt_data::Cancel;
 use pdt_eval::{EvalRequest, EvalSummary, Policy};
 use pdt_train::{Checkpoint, Observer, RunOptions, StepMetrics, Summary, TrainConfig};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// One epoch's evaluation, as `metrics.jsonl` and the summaries hold it.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EpochScore {
     pub epoch: u64,
     #[serde(flatten)]

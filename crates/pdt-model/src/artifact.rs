@@ -389,7 +389,7 @@ pub fn read_bytes(path: &Path) -> Result<Vec<u8>> {
 
 /// Decodes checkpoint bytes as `T` (an [`Artifact`], or pdt-train's checkpoint that embeds
 /// one), checking the format and version first, so a file from another tool says so plainly.
-pub fn decode<T: serde::de::DeserializeOwned + AsRef<Artifact<C>>, C>(
+pub fn decode<T: serde::de::DeserializeOwned + AsRef<Artifact<C>>, C: PolicyConfig>(
     path: &Path,
     bytes: &[u8],
 ) -> Result<T> {
@@ -418,6 +418,24 @@ pub fn decode<T: serde::de::DeserializeOwned + AsRef<Artifact<C>>, C>(
     let a = t.as_ref();
     if a.state_mean.len() != a.state_dim || a.state_std.len() != a.state_dim {
         return Err(not("state mean/std do not match state_dim".into()));
+    }
+    // A shape no model can have would panic later, far from the file that holds it.
+    let m = a.config.model();
+    let bad = [
+        (
+            a.state_dim == 0 || a.act_dim == 0,
+            "zero state or action dims",
+        ),
+        (a.max_ep_len == 0, "max_ep_len 0"),
+        (m.context == 0 || m.n_layer == 0, "context or n_layer 0"),
+        (
+            m.n_head == 0 || !m.embed_dim.is_multiple_of(m.n_head),
+            "n_head does not divide embed_dim",
+        ),
+        (m.rtg_bins < 2, "fewer than 2 RTG bins"),
+    ];
+    if let Some((_, why)) = bad.iter().find(|(b, _)| *b) {
+        return Err(not(format!("model config: {why}")));
     }
     Ok(t)
 }

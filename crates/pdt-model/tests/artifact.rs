@@ -55,3 +55,19 @@ fn truncated_and_foreign_files_say_what_they_are() {
     let missing = Artifact::read(&tmp.path().join("missing.mpk")).unwrap_err();
     assert!(matches!(missing, ArtifactError::Io { .. }), "{missing}");
 }
+
+#[test]
+fn a_shape_no_model_can_have_is_refused_on_read() {
+    // The fixture's artifact re-encoded with `max_ep_len` 0 (which would panic at the first
+    // rollout step).
+    let tmp = tempfile::tempdir().unwrap();
+    let mut a: Artifact = Artifact::read(&fixture()).unwrap();
+    a.max_ep_len = 0;
+    let bad = tmp.path().join("bad.mpk");
+    std::fs::write(&bad, rmp_serde::to_vec_named(&a).unwrap()).unwrap();
+    let err = Artifact::read(&bad).unwrap_err().to_string();
+    assert!(
+        err.contains("bad.mpk") && err.contains("max_ep_len 0"),
+        "{err}"
+    );
+}

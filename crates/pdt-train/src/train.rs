@@ -15,7 +15,8 @@ use pdt_model::{Artifact, DatasetIdentity, DropoutKey, Kind, Normalizer, Pdt, Rt
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
 
 use crate::batch::{BatchShape, HostBatch, Pool};
 use crate::checkpoint::{Checkpoint, weights_bytes};
@@ -114,7 +115,8 @@ pub struct Summary<E = ()> {
     pub n_params: usize,
     pub weights_sha256: String,
     pub wall_time: f64,
-    /// What [`Observer::epoch`] returned at each epoch of this invocation.
+    /// What [`Observer::epoch`] returned at each epoch; after `resume`, the earlier epochs too
+    /// (read back from `metrics.jsonl`).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub epochs: Vec<E>,
 }
@@ -197,7 +199,7 @@ pub fn pretrain(
 
 /// Labelled runs: PDT fine-tuning (from `init`, a pre-trained checkpoint) and the DT baseline
 /// (`init` = `None`: from scratch).
-pub fn finetune<E: Serialize>(
+pub fn finetune<E: Serialize + DeserializeOwned>(
     data: &Dataset,
     init: Option<(&Checkpoint, &Path)>,
     cfg: &TrainConfig,
@@ -302,7 +304,7 @@ struct Setup<'a, E> {
     observer: &'a dyn Observer<E>,
 }
 
-fn run<E: Serialize>(s: Setup<'_, E>) -> Result<Summary<E>> {
+fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
     let started = Instant::now();
     let opts = s.opts;
     let cfg = &s.base.artifact.config;
@@ -365,6 +367,12 @@ fn run<E: Serialize>(s: Setup<'_, E>) -> Result<Summary<E>> {
     std::fs::write(opts.run_dir.join("config.toml"), cfg.to_toml())
         .map_err(|e| TrainError::io(opts.run_dir.join("config.toml"), e))?;
     let metrics_path = opts.run_dir.join("metrics.jsonl");
+    // A resumed run's summary keeps the epochs evaluated before it stopped (the paper's score
+    // averages the last five, whichever invocation evaluated them).
+    let mut epochs: Vec<E> = match step0 > 0 {
+        true => earlier_epochs(&metrics_path, step0),
+        false => Vec::new(),
+    };
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(step0 > 0)
@@ -386,7 +394,6 @@ fn run<E: Serialize>(s: Setup<'_, E>) -> Result<Summary<E>> {
     let norm = a.normalizer();
     s.observer.start(step0, t.steps);
     let mut durations = Vec::new();
-    let mut epochs = Vec::new();
     let mut last = (f32::NAN, None);
     let mut logged_action = Vec::new();
     let mut window = (Instant::now(), 0u64);
@@ -448,8 +455,20 @@ fn run<E: Serialize>(s: Setup<'_, E>) -> Result<Summary<E>> {
         }
     };
     let every = opts.epoch_steps.filter(|&e| e > 0);
-    if let (Some(epoch), Some(_)) = (resume.as_ref().and_then(|c| c.pending_epoch), every) {
+    if let Some(epoch) = resume.as_ref().and_then(|c| c.pending_epoch) {
+        // The epoch whose evaluation stopped the run, with the same epochs as then.
+        if every.is_none_or(|e| step0 % e != 0 || step0 / e != epoch) {
+            return Err(TrainError::mismatch(
+                &opts.out,
+                format!(
+                    "the run stopped during epoch {epoch}'s evaluation: resume it with the same \
+                     epochs and evaluation (--epochs/--steps-per-epoch/--eval-episodes) to finish it"
+                ),
+            ));
+        }
         epochs.extend(evaluate(&model, &optim, &rng, step0, epoch, &mut metrics)?);
+        // Evaluated: a later resume must not evaluate it again.
+        save(&model, &optim, step0, &rng, None)?;
     }
 
     for step in step0..t.steps {
@@ -551,6 +570,27 @@ fn run<E: Serialize>(s: Setup<'_, E>) -> Result<Summary<E>> {
         wall_time: started.elapsed().as_secs_f64(),
         epochs,
     })
+}
+
+/// The epoch results `metrics.jsonl` holds up to `step0` (a later line for the same epoch
+/// wins). Lines that do not read as `E` are skipped: the file is a log, not the checkpoint.
+fn earlier_epochs<E: DeserializeOwned>(path: &Path, step0: u64) -> Vec<E> {
+    #[derive(Deserialize)]
+    struct Line<E> {
+        epoch: u64,
+        step: u64,
+        eval: E,
+    }
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut by_epoch = std::collections::BTreeMap::new();
+    for line in text.lines() {
+        if let Ok(l) = serde_json::from_str::<Line<E>>(line)
+            && l.step <= step0
+        {
+            by_epoch.insert(l.epoch, l.eval);
+        }
+    }
+    by_epoch.into_values().collect()
 }
 
 /// Loads `out` to continue it, refusing a checkpoint of another kind or config.

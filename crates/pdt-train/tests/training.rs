@@ -710,10 +710,30 @@ fn an_epoch_that_fails_saves_the_run_and_resume_evaluates_it_again() {
             seen: Default::default(),
         };
         let r = finetune(&data, init, &cfg, &again, &device(), &fine).unwrap();
-        assert_eq!((r.resumed_from, r.epochs.clone()), (8, vec![8, 12]));
+        // Epoch 1 (step 4) comes back from metrics.jsonl: the score sees every epoch.
+        assert_eq!((r.resumed_from, r.epochs.clone()), (8, vec![4, 8, 12]));
         assert_eq!(r.weights_sha256, s.weights_sha256);
         assert_eq!(Checkpoint::read(&out).unwrap().pending_epoch, None);
     }
+    // Resuming a stopped evaluation without the epochs that made it is refused.
+    let out = tmp.path().join("ft-refused.mpk");
+    let mut opts = RunOptions::new(&out);
+    opts.epoch_steps = Some(4);
+    let failing = Epochs {
+        fail_at: Some(1),
+        cancel: None,
+        seen: Default::default(),
+    };
+    finetune(&data, init, &cfg, &opts, &device(), &failing).unwrap_err();
+    let mut again = RunOptions::new(&out);
+    again.resume = true;
+    let err = finetune(&data, init, &cfg, &again, &device(), &()).unwrap_err();
+    assert!(err.to_string().contains("epoch 1's evaluation"), "{err}");
+    assert_eq!(
+        Checkpoint::read(&out).unwrap().pending_epoch,
+        Some(1),
+        "the checkpoint is kept"
+    );
 }
 
 #[test]
