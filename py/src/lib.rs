@@ -255,7 +255,9 @@ fn to_json(v: &serde_json::Value) -> String {
 
 /// `pdt.convert`: a D4RL HDF5 file -> a pdt dataset directory; the CLI's `--json` summary.
 #[pyfunction]
-#[pyo3(signature = (src, out, env=None, force=false, shard_mib=64, threads=0))]
+#[pyo3(signature = (
+    src, out, env=None, force=false, shard_mib=pdt_data::DEFAULT_SHARD_MIB, threads=0
+))]
 fn convert(
     py: Python<'_>,
     src: PathBuf,
@@ -630,8 +632,8 @@ fn eval_request(
 /// `pdt.evaluate`: rollouts in MuJoCo; the CLI's `pdt eval --json` object.
 #[pyfunction]
 #[pyo3(signature = (
-    checkpoint, env=None, episodes=10, seed=0, mode=None, target_return=None, rtg_samples=None,
-    max_steps=None, threads=0, record=None
+    checkpoint, env=None, episodes=pdt_eval::DEFAULT_EPISODES, seed=0, mode=None,
+    target_return=None, rtg_samples=None, max_steps=None, threads=0, record=None
 ))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
