@@ -287,7 +287,6 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         out: &args.common.out,
         seed: cfg.train.seed,
         report: &|line| bar.println(line),
-        cancel: &opts.cancel,
     };
     set_threads(&mut cfg)?;
     let data = Dataset::open(&args.common.data)?;

@@ -569,7 +569,6 @@ fn train(
                     out: &out,
                     seed: cfg.train.seed,
                     report: &|line| bar.println(line),
-                    cancel: stop,
                 };
                 let init = init.as_ref().zip(checkpoint.as_deref());
                 train_json(&pdt_train::finetune(

@@ -62,8 +62,6 @@ pub struct EpochEval<'a> {
     pub seed: u64,
     /// Receives one line per epoch (the CLI prints it above its bar).
     pub report: &'a dyn Fn(&str),
-    /// Stops an epoch's evaluation: the run's [`RunOptions::cancel`].
-    pub cancel: &'a Cancel,
 }
 
 impl Observer<EpochScore> for EpochEval<'_> {
@@ -75,13 +73,18 @@ impl Observer<EpochScore> for EpochEval<'_> {
         self.inner.step(m);
     }
 
-    fn epoch(&self, epoch: u64, snapshot: &Checkpoint) -> Result<Option<EpochScore>, String> {
+    fn epoch(
+        &self,
+        epoch: u64,
+        snapshot: &Checkpoint,
+        cancel: &Cancel,
+    ) -> Result<Option<EpochScore>, String> {
         let policy =
             Policy::from_artifact(&snapshot.artifact, self.out).map_err(|e| e.to_string())?;
         let seed = self.seed.wrapping_mul(1000).wrapping_add(epoch);
         let (eval, _) = self
             .request
-            .run(&policy, seed, false, self.out, &|_, _| (), self.cancel)
+            .run(&policy, seed, false, self.out, &|_, _| (), cancel)
             .map_err(|e| e.to_string())?;
         (self.report)(&format!(
             "epoch {epoch}: return {:.1} +- {:.1}, D4RL-normalized {:.1}",

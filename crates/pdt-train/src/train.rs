@@ -52,7 +52,14 @@ pub trait Observer<E = ()> {
     /// with the weights so far. What it returns is written to `metrics.jsonl` as
     /// `{"epoch", "step", "eval"}` and kept in [`Summary::epochs`]. An error stops the run
     /// after saving the checkpoint at this step; a resumed run evaluates this epoch first.
-    fn epoch(&self, _epoch: u64, _snapshot: &Checkpoint) -> std::result::Result<Option<E>, String> {
+    /// `cancel` is the run's [`RunOptions::cancel`]: an evaluation that honours it ends the run
+    /// as [`TrainError::Interrupted`].
+    fn epoch(
+        &self,
+        _epoch: u64,
+        _snapshot: &Checkpoint,
+        _cancel: &Cancel,
+    ) -> std::result::Result<Option<E>, String> {
         Ok(None)
     }
 }
@@ -431,7 +438,7 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
             ..s.base.clone()
         };
         snapshot.artifact.weights = weights_bytes(model)?;
-        match s.observer.epoch(epoch, &snapshot) {
+        match s.observer.epoch(epoch, &snapshot, &opts.cancel) {
             Ok(Some(v)) => {
                 let line = serde_json::json!({"epoch": epoch, "step": done, "eval": &v});
                 writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;

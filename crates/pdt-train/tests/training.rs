@@ -640,16 +640,21 @@ fn every_rtg_gradient_rule_logs_both_losses_and_their_gradient_norms() {
 /// An epoch observer that scores each epoch by its step, failing (or asking to stop) at one.
 struct Epochs {
     fail_at: Option<u64>,
-    cancel: Option<pdt_data::Cancel>,
+    cancel: bool,
     seen: std::cell::RefCell<Vec<u64>>,
 }
 
 impl pdt_train::Observer<u64> for Epochs {
-    fn epoch(&self, epoch: u64, snapshot: &Checkpoint) -> Result<Option<u64>, String> {
+    fn epoch(
+        &self,
+        epoch: u64,
+        snapshot: &Checkpoint,
+        cancel: &pdt_data::Cancel,
+    ) -> Result<Option<u64>, String> {
         self.seen.borrow_mut().push(epoch);
         if self.fail_at == Some(epoch) {
-            if let Some(c) = &self.cancel {
-                c.cancel();
+            if self.cancel {
+                cancel.cancel();
             }
             return Err("the simulation went unstable".into());
         }
@@ -670,7 +675,7 @@ fn an_epoch_that_fails_saves_the_run_and_resume_evaluates_it_again() {
     opts.epoch_steps = Some(4);
     let all = Epochs {
         fail_at: None,
-        cancel: None,
+        cancel: false,
         seen: Default::default(),
     };
     let s = finetune(&data, init, &cfg, &opts, &device(), &all).unwrap();
@@ -682,7 +687,7 @@ fn an_epoch_that_fails_saves_the_run_and_resume_evaluates_it_again() {
         opts.epoch_steps = Some(4);
         let failing = Epochs {
             fail_at: Some(2),
-            cancel: cancelled.then(|| opts.cancel.clone()),
+            cancel: cancelled,
             seen: Default::default(),
         };
         let err = finetune(&data, init, &cfg, &opts, &device(), &failing).unwrap_err();
@@ -706,7 +711,7 @@ fn an_epoch_that_fails_saves_the_run_and_resume_evaluates_it_again() {
         (again.epoch_steps, again.resume) = (Some(4), true);
         let fine = Epochs {
             fail_at: None,
-            cancel: None,
+            cancel: false,
             seen: Default::default(),
         };
         let r = finetune(&data, init, &cfg, &again, &device(), &fine).unwrap();
@@ -721,7 +726,7 @@ fn an_epoch_that_fails_saves_the_run_and_resume_evaluates_it_again() {
     opts.epoch_steps = Some(4);
     let failing = Epochs {
         fail_at: Some(1),
-        cancel: None,
+        cancel: false,
         seen: Default::default(),
     };
     finetune(&data, init, &cfg, &opts, &device(), &failing).unwrap_err();
