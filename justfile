@@ -50,7 +50,7 @@ test: setup
 py-install: setup
     {{python}} -m pip install --disable-pip-version-check "./py[gym]"
 
-# Benchmarks against the Python references (`just bench convert`, `train`, `eval`); not tests.
+# Benchmarks against the Python references (`just bench convert`, `train`, `eval`, `cql`); not tests.
 bench what="convert": setup
     if [ "{{what}}" != convert ]; then bench/setup_bench.sh; fi
     cargo build --release -p pdt-cli

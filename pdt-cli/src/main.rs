@@ -7,6 +7,7 @@ mod collect_cmds;
 mod data_cmds;
 mod env_cmds;
 mod eval_cmds;
+mod rl_cmds;
 mod train_cmds;
 
 use std::io::Write;
@@ -40,7 +41,8 @@ enum Command {
     Pretrain(train_cmds::PretrainArgs),
     /// Fine-tune a pre-trained checkpoint on labelled trajectories (actions + RTG bins).
     Finetune(train_cmds::FinetuneArgs),
-    /// Train a baseline with the same model and data path: dt or bc.
+    /// Train a baseline: dt or bc (the same transformer and data path), cql or cql-bc (MLP
+    /// actor-critics, TD learning).
     #[command(subcommand)]
     Train(train_cmds::Baseline),
     /// Show what a checkpoint holds.

@@ -1,4 +1,4 @@
-//! `pdt pretrain`, `pdt finetune`, `pdt train dt|bc`, `pdt checkpoint`.
+//! `pdt pretrain`, `pdt finetune`, `pdt train dt|bc` (`cql|cql-bc` are in rl_cmds), `pdt checkpoint`.
 
 use std::path::PathBuf;
 
@@ -359,6 +359,19 @@ pub enum Baseline {
         #[command(flatten)]
         common: Common,
     },
+    /// Conservative Q-learning (CORL's CQL(H)): an MLP actor and two critics trained on the
+    /// labelled trajectories only.
+    #[command(
+        after_help = "Example:\n  pdt train cql --data data/hopper-medium --trajectories 10 --steps 20k --out cql.mpk \\\n      --eval-episodes 10 --epochs 10 --steps-per-epoch 2k"
+    )]
+    Cql(crate::rl_cmds::RlArgs),
+    /// CQL on the labelled trajectories while the actor imitates the whole reward-free pool
+    /// (the paper's CQL+BC): critics on the labels, behaviour cloning on every (s, a).
+    #[command(
+        name = "cql-bc",
+        after_help = "Example:\n  pdt train cql-bc --data data/hopper-medium --trajectories 10 --steps 20k --out cqlbc.mpk"
+    )]
+    CqlBc(crate::rl_cmds::CqlBcArgs),
 }
 
 pub fn baseline(which: Baseline) -> Result<()> {
@@ -375,6 +388,8 @@ pub fn baseline(which: Baseline) -> Result<()> {
             let cfg = common.config()?;
             reward_free(&common, cfg, Kind::Bc)
         }
+        Baseline::Cql(args) => crate::rl_cmds::cql(args),
+        Baseline::CqlBc(args) => crate::rl_cmds::cql_bc(args),
     }
 }
 
@@ -431,6 +446,9 @@ struct CheckpointInfo<'a> {
 }
 
 pub fn checkpoint(args: CheckpointArgs) -> Result<()> {
+    if pdt_model::Artifact::read(&args.file)?.kind.is_actor() {
+        return crate::rl_cmds::checkpoint(&args.file, args.json);
+    }
     let c = Checkpoint::read(&args.file)?;
     let model = c.load_model(&Device::flex(), &args.file)?;
     let info = CheckpointInfo {

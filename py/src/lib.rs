@@ -26,7 +26,7 @@ use pyo3::types::{PyDict, PyList};
 use pdt_data::{Cancel, ConvertOptions, DataError, Dataset, EnvId, ExportOptions, Values};
 use pdt_env::{EnvError, Environment};
 use pdt_eval::{Episode, EvalError, EvalRequest, ModeChoice, Policy};
-use pdt_lab::{EpochEval, eval_json, plan_epochs, train_json};
+use pdt_lab::{EpochEval, eval_json, plan_epochs, plan_steps, rl_json, train_json};
 use pdt_model::ArtifactError;
 use pdt_train::{Checkpoint, Kind, RunOptions, TrainConfig, TrainError, thread_count};
 
@@ -561,7 +561,8 @@ fn train(
                     &pool, &cfg, kind, &opts, &device, &bar,
                 )?)
             }
-            Kind::Finetune | Kind::Dt => {
+            // Finetune and DT: the only other kinds parsed above (train_rl runs CQL).
+            _ => {
                 let labelled = Dataset::open(&data)?;
                 let protocol = EpochEval {
                     inner: &bar,
@@ -578,6 +579,100 @@ fn train(
         };
         drop(bar);
         Ok(to_json(&summary))
+    })
+}
+
+/// A TD-learning baseline's run (`pdt.train_cql`, `pdt.train_cql_bc`): default config ->
+/// `config` file -> `settings`; `pool` (CQL+BC only) defaults to `data`'s reward-free view.
+/// Returns the CLI's `--json` summary.
+#[pyfunction]
+#[pyo3(signature = (
+    kind, data, out, settings, pool=None, config=None, resume=false, force=false,
+    run_dir=None, eval_episodes=0, epochs=None, steps_per_epoch=None, env=None,
+    max_steps=None
+))]
+#[allow(clippy::too_many_arguments)]
+fn train_rl(
+    py: Python<'_>,
+    kind: &str,
+    data: PathBuf,
+    out: PathBuf,
+    settings: &str,
+    pool: Option<PathBuf>,
+    config: Option<PathBuf>,
+    resume: bool,
+    force: bool,
+    run_dir: Option<PathBuf>,
+    eval_episodes: usize,
+    epochs: Option<u64>,
+    steps_per_epoch: Option<u64>,
+    env: Option<String>,
+    max_steps: Option<usize>,
+) -> PyResult<String> {
+    let pool = match (kind, pool) {
+        ("cql", None) => None,
+        ("cql", Some(_)) => {
+            return Err(Failure::value("only cql-bc imitates a pool").into());
+        }
+        ("cql-bc", pool) => Some(pool.unwrap_or_else(|| data.clone())),
+        (other, _) => return Err(Failure::value(format!("unknown run kind '{other}'")).into()),
+    };
+    let mut cfg = match &config {
+        Some(path) => pdt_rl::RlConfig::from_toml_file(path).map_err(Failure::from)?,
+        None => pdt_rl::RlConfig::default(),
+    };
+    let settings: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_str(settings).map_err(|e| Failure::value(format!("settings: {e}")))?;
+    for (key, value) in &settings {
+        cfg.set(key, value.clone()).map_err(Failure::from)?;
+    }
+    let steps_given = settings.contains_key("steps").then_some(cfg.train.steps);
+    let threads = thread_count(cfg.train.threads);
+    cfg.train.threads = threads;
+    let mut opts = RunOptions::new(&out);
+    if let Some(dir) = run_dir {
+        opts.run_dir = dir;
+    }
+    opts.resume = resume;
+    opts.force = force;
+    if epochs.is_some() != steps_per_epoch.is_some() {
+        return Err(Failure::value("epochs and steps_per_epoch go together").into());
+    }
+    let request = eval_request(env, None, None, None, max_steps, eval_episodes)?;
+    plan_steps(
+        &mut cfg.train.steps,
+        &mut opts,
+        eval_episodes,
+        epochs.zip(steps_per_epoch),
+        steps_given,
+    )
+    .map_err(Failure::value)?;
+    run_blocking(py, threads, |stop| {
+        let device = pdt_model::DeviceChoice::Cpu
+            .device(true)
+            .map_err(Failure::value)?;
+        let labelled = Dataset::open(&data)?;
+        // Opened reward-free: no reward of the pool is ever decoded.
+        let pool = pool
+            .as_deref()
+            .map(pdt_data::RewardFreeDataset::open)
+            .transpose()?;
+        let name = if pool.is_some() { "cql-bc" } else { "cql" };
+        let bar = pdt_progress::TrainBar::new(name);
+        let opts = RunOptions {
+            cancel: stop.clone(),
+            ..opts.clone()
+        };
+        let protocol = EpochEval {
+            inner: &bar,
+            request: &request,
+            out: &out,
+            seed: cfg.train.seed,
+            report: &|line| bar.println(line),
+        };
+        let summary = pdt_rl::train(&labelled, pool.as_ref(), &cfg, &opts, &device, &protocol)?;
+        drop(bar);
+        Ok(to_json(&rl_json(&summary)))
     })
 }
 
@@ -749,7 +844,7 @@ impl PyPolicy {
         self.policy.env.name()
     }
 
-    /// `pretrain`, `finetune`, `dt` or `bc`.
+    /// `pretrain`, `finetune`, `dt`, `bc`, `cql` or `cql-bc`.
     #[getter]
     fn kind(&self) -> &'static str {
         self.policy.kind.name()
@@ -885,6 +980,7 @@ fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(convert, m)?)?;
     m.add_function(wrap_pyfunction!(export, m)?)?;
     m.add_function(wrap_pyfunction!(train, m)?)?;
+    m.add_function(wrap_pyfunction!(train_rl, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(set_assets_dir, m)?)?;
     m.add_class::<PyDataset>()?;

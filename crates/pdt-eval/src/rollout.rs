@@ -17,6 +17,7 @@ use std::time::Instant;
 use burn::prelude::*;
 use pdt_data::{Cancel, EnvId};
 use pdt_env::{EnvName, Environment, make_env};
+use pdt_model::mlp::Actor;
 use pdt_model::{Artifact, Inputs, Kind, Normalizer, Pdt, PolicyConfig, RtgBins, RtgMode};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -39,6 +40,8 @@ pub enum Mode {
     Pdt { samples: usize },
     /// A fixed target return, decremented by each reward (the Decision Transformer).
     Dt { target: f64 },
+    /// No return-to-go: an MLP actor's deterministic action, `tanh(mean)` (CQL, CQL+BC).
+    Actor,
 }
 
 impl std::fmt::Display for Mode {
@@ -46,13 +49,20 @@ impl std::fmt::Display for Mode {
         match self {
             Mode::Pdt { samples } => write!(f, "pdt (max of {samples} RTG samples)"),
             Mode::Dt { target } => write!(f, "dt (target return {target})"),
+            Mode::Actor => write!(f, "actor (tanh of the policy's mean)"),
         }
     }
 }
 
+/// The net that acts: the transformer, or the MLP actor of the TD-learning baselines.
+enum Net {
+    Transformer(Pdt),
+    Actor(Actor),
+}
+
 /// A checkpoint ready to act: the model on the CPU plus what turns observations into inputs.
 pub struct Policy {
-    model: Pdt,
+    net: Net,
     device: Device,
     norm: Normalizer,
     /// The trained RTG head's bins; `None` where no RTG head was trained.
@@ -84,7 +94,10 @@ impl Policy {
     /// errors.
     pub fn from_artifact<C: PolicyConfig>(a: &Artifact<C>, path: &Path) -> Result<Policy> {
         let device = Device::flex();
-        let model = a.load_model(&device, path)?;
+        let net = match a.kind.is_actor() {
+            true => Net::Actor(a.load_actor(&device, path)?),
+            false => Net::Transformer(a.load_model(&device, path)?),
+        };
         let env = a
             .dataset
             .env
@@ -94,7 +107,7 @@ impl Policy {
                 detail: format!("dataset env: {e}"),
             })?;
         Ok(Policy {
-            model,
+            net,
             device,
             norm: a.normalizer(),
             bins: a.trained_rtg_head(),
@@ -112,9 +125,12 @@ impl Policy {
     }
 
     /// The mode a checkpoint is evaluated in when none is asked for: PDT where an RTG head was
-    /// trained, else DT with the dataset's best return as target (or 0 for reward-free models,
-    /// which ignore it).
+    /// trained, the actor's own action for an MLP actor, else DT with the dataset's best return
+    /// as target (or 0 for reward-free models, which ignore it).
     pub fn default_mode(&self, samples: usize) -> Mode {
+        if self.acts_alone() {
+            return Mode::Actor;
+        }
         match (self.rtg_mode, self.bins) {
             (RtgMode::Visible, Some(_)) => Mode::Pdt { samples },
             _ => Mode::Dt {
@@ -140,7 +156,29 @@ impl Policy {
         self.check_mode(mode, path)
     }
 
+    /// Whether the policy is an MLP actor, which takes no return-to-go.
+    pub fn acts_alone(&self) -> bool {
+        matches!(self.net, Net::Actor(_))
+    }
+
     fn check_mode(&self, mode: Mode, path: &Path) -> Result<()> {
+        if self.acts_alone() != (mode == Mode::Actor) {
+            let detail = match self.acts_alone() {
+                true => format!(
+                    "a {} checkpoint is an MLP actor that takes no return-to-go: evaluate it \
+                     without --mode or --target-return",
+                    self.kind.name()
+                ),
+                false => format!(
+                    "a {} checkpoint is a transformer: evaluate it in pdt or dt mode",
+                    self.kind.name()
+                ),
+            };
+            return Err(EvalError::Checkpoint {
+                path: path.to_path_buf(),
+                detail,
+            });
+        }
         if let Mode::Pdt { samples } = mode {
             if self.bins.is_none() || self.rtg_mode == RtgMode::Masked {
                 return Err(EvalError::Checkpoint {
@@ -199,17 +237,39 @@ impl Policy {
         mode: Mode,
         path: &Path,
     ) -> Result<(Vec<f64>, Vec<f32>)> {
+        let model = match &self.net {
+            Net::Transformer(model) => model,
+            Net::Actor(actor) => return self.act_alone(actor, group, path),
+        };
         let refs: Vec<&History> = group.iter().map(|h| &**h).collect();
-        let (logits, cache) = self.model.rtg_pass(self.inputs(&refs), self.rtg_mode); // (B, bins)
+        let (logits, cache) = model.rtg_pass(self.inputs(&refs), self.rtg_mode); // (B, bins)
         let logits = match mode {
             Mode::Pdt { .. } => Some(values(logits, "RTG logits", path)?),
-            Mode::Dt { .. } => None,
+            Mode::Dt { .. } | Mode::Actor => None,
         };
         let r_t = self.choose_rtg(logits, group, mode);
         let scaled: Vec<f32> = r_t.iter().map(|&r| self.scaled(r)).collect();
         let rtg = Tensor::<2>::from_data(TensorData::new(scaled, [group.len(), 1]), &self.device);
-        let actions = self.model.action_pass(&cache, rtg); // (B, act_dim)
+        let actions = model.action_pass(&cache, rtg); // (B, act_dim)
         Ok((r_t, values(actions, "actions", path)?))
+    }
+
+    /// The MLP actor's actions from each history's newest state; `R_t` is 0 (none is read).
+    fn act_alone(
+        &self,
+        actor: &Actor,
+        group: &[&mut History],
+        path: &Path,
+    ) -> Result<(Vec<f64>, Vec<f32>)> {
+        let s = self.state_dim;
+        let newest: Vec<f32> = group
+            .iter()
+            .flat_map(|h| h.states[h.states.len() - s..].iter().copied())
+            .collect();
+        let states =
+            Tensor::<2>::from_data(TensorData::new(newest, [group.len(), s]), &self.device);
+        let actions = actor.act(states); // (B, act_dim)
+        Ok((vec![0.0; group.len()], values(actions, "actions", path)?))
     }
 
     /// A return-to-go as the model takes it: divided by `rtg_scale` (zero for a model that was
@@ -342,7 +402,7 @@ impl Policy {
             rtg: Vec::new(),
             target: match mode {
                 Mode::Dt { target } => target,
-                Mode::Pdt { .. } => 0.0,
+                Mode::Pdt { .. } | Mode::Actor => 0.0,
             },
             rng: ChaCha8Rng::seed_from_u64(rng_seed),
         }
@@ -625,10 +685,17 @@ pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Re
             .unwrap_or(usize::MAX)
             .min(l.env.max_episode_steps());
         while !l.done {
+            let model = match &policy.net {
+                Net::Transformer(model) => model,
+                // An MLP actor has no context to pad: its one path is the reference.
+                Net::Actor(_) => {
+                    let (r_t, action) = policy.act_batch(&mut [&mut l.hist], opts.mode, path)?;
+                    policy.advance(&mut l, r_t[0], action, limit, None, i);
+                    continue;
+                }
+            };
             let k = policy.context;
-            let out = policy
-                .model
-                .forward(policy.padded_inputs(&l.hist, 0.0), policy.rtg_mode);
+            let out = model.forward(policy.padded_inputs(&l.hist, 0.0), policy.rtg_mode);
             let logits = values(
                 out.rtg_logits.slice(s![.., k - 1..k, ..]),
                 "RTG logits",
@@ -638,7 +705,7 @@ pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Re
             let r_t = policy.choose_rtg(logits, &mut [&mut l.hist], opts.mode)[0];
             // Second full pass with R_t in place.
             let inputs = policy.padded_inputs(&l.hist, policy.scaled(r_t));
-            let out = policy.model.forward(inputs, policy.rtg_mode);
+            let out = model.forward(inputs, policy.rtg_mode);
             let action = values(out.action.slice(s![.., k - 1..k, ..]), "actions", path)?;
             policy.advance(&mut l, r_t, action, limit, None, i);
         }

@@ -13,4 +13,7 @@
 pub mod protocol;
 
 pub use pdt_data::Cancel;
-pub use protocol::{AsEpoch, EpochEval, EpochScore, Score, eval_json, plan_epochs, train_json};
+pub use protocol::{
+    AsEpoch, EpochEval, EpochScore, Score, eval_json, plan_epochs, plan_steps, rl_json, score_of,
+    train_json,
+};

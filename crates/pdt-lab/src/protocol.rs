@@ -6,6 +6,8 @@ use std::path::Path;
 
 use pdt_data::Cancel;
 use pdt_eval::{EvalRequest, EvalSummary, Policy};
+use pdt_model::{Artifact, PolicyConfig};
+use pdt_rl::{RlConfig, RlSummary};
 use pdt_train::{Checkpoint, Observer, RunOptions, StepMetrics, Summary, TrainConfig};
 use serde::{Deserialize, Serialize};
 
@@ -51,10 +53,11 @@ impl Score {
     }
 }
 
-/// Fine-tuning's observer under the paper's protocol: it passes steps on to `inner` (a progress
-/// bar) and evaluates each epoch's weights in MuJoCo.
-pub struct EpochEval<'a> {
-    pub inner: &'a dyn Observer,
+/// A training run's observer under the paper's protocol: it passes steps on to `inner` (a
+/// progress bar) and evaluates each epoch's weights in MuJoCo. It observes pdt-train's runs
+/// (fine-tuning, DT) and pdt-rl's (CQL, CQL+BC) alike.
+pub struct EpochEval<'a, O: ?Sized = dyn Observer> {
+    pub inner: &'a O,
     pub request: &'a EvalRequest,
     /// The run's checkpoint path, for error messages.
     pub out: &'a Path,
@@ -64,7 +67,28 @@ pub struct EpochEval<'a> {
     pub report: &'a dyn Fn(&str),
 }
 
-impl Observer<EpochScore> for EpochEval<'_> {
+impl<O: ?Sized> EpochEval<'_, O> {
+    fn evaluate<C: PolicyConfig>(
+        &self,
+        epoch: u64,
+        snapshot: &Artifact<C>,
+        cancel: &Cancel,
+    ) -> Result<Option<EpochScore>, String> {
+        let policy = Policy::from_artifact(snapshot, self.out).map_err(|e| e.to_string())?;
+        let seed = self.seed.wrapping_mul(1000).wrapping_add(epoch);
+        let (eval, _) = self
+            .request
+            .run(&policy, seed, false, self.out, &|_, _| (), cancel)
+            .map_err(|e| e.to_string())?;
+        (self.report)(&format!(
+            "epoch {epoch}: return {:.1} +- {:.1}, D4RL-normalized {:.1}",
+            eval.return_mean, eval.return_std, eval.d4rl_normalized_mean
+        ));
+        Ok(Some(EpochScore { epoch, eval }))
+    }
+}
+
+impl<O: Observer + ?Sized> Observer<EpochScore> for EpochEval<'_, O> {
     fn start(&self, done: u64, total: u64) {
         self.inner.start(done, total);
     }
@@ -79,18 +103,26 @@ impl Observer<EpochScore> for EpochEval<'_> {
         snapshot: &Checkpoint,
         cancel: &Cancel,
     ) -> Result<Option<EpochScore>, String> {
-        let policy =
-            Policy::from_artifact(&snapshot.artifact, self.out).map_err(|e| e.to_string())?;
-        let seed = self.seed.wrapping_mul(1000).wrapping_add(epoch);
-        let (eval, _) = self
-            .request
-            .run(&policy, seed, false, self.out, &|_, _| (), cancel)
-            .map_err(|e| e.to_string())?;
-        (self.report)(&format!(
-            "epoch {epoch}: return {:.1} +- {:.1}, D4RL-normalized {:.1}",
-            eval.return_mean, eval.return_std, eval.d4rl_normalized_mean
-        ));
-        Ok(Some(EpochScore { epoch, eval }))
+        self.evaluate(epoch, &snapshot.artifact, cancel)
+    }
+}
+
+impl<O: pdt_rl::Observer + ?Sized> pdt_rl::Observer<EpochScore> for EpochEval<'_, O> {
+    fn start(&self, done: u64, total: u64) {
+        self.inner.start(done, total);
+    }
+
+    fn step(&self, m: &pdt_rl::StepLine) {
+        self.inner.step(m);
+    }
+
+    fn epoch(
+        &self,
+        epoch: u64,
+        snapshot: &Artifact<RlConfig>,
+        cancel: &Cancel,
+    ) -> Result<Option<EpochScore>, String> {
+        self.evaluate(epoch, snapshot, cancel)
     }
 }
 
@@ -134,19 +166,36 @@ struct TrainJson<'a, E> {
 }
 
 pub fn train_json<E: Serialize + AsEpoch>(summary: &Summary<E>) -> serde_json::Value {
-    let epochs: Vec<EpochScore> = summary
-        .epochs
-        .iter()
-        .filter_map(AsEpoch::score)
-        .cloned()
-        .collect();
     serde_json::to_value(TrainJson {
         summary,
         action_loss_grew: summary.action_loss_grew(),
         action_loss_warning: summary.action_loss_warning(),
-        score: Score::last_five(&epochs),
+        score: score_of(&summary.epochs),
     })
     .unwrap_or_default()
+}
+
+/// What `pdt train cql --json` prints and `pdt.train_cql` returns: the run's summary with the
+/// protocol's `score` when epochs were evaluated.
+pub fn rl_json<E: Serialize + AsEpoch>(summary: &RlSummary<E>) -> serde_json::Value {
+    #[derive(Serialize)]
+    struct RlJson<'a, E> {
+        #[serde(flatten)]
+        summary: &'a RlSummary<E>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        score: Option<Score>,
+    }
+    serde_json::to_value(RlJson {
+        summary,
+        score: score_of(&summary.epochs),
+    })
+    .unwrap_or_default()
+}
+
+/// The protocol's score of a run's epochs, where they were evaluated.
+pub fn score_of<E: AsEpoch>(epochs: &[E]) -> Option<Score> {
+    let scored: Vec<EpochScore> = epochs.iter().filter_map(AsEpoch::score).cloned().collect();
+    Score::last_five(&scored)
 }
 
 /// An epoch result that may carry an evaluation: runs without the protocol (`()`) carry none.
@@ -176,6 +225,17 @@ pub fn plan_epochs(
     epochs: Option<(u64, u64)>,
     steps: Option<u64>,
 ) -> Result<(), String> {
+    plan_steps(&mut cfg.train.steps, opts, eval_episodes, epochs, steps)
+}
+
+/// [`plan_epochs`] for any run's length `run_steps` (CQL's `train.steps`).
+pub fn plan_steps(
+    run_steps: &mut u64,
+    opts: &mut RunOptions,
+    eval_episodes: usize,
+    epochs: Option<(u64, u64)>,
+    steps: Option<u64>,
+) -> Result<(), String> {
     if let Some((e, n)) = epochs {
         if e == 0 || n == 0 {
             return Err("epochs and steps per epoch must be at least 1".into());
@@ -185,10 +245,10 @@ pub fn plan_epochs(
                 "steps disagrees with epochs x steps per epoch ({e} x {n})"
             ));
         }
-        cfg.train.steps = e * n;
+        *run_steps = e * n;
     }
     if eval_episodes > 0 {
-        opts.epoch_steps = Some(epochs.map_or(cfg.train.steps, |(_, n)| n));
+        opts.epoch_steps = Some(epochs.map_or(*run_steps, |(_, n)| n));
     }
     Ok(())
 }

@@ -17,6 +17,7 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::mlp::{Actor, ActorConfig};
 use crate::model::{Pdt, PdtConfig, RtgMode};
 
 /// The value of `format` in every checkpoint.
@@ -54,6 +55,11 @@ pub enum Kind {
     Dt,
     /// Behavioural cloning baseline: action-only on the whole reward-free data.
     Bc,
+    /// Conservative Q-learning on the labelled trajectories (an MLP actor, pdt-rl).
+    Cql,
+    /// CQL on the labelled trajectories with behaviour cloning on the reward-free pool.
+    #[serde(rename = "cql-bc")]
+    CqlBc,
 }
 
 impl Kind {
@@ -63,7 +69,14 @@ impl Kind {
             Kind::Finetune => "finetune",
             Kind::Dt => "dt",
             Kind::Bc => "bc",
+            Kind::Cql => "cql",
+            Kind::CqlBc => "cql-bc",
         }
+    }
+
+    /// Whether the weights are an MLP actor ([`ActorShape`]) rather than the transformer.
+    pub fn is_actor(self) -> bool {
+        matches!(self, Kind::Cql | Kind::CqlBc)
     }
 
     /// Whether the model was trained on returns-to-go. Pre-training and BC never saw one: their
@@ -74,11 +87,11 @@ impl Kind {
 
     /// How a model of this kind reads return-to-go tokens, in training and in every rollout.
     /// BC is a reward-free model read as a policy; only pre-training may ablate the mask
-    /// (`rtg_mask` false, paper Table 2).
+    /// (`rtg_mask` false, paper Table 2). An MLP actor reads no tokens: masked, as "no RTG".
     pub fn rtg_mode(self, rtg_mask: bool) -> RtgMode {
         match self {
             Kind::Pretrain if !rtg_mask => RtgMode::Visible,
-            Kind::Pretrain | Kind::Bc => RtgMode::Masked,
+            Kind::Pretrain | Kind::Bc | Kind::Cql | Kind::CqlBc => RtgMode::Masked,
             Kind::Finetune | Kind::Dt => RtgMode::Visible,
         }
     }
@@ -197,6 +210,13 @@ impl ModelSection {
     }
 }
 
+/// The MLP actor's shape (CQL, CQL+BC checkpoints): the hidden layers of [`ActorConfig`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ActorShape {
+    pub hidden: usize,
+    pub layers: usize,
+}
+
 /// What acting depends on in a run's config.
 pub trait PolicyConfig {
     fn model(&self) -> &ModelSection;
@@ -275,6 +295,10 @@ pub struct Artifact<C = ConfigView> {
     /// `(lo, hi)` of the uniform RTG bins (`config.model.rtg_bins` of them); `None` before any
     /// reward was seen (pre-training, BC).
     pub rtg_range: Option<(f32, f32)>,
+    /// The actor's shape when the weights are an MLP actor (CQL, CQL+BC); absent for the
+    /// transformer, whose shape is `config.model`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actor: Option<ActorShape>,
     /// safetensors bytes of the weights.
     #[serde(with = "serde_bytes")]
     pub weights: Vec<u8>,
@@ -297,6 +321,7 @@ impl<C> Artifact<C> {
             state_std: Vec::new(),
             rtg_scale: 1.0,
             rtg_range: None,
+            actor: None,
             weights: Vec::new(),
         }
     }
@@ -349,27 +374,60 @@ impl<C: PolicyConfig> Artifact<C> {
 
     /// Builds the model and loads the weights into it; `path` names the file in errors.
     pub fn load_model(&self, device: &Device, path: &Path) -> Result<Pdt> {
-        let mut model = self.model_config().init(device);
-        let mut store = SafetensorsStore::from_bytes(Some(self.weights.clone()));
-        let result = model
-            .load_from(&mut store)
-            .map_err(|e| ArtifactError::NotACheckpoint {
-                path: path.to_path_buf(),
-                detail: format!("weights: {e}"),
-            })?;
-        if !result.missing.is_empty() || !result.errors.is_empty() || !result.unused.is_empty() {
+        if let Some(shape) = self.actor {
             return Err(ArtifactError::Mismatch {
                 path: path.to_path_buf(),
                 detail: format!(
-                    "weights do not fit the config (missing {:?}, unused {:?}, errors {})",
-                    result.missing.iter().map(|m| &m.0).collect::<Vec<_>>(),
-                    result.unused,
-                    result.errors.len()
+                    "a {} checkpoint holds an MLP actor ({} x {}), not a transformer",
+                    self.kind.name(),
+                    shape.layers,
+                    shape.hidden
                 ),
             });
         }
-        Ok(model)
+        load_weights(self.model_config().init(device), &self.weights, path)
     }
+}
+
+impl<C> Artifact<C> {
+    /// The MLP actor of a CQL or CQL+BC checkpoint, with its weights.
+    pub fn load_actor(&self, device: &Device, path: &Path) -> Result<Actor> {
+        let shape = self.actor.ok_or_else(|| ArtifactError::Mismatch {
+            path: path.to_path_buf(),
+            detail: format!(
+                "a {} checkpoint holds a transformer, not an MLP actor",
+                self.kind.name()
+            ),
+        })?;
+        let actor = ActorConfig::new(self.state_dim, self.act_dim)
+            .with_hidden(shape.hidden)
+            .with_layers(shape.layers)
+            .init(device);
+        load_weights(actor, &self.weights, path)
+    }
+}
+
+/// `module` with the safetensors `weights` loaded into it; every tensor must fit.
+pub fn load_weights<M: ModuleSnapshot>(mut module: M, weights: &[u8], path: &Path) -> Result<M> {
+    let mut store = SafetensorsStore::from_bytes(Some(weights.to_vec()));
+    let result = module
+        .load_from(&mut store)
+        .map_err(|e| ArtifactError::NotACheckpoint {
+            path: path.to_path_buf(),
+            detail: format!("weights: {e}"),
+        })?;
+    if !result.missing.is_empty() || !result.errors.is_empty() || !result.unused.is_empty() {
+        return Err(ArtifactError::Mismatch {
+            path: path.to_path_buf(),
+            detail: format!(
+                "weights do not fit the config (missing {:?}, unused {:?}, errors {})",
+                result.missing.iter().map(|m| &m.0).collect::<Vec<_>>(),
+                result.unused,
+                result.errors.len()
+            ),
+        });
+    }
+    Ok(module)
 }
 
 impl Artifact {
@@ -433,6 +491,14 @@ pub fn decode<T: serde::de::DeserializeOwned + AsRef<Artifact<C>>, C: PolicyConf
             "n_head does not divide embed_dim",
         ),
         (m.rtg_bins < 2, "fewer than 2 RTG bins"),
+        (
+            a.kind.is_actor() != a.actor.is_some(),
+            "the kind and the weights' net disagree",
+        ),
+        (
+            a.actor.is_some_and(|s| s.hidden == 0),
+            "an actor with 0 hidden units",
+        ),
     ];
     if let Some((_, why)) = bad.iter().find(|(b, _)| *b) {
         return Err(not(format!("model config: {why}")));
@@ -448,7 +514,7 @@ impl<C> AsRef<Artifact<C>> for Artifact<C> {
 
 /// The safetensors bytes of a model's weights, in a canonical form: the same weights always
 /// give the same bytes (so `weights_sha256` identifies what was learned).
-pub fn weights_bytes(model: &Pdt) -> std::result::Result<Vec<u8>, String> {
+pub fn weights_bytes<M: ModuleSnapshot>(model: &M) -> std::result::Result<Vec<u8>, String> {
     let mut store = SafetensorsStore::from_bytes(None);
     model.save_into(&mut store).map_err(|e| e.to_string())?;
     let bytes = store.get_bytes().map_err(|e| e.to_string())?;

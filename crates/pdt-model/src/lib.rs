@@ -24,8 +24,8 @@ pub mod mlp;
 pub mod model;
 
 pub use artifact::{
-    Artifact, ArtifactError, ConfigView, DatasetIdentity, Kind, ModelSection, Normalizer,
-    PolicyConfig, RtgBins, STATE_STD_EPS, weights_bytes,
+    ActorShape, Artifact, ArtifactError, ConfigView, DatasetIdentity, Kind, ModelSection,
+    Normalizer, PolicyConfig, RtgBins, STATE_STD_EPS, weights_bytes,
 };
 pub use device::DeviceChoice;
 

@@ -2,7 +2,7 @@
 //!
 //! Progress bars for pdt's long work, on stderr, shared by the `pdt` binary and the Python
 //! package: [`Bars`] for a [`pdt_data::Progress`] report (convert, export), [`TrainBar`] for a
-//! training run ([`pdt_train::Observer`]), [`EvalBar`] for rollouts. They are hidden when stderr
+//! training run ([`pdt_train::Observer`], [`pdt_rl::Observer`]), [`EvalBar`] for rollouts. They are hidden when stderr
 //! is not a terminal, so logs and tests see only the final summary.
 
 use std::sync::Mutex;
@@ -115,6 +115,23 @@ impl pdt_train::Observer for TrainBar {
         self.bar.set_message(format!(
             "mse {:.4}{ga}{rtg} {:.2} steps/s",
             m.loss_action, m.steps_per_s
+        ));
+    }
+}
+
+impl pdt_rl::Observer for TrainBar {
+    fn start(&self, done: u64, total: u64) {
+        self.bar.set_length(total);
+        self.bar.set_position(done);
+    }
+
+    fn step(&self, m: &pdt_rl::StepLine) {
+        let u = &m.update;
+        self.bar.set_position(u.step);
+        let bc = u.bc_nll.map(|l| format!(" bc {l:.3}")).unwrap_or_default();
+        self.bar.set_message(format!(
+            "td {:.3} gap {:.2} q {:.1} alpha {:.3}{bc} {:.2} steps/s",
+            u.td_loss, u.cql_gap, u.q_data, u.alpha, m.steps_per_s
         ));
     }
 }

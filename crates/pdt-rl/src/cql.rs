@@ -40,6 +40,8 @@ pub struct CqlConfig {
     pub critic_lr: f64,
     pub alpha_lr: f64,
     pub batch_size: usize,
+    /// CQL+BC: the weight of the pool's behaviour-cloning term (unused by CQL).
+    pub bc_weight: f64,
 }
 
 impl Default for CqlConfig {
@@ -55,6 +57,7 @@ impl Default for CqlConfig {
             critic_lr: 3e-4,
             alpha_lr: 3e-5,
             batch_size: 256,
+            bc_weight: 1.0,
         }
     }
 }
@@ -270,7 +273,7 @@ pub fn actor_losses(
 }
 
 /// What one update reports.
-#[derive(Clone, Copy, Debug, Serialize)]
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
 pub struct UpdateMetrics {
     pub step: u64,
     pub td_loss: f32,
@@ -308,6 +311,37 @@ impl CqlLearner {
             step: 0,
             device: device.clone(),
         }
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The three optimizers' states (actor, critics, temperature), for a checkpoint.
+    pub fn optimizer_bytes(&self) -> Result<[Vec<u8>; 3], String> {
+        let bytes = |o: &ModuleOptimizer| {
+            o.into_bytes()
+                .map(|b| b.to_vec())
+                .map_err(|e| e.to_string())
+        };
+        Ok([
+            bytes(&self.actor_opt)?,
+            bytes(&self.critic_opt)?,
+            bytes(&self.alpha_opt)?,
+        ])
+    }
+
+    /// Restores what [`CqlLearner::optimizer_bytes`] saved.
+    pub fn load_optimizers(&mut self, saved: [&Vec<u8>; 3]) -> Result<(), String> {
+        let load = |o: &ModuleOptimizer, b: &Vec<u8>| {
+            o.clone()
+                .from_bytes(burn::tensor::Bytes::from_bytes_vec(b.clone()))
+                .map_err(|e| e.to_string())
+        };
+        self.actor_opt = load(&self.actor_opt, saved[0])?;
+        self.critic_opt = load(&self.critic_opt, saved[1])?;
+        self.alpha_opt = load(&self.alpha_opt, saved[2])?;
+        Ok(())
     }
 
     /// One CQL update on `batch`: temperature, actor and critics from the same weights, then the

@@ -11,15 +11,18 @@
 //! TD3+BC-scaled CQL actor loss. The actor and critic
 //! networks live in pdt-model (`pdt_model::mlp`), beside the transformer.
 //!
-//! What exists today: the losses, one update (temperature, actor, critics, Polyak targets) and
-//! the data it samples. The training loop with checkpoints, `pdt train cql`, CQL+BC and
-//! evaluation in pdt-eval are still to come (issue 14).
+//! [`run`] is the training loop: `[cql]` and `[train]` config, checkpoints that are pdt-model
+//! policy artifacts (the actor; pdt-eval evaluates them without this crate) plus the learner's
+//! state, metrics, exact resume, and an [`Observer`] that pdt-lab's protocol uses to evaluate
+//! each epoch. It shares pdt-train's run options, errors and epoch log.
 
 pub mod cql;
 pub mod replay;
+pub mod run;
 
 pub use cql::{
     BcTerm, CqlConfig, CqlLearner, CqlNets, Critics, Noise, UpdateMetrics, actor_losses,
     critic_loss,
 };
 pub use replay::{Batch, PairBatch, Pairs, Transitions};
+pub use run::{Observer, RlCheckpoint, RlConfig, RlSummary, RlTrain, StepLine, train};

@@ -8,6 +8,7 @@ use std::str::FromStr;
 use pdt_data::Subset;
 pub use pdt_model::ModelSection;
 use pdt_model::PolicyConfig;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
@@ -191,36 +192,7 @@ impl TrainConfig {
     /// sections), from a JSON value; Python's keyword arguments arrive this way. Step counts
     /// also take strings (`"100k"`).
     pub fn set(&mut self, key: &str, value: serde_json::Value) -> Result<()> {
-        let bad = |why: String| TrainError::BadSetting {
-            field: key.into(),
-            why,
-        };
-        let mut tree = serde_json::to_value(&*self).map_err(|e| bad(e.to_string()))?;
-        let (section, field) = match key.split_once('.') {
-            Some((section, field)) => (section.to_string(), field),
-            None => {
-                let owner = ["model", "train", "finetune"]
-                    .into_iter()
-                    .find(|s| tree[s].get(key).is_some());
-                match owner {
-                    Some(s) => (s.to_string(), key),
-                    None => return Err(bad(format!("no such setting (known: {})", known(&tree)))),
-                }
-            }
-        };
-        let value = match (field, value) {
-            (
-                "steps" | "warmup_steps" | "log_every" | "save_every",
-                serde_json::Value::String(v),
-            ) => parse_steps(&v).map_err(bad)?.into(),
-            (_, v) => v,
-        };
-        match tree.get_mut(&section).and_then(|s| s.get_mut(field)) {
-            Some(slot) => *slot = value,
-            None => return Err(bad(format!("no such setting (known: {})", known(&tree)))),
-        }
-        *self = serde_json::from_value(tree).map_err(|e| bad(e.to_string()))?;
-        Ok(())
+        set_field(self, key, value)
     }
 
     /// Refuses settings no run can use, with the field's name.
@@ -269,6 +241,48 @@ impl TrainConfig {
 }
 
 /// Every field name, for the error that names an unknown one.
+/// Sets one field of a config of TOML-style sections by name, `field` or `section.field` (a
+/// bare name must be unique across the sections), from a JSON value. Step counts also take
+/// strings (`"100k"`).
+pub fn set_field<T: Serialize + DeserializeOwned>(
+    cfg: &mut T,
+    key: &str,
+    value: serde_json::Value,
+) -> Result<()> {
+    let bad = |why: String| TrainError::BadSetting {
+        field: key.into(),
+        why,
+    };
+    let mut tree = serde_json::to_value(&*cfg).map_err(|e| bad(e.to_string()))?;
+    let (section, field) = match key.split_once('.') {
+        Some((section, field)) => (section.to_string(), field),
+        None => {
+            let owner = tree
+                .as_object()
+                .into_iter()
+                .flatten()
+                .find(|(_, s)| s.get(key).is_some())
+                .map(|(name, _)| name.clone());
+            match owner {
+                Some(s) => (s, key),
+                None => return Err(bad(format!("no such setting (known: {})", known(&tree)))),
+            }
+        }
+    };
+    let value = match (field, value) {
+        ("steps" | "warmup_steps" | "log_every" | "save_every", serde_json::Value::String(v)) => {
+            parse_steps(&v).map_err(bad)?.into()
+        }
+        (_, v) => v,
+    };
+    match tree.get_mut(&section).and_then(|s| s.get_mut(field)) {
+        Some(slot) => *slot = value,
+        None => return Err(bad(format!("no such setting (known: {})", known(&tree)))),
+    }
+    *cfg = serde_json::from_value(tree).map_err(|e| bad(e.to_string()))?;
+    Ok(())
+}
+
 fn known(tree: &serde_json::Value) -> String {
     let mut names: Vec<&str> = tree
         .as_object()

@@ -581,7 +581,7 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
 
 /// The epoch results `metrics.jsonl` holds up to `step0` (a later line for the same epoch
 /// wins). Lines that do not read as `E` are skipped: the file is a log, not the checkpoint.
-fn earlier_epochs<E: DeserializeOwned>(path: &Path, step0: u64) -> Vec<E> {
+pub fn earlier_epochs<E: DeserializeOwned>(path: &Path, step0: u64) -> Vec<E> {
     #[derive(Deserialize)]
     struct Line<E> {
         epoch: u64,

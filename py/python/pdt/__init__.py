@@ -61,6 +61,8 @@ __all__ = [
     "make_env",
     "pretrain",
     "train_bc",
+    "train_cql",
+    "train_cql_bc",
     "train_dt",
     "__version__",
 ]
@@ -452,6 +454,105 @@ for _f in (pretrain, finetune, train_dt, train_bc):
     _f.__doc__ = (_f.__doc__ or "") + _TRAIN_DOC
 
 
+def _train_rl(
+    kind: str,
+    data: Any,
+    out: PathLike,
+    settings: dict,
+    *,
+    pool: Optional[Any] = None,
+    config: Optional[PathLike] = None,
+    resume: bool = False,
+    force: bool = False,
+    run_dir: Optional[PathLike] = None,
+    eval_episodes: int = 0,
+    epochs: Optional[int] = None,
+    steps_per_epoch: Optional[int] = None,
+    env: Optional[str] = None,
+    max_steps: Optional[int] = None,
+) -> dict:
+    settings = {k: v for k, v in settings.items() if v is not None}
+    summary = _pdt.train_rl(
+        kind,
+        _path(data, "data"),
+        _path(out, "out"),
+        json.dumps(settings, default=_jsonable),
+        pool=None if pool is None else _path(pool, "pool"),
+        config=_opt_path(config, "config"),
+        resume=resume,
+        force=force,
+        run_dir=_opt_path(run_dir, "run_dir"),
+        eval_episodes=eval_episodes,
+        epochs=epochs,
+        steps_per_epoch=steps_per_epoch,
+        env=env,
+        max_steps=max_steps,
+    )
+    return json.loads(summary)
+
+
+_RL_DOC = """
+    Settings are the config's fields by name, as in a ``--config`` TOML file's ``[cql]`` and
+    ``[train]`` tables: ``cql_alpha``, ``n_actions``, ``actor_lr``, ``critic_lr``,
+    ``alpha_lr``, ``batch_size``, ``hidden``, ``layers``, ``gamma``, ``tau``, ``seed``,
+    ``threads``, ``log_every``, ``save_every``, ``subset_seed``; an unknown name is a
+    ``ValueError`` that lists the known ones. ``steps`` takes 2500, "20k" or "1m" (CORL's 1M is
+    days on a laptop CPU: docs/BASELINES.md). The paper's protocol: ``eval_episodes`` > 0
+    evaluates the actor in MuJoCo after every epoch (``epochs`` x ``steps_per_epoch``), and
+    the summary's ``score`` is the mean of the last five. ``out`` must not exist unless
+    ``force``; ``resume`` continues it exactly.
+
+    Returns the summary ``pdt train cql --json`` prints: kind, steps, the last update's TD loss,
+    CQL gap, Q, alpha (and the pool's NLL for CQL+BC), updates/s, weights sha256, epochs, score.
+    The checkpoint is a policy: :meth:`Policy.load` and :func:`evaluate` take it.
+"""
+
+
+def train_cql(
+    data: Union[PathLike, Dataset],
+    out: PathLike,
+    trajectories: Optional[Union[int, str]] = None,
+    steps: Optional[Steps] = None,
+    **kwargs: Any,
+) -> dict:
+    """CQL (CORL's CQL(H)): an MLP actor and two critics trained on ``trajectories`` labelled
+    trajectories (a number or "all") of ``data`` only."""
+    settings, options = _split_rl(kwargs)
+    return _train_rl("cql", data, out, {"trajectories": trajectories, "steps": steps, **settings}, **options)
+
+
+def train_cql_bc(
+    data: Union[PathLike, Dataset],
+    out: PathLike,
+    trajectories: Optional[Union[int, str]] = None,
+    steps: Optional[Steps] = None,
+    *,
+    pool: Optional[Union[PathLike, Dataset]] = None,
+    bc_weight: Optional[float] = None,
+    **kwargs: Any,
+) -> dict:
+    """CQL+BC: CQL on the labelled trajectories while the actor imitates every (s, a) of the
+    reward-free ``pool`` (default: ``data`` itself, read without rewards), weighted by
+    ``bc_weight`` (default 1)."""
+    settings, options = _split_rl(kwargs)
+    settings.update({"trajectories": trajectories, "steps": steps, "bc_weight": bc_weight})
+    return _train_rl("cql-bc", data, out, settings, pool=pool, **options)
+
+
+_RL_OPTIONS = (
+    "config", "resume", "force", "run_dir", "eval_episodes", "epochs", "steps_per_epoch", "env", "max_steps",
+)
+
+
+def _split_rl(kwargs: dict) -> tuple:
+    options = {k: kwargs.pop(k) for k in _RL_OPTIONS if k in kwargs}
+    return kwargs, options
+
+
+for _f in (train_cql, train_cql_bc):
+    _f.__doc__ = (_f.__doc__ or "") + _RL_DOC
+
+
 # --------------------------------------------------------------------------------------------
 # Evaluation
 
@@ -559,7 +660,7 @@ class Policy:
 
     @property
     def kind(self) -> str:
-        """pretrain, finetune, dt or bc."""
+        """pretrain, finetune, dt, bc, cql or cql-bc."""
         return self._p.kind
 
     @property

@@ -37,6 +37,22 @@ def train(
     rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
 ) -> str: ...
+def train_rl(
+    kind: str,
+    data: str,
+    out: str,
+    settings: str,
+    pool: Optional[str] = None,
+    config: Optional[str] = None,
+    resume: bool = False,
+    force: bool = False,
+    run_dir: Optional[str] = None,
+    eval_episodes: int = 0,
+    epochs: Optional[int] = None,
+    steps_per_epoch: Optional[int] = None,
+    env: Optional[str] = None,
+    max_steps: Optional[int] = None,
+) -> str: ...
 def evaluate(
     checkpoint: str,
     env: Optional[str] = None,

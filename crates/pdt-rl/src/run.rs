@@ -1,0 +1,584 @@
+//! A CQL or CQL+BC run: its config (`[cql]`, `[train]`), its checkpoint (pdt-model's policy
+//! artifact holding the actor, plus the critics, the temperature and three optimizers for
+//! `--resume`), and the loop: sample, update, log, evaluate each epoch through an
+//! [`Observer`], save, resume exactly.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::LazyLock;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::prelude::*;
+use pdt_data::{Cancel, Dataset, RewardFreeDataset, Subset};
+use pdt_model::artifact::{self, ModelSection};
+use pdt_model::mlp::{Actor, TrainedScalar};
+use pdt_model::{ActorShape, Artifact, DatasetIdentity, Kind, Normalizer, PolicyConfig};
+use pdt_train::{Result, RunOptions, TrainError, earlier_epochs};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::cql::{BcTerm, CqlConfig, CqlLearner, Critics, UpdateMetrics};
+use crate::replay::{Pairs, Transitions};
+
+/// Added to the data's state std before normalising (CORL's `normalize_states` eps).
+pub const STATE_EPS: f32 = 1e-3;
+
+/// Length, seed and cadence of a run, and its labelled subset.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RlTrain {
+    /// Updates (CORL trains 1M; docs/BASELINES.md says what a budget costs here).
+    pub steps: u64,
+    pub seed: u64,
+    /// Compute threads (0: every core); results are reproducible for a given count.
+    pub threads: usize,
+    pub log_every: u64,
+    pub save_every: u64,
+    /// Labelled trajectories: the critics' data.
+    pub trajectories: Subset,
+    pub subset_seed: u64,
+}
+
+impl Default for RlTrain {
+    fn default() -> Self {
+        RlTrain {
+            steps: 1_000_000,
+            seed: 0,
+            threads: 0,
+            log_every: 100,
+            save_every: 10_000,
+            trajectories: Subset::All,
+            subset_seed: 0,
+        }
+    }
+}
+
+/// A CQL or CQL+BC run's whole config, as a `--config` TOML file writes it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RlConfig {
+    pub cql: CqlConfig,
+    pub train: RlTrain,
+}
+
+impl RlConfig {
+    pub fn from_toml_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::Io {
+            path: path.to_path_buf(),
+            err: e,
+        })?;
+        toml::from_str(&text).map_err(|e| TrainError::Config {
+            path: path.to_path_buf(),
+            detail: e.message().to_string(),
+        })
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    /// Sets one field by name (`cql_alpha`, `train.steps`, ...), as Python's keywords do.
+    pub fn set(&mut self, key: &str, value: serde_json::Value) -> Result<()> {
+        pdt_train::set_field(self, key, value)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let (c, t) = (&self.cql, &self.train);
+        let bad = |field: &str, why: &str| {
+            Err(TrainError::BadSetting {
+                field: field.into(),
+                why: why.into(),
+            })
+        };
+        let rate = |x: f64| x.is_finite() && x > 0.0;
+        match () {
+            _ if c.hidden == 0 || c.layers == 0 => {
+                bad("cql.hidden", "the nets need a hidden layer")
+            }
+            _ if c.batch_size == 0 => bad("cql.batch_size", "must be at least 1"),
+            _ if c.n_actions == 0 => bad("cql.n_actions", "must be at least 1"),
+            _ if !(0.0..=1.0).contains(&c.gamma) => bad("cql.gamma", "must be in [0, 1]"),
+            _ if !(c.tau > 0.0 && c.tau <= 1.0) => bad("cql.tau", "must be in (0, 1]"),
+            _ if !(rate(c.actor_lr) && rate(c.critic_lr) && rate(c.alpha_lr)) => {
+                bad("cql.*_lr", "learning rates must be positive")
+            }
+            _ if !(c.cql_alpha.is_finite() && c.cql_alpha >= 0.0) => {
+                bad("cql.cql_alpha", "must be at least 0")
+            }
+            _ if !(c.bc_weight.is_finite() && c.bc_weight >= 0.0) => {
+                bad("cql.bc_weight", "must be at least 0")
+            }
+            _ if t.log_every == 0 || t.save_every == 0 => bad(
+                "train.log_every",
+                "log_every and save_every must be at least 1",
+            ),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// An MLP actor reads no transformer shape: a policy asking for one gets the defaults, which
+/// [`artifact::decode`] does not check for actors.
+static NO_TRANSFORMER: LazyLock<ModelSection> = LazyLock::new(ModelSection::default);
+
+impl PolicyConfig for RlConfig {
+    fn model(&self) -> &ModelSection {
+        &NO_TRANSFORMER
+    }
+
+    fn rtg_mask(&self) -> bool {
+        true
+    }
+
+    fn rtg_head(&self) -> bool {
+        false
+    }
+}
+
+/// What `--resume` needs beyond the actor: the critics, their targets and the temperature.
+#[derive(Module, Debug)]
+struct Learned {
+    critics: Critics,
+    targets: Critics,
+    log_alpha: TrainedScalar,
+}
+
+/// A CQL or CQL+BC checkpoint: the policy artifact (weights = the actor) and the learner's
+/// state, in one MessagePack map as every `.mpk`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RlCheckpoint {
+    #[serde(flatten)]
+    pub artifact: Artifact<RlConfig>,
+    pub step: u64,
+    /// Position of the ChaCha8 stream of batches and noise.
+    pub sampler_word_pos: String,
+    /// safetensors of the critics, the target critics and `log_alpha`.
+    #[serde(with = "serde_bytes")]
+    pub critics: Vec<u8>,
+    #[serde(with = "serde_bytes")]
+    pub actor_optimizer: Vec<u8>,
+    #[serde(with = "serde_bytes")]
+    pub critic_optimizer: Vec<u8>,
+    #[serde(with = "serde_bytes")]
+    pub alpha_optimizer: Vec<u8>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pending_epoch: Option<u64>,
+}
+
+impl AsRef<Artifact<RlConfig>> for RlCheckpoint {
+    fn as_ref(&self) -> &Artifact<RlConfig> {
+        &self.artifact
+    }
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
+    TrainError::Io {
+        path: path.to_path_buf(),
+        err: std::io::Error::other(e.to_string()),
+    }
+}
+
+fn corrupt(path: &Path, detail: String) -> TrainError {
+    pdt_model::ArtifactError::NotACheckpoint {
+        path: path.to_path_buf(),
+        detail,
+    }
+    .into()
+}
+
+fn mismatch(path: &Path, detail: String) -> TrainError {
+    pdt_model::ArtifactError::Mismatch {
+        path: path.to_path_buf(),
+        detail,
+    }
+    .into()
+}
+
+impl RlCheckpoint {
+    /// Reads and checks a checkpoint file; one of another kind says so.
+    pub fn read(path: &Path) -> Result<RlCheckpoint> {
+        let bytes = artifact::read_bytes(path)?;
+        let view: Artifact = artifact::decode(path, &bytes)?;
+        if !view.kind.is_actor() {
+            return Err(mismatch(
+                path,
+                format!("a {} checkpoint is not a CQL run", view.kind.name()),
+            ));
+        }
+        Ok(artifact::decode(path, &bytes)?)
+    }
+
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let bytes = rmp_serde::to_vec_named(self).map_err(|e| io_err(path, e))?;
+        Ok(pdt_data::write_atomic(path, &bytes)?)
+    }
+
+    /// The learner as saved: nets, optimizers and stream position.
+    fn restore(&self, learner: &mut CqlLearner, path: &Path) -> Result<()> {
+        let device = learner.device().clone();
+        learner.nets.actor = self.artifact.load_actor(&device, path)?;
+        let nets = &learner.nets;
+        let learned = Learned {
+            critics: nets.critics.clone(),
+            targets: nets.targets.clone(),
+            log_alpha: nets.log_alpha.clone(),
+        };
+        let learned = artifact::load_weights(learned, &self.critics, path)?;
+        learner.nets.critics = learned.critics;
+        learner.nets.targets = learned.targets.no_grad();
+        learner.nets.log_alpha = learned.log_alpha;
+        learner
+            .load_optimizers([
+                &self.actor_optimizer,
+                &self.critic_optimizer,
+                &self.alpha_optimizer,
+            ])
+            .map_err(|e| corrupt(path, format!("optimizer state: {e}")))?;
+        let pos = self.sampler_word_pos.parse().map_err(|_| {
+            corrupt(
+                path,
+                format!(
+                    "sampler position '{}' is not a number",
+                    self.sampler_word_pos
+                ),
+            )
+        })?;
+        learner.rng.set_word_pos(pos);
+        learner.step = self.step;
+        Ok(())
+    }
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepLine {
+    #[serde(flatten)]
+    pub update: UpdateMetrics,
+    pub steps_per_s: f64,
+    pub wall_time: f64,
+}
+
+/// Receives progress and, at the end of each epoch, may evaluate the actor (pdt-lab's
+/// protocol): as pdt-train's observer, for CQL's metrics and artifacts.
+pub trait Observer<E = ()> {
+    fn start(&self, _done: u64, _total: u64) {}
+    fn step(&self, _m: &StepLine) {}
+    /// An error stops the run after saving the checkpoint at this step (marked so that the
+    /// resumed run evaluates this epoch first); a cancelled evaluation ends it as
+    /// [`TrainError::Interrupted`].
+    fn epoch(
+        &self,
+        _epoch: u64,
+        _snapshot: &Artifact<RlConfig>,
+        _cancel: &Cancel,
+    ) -> std::result::Result<Option<E>, String> {
+        Ok(None)
+    }
+}
+
+impl Observer for () {}
+
+/// What a finished run reports (`--json` prints it).
+#[derive(Clone, Debug, Serialize)]
+pub struct RlSummary<E = ()> {
+    pub kind: Kind,
+    pub checkpoint: PathBuf,
+    pub run_dir: PathBuf,
+    pub steps: u64,
+    pub resumed_from: u64,
+    /// Median over the updates after warm-up (the first 10 or 10%, whichever is fewer).
+    pub steps_per_s: f64,
+    /// The last update's metrics (`null` when no update ran in this invocation).
+    pub last: Option<UpdateMetrics>,
+    pub labelled_transitions: usize,
+    /// CQL+BC: the pool's `(s, a)` pairs.
+    pub pool_pairs: Option<usize>,
+    pub n_params: usize,
+    pub weights_sha256: String,
+    pub wall_time: f64,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub epochs: Vec<E>,
+}
+
+/// CQL on `data`'s labelled subset; with `pool`, CQL+BC: behaviour cloning on the pool's
+/// reward-free `(s, a)` pairs (the same dataset's reward-free view, or another of its env).
+pub fn train<E: Serialize + DeserializeOwned>(
+    data: &Dataset,
+    pool: Option<&RewardFreeDataset>,
+    cfg: &RlConfig,
+    opts: &RunOptions,
+    device: &Device,
+    observer: &dyn Observer<E>,
+) -> Result<RlSummary<E>> {
+    let started = Instant::now();
+    cfg.validate()?;
+    let m = data.manifest();
+    if let Some(p) = pool {
+        let i = p.info();
+        if (i.env, i.obs_dim, i.act_dim) != (m.env, m.obs_dim, m.act_dim) {
+            return Err(TrainError::BadSetting {
+                field: "pool".into(),
+                why: format!(
+                    "the pool is {} (obs {} / act {}), the labelled data {} (obs {} / act {})",
+                    i.env.name(),
+                    i.obs_dim,
+                    i.act_dim,
+                    m.env.name(),
+                    m.obs_dim,
+                    m.act_dim
+                ),
+            });
+        }
+    }
+    if opts.out.exists() && !opts.resume && !opts.force {
+        return Err(pdt_data::DataError::OutputExists {
+            path: opts.out.clone(),
+        }
+        .into());
+    }
+    let t = &cfg.train;
+    let labelled = data.labelled(t.trajectories, t.subset_seed)?;
+    let (mean, std) = data.state_mean_std();
+    let norm = Normalizer {
+        mean: mean.to_vec(),
+        std: std.iter().map(|s| s + STATE_EPS).collect(),
+    };
+    let replay = Transitions::from_labelled(&labelled, &norm);
+    let pairs = pool.map(|p| Pairs::from_reward_free(p, &norm));
+    let no_data = |what: &str| TrainError::BadSetting {
+        field: "data".into(),
+        why: format!("{what} has no transitions to train on"),
+    };
+    if replay.is_empty() {
+        return Err(no_data("the labelled subset"));
+    }
+    if pairs.as_ref().is_some_and(Pairs::is_empty) {
+        return Err(no_data("the pool"));
+    }
+    let kind = if pool.is_some() {
+        Kind::CqlBc
+    } else {
+        Kind::Cql
+    };
+    let base = Artifact {
+        state_dim: m.obs_dim,
+        act_dim: m.act_dim,
+        max_ep_len: m.max_trajectory_length.max(m.env.max_episode_steps()),
+        state_mean: norm.mean.clone(),
+        state_std: norm.std.clone(),
+        rtg_scale: m.env.rtg_scale(),
+        actor: Some(ActorShape {
+            hidden: cfg.cql.hidden,
+            layers: cfg.cql.layers,
+        }),
+        ..Artifact::fresh(
+            kind,
+            cfg.clone(),
+            DatasetIdentity {
+                env: m.env.name().into(),
+                source_sha256: m.source_sha256.clone(),
+                n_trajectories: m.n_trajectories,
+                n_transitions: m.n_transitions,
+                labelled: Some(labelled.indices().to_vec()),
+                best_return: Some(m.returns.max),
+            },
+        )
+    };
+
+    let mut learner = CqlLearner::new(cfg.cql.clone(), m.obs_dim, m.act_dim, t.seed, device);
+    let resume = match opts.resume && opts.out.exists() {
+        true => Some(resume_from(&opts.out, &base)?),
+        false => None,
+    };
+    if let Some(c) = &resume {
+        c.restore(&mut learner, &opts.out)?;
+    }
+    let step0 = learner.step;
+
+    std::fs::create_dir_all(&opts.run_dir).map_err(|e| io_err(&opts.run_dir, e))?;
+    let config_path = opts.run_dir.join("config.toml");
+    std::fs::write(&config_path, cfg.to_toml()).map_err(|e| io_err(&config_path, e))?;
+    let metrics_path = opts.run_dir.join("metrics.jsonl");
+    let mut epochs: Vec<E> = match step0 > 0 {
+        true => earlier_epochs(&metrics_path, step0),
+        false => Vec::new(),
+    };
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(step0 > 0)
+        .write(true)
+        .truncate(step0 == 0)
+        .open(&metrics_path)
+        .map_err(|e| io_err(&metrics_path, e))?;
+
+    let snapshot = |actor: &Actor| -> Result<Artifact<RlConfig>> {
+        Ok(Artifact {
+            weights: pdt_model::weights_bytes(actor).map_err(|e| io_err(&opts.out, e))?,
+            ..base.clone()
+        })
+    };
+    let save = |learner: &CqlLearner, pending_epoch: Option<u64>| -> Result<String> {
+        let nets = &learner.nets;
+        let learned = Learned {
+            critics: nets.critics.clone(),
+            targets: nets.targets.clone(),
+            log_alpha: nets.log_alpha.clone(),
+        };
+        let [actor_optimizer, critic_optimizer, alpha_optimizer] = learner
+            .optimizer_bytes()
+            .map_err(|e| io_err(&opts.out, e))?;
+        let ckpt = RlCheckpoint {
+            artifact: snapshot(&nets.actor)?,
+            step: learner.step,
+            sampler_word_pos: learner.rng.get_word_pos().to_string(),
+            critics: pdt_model::weights_bytes(&learned).map_err(|e| io_err(&opts.out, e))?,
+            actor_optimizer,
+            critic_optimizer,
+            alpha_optimizer,
+            pending_epoch,
+        };
+        ckpt.write(&opts.out)?;
+        Ok(ckpt.artifact.weights_sha256())
+    };
+    let evaluate = |learner: &CqlLearner, epoch: u64, metrics: &mut std::fs::File| match observer
+        .epoch(epoch, &snapshot(&learner.nets.actor)?, &opts.cancel)
+    {
+        Ok(Some(v)) => {
+            let line = serde_json::json!({"epoch": epoch, "step": learner.step, "eval": &v});
+            writeln!(metrics, "{line}").map_err(|e| io_err(&metrics_path, e))?;
+            Ok(Some(v))
+        }
+        Ok(None) => Ok(None),
+        Err(detail) => {
+            save(learner, Some(epoch))?;
+            Err(match opts.cancel.is_cancelled() {
+                true => TrainError::Interrupted {
+                    step: learner.step,
+                    path: opts.out.clone(),
+                },
+                false => TrainError::Epoch {
+                    epoch,
+                    detail,
+                    path: opts.out.clone(),
+                },
+            })
+        }
+    };
+    let every = opts.epoch_steps.filter(|&e| e > 0);
+    if let Some(epoch) = resume.as_ref().and_then(|c| c.pending_epoch) {
+        if every.is_none_or(|e| step0 % e != 0 || step0 / e != epoch) {
+            return Err(mismatch(
+                &opts.out,
+                format!(
+                    "the run stopped during epoch {epoch}'s evaluation: resume it with the same \
+                     epochs and evaluation (--epochs/--steps-per-epoch/--eval-episodes) to finish it"
+                ),
+            ));
+        }
+        epochs.extend(evaluate(&learner, epoch, &mut metrics)?);
+        save(&learner, None)?;
+    }
+
+    observer.start(step0, t.steps);
+    let mut durations = Vec::new();
+    let mut last = None;
+    let mut window = (Instant::now(), 0u64);
+    let b = cfg.cql.batch_size;
+    for step in step0..t.steps {
+        if opts.cancel.is_cancelled() {
+            save(&learner, None)?;
+            return Err(TrainError::Interrupted {
+                step,
+                path: opts.out.clone(),
+            });
+        }
+        let step_started = Instant::now();
+        let batch = replay.sample(&mut learner.rng, b);
+        let u = pairs.as_ref().map(|p| p.sample(&mut learner.rng, b));
+        let bc = u.as_ref().map(|pairs| BcTerm {
+            pairs,
+            weight: cfg.cql.bc_weight,
+        });
+        let update = learner.update_with(&batch, bc.as_ref());
+        let losses = [update.td_loss, update.cql_gap, update.actor_loss];
+        if let Some(loss) = losses.into_iter().find(|l| !l.is_finite()) {
+            return Err(TrainError::Diverged { step, loss });
+        }
+        durations.push(step_started.elapsed().as_secs_f64());
+        last = Some(update);
+        window.1 += 1;
+        let done = step + 1;
+        if done % t.log_every == 0 || done == t.steps {
+            let line = StepLine {
+                update,
+                steps_per_s: window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9),
+                wall_time: started.elapsed().as_secs_f64(),
+            };
+            let text = serde_json::to_string(&line).unwrap_or_default();
+            writeln!(metrics, "{text}").map_err(|e| io_err(&metrics_path, e))?;
+            observer.step(&line);
+            window = (Instant::now(), 0);
+        }
+        if let Some(every) = every.filter(|e| done % e == 0) {
+            epochs.extend(evaluate(&learner, done / every, &mut metrics)?);
+        }
+        if done % t.save_every == 0 && done != t.steps {
+            save(&learner, None)?;
+        }
+    }
+    let weights_sha256 = save(&learner, None)?;
+
+    let warm = (durations.len() / 10).min(10);
+    let mut after = durations[warm..].to_vec();
+    after.sort_by(f64::total_cmp);
+    let median = after.get(after.len() / 2).copied().unwrap_or(f64::NAN);
+    Ok(RlSummary {
+        kind,
+        checkpoint: opts.out.clone(),
+        run_dir: opts.run_dir.clone(),
+        steps: learner.step,
+        resumed_from: step0,
+        steps_per_s: 1.0 / median,
+        last,
+        labelled_transitions: replay.len(),
+        pool_pairs: pairs.as_ref().map(Pairs::len),
+        n_params: learner.nets.actor.num_params(),
+        weights_sha256,
+        wall_time: started.elapsed().as_secs_f64(),
+        epochs,
+    })
+}
+
+/// Loads `out` to continue it, refusing a checkpoint of another kind, config or data.
+fn resume_from(out: &Path, base: &Artifact<RlConfig>) -> Result<RlCheckpoint> {
+    let c = RlCheckpoint::read(out)?;
+    let a = &c.artifact;
+    if a.kind != base.kind {
+        return Err(mismatch(
+            out,
+            format!(
+                "cannot resume a {} run as {}",
+                a.kind.name(),
+                base.kind.name()
+            ),
+        ));
+    }
+    let (mut theirs, mut ours) = (a.config.clone(), base.config.clone());
+    // Only the length and the logging cadence may change on resume.
+    for cfg in [&mut theirs, &mut ours] {
+        cfg.train.steps = 0;
+        cfg.train.log_every = 1;
+        cfg.train.save_every = 1;
+    }
+    if theirs != ours {
+        return Err(mismatch(
+            out,
+            "its config differs from this run's (only --steps may change on --resume)".into(),
+        ));
+    }
+    if a.dataset.source_sha256 != base.dataset.source_sha256 || a.dataset.env != base.dataset.env {
+        return Err(mismatch(out, "it was trained on other data".into()));
+    }
+    Ok(c)
+}
