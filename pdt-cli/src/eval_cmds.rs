@@ -25,7 +25,8 @@ pub struct EvalFlags {
     /// the checkpoint's dataset env, gymnasium v4).
     #[arg(long)]
     pub env: Option<String>,
-    /// How R_t is chosen (default: pdt when the checkpoint has a trained RTG head, else dt).
+    /// How R_t is chosen (default: pdt when the checkpoint has a trained RTG head, else dt;
+    /// a cql or cql-bc checkpoint's MLP actor takes no R_t and no mode).
     #[arg(long, value_enum)]
     pub mode: Option<ModeArg>,
     /// DT mode's target return (default: the best trajectory return of the fine-tuning data).
@@ -42,7 +43,7 @@ pub struct EvalFlags {
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
-    /// A checkpoint from pdt finetune, pdt train dt|bc or pdt pretrain.
+    /// A checkpoint from pdt finetune, pdt train dt|bc|cql|cql-bc or pdt pretrain.
     #[arg(long)]
     pub checkpoint: PathBuf,
     #[command(flatten)]

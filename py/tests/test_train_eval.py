@@ -209,3 +209,37 @@ def test_ctrl_c_during_an_epochs_evaluation_keeps_the_epoch(tmp_path):
     assert pdt.Policy.load(out).kind == "finetune"
     ft = pdt.finetune(pre, maze, out, eval_episodes=2, max_steps=10, resume=True, **run, **TINY)
     assert ft["resumed_from"] == 5 and [e["epoch"] for e in ft["epochs"]] == [1, 2]
+
+
+CQL_TINY = dict(hidden=32, layers=2, n_actions=3, batch_size=32, log_every=5, threads=2)
+
+
+def test_cql_and_cql_bc_train_and_act_as_policies(tmp_path, hopper_dataset):
+    s = pdt.train_cql(hopper_dataset, tmp_path / "cql.mpk", trajectories=10, steps=10, eval_episodes=2,
+                      epochs=2, steps_per_epoch=5, max_steps=20, **CQL_TINY)
+    assert s["kind"] == "cql" and s["steps"] == 10 and [e["epoch"] for e in s["epochs"]] == [1, 2]
+    assert s["score"]["epochs_averaged"] == 2 and s["last"]["bc_nll"] is None
+    b = pdt.train_cql_bc(pdt.Dataset(hopper_dataset), tmp_path / "cqlbc.mpk", trajectories=10, steps=10,
+                         bc_weight=0.5, **CQL_TINY)
+    assert b["kind"] == "cql-bc" and b["pool_pairs"] > b["labelled_transitions"]
+    assert math.isfinite(b["last"]["bc_nll"])
+
+    policy = pdt.Policy.load(tmp_path / "cql.mpk")
+    assert policy.kind == "cql" and (policy.state_dim, policy.act_dim) == (11, 3)
+    ev = pdt.evaluate(tmp_path / "cql.mpk", episodes=1, seed=3, max_steps=15)
+    assert ev["mode"].startswith("actor")
+    env = pdt.make_env("Hopper-v4")
+    obs, _ = env.reset(seed=3)
+    policy.reset(seed=3)
+    reward, done, n = 0.0, False, 0
+    while not done and n < 15:
+        action = policy.act(obs, reward)
+        assert action.shape == (3,) and np.all(np.abs(action) < 1)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        done, n = terminated or truncated, n + 1
+    assert n == ev["episodes"][0]["length"]
+
+    with pytest.raises(ValueError, match="cql_alfa"):
+        pdt.train_cql(hopper_dataset, tmp_path / "x.mpk", steps=2, cql_alfa=3.0)
+    with pytest.raises(pdt.PdtError, match="MLP actor"):
+        policy.reset(mode="pdt")

@@ -2,7 +2,7 @@
 //!
 //! What joins training and evaluation; the only crate below the shells that drives both.
 //! - [`protocol`]: the paper's fine-tuning protocol (4.1.2): evaluate the weights in MuJoCo
-//!   after every epoch ([`EpochEval`], an observer of pdt-train's loop), report the mean of the
+//!   after every epoch ([`EpochEval`], an observer of pdt-train's and pdt-rl's loops), report the mean of the
 //!   last five epochs ([`Score`]); the run length from epochs ([`plan_epochs`]); and the JSON
 //!   summaries the CLI prints and the Python package returns ([`train_json`], [`eval_json`]).
 //! - [`Cancel`]: the one way every long operation (conversion, training, evaluation,

@@ -67,6 +67,9 @@ impl Transitions {
     }
 
     /// `b` transitions drawn uniformly with replacement.
+    ///
+    /// # Panics
+    /// On an empty set; [`crate::train`] refuses one with an error before sampling.
     pub fn sample(&self, rng: &mut ChaCha8Rng, b: usize) -> Batch {
         let (o, d) = (self.obs_dim, self.act_dim);
         let mut batch = Batch {
@@ -180,6 +183,9 @@ impl Pairs {
     }
 
     /// `b` pairs drawn uniformly with replacement.
+    ///
+    /// # Panics
+    /// On an empty set; [`crate::train`] refuses one with an error before sampling.
     pub fn sample(&self, rng: &mut ChaCha8Rng, b: usize) -> PairBatch {
         let (o, d) = (self.obs_dim, self.act_dim);
         let mut batch = PairBatch {
