@@ -1,6 +1,6 @@
 //! `pdt train cql`, `pdt train cql-bc`, and `pdt checkpoint` for their checkpoints.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use burn::prelude::*;
@@ -218,7 +218,7 @@ struct RlCheckpointInfo<'a> {
 }
 
 /// `pdt checkpoint` of a CQL or CQL+BC checkpoint.
-pub fn checkpoint(file: &PathBuf, json: bool) -> Result<()> {
+pub fn checkpoint(file: &Path, json: bool) -> Result<()> {
     let c = RlCheckpoint::read(file)?;
     let a = &c.artifact;
     let actor = a.load_actor(&Device::flex(), file)?;

@@ -56,7 +56,7 @@ impl std::fmt::Display for Mode {
 
 /// The net that acts: the transformer, or the MLP actor of the TD-learning baselines.
 enum Net {
-    Transformer(Pdt),
+    Transformer(Box<Pdt>),
     Actor(Actor),
 }
 
@@ -96,7 +96,7 @@ impl Policy {
         let device = Device::flex();
         let net = match a.kind.is_actor() {
             true => Net::Actor(a.load_actor(&device, path)?),
-            false => Net::Transformer(a.load_model(&device, path)?),
+            false => Net::Transformer(Box::new(a.load_model(&device, path)?)),
         };
         let env = a
             .dataset

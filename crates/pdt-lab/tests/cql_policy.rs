@@ -28,8 +28,8 @@ fn tiny() -> RlConfig {
 }
 
 fn run(out: &Path, pool: bool) -> RlSummary<EpochScore> {
-    let data = Dataset::open(&hopper()).unwrap();
-    let pool = pool.then(|| RewardFreeDataset::open(&hopper()).unwrap());
+    let data = Dataset::open(hopper()).unwrap();
+    let pool = pool.then(|| RewardFreeDataset::open(hopper()).unwrap());
     let mut opts = RunOptions::new(out);
     opts.epoch_steps = Some(10);
     let request = EvalRequest {

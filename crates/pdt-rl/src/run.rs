@@ -467,7 +467,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
     };
     let every = opts.epoch_steps.filter(|&e| e > 0);
     if let Some(epoch) = resume.as_ref().and_then(|c| c.pending_epoch) {
-        if every.is_none_or(|e| step0 % e != 0 || step0 / e != epoch) {
+        if every.is_none_or(|e| !step0.is_multiple_of(e) || step0 / e != epoch) {
             return Err(mismatch(
                 &opts.out,
                 format!(
