@@ -10,11 +10,11 @@ use pdt_lab::{EpochEval, plan_steps, rl_json, score_of};
 use pdt_model::{DeviceChoice, Kind};
 use pdt_progress::TrainBar;
 use pdt_rl::{RlCheckpoint, RlConfig, RlSummary};
-use pdt_train::{RunOptions, parse_steps};
+use pdt_train::parse_steps;
 use serde::Serialize;
 
 use crate::out;
-use crate::train_cmds::{Labelled, Protocol, size_pool};
+use crate::train_cmds::{Labelled, Output, Protocol, size_pool};
 
 /// Flags of both TD-learning baselines; each overrides the `--config` file.
 #[derive(Args, Debug)]
@@ -25,10 +25,8 @@ pub struct RlArgs {
     pub data: PathBuf,
     #[command(flatten)]
     pub labelled: Labelled,
-    /// Where to write the checkpoint (`.mpk`); its run directory goes beside it as `NAME.run/`
-    /// unless --run-dir says otherwise.
-    #[arg(long)]
-    pub out: PathBuf,
+    #[command(flatten)]
+    pub output: Output,
     /// Updates: 20k, 100k, 1m (default 1m, CORL's; at a few updates per second on a laptop
     /// CPU, docs/BASELINES.md says what a budget costs).
     #[arg(long, value_parser = parse_steps)]
@@ -50,18 +48,6 @@ pub struct RlArgs {
     /// Where to train: cpu, or cuda / wgpu in a pdt built with that cargo feature.
     #[arg(long, default_value = "cpu")]
     pub device: DeviceChoice,
-    /// Continue from --out if it exists (same config; --steps may grow).
-    #[arg(long)]
-    pub resume: bool,
-    /// Replace an existing --out.
-    #[arg(long, conflicts_with = "resume")]
-    pub force: bool,
-    /// Directory for metrics.jsonl and config.toml.
-    #[arg(long)]
-    pub run_dir: Option<PathBuf>,
-    /// Print one JSON summary on stdout.
-    #[arg(long)]
-    pub json: bool,
     #[command(flatten)]
     pub protocol: Protocol,
 }
@@ -124,12 +110,7 @@ pub fn cql_bc(args: CqlBcArgs) -> Result<()> {
 }
 
 fn run(args: &RlArgs, mut cfg: RlConfig, pool: Option<&PathBuf>) -> Result<()> {
-    let mut opts = RunOptions::new(&args.out);
-    if let Some(dir) = &args.run_dir {
-        opts.run_dir = dir.clone();
-    }
-    opts.resume = args.resume;
-    opts.force = args.force;
+    let mut opts = args.output.run_options();
     let p = &args.protocol;
     plan_steps(
         &mut cfg.train.steps,
@@ -153,14 +134,14 @@ fn run(args: &RlArgs, mut cfg: RlConfig, pool: Option<&PathBuf>) -> Result<()> {
     let observer = EpochEval {
         inner: &bar,
         request: &request,
-        out: &args.out,
+        out: &args.output.out,
         seed: cfg.train.seed,
         report: &|line| bar.println(line),
     };
     let device = args.device.device(true).map_err(anyhow::Error::msg)?;
     let summary = pdt_rl::train(&data, pool.as_ref(), &cfg, &opts, &device, &observer)?;
     drop(bar);
-    report(&summary, args.json)
+    report(&summary, args.output.json)
 }
 
 fn report(s: &RlSummary<pdt_lab::EpochScore>, json: bool) -> Result<()> {

@@ -23,10 +23,8 @@ pub struct Common {
     /// A pdt dataset directory (from `pdt convert`).
     #[arg(long)]
     pub data: PathBuf,
-    /// Where to write the checkpoint (`.mpk`); its run directory (`metrics.jsonl`,
-    /// `config.toml`) goes beside it as `NAME.run/` unless --run-dir says otherwise.
-    #[arg(long)]
-    pub out: PathBuf,
+    #[command(flatten)]
+    pub output: Output,
     /// Optimisation steps: 2500, 100k, 1m (default 100k).
     #[arg(long, value_parser = parse_steps)]
     pub steps: Option<u64>,
@@ -51,6 +49,15 @@ pub struct Common {
     /// Where to train: cpu, or cuda / wgpu in a pdt built with that cargo feature.
     #[arg(long, default_value = "cpu")]
     pub device: DeviceChoice,
+}
+
+/// Where a run writes and whether it continues: every training command's.
+#[derive(Args, Debug)]
+pub struct Output {
+    /// Where to write the checkpoint (`.mpk`); its run directory (`metrics.jsonl`,
+    /// `config.toml`) goes beside it as `NAME.run/` unless --run-dir says otherwise.
+    #[arg(long)]
+    pub out: PathBuf,
     /// Continue from --out if it exists (same config; --steps may grow).
     #[arg(long)]
     pub resume: bool,
@@ -63,6 +70,18 @@ pub struct Common {
     /// Print one JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+impl Output {
+    pub fn run_options(&self) -> RunOptions {
+        let mut opts = RunOptions::new(&self.out);
+        if let Some(dir) = &self.run_dir {
+            opts.run_dir = dir.clone();
+        }
+        opts.resume = self.resume;
+        opts.force = self.force;
+        opts
+    }
 }
 
 impl Common {
@@ -95,13 +114,7 @@ impl Common {
     }
 
     fn run_options(&self) -> RunOptions {
-        let mut opts = RunOptions::new(&self.out);
-        if let Some(dir) = &self.run_dir {
-            opts.run_dir = dir.clone();
-        }
-        opts.resume = self.resume;
-        opts.force = self.force;
-        opts
+        self.output.run_options()
     }
 }
 
@@ -161,7 +174,7 @@ fn reward_free(common: &Common, mut cfg: TrainConfig, kind: Kind) -> Result<()> 
         &bar,
     )?;
     drop(bar);
-    report(&summary, common.json)
+    report(&summary, common.output.json)
 }
 
 #[derive(Args, Debug)]
@@ -284,7 +297,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     let observer = EpochEval {
         inner: &bar,
         request: &request,
-        out: &args.common.out,
+        out: &args.common.output.out,
         seed: cfg.train.seed,
         report: &|line| bar.println(line),
     };
@@ -303,8 +316,8 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     if let Some(w) = summary.action_loss_warning() {
         eprintln!("warning: {w}");
     }
-    report(&summary, args.common.json)?;
-    if let Some(score) = Score::last_five(&summary.epochs).filter(|_| !args.common.json) {
+    report(&summary, args.common.output.json)?;
+    if let Some(score) = Score::last_five(&summary.epochs).filter(|_| !args.common.output.json) {
         out(&format!(
             "score (mean of the last {} epochs): return {:.2}, D4RL-normalized {:.2}",
             score.epochs_averaged, score.return_mean, score.d4rl_normalized_mean
@@ -336,7 +349,7 @@ fn labelled(
         &bar,
     )?;
     drop(bar);
-    report(&summary, common.json)
+    report(&summary, common.output.json)
 }
 
 #[derive(Subcommand, Debug)]

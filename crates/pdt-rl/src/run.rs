@@ -3,7 +3,6 @@
 //! `--resume`), and the loop: sample, update, log, evaluate each epoch through an
 //! [`Observer`], save, resume exactly.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::LazyLock;
 use std::time::Instant;
@@ -14,7 +13,9 @@ use pdt_data::{Cancel, Dataset, RewardFreeDataset, Subset};
 use pdt_model::artifact::{self, ModelSection};
 use pdt_model::mlp::{Actor, TrainedScalar};
 use pdt_model::{ActorShape, Artifact, DatasetIdentity, Kind, Normalizer, PolicyConfig};
-use pdt_train::{Result, RunOptions, TrainError, earlier_epochs};
+use pdt_train::{
+    Result, RunLog, RunOptions, TrainError, check_pending_epoch, median_rate, stopped_epoch,
+};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
@@ -64,14 +65,7 @@ pub struct RlConfig {
 
 impl RlConfig {
     pub fn from_toml_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| TrainError::Io {
-            path: path.to_path_buf(),
-            err: e,
-        })?;
-        toml::from_str(&text).map_err(|e| TrainError::Config {
-            path: path.to_path_buf(),
-            detail: e.message().to_string(),
-        })
+        pdt_train::read_toml(path)
     }
 
     pub fn to_toml(&self) -> String {
@@ -396,21 +390,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
     }
     let step0 = learner.step;
 
-    std::fs::create_dir_all(&opts.run_dir).map_err(|e| io_err(&opts.run_dir, e))?;
-    let config_path = opts.run_dir.join("config.toml");
-    std::fs::write(&config_path, cfg.to_toml()).map_err(|e| io_err(&config_path, e))?;
-    let metrics_path = opts.run_dir.join("metrics.jsonl");
-    let mut epochs: Vec<E> = match step0 > 0 {
-        true => earlier_epochs(&metrics_path, step0),
-        false => Vec::new(),
-    };
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(step0 > 0)
-        .write(true)
-        .truncate(step0 == 0)
-        .open(&metrics_path)
-        .map_err(|e| io_err(&metrics_path, e))?;
+    let (mut log, mut epochs) = RunLog::open::<E>(&opts.run_dir, &cfg.to_toml(), step0)?;
 
     let snapshot = |actor: &Actor| -> Result<Artifact<RlConfig>> {
         Ok(Artifact {
@@ -441,42 +421,27 @@ pub fn train<E: Serialize + DeserializeOwned>(
         ckpt.write(&opts.out)?;
         Ok(ckpt.artifact.weights_sha256())
     };
-    let evaluate = |learner: &CqlLearner, epoch: u64, metrics: &mut std::fs::File| match observer
-        .epoch(epoch, &snapshot(&learner.nets.actor)?, &opts.cancel)
-    {
+    // Whatever stops an epoch's evaluation, the learner is saved first, marked so that the
+    // resumed run evaluates this epoch again.
+    let evaluate = |learner: &CqlLearner, epoch: u64, log: &mut RunLog| match observer.epoch(
+        epoch,
+        &snapshot(&learner.nets.actor)?,
+        &opts.cancel,
+    ) {
         Ok(Some(v)) => {
-            let line = serde_json::json!({"epoch": epoch, "step": learner.step, "eval": &v});
-            writeln!(metrics, "{line}").map_err(|e| io_err(&metrics_path, e))?;
+            log.epoch(epoch, learner.step, &v)?;
             Ok(Some(v))
         }
         Ok(None) => Ok(None),
         Err(detail) => {
             save(learner, Some(epoch))?;
-            Err(match opts.cancel.is_cancelled() {
-                true => TrainError::Interrupted {
-                    step: learner.step,
-                    path: opts.out.clone(),
-                },
-                false => TrainError::Epoch {
-                    epoch,
-                    detail,
-                    path: opts.out.clone(),
-                },
-            })
+            Err(stopped_epoch(opts, epoch, learner.step, detail))
         }
     };
     let every = opts.epoch_steps.filter(|&e| e > 0);
     if let Some(epoch) = resume.as_ref().and_then(|c| c.pending_epoch) {
-        if every.is_none_or(|e| !step0.is_multiple_of(e) || step0 / e != epoch) {
-            return Err(mismatch(
-                &opts.out,
-                format!(
-                    "the run stopped during epoch {epoch}'s evaluation: resume it with the same \
-                     epochs and evaluation (--epochs/--steps-per-epoch/--eval-episodes) to finish it"
-                ),
-            ));
-        }
-        epochs.extend(evaluate(&learner, epoch, &mut metrics)?);
+        check_pending_epoch(&opts.out, every, step0, epoch)?;
+        epochs.extend(evaluate(&learner, epoch, &mut log)?);
         save(&learner, None)?;
     }
 
@@ -515,13 +480,12 @@ pub fn train<E: Serialize + DeserializeOwned>(
                 steps_per_s: window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9),
                 wall_time: started.elapsed().as_secs_f64(),
             };
-            let text = serde_json::to_string(&line).unwrap_or_default();
-            writeln!(metrics, "{text}").map_err(|e| io_err(&metrics_path, e))?;
+            log.line(&line)?;
             observer.step(&line);
             window = (Instant::now(), 0);
         }
         if let Some(every) = every.filter(|e| done % e == 0) {
-            epochs.extend(evaluate(&learner, done / every, &mut metrics)?);
+            epochs.extend(evaluate(&learner, done / every, &mut log)?);
         }
         if done % t.save_every == 0 && done != t.steps {
             save(&learner, None)?;
@@ -529,17 +493,13 @@ pub fn train<E: Serialize + DeserializeOwned>(
     }
     let weights_sha256 = save(&learner, None)?;
 
-    let warm = (durations.len() / 10).min(10);
-    let mut after = durations[warm..].to_vec();
-    after.sort_by(f64::total_cmp);
-    let median = after.get(after.len() / 2).copied().unwrap_or(f64::NAN);
     Ok(RlSummary {
         kind,
         checkpoint: opts.out.clone(),
         run_dir: opts.run_dir.clone(),
         steps: learner.step,
         resumed_from: step0,
-        steps_per_s: 1.0 / median,
+        steps_per_s: median_rate(&durations),
         last,
         labelled_transitions: replay.len(),
         pool_pairs: pairs.as_ref().map(Pairs::len),

@@ -177,11 +177,7 @@ impl PolicyConfig for TrainConfig {
 impl TrainConfig {
     /// Reads a TOML file; missing fields keep their defaults, unknown ones are errors.
     pub fn from_toml_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-        toml::from_str(&text).map_err(|e| TrainError::Config {
-            path: path.to_path_buf(),
-            detail: e.message().to_string(),
-        })
+        read_toml(path)
     }
 
     pub fn to_toml(&self) -> String {
@@ -241,6 +237,15 @@ impl TrainConfig {
 }
 
 /// Every field name, for the error that names an unknown one.
+/// A config read from a TOML file; an unknown field or a bad value names the file.
+pub fn read_toml<T: DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+    toml::from_str(&text).map_err(|e| TrainError::Config {
+        path: path.to_path_buf(),
+        detail: e.message().to_string(),
+    })
+}
+
 /// Sets one field of a config of TOML-style sections by name, `field` or `section.field` (a
 /// bare name must be unique across the sections), from a JSON value. Step counts also take
 /// strings (`"100k"`).

@@ -31,8 +31,11 @@ pub use checkpoint::{Checkpoint, weights_bytes};
 // The kinds of run this crate trains, and what a checkpoint records of its data.
 pub use config::{
     FinetuneSection, Freeze, ModelSection, RtgGradient, TrainConfig, TrainSection, parse_steps,
-    set_field, thread_count,
+    read_toml, set_field, thread_count,
 };
 pub use error::{Result, TrainError};
 pub use pdt_model::{DatasetIdentity, Kind};
-pub use train::{Observer, RunOptions, StepMetrics, Summary, earlier_epochs, finetune, pretrain};
+pub use train::{
+    Observer, RunLog, RunOptions, StepMetrics, Summary, check_pending_epoch, finetune, median_rate,
+    pretrain, stopped_epoch,
+};

@@ -370,23 +370,9 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
         rng.set_word_pos(pos);
     }
 
-    std::fs::create_dir_all(&opts.run_dir).map_err(|e| TrainError::io(&opts.run_dir, e))?;
-    std::fs::write(opts.run_dir.join("config.toml"), cfg.to_toml())
-        .map_err(|e| TrainError::io(opts.run_dir.join("config.toml"), e))?;
-    let metrics_path = opts.run_dir.join("metrics.jsonl");
     // A resumed run's summary keeps the epochs evaluated before it stopped (the paper's score
     // averages the last five, whichever invocation evaluated them).
-    let mut epochs: Vec<E> = match step0 > 0 {
-        true => earlier_epochs(&metrics_path, step0),
-        false => Vec::new(),
-    };
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(step0 > 0)
-        .write(true)
-        .truncate(step0 == 0)
-        .open(&metrics_path)
-        .map_err(|e| TrainError::io(&metrics_path, e))?;
+    let (mut log, mut epochs) = RunLog::open::<E>(&opts.run_dir, &cfg.to_toml(), step0)?;
 
     let a = &s.base.artifact;
     let shape = BatchShape {
@@ -431,7 +417,7 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
                     rng: &ChaCha8Rng,
                     done: u64,
                     epoch: u64,
-                    metrics: &mut std::fs::File|
+                    log: &mut RunLog|
      -> Result<Option<E>> {
         let mut snapshot = Checkpoint {
             step: done,
@@ -440,40 +426,21 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
         snapshot.artifact.weights = weights_bytes(model)?;
         match s.observer.epoch(epoch, &snapshot, &opts.cancel) {
             Ok(Some(v)) => {
-                let line = serde_json::json!({"epoch": epoch, "step": done, "eval": &v});
-                writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
+                log.epoch(epoch, done, &v)?;
                 Ok(Some(v))
             }
             Ok(None) => Ok(None),
             Err(detail) => {
                 save(model, optim, done, rng, Some(epoch))?;
-                Err(match opts.cancel.is_cancelled() {
-                    true => TrainError::Interrupted {
-                        step: done,
-                        path: opts.out.clone(),
-                    },
-                    false => TrainError::Epoch {
-                        epoch,
-                        detail,
-                        path: opts.out.clone(),
-                    },
-                })
+                Err(stopped_epoch(opts, epoch, done, detail))
             }
         }
     };
     let every = opts.epoch_steps.filter(|&e| e > 0);
     if let Some(epoch) = resume.as_ref().and_then(|c| c.pending_epoch) {
         // The epoch whose evaluation stopped the run, with the same epochs as then.
-        if every.is_none_or(|e| step0 % e != 0 || step0 / e != epoch) {
-            return Err(TrainError::mismatch(
-                &opts.out,
-                format!(
-                    "the run stopped during epoch {epoch}'s evaluation: resume it with the same \
-                     epochs and evaluation (--epochs/--steps-per-epoch/--eval-episodes) to finish it"
-                ),
-            ));
-        }
-        epochs.extend(evaluate(&model, &optim, &rng, step0, epoch, &mut metrics)?);
+        check_pending_epoch(&opts.out, every, step0, epoch)?;
+        epochs.extend(evaluate(&model, &optim, &rng, step0, epoch, &mut log)?);
         // Evaluated: a later resume must not evaluate it again.
         save(&model, &optim, step0, &rng, None)?;
     }
@@ -533,8 +500,7 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
                 steps_per_s: window.1 as f64 / window.0.elapsed().as_secs_f64().max(1e-9),
                 wall_time: started.elapsed().as_secs_f64(),
             };
-            let line = serde_json::to_string(&m).unwrap_or_default();
-            writeln!(metrics, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
+            log.line(&m)?;
             s.observer.step(&m);
             logged_action.push(la);
             window = (Instant::now(), 0);
@@ -546,7 +512,7 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
                 &rng,
                 done,
                 done / every,
-                &mut metrics,
+                &mut log,
             )?);
         }
         // After the epoch's evaluation, so a checkpoint at an epoch's end has been evaluated.
@@ -556,10 +522,6 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
     }
     let weights_sha256 = save(&model, &optim, t.steps.max(step0), &rng, None)?;
 
-    let warm = (durations.len() / 10).min(10);
-    let mut after: Vec<f64> = durations[warm..].to_vec();
-    after.sort_by(f64::total_cmp);
-    let median = after.get(after.len() / 2).copied().unwrap_or(f64::NAN);
     let early_late = early_late(&logged_action);
     Ok(Summary {
         kind: s.base.artifact.kind,
@@ -567,7 +529,7 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
         run_dir: opts.run_dir.clone(),
         steps: t.steps.max(step0),
         resumed_from: step0,
-        steps_per_s: 1.0 / median,
+        steps_per_s: median_rate(&durations),
         loss_action: last.0,
         loss_rtg: last.1,
         loss_action_early: early_late.map(|e| e.0),
@@ -577,6 +539,90 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
         wall_time: started.elapsed().as_secs_f64(),
         epochs,
     })
+}
+
+/// A run's directory: its `config.toml`, and `metrics.jsonl`, one JSON object per line.
+pub struct RunLog {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl RunLog {
+    /// Writes `config.toml` into `run_dir` and opens `metrics.jsonl`: appended to when the run
+    /// resumes at `step0` > 0, with the epoch results it holds up to there; new otherwise.
+    pub fn open<E: DeserializeOwned>(
+        run_dir: &Path,
+        config_toml: &str,
+        step0: u64,
+    ) -> Result<(RunLog, Vec<E>)> {
+        std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
+        let config = run_dir.join("config.toml");
+        std::fs::write(&config, config_toml).map_err(|e| TrainError::io(&config, e))?;
+        let path = run_dir.join("metrics.jsonl");
+        let epochs = match step0 > 0 {
+            true => earlier_epochs(&path, step0),
+            false => Vec::new(),
+        };
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(step0 > 0)
+            .write(true)
+            .truncate(step0 == 0)
+            .open(&path)
+            .map_err(|e| TrainError::io(&path, e))?;
+        Ok((RunLog { file, path }, epochs))
+    }
+
+    /// One line: a step's metrics.
+    pub fn line(&mut self, value: &impl Serialize) -> Result<()> {
+        let text = serde_json::to_string(value).unwrap_or_default();
+        writeln!(self.file, "{text}").map_err(|e| TrainError::io(&self.path, e))
+    }
+
+    /// One line: an epoch's evaluation, as [`earlier_epochs`] reads it back.
+    pub fn epoch(&mut self, epoch: u64, step: u64, eval: &impl Serialize) -> Result<()> {
+        self.line(&serde_json::json!({"epoch": epoch, "step": step, "eval": eval}))
+    }
+}
+
+/// A resumed run that stopped during `epoch`'s evaluation must have the same epochs, so that
+/// it evaluates that epoch again before it trains on.
+pub fn check_pending_epoch(out: &Path, every: Option<u64>, step0: u64, epoch: u64) -> Result<()> {
+    if every.is_none_or(|e| !step0.is_multiple_of(e) || step0 / e != epoch) {
+        return Err(TrainError::mismatch(
+            out,
+            format!(
+                "the run stopped during epoch {epoch}'s evaluation: resume it with the same \
+                 epochs and evaluation (--epochs/--steps-per-epoch/--eval-episodes) to finish it"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// What ends a run whose epoch evaluation failed at `step` (the checkpoint is saved first):
+/// an interruption when the run was cancelled, the evaluation's error otherwise.
+pub fn stopped_epoch(opts: &RunOptions, epoch: u64, step: u64, detail: String) -> TrainError {
+    match opts.cancel.is_cancelled() {
+        true => TrainError::Interrupted {
+            step,
+            path: opts.out.clone(),
+        },
+        false => TrainError::Epoch {
+            epoch,
+            detail,
+            path: opts.out.clone(),
+        },
+    }
+}
+
+/// Steps per second: 1 / the median step time after warm-up (the first 10 or 10%, whichever
+/// is fewer).
+pub fn median_rate(durations: &[f64]) -> f64 {
+    let warm = (durations.len() / 10).min(10);
+    let mut after = durations[warm..].to_vec();
+    after.sort_by(f64::total_cmp);
+    1.0 / after.get(after.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
 /// The epoch results `metrics.jsonl` holds up to `step0` (a later line for the same epoch
