@@ -243,10 +243,15 @@ pub struct BcTerm<'a> {
 /// The actor loss `mean(alpha log pi(a~|s) - min_i Q_i(s, a~))` (alpha fixed) and the
 /// temperature loss `-mean(log_alpha (log pi + target_entropy))` (log pi fixed).
 ///
-/// With a [`BcTerm`] (CQL+BC), the actor loss is
-/// `lambda mean_L(alpha log pi(a~|s) - min_i Q_i(s, a~)) + w mean_U(-log pi(a|s))` with TD3+BC's
+/// With a [`BcTerm`] (CQL+BC), the actor loss is TD3+BC's objective
+/// `lambda mean_L(alpha log pi(a~|s) - min_i Q_i(s, a~)) + w mean_U(-log pi(a|s))`,
 /// `lambda = 2.5 / mean_L |min_i Q_i(s, a~)|` (fixed), so one weight serves every env's reward
-/// scale; the third value is the BC term's negative log-likelihood.
+/// scale, divided by `lambda`: `mean_L(...) + w (mean_L |Q| / 2.5) mean_U(-log pi(a|s))`. The
+/// same minimiser each step; but with lambda on the CQL term, the near-zero Q of fresh critics
+/// (lambda ~ 250) fills Adam's second moment for a thousand steps, the actor all but stops,
+/// and the critics, bootstrapping from its actions while pushing them down, diverge (Q of the
+/// data from +3 to -130 within 1,000 updates on hopper-medium, docs/BASELINES.md). The third
+/// value is the BC term's negative log-likelihood.
 pub fn actor_losses(
     nets: &CqlNets,
     s: Tensor<2>,
@@ -265,10 +270,10 @@ pub fn actor_losses(
     let Some(bc) = bc else {
         return (sac, temperature, None);
     };
-    let lambda = (q.abs().mean().detach() + 1e-6).recip() * 2.5; // (1)
+    let inv_lambda = q.abs().mean().detach() / 2.5; // (1)
     let (s_u, a_u) = bc.pairs.tensors(&device); // (B_U, obs), (B_U, act)
     let nll = nets.actor.log_prob(s_u, a_u).mean().neg(); // (1)
-    let actor = sac * lambda + nll.clone() * bc.weight; // (1)
+    let actor = sac + nll.clone() * inv_lambda * bc.weight; // (1)
     (actor, temperature, Some(nll.detach()))
 }
 
