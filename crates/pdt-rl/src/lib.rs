@@ -7,8 +7,9 @@
 //! CQL+BC as pdt defines it (the paper: "CQL on the downstream dataset while regularizing the
 //! policy to imitate the actions in the pre-training dataset"): each step draws a batch of
 //! transitions from the labelled subset L and a batch of pairs from the whole reward-free pool
-//! U; the critics train on L only; the actor loss adds `bc_weight mean_U(-log pi(a|s))` to
-//! TD3+BC-scaled CQL actor loss. The actor and critic
+//! U; the critics train on L only; the actor minimises TD3+BC's objective, the CQL actor loss
+//! scaled by `2.5 / mean|Q|` plus `bc_weight mean_U(-log pi(a|s))` (written with the scale
+//! on the BC term: [`cql::actor_losses`] says why). The actor and critic
 //! networks live in pdt-model (`pdt_model::mlp`), beside the transformer.
 //!
 //! [`run`] is the training loop: `[cql]` and `[train]` config, checkpoints that are pdt-model
