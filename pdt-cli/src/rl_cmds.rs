@@ -32,7 +32,7 @@ pub struct RlArgs {
     #[arg(long, value_parser = parse_steps)]
     pub steps: Option<u64>,
     /// A TOML file with [cql] (the algorithm: cql_alpha, n_actions, lrs, batch_size, hidden,
-    /// layers, gamma, tau, bc_weight) and [train] (steps, seed, threads, log_every, save_every,
+    /// layers, gamma, tau, bc_weight, lagrange, target_action_gap) and [train] (steps, seed, threads, log_every, save_every,
     /// trajectories, subset_seed).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -48,6 +48,10 @@ pub struct RlArgs {
     /// Where to train: cpu, or cuda / wgpu in a pdt built with that cargo feature.
     #[arg(long, default_value = "cpu")]
     pub device: DeviceChoice,
+    /// CQL-Lagrange: learn the conservative weight so that the gap (logsumexp of the sampled
+    /// actions' Q minus the data's) tends to GAP (off by default, as CORL's locomotion runs).
+    #[arg(long, value_name = "GAP")]
+    pub lagrange_gap: Option<f64>,
     #[command(flatten)]
     pub protocol: Protocol,
 }
@@ -90,6 +94,10 @@ impl RlArgs {
         }
         if let Some(v) = self.batch_size {
             cfg.cql.batch_size = v;
+        }
+        if let Some(gap) = self.lagrange_gap {
+            cfg.cql.lagrange = true;
+            cfg.cql.target_action_gap = gap;
         }
         Ok(cfg)
     }

@@ -103,6 +103,9 @@ def test_cql_bc_resume_and_reproducibility(env, run):
     r = json.loads(proc.stdout)
     assert (r["resumed_from"], r["steps"]) == (7, 12)
     assert r["weights_sha256"] == s["weights_sha256"], "resume at step 7 == the uninterrupted run"
+    lag = run(*args, "--steps", "3", "--out", d / "lag.mpk", "--lagrange-gap", "5")
+    check_ok(lag)
+    assert json.loads(lag.stdout)["last"]["alpha_prime"] > 0
     again = run(*args, "--steps", "12", "--out", d / "again.mpk")
     assert json.loads(again.stdout)["weights_sha256"] == s["weights_sha256"]
     other = run(*args, "--steps", "12", "--out", d / "other.mpk", "--seed", "1")

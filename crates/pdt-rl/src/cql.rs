@@ -11,6 +11,12 @@
 //!   Q_i(s, a_cur) - log pi(a_cur|s)]` (3N terms, sampled actions detached);
 //!   `L_cql,i = cql_alpha mean_s (logsumexp(cat) - Q_i(s, a))`;
 //! - critic loss = `sum_i (L_TD,i + L_cql,i)`.
+//!
+//! The Lagrange variant (`lagrange`, off by default, as CORL's locomotion runs) replaces the
+//! fixed weight by a learned `alpha' = exp(log alpha')` (clamped to [0, 1e6]):
+//! `L_cql,i = alpha' cql_alpha (gap_i - target_action_gap)`, and `log alpha'` follows
+//! `-(L_cql,1 + L_cql,2) / 2` (gaps fixed) at the critics' learning rate: it grows while the
+//! gap exceeds the target and shrinks below it.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
@@ -42,6 +48,9 @@ pub struct CqlConfig {
     pub batch_size: usize,
     /// CQL+BC: the weight of the pool's behaviour-cloning term (unused by CQL).
     pub bc_weight: f64,
+    /// Learn the conservative weight (CQL-Lagrange) toward `target_action_gap`.
+    pub lagrange: bool,
+    pub target_action_gap: f64,
 }
 
 impl Default for CqlConfig {
@@ -58,6 +67,8 @@ impl Default for CqlConfig {
             alpha_lr: 3e-5,
             batch_size: 256,
             bc_weight: 1.0,
+            lagrange: false,
+            target_action_gap: -1.0,
         }
     }
 }
@@ -86,6 +97,8 @@ pub struct CqlNets {
     /// Polyak averages of `critics`, never differentiated.
     pub targets: Critics,
     pub log_alpha: TrainedScalar,
+    /// The Lagrange variant's `log alpha'` (CORL starts it at 1).
+    pub log_alpha_prime: TrainedScalar,
 }
 
 impl CqlNets {
@@ -114,6 +127,7 @@ impl CqlNets {
             critics,
             targets,
             log_alpha: TrainedScalar::new(0.0, device),
+            log_alpha_prime: TrainedScalar::new(1.0, device),
         }
     }
 }
@@ -166,6 +180,10 @@ pub struct CriticStats {
     pub q_data: f32,
 }
 
+/// What the critic loss hands the Lagrange variant: `-(L_cql,1 + L_cql,2) / 2` with the gaps
+/// fixed, differentiable in `log alpha'`.
+pub struct LagrangeLoss(pub Tensor<1>);
+
 /// `[B, obs]` -> `[B N, obs]`: each row repeated `n` times in place.
 fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
     let [b, d] = x.dims();
@@ -179,13 +197,13 @@ fn logsumexp(x: Tensor<2>) -> Tensor<1> {
     ((x - m.clone()).exp().sum_dim(1).log() + m).reshape([b]) // (B)
 }
 
-/// The critic loss (module doc) and its statistics.
+/// The critic loss (module doc), its statistics and, with `lagrange`, the loss of `log alpha'`.
 pub fn critic_loss(
     nets: &CqlNets,
     t: &BatchTensors,
     noise: &Noise,
     cfg: &CqlConfig,
-) -> (Tensor<1>, CriticStats) {
+) -> (Tensor<1>, CriticStats, Option<LagrangeLoss>) {
     let [b, act] = t.a.dims();
     let n = cfg.n_actions;
     let actor = &nets.actor;
@@ -209,6 +227,10 @@ pub fn critic_loss(
 
     let mut loss = Tensor::<1>::zeros([1], &t.r.device());
     let (mut td_sum, mut gap_sum, mut q_data) = (0.0, 0.0, 0.0);
+    let alpha_prime = cfg
+        .lagrange
+        .then(|| nets.log_alpha_prime.get().exp().clamp(0.0, 1e6)); // (1)
+    let mut lagrange = Tensor::<1>::zeros([1], &t.r.device());
     for (i, q) in [&nets.critics.q1, &nets.critics.q2].into_iter().enumerate() {
         let q_sa = q.forward(t.s.clone(), t.a.clone()); // (B)
         let td = (q_sa.clone() - y.clone()).powf_scalar(2.0).mean(); // (1)
@@ -224,14 +246,22 @@ pub fn critic_loss(
         if i == 0 {
             q_data = q_sa.mean().into_scalar::<f32>();
         }
-        loss = loss + td + gap * cfg.cql_alpha;
+        let conservative = match &alpha_prime {
+            Some(ap) => {
+                let excess = gap.clone() - cfg.target_action_gap; // (1)
+                lagrange = lagrange - ap.clone() * excess.clone().detach() * (cfg.cql_alpha / 2.0);
+                excess * ap.clone().detach() * cfg.cql_alpha
+            }
+            None => gap * cfg.cql_alpha,
+        };
+        loss = loss + td + conservative;
     }
     let stats = CriticStats {
         td_loss: td_sum / 2.0,
         cql_gap: gap_sum / 2.0,
         q_data,
     };
-    (loss, stats)
+    (loss, stats, alpha_prime.map(|_| LagrangeLoss(lagrange)))
 }
 
 /// CQL+BC's behaviour-cloning term: pairs of the reward-free pool and their weight.
@@ -286,6 +316,8 @@ pub struct UpdateMetrics {
     pub q_data: f32,
     pub actor_loss: f32,
     pub alpha: f32,
+    /// The Lagrange variant's conservative weight `alpha'`.
+    pub alpha_prime: Option<f32>,
     /// CQL+BC: the pool's negative log-likelihood under the policy.
     pub bc_nll: Option<f32>,
 }
@@ -297,6 +329,7 @@ pub struct CqlLearner {
     actor_opt: ModuleOptimizer,
     critic_opt: ModuleOptimizer,
     alpha_opt: ModuleOptimizer,
+    alpha_prime_opt: ModuleOptimizer,
     pub rng: ChaCha8Rng,
     pub step: u64,
     device: Device,
@@ -312,6 +345,7 @@ impl CqlLearner {
             actor_opt: AdamConfig::new().init(),
             critic_opt: AdamConfig::new().init(),
             alpha_opt: AdamConfig::new().init(),
+            alpha_prime_opt: AdamConfig::new().init(),
             rng: ChaCha8Rng::seed_from_u64(seed),
             step: 0,
             device: device.clone(),
@@ -322,8 +356,8 @@ impl CqlLearner {
         &self.device
     }
 
-    /// The three optimizers' states (actor, critics, temperature), for a checkpoint.
-    pub fn optimizer_bytes(&self) -> Result<[Vec<u8>; 3], String> {
+    /// The optimizers' states (actor, critics, temperature, Lagrange weight), for a checkpoint.
+    pub fn optimizer_bytes(&self) -> Result<[Vec<u8>; 4], String> {
         let bytes = |o: &ModuleOptimizer| {
             o.into_bytes()
                 .map(|b| b.to_vec())
@@ -333,11 +367,12 @@ impl CqlLearner {
             bytes(&self.actor_opt)?,
             bytes(&self.critic_opt)?,
             bytes(&self.alpha_opt)?,
+            bytes(&self.alpha_prime_opt)?,
         ])
     }
 
     /// Restores what [`CqlLearner::optimizer_bytes`] saved.
-    pub fn load_optimizers(&mut self, saved: [&Vec<u8>; 3]) -> Result<(), String> {
+    pub fn load_optimizers(&mut self, saved: [&Vec<u8>; 4]) -> Result<(), String> {
         let load = |o: &ModuleOptimizer, b: &Vec<u8>| {
             o.clone()
                 .from_bytes(burn::tensor::Bytes::from_bytes_vec(b.clone()))
@@ -346,6 +381,7 @@ impl CqlLearner {
         self.actor_opt = load(&self.actor_opt, saved[0])?;
         self.critic_opt = load(&self.critic_opt, saved[1])?;
         self.alpha_opt = load(&self.alpha_opt, saved[2])?;
+        self.alpha_prime_opt = load(&self.alpha_prime_opt, saved[3])?;
         Ok(())
     }
 
@@ -373,7 +409,7 @@ impl CqlLearner {
         );
         let (actor_loss, temperature, bc_nll) =
             actor_losses(&self.nets, t.s.clone(), noise.pi.clone(), bc);
-        let (critic_loss, stats) = critic_loss(&self.nets, &t, &noise, &self.cfg);
+        let (critic_loss, stats, lagrange) = critic_loss(&self.nets, &t, &noise, &self.cfg);
         let actor_value = actor_loss.clone().into_scalar::<f32>();
 
         let nets = &mut self.nets;
@@ -385,6 +421,12 @@ impl CqlLearner {
         nets.actor = self
             .actor_opt
             .step(self.cfg.actor_lr, nets.actor.clone(), g);
+        if let Some(LagrangeLoss(l)) = lagrange {
+            let g = GradientsParams::from_grads(l.backward(), &nets.log_alpha_prime);
+            nets.log_alpha_prime =
+                self.alpha_prime_opt
+                    .step(self.cfg.critic_lr, nets.log_alpha_prime.clone(), g);
+        }
         let g = GradientsParams::from_grads(critic_loss.backward(), &nets.critics);
         nets.critics = self
             .critic_opt
@@ -399,6 +441,10 @@ impl CqlLearner {
             q_data: stats.q_data,
             actor_loss: actor_value,
             alpha: nets.log_alpha.get().exp().into_scalar::<f32>(),
+            alpha_prime: self
+                .cfg
+                .lagrange
+                .then(|| nets.log_alpha_prime.get().exp().into_scalar::<f32>()),
             bc_nll: bc_nll.map(|l| l.into_scalar::<f32>()),
         }
     }

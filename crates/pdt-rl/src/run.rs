@@ -136,6 +136,7 @@ struct Learned {
     critics: Critics,
     targets: Critics,
     log_alpha: TrainedScalar,
+    log_alpha_prime: TrainedScalar,
 }
 
 /// A CQL or CQL+BC checkpoint: the policy artifact (weights = the actor) and the learner's
@@ -147,7 +148,7 @@ pub struct RlCheckpoint {
     pub step: u64,
     /// Position of the ChaCha8 stream of batches and noise.
     pub sampler_word_pos: String,
-    /// safetensors of the critics, the target critics and `log_alpha`.
+    /// safetensors of the critics, the target critics, `log_alpha` and `log_alpha_prime`.
     #[serde(with = "serde_bytes")]
     pub critics: Vec<u8>,
     #[serde(with = "serde_bytes")]
@@ -156,6 +157,8 @@ pub struct RlCheckpoint {
     pub critic_optimizer: Vec<u8>,
     #[serde(with = "serde_bytes")]
     pub alpha_optimizer: Vec<u8>,
+    #[serde(with = "serde_bytes")]
+    pub alpha_prime_optimizer: Vec<u8>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pending_epoch: Option<u64>,
 }
@@ -217,16 +220,19 @@ impl RlCheckpoint {
             critics: nets.critics.clone(),
             targets: nets.targets.clone(),
             log_alpha: nets.log_alpha.clone(),
+            log_alpha_prime: nets.log_alpha_prime.clone(),
         };
         let learned = artifact::load_weights(learned, &self.critics, path)?;
         learner.nets.critics = learned.critics;
         learner.nets.targets = learned.targets.no_grad();
         learner.nets.log_alpha = learned.log_alpha;
+        learner.nets.log_alpha_prime = learned.log_alpha_prime;
         learner
             .load_optimizers([
                 &self.actor_optimizer,
                 &self.critic_optimizer,
                 &self.alpha_optimizer,
+                &self.alpha_prime_optimizer,
             ])
             .map_err(|e| corrupt(path, format!("optimizer state: {e}")))?;
         let pos = self.sampler_word_pos.parse().map_err(|_| {
@@ -404,8 +410,14 @@ pub fn train<E: Serialize + DeserializeOwned>(
             critics: nets.critics.clone(),
             targets: nets.targets.clone(),
             log_alpha: nets.log_alpha.clone(),
+            log_alpha_prime: nets.log_alpha_prime.clone(),
         };
-        let [actor_optimizer, critic_optimizer, alpha_optimizer] = learner
+        let [
+            actor_optimizer,
+            critic_optimizer,
+            alpha_optimizer,
+            alpha_prime_optimizer,
+        ] = learner
             .optimizer_bytes()
             .map_err(|e| io_err(&opts.out, e))?;
         let ckpt = RlCheckpoint {
@@ -416,6 +428,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
             actor_optimizer,
             critic_optimizer,
             alpha_optimizer,
+            alpha_prime_optimizer,
             pending_epoch,
         };
         ckpt.write(&opts.out)?;

@@ -55,7 +55,8 @@ fn the_critic_loss_is_the_per_state_sum_written_out() {
     };
     let t: BatchTensors = batch.tensors(&device);
     let noise = Noise::draw(&mut ChaCha8Rng::seed_from_u64(9), b, n, act, &device);
-    let (loss, stats) = critic_loss(&nets, &t, &noise, &cfg);
+    let (loss, stats, lagrange) = critic_loss(&nets, &t, &noise, &cfg);
+    assert!(lagrange.is_none());
 
     // One state at a time, each Q a separate forward, the log-sum-exp in f64.
     let actor = &nets.actor;
@@ -246,4 +247,43 @@ fn cql_bc_never_reads_the_pools_rewards() {
     assert_eq!(base, cql_bc(&plain, &scrambled, 1, 5));
     // The labelled subset's rewards are read: scrambling them changes the weights.
     assert_ne!(base, cql_bc(&scrambled, &plain, 1, 5));
+}
+
+#[test]
+fn the_lagrange_weight_follows_the_gap_to_its_target() {
+    let _g = serial();
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = synthetic(tmp.path(), "d", |_| {});
+    let data = Dataset::open(&dir).unwrap();
+    let subset = data.labelled(Subset::All, 0).unwrap();
+    let (mean, std) = data.state_mean_std();
+    let norm = pdt_model::Normalizer {
+        mean: mean.to_vec(),
+        std: std.to_vec(),
+    };
+    let replay = Transitions::from_labelled(&subset, &norm);
+    let device = Device::flex().autodiff();
+    // A fresh critic's gap is about log(3N) above 0: below a target of 50, above one of -50.
+    let mut alphas = Vec::new();
+    for target in [50.0, -50.0] {
+        let cfg = CqlConfig {
+            lagrange: true,
+            target_action_gap: target,
+            ..tiny()
+        };
+        let mut learner = CqlLearner::new(cfg.clone(), replay.obs_dim, replay.act_dim, 0, &device);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut last = None;
+        for _ in 0..5 {
+            last = learner
+                .update(&replay.sample(&mut rng, cfg.batch_size))
+                .alpha_prime;
+        }
+        alphas.push(last.unwrap());
+    }
+    let start = 1f32.exp();
+    assert!(
+        alphas[0] < start && alphas[1] > start,
+        "{alphas:?} around {start}"
+    );
 }
