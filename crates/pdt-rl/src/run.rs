@@ -1,5 +1,5 @@
 //! A CQL or CQL+BC run: its config (`[cql]`, `[train]`), its checkpoint (pdt-model's policy
-//! artifact holding the actor, plus the critics, the temperature and three optimizers for
+//! artifact holding the actor, plus the critics, the temperatures and four optimizers for
 //! `--resume`), and the loop: sample, update, log, evaluate each epoch through an
 //! [`Observer`], save, resume exactly.
 
