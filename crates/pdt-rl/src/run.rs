@@ -19,7 +19,7 @@ use pdt_train::{
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::cql::{BcTerm, CqlConfig, CqlLearner, Critics, UpdateMetrics};
+use crate::cql::{BcTerm, CqlConfig, CqlLearner, CqlNets, Critics, UpdateMetrics};
 use crate::replay::{Pairs, Transitions};
 
 /// Added to the data's state std before normalising (CORL's `normalize_states` eps).
@@ -139,6 +139,17 @@ struct Learned {
     log_alpha_prime: TrainedScalar,
 }
 
+impl Learned {
+    fn of(nets: &CqlNets) -> Learned {
+        Learned {
+            critics: nets.critics.clone(),
+            targets: nets.targets.clone(),
+            log_alpha: nets.log_alpha.clone(),
+            log_alpha_prime: nets.log_alpha_prime.clone(),
+        }
+    }
+}
+
 /// A CQL or CQL+BC checkpoint: the policy artifact (weights = the actor) and the learner's
 /// state, in one MessagePack map as every `.mpk`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -215,14 +226,7 @@ impl RlCheckpoint {
     fn restore(&self, learner: &mut CqlLearner, path: &Path) -> Result<()> {
         let device = learner.device().clone();
         learner.nets.actor = self.artifact.load_actor(&device, path)?;
-        let nets = &learner.nets;
-        let learned = Learned {
-            critics: nets.critics.clone(),
-            targets: nets.targets.clone(),
-            log_alpha: nets.log_alpha.clone(),
-            log_alpha_prime: nets.log_alpha_prime.clone(),
-        };
-        let learned = artifact::load_weights(learned, &self.critics, path)?;
+        let learned = artifact::load_weights(Learned::of(&learner.nets), &self.critics, path)?;
         learner.nets.critics = learned.critics;
         learner.nets.targets = learned.targets.no_grad();
         learner.nets.log_alpha = learned.log_alpha;
@@ -406,12 +410,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
     };
     let save = |learner: &CqlLearner, pending_epoch: Option<u64>| -> Result<String> {
         let nets = &learner.nets;
-        let learned = Learned {
-            critics: nets.critics.clone(),
-            targets: nets.targets.clone(),
-            log_alpha: nets.log_alpha.clone(),
-            log_alpha_prime: nets.log_alpha_prime.clone(),
-        };
+        let learned = Learned::of(nets);
         let [
             actor_optimizer,
             critic_optimizer,
