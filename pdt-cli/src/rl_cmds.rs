@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
+use burn::module::Module;
 use burn::prelude::*;
 use clap::Args;
 use pdt_data::{Dataset, RewardFreeDataset};
@@ -14,7 +15,7 @@ use pdt_train::parse_steps;
 use serde::Serialize;
 
 use crate::out;
-use crate::train_cmds::{Labelled, Output, Protocol, size_pool};
+use crate::train_cmds::{Labelled, Output, Protocol, print_score, size_pool};
 
 /// Flags of both TD-learning baselines; each overrides the `--config` file.
 #[derive(Args, Debug)]
@@ -179,13 +180,10 @@ fn report(s: &RlSummary<pdt_lab::EpochScore>, json: bool) -> Result<()> {
         &s.weights_sha256[..16],
         s.run_dir.display()
     ))?;
-    if let Some(score) = score_of(&s.epochs) {
-        out(&format!(
-            "score (mean of the last {} epochs): return {:.2}, D4RL-normalized {:.2}",
-            score.epochs_averaged, score.return_mean, score.d4rl_normalized_mean
-        ))?;
+    match score_of(&s.epochs) {
+        Some(score) => print_score(&score),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 #[derive(Serialize)]
@@ -211,7 +209,6 @@ pub fn checkpoint(file: &Path, json: bool) -> Result<()> {
     let c = RlCheckpoint::read(file)?;
     let a = &c.artifact;
     let actor = a.load_actor(&Device::flex(), file)?;
-    use burn::module::Module;
     let info = RlCheckpointInfo {
         kind: a.kind,
         step: c.step,

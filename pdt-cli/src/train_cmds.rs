@@ -317,13 +317,10 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         eprintln!("warning: {w}");
     }
     report(&summary, args.common.output.json)?;
-    if let Some(score) = Score::last_five(&summary.epochs).filter(|_| !args.common.output.json) {
-        out(&format!(
-            "score (mean of the last {} epochs): return {:.2}, D4RL-normalized {:.2}",
-            score.epochs_averaged, score.return_mean, score.d4rl_normalized_mean
-        ))?;
+    match Score::last_five(&summary.epochs).filter(|_| !args.common.output.json) {
+        Some(score) => print_score(&score),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 fn labelled(
@@ -404,6 +401,14 @@ pub fn baseline(which: Baseline) -> Result<()> {
         Baseline::Cql(args) => crate::rl_cmds::cql(args),
         Baseline::CqlBc(args) => crate::rl_cmds::cql_bc(args),
     }
+}
+
+/// The protocol's score line under a run's summary.
+pub(crate) fn print_score(score: &Score) -> Result<()> {
+    out(&format!(
+        "score (mean of the last {} epochs): return {:.2}, D4RL-normalized {:.2}",
+        score.epochs_averaged, score.return_mean, score.d4rl_normalized_mean
+    ))
 }
 
 fn report<E: Serialize + AsEpoch>(s: &Summary<E>, json: bool) -> Result<()> {

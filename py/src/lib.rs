@@ -489,20 +489,11 @@ fn train(
         Some(path) => TrainConfig::from_toml_file(path).map_err(Failure::from)?,
         None => TrainConfig::default(),
     };
-    let settings: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_str(settings).map_err(|e| Failure::value(format!("settings: {e}")))?;
-    for (key, value) in &settings {
-        cfg.set(key, value.clone()).map_err(Failure::from)?;
-    }
+    let settings = apply_settings(settings, |key, value| cfg.set(key, value))?;
     let steps_given = settings.contains_key("steps").then_some(cfg.train.steps);
     let threads = thread_count(cfg.train.threads);
     cfg.train.threads = threads;
-    let mut opts = RunOptions::new(&out);
-    if let Some(dir) = run_dir {
-        opts.run_dir = dir;
-    }
-    opts.resume = resume;
-    opts.force = force;
+    let mut opts = run_options(&out, run_dir, resume, force);
     if !matches!(kind, Kind::Finetune) && (eval_episodes > 0 || epochs.is_some()) {
         return Err(Failure::value(
             "eval_episodes and epochs belong to finetune (the paper's protocol)",
@@ -582,6 +573,31 @@ fn train(
     })
 }
 
+/// Parses `settings` (a JSON object of field names, as the configs' `set` take them) and
+/// applies each; returns them, so the caller can tell which were given.
+fn apply_settings(
+    settings: &str,
+    mut set: impl FnMut(&str, serde_json::Value) -> Result<(), TrainError>,
+) -> Outcome<serde_json::Map<String, serde_json::Value>> {
+    let settings: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_str(settings).map_err(|e| Failure::value(format!("settings: {e}")))?;
+    for (key, value) in &settings {
+        set(key, value.clone())?;
+    }
+    Ok(settings)
+}
+
+/// Where a run writes and whether it continues, from Python's keywords.
+fn run_options(out: &Path, run_dir: Option<PathBuf>, resume: bool, force: bool) -> RunOptions {
+    let mut opts = RunOptions::new(out);
+    if let Some(dir) = run_dir {
+        opts.run_dir = dir;
+    }
+    opts.resume = resume;
+    opts.force = force;
+    opts
+}
+
 /// A TD-learning baseline's run (`pdt.train_cql`, `pdt.train_cql_bc`): default config ->
 /// `config` file -> `settings`; `pool` (CQL+BC only) defaults to `data`'s reward-free view.
 /// Returns the CLI's `--json` summary.
@@ -621,20 +637,11 @@ fn train_rl(
         Some(path) => pdt_rl::RlConfig::from_toml_file(path).map_err(Failure::from)?,
         None => pdt_rl::RlConfig::default(),
     };
-    let settings: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_str(settings).map_err(|e| Failure::value(format!("settings: {e}")))?;
-    for (key, value) in &settings {
-        cfg.set(key, value.clone()).map_err(Failure::from)?;
-    }
+    let settings = apply_settings(settings, |key, value| cfg.set(key, value))?;
     let steps_given = settings.contains_key("steps").then_some(cfg.train.steps);
     let threads = thread_count(cfg.train.threads);
     cfg.train.threads = threads;
-    let mut opts = RunOptions::new(&out);
-    if let Some(dir) = run_dir {
-        opts.run_dir = dir;
-    }
-    opts.resume = resume;
-    opts.force = force;
+    let mut opts = run_options(&out, run_dir, resume, force);
     if epochs.is_some() != steps_per_epoch.is_some() {
         return Err(Failure::value("epochs and steps_per_epoch go together").into());
     }

@@ -75,6 +75,7 @@ def test_cql_trains_under_the_protocol_and_evaluates_as_a_policy(env, run):
     assert e["mode"].startswith("actor") and len(e["episodes"]) == 2
     assert all(0 < ep["length"] <= 25 for ep in e["episodes"])
     assert_clean_error(run("eval", "--checkpoint", out, "--mode", "pdt", "--max-steps", "5"), "MLP actor")
+    assert_clean_error(run("eval", "--checkpoint", out, "--target-return", "3600", "--max-steps", "5"), "MLP actor")
 
     info = run("checkpoint", out, "--json")
     check_ok(info)

@@ -66,12 +66,6 @@ impl EvalRequest {
     /// The env and mode for `policy`.
     pub fn resolve(&self, policy: &Policy) -> Result<(EnvName, Mode)> {
         let env = EnvName::parse(self.env.as_deref().unwrap_or(policy.env.name()))?;
-        if policy.acts_alone() && self.mode.is_none() && self.target_return.is_some() {
-            return Err(EvalError::Request(format!(
-                "a {} checkpoint takes no target return",
-                policy.kind.name()
-            )));
-        }
         let mode = match self.mode {
             None => match self.target_return {
                 Some(target) => Mode::Dt { target },

@@ -277,11 +277,11 @@ pub struct BcTerm<'a> {
 /// `lambda mean_L(alpha log pi(a~|s) - min_i Q_i(s, a~)) + w mean_U(-log pi(a|s))`,
 /// `lambda = 2.5 / mean_L |min_i Q_i(s, a~)|` (fixed), so one weight serves every env's reward
 /// scale, divided by `lambda`: `mean_L(...) + w (mean_L |Q| / 2.5) mean_U(-log pi(a|s))`. The
-/// same minimiser each step; but with lambda on the CQL term, the near-zero Q of fresh critics
-/// (lambda ~ 250) fills Adam's second moment for a thousand steps, the actor all but stops,
-/// and the critics, bootstrapping from its actions while pushing them down, diverge (Q of the
-/// data from +3 to -130 within 1,000 updates on hopper-medium, docs/BASELINES.md). The third
-/// value is the BC term's negative log-likelihood.
+/// same minimiser each step; with lambda on the CQL term the critics diverged (Q of the data
+/// from +3 to -130 within 1,000 updates on hopper-medium, with or without the BC term,
+/// docs/BASELINES.md), likely because fresh critics' near-zero Q makes lambda ~ 250 at first
+/// and Adam's second moment then keeps the actor's steps tiny. The third value is the BC
+/// term's negative log-likelihood.
 pub fn actor_losses(
     nets: &CqlNets,
     s: Tensor<2>,

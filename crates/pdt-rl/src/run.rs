@@ -14,7 +14,8 @@ use pdt_model::artifact::{self, ModelSection};
 use pdt_model::mlp::{Actor, TrainedScalar};
 use pdt_model::{ActorShape, Artifact, DatasetIdentity, Kind, Normalizer, PolicyConfig};
 use pdt_train::{
-    Result, RunLog, RunOptions, TrainError, check_pending_epoch, median_rate, stopped_epoch,
+    Result, RunLog, RunOptions, TrainError, check_pending_epoch, check_resume, median_rate,
+    stopped_epoch,
 };
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -180,36 +181,13 @@ impl AsRef<Artifact<RlConfig>> for RlCheckpoint {
     }
 }
 
-fn io_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
-    TrainError::Io {
-        path: path.to_path_buf(),
-        err: std::io::Error::other(e.to_string()),
-    }
-}
-
-fn corrupt(path: &Path, detail: String) -> TrainError {
-    pdt_model::ArtifactError::NotACheckpoint {
-        path: path.to_path_buf(),
-        detail,
-    }
-    .into()
-}
-
-fn mismatch(path: &Path, detail: String) -> TrainError {
-    pdt_model::ArtifactError::Mismatch {
-        path: path.to_path_buf(),
-        detail,
-    }
-    .into()
-}
-
 impl RlCheckpoint {
     /// Reads and checks a checkpoint file; one of another kind says so.
     pub fn read(path: &Path) -> Result<RlCheckpoint> {
         let bytes = artifact::read_bytes(path)?;
         let view: Artifact = artifact::decode(path, &bytes)?;
         if !view.kind.is_actor() {
-            return Err(mismatch(
+            return Err(TrainError::mismatch(
                 path,
                 format!("a {} checkpoint is not a CQL run", view.kind.name()),
             ));
@@ -218,7 +196,7 @@ impl RlCheckpoint {
     }
 
     pub fn write(&self, path: &Path) -> Result<()> {
-        let bytes = rmp_serde::to_vec_named(self).map_err(|e| io_err(path, e))?;
+        let bytes = rmp_serde::to_vec_named(self).map_err(|e| TrainError::write(path, e))?;
         Ok(pdt_data::write_atomic(path, &bytes)?)
     }
 
@@ -238,9 +216,9 @@ impl RlCheckpoint {
                 &self.alpha_optimizer,
                 &self.alpha_prime_optimizer,
             ])
-            .map_err(|e| corrupt(path, format!("optimizer state: {e}")))?;
+            .map_err(|e| TrainError::not_a_checkpoint(path, format!("optimizer state: {e}")))?;
         let pos = self.sampler_word_pos.parse().map_err(|_| {
-            corrupt(
+            TrainError::not_a_checkpoint(
                 path,
                 format!(
                     "sampler position '{}' is not a number",
@@ -404,7 +382,8 @@ pub fn train<E: Serialize + DeserializeOwned>(
 
     let snapshot = |actor: &Actor| -> Result<Artifact<RlConfig>> {
         Ok(Artifact {
-            weights: pdt_model::weights_bytes(actor).map_err(|e| io_err(&opts.out, e))?,
+            weights: pdt_model::weights_bytes(actor)
+                .map_err(|e| TrainError::write(&opts.out, e))?,
             ..base.clone()
         })
     };
@@ -418,12 +397,13 @@ pub fn train<E: Serialize + DeserializeOwned>(
             alpha_prime_optimizer,
         ] = learner
             .optimizer_bytes()
-            .map_err(|e| io_err(&opts.out, e))?;
+            .map_err(|e| TrainError::write(&opts.out, e))?;
         let ckpt = RlCheckpoint {
             artifact: snapshot(&nets.actor)?,
             step: learner.step,
             sampler_word_pos: learner.rng.get_word_pos().to_string(),
-            critics: pdt_model::weights_bytes(&learned).map_err(|e| io_err(&opts.out, e))?,
+            critics: pdt_model::weights_bytes(&learned)
+                .map_err(|e| TrainError::write(&opts.out, e))?,
             actor_optimizer,
             critic_optimizer,
             alpha_optimizer,
@@ -525,32 +505,17 @@ pub fn train<E: Serialize + DeserializeOwned>(
 /// Loads `out` to continue it, refusing a checkpoint of another kind, config or data.
 fn resume_from(out: &Path, base: &Artifact<RlConfig>) -> Result<RlCheckpoint> {
     let c = RlCheckpoint::read(out)?;
-    let a = &c.artifact;
-    if a.kind != base.kind {
-        return Err(mismatch(
-            out,
-            format!(
-                "cannot resume a {} run as {}",
-                a.kind.name(),
-                base.kind.name()
-            ),
-        ));
-    }
-    let (mut theirs, mut ours) = (a.config.clone(), base.config.clone());
-    // Only the length and the logging cadence may change on resume.
-    for cfg in [&mut theirs, &mut ours] {
+    check_resume(out, &c.artifact, base, |cfg| {
         cfg.train.steps = 0;
         cfg.train.log_every = 1;
         cfg.train.save_every = 1;
-    }
-    if theirs != ours {
-        return Err(mismatch(
+    })?;
+    // The same source converted for another env is other data too.
+    if c.artifact.dataset.env != base.dataset.env {
+        return Err(TrainError::mismatch(
             out,
-            "its config differs from this run's (only --steps may change on --resume)".into(),
+            "it was trained on other data".into(),
         ));
-    }
-    if a.dataset.source_sha256 != base.dataset.source_sha256 || a.dataset.env != base.dataset.env {
-        return Err(mismatch(out, "it was trained on other data".into()));
     }
     Ok(c)
 }

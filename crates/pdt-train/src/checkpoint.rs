@@ -70,16 +70,12 @@ impl Checkpoint {
 
     /// Writes atomically: a temporary sibling, then a rename.
     pub fn write(&self, path: &Path) -> Result<()> {
-        let bytes = rmp_serde::to_vec_named(self).map_err(|e| not_io(path, e.to_string()))?;
+        let bytes = rmp_serde::to_vec_named(self).map_err(|e| TrainError::write(path, e))?;
         Ok(pdt_data::write_atomic(path, &bytes)?)
     }
 }
 
-fn not_io(path: &Path, detail: String) -> TrainError {
-    TrainError::io(path, std::io::Error::other(detail))
-}
-
 /// The safetensors bytes of a model's weights, canonical ([`pdt_model::weights_bytes`]).
 pub fn weights_bytes(model: &Pdt) -> Result<Vec<u8>> {
-    pdt_model::weights_bytes(model).map_err(|e| not_io(Path::new("<weights>"), e))
+    pdt_model::weights_bytes(model).map_err(|e| TrainError::write("<weights>", e))
 }

@@ -37,7 +37,8 @@ pub enum TrainError {
 }
 
 impl TrainError {
-    pub(crate) fn not_a_checkpoint(path: &std::path::Path, detail: String) -> Self {
+    /// A checkpoint that cannot be what it claims (corrupt state, a bad sampler position).
+    pub fn not_a_checkpoint(path: &std::path::Path, detail: String) -> Self {
         pdt_model::ArtifactError::NotACheckpoint {
             path: path.to_path_buf(),
             detail,
@@ -45,7 +46,8 @@ impl TrainError {
         .into()
     }
 
-    pub(crate) fn mismatch(path: &std::path::Path, detail: String) -> Self {
+    /// A checkpoint that does not fit the run (another kind, config or dataset).
+    pub fn mismatch(path: &std::path::Path, detail: String) -> Self {
         pdt_model::ArtifactError::Mismatch {
             path: path.to_path_buf(),
             detail,
@@ -53,10 +55,15 @@ impl TrainError {
         .into()
     }
 
-    pub(crate) fn io(path: impl Into<PathBuf>, err: std::io::Error) -> Self {
+    pub fn io(path: impl Into<PathBuf>, err: std::io::Error) -> Self {
         TrainError::Io {
             path: path.into(),
             err,
         }
+    }
+
+    /// Writing `path` failed for a reason that is not an OS error (encoding, serialising).
+    pub fn write(path: impl Into<PathBuf>, detail: impl std::fmt::Display) -> Self {
+        TrainError::io(path, std::io::Error::other(detail.to_string()))
     }
 }

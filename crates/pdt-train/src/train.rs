@@ -649,32 +649,43 @@ pub fn earlier_epochs<E: DeserializeOwned>(path: &Path, step0: u64) -> Vec<E> {
 /// Loads `out` to continue it, refusing a checkpoint of another kind or config.
 fn resume_from(out: &Path, base: &Checkpoint) -> Result<Checkpoint> {
     let c = Checkpoint::read(out)?;
-    let mismatch = |detail: String| TrainError::mismatch(out, detail);
-    let (c_art, base) = (&c.artifact, &base.artifact);
-    if c_art.kind != base.kind {
-        return Err(mismatch(format!(
-            "cannot resume a {} run as {}",
-            c_art.kind.name(),
-            base.kind.name()
-        )));
-    }
-    let mut theirs = c_art.config.clone();
-    let mut ours = base.config.clone();
-    // Only the length and the logging cadence may change on resume.
-    for cfg in [&mut theirs, &mut ours] {
+    check_resume(out, &c.artifact, &base.artifact, |cfg| {
         cfg.train.steps = 0;
         cfg.train.log_every = 1;
         cfg.train.save_every = 1;
+    })?;
+    Ok(c)
+}
+
+/// Refuses to continue `theirs` (read from `out`) as the run `ours` describes when the kind,
+/// the config or the data differ. `cadence` blanks what may change on resume: the length and
+/// the logging cadence.
+pub fn check_resume<C: Clone + PartialEq>(
+    out: &Path,
+    theirs: &Artifact<C>,
+    ours: &Artifact<C>,
+    cadence: impl Fn(&mut C),
+) -> Result<()> {
+    let mismatch = |detail: String| TrainError::mismatch(out, detail);
+    if theirs.kind != ours.kind {
+        return Err(mismatch(format!(
+            "cannot resume a {} run as {}",
+            theirs.kind.name(),
+            ours.kind.name()
+        )));
     }
-    if theirs != ours {
+    let (mut a, mut b) = (theirs.config.clone(), ours.config.clone());
+    cadence(&mut a);
+    cadence(&mut b);
+    if a != b {
         return Err(mismatch(
             "its config differs from this run's (only --steps may change on --resume)".into(),
         ));
     }
-    if c_art.dataset.source_sha256 != base.dataset.source_sha256 {
+    if theirs.dataset.source_sha256 != ours.dataset.source_sha256 {
         return Err(mismatch("it was trained on other data".into()));
     }
-    Ok(c)
+    Ok(())
 }
 
 /// The mean of the first and the last fifth of `xs` (at least one value each); `None` for
