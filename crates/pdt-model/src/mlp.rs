@@ -65,6 +65,24 @@ impl MlpConfig {
 }
 
 impl Mlp {
+    /// The layers in order, the output layer last.
+    pub fn linears(&self) -> impl Iterator<Item = &Linear> {
+        self.hidden.iter().chain(std::iter::once(&self.out))
+    }
+
+    /// The weights as plain buffers for [`fused::relu_mlp`]'s CPU pass; `None` off the CPU
+    /// (Flex, float32) device.
+    pub fn cpu(&self) -> Option<fused::relu_mlp::ReluMlp> {
+        if !fused::fusable(&self.out.weight.val()) {
+            return None;
+        }
+        let layers = self
+            .linears()
+            .map(fused::relu_mlp::Dense::of)
+            .collect::<Option<_>>()?;
+        Some(fused::relu_mlp::ReluMlp { layers })
+    }
+
     /// `[..., d_in]` -> `[..., d_out]`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         let x = self
@@ -184,6 +202,11 @@ impl CriticConfig {
 }
 
 impl Critic {
+    /// The MLP over `[s, a]`.
+    pub fn mlp(&self) -> &Mlp {
+        &self.net
+    }
+
     /// `[N, state_dim]`, `[N, act_dim]` -> `[N]`.
     pub fn forward(&self, states: Tensor<2>, actions: Tensor<2>) -> Tensor<1> {
         let [n, _] = states.dims();
@@ -275,6 +298,60 @@ mod tests {
         let logp: Vec<f32> = logp.into_data().try_to_vec().unwrap();
         for (x, y) in logp.iter().zip(&again) {
             assert!((x - y).abs() < 1e-3, "{x} vs {y}");
+        }
+    }
+
+    /// The CPU pass (blocks, handwritten backward) against burn's autodiff of `Mlp::forward`:
+    /// outputs and every parameter's gradient, over several blocks and a short last one.
+    #[test]
+    fn the_cpu_pass_is_autodiffs_forward_and_backward() {
+        use crate::fused::relu_mlp::Workspace;
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        for (d_out, layers) in [(1, 3), (2, 1)] {
+            let mlp = MlpConfig::new(7, d_out)
+                .with_hidden(24)
+                .with_layers(layers)
+                .init(&device);
+            let (rows, block) = (1300, 512);
+            let wave = |n: usize, k: f32| -> Vec<f32> {
+                (0..n).map(|i| ((i as f32 + k) * 0.731).sin()).collect()
+            };
+            let x = wave(rows * 7, 0.0);
+            let dy = wave(rows * d_out, 5.0);
+            let xt = Tensor::<2>::from_data(TensorData::new(x.clone(), [rows, 7]), &device);
+            let dyt = Tensor::<2>::from_data(TensorData::new(dy.clone(), [rows, d_out]), &device);
+            let y = mlp.forward(xt);
+            let grads = (y.clone() * dyt).sum().backward();
+            let want: Vec<f32> = y.into_data().try_to_vec().unwrap();
+
+            let cpu = mlp.cpu().expect("on the CPU device");
+            let mut ws = Workspace::default();
+            let mut out = vec![0f32; rows * d_out];
+            let mut pass = |out: &mut Vec<f32>| {
+                cpu.train_pass(&x, rows, block, &mut ws, |r0, q, g| {
+                    out[r0 * d_out..r0 * d_out + q.len()].copy_from_slice(q);
+                    g.copy_from_slice(&dy[r0 * d_out..r0 * d_out + q.len()]);
+                })
+            };
+            let got = pass(&mut out);
+            let close = |a: &[f32], b: &[f32], what: &str| {
+                let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+                assert_eq!(a.len(), b.len(), "{what}");
+                for (i, (p, q)) in a.iter().zip(b).enumerate() {
+                    assert!((p - q).abs() <= 1e-4 * scale, "{what}[{i}]: {p} vs {q}");
+                }
+            };
+            close(&out, &want, "output");
+            let grad = |t: Tensor<1>| -> Vec<f32> { t.into_data().try_to_vec().unwrap() };
+            for (l, (lin, g)) in mlp.linears().zip(&got).enumerate() {
+                let dw = lin.weight.val().grad(&grads).unwrap();
+                let db = lin.bias.as_ref().unwrap().val().grad(&grads).unwrap();
+                close(&g.dw, &grad(dw.reshape([g.dw.len()])), &format!("dw{l}"));
+                close(&g.db, &grad(db), &format!("db{l}"));
+            }
+            // A second pass on the same workspace (buffers reused) gives the same gradients.
+            assert_eq!(pass(&mut out), got);
         }
     }
 

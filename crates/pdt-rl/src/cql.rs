@@ -17,14 +17,22 @@
 //! `L_cql,i = alpha' cql_alpha (gap_i - target_action_gap)`, and `log alpha'` follows
 //! `-(L_cql,1 + L_cql,2) / 2` (gaps fixed) at the critics' learning rate: it grows while the
 //! gap exceeds the target and shrinks below it.
+//!
+//! On the CPU the critics' loss is not recorded by burn's autodiff: [`critic_grads_cpu`] runs
+//! both critics' forward and backward over their 7,936 rows (B = 256, N = 10) as pdt-model's
+//! [`relu_mlp`](pdt_model::fused::relu_mlp) pass, with the loss's gradient in Q written out
+//! here, in eight tasks (each critic's states in four parts) beside the actor's step. The same
+//! loss in burn's ops, [`critic_loss`], is what it is tested against and what other devices run.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use pdt_model::mlp::{Actor, ActorConfig, Critic, CriticConfig, TrainedScalar};
+use pdt_model::fused::relu_mlp::{BLOCK_ROWS, DenseGrad, ReluMlp, Workspace};
+use pdt_model::mlp::{Actor, ActorConfig, Critic, CriticConfig, TrainedScalar, tanh_gaussian};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::replay::{Batch, BatchTensors, PairBatch};
@@ -178,16 +186,85 @@ pub struct CriticStats {
     pub cql_gap: f32,
     /// Mean `Q_1(s, a)` of the batch.
     pub q_data: f32,
+    /// Each critic's gap (the Lagrange variant's input).
+    #[serde(skip)]
+    pub gaps: [f32; 2],
 }
 
-/// What the critic loss hands the Lagrange variant: `-(L_cql,1 + L_cql,2) / 2` with the gaps
-/// fixed, differentiable in `log alpha'`.
-pub struct LagrangeLoss(pub Tensor<1>);
+/// What the critic loss takes from the actor and the target critics, all fixed: the TD target
+/// and the 3N sampled actions of every state with their importance weights.
+pub struct Sampled {
+    /// `[B]`: `r + gamma (1 - done) min_j Qbar_j(s', a')`.
+    pub y: Tensor<1>,
+    /// `[3 B N, act]`: `[rand; next; cur]` blocks of `B N` rows, each `N` rows per state.
+    pub actions: Tensor<2>,
+    /// `[3 B N]`: `log 0.5^d`, `log pi(a_next|s')`, `log pi(a_cur|s)`, in the same rows.
+    pub log_w: Tensor<1>,
+}
 
 /// `[B, obs]` -> `[B N, obs]`: each row repeated `n` times in place.
 fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
     let [b, d] = x.dims();
     x.unsqueeze_dim::<3>(1).repeat_dim(1, n).reshape([b * n, d]) // (B N, d)
+}
+
+/// The critic loss's fixed inputs (module doc), on the device without autodiff. The actor's
+/// Gaussian is computed once per state and shared by that state's N samples (and, at `s'`, by
+/// the TD target's sample): the same values as N forwards of the repeated state, for a tenth
+/// of the work.
+pub fn sample_targets(nets: &CqlNets, t: &BatchTensors, noise: &Noise, cfg: &CqlConfig) -> Sampled {
+    let [b, act] = t.a.dims();
+    let n = cfg.n_actions;
+    let (actor, targets) = (nets.actor.valid(), nets.targets.valid());
+    let (s, s2) = (t.s.clone().inner(), t.s2.clone().inner());
+    let (mean, log_std) = actor.gaussian(s); // (B, act) each
+    let (mean2, log_std2) = actor.gaussian(s2.clone()); // (B, act) each
+    // The TD target: one policy action at s', the smaller target critic, no entropy term.
+    let (a2, _) = tanh_gaussian(mean2.clone(), log_std2.clone(), noise.next.clone()); // (B, act)
+    let q_next = targets.min(s2, a2); // (B)
+    let (r, done) = (t.r.clone().inner(), t.done.clone().inner());
+    let y = r + (done.neg() + 1.0) * q_next * cfg.gamma; // (B)
+
+    let (a_cur, logp_cur) = tanh_gaussian(
+        repeat_rows(mean, n),
+        repeat_rows(log_std, n),
+        noise.cur_n.clone(),
+    ); // (B N, act), (B N)
+    let (a_nxt, logp_nxt) = tanh_gaussian(
+        repeat_rows(mean2, n),
+        repeat_rows(log_std2, n),
+        noise.next_n.clone(),
+    ); // (B N, act), (B N)
+    // Importance weights: the uniform density 0.5^d, the policy's own densities.
+    let log_rand = Tensor::<1>::zeros([b * n], &y.device()) + act as f64 * 0.5f64.ln(); // (B N)
+    Sampled {
+        y,
+        actions: Tensor::cat(vec![noise.rand_n.clone(), a_nxt, a_cur], 0), // (3 B N, act)
+        log_w: Tensor::cat(vec![log_rand, logp_nxt, logp_cur], 0),         // (3 B N)
+    }
+}
+
+/// The conservative term's weight this step: `cql_alpha`, times the Lagrange variant's
+/// `alpha' = exp(log alpha')` (clamped to [0, 1e6], fixed here).
+pub fn conservative_weight(nets: &CqlNets, cfg: &CqlConfig) -> f64 {
+    match cfg.lagrange {
+        true => {
+            let alpha_prime = nets.log_alpha_prime.get().exp().clamp(0.0, 1e6);
+            cfg.cql_alpha * f64::from(alpha_prime.into_scalar::<f32>())
+        }
+        false => cfg.cql_alpha,
+    }
+}
+
+/// The Lagrange variant's loss of `log alpha'`: `-(L_cql,1 + L_cql,2) / 2` with the critics'
+/// gaps fixed, `L_cql,i = alpha' cql_alpha (gap_i - target_action_gap)`.
+pub fn lagrange_loss(nets: &CqlNets, gaps: [f32; 2], cfg: &CqlConfig) -> Tensor<1> {
+    let alpha_prime = nets.log_alpha_prime.get().exp().clamp(0.0, 1e6); // (1)
+    let excess: f64 = gaps
+        .iter()
+        .map(|&g| f64::from(g) - cfg.target_action_gap)
+        .sum();
+    alpha_prime * (-excess * cfg.cql_alpha / 2.0) // (1)
 }
 
 /// `log sum exp` over dim 1: `[B, M]` -> `[B]`.
@@ -197,44 +274,27 @@ fn logsumexp(x: Tensor<2>) -> Tensor<1> {
     ((x - m.clone()).exp().sum_dim(1).log() + m).reshape([b]) // (B)
 }
 
-/// The critic loss (module doc), its statistics and, with `lagrange`, the loss of `log alpha'`.
+/// The critic loss (module doc) in burn's ops, differentiable in the critics, and its
+/// statistics. The reference [`critic_grads_cpu`] is tested against; the path off the CPU.
 pub fn critic_loss(
     nets: &CqlNets,
     t: &BatchTensors,
-    noise: &Noise,
+    sampled: &Sampled,
     cfg: &CqlConfig,
-) -> (Tensor<1>, CriticStats, Option<LagrangeLoss>) {
-    let [b, act] = t.a.dims();
+) -> (Tensor<1>, CriticStats) {
+    let [b, _] = t.a.dims();
     let n = cfg.n_actions;
-    let actor = &nets.actor;
-    // The TD target: one policy action at s', the smaller target critic, no entropy term.
-    let (a2, _) = actor.sample(t.s2.clone(), noise.next.clone()); // (B, act)
-    let q_next = nets.targets.min(t.s2.clone(), a2.detach()); // (B)
-    let y = (t.r.clone() + (t.done.clone().neg() + 1.0) * q_next * cfg.gamma).detach(); // (B)
-
-    // The 3N sampled actions of every state, scored at s: [rand; next; cur] in one pass.
-    let s_n = repeat_rows(t.s.clone(), n); // (B N, obs)
-    let (a_cur, logp_cur) = actor.sample(s_n.clone(), noise.cur_n.clone()); // (B N, act), (B N)
-    let (a_nxt, logp_nxt) = actor.sample(repeat_rows(t.s2.clone(), n), noise.next_n.clone());
+    let (s, a) = (t.s.clone().inner(), t.a.clone().inner());
+    let s_n = repeat_rows(s.clone(), n); // (B N, obs)
     let states = Tensor::cat(vec![s_n.clone(), s_n.clone(), s_n], 0); // (3 B N, obs)
-    let actions = Tensor::cat(
-        vec![noise.rand_n.clone(), a_nxt.detach(), a_cur.detach()],
-        0,
-    ); // (3 B N, act)
-    // Importance weights: the uniform density 0.5^d, the policy's own densities.
-    let log_rand = Tensor::<1>::zeros([b * n], &t.r.device()) + act as f64 * 0.5f64.ln(); // (B N)
-    let log_w = Tensor::cat(vec![log_rand, logp_nxt.detach(), logp_cur.detach()], 0); // (3 B N)
+    let weight = conservative_weight(nets, cfg);
 
     let mut loss = Tensor::<1>::zeros([1], &t.r.device());
-    let (mut td_sum, mut gap_sum, mut q_data) = (0.0, 0.0, 0.0);
-    let alpha_prime = cfg
-        .lagrange
-        .then(|| nets.log_alpha_prime.get().exp().clamp(0.0, 1e6)); // (1)
-    let mut lagrange = Tensor::<1>::zeros([1], &t.r.device());
+    let (mut gaps, mut td_sum, mut q_data) = ([0f32; 2], 0.0, 0.0);
     for (i, q) in [&nets.critics.q1, &nets.critics.q2].into_iter().enumerate() {
-        let q_sa = q.forward(t.s.clone(), t.a.clone()); // (B)
-        let td = (q_sa.clone() - y.clone()).powf_scalar(2.0).mean(); // (1)
-        let scored = q.forward(states.clone(), actions.clone()) - log_w.clone(); // (3 B N)
+        let q_sa = q.forward(s.clone(), a.clone()); // (B)
+        let td = (q_sa.clone() - sampled.y.clone()).powf_scalar(2.0).mean(); // (1)
+        let scored = q.forward(states.clone(), sampled.actions.clone()) - sampled.log_w.clone(); // (3 B N)
         // Rows are [rand | next | cur] blocks of B N; regroup to (B, 3N) per state.
         let per_state = scored
             .reshape([3, b, n])
@@ -242,26 +302,211 @@ pub fn critic_loss(
             .reshape([b, 3 * n]); // (B, 3N)
         let gap = (logsumexp(per_state) - q_sa.clone()).mean(); // (1)
         td_sum += td.clone().into_scalar::<f32>();
-        gap_sum += gap.clone().into_scalar::<f32>();
+        gaps[i] = gap.clone().into_scalar::<f32>();
         if i == 0 {
             q_data = q_sa.mean().into_scalar::<f32>();
         }
-        let conservative = match &alpha_prime {
-            Some(ap) => {
-                let excess = gap.clone() - cfg.target_action_gap; // (1)
-                lagrange = lagrange - ap.clone() * excess.clone().detach() * (cfg.cql_alpha / 2.0);
-                excess * ap.clone().detach() * cfg.cql_alpha
-            }
-            None => gap * cfg.cql_alpha,
-        };
-        loss = loss + td + conservative;
+        loss = loss + td + gap * weight;
     }
     let stats = CriticStats {
         td_loss: td_sum / 2.0,
-        cql_gap: gap_sum / 2.0,
+        cql_gap: (gaps[0] + gaps[1]) / 2.0,
         q_data,
+        gaps,
     };
-    (loss, stats, alpha_prime.map(|_| LagrangeLoss(lagrange)))
+    (loss, stats)
+}
+
+/// The critics' CPU pass buffers, kept by the learner from step to step.
+#[derive(Debug, Default)]
+pub struct CriticPass {
+    /// `[B (1 + 3N), obs + act]`, state by state: `[s_j, a_j]`, then `[s_j, a]` for each of
+    /// the state's 3N sampled actions (rand, next, cur, as in [`Sampled`]).
+    x: Vec<f32>,
+    /// One per task (critic x part).
+    workspaces: [Workspace; 2 * PARTS],
+}
+
+/// Parts of the batch's states per critic in [`critic_grads_cpu`].
+const PARTS: usize = 4;
+
+/// The gradients and loss terms of one critic's parts, summed in order.
+fn sum_parts(parts: &[(Vec<DenseGrad>, RowStats)]) -> (Vec<DenseGrad>, RowStats) {
+    let (first, rest) = parts.split_first().expect("at least one part");
+    let mut total = first.clone();
+    for (grads, stats) in rest {
+        for (t, g) in total.0.iter_mut().zip(grads) {
+            t.dw.iter_mut().zip(&g.dw).for_each(|(a, b)| *a += b);
+            t.db.iter_mut().zip(&g.db).for_each(|(a, b)| *a += b);
+        }
+        total.1.td += stats.td;
+        total.1.gap += stats.gap;
+        total.1.q_data += stats.q_data;
+    }
+    total
+}
+
+/// A tensor's f32 values.
+fn host<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
+    t.into_data().try_into_vec::<f32>().ok()
+}
+
+/// [`critic_loss`]'s gradients and statistics by pdt-model's CPU pass
+/// ([`pdt_model::fused::relu_mlp`]): each critic takes its rows a few states at a time (a
+/// state's data row and its 3N sampled rows together, so the loss's gradient in Q, written out
+/// in [`CriticLossRows`], is known within the block), each critic's states in [`PARTS`] parts,
+/// the tasks spread over the rayon pool. `weight` is the conservative term's
+/// ([`conservative_weight`]). `None` off the CPU device (the caller differentiates
+/// [`critic_loss`] instead).
+pub fn critic_grads_cpu(
+    critics: &Critics,
+    batch: &Batch,
+    sampled: &Sampled,
+    n_actions: usize,
+    weight: f64,
+    pass: &mut CriticPass,
+) -> Option<(GradientsParams, CriticStats)> {
+    let mlps = [critics.q1.mlp().cpu()?, critics.q2.mlp().cpu()?];
+    let (b, obs, act, n) = (batch.b, batch.obs_dim, batch.act_dim, n_actions);
+    let (y, actions, log_w) = (
+        host(sampled.y.clone())?,
+        host(sampled.actions.clone())?,
+        host(sampled.log_w.clone())?,
+    );
+    let loss = CriticLossRows {
+        b,
+        n,
+        y: &y,
+        log_w: &log_w,
+        weight,
+    };
+    let (d, group) = (obs + act, 1 + 3 * n);
+    pass.x.resize(b * group * d, 0.0);
+    for (r, row) in pass.x.chunks_exact_mut(d).enumerate() {
+        let (j, i) = (r / group, r % group);
+        let action = match i.checked_sub(1) {
+            None => &batch.a[j * act..(j + 1) * act],
+            Some(i) => {
+                let k = loss.sampled(j, i);
+                &actions[k * act..(k + 1) * act]
+            }
+        };
+        row[..obs].copy_from_slice(&batch.s[j * obs..(j + 1) * obs]);
+        row[obs..].copy_from_slice(action);
+    }
+    // Each critic's states in PARTS fixed ranges: tasks that balance two threads (and the actor's
+    // step beside them), and sums in a fixed order, whatever the thread count.
+    let x = &pass.x;
+    let part = b.div_ceil(PARTS);
+    let outs: Vec<(Vec<DenseGrad>, RowStats)> = pass
+        .workspaces
+        .par_iter_mut()
+        .enumerate()
+        .map(|(task, ws)| {
+            let (mlp, p) = (&mlps[task / PARTS], task % PARTS);
+            loss.pass(mlp, x, ws, (p * part).min(b)..((p + 1) * part).min(b))
+        })
+        .collect();
+    let (one, two) = (sum_parts(&outs[..PARTS]), sum_parts(&outs[PARTS..]));
+    let device = sampled.y.device();
+    let mut grads = GradientsParams::new();
+    for (critic, (dense, _)) in [&critics.q1, &critics.q2].into_iter().zip([&one, &two]) {
+        for (lin, g) in critic.mlp().linears().zip(dense) {
+            let [k, m] = lin.weight.dims();
+            let dw = Tensor::<2>::from_data(TensorData::new(g.dw.clone(), [k, m]), &device);
+            grads.register(lin.weight.id, dw);
+            if let Some(bias) = &lin.bias {
+                let db = Tensor::<1>::from_data(TensorData::new(g.db.clone(), [m]), &device);
+                grads.register(bias.id, db);
+            }
+        }
+    }
+    let (s1, s2) = (one.1, two.1);
+    let stats = CriticStats {
+        td_loss: ((s1.td + s2.td) / 2.0) as f32,
+        cql_gap: ((s1.gap + s2.gap) / 2.0) as f32,
+        q_data: s1.q_data as f32,
+        gaps: [s1.gap as f32, s2.gap as f32],
+    };
+    Some((grads, stats))
+}
+
+/// One critic's loss over the rows of [`CriticPass::x`].
+struct CriticLossRows<'a> {
+    b: usize,
+    n: usize,
+    y: &'a [f32],
+    log_w: &'a [f32],
+    /// The conservative term's weight (`cql_alpha`, times `alpha'` in the Lagrange variant).
+    weight: f64,
+}
+
+/// One critic's TD loss, gap and mean data Q.
+#[derive(Clone, Copy, Debug, Default)]
+struct RowStats {
+    td: f64,
+    gap: f64,
+    q_data: f64,
+}
+
+impl CriticLossRows<'_> {
+    /// The row of [`Sampled`] that is state `j`'s sampled action `i` (`i < 3N`): blocks of
+    /// `B N` rows (rand, next, cur), `N` rows per state in each.
+    fn sampled(&self, j: usize, i: usize) -> usize {
+        (i / self.n) * self.b * self.n + j * self.n + i % self.n
+    }
+
+    /// One critic's pass over the rows of `states`: `mlp`'s gradients and its loss terms there.
+    fn pass(
+        &self,
+        mlp: &ReluMlp,
+        x: &[f32],
+        ws: &mut Workspace,
+        states: std::ops::Range<usize>,
+    ) -> (Vec<DenseGrad>, RowStats) {
+        let group = 1 + 3 * self.n;
+        let d = x.len() / (self.b * group);
+        let x = &x[states.start * group * d..states.end * group * d];
+        let block = group * (BLOCK_ROWS / group).max(1);
+        let mut stats = RowStats::default();
+        let grads = mlp.train_pass(x, states.len() * group, block, ws, |r0, q, dq| {
+            let first = states.start + r0 / group;
+            for (g, (q, dq)) in q
+                .chunks_exact(group)
+                .zip(dq.chunks_exact_mut(group))
+                .enumerate()
+            {
+                self.state(first + g, q, dq, &mut stats);
+            }
+        });
+        (grads, stats)
+    }
+
+    /// State `j`'s terms from its rows' Q (`[1 + 3N]`, the data's first), and their gradient.
+    fn state(&self, j: usize, q: &[f32], dq: &mut [f32], stats: &mut RowStats) {
+        let inv_b = 1.0 / self.b as f64;
+        let q_sa = f64::from(q[0]);
+        let diff = q_sa - f64::from(self.y[j]);
+        // Each sampled Q less its log importance weight, then their log-sum-exp.
+        let score = |i: usize| f64::from(q[1 + i]) - f64::from(self.log_w[self.sampled(j, i)]);
+        let m = (0..q.len() - 1)
+            .map(score)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let lse = m
+            + (0..q.len() - 1)
+                .map(|i| (score(i) - m).exp())
+                .sum::<f64>()
+                .ln();
+        stats.td += diff * diff * inv_b;
+        stats.q_data += q_sa * inv_b;
+        stats.gap += (lse - q_sa) * inv_b;
+        // d/dQ: the TD term's 2 (Q - y) / B and the gap's -w / B at the data; the gap's
+        // softmax weight times w / B at each sampled row.
+        dq[0] = (2.0 * diff * inv_b - self.weight * inv_b) as f32;
+        for (i, d) in dq[1..].iter_mut().enumerate() {
+            *d = (self.weight * inv_b * (score(i) - lse).exp()) as f32;
+        }
+    }
 }
 
 /// CQL+BC's behaviour-cloning term: pairs of the reward-free pool and their weight.
@@ -283,17 +528,20 @@ pub struct BcTerm<'a> {
 /// and Adam's second moment then keeps the actor's steps tiny. The third value is the BC
 /// term's negative log-likelihood.
 pub fn actor_losses(
-    nets: &CqlNets,
+    actor: &Actor,
+    critics: &Critics,
+    log_alpha: &TrainedScalar,
     s: Tensor<2>,
     eps: Tensor<2>,
     bc: Option<&BcTerm<'_>>,
 ) -> (Tensor<1>, Tensor<1>, Option<Tensor<1>>) {
     let [_, act] = eps.dims();
     let device = s.device();
-    let (a, logp) = nets.actor.sample(s.clone(), eps); // (B, act), (B)
-    let log_alpha = nets.log_alpha.get(); // (1)
+    let (a, logp) = actor.sample(s.clone(), eps); // (B, act), (B)
+    let log_alpha = log_alpha.get(); // (1)
     let alpha = log_alpha.clone().exp().detach(); // (1)
-    let q = nets.critics.min(s, a); // (B)
+    // The critics as constants: the actor's gradient only (no critic weight gradients formed).
+    let q = critics.valid().min(s.inner(), a); // (B)
     let sac = (logp.clone() * alpha - q.clone()).mean(); // (1)
     let target_entropy = -(act as f64);
     let temperature = (log_alpha * (logp.detach() + target_entropy)).mean().neg(); // (1)
@@ -302,7 +550,7 @@ pub fn actor_losses(
     };
     let inv_lambda = q.abs().mean().detach() / 2.5; // (1)
     let (s_u, a_u) = bc.pairs.tensors(&device); // (B_U, obs), (B_U, act)
-    let nll = nets.actor.log_prob(s_u, a_u).mean().neg(); // (1)
+    let nll = actor.log_prob(s_u, a_u).mean().neg(); // (1)
     let actor = sac + nll.clone() * inv_lambda * bc.weight; // (1)
     (actor, temperature, Some(nll.detach()))
 }
@@ -333,6 +581,7 @@ pub struct CqlLearner {
     pub rng: ChaCha8Rng,
     pub step: u64,
     device: Device,
+    pass: CriticPass,
 }
 
 impl CqlLearner {
@@ -349,6 +598,7 @@ impl CqlLearner {
             rng: ChaCha8Rng::seed_from_u64(seed),
             step: 0,
             device: device.clone(),
+            pass: CriticPass::default(),
         }
     }
 
@@ -405,32 +655,66 @@ impl CqlLearner {
             batch.b,
             self.cfg.n_actions,
             batch.act_dim,
-            &self.device,
+            &self.device.clone().inner(),
         );
-        let (actor_loss, temperature, bc_nll) =
-            actor_losses(&self.nets, t.s.clone(), noise.pi.clone(), bc);
-        let (critic_loss, stats, lagrange) = critic_loss(&self.nets, &t, &noise, &self.cfg);
-        let actor_value = actor_loss.clone().into_scalar::<f32>();
-
+        // Every loss from the same weights (CORL's order), then the steps.
+        let sampled = sample_targets(&self.nets, &t, &noise, &self.cfg);
+        let weight = conservative_weight(&self.nets, &self.cfg);
+        let cfg = &self.cfg;
+        let CqlNets {
+            actor,
+            critics,
+            log_alpha,
+            ..
+        } = &mut self.nets;
+        let (alpha_opt, actor_opt) = (&mut self.alpha_opt, &mut self.actor_opt);
+        // The temperature's and the actor's losses and steps beside the critics' CPU pass (the
+        // critics change only after both).
+        let ((actor_value, bc_nll), cpu) = rayon::join(
+            || {
+                let (actor_loss, temperature, bc_nll) =
+                    actor_losses(actor, critics, log_alpha, t.s.clone(), noise.pi.clone(), bc);
+                let value = actor_loss.clone().into_scalar::<f32>();
+                let g = GradientsParams::from_grads(temperature.backward(), &*log_alpha);
+                *log_alpha = alpha_opt.step(cfg.alpha_lr, log_alpha.clone(), g);
+                let g = GradientsParams::from_grads(actor_loss.backward(), &*actor);
+                *actor = actor_opt.step(cfg.actor_lr, actor.clone(), g);
+                (value, bc_nll.map(|l| l.into_scalar::<f32>()))
+            },
+            || {
+                critic_grads_cpu(
+                    critics,
+                    batch,
+                    &sampled,
+                    cfg.n_actions,
+                    weight,
+                    &mut self.pass,
+                )
+            },
+        );
+        let (critic_grads, stats) = match cpu {
+            Some(cpu) => cpu,
+            None => {
+                // Off the CPU: burn's autodiff of the same loss, at the weights it was sampled
+                // from (the critics' are unchanged by the actor's step).
+                let (loss, stats) = critic_loss(&self.nets, &t, &sampled, &self.cfg);
+                (
+                    GradientsParams::from_grads(loss.backward(), &self.nets.critics),
+                    stats,
+                )
+            }
+        };
         let nets = &mut self.nets;
-        let g = GradientsParams::from_grads(temperature.backward(), &nets.log_alpha);
-        nets.log_alpha = self
-            .alpha_opt
-            .step(self.cfg.alpha_lr, nets.log_alpha.clone(), g);
-        let g = GradientsParams::from_grads(actor_loss.backward(), &nets.actor);
-        nets.actor = self
-            .actor_opt
-            .step(self.cfg.actor_lr, nets.actor.clone(), g);
-        if let Some(LagrangeLoss(l)) = lagrange {
+        if self.cfg.lagrange {
+            let l = lagrange_loss(nets, stats.gaps, &self.cfg);
             let g = GradientsParams::from_grads(l.backward(), &nets.log_alpha_prime);
             nets.log_alpha_prime =
                 self.alpha_prime_opt
                     .step(self.cfg.critic_lr, nets.log_alpha_prime.clone(), g);
         }
-        let g = GradientsParams::from_grads(critic_loss.backward(), &nets.critics);
         nets.critics = self
             .critic_opt
-            .step(self.cfg.critic_lr, nets.critics.clone(), g);
+            .step(self.cfg.critic_lr, nets.critics.clone(), critic_grads);
         nets.targets = polyak(nets.targets.clone(), &nets.critics, self.cfg.tau);
 
         self.step += 1;
@@ -445,7 +729,7 @@ impl CqlLearner {
                 .cfg
                 .lagrange
                 .then(|| nets.log_alpha_prime.get().exp().into_scalar::<f32>()),
-            bc_nll: bc_nll.map(|l| l.into_scalar::<f32>()),
+            bc_nll,
         }
     }
 }

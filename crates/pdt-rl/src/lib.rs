@@ -22,8 +22,9 @@ pub mod replay;
 pub mod run;
 
 pub use cql::{
-    BcTerm, CqlConfig, CqlLearner, CqlNets, Critics, Noise, UpdateMetrics, actor_losses,
-    critic_loss,
+    BcTerm, CqlConfig, CqlLearner, CqlNets, CriticPass, CriticStats, Critics, Noise, Sampled,
+    UpdateMetrics, actor_losses, conservative_weight, critic_grads_cpu, critic_loss, lagrange_loss,
+    sample_targets,
 };
 pub use replay::{Batch, PairBatch, Pairs, Transitions};
 pub use run::{Observer, RlCheckpoint, RlConfig, RlSummary, RlTrain, StepLine, train};

@@ -5,7 +5,10 @@ use std::path::Path;
 use burn::prelude::*;
 use pdt_data::{Dataset, Subset};
 use pdt_rl::replay::BatchTensors;
-use pdt_rl::{Batch, CqlConfig, CqlLearner, CqlNets, Noise, Transitions, critic_loss};
+use pdt_rl::{
+    Batch, CqlConfig, CqlLearner, CqlNets, CriticPass, Noise, Transitions, critic_grads_cpu,
+    critic_loss, sample_targets,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -55,8 +58,8 @@ fn the_critic_loss_is_the_per_state_sum_written_out() {
     };
     let t: BatchTensors = batch.tensors(&device);
     let noise = Noise::draw(&mut ChaCha8Rng::seed_from_u64(9), b, n, act, &device);
-    let (loss, stats, lagrange) = critic_loss(&nets, &t, &noise, &cfg);
-    assert!(lagrange.is_none());
+    let sampled = sample_targets(&nets, &t, &noise, &cfg);
+    let (loss, stats) = critic_loss(&nets, &t, &sampled, &cfg);
 
     // One state at a time, each Q a separate forward, the log-sum-exp in f64.
     let actor = &nets.actor;
@@ -94,6 +97,116 @@ fn the_critic_loss_is_the_per_state_sum_written_out() {
         "{got} vs {want}"
     );
     assert!(stats.td_loss.is_finite() && stats.cql_gap.is_finite());
+}
+
+/// The CPU pass's gradients (blocks of states, four parts per critic, the loss's gradient in Q
+/// written out) against burn's autodiff of [`critic_loss`], for every critic parameter, with the
+/// fixed weight and with a Lagrange weight.
+#[test]
+fn the_cpu_critic_pass_is_autodiffs_gradient() {
+    let _g = serial();
+    let device = Device::flex().autodiff();
+    device.seed(8);
+    // 37 states: parts of 10, 10, 10 and 7; 37 x 7 rows, several blocks.
+    let (b, n, obs, act) = (37, 2, 5, 2);
+    let v = |k: usize, len: usize| {
+        (0..len)
+            .map(|i| ((i * 13 + k) as f32 * 0.37).sin() * 1.5)
+            .collect::<Vec<f32>>()
+    };
+    let batch = Batch {
+        b,
+        obs_dim: obs,
+        act_dim: act,
+        s: v(1, b * obs),
+        a: v(2, b * act).iter().map(|x| x.tanh()).collect(),
+        r: v(3, b),
+        s2: v(4, b * obs),
+        done: (0..b).map(|i| f32::from(i % 5 == 0)).collect(),
+    };
+    for lagrange in [false, true] {
+        let cfg = CqlConfig {
+            hidden: 32,
+            layers: 3,
+            n_actions: n,
+            lagrange,
+            ..CqlConfig::default()
+        };
+        let nets = CqlNets::new(&cfg, obs, act, &device);
+        let t = batch.tensors(&device);
+        let noise = Noise::draw(
+            &mut ChaCha8Rng::seed_from_u64(4),
+            b,
+            n,
+            act,
+            &device.clone().inner(),
+        );
+        let sampled = sample_targets(&nets, &t, &noise, &cfg);
+        let (loss, want) = critic_loss(&nets, &t, &sampled, &cfg);
+        let reference = loss.backward();
+        // Lagrange: exp(1) times cql_alpha, as the learner passes it.
+        let weight = cfg.cql_alpha * if lagrange { 1f64.exp() } else { 1.0 };
+        let (grads, got) = critic_grads_cpu(
+            &nets.critics,
+            &batch,
+            &sampled,
+            n,
+            weight,
+            &mut CriticPass::default(),
+        )
+        .expect("the CPU device");
+        for (x, y, what) in [
+            (got.td_loss, want.td_loss, "td"),
+            (got.cql_gap, want.cql_gap, "gap"),
+            (got.q_data, want.q_data, "q"),
+        ] {
+            assert!(
+                (x - y).abs() < 1e-4 * y.abs().max(1.0),
+                "{what}: {x} vs {y}"
+            );
+        }
+        let mut checked = 0;
+        for critic in [&nets.critics.q1, &nets.critics.q2] {
+            for lin in critic.mlp().linears() {
+                let pairs = [
+                    (
+                        lin.weight.val().grad(&reference).map(|g| g.reshape([-1])),
+                        grads.get::<2>(lin.weight.id).map(|g| g.reshape([-1])),
+                    ),
+                    (
+                        lin.bias.as_ref().unwrap().val().grad(&reference),
+                        grads.get::<1>(lin.bias.as_ref().unwrap().id),
+                    ),
+                ];
+                for (want, got) in pairs {
+                    let want: Vec<f32> = want
+                        .expect("autodiff's gradient")
+                        .into_data()
+                        .try_to_vec()
+                        .unwrap();
+                    let got: Vec<f32> = got
+                        .expect("the CPU pass's gradient")
+                        .into_data()
+                        .try_to_vec()
+                        .unwrap();
+                    let mut scale = want.iter().fold(0f32, |m, x| m.max(x.abs())).max(1e-6);
+                    if want.len() == 1 {
+                        // The output bias: the gap's terms (about weight / B each, one per row)
+                        // cancel in its sum, leaving the TD term's; both sides round those terms.
+                        scale = scale.max((weight / b as f64) as f32);
+                    }
+                    for (x, y) in got.iter().zip(&want) {
+                        assert!(
+                            (x - y).abs() <= 1e-4 * scale,
+                            "lagrange {lagrange}: {x} vs {y}"
+                        );
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert_eq!(checked, 16, "two critics x four layers x (weight, bias)");
+    }
 }
 
 #[test]

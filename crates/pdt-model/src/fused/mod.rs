@@ -12,6 +12,9 @@
 //!   head, with q, k and v read in place from the fused projection;
 //! - [`masked_softmax`] (the evaluation's cached attention) and [`layer_norm`].
 //!
+//! - [`relu_mlp`]: a whole ReLU MLP's forward and backward on plain buffers, outside autodiff
+//!   (pdt-rl's CQL critics).
+//!
 //! Element loops are `pulp::WithSimd` kernels, vectorised for the CPU found at run time. Only
 //! the CPU (Flex) device in float32 takes these paths; any other device runs burn's own ops, so
 //! a GPU build is unaffected. Dropout masks are the same counter hash as `model.rs`'s dropout.
@@ -28,6 +31,7 @@ use crate::model::DropoutKey;
 mod autodiff;
 mod flex;
 mod kernels;
+pub mod relu_mlp;
 #[cfg(test)]
 mod tests;
 

@@ -1,0 +1,297 @@
+//! A ReLU MLP's whole training pass on the CPU, outside burn's autodiff: pdt-rl's CQL critics,
+//! where one pass scores 7,936 rows per critic and burn's op-by-op recording (a fresh tensor per
+//! op, ReLU and its mask as separate passes, the first touch of every new page) cost as much as
+//! the GEMMs themselves.
+//!
+//! [`ReluMlp::train_pass`] takes the rows a block at a time (about [`BLOCK_ROWS`]), for a loss
+//! that splits over blocks (CQL's: every state's rows together): the block's forward (faer's GEMM,
+//! then bias and ReLU in one pass while the block is in cache), the caller's loss gradient in
+//! the block's output, and the block's backward, whose weight and bias gradients accumulate over
+//! the blocks. No activation outlives its block, so nothing but the block's buffers (a reused
+//! [`Workspace`], in L2) is ever written. The gradient passed down is masked by the ReLU below
+//! in the same pass that sums that layer's bias gradient; the input's own gradient is never
+//! formed (the critics' inputs are data and sampled actions).
+//!
+//! GEMMs are sequential: a caller runs independent nets on separate threads (CQL's two critics),
+//! and a pass is then a function of its inputs alone, whatever the thread count.
+
+use burn::nn::Linear;
+use burn::prelude::*;
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+
+/// Rows per block a caller should aim for: a block's three activations and the backward's two
+/// scratch buffers (512 x 256 floats each, half a MiB) stay in L2 from the forward through the
+/// backward.
+pub const BLOCK_ROWS: usize = 512;
+
+/// One dense layer, row-major: `w` is `[k, n]` (burn's `Linear` layout, `y = x w + b`), `b` `[n]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Dense {
+    pub k: usize,
+    pub n: usize,
+    pub w: Vec<f32>,
+    pub b: Vec<f32>,
+}
+
+/// An MLP with ReLU after every layer but the last, as plain f32 buffers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReluMlp {
+    pub layers: Vec<Dense>,
+}
+
+/// The gradients of one [`Dense`]: `dw` `[k, n]`, `db` `[n]`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DenseGrad {
+    pub dw: Vec<f32>,
+    pub db: Vec<f32>,
+}
+
+/// One block's buffers: each layer's output (after ReLU for the hidden ones) and two scratch
+/// buffers for the backward. Kept from pass to pass, so a training loop allocates (and the
+/// kernel zeroes) its pages once.
+#[derive(Debug, Default)]
+pub struct Workspace {
+    outputs: Vec<Vec<f32>>,
+    scratch: [Vec<f32>; 2],
+}
+
+/// `len` floats of `v`, growing it (once) when it is too short.
+fn sized(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if v.len() < len {
+        v.resize(len, 0.0);
+    }
+    &mut v[..len]
+}
+
+fn mat(v: &[f32], rows: usize, cols: usize) -> MatRef<'_, f32> {
+    MatRef::from_row_major_slice(v, rows, cols)
+}
+
+fn mat_mut(v: &mut [f32], rows: usize, cols: usize) -> MatMut<'_, f32> {
+    MatMut::from_row_major_slice_mut(v, rows, cols)
+}
+
+/// A burn tensor's f32 values, row-major; `None` when it does not read as f32.
+fn values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
+    t.into_data().try_into_vec::<f32>().ok()
+}
+
+impl Dense {
+    /// `lin`'s weights; `None` without a bias or when they do not read as f32.
+    pub fn of(lin: &Linear) -> Option<Dense> {
+        let [k, n] = lin.weight.dims();
+        Some(Dense {
+            k,
+            n,
+            w: values(lin.weight.val())?,
+            b: values(lin.bias.as_ref()?.val())?,
+        })
+    }
+
+    /// `y = x w + b` over a block of `rows` rows (`x` `[rows, k]`, `y` `[rows, n]`), then ReLU
+    /// when `relu`: the bias and the ReLU in one pass after the GEMM.
+    fn forward(&self, x: &[f32], y: &mut [f32], rows: usize, relu: bool) {
+        matmul(
+            mat_mut(y, rows, self.n),
+            Accum::Replace,
+            mat(x, rows, self.k),
+            mat(&self.w, self.k, self.n),
+            1.0f32,
+            Par::Seq,
+        );
+        pulp::Arch::new().dispatch(BiasRelu {
+            y,
+            b: &self.b,
+            relu,
+        });
+    }
+}
+
+impl ReluMlp {
+    /// The output width.
+    pub fn d_out(&self) -> usize {
+        self.layers.last().map_or(0, |l| l.n)
+    }
+
+    /// One training pass over `x` (`[rows, d_in]`) for a loss that splits over blocks of
+    /// `block_rows` rows (the last may be shorter): for each block the forward, then
+    /// `loss(first_row, out, d_out)` (the block's output `[mb, d_out]`; it writes the loss's
+    /// gradient in that output), then the backward while the block's activations are still in
+    /// cache. Returns every layer's gradients, summed over the blocks.
+    pub fn train_pass(
+        &self,
+        x: &[f32],
+        rows: usize,
+        block_rows: usize,
+        ws: &mut Workspace,
+        mut loss: impl FnMut(usize, &[f32], &mut [f32]),
+    ) -> Vec<DenseGrad> {
+        let depth = self.layers.len();
+        assert!(depth > 0, "an MLP has at least its output layer");
+        assert!(block_rows > 0, "train_pass: blocks of at least one row");
+        assert_eq!(
+            x.len(),
+            rows * self.layers[0].k,
+            "train_pass: the input's shape"
+        );
+        let block = block_rows.min(rows.max(1));
+        ws.outputs.resize_with(depth, Vec::new);
+        for (out, layer) in ws.outputs.iter_mut().zip(&self.layers) {
+            sized(out, block * layer.n);
+        }
+        let widest = self.layers.iter().map(|l| l.k.max(l.n)).max().unwrap_or(0);
+        for buf in &mut ws.scratch {
+            sized(buf, block * widest);
+        }
+        let mut grads: Vec<DenseGrad> = self
+            .layers
+            .iter()
+            .map(|l| DenseGrad {
+                dw: vec![0.0; l.k * l.n],
+                db: vec![0.0; l.n],
+            })
+            .collect();
+        for r0 in (0..rows).step_by(block) {
+            let mb = block.min(rows - r0);
+            let x = &x[r0 * self.layers[0].k..(r0 + mb) * self.layers[0].k];
+            self.forward_block(x, mb, &mut ws.outputs);
+            let d_out = &mut ws.scratch[0][..mb * self.d_out()];
+            loss(r0, &ws.outputs[depth - 1][..mb * self.d_out()], d_out);
+            self.backward_block(x, mb, ws, &mut grads);
+        }
+        grads
+    }
+
+    /// A block's forward: layer l reads layer l - 1's output (`x` for l = 0) and writes its own.
+    fn forward_block(&self, x: &[f32], mb: usize, outputs: &mut [Vec<f32>]) {
+        let depth = self.layers.len();
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (below, rest) = outputs.split_at_mut(l);
+            let input = match l {
+                0 => x,
+                _ => &below[l - 1][..mb * layer.k],
+            };
+            layer.forward(input, &mut rest[0][..mb * layer.n], mb, l + 1 < depth);
+        }
+    }
+
+    /// A block's backward from the output gradient in `ws.scratch[0]`: each layer's weight and
+    /// bias gradients accumulate into `grads`; the gradient passed down is masked by the ReLU
+    /// below in the pass that sums that layer's bias gradient. The input's is never formed.
+    fn backward_block(&self, x: &[f32], mb: usize, ws: &mut Workspace, grads: &mut [DenseGrad]) {
+        let depth = self.layers.len();
+        let [g, below] = &mut ws.scratch;
+        // g: the gradient at the current layer's pre-activation, for this block.
+        let top = &g[..mb * self.d_out()];
+        pulp::Arch::new().dispatch(ColumnSums {
+            v: top,
+            sums: &mut grads[depth - 1].db,
+        });
+        for l in (0..depth).rev() {
+            let layer = &self.layers[l];
+            let input = match l {
+                0 => x,
+                _ => &ws.outputs[l - 1][..mb * layer.k],
+            };
+            let g_l = &g[..mb * layer.n];
+            matmul(
+                mat_mut(&mut grads[l].dw, layer.k, layer.n),
+                Accum::Add,
+                mat(input, mb, layer.k).transpose(),
+                mat(g_l, mb, layer.n),
+                1.0f32,
+                Par::Seq,
+            ); // (k, n) += input^T g
+            if l == 0 {
+                break;
+            }
+            let dx = &mut below[..mb * layer.k];
+            matmul(
+                mat_mut(dx, mb, layer.k),
+                Accum::Replace,
+                mat(g_l, mb, layer.n),
+                mat(&layer.w, layer.k, layer.n).transpose(),
+                1.0f32,
+                Par::Seq,
+            ); // (mb, k) = g w^T
+            // Through the ReLU below: zero where its output was, and sum its bias gradient.
+            pulp::Arch::new().dispatch(MaskColumnSums {
+                g: dx,
+                h: input,
+                n: layer.k,
+                db: &mut grads[l - 1].db,
+            });
+            std::mem::swap(g, below);
+        }
+    }
+}
+
+/// `y = y + b` row by row over `[rows, n]`, then `max(y, 0)` when `relu`.
+struct BiasRelu<'a> {
+    y: &'a mut [f32],
+    b: &'a [f32],
+    relu: bool,
+}
+
+impl pulp::WithSimd for BiasRelu<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let n = self.b.len();
+        for row in self.y.chunks_exact_mut(n) {
+            for (y, &b) in row.iter_mut().zip(self.b) {
+                *y += b;
+                if self.relu {
+                    *y = y.max(0.0);
+                }
+            }
+        }
+    }
+}
+
+/// `sums += ` the rows of `v` (`[rows, sums.len()]`).
+struct ColumnSums<'a> {
+    v: &'a [f32],
+    sums: &'a mut [f32],
+}
+
+impl pulp::WithSimd for ColumnSums<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        for row in self.v.chunks_exact(self.sums.len()) {
+            for (s, &x) in self.sums.iter_mut().zip(row) {
+                *s += x;
+            }
+        }
+    }
+}
+
+/// `g = g * (h > 0)` row by row over `[rows, n]`, and `db += ` the masked rows' sum.
+struct MaskColumnSums<'a> {
+    g: &'a mut [f32],
+    h: &'a [f32],
+    n: usize,
+    db: &'a mut [f32],
+}
+
+impl pulp::WithSimd for MaskColumnSums<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        for (g_row, h_row) in self
+            .g
+            .chunks_exact_mut(self.n)
+            .zip(self.h.chunks_exact(self.n))
+        {
+            for ((g, &h), db) in g_row.iter_mut().zip(h_row).zip(self.db.iter_mut()) {
+                *g = if h > 0.0 { *g } else { 0.0 };
+                *db += *g;
+            }
+        }
+    }
+}
