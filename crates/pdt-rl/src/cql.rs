@@ -212,10 +212,16 @@ fn repeat_rows(x: Tensor<2>, n: usize) -> Tensor<2> {
 /// Gaussian is computed once per state and shared by that state's N samples (and, at `s'`, by
 /// the TD target's sample): the same values as N forwards of the repeated state, for a tenth
 /// of the work.
-pub fn sample_targets(nets: &CqlNets, t: &BatchTensors, noise: &Noise, cfg: &CqlConfig) -> Sampled {
+pub fn sample_targets(
+    actor: &Actor,
+    targets: &Critics,
+    t: &BatchTensors,
+    noise: &Noise,
+    cfg: &CqlConfig,
+) -> Sampled {
     let [b, act] = t.a.dims();
     let n = cfg.n_actions;
-    let (actor, targets) = (nets.actor.valid(), nets.targets.valid());
+    let (actor, targets) = (actor.valid(), targets.valid());
     let (s, s2) = (t.s.clone().inner(), t.s2.clone().inner());
     let (mean, log_std) = actor.gaussian(s); // (B, act) each
     let (mean2, log_std2) = actor.gaussian(s2.clone()); // (B, act) each
@@ -657,9 +663,10 @@ impl CqlLearner {
             batch.act_dim,
             &self.device.clone().inner(),
         );
-        // Every loss from the same weights (CORL's order), then the steps.
-        let sampled = sample_targets(&self.nets, &t, &noise, &self.cfg);
+        // Every loss from the same weights (CORL's order), then the steps: the policy and target
+        // critics the critic loss samples from are this step's, taken before the actor's update.
         let weight = conservative_weight(&self.nets, &self.cfg);
+        let (policy, targets) = (self.nets.actor.valid(), self.nets.targets.valid());
         let cfg = &self.cfg;
         let CqlNets {
             actor,
@@ -668,9 +675,10 @@ impl CqlLearner {
             ..
         } = &mut self.nets;
         let (alpha_opt, actor_opt) = (&mut self.alpha_opt, &mut self.actor_opt);
-        // The temperature's and the actor's losses and steps beside the critics' CPU pass (the
-        // critics change only after both).
-        let ((actor_value, bc_nll), cpu) = rayon::join(
+        let pass = &mut self.pass;
+        // The temperature's and the actor's losses and steps beside the critics' sampling and
+        // CPU pass (the critics change only after both).
+        let ((actor_value, bc_nll), (sampled, cpu)) = rayon::join(
             || {
                 let (actor_loss, temperature, bc_nll) =
                     actor_losses(actor, critics, log_alpha, t.s.clone(), noise.pi.clone(), bc);
@@ -682,14 +690,9 @@ impl CqlLearner {
                 (value, bc_nll.map(|l| l.into_scalar::<f32>()))
             },
             || {
-                critic_grads_cpu(
-                    critics,
-                    batch,
-                    &sampled,
-                    cfg.n_actions,
-                    weight,
-                    &mut self.pass,
-                )
+                let sampled = sample_targets(&policy, &targets, &t, &noise, cfg);
+                let cpu = critic_grads_cpu(critics, batch, &sampled, cfg.n_actions, weight, pass);
+                (sampled, cpu)
             },
         );
         let (critic_grads, stats) = match cpu {

@@ -58,7 +58,7 @@ fn the_critic_loss_is_the_per_state_sum_written_out() {
     };
     let t: BatchTensors = batch.tensors(&device);
     let noise = Noise::draw(&mut ChaCha8Rng::seed_from_u64(9), b, n, act, &device);
-    let sampled = sample_targets(&nets, &t, &noise, &cfg);
+    let sampled = sample_targets(&nets.actor, &nets.targets, &t, &noise, &cfg);
     let (loss, stats) = critic_loss(&nets, &t, &sampled, &cfg);
 
     // One state at a time, each Q a separate forward, the log-sum-exp in f64.
@@ -141,7 +141,7 @@ fn the_cpu_critic_pass_is_autodiffs_gradient() {
             act,
             &device.clone().inner(),
         );
-        let sampled = sample_targets(&nets, &t, &noise, &cfg);
+        let sampled = sample_targets(&nets.actor, &nets.targets, &t, &noise, &cfg);
         let (loss, want) = critic_loss(&nets, &t, &sampled, &cfg);
         let reference = loss.backward();
         // Lagrange: exp(1) times cql_alpha, as the learner passes it.

@@ -25,6 +25,12 @@ use faer::{Accum, MatMut, MatRef, Par};
 /// backward.
 pub const BLOCK_ROWS: usize = 512;
 
+/// Layers this narrow in their input (the critics' first, `[s, a]`) or output (their last, Q)
+/// run as element loops, not GEMMs: a GEMM with k = 14 or n = 1 ran at a third of the speed of
+/// the 256 x 256 ones, and the output layer's backward folds into the ReLU mask's pass below it.
+const THIN: usize = 16;
+const NARROW: usize = 4;
+
 /// One dense layer, row-major: `w` is `[k, n]` (burn's `Linear` layout, `y = x w + b`), `b` `[n]`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Dense {
@@ -92,6 +98,11 @@ impl Dense {
     /// `y = x w + b` over a block of `rows` rows (`x` `[rows, k]`, `y` `[rows, n]`), then ReLU
     /// when `relu`: the bias and the ReLU in one pass after the GEMM.
     fn forward(&self, x: &[f32], y: &mut [f32], rows: usize, relu: bool) {
+        if self.k <= THIN {
+            let (w, b) = (&self.w, &self.b);
+            pulp::Arch::new().dispatch(ThinForward { x, w, b, y, relu });
+            return;
+        }
         matmul(
             mat_mut(y, rows, self.n),
             Accum::Replace,
@@ -195,14 +206,47 @@ impl ReluMlp {
                 _ => &ws.outputs[l - 1][..mb * layer.k],
             };
             let g_l = &g[..mb * layer.n];
-            matmul(
-                mat_mut(&mut grads[l].dw, layer.k, layer.n),
-                Accum::Add,
-                mat(input, mb, layer.k).transpose(),
-                mat(g_l, mb, layer.n),
-                1.0f32,
-                Par::Seq,
-            ); // (k, n) += input^T g
+            if l > 0 && layer.n <= NARROW {
+                // The weight gradient, the gradient below and its ReLU mask in one pass.
+                let (k, n) = (layer.k, layer.n);
+                let mut wt = vec![0f32; n * k]; // (n, k)
+                for (i, &v) in layer.w.iter().enumerate() {
+                    wt[(i % n) * k + i / n] = v;
+                }
+                let mut dwt = vec![0f32; n * k]; // (n, k)
+                pulp::Arch::new().dispatch(NarrowBackward {
+                    g: g_l,
+                    h: input,
+                    wt: &wt,
+                    dx: &mut below[..mb * k],
+                    dwt: &mut dwt,
+                    db: &mut grads[l - 1].db,
+                });
+                for (i, dw) in grads[l].dw.iter_mut().enumerate() {
+                    *dw += dwt[(i % n) * k + i / n];
+                }
+                std::mem::swap(g, below);
+                continue;
+            }
+            if layer.k <= THIN {
+                let (k, n, dw) = (layer.k, layer.n, &mut grads[l].dw);
+                pulp::Arch::new().dispatch(ThinWeightGrad {
+                    x: input,
+                    g: g_l,
+                    dw,
+                    k,
+                    n,
+                });
+            } else {
+                matmul(
+                    mat_mut(&mut grads[l].dw, layer.k, layer.n),
+                    Accum::Add,
+                    mat(input, mb, layer.k).transpose(),
+                    mat(g_l, mb, layer.n),
+                    1.0f32,
+                    Par::Seq,
+                ); // (k, n) += input^T g
+            }
             if l == 0 {
                 break;
             }
@@ -246,6 +290,103 @@ impl pulp::WithSimd for BiasRelu<'_> {
                 if self.relu {
                     *y = y.max(0.0);
                 }
+            }
+        }
+    }
+}
+
+/// `y = x w + b` (then ReLU) for a thin `w` (`[k, n]`, k small): each output row is the bias
+/// plus k scaled rows of `w`.
+struct ThinForward<'a> {
+    x: &'a [f32],
+    w: &'a [f32],
+    b: &'a [f32],
+    y: &'a mut [f32],
+    relu: bool,
+}
+
+impl pulp::WithSimd for ThinForward<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let (n, k) = (self.b.len(), self.w.len() / self.b.len());
+        for (y, x) in self.y.chunks_exact_mut(n).zip(self.x.chunks_exact(k)) {
+            y.copy_from_slice(self.b);
+            for (&xk, w) in x.iter().zip(self.w.chunks_exact(n)) {
+                for (y, &w) in y.iter_mut().zip(w) {
+                    *y += xk * w;
+                }
+            }
+            if self.relu {
+                for y in y.iter_mut() {
+                    *y = y.max(0.0);
+                }
+            }
+        }
+    }
+}
+
+/// `dw += x^T g` for a thin `dw` (`[k, n]`, k small): each row adds k scaled copies of its `g`.
+struct ThinWeightGrad<'a> {
+    x: &'a [f32],
+    g: &'a [f32],
+    dw: &'a mut [f32],
+    k: usize,
+    n: usize,
+}
+
+impl pulp::WithSimd for ThinWeightGrad<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        for (x, g) in self.x.chunks_exact(self.k).zip(self.g.chunks_exact(self.n)) {
+            for (&xk, dw) in x.iter().zip(self.dw.chunks_exact_mut(self.n)) {
+                for (dw, &g) in dw.iter_mut().zip(g) {
+                    *dw += xk * g;
+                }
+            }
+        }
+    }
+}
+
+/// For an output layer of few units (`n`, Q's 1): `dx = (g w^T) * (h > 0)`, `db += ` its row
+/// sums, `dw^T += g^T h`, row by row, `h` (`[rows, k]`) read once.
+struct NarrowBackward<'a> {
+    g: &'a [f32],
+    h: &'a [f32],
+    /// `w^T`, `[n, k]`.
+    wt: &'a [f32],
+    dx: &'a mut [f32],
+    /// `dw^T`, `[n, k]`.
+    dwt: &'a mut [f32],
+    db: &'a mut [f32],
+}
+
+impl pulp::WithSimd for NarrowBackward<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let k = self.db.len();
+        let n = self.wt.len() / k;
+        let rows = self.h.chunks_exact(k).zip(self.dx.chunks_exact_mut(k));
+        for ((h, dx), g) in rows.zip(self.g.chunks_exact(n)) {
+            dx.fill(0.0);
+            for ((&gj, wt), dwt) in g
+                .iter()
+                .zip(self.wt.chunks_exact(k))
+                .zip(self.dwt.chunks_exact_mut(k))
+            {
+                for (((dx, &w), dw), &h) in dx.iter_mut().zip(wt).zip(dwt.iter_mut()).zip(h) {
+                    *dx += gj * w;
+                    *dw += gj * h;
+                }
+            }
+            for ((dx, &h), db) in dx.iter_mut().zip(h).zip(self.db.iter_mut()) {
+                *dx = if h > 0.0 { *dx } else { 0.0 };
+                *db += *dx;
             }
         }
     }
