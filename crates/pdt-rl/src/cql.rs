@@ -650,11 +650,6 @@ impl CqlLearner {
     /// [`CqlLearner::update`], with CQL+BC's behaviour-cloning term when `bc` is given: the
     /// critics train on `batch` (the labelled subset) only.
     pub fn update_with(&mut self, batch: &Batch, bc: Option<&BcTerm<'_>>) -> UpdateMetrics {
-        // One batch of 3 B N sampled actions per critic: its GEMMs, not batch slices, go parallel.
-        pdt_model::fused::with_parallel_gemm(|| self.update_on(batch, bc))
-    }
-
-    fn update_on(&mut self, batch: &Batch, bc: Option<&BcTerm<'_>>) -> UpdateMetrics {
         let t = batch.tensors(&self.device);
         let noise = Noise::draw(
             &mut self.rng,

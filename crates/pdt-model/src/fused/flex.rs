@@ -45,36 +45,17 @@ fn last_dim(shape: &Shape) -> usize {
     shape[shape.num_dims() - 1]
 }
 
-std::thread_local! {
-    /// Set by [`super::with_parallel_gemm`] on the thread that runs one big batch.
-    static PARALLEL_GEMM: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-/// Runs `f` with this thread's linear GEMMs split across the current rayon pool.
-pub(super) fn with_parallel_gemm<R>(f: impl FnOnce() -> R) -> R {
-    let before = PARALLEL_GEMM.replace(true);
-    let out = f();
-    PARALLEL_GEMM.set(before);
-    out
-}
-
-/// Sequential unless [`with_parallel_gemm`] asked otherwise: training and evaluation of the
-/// transformer already run one slice of the batch per thread (pdt-train's data parallelism),
-/// as whole passes scale better than one small op split across threads.
-fn gemm_par() -> Par {
-    match PARALLEL_GEMM.get() {
-        // 0: the current rayon pool's thread count.
-        true => Par::rayon(0),
-        false => Par::Seq,
-    }
-}
+/// GEMMs run sequentially: training and evaluation of the transformer already run one slice of
+/// the batch per thread (pdt-train's data parallelism), as whole passes scale better than one
+/// small op split across threads.
+const GEMM_PAR: Par = Par::Seq;
 
 /// `lhs @ rhs` into a new row-major buffer.
 fn product(lhs: MatRef<f32>, rhs: MatRef<f32>) -> Vec<f32> {
     let (m, n) = (lhs.nrows(), rhs.ncols());
     let mut out = vec![0f32; m * n];
     let dst = MatMut::from_row_major_slice_mut(&mut out, m, n);
-    matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, gemm_par());
+    matmul(dst, Accum::Replace, lhs, rhs, 1.0f32, GEMM_PAR);
     out
 }
 
@@ -122,7 +103,7 @@ fn affine(
                         MatRef::from_row_major_slice(&xs[r0 * k..(r0 + rows) * k], rows, k),
                         MatRef::from_row_major_slice(ws, k, n),
                         1.0f32,
-                        gemm_par(),
+                        GEMM_PAR,
                     );
                     if let Some(f) = epilogue.as_mut() {
                         f(y);

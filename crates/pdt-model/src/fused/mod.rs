@@ -37,15 +37,6 @@ mod tests;
 
 pub(crate) use kernels::DropMask;
 
-/// Runs `f` with the fused linear ops on this thread splitting their GEMMs across the current
-/// rayon pool. For work that has one big batch and no data parallelism of its own (pdt-rl's CQL
-/// update: 7,680 sampled actions per critic); the transformer's training splits its batch
-/// across threads instead, and its GEMMs stay sequential. Results stay a function of the
-/// thread count.
-pub fn with_parallel_gemm<R>(f: impl FnOnce() -> R) -> R {
-    flex::with_parallel_gemm(f)
-}
-
 /// pdt's backend extension: the fused forward ops and the pieces of their backward passes.
 #[backend_extension(Flex, Autodiff)]
 pub trait PdtOps: Backend {
