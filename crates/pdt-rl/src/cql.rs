@@ -360,7 +360,7 @@ fn host<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
 /// [`critic_loss`]'s gradients and statistics by pdt-model's CPU pass
 /// ([`pdt_model::fused::relu_mlp`]): each critic takes its rows a few states at a time (a
 /// state's data row and its 3N sampled rows together, so the loss's gradient in Q, written out
-/// in [`CriticLossRows`], is known within the block), each critic's states in [`PARTS`] parts,
+/// below, is known within the block), each critic's states in four parts,
 /// the tasks spread over the rayon pool. `weight` is the conservative term's
 /// ([`conservative_weight`]). `None` off the CPU device (the caller differentiates
 /// [`critic_loss`] instead).

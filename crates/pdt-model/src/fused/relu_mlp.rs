@@ -10,10 +10,12 @@
 //! the blocks. No activation outlives its block, so nothing but the block's buffers (a reused
 //! [`Workspace`], in L2) is ever written. The gradient passed down is masked by the ReLU below
 //! in the same pass that sums that layer's bias gradient; the input's own gradient is never
-//! formed (the critics' inputs are data and sampled actions).
+//! formed (the critics' inputs are data and sampled actions). A first layer of few inputs and an
+//! output layer of few units run as element loops instead of GEMMs (up to 16 inputs, up to 4 units).
 //!
-//! GEMMs are sequential: a caller runs independent nets on separate threads (CQL's two critics),
-//! and a pass is then a function of its inputs alone, whatever the thread count.
+//! GEMMs are sequential: a caller runs independent passes on separate threads (CQL: each
+//! critic's states in four parts), and a pass is then a function of its inputs alone, whatever
+//! the thread count.
 
 use burn::nn::Linear;
 use burn::prelude::*;
