@@ -337,10 +337,12 @@ pub struct CriticPass {
 const PARTS: usize = 4;
 
 /// The gradients and loss terms of one critic's parts, summed in order.
-fn sum_parts(parts: &[(Vec<DenseGrad>, RowStats)]) -> (Vec<DenseGrad>, RowStats) {
-    let (first, rest) = parts.split_first().expect("at least one part");
-    let mut total = first.clone();
-    for (grads, stats) in rest {
+fn sum_parts(
+    parts: impl IntoIterator<Item = (Vec<DenseGrad>, RowStats)>,
+) -> (Vec<DenseGrad>, RowStats) {
+    let mut parts = parts.into_iter();
+    let mut total = parts.next().expect("at least one part");
+    for (grads, stats) in parts {
         for (t, g) in total.0.iter_mut().zip(grads) {
             t.dw.iter_mut().zip(&g.dw).for_each(|(a, b)| *a += b);
             t.db.iter_mut().zip(&g.db).for_each(|(a, b)| *a += b);
@@ -413,21 +415,22 @@ pub fn critic_grads_cpu(
             loss.pass(mlp, x, ws, (p * part).min(b)..((p + 1) * part).min(b))
         })
         .collect();
-    let (one, two) = (sum_parts(&outs[..PARTS]), sum_parts(&outs[PARTS..]));
+    let mut outs = outs.into_iter();
+    let (one, s1) = sum_parts(outs.by_ref().take(PARTS));
+    let (two, s2) = sum_parts(outs);
     let device = sampled.y.device();
     let mut grads = GradientsParams::new();
-    for (critic, (dense, _)) in [&critics.q1, &critics.q2].into_iter().zip([&one, &two]) {
+    for (critic, dense) in [&critics.q1, &critics.q2].into_iter().zip([one, two]) {
         for (lin, g) in critic.mlp().linears().zip(dense) {
             let [k, m] = lin.weight.dims();
-            let dw = Tensor::<2>::from_data(TensorData::new(g.dw.clone(), [k, m]), &device);
+            let dw = Tensor::<2>::from_data(TensorData::new(g.dw, [k, m]), &device);
             grads.register(lin.weight.id, dw);
             if let Some(bias) = &lin.bias {
-                let db = Tensor::<1>::from_data(TensorData::new(g.db.clone(), [m]), &device);
+                let db = Tensor::<1>::from_data(TensorData::new(g.db, [m]), &device);
                 grads.register(bias.id, db);
             }
         }
     }
-    let (s1, s2) = (one.1, two.1);
     let stats = CriticStats {
         td_loss: ((s1.td + s2.td) / 2.0) as f32,
         cql_gap: ((s1.gap + s2.gap) / 2.0) as f32,
