@@ -64,6 +64,18 @@ pub struct Workspace {
     scratch: [Vec<f32>; 2],
 }
 
+/// A narrow layer's `w^T` and its gradient `dw^T`, both `[n, k]`.
+type Narrow = (Vec<f32>, Vec<f32>);
+
+/// `[rows, cols]` row-major -> `[cols, rows]`.
+fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0f32; v.len()];
+    for (i, &x) in v.iter().enumerate() {
+        t[(i % cols) * rows + i / cols] = x;
+    }
+    t
+}
+
 /// `len` floats of `v`, growing it (once) when it is too short.
 fn sized(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
     if v.len() < len {
@@ -165,13 +177,30 @@ impl ReluMlp {
                 db: vec![0.0; l.n],
             })
             .collect();
+        // Narrow layers (above the first) keep w^T and accumulate dw^T over the blocks.
+        let mut narrow: Vec<Option<Narrow>> = self
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(l, layer)| {
+                (l > 0 && layer.n <= NARROW).then(|| {
+                    let wt = transpose(&layer.w, layer.k, layer.n);
+                    (wt, vec![0.0; layer.k * layer.n])
+                })
+            })
+            .collect();
         for r0 in (0..rows).step_by(block) {
             let mb = block.min(rows - r0);
             let x = &x[r0 * self.layers[0].k..(r0 + mb) * self.layers[0].k];
             self.forward_block(x, mb, &mut ws.outputs);
             let d_out = &mut ws.scratch[0][..mb * self.d_out()];
             loss(r0, &ws.outputs[depth - 1][..mb * self.d_out()], d_out);
-            self.backward_block(x, mb, ws, &mut grads);
+            self.backward_block(x, mb, ws, &mut grads, &mut narrow);
+        }
+        for ((grad, layer), narrow) in grads.iter_mut().zip(&self.layers).zip(narrow) {
+            if let Some((_, dwt)) = narrow {
+                grad.dw = transpose(&dwt, layer.n, layer.k);
+            }
         }
         grads
     }
@@ -192,7 +221,14 @@ impl ReluMlp {
     /// A block's backward from the output gradient in `ws.scratch[0]`: each layer's weight and
     /// bias gradients accumulate into `grads`; the gradient passed down is masked by the ReLU
     /// below in the pass that sums that layer's bias gradient. The input's is never formed.
-    fn backward_block(&self, x: &[f32], mb: usize, ws: &mut Workspace, grads: &mut [DenseGrad]) {
+    fn backward_block(
+        &self,
+        x: &[f32],
+        mb: usize,
+        ws: &mut Workspace,
+        grads: &mut [DenseGrad],
+        narrow: &mut [Option<Narrow>],
+    ) {
         let depth = self.layers.len();
         let [g, below] = &mut ws.scratch;
         // g: the gradient at the current layer's pre-activation, for this block.
@@ -208,25 +244,16 @@ impl ReluMlp {
                 _ => &ws.outputs[l - 1][..mb * layer.k],
             };
             let g_l = &g[..mb * layer.n];
-            if l > 0 && layer.n <= NARROW {
+            if let Some((wt, dwt)) = &mut narrow[l] {
                 // The weight gradient, the gradient below and its ReLU mask in one pass.
-                let (k, n) = (layer.k, layer.n);
-                let mut wt = vec![0f32; n * k]; // (n, k)
-                for (i, &v) in layer.w.iter().enumerate() {
-                    wt[(i % n) * k + i / n] = v;
-                }
-                let mut dwt = vec![0f32; n * k]; // (n, k)
                 pulp::Arch::new().dispatch(NarrowBackward {
                     g: g_l,
                     h: input,
-                    wt: &wt,
-                    dx: &mut below[..mb * k],
-                    dwt: &mut dwt,
+                    wt,
+                    dx: &mut below[..mb * layer.k],
+                    dwt,
                     db: &mut grads[l - 1].db,
                 });
-                for (i, dw) in grads[l].dw.iter_mut().enumerate() {
-                    *dw += dwt[(i % n) * k + i / n];
-                }
                 std::mem::swap(g, below);
                 continue;
             }
