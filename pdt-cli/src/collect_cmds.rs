@@ -199,12 +199,11 @@ impl pdt_collect::CollectObserver for CollectBar {
         }
         let ret = |s: Option<&pdt_collect::sac::SacSnapshot>| s.map_or(f64::NAN, |s| s.eval_return);
         let line = format!(
-            "SAC on {}: {} env steps in {:.0} s; expert {:.1}, medium {:.1}; run in {}",
+            "SAC on {}: {} env steps in {:.0} s; expert {:.1}; run in {}",
             run.env,
             run.env_steps,
             run.seconds,
             ret(run.expert()),
-            ret(run.medium()),
             dir.display()
         );
         match self.bar.get() {

@@ -26,6 +26,21 @@ use crate::error::{CollectError, Result};
 use pdt_env::{EnvName, Environment, make_env};
 use pdt_env::{Maze, MazeLayout};
 
+/// The return SAC's medium policy is picked for: D4RL's "a third of the expert". The expert
+/// D4RL meant is its own (the reference return normalized scores divide by), so a run whose
+/// best policy falls short of it still gives a medium at D4RL's level, about 33 normalized
+/// (HalfCheetah's 600k-step SAC expert scores 74: a third of it, 25, sat on the bar's edge).
+/// Never more than half the run's own expert, so a weak run's medium stays well below its
+/// expert. `env` is the run's gymnasium id; one pdt cannot parse falls back to the run's expert.
+/// ARS keeps a third of its own expert: Hopper's scores D4RL's 100, where both pick the same
+/// snapshot, and the shipped pool (datasets/hopper-medium-replay) was recorded by that rule.
+pub fn medium_target(env: &str, run_expert: f64) -> f64 {
+    match EnvName::parse(env) {
+        Ok(name) => (name.id.reference().max / 3.0).min(run_expert / 2.0),
+        Err(_) => run_expert / 3.0,
+    }
+}
+
 /// D4RL's dataset qualities.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Quality {
@@ -502,6 +517,15 @@ pub fn pick(run: &ArsRun, quality: Quality) -> &crate::ars::Snapshot {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn medium_target_is_a_third_of_d4rls_expert_capped_by_the_runs() {
+        // HalfCheetah's reference expert is 12,135: a third, 4,045, below half of 8,916.
+        assert!((medium_target("HalfCheetah-v4", 8916.0) - 4045.0).abs() < 1e-9);
+        // A weak run (ARS's 2,124) keeps its medium at half its own expert.
+        assert_eq!(medium_target("HalfCheetah-v4", 2124.0), 1062.0);
+        assert_eq!(medium_target("no-such-env", 300.0), 100.0);
+    }
 
     fn episode(len: usize, terminated: bool) -> Vec<Transition> {
         (0..len)

@@ -229,7 +229,8 @@ pub fn collect(req: &CollectRequest, observer: &dyn CollectObserver) -> Result<C
             }
             None => {
                 let (run, dir) = sac_run(req, None, observer)?;
-                let p = SacPolicies::of(&run).ok_or(CollectError::Empty { env: name.clone() })?;
+                let p = SacPolicies::pick(&run, env)?
+                    .ok_or(CollectError::Empty { env: name.clone() })?;
                 ran = Some((run, dir));
                 p
             }

@@ -1,6 +1,6 @@
 //! Online SAC against pdt's MuJoCo envs: the behaviour policies D4RL made its locomotion datasets
 //! with (expert = a fully trained SAC policy, medium = an early-stopped one at about a third of
-//! the expert's return, medium-replay = the replay buffer up to it). pdt-rl's [`SacLearner`]
+//! D4RL's expert return, medium-replay = the replay buffer up to it). pdt-rl's [`SacLearner`]
 //! does the updates; this module steps the env (CleanRL/rlkit: uniform random actions for the
 //! first steps, then the stochastic policy, one update per env step), evaluates the
 //! deterministic policy every `eval_every` steps and keeps each evaluated policy as a
@@ -93,17 +93,30 @@ impl SacRun {
             .max_by(|a, b| a.eval_return.total_cmp(&b.eval_return))
     }
 
-    /// The snapshot whose return is nearest a third of the expert's (D4RL's medium), the
-    /// earliest of equals.
-    pub fn medium(&self) -> Option<&SacSnapshot> {
-        let target = self.expert()?.eval_return / 3.0;
-        self.snapshots.iter().min_by(|a, b| {
+    /// The `k` snapshots nearest [`crate::collect::medium_target`] by their training-time
+    /// evaluations, nearest first (the earliest of equals).
+    pub fn medium_candidates(&self, k: usize) -> Vec<&SacSnapshot> {
+        let Some(expert) = self.expert() else {
+            return Vec::new();
+        };
+        let target = crate::collect::medium_target(&self.env, expert.eval_return);
+        let mut near: Vec<&SacSnapshot> = self.snapshots.iter().collect();
+        near.sort_by(|a, b| {
             (a.eval_return - target)
                 .abs()
                 .total_cmp(&(b.eval_return - target).abs())
-        })
+        });
+        near.truncate(k);
+        near
     }
 }
+
+/// Snapshots nearest the medium target that [`SacPolicies::pick`] evaluates again.
+pub const MEDIUM_CANDIDATES: usize = 5;
+/// Fresh episodes each of them gets, their seeds drawn from the run's seed xor this one
+/// (unlike the training-time evaluations' and a build report's).
+pub const MEDIUM_EPISODES: usize = 30;
+pub const MEDIUM_SEED: u64 = 0x3ED1;
 
 /// A run's two behaviour policies on their own (`pdt collect --save-policies`, about 0.7
 /// MB): what the registry ships, so medium, expert and medium-expert rebuild in minutes, and
@@ -123,21 +136,40 @@ pub struct SacPolicies {
 }
 
 impl SacPolicies {
-    /// The run's medium and expert (none before its first evaluation).
-    pub fn of(run: &SacRun) -> Option<SacPolicies> {
-        Some(SacPolicies {
+    /// The run's expert (its best snapshot) and medium (none before its first evaluation).
+    /// A snapshot's 10 training-time episodes are too few to pick the medium by: while SAC is
+    /// learning its returns swing from one snapshot to the next (Walker2d: 703, 1,643, 2,040,
+    /// 934 at 130k-160k steps), and the snapshot that read nearest the target is mostly the one
+    /// that read luckiest. So the [`MEDIUM_CANDIDATES`] nearest are evaluated again on
+    /// [`MEDIUM_EPISODES`] fresh episodes each, and the nearest by that is the medium.
+    pub fn pick(run: &SacRun, env: EnvName) -> Result<Option<SacPolicies>> {
+        let Some(expert) = run.expert() else {
+            return Ok(None);
+        };
+        let target = crate::collect::medium_target(&run.env, expert.eval_return);
+        let mut medium: Option<(f64, &SacSnapshot)> = None;
+        for s in run.medium_candidates(MEDIUM_CANDIDATES) {
+            let ret = evaluate(env, &s.actor, MEDIUM_EPISODES, run.seed ^ MEDIUM_SEED)?;
+            if medium.is_none_or(|(best, _)| (ret - target).abs() < (best - target).abs()) {
+                medium = Some((ret, s));
+            }
+        }
+        let Some((_, medium)) = medium else {
+            return Ok(None);
+        };
+        Ok(Some(SacPolicies {
             env: run.env.clone(),
             seed: run.seed,
             config: run.config.clone(),
             env_steps: run.env_steps,
-            medium: run.medium()?.clone(),
-            expert: run.expert()?.clone(),
+            medium: medium.clone(),
+            expert: expert.clone(),
             curve: run
                 .snapshots
                 .iter()
                 .map(|s| (s.env_steps, s.eval_return))
                 .collect(),
-        })
+        }))
     }
 
     /// Reads policies written by [`SacPolicies::write`]; `origin` names them in errors.

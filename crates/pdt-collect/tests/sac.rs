@@ -75,6 +75,36 @@ fn sac_learns_to_run_on_halfcheetah() {
         best > untrained + 100.0,
         "best {best} vs untrained {untrained}"
     );
+
+    // The medium: of the snapshots nearest the target, the one whose fresh evaluation is nearest.
+    let picked = sac::SacPolicies::pick(&run, env)
+        .expect("evaluations")
+        .expect("policies");
+    assert_eq!(
+        picked.expert.env_steps,
+        run.expert().expect("snapshots").env_steps
+    );
+    let target = pdt_collect::collect::medium_target(&run.env, best);
+    let fresh = |s: &sac::SacSnapshot| {
+        let r = sac::evaluate(
+            env,
+            &s.actor,
+            sac::MEDIUM_EPISODES,
+            run.seed ^ sac::MEDIUM_SEED,
+        );
+        (r.expect("eval") - target).abs()
+    };
+    let candidates = run.medium_candidates(sac::MEDIUM_CANDIDATES);
+    let nearest = candidates
+        .iter()
+        .map(|s| fresh(s))
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        candidates
+            .iter()
+            .any(|s| s.env_steps == picked.medium.env_steps)
+    );
+    assert_eq!(fresh(&picked.medium), nearest);
 }
 
 /// Stopped after an episode (as Ctrl-C or a kill after a save), with a killed leg's unsaved
