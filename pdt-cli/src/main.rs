@@ -8,6 +8,7 @@ mod data_cmds;
 mod datasets_cmds;
 mod env_cmds;
 mod eval_cmds;
+mod lab_cmds;
 mod rl_cmds;
 mod train_cmds;
 
@@ -53,6 +54,10 @@ enum Command {
     Checkpoint(train_cmds::CheckpointArgs),
     /// Roll a checkpoint out in MuJoCo: returns, D4RL- and dataset-normalized scores.
     Eval(eval_cmds::EvalArgs),
+    /// Run an experiment file: datasets x methods x label sizes x seeds as a job graph, then its report.
+    Experiment(lab_cmds::ExperimentArgs),
+    /// Write an experiment's table (table.md, table.csv) from its jobs' summaries.
+    Report(lab_cmds::ReportArgs),
     /// The MuJoCo environments: list them, replay recorded actions, time raw stepping.
     #[command(subcommand)]
     Env(env_cmds::EnvCommand),
@@ -89,6 +94,8 @@ fn main() -> ExitCode {
         Command::Checkpoint(args) => train_cmds::checkpoint(args),
         Command::Env(cmd) => env_cmds::run(cmd),
         Command::Eval(args) => eval_cmds::eval(args),
+        Command::Experiment(args) => lab_cmds::experiment(args),
+        Command::Report(args) => lab_cmds::report(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

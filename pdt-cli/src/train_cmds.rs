@@ -261,16 +261,6 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     if let Some(g) = args.rtg_gradient {
         cfg.finetune.rtg_gradient = g;
     }
-    let p = &args.protocol;
-    let mut opts = args.common.run_options();
-    plan_epochs(
-        &mut cfg,
-        &mut opts,
-        p.eval_episodes,
-        p.epochs.zip(p.steps_per_epoch),
-        args.common.steps,
-    )
-    .map_err(anyhow::Error::msg)?;
     let pre = Checkpoint::read(&args.checkpoint)?;
     // Only a config that has a [model] table asks for a shape (the rest is defaults).
     let asks_for_shape = args.common.config.as_ref().is_some_and(|p| {
@@ -292,61 +282,58 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
             pre_model.rtg_bins
         );
     }
-    let bar = TrainBar::new(Kind::Finetune.name());
-    let request = p.eval.request(p.eval_episodes);
-    let observer = EpochEval {
-        inner: &bar,
-        request: &request,
-        out: &args.common.output.out,
-        seed: cfg.train.seed,
-        report: &|line| bar.println(line),
-    };
-    set_threads(&mut cfg)?;
-    let data = Dataset::open(&args.common.data)?;
-    let summary = pdt_train::finetune(
-        &data,
+    labelled(
+        &args.common,
+        cfg,
         Some((&pre, args.checkpoint.as_path())),
-        &cfg,
-        &opts,
-        &args.common.device()?,
-        &observer,
-    )?;
-    drop(bar);
-    // Fine-tuning that unlearns its actions says so: the pre-trained skill is being lost.
-    if let Some(w) = summary.action_loss_warning() {
-        eprintln!("warning: {w}");
-    }
-    report(&summary, args.common.output.json)?;
-    match Score::last_five(&summary.epochs).filter(|_| !args.common.output.json) {
-        Some(score) => print_score(&score),
-        None => Ok(()),
-    }
+        &args.protocol,
+    )
 }
 
+/// Fine-tuning and DT: trained on the labelled subset under the paper's protocol (evaluated
+/// after every epoch when --eval-episodes asks for it), the score under the summary.
 fn labelled(
     common: &Common,
     mut cfg: TrainConfig,
-    init: Option<(&Checkpoint, &PathBuf)>,
+    init: Option<(&Checkpoint, &std::path::Path)>,
+    p: &Protocol,
 ) -> Result<()> {
-    set_threads(&mut cfg)?;
-    let data = Dataset::open(&common.data)?;
+    let mut opts = common.run_options();
+    plan_epochs(
+        &mut cfg,
+        &mut opts,
+        p.eval_episodes,
+        p.epochs.zip(p.steps_per_epoch),
+        common.steps,
+    )
+    .map_err(anyhow::Error::msg)?;
     let kind = if init.is_some() {
         Kind::Finetune
     } else {
         Kind::Dt
     };
     let bar = TrainBar::new(kind.name());
-    let init = init.map(|(c, p)| (c, p.as_path()));
-    let summary = pdt_train::finetune(
-        &data,
-        init,
-        &cfg,
-        &common.run_options(),
-        &common.device()?,
-        &bar,
-    )?;
+    let request = p.eval.request(p.eval_episodes);
+    let observer = EpochEval {
+        inner: &bar,
+        request: &request,
+        out: &common.output.out,
+        seed: cfg.train.seed,
+        report: &|line| bar.println(line),
+    };
+    set_threads(&mut cfg)?;
+    let data = Dataset::open(&common.data)?;
+    let summary = pdt_train::finetune(&data, init, &cfg, &opts, &common.device()?, &observer)?;
     drop(bar);
-    report(&summary, common.output.json)
+    // Fine-tuning that unlearns its actions says so: the pre-trained skill is being lost.
+    if let Some(w) = summary.action_loss_warning() {
+        eprintln!("warning: {w}");
+    }
+    report(&summary, common.output.json)?;
+    match Score::last_five(&summary.epochs).filter(|_| !common.output.json) {
+        Some(score) => print_score(&score),
+        None => Ok(()),
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -360,6 +347,8 @@ pub enum Baseline {
         labelled: Labelled,
         #[command(flatten)]
         common: Common,
+        #[command(flatten)]
+        protocol: Protocol,
     },
     /// Behavioural cloning: actions only, on the whole reward-free data.
     #[command(
@@ -389,10 +378,11 @@ pub fn baseline(which: Baseline) -> Result<()> {
         Baseline::Dt {
             labelled: l,
             common,
+            protocol,
         } => {
             let mut cfg = common.config()?;
             l.apply(&mut cfg);
-            labelled(&common, cfg, None)
+            labelled(&common, cfg, None, &protocol)
         }
         Baseline::Bc { common } => {
             let cfg = common.config()?;

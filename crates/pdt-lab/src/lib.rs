@@ -8,10 +8,17 @@
 //! - [`Cancel`]: the one way every long operation (conversion, training, evaluation,
 //!   collection) is stopped; it lives in pdt-data so every crate can take it.
 //!
-//! `pdt experiment` (grids of datasets, methods, label sizes and seeds) lands here too.
+//! - [`experiment`]: experiment files (datasets x methods x label sizes x seeds, budgets) and the
+//!   job graph they make; [`local`] runs it as `pdt` processes on this machine; [`report`] turns
+//!   the jobs' summaries into the paper's Table 1.
 
+pub mod error;
+pub mod experiment;
+pub mod local;
 pub mod protocol;
+pub mod report;
 
+pub use error::LabError;
 pub use pdt_data::Cancel;
 pub use protocol::{
     AsEpoch, EpochEval, EpochScore, Score, eval_json, plan_epochs, plan_steps, rl_json, score_of,

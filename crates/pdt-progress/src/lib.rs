@@ -2,7 +2,7 @@
 //!
 //! Progress bars for pdt's long work, on stderr, shared by the `pdt` binary and the Python
 //! package: [`Bars`] for a [`pdt_data::Progress`] report (convert, export), [`TrainBar`] for a
-//! training run ([`pdt_train::Observer`], [`pdt_rl::Observer`]), [`EvalBar`] for rollouts. They are hidden when stderr
+//! training run ([`pdt_train::Observer`], [`pdt_rl::Observer`]), [`EvalBar`] for rollouts, [`JobsBar`] for an experiment. They are hidden when stderr
 //! is not a terminal, so logs and tests see only the final summary.
 
 use std::sync::Mutex;
@@ -168,6 +168,100 @@ impl EvalBar {
 }
 
 impl Drop for EvalBar {
+    fn drop(&mut self) {
+        self.bar.finish_and_clear();
+    }
+}
+
+/// `pdt experiment`'s bar: jobs finished of all, the ones running, ETA; a line per job that
+/// ends.
+pub struct JobsBar {
+    bar: ProgressBar,
+    running: Mutex<Vec<String>>,
+}
+
+impl JobsBar {
+    pub fn new() -> Self {
+        let bar = ProgressBar::new(0);
+        let style = ProgressStyle::with_template(
+            "     jobs [{bar:30}] {pos}/{len} {elapsed_precise} ETA {eta} {wide_msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> ");
+        bar.set_style(style);
+        JobsBar {
+            bar,
+            running: Mutex::new(Vec::new()),
+        }
+    }
+
+    fn show_running(&self) {
+        if let Ok(r) = self.running.lock() {
+            self.bar
+                .set_message(format!("running {}: {}", r.len(), r.join(", ")));
+        }
+    }
+
+    fn println(&self, line: &str) {
+        if self.bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bar.println(line);
+        }
+    }
+}
+
+impl Default for JobsBar {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl pdt_lab::local::ExperimentObserver for JobsBar {
+    fn planned(&self, total: usize, already_done: usize) {
+        self.bar.set_length(total as u64);
+        self.bar.set_position(already_done as u64);
+        // The ETA is of this run's jobs, not of those an earlier run finished.
+        self.bar.reset_eta();
+    }
+
+    fn started(&self, job: &pdt_lab::experiment::Job, _running: usize) {
+        if let Ok(mut r) = self.running.lock() {
+            r.push(job.id.clone());
+        }
+        self.show_running();
+    }
+
+    fn finished(
+        &self,
+        job: &pdt_lab::experiment::Job,
+        outcome: &pdt_lab::local::Outcome,
+        seconds: f64,
+    ) {
+        use pdt_lab::local::Outcome;
+        if let Ok(mut r) = self.running.lock() {
+            r.retain(|id| id != &job.id);
+        }
+        let line = match outcome {
+            Outcome::Done => format!("done    {} ({seconds:.0} s)", job.id),
+            Outcome::Failed(e) => format!("FAILED  {}: {e}", job.id),
+            Outcome::Blocked(d) => format!("blocked {} ({d} failed)", job.id),
+            Outcome::AlreadyDone | Outcome::Stopped => String::new(),
+        };
+        if !line.is_empty() {
+            self.println(&line);
+        }
+        if matches!(
+            outcome,
+            Outcome::Done | Outcome::Failed(_) | Outcome::Blocked(_)
+        ) {
+            self.bar.inc(1);
+        }
+        self.show_running();
+    }
+}
+
+impl Drop for JobsBar {
     fn drop(&mut self) {
         self.bar.finish_and_clear();
     }

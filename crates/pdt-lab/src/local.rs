@@ -1,0 +1,291 @@
+//! The local executor: a [`Plan`]'s jobs as `pdt` processes on this machine, `jobs` at a time.
+//!
+//! Each job runs in `runs/NAME/JOB-ID/`: `command.txt` (the command line that reproduces it),
+//! `summary.json` (its `--json` output, renamed into place only when the process succeeded),
+//! `stderr.log`, and on failure `error.txt` (its last line). A job with a `summary.json` is done
+//! and is skipped by a later run; one whose checkpoint exists without it was interrupted and is
+//! continued with `--resume` (checkpoints are written atomically, so a kill at any moment leaves
+//! the last one whole). A failed job is recorded and the jobs that need it are blocked; the rest
+//! go on. Processes keep a failure, a crash or a stray panic out of the experiment itself.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use pdt_data::Cancel;
+use serde::Serialize;
+
+use crate::error::{LabError, Result};
+use crate::experiment::{Job, Plan, files};
+
+/// How a job ended in this run.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(rename_all = "kebab-case", tag = "outcome", content = "detail")]
+pub enum Outcome {
+    /// Finished by an earlier run.
+    AlreadyDone,
+    Done,
+    Failed(String),
+    /// A job it needs failed (named).
+    Blocked(String),
+    /// The run was stopped before it finished (or started).
+    Stopped,
+}
+
+/// What the executor tells its front end.
+pub trait ExperimentObserver: Sync {
+    /// Before the first job: how many there are and how many an earlier run finished.
+    fn planned(&self, _total: usize, _already_done: usize) {}
+    fn started(&self, _job: &Job, _running: usize) {}
+    /// `resumed`: it continued an interrupted job's checkpoint.
+    fn finished(&self, _job: &Job, _outcome: &Outcome, _seconds: f64) {}
+}
+
+impl ExperimentObserver for () {}
+
+/// A run's account.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunSummary {
+    pub root: PathBuf,
+    pub total: usize,
+    pub already_done: usize,
+    pub done: usize,
+    pub failed: Vec<(String, String)>,
+    pub blocked: Vec<String>,
+    pub stopped: bool,
+    pub seconds: f64,
+}
+
+impl RunSummary {
+    /// Every job has its summary.
+    pub fn complete(&self) -> bool {
+        self.already_done + self.done == self.total
+    }
+}
+
+/// A job's command line as a shell would take it.
+pub fn command_line(program: &Path, args: &[String]) -> String {
+    std::iter::once(program.display().to_string())
+        .chain(args.iter().cloned())
+        .map(|a| {
+            let plain = !a.is_empty()
+                && a.chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@%".contains(c));
+            match plain {
+                true => a,
+                false => format!("'{}'", a.replace('\'', r"'\''")),
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// Whether a job finished in an earlier run (its summary is whole JSON).
+pub fn is_done(plan: &Plan, job: &Job) -> bool {
+    std::fs::read(plan.job_dir(job).join(files::SUMMARY))
+        .ok()
+        .is_some_and(|b| serde_json::from_slice::<serde_json::Value>(&b).is_ok())
+}
+
+struct Running {
+    child: Child,
+    started: Instant,
+    tmp: PathBuf,
+}
+
+/// Runs the plan's unfinished jobs, at most `jobs` at once, with `program` (the `pdt` binary).
+/// Stops launching when `cancel` is set and ends the running processes (their last
+/// checkpoints stay; the next run resumes them).
+pub fn run_local(
+    plan: &Plan,
+    program: &Path,
+    jobs: usize,
+    observer: &dyn ExperimentObserver,
+    cancel: &Cancel,
+) -> Result<RunSummary> {
+    let started = Instant::now();
+    plan.write_inputs()?;
+    let lock_path = plan.root.join("lock");
+    let lock = File::create(&lock_path).map_err(|e| LabError::io(&lock_path, e))?;
+    if lock.try_lock().is_err() {
+        return Err(LabError::Locked(plan.root.clone()));
+    }
+    let mut outcome: BTreeMap<&str, Outcome> = BTreeMap::new();
+    for j in &plan.jobs {
+        if is_done(plan, j) {
+            outcome.insert(&j.id, Outcome::AlreadyDone);
+        }
+    }
+    let already_done = outcome.len();
+    observer.planned(plan.jobs.len(), already_done);
+    let mut running: BTreeMap<&str, Running> = BTreeMap::new();
+    loop {
+        if cancel.is_cancelled() {
+            for (_, mut r) in std::mem::take(&mut running) {
+                let _ = r.child.kill();
+                let _ = r.child.wait();
+                let _ = std::fs::remove_file(&r.tmp);
+            }
+        }
+        // Collect what ended.
+        let ended: Vec<&str> = running
+            .iter_mut()
+            .filter_map(|(id, r)| matches!(r.child.try_wait(), Ok(Some(_)) | Err(_)).then_some(*id))
+            .collect();
+        for id in ended {
+            let Some(mut r) = running.remove(id) else {
+                continue;
+            };
+            let job = plan
+                .jobs
+                .iter()
+                .find(|j| j.id == id)
+                .expect("a running job is planned");
+            let status = r
+                .child
+                .wait()
+                .map_err(|e| LabError::io(&plan.job_dir(job), e))?;
+            let o = finish(plan, job, status.success(), &r.tmp);
+            observer.finished(job, &o, r.started.elapsed().as_secs_f64());
+            outcome.insert(id, o);
+        }
+        // Block what cannot run; launch what can.
+        let mut progressed = false;
+        for job in &plan.jobs {
+            if outcome.contains_key(job.id.as_str()) || running.contains_key(job.id.as_str()) {
+                continue;
+            }
+            if cancel.is_cancelled() {
+                outcome.insert(&job.id, Outcome::Stopped);
+                continue;
+            }
+            let failed_dep = job.deps.iter().find(|d| {
+                matches!(
+                    outcome.get(d.as_str()),
+                    Some(Outcome::Failed(_) | Outcome::Blocked(_) | Outcome::Stopped)
+                )
+            });
+            if let Some(d) = failed_dep {
+                let o = Outcome::Blocked(d.clone());
+                observer.finished(job, &o, 0.0);
+                outcome.insert(&job.id, o);
+                progressed = true;
+                continue;
+            }
+            let ready = job.deps.iter().all(|d| {
+                matches!(
+                    outcome.get(d.as_str()),
+                    Some(Outcome::Done | Outcome::AlreadyDone)
+                )
+            });
+            if ready && running.len() < jobs.max(1) {
+                match spawn(plan, job, program) {
+                    Ok(r) => {
+                        running.insert(&job.id, r);
+                        observer.started(job, running.len());
+                    }
+                    Err(e) => {
+                        let o = Outcome::Failed(e.to_string());
+                        observer.finished(job, &o, 0.0);
+                        outcome.insert(&job.id, o);
+                    }
+                }
+                progressed = true;
+            }
+        }
+        if running.is_empty() && !progressed {
+            // Everything has an outcome (a job left without one could never become ready).
+            for job in &plan.jobs {
+                outcome.entry(&job.id).or_insert(Outcome::Stopped);
+            }
+            break;
+        }
+        if !progressed {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    drop(lock);
+    let count = |f: &dyn Fn(&Outcome) -> bool| outcome.values().filter(|o| f(o)).count();
+    Ok(RunSummary {
+        root: plan.root.clone(),
+        total: plan.jobs.len(),
+        already_done,
+        done: count(&|o| *o == Outcome::Done),
+        failed: outcome
+            .iter()
+            .filter_map(|(id, o)| match o {
+                Outcome::Failed(e) => Some((id.to_string(), e.clone())),
+                _ => None,
+            })
+            .collect(),
+        blocked: outcome
+            .iter()
+            .filter(|(_, o)| matches!(o, Outcome::Blocked(_)))
+            .map(|(id, _)| id.to_string())
+            .collect(),
+        stopped: count(&|o| *o == Outcome::Stopped) > 0,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn spawn(plan: &Plan, job: &Job, program: &Path) -> Result<Running> {
+    let dir = plan.job_dir(job);
+    std::fs::create_dir_all(&dir).map_err(|e| LabError::io(&dir, e))?;
+    let _ = std::fs::remove_file(dir.join(files::ERROR));
+    let command = command_line(program, &job.args) + "\n";
+    pdt_data::write_atomic(&dir.join(files::COMMAND), command.as_bytes())?;
+    let mut args = job.args.clone();
+    if job.checkpoint.as_ref().is_some_and(|c| c.exists()) {
+        args.push("--resume".into());
+    }
+    let tmp = dir.join(format!("{}.partial", files::SUMMARY));
+    let stdout = File::create(&tmp).map_err(|e| LabError::io(&tmp, e))?;
+    let log = dir.join(files::STDERR);
+    let stderr = File::create(&log).map_err(|e| LabError::io(&log, e))?;
+    let child = Command::new(program)
+        .args(&args)
+        .stdin(Stdio::null())
+        .stdout(stdout)
+        .stderr(stderr)
+        .spawn()
+        .map_err(|e| LabError::io(program, format!("cannot start: {e}")))?;
+    Ok(Running {
+        child,
+        started: Instant::now(),
+        tmp,
+    })
+}
+
+/// Renames a successful job's output into place, or records its error line.
+fn finish(plan: &Plan, job: &Job, success: bool, tmp: &Path) -> Outcome {
+    let dir = plan.job_dir(job);
+    let summary = dir.join(files::SUMMARY);
+    let bytes = std::fs::read(tmp).unwrap_or_default();
+    // Some commands print nothing with --json (a dataset build's summary is its report).
+    let text = String::from_utf8_lossy(&bytes);
+    let json_ok = serde_json::from_str::<serde_json::Value>(text.trim()).is_ok()
+        || serde_json::Deserializer::from_str(&text)
+            .into_iter::<serde_json::Value>()
+            .next()
+            .is_some_and(|v| v.is_ok());
+    if success && json_ok && std::fs::rename(tmp, &summary).is_ok() {
+        return Outcome::Done;
+    }
+    let _ = std::fs::remove_file(tmp);
+    let log = std::fs::read_to_string(dir.join(files::STDERR)).unwrap_or_default();
+    let line = log
+        .lines()
+        .rev()
+        .map(|l| l.rsplit('\r').next().unwrap_or(l).trim())
+        .find(|l| !l.is_empty())
+        .unwrap_or(if success {
+            "printed no JSON summary"
+        } else {
+            "exited without a message"
+        })
+        .to_string();
+    let _ = std::fs::write(dir.join(files::ERROR), format!("{line}\n"));
+    Outcome::Failed(line)
+}

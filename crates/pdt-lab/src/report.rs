@@ -1,0 +1,461 @@
+//! `pdt report runs/NAME`: the per-job summaries of an experiment as the paper's Table 1.
+//!
+//! Rows are datasets, columns method x label size; a cell is the mean over seeds of the
+//! protocol's score (the mean of the last five epochs' evaluations; BC: its one evaluation)
+//! with a 95% confidence interval (Student t, n - 1 degrees of freedom). Two normalisations,
+//! each its own table: the paper's (the return over the dataset's best trajectory return) and
+//! D4RL's. The paper's own number stands beside each cell where Table 1 has one. In each row,
+//! the best method at each label size is bold, as the paper marks it.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::error::{LabError, Result};
+use crate::experiment::{Labels, Method, Plan, files};
+
+/// One scored job.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct JobScore {
+    pub job: String,
+    pub dataset: String,
+    pub method: Method,
+    pub labels: Option<Labels>,
+    pub seed: u64,
+    pub d4rl: f64,
+    /// Over the dataset's best trajectory return, as a fraction (the paper's Table 1).
+    pub dataset_normalized: Option<f64>,
+}
+
+/// The scores of every job of the plan that has a summary.
+pub fn scores(plan: &Plan) -> Result<Vec<JobScore>> {
+    let mut out = Vec::new();
+    let mut best: BTreeMap<String, Option<f64>> = BTreeMap::new();
+    for job in &plan.jobs {
+        let Some(cell) = &job.cell else { continue };
+        let path = plan.job_dir(job).join(files::SUMMARY);
+        let Ok(bytes) = std::fs::read(&path) else {
+            continue;
+        };
+        let v: serde_json::Value =
+            serde_json::from_slice(&bytes).map_err(|e| LabError::io(&path, e))?;
+        // Training runs carry the protocol's `score`; an evaluation is its own score.
+        let s = v.get("score").unwrap_or(&v);
+        let d4rl = s
+            .get("d4rl_normalized_mean")
+            .and_then(|x| x.as_f64())
+            .ok_or_else(|| LabError::io(&path, "no d4rl_normalized_mean in the summary"))?;
+        // A reward-free policy (BC) does not know its data's best return; the manifest does.
+        let dataset_normalized = s
+            .get("dataset_normalized_mean")
+            .and_then(|x| x.as_f64())
+            .or_else(|| {
+                let best = *best
+                    .entry(cell.dataset.clone())
+                    .or_insert_with(|| best_return(plan, &cell.dataset));
+                let ret = s.get("return_mean").and_then(|x| x.as_f64())?;
+                best.filter(|b| *b > 0.0).map(|b| ret / b)
+            });
+        out.push(JobScore {
+            job: job.id.clone(),
+            dataset: cell.dataset.clone(),
+            method: cell.method,
+            labels: cell.labels,
+            seed: cell.seed,
+            d4rl,
+            dataset_normalized,
+        });
+    }
+    Ok(out)
+}
+
+/// The best trajectory return of one of the plan's datasets, from its manifest.
+fn best_return(plan: &Plan, dataset: &str) -> Option<f64> {
+    let d = plan
+        .experiment
+        .datasets
+        .iter()
+        .find(|d| d.name == dataset)?;
+    let dir = pdt_collect::registry::resolve(Path::new(&d.arg)).ok()?;
+    let bytes = std::fs::read(dir.join("manifest.json")).ok()?;
+    let m: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
+    m.get("return")?.get("max")?.as_f64()
+}
+
+/// Mean and 95% half-width over seeds.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Stat {
+    pub n: usize,
+    pub mean: f64,
+    /// `None` for a single seed.
+    pub ci95: Option<f64>,
+}
+
+impl Stat {
+    pub fn of(xs: &[f64]) -> Option<Stat> {
+        let n = xs.len();
+        if n == 0 {
+            return None;
+        }
+        let mean = xs.iter().sum::<f64>() / n as f64;
+        let ci95 = (n > 1).then(|| {
+            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            t975(n - 1) * (var / n as f64).sqrt()
+        });
+        Some(Stat { n, mean, ci95 })
+    }
+}
+
+/// Student t's 0.975 quantile for `df` degrees of freedom.
+pub fn t975(df: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=30 => T[df - 1],
+        // Cornish-Fisher's first term beyond the normal's 1.96: within 1e-3 from 30 on.
+        _ => 1.959964 + (1.959964f64.powi(3) + 1.959964) / (4.0 * df as f64),
+    }
+}
+
+/// A column: a method at a label size (BC: none).
+pub type Column = (Method, Option<Labels>);
+
+/// A table's cells by (dataset, column).
+pub type Cells = BTreeMap<(String, Column), Stat>;
+
+/// The table's cells, for both normalisations.
+#[derive(Clone, Debug, Serialize)]
+pub struct Table {
+    pub datasets: Vec<String>,
+    pub columns: Vec<Column>,
+    pub d4rl: Cells,
+    /// As the paper prints it: a fraction of the dataset's best return.
+    pub dataset: Cells,
+}
+
+impl Table {
+    pub fn of(plan: &Plan, scores: &[JobScore]) -> Table {
+        let x = &plan.experiment;
+        let datasets: Vec<String> = x.datasets.iter().map(|d| d.name.clone()).collect();
+        let mut columns: Vec<Column> = Vec::new();
+        for &m in &x.methods {
+            match m.labelled() {
+                true => columns.extend(x.labels.iter().map(|&l| (m, Some(l)))),
+                false => columns.push((m, None)),
+            }
+        }
+        let mut d4rl = BTreeMap::new();
+        let mut dataset = BTreeMap::new();
+        for d in &datasets {
+            for &c in &columns {
+                let of = |f: &dyn Fn(&JobScore) -> Option<f64>| {
+                    let xs: Vec<f64> = scores
+                        .iter()
+                        .filter(|s| &s.dataset == d && (s.method, s.labels) == c)
+                        .filter_map(f)
+                        .collect();
+                    Stat::of(&xs)
+                };
+                if let Some(s) = of(&|s| Some(s.d4rl)) {
+                    d4rl.insert((d.clone(), c), s);
+                }
+                if let Some(s) = of(&|s| s.dataset_normalized) {
+                    dataset.insert((d.clone(), c), s);
+                }
+            }
+        }
+        Table {
+            datasets,
+            columns,
+            d4rl,
+            dataset,
+        }
+    }
+
+    /// `table.md`: both tables, the paper's number in brackets beside each cell it has.
+    pub fn markdown(&self, title: &str) -> String {
+        let mut s = format!("# {title}\n\n");
+        let parts: [(&str, &Cells, bool); 2] = [
+            (
+                "Score over the dataset's best trajectory return (the paper's Table 1); the paper's number in brackets",
+                &self.dataset,
+                true,
+            ),
+            ("D4RL-normalized score (x100)", &self.d4rl, false),
+        ];
+        for (heading, cells, paper) in parts {
+            let _ = writeln!(s, "## {heading}\n");
+            let header: Vec<String> = self.columns.iter().map(|c| column_name(*c)).collect();
+            let _ = writeln!(s, "| dataset | {} |", header.join(" | "));
+            let _ = writeln!(s, "|---|{}", "---:|".repeat(header.len()));
+            for d in &self.datasets {
+                let best = best_methods(cells, d, &self.columns);
+                let row: Vec<String> = self
+                    .columns
+                    .iter()
+                    .map(|&c| {
+                        let Some(st) = cells.get(&(d.clone(), c)) else {
+                            return "—".into();
+                        };
+                        let digits = if paper { 2 } else { 1 };
+                        let mut cell = match st.ci95 {
+                            Some(ci) => format!("{:.digits$} ± {:.digits$}", st.mean, ci),
+                            None => format!("{:.digits$}", st.mean),
+                        };
+                        if best.contains(&c) {
+                            cell = format!("**{cell}**");
+                        }
+                        if paper && let Some(p) = paper_score(d, c.0, c.1) {
+                            let _ = write!(cell, " [{p:.2}]");
+                        }
+                        cell
+                    })
+                    .collect();
+                let _ = writeln!(s, "| {d} | {} |", row.join(" | "));
+            }
+            s.push('\n');
+        }
+        let seeds = self
+            .d4rl
+            .values()
+            .map(|st| st.n)
+            .fold(None, |m: Option<(usize, usize)>, n| {
+                Some(m.map_or((n, n), |(a, b)| (a.min(n), b.max(n))))
+            });
+        let _ = writeln!(
+            s,
+            "Mean over seeds ({}) ± the 95% confidence interval (Student t); bold: the best \
+             method at each label size in the row. The paper's numbers are its Table 1's \
+             (D4RL's data; its PDT cells are means over its own seeds).",
+            match seeds {
+                Some((a, b)) if a == b => format!("{a} per cell"),
+                Some((a, b)) => format!("{a}-{b} per cell"),
+                None => "none yet".into(),
+            }
+        );
+        s
+    }
+
+    /// `table.csv`: one line per cell.
+    pub fn csv(&self) -> String {
+        let mut s = String::from(
+            "dataset,method,labels,seeds,dataset_normalized_mean,dataset_normalized_ci95,d4rl_normalized_mean,d4rl_normalized_ci95,paper\n",
+        );
+        let num = |x: Option<f64>| x.map_or(String::new(), |v| format!("{v:.6}"));
+        for d in &self.datasets {
+            for &c in &self.columns {
+                let key = (d.clone(), c);
+                let (a, b) = (self.dataset.get(&key), self.d4rl.get(&key));
+                let n = b.map_or(0, |s| s.n);
+                let _ = writeln!(
+                    s,
+                    "{d},{},{},{n},{},{},{},{},{}",
+                    c.0,
+                    c.1.map_or("pool".into(), |l| l.to_string()),
+                    num(a.map(|s| s.mean)),
+                    num(a.and_then(|s| s.ci95)),
+                    num(b.map(|s| s.mean)),
+                    num(b.and_then(|s| s.ci95)),
+                    num(paper_score(d, c.0, c.1)),
+                );
+            }
+        }
+        s
+    }
+}
+
+fn column_name((m, l): Column) -> String {
+    match l {
+        Some(l) => format!("{m} {l}"),
+        None => format!("{m} (pool)"),
+    }
+}
+
+/// The columns holding the row's best mean at each label size (BC counts at every size: it
+/// needs no labels).
+fn best_methods(
+    cells: &BTreeMap<(String, Column), Stat>,
+    d: &str,
+    columns: &[Column],
+) -> Vec<Column> {
+    let mut best = Vec::new();
+    let sizes: Vec<Labels> = columns.iter().filter_map(|c| c.1).collect();
+    for size in sizes
+        .iter()
+        .copied()
+        .collect::<std::collections::BTreeSet<_>>()
+    {
+        let group: Vec<(Column, f64)> = columns
+            .iter()
+            .filter(|c| c.1 == Some(size) || c.1.is_none())
+            .filter_map(|&c| cells.get(&(d.to_string(), c)).map(|s| (c, s.mean)))
+            .collect();
+        if group.len() < 2 {
+            continue;
+        }
+        let top = group.iter().map(|g| g.1).fold(f64::NEG_INFINITY, f64::max);
+        best.extend(
+            group
+                .iter()
+                .filter(|g| g.1 == top && g.0.1.is_some())
+                .map(|g| g.0),
+        );
+    }
+    best
+}
+
+/// The paper's Table 1 (scores over the dataset's best return): BC, DT, PDT, CQL, CQL+BC at
+/// full, 25 and 10 labelled trajectories.
+pub fn paper_score(dataset: &str, method: Method, labels: Option<Labels>) -> Option<f64> {
+    // (dataset, BC, [DT; full 25 10], [PDT], [CQL], [CQL+BC])
+    type Row = (&'static str, f64, [f64; 3], [f64; 3], [f64; 3], [f64; 3]);
+    const TABLE: [Row; 9] = [
+        (
+            "halfcheetah-medium-replay-v2",
+            0.85,
+            [0.82, 0.54, 0.13],
+            [0.79, 0.80, 0.55],
+            [1.05, 0.80, -0.09],
+            [1.02, 0.93, 0.82],
+        ),
+        (
+            "halfcheetah-medium-v2",
+            0.93,
+            [0.94, 0.89, 0.84],
+            [0.92, 0.91, 0.93],
+            [1.00, 0.92, 0.83],
+            [1.00, 0.96, 0.92],
+        ),
+        (
+            "halfcheetah-medium-expert-v2",
+            0.63,
+            [0.74, 0.41, 0.33],
+            [0.75, 0.75, 0.63],
+            [0.26, 0.27, 0.34],
+            [0.50, 0.42, 0.43],
+        ),
+        (
+            "hopper-medium-replay-v2",
+            0.24,
+            [0.50, 0.20, 0.21],
+            [0.34, 0.17, 0.02],
+            [0.80, 0.03, 0.09],
+            [0.55, 0.12, 0.17],
+        ),
+        (
+            "hopper-medium-v2",
+            0.43,
+            [0.54, 0.44, 0.40],
+            [0.55, 0.36, 0.56],
+            [0.64, 0.54, 0.57],
+            [0.61, 0.57, 0.56],
+        ),
+        (
+            "hopper-medium-expert-v2",
+            0.40,
+            [0.44, 0.32, 0.32],
+            [0.59, 0.45, 0.48],
+            [0.59, 0.38, 0.41],
+            [0.62, 0.50, 0.28],
+        ),
+        (
+            "walker2d-medium-replay-v2",
+            0.69,
+            [0.48, 0.17, 0.08],
+            [0.13, 0.15, 0.20],
+            [0.80, 0.05, 0.03],
+            [0.76, 0.04, 0.02],
+        ),
+        (
+            "walker2d-medium-v2",
+            0.70,
+            [0.80, 0.56, 0.30],
+            [0.78, 0.77, 0.44],
+            [0.83, 0.04, 0.02],
+            [0.80, 0.80, 0.80],
+        ),
+        (
+            "walker2d-medium-expert-v2",
+            0.89,
+            [0.97, 0.62, 0.22],
+            [0.99, 0.98, 0.97],
+            [0.85, 0.63, 0.48],
+            [0.92, 0.86, 0.75],
+        ),
+    ];
+    let row = TABLE.iter().find(|r| r.0 == dataset)?;
+    let at = |v: &[f64; 3]| match labels? {
+        Labels::All => Some(v[0]),
+        Labels::Count(25) => Some(v[1]),
+        Labels::Count(10) => Some(v[2]),
+        _ => None,
+    };
+    match method {
+        Method::Bc => Some(row.1),
+        Method::Dt => at(&row.2),
+        Method::Pdt => at(&row.3),
+        Method::Cql => at(&row.4),
+        Method::CqlBc => at(&row.5),
+        _ => None,
+    }
+}
+
+/// What [`write`] wrote.
+#[derive(Clone, Debug, Serialize)]
+pub struct ReportFiles {
+    pub table_md: PathBuf,
+    pub table_csv: PathBuf,
+    pub jobs_scored: usize,
+    pub jobs_with_a_score: usize,
+}
+
+/// Writes `table.md` and `table.csv` into the experiment's directory.
+pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
+    let plan = Plan::read(root)?;
+    let scores = scores(&plan)?;
+    let table = Table::of(&plan, &scores);
+    let md = root.join("table.md");
+    let csv = root.join("table.csv");
+    pdt_data::write_atomic(&md, table.markdown(&plan.experiment.name).as_bytes())?;
+    pdt_data::write_atomic(&csv, table.csv().as_bytes())?;
+    Ok((
+        ReportFiles {
+            table_md: md,
+            table_csv: csv,
+            jobs_scored: scores.len(),
+            jobs_with_a_score: plan.jobs.iter().filter(|j| j.cell.is_some()).count(),
+        },
+        table,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_interval_is_students() {
+        // Three seeds: mean 2, sd 1, t(2) = 4.303.
+        let s = Stat::of(&[1.0, 2.0, 3.0]).expect("a stat");
+        assert_eq!(s.mean, 2.0);
+        assert!((s.ci95.expect("an interval") - 4.303 / 3f64.sqrt()).abs() < 1e-12);
+        assert_eq!(Stat::of(&[5.0]).expect("a stat").ci95, None);
+        assert!((t975(100) - 1.984).abs() < 2e-3);
+    }
+
+    #[test]
+    fn the_papers_numbers_are_read_by_label_size() {
+        let p = |m, l| paper_score("walker2d-medium-v2", m, l);
+        assert_eq!(p(Method::Pdt, Some(Labels::Count(10))), Some(0.44));
+        assert_eq!(p(Method::CqlBc, Some(Labels::All)), Some(0.80));
+        assert_eq!(p(Method::Bc, None), Some(0.70));
+        assert_eq!(p(Method::Pdt, Some(Labels::Count(5))), None);
+        assert_eq!(paper_score("hopper-medium-replay", Method::Pdt, None), None);
+    }
+}

@@ -1,0 +1,153 @@
+//! `pdt experiment FILE` and `pdt report runs/NAME`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use pdt_lab::experiment::{Experiment, Plan};
+use pdt_lab::local::{RunSummary, command_line, is_done, run_local};
+use pdt_lab::{Cancel, report};
+
+use crate::out;
+
+#[derive(Args, Debug)]
+#[command(
+    after_help = "Example:\n  pdt experiment experiments/smoke.toml --jobs 2\n\n\
+Each job writes runs/NAME/JOB-ID/ (ckpt.mpk, metrics.jsonl, summary.json, command.txt,\n\
+stderr.log). Running the same file again skips finished jobs and resumes interrupted ones."
+)]
+pub struct ExperimentArgs {
+    /// An experiment file (TOML: datasets, methods, labels, seeds, [budget], [model], [cql]).
+    pub file: PathBuf,
+    /// Jobs at once; each gets the cores shared out (`threads` in the file overrides; a later
+    /// run of the same experiment keeps the first run's count, so results stay reproducible).
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Where experiments keep their jobs: DIR/NAME/ (default runs/).
+    #[arg(long, default_value = "runs")]
+    pub runs: PathBuf,
+    /// Print the jobs (id, waits for, command line) and run nothing.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Print one JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+#[command(after_help = "Example:\n  pdt report runs/smoke")]
+pub struct ReportArgs {
+    /// An experiment's directory (`pdt experiment` made it: runs/NAME).
+    pub dir: PathBuf,
+    /// Print one JSON summary on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn experiment(args: ExperimentArgs) -> Result<()> {
+    let x = Experiment::load(&args.file)?;
+    if args.jobs == 0 {
+        bail!("--jobs: at least 1");
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let root = std::path::absolute(args.runs.join(&x.name))
+        .with_context(|| format!("{}: cannot resolve", args.runs.display()))?;
+    // Results depend on the thread count: a later run keeps the first one's, so the jobs it
+    // resumes continue exactly and the ones it starts match the finished ones.
+    let threads = match Plan::read(&root) {
+        Ok(earlier) => earlier.threads,
+        Err(_) => (cores / args.jobs).max(1),
+    };
+    let plan = x.plan(&root, threads);
+    let program = std::env::current_exe().context("cannot find the pdt binary")?;
+    if args.dry_run {
+        return dry_run(&plan, &program, args.json);
+    }
+    let pending = plan.jobs.iter().filter(|j| !is_done(&plan, j)).count();
+    if pending == 0 {
+        let (files, _) = report::write(&root)?;
+        let line = format!(
+            "{}: all {} jobs finished earlier; nothing to do (table: {})",
+            x.name,
+            plan.jobs.len(),
+            files.table_md.display()
+        );
+        return finish_json(args.json, &line, None, &files);
+    }
+    let bar = pdt_progress::JobsBar::new();
+    let summary = run_local(&plan, &program, args.jobs, &bar, &Cancel::default())?;
+    drop(bar);
+    let (files, _) = report::write(&root)?;
+    let line = summary_line(&x.name, &summary, &files);
+    finish_json(args.json, &line, Some(&summary), &files)?;
+    match summary.failed.first() {
+        Some((id, e)) => bail!(
+            "{} of {} jobs failed (first: {id}: {e}); see {}/JOB-ID/stderr.log",
+            summary.failed.len(),
+            summary.total,
+            root.display()
+        ),
+        None => Ok(()),
+    }
+}
+
+fn summary_line(name: &str, s: &RunSummary, files: &report::ReportFiles) -> String {
+    format!(
+        "{name}: {} jobs run, {} finished earlier, {} failed, {} blocked, in {:.0} s; table: {} ({} of {} scores)",
+        s.done,
+        s.already_done,
+        s.failed.len(),
+        s.blocked.len(),
+        s.seconds,
+        files.table_md.display(),
+        files.jobs_scored,
+        files.jobs_with_a_score
+    )
+}
+
+fn finish_json(
+    json: bool,
+    line: &str,
+    summary: Option<&RunSummary>,
+    files: &report::ReportFiles,
+) -> Result<()> {
+    if json {
+        let v = serde_json::json!({ "run": summary, "report": files, "message": line });
+        return out(&serde_json::to_string_pretty(&v)?);
+    }
+    out(line)
+}
+
+fn dry_run(plan: &Plan, program: &std::path::Path, json: bool) -> Result<()> {
+    if json {
+        return out(&serde_json::to_string_pretty(&plan.jobs)?);
+    }
+    for j in &plan.jobs {
+        let state = if is_done(plan, j) { "done" } else { "to run" };
+        let waits = match j.deps.is_empty() {
+            true => String::new(),
+            false => format!(" (after {})", j.deps.join(", ")),
+        };
+        out(&format!(
+            "{} [{state}]{waits}\n  {}",
+            j.id,
+            command_line(program, &j.args)
+        ))?;
+    }
+    out(&format!("{} jobs", plan.jobs.len()))
+}
+
+pub fn report(args: ReportArgs) -> Result<()> {
+    let (files, _) = report::write(&args.dir)?;
+    if args.json {
+        return out(&serde_json::to_string_pretty(&files)?);
+    }
+    out(&std::fs::read_to_string(&files.table_md)?)?;
+    out(&format!(
+        "wrote {} and {} ({} of {} scores)",
+        files.table_md.display(),
+        files.table_csv.display(),
+        files.jobs_scored,
+        files.jobs_with_a_score
+    ))
+}

@@ -1,0 +1,141 @@
+"""`pdt experiment` and `pdt report`: experiments/smoke.toml runs every Table 1 method as a job
+graph on the shipped pool; the report's cells are recomputed here from the per-job summaries
+(mean and Student-t interval over seeds); a second run does nothing; an experiment killed
+mid-way and run again ends with the table of an uninterrupted run; bad files are refused before
+anything runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from pdtlib import check_ok, run_pdt
+from test_bad_input import assert_clean_error
+
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = ROOT / "experiments" / "smoke.toml"
+# Student t's 0.975 quantiles, df 1..5.
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
+
+
+def experiment(pdt, *args, timeout=600):
+    return run_pdt(pdt, "experiment", *args, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def smoke(pdt, tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    t = time.time()
+    proc = check_ok(experiment(pdt, SMOKE, "--runs", runs, "--jobs", "2", "--json"))
+    return runs / "smoke", json.loads(proc.stdout), time.time() - t
+
+
+def cell_values(root: Path):
+    """(dataset, method, labels) -> [(d4rl, dataset-normalized)], from each job's summary."""
+    plan = json.loads((root / "plan.json").read_text())
+    best = {}
+    for d in plan["experiment"]["datasets"]:
+        best[d["name"]] = json.loads((Path(d["arg"]) / "manifest.json").read_text())["return"]["max"]
+    cells = {}
+    for job in plan["jobs"]:
+        cell = job["cell"]
+        if cell is None:
+            continue
+        s = json.loads((root / job["id"] / "summary.json").read_text())
+        score = s.get("score", s)
+        dn = score["dataset_normalized_mean"]
+        if dn is None:  # BC: reward-free, normalized by the dataset's best return
+            dn = score["return_mean"] / best[cell["dataset"]]
+        labels = "pool" if cell["labels"] is None else ("full" if cell["labels"] == "all" else str(cell["labels"]))
+        cells.setdefault((cell["dataset"], cell["method"], labels), []).append(
+            (score["d4rl_normalized_mean"], dn))
+    return cells
+
+
+def mean_ci(xs):
+    m = sum(xs) / len(xs)
+    if len(xs) < 2:
+        return m, None
+    sd = math.sqrt(sum((x - m) ** 2 for x in xs) / (len(xs) - 1))
+    return m, T975[len(xs) - 1] * sd / math.sqrt(len(xs))
+
+
+def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
+    root, out, seconds = smoke
+    run = out["run"]
+    # Per seed: pre-training, pdt x 2, dt x 2, bc + its evaluation, cql x 2, cql-bc x 2.
+    assert run["total"] == 2 * 11 and run["done"] == run["total"], run
+    assert not run["failed"] and not run["blocked"], run
+    assert seconds < 180, seconds
+    for job in json.loads((root / "plan.json").read_text())["jobs"]:
+        d = root / job["id"]
+        assert (d / "command.txt").read_text().split()[1:3] == job["args"][:2], job["id"]
+        assert not (d / "summary.json.partial").exists()
+        if job["kind"] in ("pretrain", "train", "train-bc"):
+            assert (d / "ckpt.mpk").is_file() and (d / "metrics.jsonl").is_file(), job["id"]
+    cells = cell_values(root)
+    rows = list(csv.DictReader((root / "table.csv").open()))
+    assert len(rows) == len(cells) == 2 * 4 + 1  # four labelled methods x 2 sizes, BC once
+    for r in rows:
+        vals = cells[(r["dataset"], r["method"], r["labels"])]
+        assert int(r["seeds"]) == len(vals) == 2
+        for col, k in (("d4rl_normalized", 0), ("dataset_normalized", 1)):
+            m, ci = mean_ci([v[k] for v in vals])
+            assert float(r[f"{col}_mean"]) == pytest.approx(m, abs=1e-6), (r, col)
+            assert float(r[f"{col}_ci95"]) == pytest.approx(ci, abs=1e-6), (r, col)
+    md = (root / "table.md").read_text()
+    assert "| dataset | pdt 10 | pdt 25 | dt 10 | dt 25 | bc (pool) |" in md
+    assert md.count("**") >= 2  # a best method at each label size
+
+
+def test_a_second_run_does_nothing_and_says_so(pdt, smoke):
+    root, _, _ = smoke
+    before = {p: p.stat().st_mtime_ns for p in root.rglob("summary.json")}
+    proc = check_ok(experiment(pdt, SMOKE, "--runs", root.parent))
+    assert "nothing to do" in proc.stdout, proc.stdout
+    assert {p: p.stat().st_mtime_ns for p in root.rglob("summary.json")} == before
+
+
+def test_killed_mid_way_and_run_again_gives_the_uninterrupted_table(pdt, smoke, tmp_path):
+    whole, _, _ = smoke
+    runs = tmp_path / "runs"
+    cmd = [str(pdt), "experiment", str(SMOKE), "--runs", str(runs), "--jobs", "2"]
+    # A process group of its own, killed whole, as a terminal's Ctrl-C or a lost machine would.
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    first = runs / "smoke" / "pretrain-hopper-medium-replay-s0" / "summary.json"
+    deadline = time.time() + 120
+    while not first.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    time.sleep(0.3)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list((runs / "smoke").rglob("summary.json")))
+    assert 0 < done < 22, done
+    check_ok(experiment(pdt, SMOKE, "--runs", runs, "--jobs", "2"))
+    assert (runs / "smoke" / "table.csv").read_text() == (whole / "table.csv").read_text()
+
+
+def test_bad_experiment_files_are_refused_before_anything_runs(pdt, tmp_path):
+    def refused(text, *needles):
+        f = tmp_path / "x.toml"
+        f.write_text(text)
+        proc = experiment(pdt, f, "--runs", tmp_path / "runs")
+        assert_clean_error(proc, str(f), *needles)
+        assert not (tmp_path / "runs").exists()
+
+    data = f'datasets = ["{ROOT / "datasets" / "hopper-medium-replay"}"]\n'
+    refused(data + 'methods = ["pdt", "td3"]', "unknown method `td3`", "cql-bc")
+    refused(data + 'methods = ["pdt"]\nepochz = 3', "unknown field `epochz`")
+    refused(data + 'methods = ["pdt"]\n[budget]\nepochs = "ten"', "epochs")
+    refused('datasets = ["hopper-medium-v9"]\nmethods = ["pdt"]', "hopper-medium-v2", "maze2d-large-v1")
+    refused(data + 'methods = ["pdt"]\nlabels = [0]', "at least 1")
+    assert_clean_error(run_pdt(pdt, "report", tmp_path), "no plan.json")
