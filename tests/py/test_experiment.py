@@ -96,6 +96,39 @@ def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
     assert md.count("**") >= 2  # a best method at each label size
 
 
+def test_figure_2_is_drawn_as_png_and_svg(smoke):
+    from xml.etree import ElementTree
+
+    from PIL import Image
+
+    root, out, _ = smoke
+    with Image.open(out["report"]["fig2_png"]) as im:
+        im.load()
+        assert im.size == (900, 600)
+        # Lines of several colours on the white page, not a blank image.
+        assert len(im.convert("RGB").getcolors(maxcolors=1 << 20)) > 10
+    svg = ElementTree.parse(out["report"]["fig2_svg"]).getroot()
+    assert svg.tag.endswith("svg")
+    texts = {(t.text or "").strip() for t in svg.iter() if t.tag.endswith("text")}
+    assert {"pdt", "dt", "bc", "cql", "cql-bc", "10", "25", "labelled trajectories"} <= texts, texts
+
+
+def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
+    """The paper-budget presets and cpu-small plan without running: Table 1's grid is 9
+    datasets x 3 seeds x (pre-training, BC + its evaluation, 3 label sizes x 4 methods)."""
+    counts = {}
+    for f in sorted((ROOT / "experiments").glob("*.toml")):
+        proc = check_ok(experiment(pdt, f, "--runs", tmp_path, "--dry-run", "--json"))
+        jobs = json.loads(proc.stdout)
+        counts[f.stem] = sum(j["kind"] != "build" for j in jobs)
+        assert not (tmp_path / f.stem).exists(), "a dry run wrote nothing"
+    assert counts["table1"] == 9 * 3 * (1 + 2 + 3 * 4), counts
+    assert counts["cpu-small"] == 9 * 2 * (1 + 2 + 3 * 4), counts
+    assert counts["table2-mask"] == 3 * 3 * (2 + 3 * 2), counts
+    assert counts["maze2d-rtg-head"] == 3 * (1 + 4 * 3), counts
+    assert counts["fig4-freeze"] == 6 * 3 * (1 + 3 * 3), counts
+
+
 def test_a_second_run_does_nothing_and_says_so(pdt, smoke):
     root, _, _ = smoke
     before = {p: p.stat().st_mtime_ns for p in root.rglob("summary.json")}

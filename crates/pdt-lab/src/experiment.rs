@@ -197,6 +197,8 @@ pub struct ExperimentFile {
     pub budget: Budget,
     /// The transformer's `[model]` settings (pre-training, DT and BC), as a config file's.
     pub model: Option<toml::Table>,
+    /// The transformer's `[train]` settings (all its jobs: lr, warmup_steps, batch_size, ...).
+    pub train: Option<toml::Table>,
     /// CQL's `[cql]` settings (CQL and CQL+BC), as a config file's.
     pub cql: Option<toml::Table>,
 }
@@ -231,6 +233,7 @@ pub struct Experiment {
     pub threads: Option<usize>,
     pub budget: Budget,
     pub model: Option<toml::Table>,
+    pub train: Option<toml::Table>,
     pub cql: Option<toml::Table>,
 }
 
@@ -372,6 +375,7 @@ impl Experiment {
             threads: file.threads,
             budget: file.budget,
             model: file.model,
+            train: file.train,
             cql: file.cql,
         })
     }
@@ -386,8 +390,13 @@ impl Experiment {
         let path = |p: PathBuf| p.display().to_string();
         let b = &self.budget;
         let mut jobs: Vec<Job> = Vec::new();
-        let model_cfg = self.model.as_ref().map(|_| path(root.join("model.toml")));
-        let cql_cfg = self.cql.as_ref().map(|_| path(root.join("cql.toml")));
+        // Pre-training, DT and BC read [model] and [train]; fine-tuning only [train] (the
+        // pre-trained weights fix the model).
+        let some = |t: &Option<toml::Table>| t.is_some();
+        let model_cfg =
+            (some(&self.model) || some(&self.train)).then(|| path(root.join("model.toml")));
+        let train_cfg = some(&self.train).then(|| path(root.join("train.toml")));
+        let cql_cfg = some(&self.cql).then(|| path(root.join("cql.toml")));
         for d in &self.datasets {
             let key = d.name.clone();
             let mut data_deps = Vec::new();
@@ -553,7 +562,7 @@ impl Experiment {
                                         }
                                         _ => {}
                                     }
-                                    (a, vec![pre.clone()], &None, b.steps_per_epoch)
+                                    (a, vec![pre.clone()], &train_cfg, b.steps_per_epoch)
                                 }
                             };
                         args.extend(train(&id, seed, config));
@@ -589,18 +598,24 @@ impl Plan {
     /// itself, which `pdt report` reads.
     pub fn write_inputs(&self) -> Result<()> {
         std::fs::create_dir_all(&self.root).map_err(|e| LabError::io(&self.root, e))?;
-        let write = |name: &str, table: &Option<toml::Table>, section: &str| -> Result<()> {
-            if let Some(t) = table {
-                let mut doc = toml::Table::new();
-                doc.insert(section.into(), toml::Value::Table(t.clone()));
-                let path = self.root.join(name);
-                let text = toml::to_string(&doc).map_err(|e| LabError::io(&path, e))?;
-                pdt_data::write_atomic(&path, text.as_bytes())?;
+        let write = |name: &str, sections: &[(&str, &Option<toml::Table>)]| -> Result<()> {
+            let mut doc = toml::Table::new();
+            for (section, table) in sections {
+                if let Some(t) = table {
+                    doc.insert(section.to_string(), toml::Value::Table(t.clone()));
+                }
             }
-            Ok(())
+            if doc.is_empty() {
+                return Ok(());
+            }
+            let path = self.root.join(name);
+            let text = toml::to_string(&doc).map_err(|e| LabError::io(&path, e))?;
+            Ok(pdt_data::write_atomic(&path, text.as_bytes())?)
         };
-        write("model.toml", &self.experiment.model, "model")?;
-        write("cql.toml", &self.experiment.cql, "cql")?;
+        let x = &self.experiment;
+        write("model.toml", &[("model", &x.model), ("train", &x.train)])?;
+        write("train.toml", &[("train", &x.train)])?;
+        write("cql.toml", &[("cql", &x.cql)])?;
         let path = self.root.join(files::PLAN);
         let json = serde_json::to_vec_pretty(self).map_err(|e| LabError::io(&path, e))?;
         Ok(pdt_data::write_atomic(&path, &json)?)

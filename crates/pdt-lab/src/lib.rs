@@ -10,10 +10,11 @@
 //!
 //! - [`experiment`]: experiment files (datasets x methods x label sizes x seeds, budgets) and the
 //!   job graph they make; [`local`] runs it as `pdt` processes on this machine; [`report`] turns
-//!   the jobs' summaries into the paper's Table 1.
+//!   the jobs' summaries into the paper's Table 1, [`figure`] into its Figure 2.
 
 pub mod error;
 pub mod experiment;
+pub mod figure;
 pub mod local;
 pub mod protocol;
 pub mod report;

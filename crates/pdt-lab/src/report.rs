@@ -411,11 +411,13 @@ pub fn paper_score(dataset: &str, method: Method, labels: Option<Labels>) -> Opt
 pub struct ReportFiles {
     pub table_md: PathBuf,
     pub table_csv: PathBuf,
+    pub fig2_png: PathBuf,
+    pub fig2_svg: PathBuf,
     pub jobs_scored: usize,
     pub jobs_with_a_score: usize,
 }
 
-/// Writes `table.md` and `table.csv` into the experiment's directory.
+/// Writes `table.md`, `table.csv`, `fig2.png` and `fig2.svg` into the experiment's directory.
 pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let plan = Plan::read(root)?;
     let scores = scores(&plan)?;
@@ -424,10 +426,15 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let csv = root.join("table.csv");
     pdt_data::write_atomic(&md, table.markdown(&plan.experiment.name).as_bytes())?;
     pdt_data::write_atomic(&csv, table.csv().as_bytes())?;
+    let (png, svg) = (root.join("fig2.png"), root.join("fig2.svg"));
+    let lines = crate::figure::fig2_lines(&plan, &scores);
+    crate::figure::write_fig2(&lines, &plan.experiment.labels, &png, &svg)?;
     Ok((
         ReportFiles {
             table_md: md,
             table_csv: csv,
+            fig2_png: png,
+            fig2_svg: svg,
             jobs_scored: scores.len(),
             jobs_with_a_score: plan.jobs.iter().filter(|j| j.cell.is_some()).count(),
         },

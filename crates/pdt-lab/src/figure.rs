@@ -1,0 +1,175 @@
+//! Figure 2: the aggregate normalized score against the number of labelled trajectories, one
+//! line per method with its 95% band over seeds (`fig2.png`, `fig2.svg`, drawn with plotters).
+//!
+//! A point is, for one method and label size, the mean over seeds of the seed's aggregate: the
+//! mean over the experiment's datasets of its score over the dataset's best trajectory return
+//! (the paper's normalisation; Figure 2 averages every task the same way). BC needs no labels:
+//! one flat line. A seed that lacks a dataset's score is left out of that point.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use serde::Serialize;
+
+use crate::error::{LabError, Result};
+use crate::experiment::{Labels, Method, Plan};
+use crate::report::{JobScore, Stat};
+
+/// One method's line.
+#[derive(Clone, Debug, Serialize)]
+pub struct Line {
+    pub method: Method,
+    /// Per label size (the experiment's order): the aggregate over datasets, over seeds.
+    pub points: Vec<(Labels, Stat)>,
+}
+
+/// The lines of Figure 2.
+pub fn fig2_lines(plan: &Plan, scores: &[JobScore]) -> Vec<Line> {
+    let x = &plan.experiment;
+    let datasets = x.datasets.len();
+    let mut lines = Vec::new();
+    for &method in &x.methods {
+        let mut points = Vec::new();
+        for &labels in &x.labels {
+            let want = method.labelled().then_some(labels);
+            // seed -> the datasets' scores
+            let mut by_seed: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+            for s in scores
+                .iter()
+                .filter(|s| s.method == method && s.labels == want)
+            {
+                if let Some(v) = s.dataset_normalized {
+                    by_seed.entry(s.seed).or_default().push(v);
+                }
+            }
+            let aggregates: Vec<f64> = by_seed
+                .values()
+                .filter(|v| v.len() == datasets)
+                .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+                .collect();
+            if let Some(stat) = Stat::of(&aggregates) {
+                points.push((labels, stat));
+            }
+        }
+        if !points.is_empty() {
+            lines.push(Line { method, points });
+        }
+    }
+    lines
+}
+
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // The bundled font always parses (a test draws with it).
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
+/// Writes `png` and `svg`.
+pub fn write_fig2(lines: &[Line], sizes: &[Labels], png: &Path, svg: &Path) -> Result<()> {
+    register_font();
+    let tmp_png = png.with_extension("png.partial.png");
+    let tmp_svg = svg.with_extension("svg.partial.svg");
+    {
+        let root = BitMapBackend::new(&tmp_png, (900, 600)).into_drawing_area();
+        draw(root, lines, sizes).map_err(|e| LabError::io(png, e))?;
+    }
+    {
+        let root = SVGBackend::new(&tmp_svg, (900, 600)).into_drawing_area();
+        draw(root, lines, sizes).map_err(|e| LabError::io(svg, e))?;
+    }
+    std::fs::rename(&tmp_png, png).map_err(|e| LabError::io(png, e))?;
+    std::fs::rename(&tmp_svg, svg).map_err(|e| LabError::io(svg, e))?;
+    Ok(())
+}
+
+fn draw<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    lines: &[Line],
+    sizes: &[Labels],
+) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    root.fill(&WHITE)?;
+    let n = sizes.len().max(1);
+    let pos = |l: Labels| sizes.iter().position(|&s| s == l).unwrap_or(0) as f64;
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for p in lines.iter().flat_map(|l| &l.points) {
+        let ci = p.1.ci95.unwrap_or(0.0);
+        lo = lo.min(p.1.mean - ci);
+        hi = hi.max(p.1.mean + ci);
+    }
+    if !lo.is_finite() {
+        (lo, hi) = (0.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.08).max(0.02);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "Aggregate score against labelled trajectories",
+            ("sans-serif", 22),
+        )
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(64)
+        .build_cartesian_2d(-0.25..(n as f64 - 0.75), (lo - pad)..(hi + pad))?;
+    let names: Vec<String> = sizes.iter().map(|l| l.to_string()).collect();
+    chart
+        .configure_mesh()
+        .x_labels(n + 1)
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            match (x - i).abs() < 1e-6 && i >= 0.0 {
+                true => names.get(i as usize).cloned().unwrap_or_default(),
+                false => String::new(),
+            }
+        })
+        .light_line_style(RGBColor(238, 238, 238))
+        .x_desc("labelled trajectories")
+        .y_desc("score / dataset's best return (mean over datasets)")
+        .label_style(("sans-serif", 15))
+        .draw()?;
+    for (i, line) in lines.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        // BC's one point spans the width: it needs no labels.
+        let pts: Vec<(f64, &Stat)> = match line.method.labelled() {
+            true => line.points.iter().map(|(l, s)| (pos(*l), s)).collect(),
+            false => line
+                .points
+                .first()
+                .map(|(_, s)| vec![(-0.2, s), (n as f64 - 0.8, s)])
+                .unwrap_or_default(),
+        };
+        let upper = pts
+            .iter()
+            .map(|(x, s)| (*x, s.mean + s.ci95.unwrap_or(0.0)));
+        let lower = pts
+            .iter()
+            .rev()
+            .map(|(x, s)| (*x, s.mean - s.ci95.unwrap_or(0.0)));
+        chart.draw_series(std::iter::once(Polygon::new(
+            upper.chain(lower).collect::<Vec<_>>(),
+            color.mix(0.15),
+        )))?;
+        let mean: Vec<(f64, f64)> = pts.iter().map(|(x, s)| (*x, s.mean)).collect();
+        chart
+            .draw_series(LineSeries::new(mean.clone(), color.stroke_width(2)))?
+            .label(line.method.name())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        if line.method.labelled() {
+            chart.draw_series(mean.iter().map(|&p| Circle::new(p, 4, color.filled())))?;
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .label_font(("sans-serif", 15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()
+}
