@@ -111,6 +111,12 @@ def test_figure_2_is_drawn_as_png_and_svg(smoke):
     assert svg.tag.endswith("svg")
     texts = {(t.text or "").strip() for t in svg.iter() if t.tag.endswith("text")}
     assert {"pdt", "dt", "bc", "cql", "cql-bc", "10", "25", "labelled trajectories"} <= texts, texts
+    # A learning-curve figure per training job (every job but BC's evaluations).
+    curves = sorted((root / "curves").glob("*.png"))
+    assert out["report"]["curves"] == len(curves) == 22 - 2, curves
+    with Image.open(root / "curves" / "pdt-hopper-medium-replay-l10-s0.png") as im:
+        im.load()
+        assert im.size == (1000, 380)
 
 
 def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
@@ -127,6 +133,16 @@ def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
     assert counts["table2-mask"] == 3 * 3 * (2 + 3 * 2), counts
     assert counts["maze2d-rtg-head"] == 3 * (1 + 4 * 3), counts
     assert counts["fig4-freeze"] == 6 * 3 * (1 + 3 * 3), counts
+    # A registry dataset not built yet is built first, by the registry's own command.
+    env = {**os.environ, "PDT_DATASETS_DIR": str(tmp_path / "empty")}
+    proc = subprocess.run([str(pdt), "experiment", str(ROOT / "experiments" / "maze2d-rtg-head.toml"),
+                           "--runs", str(tmp_path), "--dry-run", "--json"],
+                          capture_output=True, text=True, env=env, timeout=60)
+    jobs = check_ok(proc) and json.loads(proc.stdout)
+    assert jobs[0]["kind"] == "build" and jobs[0]["args"][:3] == ["datasets", "build", "maze2d-large-v1"]
+    assert "--json" in jobs[0]["args"]
+    assert all(j["deps"] == [jobs[0]["id"]] for j in jobs if j["kind"] in ("pretrain", "train")
+               and j["args"][0] != "finetune")
 
 
 def test_a_second_run_does_nothing_and_says_so(pdt, smoke):

@@ -354,9 +354,20 @@ impl Experiment {
                 methods.push(method);
             }
         }
-        let mut datasets = Vec::new();
+        let mut datasets: Vec<DatasetRef> = Vec::new();
         for d in &file.datasets {
-            datasets.push(dataset_ref(d, base)?);
+            let r = dataset_ref(d, base)?;
+            // Names key the jobs' directories and the table's rows.
+            if let Some(other) = datasets.iter().find(|o| o.name == r.name) {
+                if other.arg == r.arg {
+                    continue;
+                }
+                return Err(format!(
+                    "datasets `{}` and `{d}` are both named `{}` (rename a directory)",
+                    other.arg, r.name
+                ));
+            }
+            datasets.push(r);
         }
         let b = &file.budget;
         if b.epochs == 0 || b.steps_per_epoch == 0 || b.eval_episodes == 0 || b.pretrain_steps == 0
@@ -412,6 +423,7 @@ impl Experiment {
                         d.arg.clone(),
                         "--threads".into(),
                         threads.clone(),
+                        "--json".into(),
                     ],
                     checkpoint: None,
                     cell: None,
@@ -719,6 +731,13 @@ mod tests {
             e.contains("hopper-medium-v2") && e.contains("maze2d-large-v1"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_dataset_given_twice_is_one() {
+        let x = file("datasets = [\"hopper-medium-v2\", \"hopper-medium-v2\"]\nmethods = [\"dt\"]")
+            .expect("a valid file");
+        assert_eq!(x.datasets.len(), 1);
     }
 
     #[test]

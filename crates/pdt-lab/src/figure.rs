@@ -1,5 +1,6 @@
 //! Figure 2: the aggregate normalized score against the number of labelled trajectories, one
-//! line per method with its 95% band over seeds (`fig2.png`, `fig2.svg`, drawn with plotters).
+//! line per method with its 95% band over seeds (`fig2.png`, `fig2.svg`, drawn with plotters);
+//! and each job's learning curves (`curves/JOB-ID.png`).
 //!
 //! A point is, for one method and label size, the mean over seeds of the seed's aggregate: the
 //! mean over the experiment's datasets of its score over the dataset's best trajectory return
@@ -171,5 +172,130 @@ fn draw<DB: DrawingBackend>(
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .draw()?;
+    root.present()
+}
+
+/// A job's learning curves from its `metrics.jsonl`: the training loss by step (the action MSE
+/// of the transformer's runs, the TD loss of CQL's) and the protocol's evaluation by epoch.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Curves {
+    pub loss_name: String,
+    pub loss: Vec<(f64, f64)>,
+    pub eval: Vec<(f64, f64)>,
+}
+
+impl Curves {
+    /// Reads a run's metrics; lines it cannot read are skipped (a killed run's last line may be
+    /// cut).
+    pub fn read(metrics: &Path) -> Result<Curves> {
+        let text = std::fs::read_to_string(metrics).map_err(|e| LabError::io(metrics, e))?;
+        let mut c = Curves::default();
+        for line in text.lines() {
+            let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+                continue;
+            };
+            let step = v.get("step").and_then(|s| s.as_f64());
+            if let (Some(e), Some(score)) = (
+                v.get("epoch").and_then(|e| e.as_f64()),
+                v.pointer("/eval/d4rl_normalized_mean")
+                    .and_then(|s| s.as_f64()),
+            ) {
+                c.eval.push((e, score));
+                continue;
+            }
+            for key in ["loss_action", "td_loss"] {
+                if let (Some(s), Some(l)) = (step, v.get(key).and_then(|l| l.as_f64())) {
+                    c.loss_name = key.into();
+                    c.loss.push((s, l));
+                    break;
+                }
+            }
+        }
+        Ok(c)
+    }
+}
+
+/// Draws `curves/JOB-ID.png` for every job of the plan that logged metrics; returns how many.
+pub fn write_curves(plan: &Plan) -> Result<usize> {
+    register_font();
+    let dir = plan.root.join("curves");
+    let mut written = 0;
+    for job in &plan.jobs {
+        let metrics = plan.job_dir(job).join("metrics.jsonl");
+        if !metrics.is_file() {
+            continue;
+        }
+        let curves = Curves::read(&metrics)?;
+        if curves.loss.is_empty() && curves.eval.is_empty() {
+            continue;
+        }
+        std::fs::create_dir_all(&dir).map_err(|e| LabError::io(&dir, e))?;
+        let png = dir.join(format!("{}.png", job.id));
+        let tmp = dir.join(format!("{}.partial.png", job.id));
+        {
+            let root = BitMapBackend::new(&tmp, (1000, 380)).into_drawing_area();
+            draw_curves(root, &job.id, &curves).map_err(|e| LabError::io(&png, e))?;
+        }
+        std::fs::rename(&tmp, &png).map_err(|e| LabError::io(&png, e))?;
+        written += 1;
+    }
+    Ok(written)
+}
+
+fn draw_curves<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    c: &Curves,
+) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    root.fill(&WHITE)?;
+    let root = root.titled(title, ("sans-serif", 18))?;
+    let (left, right) = root.split_horizontally(500);
+    let panels = [
+        (
+            left,
+            &c.loss,
+            "step",
+            c.loss_name.as_str(),
+            Palette99::pick(0),
+        ),
+        (
+            right,
+            &c.eval,
+            "epoch",
+            "evaluation (D4RL-normalized)",
+            Palette99::pick(1),
+        ),
+    ];
+    for (area, pts, x_desc, y_desc, color) in panels {
+        if pts.is_empty() {
+            continue;
+        }
+        let range = |f: fn(&(f64, f64)) -> f64| {
+            let (lo, hi) = pts
+                .iter()
+                .map(f)
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+                    (a.min(x), b.max(x))
+                });
+            let pad = ((hi - lo) * 0.05).max(1e-6);
+            (lo - pad)..(hi + pad)
+        };
+        let mut chart = ChartBuilder::on(&area)
+            .margin(10)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(range(|p| p.0), range(|p| p.1))?;
+        chart
+            .configure_mesh()
+            .light_line_style(RGBColor(238, 238, 238))
+            .x_desc(x_desc)
+            .y_desc(y_desc)
+            .label_style(("sans-serif", 13))
+            .draw()?;
+        chart.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))?;
+        if x_desc == "epoch" {
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))?;
+        }
+    }
     root.present()
 }

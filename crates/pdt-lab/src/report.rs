@@ -413,11 +413,14 @@ pub struct ReportFiles {
     pub table_csv: PathBuf,
     pub fig2_png: PathBuf,
     pub fig2_svg: PathBuf,
+    /// `curves/JOB-ID.png` drawn.
+    pub curves: usize,
     pub jobs_scored: usize,
     pub jobs_with_a_score: usize,
 }
 
-/// Writes `table.md`, `table.csv`, `fig2.png` and `fig2.svg` into the experiment's directory.
+/// Writes `table.md`, `table.csv`, `fig2.png`, `fig2.svg` and `curves/*.png` into the
+/// experiment's directory.
 pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let plan = Plan::read(root)?;
     let scores = scores(&plan)?;
@@ -429,12 +432,14 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let (png, svg) = (root.join("fig2.png"), root.join("fig2.svg"));
     let lines = crate::figure::fig2_lines(&plan, &scores);
     crate::figure::write_fig2(&lines, &plan.experiment.labels, &png, &svg)?;
+    let curves = crate::figure::write_curves(&plan)?;
     Ok((
         ReportFiles {
             table_md: md,
             table_csv: csv,
             fig2_png: png,
             fig2_svg: svg,
+            curves,
             jobs_scored: scores.len(),
             jobs_with_a_score: plan.jobs.iter().filter(|j| j.cell.is_some()).count(),
         },
