@@ -12,7 +12,6 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use pdt_data::Subset;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{LabError, Result};
@@ -100,13 +99,6 @@ impl Labels {
         match self {
             Labels::Count(n) => n.to_string(),
             Labels::All => "all".into(),
-        }
-    }
-
-    pub fn subset(self) -> Subset {
-        match self {
-            Labels::Count(n) => Subset::Count(n),
-            Labels::All => Subset::All,
         }
     }
 }
@@ -261,8 +253,6 @@ pub struct Job {
     pub deps: Vec<String>,
     /// `pdt`'s arguments (the program not included).
     pub args: Vec<String>,
-    /// The checkpoint it writes (training jobs): present without a summary means interrupted.
-    pub checkpoint: Option<PathBuf>,
     /// What its score is of (the jobs that produce one).
     pub cell: Option<Cell>,
 }
@@ -344,16 +334,16 @@ impl Experiment {
         nonempty("methods", file.methods.len())?;
         nonempty("labels", file.labels.len())?;
         nonempty("seeds", file.seeds.len())?;
-        let mut methods = Vec::new();
-        for m in &file.methods {
-            let method = Method::parse(m).ok_or_else(|| {
-                let valid: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
-                format!("unknown method `{m}` (valid: {})", valid.join(", "))
-            })?;
-            if !methods.contains(&method) {
-                methods.push(method);
-            }
-        }
+        let methods = file
+            .methods
+            .iter()
+            .map(|m| {
+                Method::parse(m).ok_or_else(|| {
+                    let valid: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
+                    format!("unknown method `{m}` (valid: {})", valid.join(", "))
+                })
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
         let mut datasets: Vec<DatasetRef> = Vec::new();
         for d in &file.datasets {
             let r = dataset_ref(d, base)?;
@@ -380,7 +370,7 @@ impl Experiment {
         Ok(Experiment {
             name,
             datasets,
-            methods,
+            methods: dedup(methods),
             labels: dedup(file.labels),
             seeds: dedup(file.seeds),
             threads: file.threads,
@@ -425,7 +415,6 @@ impl Experiment {
                         threads.clone(),
                         "--json".into(),
                     ],
-                    checkpoint: None,
                     cell: None,
                 });
                 data_deps.push(id);
@@ -481,7 +470,6 @@ impl Experiment {
                         args.push("--no-rtg-mask".into());
                     }
                     jobs.push(Job {
-                        checkpoint: Some(dir(&id).join(files::CHECKPOINT)),
                         id: id.clone(),
                         kind: JobKind::Pretrain,
                         deps: data_deps.clone(),
@@ -506,7 +494,6 @@ impl Experiment {
                             b.bc_steps.unwrap_or(b.pretrain_steps).to_string(),
                         ]);
                         jobs.push(Job {
-                            checkpoint: Some(dir(&id).join(files::CHECKPOINT)),
                             id: id.clone(),
                             kind: JobKind::TrainBc,
                             deps: data_deps.clone(),
@@ -530,7 +517,6 @@ impl Experiment {
                             id: eval,
                             kind: JobKind::Eval,
                             deps: vec![id],
-                            checkpoint: None,
                             cell: Some(cell(None)),
                         });
                         continue;
@@ -581,7 +567,6 @@ impl Experiment {
                         args.extend(subset);
                         args.extend(protocol(per_epoch));
                         jobs.push(Job {
-                            checkpoint: Some(dir(&id).join(files::CHECKPOINT)),
                             id,
                             kind: JobKind::Train,
                             deps,
@@ -604,6 +589,15 @@ impl Experiment {
 impl Plan {
     pub fn job_dir(&self, job: &Job) -> PathBuf {
         self.root.join(&job.id)
+    }
+
+    /// The checkpoint a training job writes: present without a summary means interrupted.
+    pub fn checkpoint(&self, job: &Job) -> Option<PathBuf> {
+        matches!(
+            job.kind,
+            JobKind::Pretrain | JobKind::Train | JobKind::TrainBc
+        )
+        .then(|| self.job_dir(job).join(files::CHECKPOINT))
     }
 
     /// Writes what the jobs read besides their flags (`model.toml`, `cql.toml`) and the plan

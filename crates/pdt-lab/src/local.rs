@@ -39,7 +39,6 @@ pub trait ExperimentObserver: Sync {
     /// Before the first job: how many there are and how many an earlier run finished.
     fn planned(&self, _total: usize, _already_done: usize) {}
     fn started(&self, _job: &Job, _running: usize) {}
-    /// `resumed`: it continued an interrupted job's checkpoint.
     fn finished(&self, _job: &Job, _outcome: &Outcome, _seconds: f64) {}
 }
 
@@ -82,11 +81,16 @@ pub fn command_line(program: &Path, args: &[String]) -> String {
         .join(" ")
 }
 
-/// Whether a job finished in an earlier run (its summary is whole JSON).
-pub fn is_done(plan: &Plan, job: &Job) -> bool {
-    std::fs::read(plan.job_dir(job).join(files::SUMMARY))
+/// A job's `--json` output counts as its summary only when it is one whole JSON document.
+fn is_summary(path: &Path) -> bool {
+    std::fs::read(path)
         .ok()
         .is_some_and(|b| serde_json::from_slice::<serde_json::Value>(&b).is_ok())
+}
+
+/// Whether a job finished in an earlier run.
+pub fn is_done(plan: &Plan, job: &Job) -> bool {
+    is_summary(&plan.job_dir(job).join(files::SUMMARY))
 }
 
 struct Running {
@@ -237,7 +241,7 @@ fn spawn(plan: &Plan, job: &Job, program: &Path) -> Result<Running> {
     let command = command_line(program, &job.args) + "\n";
     pdt_data::write_atomic(&dir.join(files::COMMAND), command.as_bytes())?;
     let mut args = job.args.clone();
-    if job.checkpoint.as_ref().is_some_and(|c| c.exists()) {
+    if plan.checkpoint(job).is_some_and(|c| c.exists()) {
         args.push("--resume".into());
     }
     let tmp = dir.join(format!("{}.partial", files::SUMMARY));
@@ -262,15 +266,7 @@ fn spawn(plan: &Plan, job: &Job, program: &Path) -> Result<Running> {
 fn finish(plan: &Plan, job: &Job, success: bool, tmp: &Path) -> Outcome {
     let dir = plan.job_dir(job);
     let summary = dir.join(files::SUMMARY);
-    let bytes = std::fs::read(tmp).unwrap_or_default();
-    // Some commands print nothing with --json (a dataset build's summary is its report).
-    let text = String::from_utf8_lossy(&bytes);
-    let json_ok = serde_json::from_str::<serde_json::Value>(text.trim()).is_ok()
-        || serde_json::Deserializer::from_str(&text)
-            .into_iter::<serde_json::Value>()
-            .next()
-            .is_some_and(|v| v.is_ok());
-    if success && json_ok && std::fs::rename(tmp, &summary).is_ok() {
+    if success && is_summary(tmp) && std::fs::rename(tmp, &summary).is_ok() {
         return Outcome::Done;
     }
     let _ = std::fs::remove_file(tmp);
