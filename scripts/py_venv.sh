@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # `pip install ./py` into a fresh virtual environment (target/py-venv), as a user would, with the
-# test extras; the Python package's tests run there. The venv is made once; the package is
+# test and Ray extras; the Python package's tests run there. The venv is made once; the package is
 # reinstalled every time so it matches the working tree.
 #
 # PDT_PY_PROFILE=dev (what `just test` sets) builds the extension with cargo's dev profile, so it
@@ -17,6 +17,6 @@ fi
 if [ "${PDT_PY_PROFILE:-release}" != release ]; then
     export MATURIN_PEP517_ARGS="--profile ${PDT_PY_PROFILE} --strip"
 fi
-echo "py: pip install ./py[test] into $venv (${PDT_PY_PROFILE:-release} profile)" >&2
+echo "py: pip install ./py[test,ray] into $venv (${PDT_PY_PROFILE:-release} profile)" >&2
 # pip always rebuilds and reinstalls a local directory; the dependencies install once.
-"$venv/bin/python" -m pip install --quiet --disable-pip-version-check "$root/py[test]"
+"$venv/bin/python" -m pip install --quiet --disable-pip-version-check "$root/py[test,ray]"

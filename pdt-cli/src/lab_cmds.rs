@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::Args;
 use pdt_lab::experiment::{Experiment, Plan};
 use pdt_lab::local::{RunSummary, command_line, is_done, run_local};
@@ -23,6 +23,10 @@ pub struct ExperimentArgs {
     /// run of the same experiment keeps the first run's count, so results stay reproducible).
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
+    /// Compute threads per job, over the file's `threads` and an earlier run's count (results
+    /// depend on it: a run that should match another uses the same).
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Where experiments keep their jobs: DIR/NAME/ (default runs/).
     #[arg(long, default_value = "runs")]
     pub runs: PathBuf,
@@ -44,24 +48,16 @@ pub struct ReportArgs {
     pub json: bool,
 }
 
-pub fn experiment(args: ExperimentArgs) -> Result<()> {
+pub fn experiment(args: ExperimentArgs, launcher: &[String]) -> Result<()> {
     let x = Experiment::load(&args.file)?;
-    if args.jobs == 0 {
-        bail!("--jobs: at least 1");
+    if args.jobs == 0 || args.threads == Some(0) {
+        bail!("--jobs and --threads: at least 1");
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let root = std::path::absolute(args.runs.join(&x.name))
-        .with_context(|| format!("{}: cannot resolve", args.runs.display()))?;
-    // Results depend on the thread count: a later run keeps the first one's, so the jobs it
-    // resumes continue exactly and the ones it starts match the finished ones.
-    let threads = match Plan::read(&root) {
-        Ok(earlier) => earlier.threads,
-        Err(_) => (cores / args.jobs).max(1),
-    };
-    let plan = x.plan(&root, threads);
-    let program = std::env::current_exe().context("cannot find the pdt binary")?;
+    let plan = x.plan_under(&args.runs, args.threads, (cores / args.jobs).max(1))?;
+    let root = plan.root.clone();
     if args.dry_run {
-        return dry_run(&plan, &program, args.json);
+        return dry_run(&plan, launcher, args.json);
     }
     let pending = plan.jobs.iter().filter(|j| !is_done(&plan, j)).count();
     if pending == 0 {
@@ -75,7 +71,7 @@ pub fn experiment(args: ExperimentArgs) -> Result<()> {
         return finish_json(args.json, &line, None, &files);
     }
     let bar = pdt_progress::JobsBar::new();
-    let summary = run_local(&plan, &program, args.jobs, &bar, &Cancel::default())?;
+    let summary = run_local(&plan, launcher, args.jobs, &bar, &Cancel::default())?;
     drop(bar);
     let (files, _) = report::write(&root)?;
     let line = summary_line(&x.name, &summary, &files);
@@ -118,7 +114,7 @@ fn finish_json(
     out(line)
 }
 
-fn dry_run(plan: &Plan, program: &std::path::Path, json: bool) -> Result<()> {
+fn dry_run(plan: &Plan, launcher: &[String], json: bool) -> Result<()> {
     if json {
         return out(&serde_json::to_string_pretty(&plan.jobs)?);
     }
@@ -131,7 +127,7 @@ fn dry_run(plan: &Plan, program: &std::path::Path, json: bool) -> Result<()> {
         out(&format!(
             "{} [{state}]{waits}\n  {}",
             j.id,
-            command_line(program, &j.args)
+            command_line(launcher, &j.args)
         ))?;
     }
     out(&format!("{} jobs", plan.jobs.len()))

@@ -987,6 +987,66 @@ impl PyEnv {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// The command line and experiments.
+
+/// `python -m pdt ARGS`: the `pdt` command line in this process (the binary's code), its exit
+/// status returned. A job of `pdt experiment` is started as `python -m pdt` again.
+#[pyfunction]
+fn cli(py: Python<'_>, argv: Vec<String>) -> PyResult<u8> {
+    let exe: String = py.import("sys")?.getattr("executable")?.extract()?;
+    let launcher = vec![exe, "-m".into(), "pdt".into()];
+    let argv: Vec<std::ffi::OsString> = std::iter::once("pdt".to_string())
+        .chain(argv)
+        .map(Into::into)
+        .collect();
+    Ok(py.detach(|| pdt_cli::run(argv, launcher)))
+}
+
+impl From<pdt_lab::LabError> for Failure {
+    fn from(e: pdt_lab::LabError) -> Self {
+        let class = match &e {
+            pdt_lab::LabError::Experiment { .. } => Class::Value,
+            pdt_lab::LabError::NotARun(_) => Class::NotFound,
+            _ => Class::Other,
+        };
+        Failure {
+            class,
+            message: e.to_string(),
+        }
+    }
+}
+
+/// An experiment file's job graph under `runs/NAME` as JSON (`pdt experiment --dry-run
+/// --json`'s jobs, with the experiment, root and thread count), after writing the inputs its
+/// jobs read (`model.toml`, `cql.toml`, `plan.json`). Threads: as asked, else the file's, else an
+/// earlier run's, else one per job.
+#[pyfunction]
+#[pyo3(signature = (file, runs, threads=None))]
+fn experiment_plan(file: PathBuf, runs: PathBuf, threads: Option<usize>) -> PyResult<String> {
+    let plan = (|| -> std::result::Result<_, pdt_lab::LabError> {
+        let x = pdt_lab::experiment::Experiment::load(&file)?;
+        let plan = x.plan_under(&runs, threads, 1)?;
+        plan.write_inputs()?;
+        Ok(plan)
+    })()
+    .map_err(Failure::from)?;
+    serde_json::to_string(&plan).map_err(|e| PdtError::new_err(e.to_string()))
+}
+
+/// Where registry datasets are built (`$PDT_DATASETS_DIR`, else the user's cache).
+#[pyfunction]
+fn datasets_dir() -> PathBuf {
+    pdt_collect::registry::datasets_dir()
+}
+
+/// `pdt report DIR`: writes the table, Figure 2 and the curves; what it wrote, as JSON.
+#[pyfunction]
+fn experiment_report(dir: PathBuf) -> PyResult<String> {
+    let (files, _) = pdt_lab::report::write(&dir).map_err(Failure::from)?;
+    serde_json::to_string(&files).map_err(|e| PdtError::new_err(e.to_string()))
+}
+
 /// Where `import pdt` found gymnasium's robot XMLs (the installed gymnasium==1.4.0).
 #[pyfunction]
 fn set_assets_dir(dir: PathBuf) {
@@ -1013,6 +1073,10 @@ fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(train_rl, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(set_assets_dir, m)?)?;
+    m.add_function(wrap_pyfunction!(cli, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_plan, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_report, m)?)?;
+    m.add_function(wrap_pyfunction!(datasets_dir, m)?)?;
     m.add_class::<PyDataset>()?;
     m.add_class::<PyPolicy>()?;
     m.add_class::<PyEnv>()?;

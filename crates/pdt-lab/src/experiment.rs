@@ -381,11 +381,23 @@ impl Experiment {
         })
     }
 
-    /// The job graph under `root` (`runs/NAME`), each job given `threads` compute threads
-    /// unless the file fixes them.
+    /// The job graph under `runs/NAME`, each job given `threads` compute threads if asked,
+    /// else the file's `threads`, else the count an earlier run of this experiment used, else
+    /// `fallback`. Results depend on the thread count: keeping the first run's makes the jobs a
+    /// later run resumes continue exactly and the ones it starts match the finished ones.
+    pub fn plan_under(&self, runs: &Path, threads: Option<usize>, fallback: usize) -> Result<Plan> {
+        let root = std::path::absolute(runs.join(&self.name)).map_err(|e| LabError::io(runs, e))?;
+        let threads = threads
+            .or(self.threads)
+            .or_else(|| Plan::read(&root).ok().map(|p| p.threads))
+            .unwrap_or(fallback);
+        Ok(self.plan(&root, threads))
+    }
+
+    /// The job graph under `root` (`runs/NAME`), each job given `threads` compute threads.
     pub fn plan(&self, root: &Path, threads: usize) -> Plan {
         let root = root.to_path_buf();
-        let per_job = self.threads.unwrap_or(threads).max(1);
+        let per_job = threads.max(1);
         let threads = per_job.to_string();
         let dir = |id: &str| root.join(id);
         let path = |p: PathBuf| p.display().to_string();

@@ -64,10 +64,13 @@ impl RunSummary {
     }
 }
 
-/// A job's command line as a shell would take it.
-pub fn command_line(program: &Path, args: &[String]) -> String {
-    std::iter::once(program.display().to_string())
-        .chain(args.iter().cloned())
+/// A job's command line as a shell would take it (`launcher`: how `pdt` is started, the
+/// binary's path or `python -m pdt`).
+pub fn command_line(launcher: &[String], args: &[String]) -> String {
+    launcher
+        .iter()
+        .chain(args)
+        .cloned()
         .map(|a| {
             let plain = !a.is_empty()
                 && a.chars()
@@ -99,12 +102,13 @@ struct Running {
     tmp: PathBuf,
 }
 
-/// Runs the plan's unfinished jobs, at most `jobs` at once, with `program` (the `pdt` binary).
+/// Runs the plan's unfinished jobs, at most `jobs` at once, each started by `launcher` (the
+/// `pdt` binary's path, or `python -m pdt`).
 /// Stops launching when `cancel` is set and ends the running processes (their last
 /// checkpoints stay; the next run resumes them).
 pub fn run_local(
     plan: &Plan,
-    program: &Path,
+    launcher: &[String],
     jobs: usize,
     observer: &dyn ExperimentObserver,
     cancel: &Cancel,
@@ -185,7 +189,7 @@ pub fn run_local(
                 )
             });
             if ready && running.len() < jobs.max(1) {
-                match spawn(plan, job, program) {
+                match spawn(plan, job, launcher) {
                     Ok(r) => {
                         running.insert(&job.id, r);
                         observer.started(job, running.len());
@@ -234,11 +238,14 @@ pub fn run_local(
     })
 }
 
-fn spawn(plan: &Plan, job: &Job, program: &Path) -> Result<Running> {
+fn spawn(plan: &Plan, job: &Job, launcher: &[String]) -> Result<Running> {
+    let (program, prefix) = launcher
+        .split_first()
+        .ok_or_else(|| LabError::io(&plan.root, "no program to start jobs with"))?;
     let dir = plan.job_dir(job);
     std::fs::create_dir_all(&dir).map_err(|e| LabError::io(&dir, e))?;
     let _ = std::fs::remove_file(dir.join(files::ERROR));
-    let command = command_line(program, &job.args) + "\n";
+    let command = command_line(launcher, &job.args) + "\n";
     pdt_data::write_atomic(&dir.join(files::COMMAND), command.as_bytes())?;
     let mut args = job.args.clone();
     if plan.checkpoint(job).is_some_and(|c| c.exists()) {
@@ -249,12 +256,13 @@ fn spawn(plan: &Plan, job: &Job, program: &Path) -> Result<Running> {
     let log = dir.join(files::STDERR);
     let stderr = File::create(&log).map_err(|e| LabError::io(&log, e))?;
     let child = Command::new(program)
+        .args(prefix)
         .args(&args)
         .stdin(Stdio::null())
         .stdout(stdout)
         .stderr(stderr)
         .spawn()
-        .map_err(|e| LabError::io(program, format!("cannot start: {e}")))?;
+        .map_err(|e| LabError::io(Path::new(program), format!("cannot start: {e}")))?;
     Ok(Running {
         child,
         started: Instant::now(),

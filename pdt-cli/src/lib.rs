@@ -1,0 +1,144 @@
+//! `pdt`: semi-supervised offline RL with Pre-trained Decision Transformers.
+//!
+//! A thin shell over the crates: it parses flags, draws progress bars on stderr, prints
+//! summaries (or `--json`) on stdout, and turns every error into one line and a non-zero exit.
+//! [`run`] is the whole command line; the `pdt` binary and pdt-py's `python -m pdt` both call
+//! it, so the two are one program.
+
+mod collect_cmds;
+mod data_cmds;
+mod datasets_cmds;
+mod env_cmds;
+mod eval_cmds;
+mod lab_cmds;
+mod rl_cmds;
+mod train_cmds;
+
+use std::ffi::OsString;
+use std::io::Write;
+
+use clap::{Parser, Subcommand};
+
+/// Pre-trained Decision Transformers for semi-supervised offline RL: convert D4RL data, pre-train
+/// on reward-free logs, fine-tune on a few labelled trajectories, evaluate in MuJoCo.
+#[derive(Parser, Debug)]
+#[command(name = "pdt", version, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Record a D4RL-style dataset in MuJoCo (ARS or online-SAC behaviour policies; maze2d's waypoint controller).
+    Collect(collect_cmds::CollectArgs),
+    /// The paper's datasets by name: list them, build them (collect + convert), find them.
+    #[command(subcommand)]
+    Datasets(datasets_cmds::DatasetsCommand),
+    /// Convert a D4RL HDF5 file or a Minari dataset into a pdt dataset directory (MCAP shards + manifest.json).
+    Convert(data_cmds::ConvertArgs),
+    /// Show what a converted dataset holds.
+    Inspect(data_cmds::InspectArgs),
+    /// Write a converted dataset back to a D4RL HDF5 file or a Minari dataset, for other tools.
+    Export(data_cmds::ExportArgs),
+    /// Pre-train on the reward-free data: RTG tokens zeroed and masked, action loss only.
+    Pretrain(train_cmds::PretrainArgs),
+    /// Fine-tune a pre-trained checkpoint on labelled trajectories (actions + RTG bins).
+    Finetune(train_cmds::FinetuneArgs),
+    /// Train a baseline: dt or bc (the same transformer and data path), cql or cql-bc (MLP
+    /// actor-critics, TD learning).
+    #[command(subcommand)]
+    Train(train_cmds::Baseline),
+    /// Show what a checkpoint holds.
+    Checkpoint(train_cmds::CheckpointArgs),
+    /// Roll a checkpoint out in MuJoCo: returns, D4RL- and dataset-normalized scores.
+    Eval(eval_cmds::EvalArgs),
+    /// Run an experiment file: datasets x methods x label sizes x seeds as a job graph, then its report.
+    Experiment(lab_cmds::ExperimentArgs),
+    /// Write an experiment's table (table.md, table.csv) from its jobs' summaries.
+    Report(lab_cmds::ReportArgs),
+    /// The MuJoCo environments: list them, replay recorded actions, time raw stepping.
+    #[command(subcommand)]
+    Env(env_cmds::EnvCommand),
+}
+
+/// Runs `pdt` with `argv` (the program's name first, as `std::env::args_os` gives it) and
+/// returns the exit status. `launcher` is how a job of `pdt experiment` starts this same
+/// program: the binary's path, or `python -m pdt`.
+pub fn run(argv: impl IntoIterator<Item = OsString>, launcher: Vec<String>) -> u8 {
+    // A bug must still end in one line, not a backtrace dump.
+    std::panic::set_hook(Box::new(|info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        let at = info
+            .location()
+            .map(|l| format!(" at {}:{}", l.file(), l.line()))
+            .unwrap_or_default();
+        let _ = writeln!(
+            std::io::stderr(),
+            "error: internal error{at}: {msg} (please report this)"
+        );
+    }));
+    let cli = match Cli::try_parse_from(argv) {
+        Ok(cli) => cli,
+        Err(e) => {
+            // --help and --version are "errors" that print to stdout and succeed.
+            let _ = e.print();
+            return e.exit_code().clamp(0, 255) as u8;
+        }
+    };
+    let result = match cli.command {
+        Command::Collect(args) => collect_cmds::collect(args),
+        Command::Datasets(cmd) => datasets_cmds::run(cmd),
+        Command::Convert(args) => data_cmds::convert(args),
+        Command::Inspect(args) => data_cmds::inspect(args),
+        Command::Export(args) => data_cmds::export(args),
+        Command::Pretrain(args) => train_cmds::pretrain(args),
+        Command::Finetune(args) => train_cmds::finetune(args),
+        Command::Train(which) => train_cmds::baseline(which),
+        Command::Checkpoint(args) => train_cmds::checkpoint(args),
+        Command::Env(cmd) => env_cmds::run(cmd),
+        Command::Eval(args) => eval_cmds::eval(args),
+        Command::Experiment(args) => lab_cmds::experiment(args, &launcher),
+        Command::Report(args) => lab_cmds::report(args),
+    };
+    let _ = std::io::stdout().flush();
+    match result {
+        Ok(()) => 0,
+        // `pdt inspect | head`: the reader went away; that is not an error.
+        Err(e) if is_broken_pipe(&e) => 0,
+        Err(e) => {
+            let line = format!("{e:#}").replace('\n', " ");
+            let _ = writeln!(std::io::stderr(), "error: {line}");
+            1
+        }
+    }
+}
+
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+/// A dataset argument: a path as given, or a registry name's built directory (an error says
+/// how to build it).
+pub(crate) fn dataset_arg(s: &str) -> Result<std::path::PathBuf, String> {
+    pdt_collect::registry::resolve(std::path::Path::new(s)).map_err(|e| e.to_string())
+}
+
+/// Prints to stdout, surfacing a closed pipe as an error `main` recognises.
+pub(crate) fn out(text: &str) -> anyhow::Result<()> {
+    let mut stdout = std::io::stdout().lock();
+    stdout.write_all(text.as_bytes())?;
+    if !text.ends_with('\n') {
+        stdout.write_all(b"\n")?;
+    }
+    stdout.flush()?;
+    Ok(())
+}
