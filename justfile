@@ -50,6 +50,11 @@ test: setup
 py-install: setup
     {{python}} -m pip install --disable-pip-version-check "./py[gym]"
 
+# Build the wheel users and Ray nodes install (dist/pdt_py-VERSION-cp39-abi3-manylinux_*.whl,
+# checked by auditwheel) and install it into a fresh venv to prove it works.
+wheel:
+    @scripts/wheel.sh
+
 # Benchmarks against the Python references (`just bench convert`, `train`, `eval`, `cql`); not tests.
 bench what="convert": setup
     if [ "{{what}}" != convert ]; then bench/setup_bench.sh; fi

@@ -11,11 +11,7 @@ use pdt_lab::{Cancel, report};
 use crate::out;
 
 #[derive(Args, Debug)]
-#[command(
-    after_help = "Example:\n  pdt experiment experiments/smoke.toml --jobs 2\n\n\
-Each job writes runs/NAME/JOB-ID/ (ckpt.mpk, metrics.jsonl, summary.json, command.txt,\n\
-stderr.log). Running the same file again skips finished jobs and resumes interrupted ones."
-)]
+#[command(after_help = AFTER_HELP, after_long_help = after_long_help())]
 pub struct ExperimentArgs {
     /// An experiment file (TOML: datasets, methods, labels, seeds, [budget], [model], [cql]).
     pub file: PathBuf,
@@ -36,6 +32,19 @@ pub struct ExperimentArgs {
     /// Print one JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
+}
+
+const AFTER_HELP: &str = "Example:\n  pdt experiment experiments/smoke.toml --jobs 2\n\n\
+Each job writes runs/NAME/JOB-ID/ (ckpt.mpk, metrics.jsonl, summary.json, command.txt,\n\
+stderr.log). Running the same file again skips finished jobs and resumes interrupted ones.\n\
+On a Ray cluster: python -m pdt.experiment FILE --ray ADDRESS (pip install \"pdt-py[ray]\").\n\
+--help shows a complete experiment file.";
+
+fn after_long_help() -> String {
+    format!(
+        "{AFTER_HELP}\n\nA complete experiment file (presets in experiments/):\n\n{}",
+        pdt_lab::experiment::EXAMPLE
+    )
 }
 
 #[derive(Args, Debug)]

@@ -96,21 +96,24 @@ def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
     assert md.count("**") >= 2  # a best method at each label size
 
 
-def test_figure_2_is_drawn_as_png_and_svg(smoke):
+def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
     from xml.etree import ElementTree
 
     from PIL import Image
 
     root, out, _ = smoke
-    with Image.open(out["report"]["fig2_png"]) as im:
-        im.load()
-        assert im.size == (900, 600)
-        # Lines of several colours on the white page, not a blank image.
-        assert len(im.convert("RGB").getcolors(maxcolors=1 << 20)) > 10
-    svg = ElementTree.parse(out["report"]["fig2_svg"]).getroot()
-    assert svg.tag.endswith("svg")
-    texts = {(t.text or "").strip() for t in svg.iter() if t.tag.endswith("text")}
-    assert {"pdt", "dt", "bc", "cql", "cql-bc", "10", "25", "labelled trajectories"} <= texts, texts
+    # Figure 2's lines, and the same aggregates as Figure 4's bars.
+    for figure in ("fig2", "bars"):
+        with Image.open(out["report"][f"{figure}_png"]) as im:
+            im.load()
+            assert im.size == (900, 600)
+            # Marks of several colours on the white page, not a blank image.
+            assert len(im.convert("RGB").getcolors(maxcolors=1 << 20)) > 10
+        svg = ElementTree.parse(out["report"][f"{figure}_svg"]).getroot()
+        assert svg.tag.endswith("svg")
+        texts = {(t.text or "").strip() for t in svg.iter() if t.tag.endswith("text")}
+        assert {"pdt", "dt", "bc", "cql", "cql-bc", "10", "25", "labelled trajectories"} <= texts, texts
+    assert not list(root.glob("*.partial*"))
     # A learning-curve figure per training job (every job but BC's evaluations).
     curves = sorted((root / "curves").glob("*.png"))
     assert out["report"]["curves"] == len(curves) == 22 - 2, curves

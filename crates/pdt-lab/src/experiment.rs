@@ -16,6 +16,41 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{LabError, Result};
 
+/// A complete experiment file, every key with its meaning (`pdt experiment --help` and README
+/// show it; a test plans it, so it stays valid).
+pub const EXAMPLE: &str = r#"# experiments/mine.toml: PDT against the baselines on two datasets.
+name = "mine"                       # runs/mine/ (default: the file's name)
+datasets = [
+    "hopper-medium-v2",             # a registry name (`pdt datasets list`; built first if needed)
+    "../datasets/hopper-medium-replay",  # or a dataset directory, relative to this file
+]
+# pdt, pdt-no-mask, pdt-no-rtg-head, pdt-freeze-attn, pdt-freeze-attn-mlp, dt, bc, cql, cql-bc
+methods = ["pdt", "dt", "bc", "cql", "cql-bc"]
+labels = [10, 25, "all"]            # reward-labelled trajectories; "all" is the paper's "full"
+seeds = [0, 1, 2]                   # each one the training seed and the labelled subset's
+# threads = 2                       # per job (default: the cores shared out among --jobs)
+
+[budget]                            # the paper's, unless given here
+pretrain_steps = 100000             # reward-free pre-training
+bc_steps = 100000                   # BC on the whole pool (default: pretrain_steps)
+epochs = 10                         # fine-tuning, DT, CQL, CQL+BC: evaluated after each epoch,
+steps_per_epoch = 1000              #   scored by the mean of the last five evaluations
+cql_steps_per_epoch = 1000          # CQL's and CQL+BC's (default: steps_per_epoch)
+eval_episodes = 10                  # rollouts per evaluation (BC: five times as many, once)
+
+[model]                             # the transformer, as `pdt pretrain --config` reads it
+embed_dim = 128
+n_layer = 3
+context = 20
+
+[train]                             # its optimisation, in every transformer job
+lr = 1e-4
+batch_size = 64
+
+[cql]                               # CQL and CQL+BC, as `pdt train cql --config` reads it
+hidden = 256
+"#;
+
 /// The methods an experiment compares (the paper's Table 1, Table 2, Figure 4 and maze2d's
 /// ablation).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -364,6 +399,7 @@ impl Experiment {
         {
             return Err("budget: pretrain_steps, epochs, steps_per_epoch and eval_episodes must be at least 1".into());
         }
+        check_sections(&file)?;
         if file.threads == Some(0) {
             return Err("threads: at least 1 (leave it out to share the cores among jobs)".into());
         }
@@ -651,6 +687,29 @@ impl Plan {
     }
 }
 
+/// `[model]`, `[train]` and `[cql]` as the jobs will read them: a typo fails here, not in every
+/// job an hour later.
+fn check_sections(file: &ExperimentFile) -> std::result::Result<(), String> {
+    let doc = |sections: &[(&str, &Option<toml::Table>)]| {
+        let mut t = toml::Table::new();
+        for (name, section) in sections {
+            if let Some(s) = section {
+                t.insert(name.to_string(), toml::Value::Table(s.clone()));
+            }
+        }
+        toml::Value::Table(t)
+    };
+    let transformer: pdt_train::TrainConfig =
+        doc(&[("model", &file.model), ("train", &file.train)])
+            .try_into()
+            .map_err(|e: toml::de::Error| format!("[model] / [train]: {}", e.message()))?;
+    transformer.validate().map_err(|e| e.to_string())?;
+    let _: pdt_rl::RlConfig = doc(&[("cql", &file.cql)])
+        .try_into()
+        .map_err(|e: toml::de::Error| format!("[cql]: {}", e.message()))?;
+    Ok(())
+}
+
 fn dedup<T: PartialEq + Clone>(v: Vec<T>) -> Vec<T> {
     let mut out: Vec<T> = Vec::new();
     for x in v {
@@ -732,11 +791,35 @@ mod tests {
         assert!(e.contains("unknown field `epochs`"), "{e}");
         let e = file(&format!("{DATA}methods = [\"pdt\"]\nlabels = [\"many\"]")).unwrap_err();
         assert!(e.contains("label size `many`"), "{e}");
+        let e = file(&format!(
+            "{DATA}methods = [\"pdt\"]\n[model]\nembed_dimm = 8"
+        ))
+        .unwrap_err();
+        assert!(e.contains("[model]") && e.contains("embed_dimm"), "{e}");
+        let e = file(&format!("{DATA}methods = [\"cql\"]\n[cql]\nalpha = 8")).unwrap_err();
+        assert!(e.contains("[cql]") && e.contains("alpha"), "{e}");
+        let e = file(&format!("{DATA}methods = [\"pdt\"]\n[model]\nn_layer = 0")).unwrap_err();
+        assert!(e.contains("model.n_layer"), "{e}");
         let e = file("datasets = [\"hopper-medium-v9\"]\nmethods = [\"pdt\"]").unwrap_err();
         assert!(
             e.contains("hopper-medium-v2") && e.contains("maze2d-large-v1"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_documented_example_is_a_valid_experiment() {
+        let f: ExperimentFile = toml::from_str(EXAMPLE).expect("the example parses");
+        let experiments = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../experiments");
+        let x = Experiment::check(f, "mine", &experiments).expect("the example checks");
+        assert_eq!(
+            (x.datasets.len(), x.methods.len(), x.labels.len()),
+            (2, 5, 3)
+        );
+        // 2 datasets x 3 seeds x (pre-training + bc + its eval + 4 methods x 3 label sizes)
+        let plan = x.plan(Path::new("/r"), 1);
+        let built = x.datasets.iter().filter(|d| d.build).count();
+        assert_eq!(plan.jobs.len() - built, 2 * 3 * (1 + 2 + 4 * 3));
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! Figure 2: the aggregate normalized score against the number of labelled trajectories, one
 //! line per method with its 95% band over seeds (`fig2.png`, `fig2.svg`, drawn with plotters);
-//! and each job's learning curves (`curves/JOB-ID.png`).
+//! the same aggregates as grouped bars, Figure 4's form (`bars.png`, `bars.svg`: for
+//! `fig4-freeze.toml` this is Figure 4); and each job's learning curves (`curves/JOB-ID.png`).
 //!
 //! A point is, for one method and label size, the mean over seeds of the seed's aggregate: the
 //! mean over the experiment's datasets of its score over the dataset's best trajectory return
@@ -71,22 +72,131 @@ fn register_font() {
     });
 }
 
-/// Writes `png` and `svg`.
+/// Draws one figure into `png` and `svg`, each under a temporary name renamed when complete.
+macro_rules! png_and_svg {
+    ($png:expr, $svg:expr, $size:expr, |$area:ident| $draw:expr) => {{
+        register_font();
+        let (png, svg): (&Path, &Path) = ($png, $svg);
+        let tmp_png = png.with_extension("partial.png");
+        let tmp_svg = svg.with_extension("partial.svg");
+        {
+            let $area = BitMapBackend::new(&tmp_png, $size).into_drawing_area();
+            $draw.map_err(|e| LabError::io(png, e))?;
+        }
+        {
+            let $area = SVGBackend::new(&tmp_svg, $size).into_drawing_area();
+            $draw.map_err(|e| LabError::io(svg, e))?;
+        }
+        std::fs::rename(&tmp_png, png).map_err(|e| LabError::io(png, e))?;
+        std::fs::rename(&tmp_svg, svg).map_err(|e| LabError::io(svg, e))?;
+        Ok(())
+    }};
+}
+
+/// Writes Figure 2 to `png` and `svg`.
 pub fn write_fig2(lines: &[Line], sizes: &[Labels], png: &Path, svg: &Path) -> Result<()> {
-    register_font();
-    let tmp_png = png.with_extension("png.partial.png");
-    let tmp_svg = svg.with_extension("svg.partial.svg");
-    {
-        let root = BitMapBackend::new(&tmp_png, (900, 600)).into_drawing_area();
-        draw(root, lines, sizes).map_err(|e| LabError::io(png, e))?;
+    png_and_svg!(png, svg, (900, 600), |area| draw(area, lines, sizes))
+}
+
+/// Writes the aggregates as grouped bars (a group per label size, a bar per method, its 95%
+/// interval as a whisker) to `png` and `svg`.
+pub fn write_bars(lines: &[Line], sizes: &[Labels], png: &Path, svg: &Path) -> Result<()> {
+    png_and_svg!(png, svg, (900, 600), |area| draw_bars(area, lines, sizes))
+}
+
+/// The lowest and highest ends of the points' intervals (0..1 with none).
+fn extent(lines: &[Line]) -> (f64, f64) {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for p in lines.iter().flat_map(|l| &l.points) {
+        let ci = p.1.ci95.unwrap_or(0.0);
+        lo = lo.min(p.1.mean - ci);
+        hi = hi.max(p.1.mean + ci);
     }
-    {
-        let root = SVGBackend::new(&tmp_svg, (900, 600)).into_drawing_area();
-        draw(root, lines, sizes).map_err(|e| LabError::io(svg, e))?;
+    match lo.is_finite() {
+        true => (lo, hi),
+        false => (0.0, 1.0),
     }
-    std::fs::rename(&tmp_png, png).map_err(|e| LabError::io(png, e))?;
-    std::fs::rename(&tmp_svg, svg).map_err(|e| LabError::io(svg, e))?;
-    Ok(())
+}
+
+fn draw_bars<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    lines: &[Line],
+    sizes: &[Labels],
+) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    root.fill(&WHITE)?;
+    let n = sizes.len().max(1);
+    let (lo, hi) = extent(lines);
+    let (lo, hi) = (lo.min(0.0), hi.max(0.0));
+    let pad = ((hi - lo) * 0.08).max(0.02);
+    let mut chart = ChartBuilder::on(&root)
+        .caption("Aggregate score by method", ("sans-serif", 22))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(64)
+        .build_cartesian_2d(
+            -0.5..(n as f64 - 0.5),
+            (lo - pad.min(-lo + pad))..(hi + pad),
+        )?;
+    let names: Vec<String> = sizes.iter().map(|l| l.to_string()).collect();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(n + 1)
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            match (x - i).abs() < 1e-6 && i >= 0.0 {
+                true => names.get(i as usize).cloned().unwrap_or_default(),
+                false => String::new(),
+            }
+        })
+        .light_line_style(RGBColor(238, 238, 238))
+        .x_desc("labelled trajectories")
+        .y_desc("score / dataset's best return (mean over datasets)")
+        .label_style(("sans-serif", 15))
+        .draw()?;
+    let width = 0.8 / lines.len().max(1) as f64;
+    for (i, line) in lines.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        // BC needs no labels: its one value stands in every group.
+        let bars: Vec<(f64, &Stat)> = (0..n)
+            .filter_map(|g| {
+                let stat = match line.method.labelled() {
+                    true => line
+                        .points
+                        .iter()
+                        .find(|(l, _)| *l == sizes[g])
+                        .map(|p| &p.1),
+                    false => line.points.first().map(|p| &p.1),
+                };
+                stat.map(|s| (g as f64 - 0.4 + (i as f64 + 0.5) * width, s))
+            })
+            .collect();
+        chart
+            .draw_series(bars.iter().map(|&(x, s)| {
+                Rectangle::new(
+                    [(x - 0.45 * width, 0.0), (x + 0.45 * width, s.mean)],
+                    color.filled(),
+                )
+            }))?
+            .label(line.method.name())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 16, y + 6)], color.filled()));
+        chart.draw_series(bars.iter().filter_map(|&(x, s)| {
+            s.ci95.map(|ci| {
+                PathElement::new(
+                    vec![(x, s.mean - ci), (x, s.mean + ci)],
+                    BLACK.stroke_width(2),
+                )
+            })
+        }))?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .label_font(("sans-serif", 15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()
 }
 
 fn draw<DB: DrawingBackend>(
@@ -97,15 +207,7 @@ fn draw<DB: DrawingBackend>(
     root.fill(&WHITE)?;
     let n = sizes.len().max(1);
     let pos = |l: Labels| sizes.iter().position(|&s| s == l).unwrap_or(0) as f64;
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for p in lines.iter().flat_map(|l| &l.points) {
-        let ci = p.1.ci95.unwrap_or(0.0);
-        lo = lo.min(p.1.mean - ci);
-        hi = hi.max(p.1.mean + ci);
-    }
-    if !lo.is_finite() {
-        (lo, hi) = (0.0, 1.0);
-    }
+    let (lo, hi) = extent(lines);
     let pad = ((hi - lo) * 0.08).max(0.02);
     let mut chart = ChartBuilder::on(&root)
         .caption(

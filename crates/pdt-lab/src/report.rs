@@ -413,13 +413,16 @@ pub struct ReportFiles {
     pub table_csv: PathBuf,
     pub fig2_png: PathBuf,
     pub fig2_svg: PathBuf,
+    /// The same aggregates as grouped bars (Figure 4's form).
+    pub bars_png: PathBuf,
+    pub bars_svg: PathBuf,
     /// `curves/JOB-ID.png` drawn.
     pub curves: usize,
     pub jobs_scored: usize,
     pub jobs_with_a_score: usize,
 }
 
-/// Writes `table.md`, `table.csv`, `fig2.png`, `fig2.svg` and `curves/*.png` into the
+/// Writes `table.md`, `table.csv`, `fig2.png|svg`, `bars.png|svg` and `curves/*.png` into the
 /// experiment's directory.
 pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let plan = Plan::read(root)?;
@@ -432,6 +435,8 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let (png, svg) = (root.join("fig2.png"), root.join("fig2.svg"));
     let lines = crate::figure::fig2_lines(&plan, &scores);
     crate::figure::write_fig2(&lines, &plan.experiment.labels, &png, &svg)?;
+    let (bars_png, bars_svg) = (root.join("bars.png"), root.join("bars.svg"));
+    crate::figure::write_bars(&lines, &plan.experiment.labels, &bars_png, &bars_svg)?;
     let curves = crate::figure::write_curves(&plan)?;
     Ok((
         ReportFiles {
@@ -439,6 +444,8 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
             table_csv: csv,
             fig2_png: png,
             fig2_svg: svg,
+            bars_png,
+            bars_svg,
             curves,
             jobs_scored: scores.len(),
             jobs_with_a_score: plan.jobs.iter().filter(|j| j.cell.is_some()).count(),
