@@ -8,6 +8,7 @@ object store. One thread per job in both, so the jobs compute the same thing.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -21,6 +22,8 @@ import pdt.experiment
 from conftest import REPO
 
 SMOKE = REPO / "experiments" / "smoke.toml"
+# No machine here reaches the internet; Ray's usage report would only time out.
+os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
 
 
 @pytest.fixture(scope="module")
