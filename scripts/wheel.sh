@@ -31,7 +31,18 @@ rm -f "$root"/dist/pdt_py-"$version"-*.whl
 PATH="$tools/bin:$PATH" auditwheel repair --exclude 'libmujoco.so.*' -w "$root/dist" "${built[0]}" >&2
 wheel=("$root"/dist/pdt_py-"$version"-*manylinux*.whl)
 [ -f "${wheel[0]}" ] || { echo "wheel: auditwheel wrote no manylinux wheel to dist/" >&2; exit 1; }
-"$tools/bin/auditwheel" show "${wheel[0]}" >&2
+# `auditwheel show`: the symbols must allow a manylinux tag, and the one external library must be
+# libmujoco (which the mujoco wheel provides, so show's overall verdict stays "linux").
+"$tools/bin/auditwheel" show --json "${wheel[0]}" > "$raw/show.json"
+"$py" - "$raw/show.json" <<'EOF'
+import json, sys
+d = json.load(open(sys.argv[1]))
+tag, libs = d["sym_tag"], sorted(d["external_libs"])
+others = [lib for lib in libs if not lib.startswith("libmujoco.so")]
+if not tag.startswith("manylinux") or others:
+    sys.exit(f"wheel: auditwheel show: symbols allow {tag}; external libraries besides libmujoco: {others}")
+print(f"wheel: auditwheel show: symbols allow {tag}; external: {libs} (the mujoco wheel's)", file=sys.stderr)
+EOF
 
 echo "wheel: installing $(basename "${wheel[0]}") into a fresh venv ($check)" >&2
 rm -rf "$check"
