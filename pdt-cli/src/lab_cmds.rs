@@ -156,3 +156,82 @@ pub fn report(args: ReportArgs) -> Result<()> {
         files.jobs_with_a_score
     ))
 }
+
+#[derive(Args, Debug)]
+#[command(
+    after_help = "Example:\n  pdt rtg-map --checkpoint ft.mpk --env maze2d-large -o map.png\n\n\
+Each free cell is one first step, the particle at rest there; its value is the expected largest\n\
+of --samples draws from the RTG head (what PDT's policy targets), darker is better. The line it\n\
+prints (and --json) gives Spearman's rho between the values and nearness to the goal."
+)]
+pub struct RtgMapArgs {
+    /// A fine-tuned checkpoint with its RTG head (`pdt finetune` on a maze2d dataset).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The maze: maze2d-umaze, maze2d-medium or maze2d-large (default: the checkpoint's).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// The figure: a .png or .svg file; must not exist unless --force.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// RTG draws per step, as `pdt eval --rtg-samples`.
+    #[arg(long, default_value_t = pdt_eval::DEFAULT_RTG_SAMPLES)]
+    pub samples: usize,
+    #[arg(long)]
+    pub force: bool,
+    /// Print the map (every cell's value, the goal, rho) as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn rtg_map(args: RtgMapArgs) -> Result<()> {
+    if args.out.exists() && !args.force {
+        bail!(
+            "{} already exists (pass --force to replace it)",
+            args.out.display()
+        );
+    }
+    if args.samples == 0 {
+        bail!("--samples: at least 1");
+    }
+    if !matches!(
+        args.out.extension().and_then(|e| e.to_str()),
+        Some("png" | "svg")
+    ) {
+        bail!("{}: the map is written as .png or .svg", args.out.display());
+    }
+    let policy = pdt_eval::Policy::read(&args.checkpoint)?;
+    let env = match &args.env {
+        Some(e) => e
+            .parse::<pdt_data::EnvId>()
+            .map_err(|e| anyhow::anyhow!("--env: {e}"))?,
+        None => policy.env,
+    };
+    let Some(layout) = pdt_env::MazeLayout::of(env) else {
+        bail!(
+            "{}: an RTG map is drawn over a maze, and {} is not one (maze2d-umaze, maze2d-medium, maze2d-large)",
+            args.checkpoint.display(),
+            env.name()
+        );
+    };
+    let map = pdt_lab::rtg_map::RtgMap::of(&policy, layout, args.samples, &args.checkpoint)?;
+    pdt_lab::figure::write_rtg_map(&map, layout.rows(), &args.out)?;
+    if args.json {
+        let mut v = serde_json::to_value(&map)?;
+        v["out"] = serde_json::json!(args.out);
+        return out(&serde_json::to_string_pretty(&v)?);
+    }
+    let (lo, hi) = map
+        .cells
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), c| {
+            (a.min(c.best), b.max(c.best))
+        });
+    let rho = map.spearman.map_or("—".into(), |r| format!("{r:.2}"));
+    out(&format!(
+        "wrote {}: {} cells of {}, best return-to-go {lo:.1} to {hi:.1}; Spearman rho with nearness to the goal {rho}",
+        args.out.display(),
+        map.cells.len(),
+        map.env
+    ))
+}

@@ -57,6 +57,8 @@ enum Command {
     Experiment(lab_cmds::ExperimentArgs),
     /// Write an experiment's table (table.md, table.csv) from its jobs' summaries.
     Report(lab_cmds::ReportArgs),
+    /// Figure 3 (right): the RTG head's best return-to-go from each free cell of a maze, as a heat map.
+    RtgMap(lab_cmds::RtgMapArgs),
     /// The MuJoCo environments: list them, replay recorded actions, time raw stepping.
     #[command(subcommand)]
     Env(env_cmds::EnvCommand),
@@ -105,6 +107,7 @@ pub fn run(argv: impl IntoIterator<Item = OsString>, launcher: Vec<String>) -> u
         Command::Eval(args) => eval_cmds::eval(args),
         Command::Experiment(args) => lab_cmds::experiment(args, &launcher),
         Command::Report(args) => lab_cmds::report(args),
+        Command::RtgMap(args) => lab_cmds::rtg_map(args),
     };
     let _ = std::io::stdout().flush();
     match result {

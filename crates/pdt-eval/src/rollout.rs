@@ -156,6 +156,54 @@ impl Policy {
         self.check_mode(mode, path)
     }
 
+    /// The RTG head's distribution over its bins at the first step of an episode that starts at
+    /// each of `observations` (raw, as the env gives them): one row of probabilities per
+    /// observation, and the bins' centres in return units. Figure 3 (right) reads it per maze cell.
+    pub fn first_step_rtg(
+        &self,
+        observations: &[Vec<f64>],
+        path: &Path,
+    ) -> Result<(Vec<Vec<f64>>, Vec<f64>)> {
+        let (Net::Transformer(model), Some(bins), RtgMode::Visible) =
+            (&self.net, self.bins, self.rtg_mode)
+        else {
+            return Err(EvalError::Checkpoint {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "a {} checkpoint has no trained RTG head (fine-tune one with the RTG head)",
+                    self.kind.name()
+                ),
+            });
+        };
+        if let Some(o) = observations.iter().find(|o| o.len() != self.state_dim) {
+            return Err(EvalError::Checkpoint {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "the model takes {}-dimensional observations, not {}",
+                    self.state_dim,
+                    o.len()
+                ),
+            });
+        }
+        let mut rows = Vec::with_capacity(observations.len());
+        for chunk in observations.chunks(256) {
+            let hist: Vec<History> = chunk
+                .iter()
+                .map(|o| {
+                    let mut h = self.history(Mode::Pdt { samples: 1 }, 0);
+                    self.push_state(&mut h, o);
+                    h
+                })
+                .collect();
+            let refs: Vec<&History> = hist.iter().collect();
+            let (logits, _) = model.rtg_pass(self.inputs(&refs), self.rtg_mode); // (B, bins)
+            let logits = values(logits, "RTG logits", path)?;
+            rows.extend(logits.chunks(bins.n).map(softmax));
+        }
+        let centres = (0..bins.n).map(|i| f64::from(bins.centre(i))).collect();
+        Ok((rows, centres))
+    }
+
     /// Whether the policy is an MLP actor, which takes no return-to-go.
     pub fn acts_alone(&self) -> bool {
         matches!(self.net, Net::Actor(_))
@@ -311,6 +359,14 @@ fn values<const D: usize>(t: Tensor<D>, what: &'static str, path: &Path) -> Resu
             what,
             detail: format!("{e:?}"),
         })
+}
+
+/// Probabilities from logits (shifted by the largest, so no logit overflows).
+fn softmax(logits: &[f32]) -> Vec<f64> {
+    let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f64> = logits.iter().map(|&l| f64::from(l - top).exp()).collect();
+    let total: f64 = e.iter().sum();
+    e.into_iter().map(|x| x / total).collect()
 }
 
 /// The largest of `n` bins drawn from `softmax(logits)` (paper Eq. 3).

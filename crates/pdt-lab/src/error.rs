@@ -16,6 +16,8 @@ pub enum LabError {
     Locked(PathBuf),
     #[error(transparent)]
     Data(#[from] pdt_data::DataError),
+    #[error(transparent)]
+    Eval(#[from] pdt_eval::EvalError),
 }
 
 impl LabError {

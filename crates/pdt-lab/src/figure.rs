@@ -18,6 +18,7 @@ use serde::Serialize;
 use crate::error::{LabError, Result};
 use crate::experiment::{Labels, Method, Plan};
 use crate::report::{JobScore, Stat};
+use crate::rtg_map::RtgMap;
 
 /// One method's line.
 #[derive(Clone, Debug, Serialize)]
@@ -399,5 +400,138 @@ fn draw_curves<DB: DrawingBackend>(
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))?;
         }
     }
+    root.present()
+}
+
+/// Draws Figure 3 (right), `map`'s cells over the maze `rows`, into `out` (`.png` or `.svg`):
+/// darker is a better return-to-go, as in the paper; walls hatched grey; the goal ringed in red.
+pub fn write_rtg_map(map: &RtgMap, rows: &[&str], out: &Path) -> Result<()> {
+    register_font();
+    let cell = 64u32;
+    let (w, h) = (
+        rows.iter().map(|r| r.len()).max().unwrap_or(1) as u32,
+        rows.len() as u32,
+    );
+    let size = ((w * cell + 160).max(720), h * cell + 44 + 50);
+    let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
+    let tmp = out.with_extension(format!("partial.{ext}"));
+    match ext {
+        "png" => {
+            let area = BitMapBackend::new(&tmp, size).into_drawing_area();
+            draw_rtg_map(area, map, rows, cell).map_err(|e| LabError::io(out, e))?;
+        }
+        "svg" => {
+            let area = SVGBackend::new(&tmp, size).into_drawing_area();
+            draw_rtg_map(area, map, rows, cell).map_err(|e| LabError::io(out, e))?;
+        }
+        _ => {
+            return Err(LabError::io(
+                out,
+                "the map is written as .png or .svg (name the file so)",
+            ));
+        }
+    }
+    std::fs::rename(&tmp, out).map_err(|e| LabError::io(out, e))
+}
+
+fn draw_rtg_map<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    map: &RtgMap,
+    rows: &[&str],
+    cell: u32,
+) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    root.fill(&WHITE)?;
+    let title = format!(
+        "{}: the RTG head's best return-to-go (expected max of {} draws)",
+        map.env, map.samples
+    );
+    root.draw(&Text::new(title, (20, 14), ("sans-serif", 16)))?;
+    let (x0, y0) = (20i32, 44i32);
+    let c = cell as i32;
+    let (lo, hi) = map
+        .cells
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+            (a.min(x.best), b.max(x.best))
+        });
+    // Enough decimals to tell neighbouring cells apart.
+    let digits = if hi - lo < 10.0 { 1 } else { 0 };
+    let shade = |v: f64| {
+        let t = match hi > lo {
+            true => (v - lo) / (hi - lo),
+            false => 0.5,
+        };
+        // Pale yellow (worst) to dark blue (best).
+        let mix = |a: f64, b: f64| (a + (b - a) * t).round() as u8;
+        RGBColor(mix(255.0, 8.0), mix(247.0, 48.0), mix(188.0, 107.0))
+    };
+    for (i, row) in rows.iter().enumerate() {
+        for (j, tile) in row.bytes().enumerate() {
+            let (x, y) = (x0 + j as i32 * c, y0 + i as i32 * c);
+            if tile == b'#' {
+                root.draw(&Rectangle::new(
+                    [(x, y), (x + c, y + c)],
+                    RGBColor(190, 190, 190).filled(),
+                ))?;
+                for k in (0..c).step_by(12) {
+                    root.draw(&PathElement::new(
+                        vec![(x + k, y + c), (x + c, y + k)],
+                        RGBColor(160, 160, 160),
+                    ))?;
+                }
+            }
+        }
+    }
+    for cl in &map.cells {
+        let (x, y) = (x0 + cl.col as i32 * c, y0 + cl.row as i32 * c);
+        let fill = shade(cl.best);
+        root.draw(&Rectangle::new([(x, y), (x + c, y + c)], fill.filled()))?;
+        let ink = match (fill.0 as u32 + fill.1 as u32 + fill.2 as u32) < 380 {
+            true => WHITE,
+            false => BLACK,
+        };
+        root.draw(&Text::new(
+            format!("{:.*}", digits, cl.best),
+            (x + 8, y + c / 2 - 8),
+            ("sans-serif", 15).into_font().color(&ink),
+        ))?;
+        if cl.goal {
+            root.draw(&Circle::new(
+                (x + c / 2, y + c / 2),
+                c / 2 - 4,
+                RED.stroke_width(3),
+            ))?;
+            root.draw(&Text::new(
+                "goal",
+                (x + 4, y + c - 18),
+                ("sans-serif", 13).into_font().color(&RED),
+            ))?;
+        }
+    }
+    // The scale, best at the top.
+    let grid_w = rows.iter().map(|r| r.len()).max().unwrap_or(1) as i32 * c;
+    let (sx, steps) = (x0 + grid_w + 24, 10);
+    let bar_h = (rows.len() as i32 * c).max(100);
+    for k in 0..steps {
+        let v = hi - (hi - lo) * k as f64 / (steps - 1) as f64;
+        let y = y0 + bar_h * k / steps;
+        root.draw(&Rectangle::new(
+            [(sx, y), (sx + 24, y + bar_h / steps)],
+            shade(v).filled(),
+        ))?;
+    }
+    for (v, y) in [(hi, y0), (lo, y0 + bar_h - 14)] {
+        root.draw(&Text::new(
+            format!("{v:.digits$}"),
+            (sx + 30, y),
+            ("sans-serif", 14),
+        ))?;
+    }
+    let rho = map.spearman.map_or("—".to_string(), |r| format!("{r:.2}"));
+    root.draw(&Text::new(
+        format!("Spearman rho (value vs nearness to the goal): {rho}"),
+        (x0, y0 + rows.len() as i32 * c + 14),
+        ("sans-serif", 15),
+    ))?;
     root.present()
 }

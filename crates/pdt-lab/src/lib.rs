@@ -10,7 +10,8 @@
 //!
 //! - [`experiment`]: experiment files (datasets x methods x label sizes x seeds, budgets) and the
 //!   job graph they make; [`local`] runs it as `pdt` processes on this machine; [`report`] turns
-//!   the jobs' summaries into the paper's Table 1, [`figure`] into its Figure 2.
+//!   the jobs' summaries into the paper's Table 1, [`figure`] into its Figure 2; [`rtg_map`] is
+//!   Figure 3 (right), the RTG head's value of each maze cell.
 
 pub mod error;
 pub mod experiment;
@@ -18,6 +19,7 @@ pub mod figure;
 pub mod local;
 pub mod protocol;
 pub mod report;
+pub mod rtg_map;
 
 pub use error::LabError;
 pub use pdt_data::Cancel;
