@@ -42,9 +42,23 @@ demo: setup
 test: setup
     cargo build --workspace --all-targets
     cargo test --workspace
-    {{python}} -m pytest tests/py -q
+    {{python}} -m pytest tests/py tests/faults -q
+    scripts/fuzz.sh 20
     PDT_PY_PROFILE=dev scripts/py_venv.sh
     target/py-venv/bin/python -m pytest py/tests -q
+
+# The fault-injection suite in its long form: every long command SIGKILLed at 50 seeded moments
+# (tests/faults/; `just test` runs it with 3), its tally in out/faults.jsonl.
+faults points="50": setup
+    cargo build -p pdt-cli
+    mkdir -p out && rm -f out/faults.jsonl
+    FAULTS_POINTS={{points}} FAULTS_REPORT={{root}}/out/faults.jsonl {{python}} -m pytest tests/faults -q
+    cat out/faults.jsonl
+
+# Fuzz every reader (D4RL and Minari input, shards, manifests, checkpoints, config and experiment
+# TOML, recorded episodes) for SECONDS each; a failing input stays in fuzz/crashes/.
+fuzz seconds="60": setup
+    scripts/fuzz.sh {{seconds}}
 
 # Install the Python package (`import pdt`) into .venv, release build, as `pip install ./py` does.
 py-install: setup

@@ -254,7 +254,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         action_noise: args.action_noise,
         budget_steps: args.budget_steps,
         policy_cache: args.policy_cache.clone().unwrap_or_else(default_cache_dir),
-        cancel: Default::default(),
+        cancel: crate::stop(),
     };
     let observer = CollectBar::new(args.json);
     let collected = pdt_collect::dataset::collect(&req, &observer)?;
@@ -269,6 +269,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         &args.out,
         &collected.file,
         pdt_data::WriteOptions::default(),
+        args.force,
     )?;
     let s = &collected.summary;
     let wall_time = started.elapsed().as_secs_f64();

@@ -48,6 +48,7 @@ pub fn convert(args: ConvertArgs) -> Result<()> {
     let opts = ConvertOptions {
         force: args.force,
         shard_bytes: args.shard_mib << 20,
+        cancel: crate::stop(),
         ..ConvertOptions::new(env)
     };
     let started = Instant::now();
@@ -304,7 +305,7 @@ pub fn export(args: ExportArgs) -> Result<()> {
     let opts = ExportOptions {
         force: args.force,
         hdf5: WriteOptions { gzip: args.gzip },
-        ..ExportOptions::default()
+        cancel: crate::stop(),
     };
     let size = {
         let bars = Bars::new();

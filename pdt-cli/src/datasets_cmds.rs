@@ -232,7 +232,7 @@ fn build(args: BuildArgs) -> Result<()> {
         policy_cache: args.policy_cache.clone().unwrap_or_else(default_cache_dir),
         transitions: args.transitions,
         force: args.force,
-        cancel: Default::default(),
+        cancel: crate::stop(),
     };
     let bars = BuildBars {
         collect: entries

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Args, ValueEnum};
 use pdt_eval::{EvalRequest, EvalSummary, ModeChoice, Policy};
-use pdt_lab::{Cancel, eval_json};
+use pdt_lab::eval_json;
 
 use crate::out;
 use crate::train_cmds::size_pool;
@@ -93,7 +93,7 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         args.record.is_some(),
         &args.checkpoint,
         &|t, live| bar.update(t, live),
-        &Cancel::default(),
+        &crate::stop(),
     )?;
     drop(bar);
     if let Some(path) = &args.record {

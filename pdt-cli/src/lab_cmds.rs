@@ -6,7 +6,7 @@ use anyhow::{Result, bail};
 use clap::Args;
 use pdt_lab::experiment::{Experiment, Plan};
 use pdt_lab::local::{RunSummary, command_line, is_done, run_local};
-use pdt_lab::{Cancel, report};
+use pdt_lab::report;
 
 use crate::out;
 
@@ -80,7 +80,7 @@ pub fn experiment(args: ExperimentArgs, launcher: &[String]) -> Result<()> {
         return finish_json(args.json, &line, None, &files);
     }
     let bar = pdt_progress::JobsBar::new();
-    let summary = run_local(&plan, launcher, args.jobs, &bar, &Cancel::default())?;
+    let summary = run_local(&plan, launcher, args.jobs, &bar, &crate::stop())?;
     drop(bar);
     let (files, _) = report::write(&root)?;
     let line = summary_line(&x.name, &summary, &files);

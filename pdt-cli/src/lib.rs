@@ -16,6 +16,8 @@ mod train_cmds;
 
 use std::ffi::OsString;
 use std::io::Write;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
 
 use clap::{Parser, Subcommand};
 
@@ -85,6 +87,7 @@ pub fn run(argv: impl IntoIterator<Item = OsString>, launcher: Vec<String>) -> u
             "error: internal error{at}: {msg} (please report this)"
         );
     }));
+    let signals = catch_stop_signals();
     let cli = match Cli::try_parse_from(argv) {
         Ok(cli) => cli,
         Err(e) => {
@@ -117,9 +120,63 @@ pub fn run(argv: impl IntoIterator<Item = OsString>, launcher: Vec<String>) -> u
         Err(e) => {
             let line = format!("{e:#}").replace('\n', " ");
             let _ = writeln!(std::io::stderr(), "error: {line}");
-            1
+            // A stop the user asked for ends as shells expect of a signal: 128 + its number.
+            match signals {
+                Ok(seen) if stop().is_cancelled() => seen.exit_code(),
+                _ => 1,
+            }
         }
     }
+}
+
+/// The stop request of this process: every long command (convert, export, training, collection,
+/// dataset builds, evaluation, experiments) polls it, saves what resuming needs, removes its
+/// temporary files and ends with one line.
+pub(crate) fn stop() -> pdt_data::Cancel {
+    static STOP: OnceLock<pdt_data::Cancel> = OnceLock::new();
+    STOP.get_or_init(pdt_data::Cancel::default).clone()
+}
+
+/// Which stop signals this process had.
+struct StopSignals {
+    interrupt: Arc<AtomicBool>,
+    terminate: Arc<AtomicBool>,
+}
+
+impl StopSignals {
+    fn exit_code(&self) -> u8 {
+        match (
+            self.terminate.load(Ordering::Relaxed),
+            self.interrupt.load(Ordering::Relaxed),
+        ) {
+            (true, false) => 128 + 15,
+            _ => 128 + 2,
+        }
+    }
+}
+
+/// SIGINT and SIGTERM set [`stop`]; a second one of the same kind ends the process at once,
+/// for a user who will not wait for the checkpoint. Per kind, because `pdt experiment` passes a
+/// SIGTERM on to jobs that may have had the terminal's SIGINT already.
+fn catch_stop_signals() -> Result<&'static StopSignals, &'static std::io::Error> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    static INSTALLED: OnceLock<std::io::Result<StopSignals>> = OnceLock::new();
+    INSTALLED
+        .get_or_init(|| {
+            let seen = StopSignals {
+                interrupt: Arc::default(),
+                terminate: Arc::default(),
+            };
+            for (signal, flag) in [(SIGINT, &seen.interrupt), (SIGTERM, &seen.terminate)] {
+                // Registered first, so it sees the flag as the previous signal left it.
+                let code = 128 + signal;
+                signal_hook::flag::register_conditional_shutdown(signal, code, Arc::clone(flag))?;
+                signal_hook::flag::register(signal, Arc::clone(flag))?;
+                signal_hook::flag::register(signal, stop().flag())?;
+            }
+            Ok(seen)
+        })
+        .as_ref()
 }
 
 fn is_broken_pipe(e: &anyhow::Error) -> bool {

@@ -80,6 +80,7 @@ impl Output {
         }
         opts.resume = self.resume;
         opts.force = self.force;
+        opts.cancel = crate::stop();
         opts
     }
 }

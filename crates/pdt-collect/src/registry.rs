@@ -374,7 +374,7 @@ pub fn build(
                 }
                 None => None,
             };
-            pdt_data::write_d4rl_atomic(&hdf5, &c.file, pdt_data::WriteOptions::default())?;
+            pdt_data::write_d4rl_atomic(&hdf5, &c.file, pdt_data::WriteOptions::default(), true)?;
             let k = KeptCollection {
                 transitions: opts.transitions,
                 summary: c.summary,

@@ -1,5 +1,5 @@
 //! The one way to stop long work (conversion, training, evaluation, collection): a shared flag
-//! the front end sets (Python's Ctrl-C) and the work checks between units. It sits in the
+//! the front end sets (Ctrl-C, SIGTERM) and the work checks between units. It sits in the
 //! bottom crate so every crate above can take it.
 
 use std::sync::Arc;
@@ -17,6 +17,11 @@ impl Cancel {
 
     pub fn is_cancelled(&self) -> bool {
         self.0.load(Ordering::Relaxed)
+    }
+
+    /// The flag itself, for a signal handler to set (the command line's SIGINT and SIGTERM).
+    pub fn flag(&self) -> Arc<AtomicBool> {
+        Arc::clone(&self.0)
     }
 }
 

@@ -208,8 +208,8 @@ pub fn convert(
         })
         .collect();
 
-    let staging = Staging::new(out)?;
-    std::fs::create_dir(&staging.tmp).map_err(|e| DataError::io(&staging.tmp, e))?;
+    let staging = Staging::new(out, opts.force)?;
+    std::fs::create_dir(&staging.tmp).map_err(|e| staging.named(DataError::io(&staging.tmp, e)))?;
     progress.stage("writing shards", groups.len() as u64);
     let dataset_record = dataset_record(&manifest);
     let sizes: Vec<u64> = manifest
@@ -234,7 +234,7 @@ pub fn convert(
             let path = staging.tmp.join(&entry.file);
             let bytes = write_shard(&header, range.start as u64, &messages[range])
                 .map_err(|e| DataError::io(&path, std::io::Error::other(e.to_string())))?;
-            std::fs::write(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
+            std::fs::write(&path, &bytes).map_err(|e| staging.named(DataError::io(&path, e)))?;
             progress.advance(1);
             Ok(bytes.len() as u64)
         })
@@ -244,7 +244,7 @@ pub fn convert(
     }
     let manifest_path = staging.tmp.join(MANIFEST);
     std::fs::write(&manifest_path, manifest.to_json())
-        .map_err(|e| DataError::io(&manifest_path, e))?;
+        .map_err(|e| staging.named(DataError::io(&manifest_path, e)))?;
     check_cancelled(&opts.cancel, out)?;
     staging.commit()?;
 
@@ -316,8 +316,8 @@ pub fn export(dir: &Path, out: &Path, opts: ExportOptions, progress: &dyn Progre
     progress.advance(1);
     check_cancelled(&opts.cancel, out)?;
     progress.stage("writing HDF5", 1);
-    let staging = Staging::new(out)?;
-    write_d4rl(&staging.tmp, &dataset.to_d4rl(), opts.hdf5)?;
+    let staging = Staging::new(out, opts.force)?;
+    write_d4rl(&staging.tmp, &dataset.to_d4rl(), opts.hdf5).map_err(|e| staging.named(e))?;
     let size = std::fs::metadata(&staging.tmp)
         .map_err(|e| DataError::io(&staging.tmp, e))?
         .len();
@@ -351,22 +351,26 @@ pub fn export_minari(
     Ok((written, id))
 }
 
-/// Writes a D4RL HDF5 file under a temporary name, renamed into place when complete.
+/// Writes a D4RL HDF5 file under a temporary name, renamed into place when complete; a file
+/// another process put at `path` meanwhile is replaced only if `replace`.
 pub fn write_d4rl_atomic(
     path: &Path,
     data: &crate::D4rlFile,
     opts: crate::WriteOptions,
+    replace: bool,
 ) -> Result<()> {
-    let staging = Staging::new(path)?;
-    crate::write_d4rl(&staging.tmp, data, opts)?;
+    let staging = Staging::new(path, replace)?;
+    crate::write_d4rl(&staging.tmp, data, opts).map_err(|e| staging.named(e))?;
     staging.commit()
 }
 
 /// Writes `bytes` to `path` under a temporary sibling name, renamed into place when complete
 /// (what every pdt output does; used for checkpoints too).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let staging = Staging::new(path)?;
-    std::fs::write(&staging.tmp, bytes).map_err(|e| DataError::io(&staging.tmp, e))?;
+    let staging = Staging::new(path, true)?;
+    // Named by the output the user asked for, not the temporary name it never sees.
+    std::fs::write(&staging.tmp, bytes)
+        .map_err(|e| staging.named(DataError::io(&staging.tmp, e)))?;
     staging.commit()
 }
 
@@ -389,15 +393,24 @@ fn refuse_existing(out: &Path, force: bool) -> Result<()> {
     Ok(())
 }
 
-/// A temporary sibling of the output; removed on drop unless committed.
+/// A temporary sibling of the output (`.NAME.pdt-tmp-PID`); removed on drop unless committed.
+///
+/// A process killed outright (SIGKILL, a lost machine) cannot drop it: the next writer of the
+/// same output sweeps such leftovers away, and puts back an output that a kill caught between
+/// the two renames of a replacement.
 struct Staging {
     tmp: PathBuf,
     target: PathBuf,
+    /// Whether an output found at the target when committing may be replaced (`--force`, or a
+    /// checkpoint that grows); without it another writer that finished first wins.
+    replace: bool,
     committed: bool,
 }
 
+const TMP_MARK: &str = ".pdt-tmp-";
+
 impl Staging {
-    fn new(target: &Path) -> Result<Staging> {
+    fn new(target: &Path, replace: bool) -> Result<Staging> {
         let name = target
             .file_name()
             .ok_or_else(|| {
@@ -421,18 +434,48 @@ impl Staging {
                 ),
             ));
         }
+        sweep_stale(&parent, &name, target);
         Ok(Staging {
-            tmp: parent.join(format!(".{name}.pdt-tmp-{}", std::process::id())),
+            tmp: parent.join(format!(".{name}{TMP_MARK}{}", std::process::id())),
             target: target.to_path_buf(),
+            replace,
             committed: false,
         })
     }
 
-    /// Moves the finished output into place, replacing an existing one (only reached with
-    /// `--force`, checked before any work).
+    /// Moves the finished output into place. A file replaces an existing one in one rename
+    /// (never a moment without it: checkpoints are rewritten this way all run long); a directory
+    /// needs two, the old one moved aside first.
     fn commit(mut self) -> Result<()> {
-        let old = self.tmp.with_extension("old");
+        if self.tmp.is_dir() {
+            self.commit_dir()?;
+        } else if self.replace {
+            std::fs::rename(&self.tmp, &self.target).map_err(|e| DataError::io(&self.target, e))?;
+        } else {
+            // A hard link never replaces: a writer that finished first keeps its output.
+            match std::fs::hard_link(&self.tmp, &self.target) {
+                Ok(()) => remove_any(&self.tmp),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    return Err(self.taken());
+                }
+                // A filesystem without hard links.
+                Err(_) if !self.target.exists() => std::fs::rename(&self.tmp, &self.target)
+                    .map_err(|e| DataError::io(&self.target, e))?,
+                Err(_) => return Err(self.taken()),
+            }
+        }
+        self.committed = true;
+        Ok(())
+    }
+
+    fn commit_dir(&self) -> Result<()> {
         let replacing = self.target.exists();
+        if replacing && !self.replace {
+            return Err(self.taken());
+        }
+        let mut old = self.tmp.clone().into_os_string();
+        old.push(".old");
+        let old = PathBuf::from(old);
         if replacing {
             std::fs::rename(&self.target, &old).map_err(|e| DataError::io(&self.target, e))?;
         }
@@ -442,12 +485,77 @@ impl Staging {
             }
             return Err(DataError::io(&self.target, e));
         }
-        self.committed = true;
         if replacing {
             remove_any(&old);
         }
         Ok(())
     }
+
+    /// An error about the temporary output, told of the output the user named (the temporary
+    /// name is gone by the time they read it).
+    fn named(&self, e: DataError) -> DataError {
+        let rename = |path: PathBuf| match path.strip_prefix(&self.tmp) {
+            Ok(rest) if rest.as_os_str().is_empty() => self.target.clone(),
+            Ok(rest) => self.target.join(rest),
+            Err(_) => path,
+        };
+        match e {
+            DataError::Io { path, err } => DataError::Io {
+                path: rename(path),
+                err,
+            },
+            DataError::Hdf5Write { path, detail } => DataError::Hdf5Write {
+                path: rename(path),
+                detail,
+            },
+            e => e,
+        }
+    }
+
+    /// Another process wrote the output while this one worked.
+    fn taken(&self) -> DataError {
+        DataError::OutputExists {
+            path: self.target.clone(),
+        }
+    }
+}
+
+/// Removes the temporary outputs of `name` that dead processes left in `parent`; a replaced
+/// output (`*.old`) whose replacement never arrived goes back in place.
+fn sweep_stale(parent: &Path, name: &str, target: &Path) {
+    let prefix = format!(".{name}{TMP_MARK}");
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let file = entry.file_name().to_string_lossy().into_owned();
+        let Some(rest) = file.strip_prefix(&prefix) else {
+            continue;
+        };
+        let (pid, old) = match rest.strip_suffix(".old") {
+            Some(pid) => (pid, true),
+            None => (rest, false),
+        };
+        let Ok(pid) = pid.parse::<u32>() else {
+            continue;
+        };
+        if pid == std::process::id() || process_alive(pid) {
+            continue;
+        }
+        let path = entry.path();
+        if old && !target.exists() {
+            let _ = std::fs::rename(&path, target);
+        } else {
+            remove_any(&path);
+        }
+    }
+}
+
+/// Whether process `pid` still runs. Where that cannot be known (no `/proc`), every process is
+/// taken to be alive, so a leftover stays rather than a live writer's work going.
+fn process_alive(pid: u32) -> bool {
+    let proc = Path::new("/proc");
+    !proc.join("self").exists() || proc.join(pid.to_string()).exists()
 }
 
 fn remove_any(path: &Path) {
@@ -470,6 +578,80 @@ impl Drop for Staging {
 mod tests {
     use super::*;
     use crate::shard::Span;
+
+    /// The pid of a process that has ended.
+    fn dead_pid() -> u32 {
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        child.wait().unwrap();
+        child.id()
+    }
+
+    #[test]
+    fn a_rewritten_file_is_replaced_in_one_rename_and_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("ckpt.mpk");
+        write_atomic(&out, b"first").unwrap();
+        write_atomic(&out, b"second").unwrap();
+        assert_eq!(std::fs::read(&out).unwrap(), b"second");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn leftovers_of_dead_writers_are_swept_and_a_half_replaced_output_restored() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("data");
+        let dead = dead_pid();
+        let stale_dir = dir.path().join(format!(".data{TMP_MARK}{dead}"));
+        std::fs::create_dir(&stale_dir).unwrap();
+        std::fs::write(stale_dir.join("shard-00000.mcap"), b"partial").unwrap();
+        // Killed between the two renames of a replacement: the old output waits aside.
+        let aside = dir.path().join(format!(".data{TMP_MARK}{dead}.old"));
+        std::fs::create_dir(&aside).unwrap();
+        std::fs::write(aside.join("manifest.json"), b"{}").unwrap();
+        // A live writer's work (this process's parent's pid is alive) stays.
+        let live = dir.path().join(format!(
+            ".data{TMP_MARK}{}",
+            std::os::unix::process::parent_id()
+        ));
+        std::fs::write(&live, b"busy").unwrap();
+        // Another output's temporaries are not this one's business.
+        let other = dir.path().join(format!(".database{TMP_MARK}{dead}"));
+        std::fs::write(&other, b"x").unwrap();
+
+        let staging = Staging::new(&out, false).unwrap();
+        assert!(!stale_dir.exists());
+        assert!(!aside.exists());
+        assert_eq!(std::fs::read(out.join("manifest.json")).unwrap(), b"{}");
+        assert!(live.exists() && other.exists());
+        drop(staging);
+    }
+
+    #[test]
+    fn without_replace_the_writer_that_finished_first_wins() {
+        let dir = tempfile::tempdir().unwrap();
+        for is_dir in [false, true] {
+            let out = dir.path().join(format!("out-{is_dir}"));
+            let staging = Staging::new(&out, false).unwrap();
+            if is_dir {
+                std::fs::create_dir(&staging.tmp).unwrap();
+                std::fs::create_dir(&out).unwrap();
+                std::fs::write(out.join("manifest.json"), b"first").unwrap();
+            } else {
+                std::fs::write(&staging.tmp, b"second").unwrap();
+                std::fs::write(&out, b"first").unwrap();
+            }
+            let err = staging.commit().unwrap_err();
+            assert!(matches!(err, DataError::OutputExists { .. }), "{err}");
+            let first = if is_dir {
+                out.join("manifest.json")
+            } else {
+                out.clone()
+            };
+            assert_eq!(std::fs::read(first).unwrap(), b"first");
+        }
+        // Nothing but the two winners.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+    }
 
     #[test]
     fn mean_std_is_per_column_and_population() {

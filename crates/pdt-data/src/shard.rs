@@ -440,8 +440,141 @@ pub struct ReadShard {
     pub first: Option<u64>,
 }
 
+/// The largest chunk a shard may hold. pdt's are about [`CHUNK_BYTES`] (a chunk closes after
+/// the first message past it).
+const MAX_CHUNK_BYTES: u64 = 256 << 20;
+
+/// Calls `each(log_time, data)` for every `/trajectory` message of the chunk `idx` points at.
+///
+/// pdt decodes its chunks itself rather than through `mcap`'s chunk reader, which allocates
+/// whatever a record length inside a corrupt chunk claims: here every size is checked against
+/// the bytes that are really there first, and the decompressed size against the chunk's index,
+/// its header and [`MAX_CHUNK_BYTES`].
+fn chunk_messages(
+    buf: &[u8],
+    summary: &mcap::Summary,
+    idx: &mcap::records::ChunkIndex,
+    mut each: impl FnMut(u64, &[u8]) -> Result<(), String>,
+) -> Result<(), String> {
+    use mcap::records::{Record, op};
+    let at = idx.chunk_start_offset;
+    let bad = |what: String| format!("the chunk at byte {at}: {what}");
+    let record = usize::try_from(at)
+        .ok()
+        .zip(usize::try_from(idx.chunk_length).ok())
+        .and_then(|(from, len)| buf.get(from..from.checked_add(len)?))
+        .filter(|r| r.len() >= 9 && r[0] == op::CHUNK)
+        .ok_or_else(|| bad("the index points outside the file or at another record".into()))?;
+    let (header, data) = match mcap::parse_record(op::CHUNK, &record[9..]) {
+        Ok(Record::Chunk { header, data }) => (header, data),
+        Ok(_) => return Err(bad("not a chunk".into())),
+        Err(e) => return Err(bad(e.to_string())),
+    };
+    let size = header.uncompressed_size;
+    if size != idx.uncompressed_size || size > MAX_CHUNK_BYTES {
+        return Err(bad(format!(
+            "it claims {size} bytes uncompressed, its index {} (at most {MAX_CHUNK_BYTES})",
+            idx.uncompressed_size
+        )));
+    }
+    let content: std::borrow::Cow<[u8]> = match header.compression.as_str() {
+        "" => data,
+        "zstd" => zstd::bulk::decompress(&data, size as usize)
+            .map_err(|e| bad(format!("zstd: {e}")))?
+            .into(),
+        other => return Err(bad(format!("unsupported compression `{other}`"))),
+    };
+    if content.len() as u64 != size {
+        return Err(bad(format!(
+            "{} bytes uncompressed, not {size}",
+            content.len()
+        )));
+    }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&content) != header.uncompressed_crc {
+        return Err(bad("its CRC does not match its content".into()));
+    }
+    let mut rest: &[u8] = &content;
+    while !rest.is_empty() {
+        let (opcode, len) = match rest {
+            [opcode, len @ ..] if len.len() >= 8 => {
+                let mut le = [0u8; 8];
+                le.copy_from_slice(&len[..8]);
+                (*opcode, u64::from_le_bytes(le))
+            }
+            _ => return Err(bad("a record cut short".into())),
+        };
+        let body = usize::try_from(len)
+            .ok()
+            .and_then(|len| rest.get(9..9usize.checked_add(len)?))
+            .ok_or_else(|| bad(format!("a record of {len} bytes runs past the chunk's end")))?;
+        rest = &rest[9 + body.len()..];
+        if opcode != op::MESSAGE {
+            continue;
+        }
+        let Ok(Record::Message { header, data }) = mcap::parse_record(opcode, body) else {
+            return Err(bad("a message that does not parse".into()));
+        };
+        let channel = summary.channels.get(&header.channel_id).ok_or_else(|| {
+            bad(format!(
+                "a message on channel {}, which the file does not declare",
+                header.channel_id
+            ))
+        })?;
+        if channel.topic == TOPIC {
+            each(header.log_time, &data)?;
+        }
+    }
+    Ok(())
+}
+
+/// The shard's two CRCs, which pdt's writer always sets, match its bytes: the data section's
+/// (every chunk, the metadata attachment) and the summary's (the indexes). The MCAP reader
+/// trusts the lengths it reads (a string's, a record's) and allocates them before it reads
+/// the bytes, so a corrupt length must never reach it; a CRC that matches means the bytes are
+/// the ones the writer wrote.
+fn check_crcs(buf: &[u8]) -> Result<(), String> {
+    const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    let n = buf.len();
+    // magic | data section | DataEnd (opcode, length 4, crc) | summary | footer | magic
+    if n < 2 * MCAP_MAGIC.len() + 29 || !buf.starts_with(MCAP_MAGIC) || !buf.ends_with(MCAP_MAGIC) {
+        return Err("not a whole MCAP file (cut short?)".into());
+    }
+    let u64_at = |at: usize| {
+        let mut le = [0u8; 8];
+        le.copy_from_slice(&buf[at..at + 8]);
+        u64::from_le_bytes(le)
+    };
+    let u32_at = |at: usize| {
+        let mut le = [0u8; 4];
+        le.copy_from_slice(&buf[at..at + 4]);
+        u32::from_le_bytes(le)
+    };
+    let footer = n - MCAP_MAGIC.len() - 29;
+    if buf[footer] != mcap::records::op::FOOTER || u64_at(footer + 1) != 20 {
+        return Err("no MCAP footer where it belongs (cut short?)".into());
+    }
+    let summary_start = usize::try_from(u64_at(footer + 9))
+        .ok()
+        .filter(|&s| s >= MCAP_MAGIC.len() + 13 && s <= footer)
+        .ok_or("the footer points outside the file")?;
+    let summary_crc = u32_at(footer + 25);
+    if summary_crc == 0 || crc32fast::hash(&buf[summary_start..footer + 25]) != summary_crc {
+        return Err("the summary section does not match its CRC (the file is corrupt)".into());
+    }
+    let data_end = summary_start - 13;
+    if buf[data_end] != mcap::records::op::DATA_END || u64_at(data_end + 1) != 4 {
+        return Err("no MCAP data-end record before the summary (the file is corrupt)".into());
+    }
+    let data_crc = u32_at(data_end + 9);
+    if data_crc == 0 || crc32fast::hash(&buf[..data_end]) != data_crc {
+        return Err("the data section does not match its CRC (the file is corrupt)".into());
+    }
+    Ok(())
+}
+
 /// Reads a whole shard, decompressing its chunks on all cores.
 pub fn read_shard(buf: &[u8], with_rewards: bool) -> Result<ReadShard, String> {
+    check_crcs(buf)?;
     let summary = mcap::Summary::read(buf)
         .map_err(|e| e.to_string())?
         .ok_or("the MCAP file has no summary section (was it cut short?)")?;
@@ -465,14 +598,10 @@ pub fn read_shard(buf: &[u8], with_rewards: bool) -> Result<ReadShard, String> {
                 decoded: Decoded::new(with_rewards),
                 first: None,
             };
-            for msg in summary.stream_chunk(buf, idx).map_err(|e| e.to_string())? {
-                let msg = msg.map_err(|e| e.to_string())?;
-                if msg.channel.topic != TOPIC {
-                    continue;
-                }
-                part.first.get_or_insert(msg.log_time);
-                part.decoded.push_message(&msg.data)?;
-            }
+            chunk_messages(buf, &summary, idx, |log_time, data| {
+                part.first.get_or_insert(log_time);
+                part.decoded.push_message(data)
+            })?;
             Ok(part)
         })
         .collect::<Result<_, String>>()?;

@@ -149,3 +149,24 @@ fn a_tampered_shard_is_refused() {
     let err = Dataset::open(tmp.path()).unwrap_err().to_string();
     assert!(err.contains("not a pdt dataset"), "{err}");
 }
+
+/// The shards `just fuzz` found crashing the reader (tests/fixtures/fuzz/: a converted dataset
+/// with its shard mutated): a chunk whose inner record claimed 7.8e18 bytes (the MCAP reader
+/// allocated it and aborted), one whose record length overflowed a capacity (a panic), a chunk
+/// index in the summary whose string claimed 3.7 GB (an abort). Each must be one clear error
+/// naming the shard.
+#[test]
+fn shards_that_crashed_the_reader_are_clean_errors() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz");
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&root).unwrap() {
+        let dir = entry.unwrap().path();
+        let err = Dataset::open(&dir)
+            .err()
+            .unwrap_or_else(|| panic!("{}: opened", dir.display()));
+        let msg = err.to_string();
+        assert!(msg.contains("shard-00000.mcap"), "{}: {msg}", dir.display());
+        seen += 1;
+    }
+    assert!(seen >= 2);
+}

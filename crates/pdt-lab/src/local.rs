@@ -104,8 +104,8 @@ struct Running {
 
 /// Runs the plan's unfinished jobs, at most `jobs` at once, each started by `launcher` (the
 /// `pdt` binary's path, or `python -m pdt`).
-/// Stops launching when `cancel` is set and ends the running processes (their last
-/// checkpoints stay; the next run resumes them).
+/// Stops launching when `cancel` is set and asks the running processes to stop (SIGTERM):
+/// each saves its checkpoint, and the next run resumes it.
 pub fn run_local(
     plan: &Plan,
     launcher: &[String],
@@ -129,13 +129,16 @@ pub fn run_local(
     let already_done = outcome.len();
     observer.planned(plan.jobs.len(), already_done);
     let mut running: BTreeMap<&str, Running> = BTreeMap::new();
+    let mut told_to_stop = false;
     loop {
-        if cancel.is_cancelled() {
-            for (_, mut r) in std::mem::take(&mut running) {
-                let _ = r.child.kill();
-                let _ = r.child.wait();
-                let _ = std::fs::remove_file(&r.tmp);
+        if cancel.is_cancelled() && !told_to_stop {
+            // A terminal's Ctrl-C reaches the jobs too (one process group); a SIGTERM sent to
+            // this process alone is passed on. Each job saves its checkpoint and ends; the
+            // next run resumes it.
+            for r in running.values() {
+                terminate(&r.child);
             }
+            told_to_stop = true;
         }
         // Collect what ended.
         let ended: Vec<&str> = running
@@ -155,7 +158,13 @@ pub fn run_local(
                 .child
                 .wait()
                 .map_err(|e| LabError::io(&plan.job_dir(job), e))?;
-            let o = finish(plan, job, status.success(), &r.tmp);
+            let o = match status.success() || !cancel.is_cancelled() {
+                true => finish(plan, job, status.success(), &r.tmp),
+                false => {
+                    let _ = std::fs::remove_file(&r.tmp);
+                    Outcome::Stopped
+                }
+            };
             observer.finished(job, &o, r.started.elapsed().as_secs_f64());
             outcome.insert(id, o);
         }
@@ -268,6 +277,19 @@ fn spawn(plan: &Plan, job: &Job, launcher: &[String]) -> Result<Running> {
         started: Instant::now(),
         tmp,
     })
+}
+
+/// Asks a job to save and end, as a SIGTERM from outside would.
+fn terminate(child: &Child) {
+    #[cfg(unix)]
+    if let Ok(pid) = i32::try_from(child.id()) {
+        let _ = nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(pid),
+            nix::sys::signal::Signal::SIGTERM,
+        );
+    }
+    #[cfg(not(unix))]
+    let _ = child;
 }
 
 /// Renames a successful job's output into place, or records its error line.

@@ -14,8 +14,8 @@ use pdt_model::artifact::{self, ModelSection};
 use pdt_model::mlp::{Actor, TrainedScalar};
 use pdt_model::{ActorShape, Artifact, DatasetIdentity, Kind, Normalizer, PolicyConfig};
 use pdt_train::{
-    Result, RunLog, RunOptions, TrainError, check_pending_epoch, check_resume, median_rate,
-    stopped_epoch,
+    Result, RunLock, RunLog, RunOptions, TrainError, check_pending_epoch, check_resume,
+    median_rate, stopped_epoch,
 };
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -313,6 +313,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
             });
         }
     }
+    let lock = RunLock::take(&opts.run_dir)?;
     if opts.out.exists() && !opts.resume && !opts.force {
         return Err(pdt_data::DataError::OutputExists {
             path: opts.out.clone(),
@@ -378,7 +379,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
     }
     let step0 = learner.step;
 
-    let (mut log, mut epochs) = RunLog::open::<E>(&opts.run_dir, &cfg.to_toml(), step0)?;
+    let (mut log, mut epochs) = RunLog::open::<E>(lock, &opts.run_dir, &cfg.to_toml(), step0)?;
 
     let snapshot = |actor: &Actor| -> Result<Artifact<RlConfig>> {
         Ok(Artifact {

@@ -34,6 +34,9 @@ pub enum TrainError {
 
     #[error("interrupted at step {step}: {} holds the weights so far; resume continues the run", path.display())]
     Interrupted { step: u64, path: PathBuf },
+
+    #[error("{}: another pdt process is training into this run now; wait for it to end, or choose another --out", path.display())]
+    Busy { path: PathBuf },
 }
 
 impl TrainError {

@@ -36,6 +36,6 @@ pub use config::{
 pub use error::{Result, TrainError};
 pub use pdt_model::{DatasetIdentity, Kind};
 pub use train::{
-    Observer, RunLog, RunOptions, StepMetrics, Summary, check_pending_epoch, check_resume,
+    Observer, RunLock, RunLog, RunOptions, StepMetrics, Summary, check_pending_epoch, check_resume,
     finetune, median_rate, pretrain, stopped_epoch,
 };

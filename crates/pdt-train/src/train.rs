@@ -316,6 +316,7 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
     let opts = s.opts;
     let cfg = &s.base.artifact.config;
     let t = &cfg.train;
+    let lock = RunLock::take(&opts.run_dir)?;
     if opts.out.exists() && !opts.resume && !opts.force {
         return Err(TrainError::Data(pdt_data::DataError::OutputExists {
             path: opts.out.clone(),
@@ -372,7 +373,7 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
 
     // A resumed run's summary keeps the epochs evaluated before it stopped (the paper's score
     // averages the last five, whichever invocation evaluated them).
-    let (mut log, mut epochs) = RunLog::open::<E>(&opts.run_dir, &cfg.to_toml(), step0)?;
+    let (mut log, mut epochs) = RunLog::open::<E>(lock, &opts.run_dir, &cfg.to_toml(), step0)?;
 
     let a = &s.base.artifact;
     let shape = BatchShape {
@@ -541,26 +542,56 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
     })
 }
 
+/// A run's directory, held: `lock` is locked while one process trains into it, so that two
+/// never write one run. Taken before a run looks at its output, so that the second of two
+/// runs started together sees what the first wrote.
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+impl RunLock {
+    pub fn take(run_dir: &Path) -> Result<RunLock> {
+        std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
+        let path = run_dir.join("lock");
+        let file = std::fs::File::create(&path).map_err(|e| TrainError::io(&path, e))?;
+        match file.try_lock() {
+            Ok(()) => Ok(RunLock { _file: file }),
+            Err(std::fs::TryLockError::WouldBlock) => Err(TrainError::Busy {
+                path: run_dir.to_path_buf(),
+            }),
+            Err(std::fs::TryLockError::Error(e)) => Err(TrainError::io(&path, e)),
+        }
+    }
+}
+
 /// A run's directory: its `config.toml`, and `metrics.jsonl`, one JSON object per line.
 pub struct RunLog {
     file: std::fs::File,
     path: PathBuf,
+    _lock: RunLock,
 }
 
 impl RunLog {
     /// Writes `config.toml` into `run_dir` and opens `metrics.jsonl`: appended to when the run
     /// resumes at `step0` > 0, with the epoch results it holds up to there; new otherwise.
+    ///
+    /// A run killed after its last checkpoint logged steps (and evaluations) the resumed run
+    /// will do again; those lines, and a line cut short, go first, so the log of a resumed run
+    /// is the uninterrupted run's.
     pub fn open<E: DeserializeOwned>(
+        lock: RunLock,
         run_dir: &Path,
         config_toml: &str,
         step0: u64,
     ) -> Result<(RunLog, Vec<E>)> {
-        std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
         let config = run_dir.join("config.toml");
-        std::fs::write(&config, config_toml).map_err(|e| TrainError::io(&config, e))?;
+        pdt_data::write_atomic(&config, config_toml.as_bytes())?;
         let path = run_dir.join("metrics.jsonl");
         let epochs = match step0 > 0 {
-            true => earlier_epochs(&path, step0),
+            true => {
+                cut_log(&path, step0)?;
+                earlier_epochs(&path, step0)
+            }
             false => Vec::new(),
         };
         let file = std::fs::OpenOptions::new()
@@ -570,7 +601,14 @@ impl RunLog {
             .truncate(step0 == 0)
             .open(&path)
             .map_err(|e| TrainError::io(&path, e))?;
-        Ok((RunLog { file, path }, epochs))
+        Ok((
+            RunLog {
+                file,
+                path,
+                _lock: lock,
+            },
+            epochs,
+        ))
     }
 
     /// One line: a step's metrics.
@@ -644,6 +682,30 @@ pub fn earlier_epochs<E: DeserializeOwned>(path: &Path, step0: u64) -> Vec<E> {
         }
     }
     by_epoch.into_values().collect()
+}
+
+/// Keeps the lines of `metrics.jsonl` up to `step0`: whole JSON objects whose `step` is at
+/// most `step0`, and lines without a step (none are written today).
+fn cut_log(path: &Path, step0: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let keep = |line: &str| match serde_json::from_str::<serde_json::Value>(line) {
+        Ok(v) => v
+            .get("step")
+            .and_then(|s| s.as_u64())
+            .is_none_or(|s| s <= step0),
+        Err(_) => false,
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| keep(l))
+        .flat_map(|l| [l, "\n"])
+        .collect();
+    if kept.len() != text.len() {
+        pdt_data::write_atomic(path, kept.as_bytes())?;
+    }
+    Ok(())
 }
 
 /// Loads `out` to continue it, refusing a checkpoint of another kind or config.
@@ -1031,4 +1093,43 @@ fn scale_grads(
         k,
     });
     grads
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_run_one_writer() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = RunLock::take(dir.path()).unwrap();
+        let err = RunLock::take(dir.path()).err().unwrap();
+        assert!(matches!(err, TrainError::Busy { .. }), "{err}");
+        drop(first);
+        RunLock::take(dir.path()).unwrap();
+    }
+
+    #[test]
+    fn a_resumed_log_drops_what_came_after_the_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        let lines = [
+            r#"{"step":5,"loss_action":1.0}"#,
+            r#"{"epoch":1,"step":8,"eval":0.5}"#,
+            r#"{"step":10,"loss_action":0.9}"#,
+            r#"{"epoch":2,"step":16,"eval":0.7}"#,
+            r#"{"step":15,"loss_a"#,
+        ];
+        std::fs::write(&path, lines.join("\n")).unwrap();
+        let lock = RunLock::take(dir.path()).unwrap();
+        let (mut log, epochs) = RunLog::open::<f64>(lock, dir.path(), "", 8).unwrap();
+        assert_eq!(epochs, vec![0.5]);
+        log.line(&serde_json::json!({"step": 10, "loss_action": 0.8}))
+            .unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(
+            text.lines().collect::<Vec<_>>(),
+            [lines[0], lines[1], r#"{"loss_action":0.8,"step":10}"#]
+        );
+    }
 }

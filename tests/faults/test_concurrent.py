@@ -1,0 +1,98 @@
+"""Two writers of one output at once: one wins, the other says so in one line, never a mix.
+
+Each case starts two processes on the same output together (several rounds, so that their
+timing varies), then checks that exactly one succeeded, that the other failed in one ``error:``
+line naming the output, and that the output is one writer's whole result: for training, the
+two use different seeds, and the checkpoint and its ``metrics.jsonl`` are the winner's alone.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+
+import pytest
+
+import fixtures as fx
+import pdtlib
+from pdtlib import check_ok
+from test_kill import ENV, TINY, checkpoint_identity, dataset_identity, file_identity, run, temporaries
+
+ROUNDS = 3
+
+
+def together(pdt, first, second, cwd):
+    procs = [
+        subprocess.Popen([str(pdt), *map(str, a)], cwd=cwd, env=ENV, stdin=subprocess.DEVNULL,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for a in (first, second)
+    ]
+    return [(p, *p.communicate(timeout=600)) for p in procs]
+
+
+def one_won(results, out, *needles):
+    codes = [p.returncode for p, _, _ in results]
+    assert sorted(codes) == [0, 1], f"exit codes {codes}: {[e for _, _, e in results]}"
+    winner = codes.index(0)
+    _, _, err = results[1 - winner]
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and str(out) in lines[0], err
+    assert any(n in lines[0] for n in needles), err
+    return winner
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory, pdt):
+    d = tmp_path_factory.mktemp("concurrent")
+    src = d / "hopper-medium-v2.hdf5"
+    fx.write_medium_like(src, n_traj=400, seed=5)
+    data = d / "data"
+    check_ok(run(pdt, ["convert", src, "-o", data], d))
+    cfg = d / "tiny.toml"
+    cfg.write_text(TINY)
+    return d, src, data, cfg
+
+
+def test_two_conversions_into_one_directory(inputs, pdt, tmp_path):
+    _, src, data, _ = inputs
+    reference = dataset_identity(pdt, data)
+    for r in range(ROUNDS):
+        out = tmp_path / f"out-{r}"
+        args = ["convert", src, "-o", out, "--shard-mib", "1"]
+        one_won(together(pdt, args, args, tmp_path), out, "already exists")
+        assert dataset_identity(pdt, out) == reference
+    assert temporaries(tmp_path) == []
+
+
+def test_two_trainings_into_one_checkpoint(inputs, pdt, tmp_path):
+    _, _, data, cfg = inputs
+    args = lambda out, seed: ["pretrain", "--data", data, "--steps", "30", "--config", cfg,  # noqa: E731
+                              "--seed", seed, "--out", out, "--json"]
+    refs = {}
+    for seed in ("1", "2"):
+        proc = check_ok(run(pdt, args(tmp_path / f"ref-{seed}.mpk", seed), tmp_path))
+        refs[seed] = (json.loads(proc.stdout)["weights_sha256"],
+                      (tmp_path / f"ref-{seed}.run" / "metrics.jsonl").read_text())
+    for r in range(ROUNDS):
+        out = tmp_path / f"out-{r}.mpk"
+        results = together(pdt, args(out, "1"), args(out, "2"), tmp_path)
+        # The loser names the run it found busy (out-R.run) or the checkpoint it found written.
+        winner = one_won(results, tmp_path / f"out-{r}", "another pdt process", "already exists")
+        seed = ("1", "2")[winner]
+        assert checkpoint_identity(pdt, out) == refs[seed][0]
+        strip = lambda text: [{k: v for k, v in json.loads(l).items() if k not in ("steps_per_s", "wall_time")}  # noqa: E731,E741
+                              for l in text.splitlines()]
+        assert strip((out.with_suffix(".run") / "metrics.jsonl").read_text()) == strip(refs[seed][1])
+    assert temporaries(tmp_path) == []
+
+
+def test_two_collections_into_one_file(pdt, tmp_path):
+    args = lambda out: ["collect", "hopper", "--quality", "random", "--episodes", "20", "-o", out]  # noqa: E731
+    check_ok(run(pdt, args(tmp_path / "ref.hdf5"), tmp_path))
+    reference = file_identity(pdt, tmp_path / "ref.hdf5")
+    for r in range(ROUNDS):
+        out = tmp_path / f"out-{r}.hdf5"
+        one_won(together(pdt, args(out), args(out), tmp_path), out, "exists")
+        assert file_identity(pdt, out) == reference
+    assert temporaries(tmp_path) == []
