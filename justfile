@@ -24,7 +24,7 @@ setup:
 # without it: the paper's ablation), train the Decision Transformer on the same 10, evaluate all
 # three in MuJoCo, and print the comparison.
 demo: setup
-    cargo build --quiet -p pdt-cli
+    @scripts/build.sh
     mkdir -p out/demo
     {{pdt}} export datasets/hopper-medium-replay -o out/demo/hopper-medium-replay-v2.hdf5 --force
     {{pdt}} convert out/demo/hopper-medium-replay-v2.hdf5 -o out/demo/hopper-mr --force
@@ -40,7 +40,7 @@ demo: setup
 # Every test: Rust unit and integration tests, the end-to-end tests of the binary, then the
 # Python package: `pip install ./py` into a fresh venv (target/py-venv) and its tests there.
 test: setup
-    cargo build --workspace --all-targets
+    @scripts/build.sh
     cargo test --workspace
     {{python}} -m pytest tests/py tests/faults -q
     scripts/fuzz.sh 20
@@ -50,7 +50,7 @@ test: setup
 # The fault-injection suite in its long form: every long command SIGKILLed at 50 seeded moments
 # (tests/faults/; `just test` runs it with 3), its tally in out/faults.jsonl.
 faults points="50": setup
-    cargo build -p pdt-cli
+    @scripts/build.sh
     mkdir -p out && rm -f out/faults.jsonl
     FAULTS_POINTS={{points}} FAULTS_REPORT={{root}}/out/faults.jsonl {{python}} -m pytest tests/faults -q
     cat out/faults.jsonl

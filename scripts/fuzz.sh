@@ -7,9 +7,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds="${1:-60}"
 python=".venv/bin/python"
-# The workspace build `just test` makes: another package set would unify other features and
-# compile burn again.
-cargo build --quiet --workspace --all-targets
+scripts/build.sh
 "$python" tests/faults/make_corpus.py target/debug/pdt target/fuzz-corpus
 status=0
 (ulimit -v 3000000 && exec target/debug/pdt-fuzz all --corpus target/fuzz-corpus --seconds "$seconds" \

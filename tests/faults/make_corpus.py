@@ -97,6 +97,9 @@ def main(binary: Path, out: Path) -> None:
     made = subprocess.run([sys.executable, "-c", MINARI], env=env, capture_output=True, text=True, timeout=300)
     if made.returncode == 0:
         shutil.copytree(scratch / "real" / "mujoco" / "hopper" / "seed-v0", dirs["minari"] / "real")
+    else:
+        last = (made.stderr.strip().splitlines() or ["?"])[-1]
+        print(f"make_corpus: no minari-written seed ({last})", file=sys.stderr)
 
     cfg = dirs["configs"] / "tiny.toml"
     cfg.write_text(TINY)
@@ -130,4 +133,4 @@ def main(binary: Path, out: Path) -> None:
 if __name__ == "__main__":
     if len(sys.argv) != 3:
         sys.exit(__doc__)
-    main(Path(sys.argv[1]), Path(sys.argv[2]))
+    main(Path(sys.argv[1]).resolve(), Path(sys.argv[2]).resolve())

@@ -14,8 +14,9 @@ from . import _pdt
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    # Ctrl-C ends the command as it ends the binary (an interrupted run resumes from its last
-    # checkpoint); Python's handler would only set a flag nobody reads while Rust runs.
+    # Ctrl-C and SIGTERM end the command as they end the binary: the command line installs its
+    # own handlers (a run saves, says so in one line, exits 130). Until it has, Python's handler
+    # would only set a flag nobody reads while Rust runs.
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     return _pdt.cli(list(sys.argv[1:] if argv is None else argv))
 
