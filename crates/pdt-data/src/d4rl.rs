@@ -87,7 +87,12 @@ pub fn read_d4rl(path: &Path) -> Result<SourceFile> {
         || hex(&Sha256::digest(&bytes)),
         || {
             let file = h5::File::from_bytes(bytes.clone()).map_err(|e| h5_err(path, e))?;
-            Reader { path, file: &file }.read()
+            Reader {
+                path,
+                file: &file,
+                file_bytes: n_bytes,
+            }
+            .read()
         },
     );
     Ok(SourceFile {
@@ -112,7 +117,17 @@ pub(crate) fn h5_err(path: &Path, e: h5::Error) -> DataError {
 pub(crate) struct Reader<'a> {
     pub(crate) path: &'a Path,
     pub(crate) file: &'a h5::File,
+    /// The file's size in bytes: what a dataset may declare is bounded by it.
+    pub(crate) file_bytes: u64,
 }
+
+/// How many values a dataset may declare per byte of its file, beyond [`DECLARED_SLACK`]:
+/// gzip of float data rarely reaches 10x, so a shape that claims more is corrupt. The HDF5
+/// reader allocates what a shape declares before it reads, so the shape is checked first.
+const DECLARED_PER_BYTE: u64 = 64;
+/// Values any dataset may declare whatever the file's size (all-zero flags compress to
+/// almost nothing).
+const DECLARED_SLACK: u64 = 64 << 20;
 
 /// A float matrix read from a dataset: `[rows, cols]`.
 pub(crate) struct Matrix {
@@ -345,8 +360,36 @@ impl Reader<'_> {
         Ok(flags)
     }
 
-    /// Reads a dataset with its own element type.
+    /// Reads a dataset with its own element type, as many values as its shape says: a corrupt
+    /// file can declare one shape and hold fewer values, and every reader above indexes by the
+    /// shape.
     fn values(&self, key: &str, ds: &h5::Dataset) -> Result<Values> {
+        let shape = ds.shape().map_err(|e| self.err(e))?;
+        let declared = shape.iter().try_fold(1u64, |n, &d| n.checked_mul(d));
+        let most = self.file_bytes.saturating_mul(DECLARED_PER_BYTE) + DECLARED_SLACK;
+        if declared.is_none_or(|d| d > most) {
+            return Err(DataError::Hdf5 {
+                path: self.path.to_path_buf(),
+                detail: format!(
+                    "'{key}' declares shape {shape:?}, more values than a file of {} bytes can hold",
+                    self.file_bytes
+                ),
+            });
+        }
+        let values = self.values_as_stored(key, ds)?;
+        if declared != Some(values.len() as u64) {
+            return Err(DataError::Hdf5 {
+                path: self.path.to_path_buf(),
+                detail: format!(
+                    "'{key}' declares shape {shape:?} but holds {} values",
+                    values.len()
+                ),
+            });
+        }
+        Ok(values)
+    }
+
+    fn values_as_stored(&self, key: &str, ds: &h5::Dataset) -> Result<Values> {
         let dtype = ds.dtype().map_err(|e| self.err(e))?;
         let e = |e| self.err(e);
         Ok(match dtype {

@@ -153,6 +153,7 @@ pub fn read_minari(path: &Path) -> Result<(SourceFile, MinariInfo)> {
     let reader = Reader {
         path: &file_path,
         file: &file,
+        file_bytes: n_bytes,
     };
     let mut steps = Steps::default();
     let mut next = Vec::new();

@@ -150,14 +150,14 @@ fn a_tampered_shard_is_refused() {
     assert!(err.contains("not a pdt dataset"), "{err}");
 }
 
-/// The shards `just fuzz` found crashing the reader (tests/fixtures/fuzz/: a converted dataset
+/// The shards `just fuzz` found crashing the reader (tests/fixtures/fuzz/shards/: a converted dataset
 /// with its shard mutated): a chunk whose inner record claimed 7.8e18 bytes (the MCAP reader
 /// allocated it and aborted), one whose record length overflowed a capacity (a panic), a chunk
 /// index in the summary whose string claimed 3.7 GB (an abort). Each must be one clear error
 /// naming the shard.
 #[test]
 fn shards_that_crashed_the_reader_are_clean_errors() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz/shards");
     let mut seen = 0;
     for entry in std::fs::read_dir(&root).unwrap() {
         let dir = entry.unwrap().path();
@@ -169,4 +169,33 @@ fn shards_that_crashed_the_reader_are_clean_errors() {
         seen += 1;
     }
     assert!(seen >= 2);
+}
+
+/// The Minari datasets `just fuzz` found crashing the reader (tests/fixtures/fuzz/minari/: one
+/// written by the `minari` package, its main_data.hdf5 mutated): HDF5 datasets declaring more
+/// values than they hold (an index past the end, a panic, in the reader and then in the
+/// shard encoder), and one declaring a shape of 43 TB (the HDF5 reader allocated its fill
+/// buffer and aborted). Each must be one clear error naming the file, with nothing written.
+#[test]
+fn minari_files_that_crashed_the_reader_are_clean_errors() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz/minari");
+    let tmp = tempfile::tempdir().unwrap();
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&root).unwrap() {
+        let dir = entry.unwrap().path();
+        let out = tmp.path().join("out");
+        let opts = pdt_data::ConvertOptions::new(EnvId::Hopper);
+        let err = pdt_data::convert(&dir, &out, &opts, &())
+            .err()
+            .unwrap_or_else(|| panic!("{}: converted", dir.display()));
+        assert!(
+            err.to_string().contains("main_data.hdf5"),
+            "{}: {err}",
+            dir.display()
+        );
+        assert!(!out.exists());
+        seen += 1;
+    }
+    assert!(seen >= 4);
+    assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
 }
