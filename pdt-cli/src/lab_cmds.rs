@@ -92,6 +92,12 @@ pub fn experiment(args: ExperimentArgs, launcher: &[String]) -> Result<()> {
             summary.total,
             root.display()
         ),
+        // Ctrl-C or SIGTERM: the jobs saved their checkpoints; say so and exit as a stop.
+        None if summary.stopped => bail!(
+            "stopped with {} of {} jobs finished; the same command resumes the rest",
+            summary.already_done + summary.done,
+            summary.total
+        ),
         None => Ok(()),
     }
 }

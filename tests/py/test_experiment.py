@@ -176,6 +176,30 @@ def test_killed_mid_way_and_run_again_gives_the_uninterrupted_table(pdt, smoke, 
     assert (runs / "smoke" / "table.csv").read_text() == (whole / "table.csv").read_text()
 
 
+def test_sigterm_stops_the_jobs_and_running_again_gives_the_uninterrupted_table(pdt, smoke, tmp_path):
+    """A SIGTERM to the experiment alone (not its process group): it passes the signal on, each
+    running job saves its checkpoint, the experiment says so in one line and exits 143."""
+    whole, _, _ = smoke
+    runs = tmp_path / "runs"
+    cmd = [str(pdt), "experiment", str(SMOKE), "--runs", str(runs), "--jobs", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    first = runs / "smoke" / "pretrain-hopper-medium-replay-s0" / "summary.json"
+    deadline = time.time() + 120
+    while not first.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 143, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("error: stopped with ") and "resumes" in last, stderr
+    done = len(list((runs / "smoke").rglob("summary.json")))
+    assert 0 < done < 22, done
+    assert not list((runs / "smoke").rglob("error.txt")), "a stopped job is not a failed one"
+    check_ok(experiment(pdt, SMOKE, "--runs", runs, "--jobs", "2"))
+    assert (runs / "smoke" / "table.csv").read_text() == (whole / "table.csv").read_text()
+
+
 def test_bad_experiment_files_are_refused_before_anything_runs(pdt, tmp_path):
     def refused(text, *needles):
         f = tmp_path / "x.toml"
