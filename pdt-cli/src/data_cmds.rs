@@ -219,6 +219,12 @@ pub fn inspect(args: InspectArgs) -> Result<()> {
         manifest.shards.len(),
         mib(manifest.shards.iter().map(|s| s.bytes).sum())
     ));
+    let plan = manifest.memory_plan();
+    text.push_str(&format!(
+        "\nmemory       {} opened whole, {} reward-free (pre-training)",
+        mib(plan.dataset),
+        mib(plan.reward_free)
+    ));
     if let Some(v) = verify {
         text.push_str(&format!(
             "\nverified     content sha256 {} (read {:.3} s, hash {:.3} s, random access {:.0} ns)",

@@ -22,7 +22,7 @@ import pytest
 import fixtures as fx
 import pdtlib
 from pdtlib import check_ok, describe
-from test_kill import TINY, temporaries
+from test_kill import CQL, TINY, temporaries
 
 ENV = {**os.environ, "NO_COLOR": "1", "RUST_BACKTRACE": "0"}
 NOBODY = 65534
@@ -77,6 +77,8 @@ def world(pdt):
     check_ok(run(pdt, ["convert", src, "-o", data], d))
     cfg = d / "tiny.toml"
     cfg.write_text(TINY)
+    (d / "cql.toml").write_text(CQL)
+    check_ok(run(pdt, ["pretrain", "--data", data, "--steps", "12", "--config", cfg, "--out", d / "pre.mpk"], d))
     for p in d.rglob("*"):
         p.chmod(0o755 if p.is_dir() else 0o644)
     yield d, src, data, cfg
@@ -90,10 +92,18 @@ def writers(world):
         "export": (lambda o: ["export", data, "-o", o], "out.hdf5"),
         "pretrain": (lambda o: ["pretrain", "--data", data, "--steps", "12", "--config", cfg, "--out", o], "out.mpk"),
         "collect": (lambda o: ["collect", "hopper", "--quality", "random", "--episodes", "3", "-o", o], "out.hdf5"),
+        "finetune": (lambda o: ["finetune", "--checkpoint", d / "pre.mpk", "--data", data, "--trajectories", "5",
+                                "--epochs", "1", "--steps-per-epoch", "12", "--eval-episodes", "1", "--config", cfg,
+                                "--out", o], "out.mpk"),
+        "train-dt": (lambda o: ["train", "dt", "--data", data, "--trajectories", "5", "--steps", "12", "--config", cfg,
+                                "--out", o], "out.mpk"),
+        "train-cql": (lambda o: ["train", "cql", "--data", data, "--trajectories", "5", "--epochs", "1",
+                                 "--steps-per-epoch", "12", "--eval-episodes", "1", "--max-steps", "30",
+                                 "--config", d / "cql.toml", "--out", o], "out.mpk"),
     }
 
 
-NAMES = ["convert", "export", "pretrain", "collect"]
+NAMES = ["convert", "export", "pretrain", "collect", "finetune", "train-dt", "train-cql"]
 
 
 @pytest.mark.parametrize("name", NAMES)

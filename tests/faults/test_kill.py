@@ -102,8 +102,9 @@ class Command:
     args: Callable[[Path], list]
     # The output's identity (equal to the reference's once complete); raises if it is not valid.
     identity: Callable[[object, Path], object]
-    # How a killed run is finished: --resume over a partial run, --force over a whole output.
-    finish: str
+    # How a killed run is finished: --resume over a partial run, --force over a whole output;
+    # None: the same command.
+    finish: str | None
     # Whether an output present after a kill must already be the final one.
     whole_when_present: bool
     # Whether the run's metrics.jsonl must end as the uninterrupted run's.
@@ -120,6 +121,15 @@ def checkpoint_identity(pdt, out: Path):
 def dataset_identity(pdt, out: Path):
     check_ok(run(pdt, ["inspect", out, "--verify"], out.parent))
     return json.loads((out / "manifest.json").read_text())["content_sha256"]
+
+
+BUILT = "halfcheetah-medium-v2"  # shipped SAC policies: a 20k build takes a second or two
+
+
+def built_identity(pdt, cache: Path):
+    """A registry build's cache: the dataset absent (not finished) or whole and valid."""
+    built = cache / BUILT
+    return dataset_identity(pdt, built) if built.exists() else None
 
 
 def file_identity(pdt, out: Path):
@@ -187,13 +197,18 @@ def commands(inputs) -> list[Command]:
         Command("collect", lambda o: ["collect", "halfcheetah", "--behaviour", "sac", "--quality", "medium-replay",
                                       "--sac-steps", "1500", "--policy-cache", o.parent / "cache", "-o", o],
                 file_identity, "--force", True),
+        # The cache directory is the output; the same command resumes an interrupted build.
+        Command("datasets-build", lambda o: ["datasets", "build", BUILT, "--transitions", "20k", "--dir", o,
+                                             "--policy-cache", o.parent / "cache"],
+                built_identity, None, False),
     ]
 
 
-OUT_NAMES = {"convert": "out", "collect": "out.hdf5"}
+OUT_NAMES = {"convert": "out", "collect": "out.hdf5", "datasets-build": "cache"}
 
 
-@pytest.mark.parametrize("which", range(6), ids=["convert", "pretrain", "finetune", "train-dt", "train-cql", "collect"])
+@pytest.mark.parametrize("which", range(7), ids=["convert", "pretrain", "finetune", "train-dt", "train-cql", "collect",
+                                                 "datasets-build"])
 def test_killed_anywhere_then_run_again_gives_the_uninterrupted_result(which, inputs, pdt, points, tmp_path):
     cmd = commands(inputs)[which]
     name = OUT_NAMES.get(cmd.name, "out.mpk")
@@ -215,12 +230,12 @@ def test_killed_anywhere_then_run_again_gives_the_uninterrupted_result(which, in
         where = f"{cmd.name}, killed at {delay:.2f} s of {duration:.2f} s (point {point})"
         cmd.tally["points"] += 1
         cmd.tally["killed"] += killed_at(pdt, cmd.args(out), work, delay)
-        if out.exists():
+        got = cmd.identity(pdt, out) if out.exists() else None  # valid, whatever the moment
+        if got is not None:
             cmd.tally["output_present"] += 1
-            got = cmd.identity(pdt, out)  # valid, whatever the moment
             if cmd.whole_when_present:
                 assert got == reference, f"{where}: a partial output under the final name"
-        again = cmd.args(out) + ([cmd.finish] if out.exists() else [])
+        again = cmd.args(out) + ([cmd.finish] if cmd.finish and out.exists() else [])
         proc = run(pdt, again, work)
         check_ok(proc)
         assert cmd.identity(pdt, out) == reference, f"{where}: finished differently{describe(proc)}"

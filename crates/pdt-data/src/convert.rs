@@ -6,11 +6,12 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
+use sha2::{Digest, Sha256};
 
 use crate::Cancel;
 use crate::Progress;
 use crate::d4rl::{SourceFile, WriteOptions, read_d4rl, write_d4rl};
-use crate::dataset::{Dataset, content_sha256, metadata_bytes};
+use crate::dataset::{Dataset, content_sha256_of, metadata_bytes};
 use crate::env::EnvId;
 use crate::error::{DataError, Result};
 use crate::manifest::{
@@ -124,34 +125,7 @@ pub fn convert(
 
     let steps = &data.steps;
     let spans = split_trajectories(&steps.terminals, &steps.timeouts);
-    progress.stage("encoding trajectories", spans.len() as u64);
-    let messages: Vec<Vec<u8>> = spans
-        .par_iter()
-        .map(|&span| {
-            let mut buf = Vec::new();
-            encode_trajectory(steps, &data.rewards, span, &mut buf);
-            progress.advance(1);
-            buf
-        })
-        .collect();
-    check_cancelled(&opts.cancel, out)?;
     let attachment = metadata_bytes(&data.metadata);
-
-    // Group trajectories into shards of about `shard_bytes`.
-    let mut groups: Vec<std::ops::Range<usize>> = Vec::new();
-    let (mut first, mut acc) = (0, 0u64);
-    for (i, m) in messages.iter().enumerate() {
-        acc += m.len() as u64;
-        if acc >= opts.shard_bytes {
-            groups.push(first..i + 1);
-            first = i + 1;
-            acc = 0;
-        }
-    }
-    if first < messages.len() {
-        groups.push(first..messages.len());
-    }
-
     let returns: Vec<f64> = spans
         .iter()
         .map(|s| data.rewards[s.range()].iter().map(|&r| f64::from(r)).sum())
@@ -167,7 +141,8 @@ pub fn convert(
         env: opts.env,
         source_file,
         source_sha256: sha256,
-        content_sha256: content_sha256(&messages, &attachment),
+        // Known once every message is encoded (below).
+        content_sha256: String::new(),
         obs_dim: steps.obs_dim,
         act_dim: steps.act_dim,
         n_trajectories: spans.len(),
@@ -196,52 +171,48 @@ pub fn convert(
         trajectory_lengths: spans.iter().map(|s| s.len).collect(),
         shards: Vec::new(),
     };
-    manifest.shards = groups
-        .iter()
-        .enumerate()
-        .map(|(i, g)| ShardEntry {
-            file: format!("shard-{i:05}.mcap"),
-            first_trajectory: g.start,
-            n_trajectories: g.len(),
-            n_transitions: spans[g.clone()].iter().map(|s| s.len).sum(),
-            bytes: 0,
-        })
-        .collect();
 
     let staging = Staging::new(out, opts.force)?;
     std::fs::create_dir(&staging.tmp).map_err(|e| staging.named(DataError::io(&staging.tmp, e)))?;
-    progress.stage("writing shards", groups.len() as u64);
-    let dataset_record = dataset_record(&manifest);
-    let sizes: Vec<u64> = manifest
-        .shards
-        .par_iter()
-        .enumerate()
-        .map(|(i, entry)| {
-            let header = ShardHeader {
-                dataset: dataset_record.clone(),
-                shard: BTreeMap::from([
-                    ("shard_index".into(), i.to_string()),
-                    (
-                        "first_trajectory".into(),
-                        entry.first_trajectory.to_string(),
-                    ),
-                    ("n_trajectories".into(), entry.n_trajectories.to_string()),
-                    ("n_transitions".into(), entry.n_transitions.to_string()),
-                ]),
-                attachment: (i == 0 && !attachment.is_empty()).then(|| attachment.clone()),
-            };
-            let range = entry.first_trajectory..entry.first_trajectory + entry.n_trajectories;
-            let path = staging.tmp.join(&entry.file);
-            let bytes = write_shard(&header, range.start as u64, &messages[range])
-                .map_err(|e| DataError::io(&path, std::io::Error::other(e.to_string())))?;
-            std::fs::write(&path, &bytes).map_err(|e| staging.named(DataError::io(&path, e)))?;
-            progress.advance(1);
-            Ok(bytes.len() as u64)
-        })
-        .collect::<Result<_>>()?;
-    for (entry, size) in manifest.shards.iter_mut().zip(&sizes) {
-        entry.bytes = *size;
+    progress.stage("writing shards", spans.len() as u64);
+    // Trajectories are encoded a window at a time and written as soon as they fill a shard
+    // of about `shard_bytes`, so what is in memory beyond the source's columns is a few
+    // shards, whatever the dataset's size.
+    let mut shards = ShardSink {
+        dir: &staging.tmp,
+        dataset: dataset_record(&manifest),
+        attachment: &attachment,
+        spans: &spans,
+        entries: Vec::new(),
+        ready: Vec::new(),
+        pending: Vec::new(),
+        pending_bytes: 0,
+        first: 0,
+        content: Sha256::new(),
+    };
+    let in_flight = crate::shard::shards_in_flight();
+    for window in spans.chunks(in_flight * ENCODE_WINDOW) {
+        let messages: Vec<Vec<u8>> = window
+            .par_iter()
+            .map(|&span| {
+                let mut buf = Vec::new();
+                encode_trajectory(steps, &data.rewards, span, &mut buf);
+                buf
+            })
+            .collect();
+        check_cancelled(&opts.cancel, out)?;
+        for m in messages {
+            shards.push(m, opts.shard_bytes);
+        }
+        if shards.ready.len() >= in_flight {
+            shards.write().map_err(|e| staging.named(e))?;
+        }
+        progress.advance(window.len() as u64);
     }
+    shards.finish().map_err(|e| staging.named(e))?;
+    manifest.content_sha256 = content_sha256_of(shards.content, &attachment);
+    manifest.shards = shards.entries;
+    let output_bytes = manifest.shards.iter().map(|s| s.bytes).sum();
     let manifest_path = staging.tmp.join(MANIFEST);
     std::fs::write(&manifest_path, manifest.to_json())
         .map_err(|e| staging.named(DataError::io(&manifest_path, e)))?;
@@ -250,11 +221,102 @@ pub fn convert(
 
     Ok(ConvertReport {
         source_bytes: bytes,
-        output_bytes: sizes.iter().sum(),
+        output_bytes,
         ignored_keys: data.ignored_keys.clone(),
         metadata_arrays: crate::values::count_meta_arrays(&data.metadata),
         manifest,
     })
+}
+
+/// Trajectories encoded per window, per shard in flight.
+const ENCODE_WINDOW: usize = 64;
+
+/// Where encoded trajectories go: cut into shards of about `shard_bytes` in order, and
+/// written a few shards at a time.
+struct ShardSink<'a> {
+    dir: &'a Path,
+    dataset: BTreeMap<String, String>,
+    attachment: &'a [u8],
+    spans: &'a [crate::shard::Span],
+    /// The shards cut so far, written or not.
+    entries: Vec<ShardEntry>,
+    /// Cut shards not yet written: their index in `entries` and messages.
+    ready: Vec<(usize, Vec<Vec<u8>>)>,
+    /// Messages of the shard being filled, from trajectory `first` on.
+    pending: Vec<Vec<u8>>,
+    pending_bytes: u64,
+    first: usize,
+    /// The dataset's content hash, over every message in order.
+    content: Sha256,
+}
+
+impl ShardSink<'_> {
+    fn push(&mut self, message: Vec<u8>, shard_bytes: u64) {
+        self.content.update(&message);
+        self.pending_bytes += message.len() as u64;
+        self.pending.push(message);
+        if self.pending_bytes >= shard_bytes {
+            self.cut();
+        }
+    }
+
+    fn cut(&mut self) {
+        let messages = std::mem::take(&mut self.pending);
+        let range = self.first..self.first + messages.len();
+        let i = self.entries.len();
+        self.entries.push(ShardEntry {
+            file: format!("shard-{i:05}.mcap"),
+            first_trajectory: range.start,
+            n_trajectories: range.len(),
+            n_transitions: self.spans[range.clone()].iter().map(|s| s.len).sum(),
+            bytes: 0,
+        });
+        self.ready.push((i, messages));
+        self.first = range.end;
+        self.pending_bytes = 0;
+    }
+
+    /// Writes the cut shards, in parallel.
+    fn write(&mut self) -> Result<()> {
+        let ready = std::mem::take(&mut self.ready);
+        let sizes: Vec<(usize, u64)> = ready
+            .par_iter()
+            .map(|(i, messages)| {
+                let entry = &self.entries[*i];
+                let header = ShardHeader {
+                    dataset: self.dataset.clone(),
+                    shard: BTreeMap::from([
+                        ("shard_index".into(), i.to_string()),
+                        (
+                            "first_trajectory".into(),
+                            entry.first_trajectory.to_string(),
+                        ),
+                        ("n_trajectories".into(), entry.n_trajectories.to_string()),
+                        ("n_transitions".into(), entry.n_transitions.to_string()),
+                    ]),
+                    attachment: (*i == 0 && !self.attachment.is_empty())
+                        .then(|| self.attachment.to_vec()),
+                };
+                let path = self.dir.join(&entry.file);
+                let bytes = write_shard(&header, entry.first_trajectory as u64, messages)
+                    .map_err(|e| DataError::io(&path, std::io::Error::other(e.to_string())))?;
+                std::fs::write(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
+                Ok((*i, bytes.len() as u64))
+            })
+            .collect::<Result<_>>()?;
+        for (i, size) in sizes {
+            self.entries[i].bytes = size;
+        }
+        Ok(())
+    }
+
+    /// Cuts the last shard and writes what is left.
+    fn finish(&mut self) -> Result<()> {
+        if !self.pending.is_empty() {
+            self.cut();
+        }
+        self.write()
+    }
 }
 
 /// The `pdt.dataset` metadata record every shard carries.

@@ -73,20 +73,19 @@ const KNOWN: [&str; 6] = [
 ];
 
 /// Reads and validates a D4RL HDF5 file.
+///
+/// The file is read where it lies (HDF5 streaming reads), not loaded whole: what stays in
+/// memory is the columns pdt keeps, so a 10M-transition file needs about its own size once,
+/// not three times (the bytes, the parser's copy, the columns).
 pub fn read_d4rl(path: &Path) -> Result<SourceFile> {
-    let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
-    if !h5::is_hdf5_bytes(&bytes) {
-        return Err(DataError::NotHdf5 {
-            path: path.to_path_buf(),
-        });
-    }
-    let n_bytes = bytes.len() as u64;
-    // Hash on one core while the other starts parsing; the parse needs its own copy of the
-    // bytes (`from_bytes` takes ownership), which costs less than hashing first.
+    let n_bytes = std::fs::metadata(path)
+        .map_err(|e| DataError::io(path, e))?
+        .len();
+    let file = open_hdf5(path)?;
+    // Hash on one core while the others parse: both read the file, from the page cache.
     let (sha256, data) = rayon::join(
-        || hex(&Sha256::digest(&bytes)),
+        || sha256_files(&[path]),
         || {
-            let file = h5::File::from_bytes(bytes.clone()).map_err(|e| h5_err(path, e))?;
             Reader {
                 path,
                 file: &file,
@@ -97,9 +96,53 @@ pub fn read_d4rl(path: &Path) -> Result<SourceFile> {
     );
     Ok(SourceFile {
         data: data?,
-        sha256,
+        sha256: sha256?,
         bytes: n_bytes,
     })
+}
+
+/// How far into a file the HDF5 signature is looked for: it sits at 0 or after a user block
+/// of 512, 1024, ... bytes, and user blocks beyond half a megabyte are unheard of.
+const SIGNATURE_SEARCH: u64 = 1 << 20;
+
+/// The first `most` bytes of a file (all of it when shorter).
+fn prefix(path: &Path, most: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+    let mut buf = Vec::new();
+    file.take(most)
+        .read_to_end(&mut buf)
+        .map_err(|e| DataError::io(path, e))?;
+    Ok(buf)
+}
+
+/// The sha256 of the files' bytes one after the other, read in pieces.
+pub(crate) fn sha256_files(paths: &[&Path]) -> Result<String> {
+    use std::io::Read;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    for &path in paths {
+        let mut file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
+        loop {
+            match file.read(&mut buf) {
+                Ok(0) => break,
+                Ok(n) => h.update(&buf[..n]),
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(DataError::io(path, e)),
+            }
+        }
+    }
+    Ok(hex(&h.finalize()))
+}
+
+/// Opens an HDF5 file for streaming reads (nothing read whole), after checking that it is one.
+pub(crate) fn open_hdf5(path: &Path) -> Result<h5::File> {
+    if !h5::is_hdf5_bytes(&prefix(path, SIGNATURE_SEARCH)?) {
+        return Err(DataError::NotHdf5 {
+            path: path.to_path_buf(),
+        });
+    }
+    h5::File::open_streaming(path).map_err(|e| h5_err(path, e))
 }
 
 /// Lower-case hex of a digest (how pdt prints every sha256).
@@ -376,6 +419,7 @@ impl Reader<'_> {
                 ),
             });
         }
+        self.check_chunks(key, ds)?;
         let values = self.values_as_stored(key, ds)?;
         if declared != Some(values.len() as u64) {
             return Err(DataError::Hdf5 {
@@ -387,6 +431,30 @@ impl Reader<'_> {
             });
         }
         Ok(values)
+    }
+
+    /// Refuses a chunked dataset whose index puts a chunk past the end of the file: the
+    /// streaming reader sizes its read buffer by what the index says before it reads.
+    fn check_chunks(&self, key: &str, ds: &h5::Dataset) -> Result<()> {
+        // An index that cannot be enumerated cannot be read either: the read reports it.
+        let Some(chunks) = ds.is_chunked().then(|| ds.chunks().ok()).flatten() else {
+            return Ok(());
+        };
+        let outside = chunks.iter().find(|c| {
+            c.address
+                .checked_add(c.storage_size)
+                .is_none_or(|end| end > self.file_bytes)
+        });
+        match outside {
+            None => Ok(()),
+            Some(c) => Err(DataError::Hdf5 {
+                path: self.path.to_path_buf(),
+                detail: format!(
+                    "'{key}' has a chunk of {} bytes at byte {}, past the end of the file ({} bytes)",
+                    c.storage_size, c.address, self.file_bytes
+                ),
+            }),
+        }
     }
 
     fn values_as_stored(&self, key: &str, ds: &h5::Dataset) -> Result<Values> {

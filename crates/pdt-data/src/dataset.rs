@@ -210,6 +210,11 @@ impl Dataset {
         &self.dir
     }
 
+    /// What this dataset holds in memory ([`Manifest::memory_plan`]).
+    pub fn memory_plan(&self) -> crate::MemoryPlan {
+        self.manifest.memory_plan()
+    }
+
     pub fn manifest(&self) -> &Manifest {
         &self.manifest
     }
@@ -292,17 +297,23 @@ impl Dataset {
     /// Recomputes the content hash from the data in memory (re-encoding every trajectory), so a
     /// caller can check it against the manifest.
     pub fn content_sha256(&self) -> String {
-        let attachment = metadata_bytes(&self.metadata);
-        let messages: Vec<Vec<u8>> = self
-            .spans
-            .par_iter()
-            .map(|&span| {
-                let mut buf = Vec::new();
-                encode_trajectory(&self.steps, &self.rewards, span, &mut buf);
-                buf
-            })
-            .collect();
-        content_sha256(&messages, &attachment)
+        let mut h = Sha256::new();
+        // A window of trajectories at a time, so the check holds a few megabytes, not a
+        // second copy of the dataset.
+        for window in self.spans.chunks(256) {
+            let messages: Vec<Vec<u8>> = window
+                .par_iter()
+                .map(|&span| {
+                    let mut buf = Vec::new();
+                    encode_trajectory(&self.steps, &self.rewards, span, &mut buf);
+                    buf
+                })
+                .collect();
+            for m in &messages {
+                h.update(m);
+            }
+        }
+        content_sha256_of(h, &metadata_bytes(&self.metadata))
     }
 
     /// The data back in the D4RL layout (for `pdt export`).
@@ -326,14 +337,11 @@ pub(crate) fn metadata_bytes(tree: &BTreeMap<String, MetaNode>) -> Vec<u8> {
     }
 }
 
-/// sha256 of the messages in order, then the metadata attachment.
-pub(crate) fn content_sha256(messages: &[Vec<u8>], attachment: &[u8]) -> String {
-    let mut h = Sha256::new();
-    for m in messages {
-        h.update(m);
-    }
-    h.update(attachment);
-    hex(&h.finalize())
+/// The content hash of a dataset (its manifest's `content_sha256`) from a hasher that has seen
+/// every encoded trajectory in order, and the metadata attachment.
+pub(crate) fn content_sha256_of(mut messages: Sha256, attachment: &[u8]) -> String {
+    messages.update(attachment);
+    hex(&messages.finalize())
 }
 
 /// A labelled subset of a [`Dataset`]: the trajectories whose rewards fine-tuning may read.
@@ -472,56 +480,63 @@ struct Loaded {
     attachment: Option<Vec<u8>>,
 }
 
-/// Reads every shard (in parallel) and checks it against the manifest.
+/// Reads every shard (a window in parallel) and checks it against the manifest.
 fn load(dir: &Path, with_rewards: bool) -> Result<Loaded> {
     let manifest = Manifest::read(dir)?;
-    let shards: Vec<_> = manifest
-        .shards
-        .par_iter()
-        .map(|entry| {
-            let path = dir.join(&entry.file);
-            let corrupt = |detail: String| DataError::CorruptShard {
-                path: path.clone(),
-                detail,
-            };
-            let bytes = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
-            let shard = read_shard(&bytes, with_rewards).map_err(corrupt)?;
-            let d = &shard.decoded;
-            if d.trajectories.len() != entry.n_trajectories || d.steps.len() != entry.n_transitions
-            {
-                return Err(corrupt(format!(
-                    "holds {} trajectories / {} steps, the manifest says {} / {}",
-                    d.trajectories.len(),
-                    d.steps.len(),
-                    entry.n_trajectories,
-                    entry.n_transitions
-                )));
-            }
-            if entry.n_trajectories > 0 && shard.first != Some(entry.first_trajectory as u64) {
-                return Err(corrupt(format!(
-                    "starts at trajectory {:?}, the manifest says {}",
-                    shard.first, entry.first_trajectory
-                )));
-            }
-            if entry.n_trajectories > 0
-                && (d.steps.obs_dim != manifest.obs_dim || d.steps.act_dim != manifest.act_dim)
-            {
-                return Err(corrupt("dims differ from the manifest".into()));
-            }
-            Ok(shard)
-        })
-        .collect::<Result<_>>()?;
-
+    // A window of shards is decoded in parallel and appended before the next is read, so
+    // opening holds the columns and a few shards, never every shard decoded beside them.
     let mut decoded = Decoded::new(with_rewards);
     let mut attachment = None;
-    for (shard, entry) in shards.into_iter().zip(&manifest.shards) {
-        attachment = attachment.or(shard.attachment);
-        decoded
-            .append(shard.decoded)
-            .map_err(|detail| DataError::CorruptShard {
-                path: dir.join(&entry.file),
-                detail,
-            })?;
+    for window in manifest.shards.chunks(crate::shard::shards_in_flight()) {
+        let shards: Vec<_> = window
+            .par_iter()
+            .map(|entry| {
+                let path = dir.join(&entry.file);
+                let corrupt = |detail: String| DataError::CorruptShard {
+                    path: path.clone(),
+                    detail,
+                };
+                let bytes = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
+                let shard = read_shard(&bytes, with_rewards).map_err(corrupt)?;
+                let d = &shard.decoded;
+                if d.trajectories.len() != entry.n_trajectories
+                    || d.steps.len() != entry.n_transitions
+                {
+                    return Err(corrupt(format!(
+                        "holds {} trajectories / {} steps, the manifest says {} / {}",
+                        d.trajectories.len(),
+                        d.steps.len(),
+                        entry.n_trajectories,
+                        entry.n_transitions
+                    )));
+                }
+                if entry.n_trajectories > 0 && shard.first != Some(entry.first_trajectory as u64) {
+                    return Err(corrupt(format!(
+                        "starts at trajectory {:?}, the manifest says {}",
+                        shard.first, entry.first_trajectory
+                    )));
+                }
+                if entry.n_trajectories > 0
+                    && (d.steps.obs_dim != manifest.obs_dim || d.steps.act_dim != manifest.act_dim)
+                {
+                    return Err(corrupt("dims differ from the manifest".into()));
+                }
+                Ok(shard)
+            })
+            .collect::<Result<_>>()?;
+        for (shard, entry) in shards.into_iter().zip(window) {
+            attachment = attachment.or(shard.attachment);
+            let first = decoded.trajectories.is_empty();
+            decoded
+                .append(shard.decoded)
+                .map_err(|detail| DataError::CorruptShard {
+                    path: dir.join(&entry.file),
+                    detail,
+                })?;
+            if first {
+                decoded.reserve_steps(manifest.n_transitions);
+            }
+        }
     }
     let lengths: Vec<usize> = decoded.trajectories.iter().map(|&(len, _)| len).collect();
     if lengths != manifest.trajectory_lengths {

@@ -42,7 +42,9 @@ pub use dataset::{
 };
 pub use env::{EnvId, ReferenceScores, UnknownEnv};
 pub use error::{DataError, Result};
-pub use manifest::{InfoSpec, MANIFEST, Manifest, ManifestSummary, ReturnStats, ShardEntry};
+pub use manifest::{
+    InfoSpec, MANIFEST, Manifest, ManifestSummary, MemoryPlan, ReturnStats, ShardEntry,
+};
 pub use minari::{MinariInfo, minari_data_dir, read_minari, read_minari_info, write_minari};
 pub use shard::{ENCODING, METADATA_ATTACHMENT, Span, TOPIC, split_trajectories};
 pub use values::{DType, InfoColumn, MetaArray, MetaNode, Values};

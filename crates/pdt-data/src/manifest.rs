@@ -136,6 +136,26 @@ pub struct ManifestSummary<'a> {
     pub content_sha256: &'a str,
     pub shards: usize,
     pub shard_bytes: u64,
+    pub memory: MemoryPlan,
+}
+
+/// The bytes a dataset's columns take once opened, from its manifest alone: what a user needs
+/// before [`crate::Dataset::open`] (every column) or [`crate::RewardFreeDataset::open`]
+/// (states, actions and flags: pre-training) loads it. Opening holds these plus a few shards
+/// being decoded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct MemoryPlan {
+    pub observations: u64,
+    pub actions: u64,
+    /// `terminals` and `timeouts`, a byte per step each.
+    pub flags: u64,
+    pub rewards: u64,
+    pub next_observations: u64,
+    pub infos: u64,
+    /// Everything: what `Dataset::open` holds.
+    pub dataset: u64,
+    /// What `RewardFreeDataset::open` holds.
+    pub reward_free: u64,
 }
 
 impl Manifest {
@@ -166,6 +186,46 @@ impl Manifest {
             content_sha256: &m.content_sha256,
             shards: m.shards.len(),
             shard_bytes: m.shards.iter().map(|s| s.bytes).sum(),
+            memory: m.memory_plan(),
+        }
+    }
+
+    /// What opening this dataset will hold in memory.
+    pub fn memory_plan(&self) -> MemoryPlan {
+        let n = self.n_transitions as u64;
+        let f32s = |dim: usize| n.saturating_mul(dim as u64).saturating_mul(4);
+        let observations = f32s(self.obs_dim);
+        let actions = f32s(self.act_dim);
+        let flags = n.saturating_mul(2);
+        let rewards = f32s(1);
+        let next_observations = if self.has_next_observations {
+            observations
+        } else {
+            0
+        };
+        let infos = self
+            .infos
+            .iter()
+            .map(|i| {
+                let per_step = i.shape.iter().fold(i.dtype.size() as u64, |p, &d| {
+                    p.saturating_mul(u64::from(d))
+                });
+                n.saturating_mul(per_step)
+            })
+            .fold(0u64, u64::saturating_add);
+        let reward_free = observations.saturating_add(actions).saturating_add(flags);
+        MemoryPlan {
+            observations,
+            actions,
+            flags,
+            rewards,
+            next_observations,
+            infos,
+            dataset: reward_free
+                .saturating_add(rewards)
+                .saturating_add(next_observations)
+                .saturating_add(infos),
+            reward_free,
         }
     }
 }

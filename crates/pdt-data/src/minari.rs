@@ -16,10 +16,9 @@ use std::path::{Path, PathBuf};
 
 use hdf5_pure as h5;
 use serde_json::{Value, json};
-use sha2::{Digest, Sha256};
 
 use crate::D4rlFile;
-use crate::d4rl::{Reader, SourceFile, Steps, bool_enum_type, h5_err, hex, write_err};
+use crate::d4rl::{Reader, SourceFile, Steps, bool_enum_type, open_hdf5, sha256_files, write_err};
 use crate::env::EnvId;
 use crate::error::{DataError, Result};
 use crate::values::{MetaArray, MetaNode, Values};
@@ -138,18 +137,15 @@ pub fn read_minari(path: &Path) -> Result<(SourceFile, MinariInfo)> {
         .ok_or_else(|| bad(path, "no data/metadata.json or data/main_data.hdf5"))?;
     let info = read_minari_info(&data)?;
     let file_path = data.join(DATA_FILE);
-    let bytes = std::fs::read(&file_path).map_err(|e| DataError::io(&file_path, e))?;
-    if !h5::is_hdf5_bytes(&bytes) {
-        return Err(DataError::NotHdf5 { path: file_path });
-    }
-    let meta_bytes = std::fs::read(data.join(METADATA_FILE))
-        .map_err(|e| DataError::io(data.join(METADATA_FILE), e))?;
-    let mut hasher = Sha256::new();
-    hasher.update(&meta_bytes);
-    hasher.update(&bytes);
-    let sha256 = hex(&hasher.finalize());
-    let n_bytes = (bytes.len() + meta_bytes.len()) as u64;
-    let file = h5::File::from_bytes(bytes).map_err(|e| h5_err(&file_path, e))?;
+    let file = open_hdf5(&file_path)?;
+    let meta_path = data.join(METADATA_FILE);
+    let sha256 = sha256_files(&[&meta_path, &file_path])?;
+    let size = |p: &Path| {
+        std::fs::metadata(p)
+            .map(|m| m.len())
+            .map_err(|e| DataError::io(p, e))
+    };
+    let n_bytes = size(&meta_path)? + size(&file_path)?;
     let reader = Reader {
         path: &file_path,
         file: &file,

@@ -23,6 +23,12 @@ const FLAG_TRUNCATED: u32 = 2;
 /// that reading one trajectory decompresses little.
 const CHUNK_BYTES: u64 = 1 << 20;
 
+/// How many shards convert writes, and opening decodes, at once: one per core, at most four,
+/// so what either holds beyond the columns stays a few shards on any machine.
+pub(crate) fn shards_in_flight() -> usize {
+    rayon::current_num_threads().clamp(1, 4)
+}
+
 /// One trajectory's place in the stream of steps.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Span {
@@ -214,6 +220,24 @@ impl Decoded {
         }
         self.trajectories.extend(other.trajectories);
         Ok(())
+    }
+
+    /// Makes room for `steps` steps in all, so appending the rest never moves a column: a
+    /// column that moves is resident twice while it is copied. Best effort: a size that cannot
+    /// be reserved (a corrupt manifest's) is grown into step by step instead.
+    pub fn reserve_steps(&mut self, steps: usize) {
+        let more = steps.saturating_sub(self.steps.len());
+        let s = &mut self.steps;
+        let _ = s.observations.try_reserve(more.saturating_mul(s.obs_dim));
+        let _ = s.actions.try_reserve(more.saturating_mul(s.act_dim));
+        let _ = s.terminals.try_reserve(more);
+        let _ = s.timeouts.try_reserve(more);
+        if let Some(next) = &mut s.next_observations {
+            let _ = next.try_reserve(more.saturating_mul(s.obs_dim));
+        }
+        if let Some(rewards) = &mut self.rewards {
+            let _ = rewards.try_reserve(more);
+        }
     }
 
     /// Decodes one message and appends it.
@@ -606,11 +630,13 @@ pub fn read_shard(buf: &[u8], with_rewards: bool) -> Result<ReadShard, String> {
         })
         .collect::<Result<_, String>>()?;
 
+    let steps = parts.iter().map(|p| p.decoded.steps.len()).sum();
     let mut decoded = Decoded::new(with_rewards);
     let mut first = None;
     for part in parts {
         first = first.or(part.first);
         decoded.append(part.decoded)?;
+        decoded.reserve_steps(steps);
     }
     Ok(ReadShard {
         decoded,

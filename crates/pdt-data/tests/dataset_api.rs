@@ -199,3 +199,32 @@ fn minari_files_that_crashed_the_reader_are_clean_errors() {
     assert!(seen >= 4);
     assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
 }
+
+/// The D4RL files `just fuzz` found crashing the reader (tests/fixtures/fuzz/d4rl/: files h5py
+/// wrote, mutated): a chunk index that puts a chunk past the end of the file, which HDF5's
+/// streaming reader sized its buffer by (3.7 GB: an abort). Each must be one clear error
+/// naming the file and the chunk, with nothing written.
+#[test]
+fn d4rl_files_that_crashed_the_reader_are_clean_errors() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/fuzz/d4rl");
+    let tmp = tempfile::tempdir().unwrap();
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&root).unwrap() {
+        let file = entry.unwrap().path();
+        let out = tmp.path().join("out");
+        let opts = pdt_data::ConvertOptions::new(EnvId::Hopper);
+        let err = pdt_data::convert(&file, &out, &opts, &())
+            .err()
+            .unwrap_or_else(|| panic!("{}: converted", file.display()));
+        let msg = err.to_string();
+        assert!(
+            msg.contains(&*file.to_string_lossy()) && msg.contains("past the end of the file"),
+            "{}: {msg}",
+            file.display()
+        );
+        assert!(!out.exists());
+        seen += 1;
+    }
+    assert!(seen >= 1);
+    assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 0);
+}
