@@ -17,7 +17,8 @@ import pytest
 import fixtures as fx
 import pdtlib
 from pdtlib import check_ok
-from test_kill import ENV, TINY, checkpoint_identity, dataset_identity, file_identity, run, temporaries
+from test_kill import (BUILT, ENV, TINY, built_identity, checkpoint_identity, dataset_identity, file_identity, run,
+                       temporaries)
 
 ROUNDS = 3
 
@@ -95,4 +96,20 @@ def test_two_collections_into_one_file(pdt, tmp_path):
         out = tmp_path / f"out-{r}.hdf5"
         one_won(together(pdt, args(out), args(out), tmp_path), out, "exists")
         assert file_identity(pdt, out) == reference
+    assert temporaries(tmp_path) == []
+
+
+def test_two_builds_into_one_cache(pdt, tmp_path):
+    """A registry build holds `.NAME.lock` in the cache: a second build of that dataset there
+    is refused while the first runs (and finds it built once it is done)."""
+    args = lambda cache: ["datasets", "build", BUILT, "--transitions", "20k", "--dir", cache,  # noqa: E731
+                          "--policy-cache", tmp_path / "policies"]
+    check_ok(run(pdt, args(tmp_path / "ref"), tmp_path))
+    reference = built_identity(pdt, tmp_path / "ref")
+    for r in range(ROUNDS):
+        cache = tmp_path / f"cache-{r}"
+        one_won(together(pdt, args(cache), args(cache), tmp_path), cache, "another pdt process")
+        assert built_identity(pdt, cache) == reference
+    proc = check_ok(run(pdt, args(tmp_path / "cache-0"), tmp_path))
+    assert "built" in proc.stderr
     assert temporaries(tmp_path) == []

@@ -15,16 +15,19 @@ import shutil
 import signal
 import subprocess
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import pytest
 
 import fixtures as fx
 import pdtlib
 from pdtlib import check_ok, describe
-from test_kill import CQL, TINY, temporaries
+from test_kill import BUILT, CQL, TINY, temporaries
 
 ENV = {**os.environ, "NO_COLOR": "1", "RUST_BACKTRACE": "0"}
+SMOKE = Path(__file__).resolve().parents[2] / "experiments" / "smoke.toml"
 NOBODY = 65534
 
 
@@ -79,42 +82,69 @@ def world(pdt):
     cfg.write_text(TINY)
     (d / "cql.toml").write_text(CQL)
     check_ok(run(pdt, ["pretrain", "--data", data, "--steps", "12", "--config", cfg, "--out", d / "pre.mpk"], d))
+    check_ok(run(pdt, ["finetune", "--checkpoint", d / "pre.mpk", "--data", data, "--trajectories", "5", "--steps", "12",
+                       "--config", cfg, "--out", d / "ft.mpk"], d))
+    check_ok(run(pdt, ["experiment", SMOKE, "--runs", d / "runs", "--jobs", "2"], d))
     for p in d.rglob("*"):
         p.chmod(0o755 if p.is_dir() else 0o644)
     yield d, src, data, cfg
     shutil.rmtree(d, ignore_errors=True)
 
 
+@dataclass
+class Writer:
+    args: Callable[[Path], list]
+    out_name: str
+    # What makes the second run replace the first one's output.
+    replace: tuple = ("--force",)
+    # Puts the writer's input where its output goes (a report writes into its experiment).
+    prepare: Callable[[Path], None] | None = None
+    # The file-size limit: what the writer writes is larger (default: an eighth of its output).
+    limit: int | None = None
+
+
 def writers(world):
     d, src, data, cfg = world
+    train = ["--trajectories", "5", "--config", cfg]
     return {
-        "convert": (lambda o: ["convert", src, "-o", o, "--shard-mib", "1"], "out"),
-        "export": (lambda o: ["export", data, "-o", o], "out.hdf5"),
-        "pretrain": (lambda o: ["pretrain", "--data", data, "--steps", "12", "--config", cfg, "--out", o], "out.mpk"),
-        "collect": (lambda o: ["collect", "hopper", "--quality", "random", "--episodes", "3", "-o", o], "out.hdf5"),
-        "finetune": (lambda o: ["finetune", "--checkpoint", d / "pre.mpk", "--data", data, "--trajectories", "5",
-                                "--epochs", "1", "--steps-per-epoch", "12", "--eval-episodes", "1", "--config", cfg,
-                                "--out", o], "out.mpk"),
-        "train-dt": (lambda o: ["train", "dt", "--data", data, "--trajectories", "5", "--steps", "12", "--config", cfg,
-                                "--out", o], "out.mpk"),
-        "train-cql": (lambda o: ["train", "cql", "--data", data, "--trajectories", "5", "--epochs", "1",
-                                 "--steps-per-epoch", "12", "--eval-episodes", "1", "--max-steps", "30",
-                                 "--config", d / "cql.toml", "--out", o], "out.mpk"),
+        "convert": Writer(lambda o: ["convert", src, "-o", o, "--shard-mib", "1"], "out"),
+        "export": Writer(lambda o: ["export", data, "-o", o], "out.hdf5"),
+        "pretrain": Writer(lambda o: ["pretrain", "--data", data, "--steps", "12", "--config", cfg, "--out", o],
+                           "out.mpk"),
+        "collect": Writer(lambda o: ["collect", "hopper", "--quality", "random", "--episodes", "3", "-o", o],
+                          "out.hdf5"),
+        "finetune": Writer(lambda o: ["finetune", "--checkpoint", d / "pre.mpk", "--data", data, *train, "--epochs",
+                                      "1", "--steps-per-epoch", "12", "--eval-episodes", "1", "--out", o], "out.mpk"),
+        "train-dt": Writer(lambda o: ["train", "dt", "--data", data, *train, "--steps", "12", "--out", o], "out.mpk"),
+        "train-cql": Writer(lambda o: ["train", "cql", "--data", data, "--trajectories", "5", "--epochs", "1",
+                                       "--steps-per-epoch", "12", "--eval-episodes", "1", "--max-steps", "30",
+                                       "--config", d / "cql.toml", "--out", o], "out.mpk"),
+        # A recording is replaced by the next one.
+        "eval-record": Writer(lambda o: ["eval", "--checkpoint", d / "ft.mpk", "--episodes", "1", "--max-steps", "40",
+                                         "--record", o], "out.mcap", replace=()),
+        "datasets-build": Writer(lambda o: ["datasets", "build", BUILT, "--transitions", "5k", "--dir", o,
+                                            "--policy-cache", o.parent / "policies", "--json"], "cache"),
+        # The report is rewritten by the next `pdt report`; its figures are larger than the limit.
+        "report": Writer(lambda o: ["report", o], "smoke", replace=(),
+                         prepare=lambda o: shutil.copytree(d / "runs" / "smoke", o), limit=8192),
     }
 
 
-NAMES = ["convert", "export", "pretrain", "collect", "finetune", "train-dt", "train-cql"]
+NAMES = ["convert", "export", "pretrain", "collect", "finetune", "train-dt", "train-cql", "eval-record",
+         "datasets-build", "report"]
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_a_full_disk_fails_in_one_line_and_keeps_the_old_output(name, world, pdt, tmp_path):
-    args, out_name = writers(world)[name]
-    out = tmp_path / out_name
-    check_ok(run(pdt, args(out), tmp_path))
+    w = writers(world)[name]
+    out = tmp_path / w.out_name
+    if w.prepare:
+        w.prepare(out)
+    check_ok(run(pdt, w.args(out), tmp_path))
     before = snapshot(out)
     # Smaller than the output, larger than a line of metrics.
-    limit = max(4096, sum(len(b) for b in before.values()) // 8)
-    proc = run(pdt, [*args(out), "--force"], tmp_path, preexec=size_limit(limit))
+    limit = w.limit or max(4096, sum(len(b) for b in before.values()) // 8)
+    proc = run(pdt, [*w.args(out), *w.replace], tmp_path, preexec=size_limit(limit))
     line = one_error_line(proc)
     assert "too large" in line.lower() or "no space" in line.lower(), line
     assert snapshot(out) == before, f"{name}: the output it replaced changed"
@@ -123,10 +153,15 @@ def test_a_full_disk_fails_in_one_line_and_keeps_the_old_output(name, world, pdt
 
 @pytest.mark.parametrize("name", NAMES)
 def test_a_read_only_directory_fails_in_one_line_and_writes_nothing(name, world, pdt):
-    args, out_name = writers(world)[name]
+    w = writers(world)[name]
     d = world[0] / f"ro-{name}"
     d.mkdir()
+    if w.prepare:
+        w.prepare(d / w.out_name)
+        for p in d.rglob("*"):
+            p.chmod(0o555 if p.is_dir() else 0o444)
+    before = snapshot(d)
     d.chmod(0o555)
-    proc = run(pdt, args(d / out_name), world[0], preexec=as_nobody)
+    proc = run(pdt, w.args(d / w.out_name), world[0], preexec=as_nobody)
     one_error_line(proc, str(d))
-    assert list(d.iterdir()) == []
+    assert snapshot(d) == before

@@ -19,6 +19,8 @@ pub enum CollectError {
     Registry { detail: String },
     #[error("{env}: {what}")]
     Unsupported { env: String, what: String },
+    #[error("{}: another pdt process is building {name} here now; wait for it to end", root.display())]
+    Busy { name: String, root: PathBuf },
 }
 
 pub type Result<T> = std::result::Result<T, CollectError>;

@@ -322,25 +322,15 @@ pub fn build(
     let resized = opts
         .transitions
         .is_some_and(|n| Some(n) != entry.transitions);
-    if !opts.force
-        && let Some(report) = entry.built(root)
-    {
-        if report.resized == resized
-            && (!resized || Some(report.collect.transitions as u64) == opts.transitions)
-        {
-            observer.done(&report, true);
-            return Ok(report);
-        }
-        return Err(CollectError::Registry {
-            detail: format!(
-                "{} is built in {} with {} transitions; use --force to build it again",
-                entry.name,
-                root.display(),
-                report.collect.transitions
-            ),
-        });
+    if let Some(found) = found_built(entry, opts, resized, observer) {
+        return found;
     }
-    std::fs::create_dir_all(root).map_err(|e| cache_err(root, e))?;
+    // Held to the end: a second build of this entry into this cache is refused while one
+    // runs, and one that starts after it ends finds it built (so the check is made again).
+    let _lock = BuildLock::take(root, &entry.name)?;
+    if let Some(found) = found_built(entry, opts, resized, observer) {
+        return found;
+    }
     let started = Instant::now();
     let (hdf5, collected) = (entry.hdf5(root), entry.collected_path(root));
     // A complete HDF5 file with its summary is the collection done (an earlier build stopped
@@ -416,6 +406,55 @@ pub fn build(
     let _ = std::fs::remove_file(&collected);
     observer.done(&report, false);
     Ok(report)
+}
+
+/// The finished build of `entry` in the cache, when there is one and `opts` do not ask for
+/// another (`--force`, another size: an error).
+fn found_built(
+    entry: &Entry,
+    opts: &BuildOptions,
+    resized: bool,
+    observer: &dyn BuildObserver,
+) -> Option<Result<BuildReport>> {
+    if opts.force {
+        return None;
+    }
+    let report = entry.built(&opts.root)?;
+    if report.resized == resized
+        && (!resized || Some(report.collect.transitions as u64) == opts.transitions)
+    {
+        observer.done(&report, true);
+        return Some(Ok(report));
+    }
+    Some(Err(CollectError::Registry {
+        detail: format!(
+            "{} is built in {} with {} transitions; use --force to build it again",
+            entry.name,
+            opts.root.display(),
+            report.collect.transitions
+        ),
+    }))
+}
+
+/// `.NAME.lock` in the cache, locked while a build of NAME runs there.
+struct BuildLock {
+    _file: std::fs::File,
+}
+
+impl BuildLock {
+    fn take(root: &Path, name: &str) -> Result<BuildLock> {
+        std::fs::create_dir_all(root).map_err(|e| cache_err(root, e))?;
+        let path = root.join(format!(".{name}.lock"));
+        let file = std::fs::File::create(&path).map_err(|e| cache_err(&path, e))?;
+        match file.try_lock() {
+            Ok(()) => Ok(BuildLock { _file: file }),
+            Err(std::fs::TryLockError::WouldBlock) => Err(CollectError::Busy {
+                name: name.to_string(),
+                root: root.to_path_buf(),
+            }),
+            Err(std::fs::TryLockError::Error(e)) => Err(cache_err(&path, e)),
+        }
+    }
 }
 
 /// `NAME.collected.json`: a finished collection, so a build stopped later does not collect again.

@@ -436,6 +436,59 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     staging.commit()
 }
 
+/// Outputs that belong together (a report's tables and figures): written into [`dir`], a
+/// temporary directory inside `dest`, and moved into `dest` only once every one is written, so
+/// a failure part-way (a full disk) leaves every earlier output as it was, and nothing behind.
+///
+/// [`dir`]: OutputGroup::dir
+pub struct OutputGroup {
+    staging: Staging,
+    dest: PathBuf,
+}
+
+impl OutputGroup {
+    /// A group of outputs for `dest`; `name` names its temporary directory
+    /// (`dest/.NAME.pdt-tmp-PID`, swept once its process is gone).
+    pub fn new(dest: &Path, name: &str) -> Result<OutputGroup> {
+        let staging = Staging::new(&dest.join(name), true)?;
+        std::fs::create_dir(&staging.tmp).map_err(|e| DataError::io(dest, e))?;
+        Ok(OutputGroup {
+            staging,
+            dest: dest.to_path_buf(),
+        })
+    }
+
+    /// Where the group's outputs are written, under the names they will have in `dest`.
+    pub fn dir(&self) -> &Path {
+        &self.staging.tmp
+    }
+
+    /// `path` (inside [`OutputGroup::dir`]) as the user will know it: inside `dest`.
+    pub fn named(&self, path: &Path) -> PathBuf {
+        match path.strip_prefix(&self.staging.tmp) {
+            Ok(rest) => self.dest.join(rest),
+            Err(_) => path.to_path_buf(),
+        }
+    }
+
+    /// Moves every output into `dest`, each replacing what is there: a file in one rename, a
+    /// directory as [`write_atomic`]'s outputs are (the old one set aside, then removed).
+    pub fn commit(self) -> Result<()> {
+        let entries = std::fs::read_dir(&self.staging.tmp)
+            .map_err(|e| DataError::io(&self.dest, e))?
+            .collect::<std::io::Result<Vec<_>>>()
+            .map_err(|e| DataError::io(&self.dest, e))?;
+        for entry in entries {
+            let target = self.dest.join(entry.file_name());
+            let part = Staging::new(&target, true)?;
+            std::fs::rename(entry.path(), &part.tmp).map_err(|e| DataError::io(&target, e))?;
+            part.commit()?;
+        }
+        // The staging directory is empty now; dropping it removes it.
+        Ok(())
+    }
+}
+
 /// Ends the work early when the user asked to stop; the staging directory, if any, goes too.
 fn check_cancelled(cancel: &Cancel, out: &Path) -> Result<()> {
     if cancel.is_cancelled() {

@@ -318,10 +318,9 @@ impl Curves {
     }
 }
 
-/// Draws `curves/JOB-ID.png` for every job of the plan that logged metrics; returns how many.
-pub fn write_curves(plan: &Plan) -> Result<usize> {
+/// Draws `DIR/JOB-ID.png` for every job of the plan that logged metrics; returns how many.
+pub fn write_curves(plan: &Plan, dir: &Path) -> Result<usize> {
     register_font();
-    let dir = plan.root.join("curves");
     let mut written = 0;
     for job in &plan.jobs {
         let metrics = plan.job_dir(job).join("metrics.jsonl");
@@ -332,7 +331,7 @@ pub fn write_curves(plan: &Plan) -> Result<usize> {
         if curves.loss.is_empty() && curves.eval.is_empty() {
             continue;
         }
-        std::fs::create_dir_all(&dir).map_err(|e| LabError::io(&dir, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| LabError::io(dir, e))?;
         let png = dir.join(format!("{}.png", job.id));
         let tmp = dir.join(format!("{}.partial.png", job.id));
         {

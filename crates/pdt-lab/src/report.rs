@@ -423,29 +423,43 @@ pub struct ReportFiles {
 }
 
 /// Writes `table.md`, `table.csv`, `fig2.png|svg`, `bars.png|svg` and `curves/*.png` into the
-/// experiment's directory.
+/// experiment's directory, together: every one is written first, and they replace the earlier
+/// report only once all are, so a failure part-way (a full disk) leaves that report whole.
 pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let plan = Plan::read(root)?;
     let scores = scores(&plan)?;
     let table = Table::of(&plan, &scores);
-    let md = root.join("table.md");
-    let csv = root.join("table.csv");
-    pdt_data::write_atomic(&md, table.markdown(&plan.experiment.name).as_bytes())?;
-    pdt_data::write_atomic(&csv, table.csv().as_bytes())?;
-    let (png, svg) = (root.join("fig2.png"), root.join("fig2.svg"));
-    let lines = crate::figure::fig2_lines(&plan, &scores);
-    crate::figure::write_fig2(&lines, &plan.experiment.labels, &png, &svg)?;
-    let (bars_png, bars_svg) = (root.join("bars.png"), root.join("bars.svg"));
-    crate::figure::write_bars(&lines, &plan.experiment.labels, &bars_png, &bars_svg)?;
-    let curves = crate::figure::write_curves(&plan)?;
+    let group = pdt_data::OutputGroup::new(root, "report")?;
+    let at = |name: &str| group.dir().join(name);
+    let text = |name: &str, bytes: &[u8]| {
+        std::fs::write(at(name), bytes).map_err(|e| LabError::io(&at(name), e))
+    };
+    let curves = (|| {
+        text("table.md", table.markdown(&plan.experiment.name).as_bytes())?;
+        text("table.csv", table.csv().as_bytes())?;
+        let lines = crate::figure::fig2_lines(&plan, &scores);
+        let labels = &plan.experiment.labels;
+        crate::figure::write_fig2(&lines, labels, &at("fig2.png"), &at("fig2.svg"))?;
+        crate::figure::write_bars(&lines, labels, &at("bars.png"), &at("bars.svg"))?;
+        crate::figure::write_curves(&plan, &at("curves"))
+    })()
+    // Told of the files the user will see, not the temporary directory they never do.
+    .map_err(|e| match e {
+        LabError::Io { path, detail } => LabError::Io {
+            path: group.named(&path),
+            detail,
+        },
+        e => e,
+    })?;
+    group.commit()?;
     Ok((
         ReportFiles {
-            table_md: md,
-            table_csv: csv,
-            fig2_png: png,
-            fig2_svg: svg,
-            bars_png,
-            bars_svg,
+            table_md: root.join("table.md"),
+            table_csv: root.join("table.csv"),
+            fig2_png: root.join("fig2.png"),
+            fig2_svg: root.join("fig2.svg"),
+            bars_png: root.join("bars.png"),
+            bars_svg: root.join("bars.svg"),
             curves,
             jobs_scored: scores.len(),
             jobs_with_a_score: plan.jobs.iter().filter(|j| j.cell.is_some()).count(),
