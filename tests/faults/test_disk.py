@@ -85,6 +85,12 @@ def world(pdt):
     check_ok(run(pdt, ["finetune", "--checkpoint", d / "pre.mpk", "--data", data, "--trajectories", "5", "--steps", "12",
                        "--config", cfg, "--out", d / "ft.mpk"], d))
     check_ok(run(pdt, ["experiment", SMOKE, "--runs", d / "runs", "--jobs", "2"], d))
+    # A maze2d-umaze model with its RTG head, for `pdt rtg-map`.
+    check_ok(run(pdt, ["collect", "maze2d-umaze", "--steps", "3000", "-o", d / "maze2d-umaze-v1.hdf5"], d))
+    check_ok(run(pdt, ["convert", d / "maze2d-umaze-v1.hdf5", "-o", d / "umaze"], d))
+    check_ok(run(pdt, ["pretrain", "--data", d / "umaze", "--steps", "12", "--config", cfg, "--out", d / "maze-pre.mpk"], d))
+    check_ok(run(pdt, ["finetune", "--checkpoint", d / "maze-pre.mpk", "--data", d / "umaze", "--trajectories", "all",
+                       "--steps", "12", "--config", cfg, "--out", d / "maze-ft.mpk"], d))
     for p in d.rglob("*"):
         p.chmod(0o755 if p.is_dir() else 0o644)
     yield d, src, data, cfg
@@ -124,6 +130,8 @@ def writers(world):
                                          "--record", o], "out.mcap", replace=()),
         "datasets-build": Writer(lambda o: ["datasets", "build", BUILT, "--transitions", "5k", "--dir", o,
                                             "--policy-cache", o.parent / "policies", "--json"], "cache"),
+        "rtg-map": Writer(lambda o: ["rtg-map", "--checkpoint", d / "maze-ft.mpk", "--samples", "2", "-o", o],
+                          "map.png"),
         # The report is rewritten by the next `pdt report`; its figures are larger than the limit.
         "report": Writer(lambda o: ["report", o], "smoke", replace=(),
                          prepare=lambda o: shutil.copytree(d / "runs" / "smoke", o), limit=8192),
@@ -131,7 +139,7 @@ def writers(world):
 
 
 NAMES = ["convert", "export", "pretrain", "collect", "finetune", "train-dt", "train-cql", "eval-record",
-         "datasets-build", "report"]
+         "datasets-build", "report", "rtg-map"]
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -414,14 +414,14 @@ pub fn write_rtg_map(map: &RtgMap, rows: &[&str], out: &Path) -> Result<()> {
     let size = ((w * cell + 160).max(720), h * cell + 44 + 50);
     let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
     let tmp = out.with_extension(format!("partial.{ext}"));
-    match ext {
+    let drawn = match ext {
         "png" => {
             let area = BitMapBackend::new(&tmp, size).into_drawing_area();
-            draw_rtg_map(area, map, rows, cell).map_err(|e| LabError::io(out, e))?;
+            draw_rtg_map(area, map, rows, cell).map_err(|e| LabError::io(out, e))
         }
         "svg" => {
             let area = SVGBackend::new(&tmp, size).into_drawing_area();
-            draw_rtg_map(area, map, rows, cell).map_err(|e| LabError::io(out, e))?;
+            draw_rtg_map(area, map, rows, cell).map_err(|e| LabError::io(out, e))
         }
         _ => {
             return Err(LabError::io(
@@ -429,8 +429,13 @@ pub fn write_rtg_map(map: &RtgMap, rows: &[&str], out: &Path) -> Result<()> {
                 "the map is written as .png or .svg (name the file so)",
             ));
         }
+    };
+    // A map that failed to draw (a full disk) leaves no part of itself behind.
+    let placed = drawn.and_then(|()| std::fs::rename(&tmp, out).map_err(|e| LabError::io(out, e)));
+    if placed.is_err() {
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, out).map_err(|e| LabError::io(out, e))
+    placed
 }
 
 fn draw_rtg_map<DB: DrawingBackend>(
