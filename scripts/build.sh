@@ -6,6 +6,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -x target/debug/pdt ]; then
-    echo "build: compiling pdt and its dependencies (burn, mujoco-rs, hdf5, mcap, pyo3) once, with cargo's progress below: about 15 minutes on two cores; later builds take seconds" >&2
+    echo "build: compiling pdt and its dependencies (burn, mujoco-rs, hdf5, mcap, pyo3) once, with cargo's progress below: about 17 minutes on two cores; later builds take seconds" >&2
 fi
 cargo build --workspace --all-targets

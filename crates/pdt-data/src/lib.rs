@@ -16,6 +16,10 @@
 //! # Ok(()) }
 //! ```
 //!
+//! Memory: converting reads the HDF5 file where it lies and writes shards as they fill, so it
+//! holds the source's columns once; [`Manifest::memory_plan`] says what opening a dataset will
+//! hold before it is opened.
+//!
 //! The data flows one way: nothing here knows about models or environments. [`Cancel`], the
 //! one stop request of every long operation in pdt, lives here so every crate can take it.
 
