@@ -59,13 +59,7 @@ fn targets() -> Vec<Target> {
                     let s = &src.data.steps;
                     let _ = pdt_data::split_trajectories(&s.terminals, &s.timeouts);
                 }
-                cli(&[
-                    "convert",
-                    &p.display().to_string(),
-                    "-o",
-                    &out_of(p),
-                    "--force",
-                ]);
+                convert(p);
             },
         },
         Target {
@@ -74,15 +68,7 @@ fn targets() -> Vec<Target> {
             mutate: Some("data/main_data.hdf5"),
             file_name: "dataset",
             text: false,
-            read: |p| {
-                cli(&[
-                    "convert",
-                    &p.display().to_string(),
-                    "-o",
-                    &out_of(p),
-                    "--force",
-                ])
-            },
+            read: convert,
         },
         Target {
             name: "shard",
@@ -150,8 +136,10 @@ fn targets() -> Vec<Target> {
     ]
 }
 
-fn out_of(p: &Path) -> String {
-    p.with_file_name("converted").display().to_string()
+/// `pdt convert INPUT -o converted --force`, beside the input.
+fn convert(p: &Path) {
+    let out = p.with_file_name("converted").display().to_string();
+    cli(&["convert", &p.display().to_string(), "-o", &out, "--force"]);
 }
 
 /// A dataset as training reads it: opened (every shard decoded and checked), every trajectory

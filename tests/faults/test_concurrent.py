@@ -10,15 +10,12 @@ from __future__ import annotations
 
 import json
 import subprocess
-import time
 
 import pytest
 
-import fixtures as fx
-import pdtlib
 from pdtlib import check_ok
-from test_kill import (BUILT, ENV, TINY, built_identity, checkpoint_identity, dataset_identity, file_identity, run,
-                       temporaries)
+from test_kill import (BUILT, ENV, built_identity, checkpoint_identity, converted, dataset_identity, file_identity,
+                       run, temporaries)
 
 ROUNDS = 3
 
@@ -30,6 +27,16 @@ def together(pdt, first, second, cwd):
         for a in (first, second)
     ]
     return [(p, *p.communicate(timeout=600)) for p in procs]
+
+
+def each_round_one_wins(pdt, tmp_path, args, name, identity, reference, *needles):
+    """ROUNDS times: two writers of `args(out)` started together into a fresh `out` (`name`
+    with the round); one wins, and `out` is the reference result."""
+    for r in range(ROUNDS):
+        out = tmp_path / name.format(r)
+        one_won(together(pdt, args(out), args(out), tmp_path), out, *needles)
+        assert identity(pdt, out) == reference
+    assert temporaries(tmp_path) == []
 
 
 def one_won(results, out, *needles):
@@ -46,24 +53,14 @@ def one_won(results, out, *needles):
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory, pdt):
     d = tmp_path_factory.mktemp("concurrent")
-    src = d / "hopper-medium-v2.hdf5"
-    fx.write_medium_like(src, n_traj=400, seed=5)
-    data = d / "data"
-    check_ok(run(pdt, ["convert", src, "-o", data], d))
-    cfg = d / "tiny.toml"
-    cfg.write_text(TINY)
-    return d, src, data, cfg
+    return d, *converted(pdt, d, n_traj=400, seed=5)
 
 
 def test_two_conversions_into_one_directory(inputs, pdt, tmp_path):
     _, src, data, _ = inputs
-    reference = dataset_identity(pdt, data)
-    for r in range(ROUNDS):
-        out = tmp_path / f"out-{r}"
-        args = ["convert", src, "-o", out, "--shard-mib", "1"]
-        one_won(together(pdt, args, args, tmp_path), out, "already exists")
-        assert dataset_identity(pdt, out) == reference
-    assert temporaries(tmp_path) == []
+    args = lambda out: ["convert", src, "-o", out, "--shard-mib", "1"]  # noqa: E731
+    each_round_one_wins(pdt, tmp_path, args, "out-{}", dataset_identity, dataset_identity(pdt, data),
+                        "already exists")
 
 
 def test_two_trainings_into_one_checkpoint(inputs, pdt, tmp_path):
@@ -91,12 +88,8 @@ def test_two_trainings_into_one_checkpoint(inputs, pdt, tmp_path):
 def test_two_collections_into_one_file(pdt, tmp_path):
     args = lambda out: ["collect", "hopper", "--quality", "random", "--episodes", "20", "-o", out]  # noqa: E731
     check_ok(run(pdt, args(tmp_path / "ref.hdf5"), tmp_path))
-    reference = file_identity(pdt, tmp_path / "ref.hdf5")
-    for r in range(ROUNDS):
-        out = tmp_path / f"out-{r}.hdf5"
-        one_won(together(pdt, args(out), args(out), tmp_path), out, "exists")
-        assert file_identity(pdt, out) == reference
-    assert temporaries(tmp_path) == []
+    each_round_one_wins(pdt, tmp_path, args, "out-{}.hdf5", file_identity, file_identity(pdt, tmp_path / "ref.hdf5"),
+                        "exists")
 
 
 def test_two_builds_into_one_cache(pdt, tmp_path):
@@ -105,11 +98,8 @@ def test_two_builds_into_one_cache(pdt, tmp_path):
     args = lambda cache: ["datasets", "build", BUILT, "--transitions", "20k", "--dir", cache,  # noqa: E731
                           "--policy-cache", tmp_path / "policies"]
     check_ok(run(pdt, args(tmp_path / "ref"), tmp_path))
-    reference = built_identity(pdt, tmp_path / "ref")
-    for r in range(ROUNDS):
-        cache = tmp_path / f"cache-{r}"
-        one_won(together(pdt, args(cache), args(cache), tmp_path), cache, "another pdt process")
-        assert built_identity(pdt, cache) == reference
+    each_round_one_wins(pdt, tmp_path, args, "cache-{}", built_identity, built_identity(pdt, tmp_path / "ref"),
+                        "another pdt process")
     proc = check_ok(run(pdt, args(tmp_path / "cache-0"), tmp_path))
     assert "built" in proc.stderr
     assert temporaries(tmp_path) == []

@@ -21,10 +21,8 @@ from typing import Callable
 
 import pytest
 
-import fixtures as fx
-import pdtlib
 from pdtlib import check_ok, describe
-from test_kill import BUILT, CQL, TINY, temporaries
+from test_kill import BUILT, CQL, converted, temporaries
 
 ENV = {**os.environ, "NO_COLOR": "1", "RUST_BACKTRACE": "0"}
 SMOKE = Path(__file__).resolve().parents[2] / "experiments" / "smoke.toml"
@@ -74,12 +72,7 @@ def world(pdt):
     # World-readable, so that `nobody` can read the inputs and the binary's libraries.
     d = Path(tempfile.mkdtemp(prefix="pdt-disk-"))
     d.chmod(0o755)
-    src = d / "hopper-medium-v2.hdf5"
-    fx.write_medium_like(src, n_traj=40, seed=3)
-    data = d / "data"
-    check_ok(run(pdt, ["convert", src, "-o", data], d))
-    cfg = d / "tiny.toml"
-    cfg.write_text(TINY)
+    src, data, cfg = converted(pdt, d, n_traj=40, seed=3)
     (d / "cql.toml").write_text(CQL)
     check_ok(run(pdt, ["pretrain", "--data", data, "--steps", "12", "--config", cfg, "--out", d / "pre.mpk"], d))
     check_ok(run(pdt, ["finetune", "--checkpoint", d / "pre.mpk", "--data", data, "--trajectories", "5", "--steps", "12",

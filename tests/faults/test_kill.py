@@ -156,19 +156,25 @@ def epoch_rows(out: Path) -> list[dict]:
     return [without_clock(json.loads(line)) for line in path.read_text().splitlines()]
 
 
+def converted(pdt, d: Path, n_traj: int, seed: int) -> tuple[Path, Path, Path]:
+    """A hopper-like D4RL file in `d`, its conversion and the tiny config: (src, data, cfg)."""
+    src = d / "hopper-medium-v2.hdf5"
+    fx.write_medium_like(src, n_traj=n_traj, seed=seed)
+    data = d / "data"
+    check_ok(run(pdt, ["convert", src, "-o", data], d))
+    cfg = d / "tiny.toml"
+    cfg.write_text(TINY)
+    return src, data, cfg
+
+
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory, pdt):
     d = tmp_path_factory.mktemp("faults")
-    src = d / "hopper-medium-v2.hdf5"
-    fx.write_medium_like(src, n_traj=60, seed=7)
-    data = d / "data"
-    check_ok(run(pdt, ["convert", src, "-o", data], d))
+    _, data, cfg = converted(pdt, d, n_traj=60, seed=7)
     # Big enough that a conversion spends most of its time converting, not starting.
     big = d / "big" / "hopper-medium-v2.hdf5"
     big.parent.mkdir()
     fx.write_medium_like(big, n_traj=800, seed=8)
-    cfg = d / "tiny.toml"
-    cfg.write_text(TINY)
     (d / "cql.toml").write_text(CQL)
     pre = d / "pre.mpk"
     check_ok(run(pdt, ["pretrain", "--data", data, "--steps", "20", "--config", cfg, "--out", pre], d))

@@ -444,15 +444,12 @@ struct BuildLock {
 impl BuildLock {
     fn take(root: &Path, name: &str) -> Result<BuildLock> {
         std::fs::create_dir_all(root).map_err(|e| cache_err(root, e))?;
-        let path = root.join(format!(".{name}.lock"));
-        let file = std::fs::File::create(&path).map_err(|e| cache_err(&path, e))?;
-        match file.try_lock() {
-            Ok(()) => Ok(BuildLock { _file: file }),
-            Err(std::fs::TryLockError::WouldBlock) => Err(CollectError::Busy {
+        match pdt_data::lock_file(&root.join(format!(".{name}.lock")))? {
+            Some(file) => Ok(BuildLock { _file: file }),
+            None => Err(CollectError::Busy {
                 name: name.to_string(),
                 root: root.to_path_buf(),
             }),
-            Err(std::fs::TryLockError::Error(e)) => Err(cache_err(&path, e)),
         }
     }
 }

@@ -17,7 +17,7 @@ use crate::error::{DataError, Result};
 use crate::manifest::{
     FORMAT, FORMAT_VERSION, InfoSpec, MANIFEST, Manifest, ReturnStats, ShardEntry,
 };
-use crate::shard::{ShardHeader, encode_trajectory, split_trajectories, write_shard};
+use crate::shard::{ShardHeader, encode_trajectories, split_trajectories, write_shard};
 
 /// [`ConvertOptions::shard_bytes`]'s default: 64 MiB.
 pub const DEFAULT_SHARD_MIB: u64 = 64;
@@ -192,14 +192,7 @@ pub fn convert(
     };
     let in_flight = crate::shard::shards_in_flight();
     for window in spans.chunks(in_flight * ENCODE_WINDOW) {
-        let messages: Vec<Vec<u8>> = window
-            .par_iter()
-            .map(|&span| {
-                let mut buf = Vec::new();
-                encode_trajectory(steps, &data.rewards, span, &mut buf);
-                buf
-            })
-            .collect();
+        let messages = encode_trajectories(steps, &data.rewards, window);
         check_cancelled(&opts.cancel, out)?;
         for m in messages {
             shards.push(m, opts.shard_bytes);
@@ -486,6 +479,17 @@ impl OutputGroup {
         }
         // The staging directory is empty now; dropping it removes it.
         Ok(())
+    }
+}
+
+/// The file at `path` (created if need be), locked for this process until it is dropped; `None`
+/// when another process holds it. How a run or a build keeps a second writer out.
+pub fn lock_file(path: &Path) -> Result<Option<std::fs::File>> {
+    let file = std::fs::File::create(path).map_err(|e| DataError::io(path, e))?;
+    match file.try_lock() {
+        Ok(()) => Ok(Some(file)),
+        Err(std::fs::TryLockError::WouldBlock) => Ok(None),
+        Err(std::fs::TryLockError::Error(e)) => Err(DataError::io(path, e)),
     }
 }
 

@@ -15,7 +15,7 @@ use crate::d4rl::{D4rlFile, Steps, hex};
 use crate::env::EnvId;
 use crate::error::{DataError, Result};
 use crate::manifest::Manifest;
-use crate::shard::{Decoded, Span, encode_trajectory, read_shard};
+use crate::shard::{Decoded, Span, encode_trajectories, read_shard};
 use crate::values::MetaNode;
 
 /// One trajectory's states and actions: everything but rewards.
@@ -301,15 +301,7 @@ impl Dataset {
         // A window of trajectories at a time, so the check holds a few megabytes, not a
         // second copy of the dataset.
         for window in self.spans.chunks(256) {
-            let messages: Vec<Vec<u8>> = window
-                .par_iter()
-                .map(|&span| {
-                    let mut buf = Vec::new();
-                    encode_trajectory(&self.steps, &self.rewards, span, &mut buf);
-                    buf
-                })
-                .collect();
-            for m in &messages {
+            for m in &encode_trajectories(&self.steps, &self.rewards, window) {
                 h.update(m);
             }
         }

@@ -38,7 +38,7 @@ mod values;
 pub use cancel::Cancel;
 pub use convert::{
     ConvertOptions, ConvertReport, DEFAULT_SHARD_MIB, ExportOptions, OutputGroup, convert, env_for,
-    export, export_minari, write_atomic, write_d4rl_atomic,
+    export, export_minari, lock_file, write_atomic, write_d4rl_atomic,
 };
 pub use d4rl::{D4rlFile, SourceFile, Steps, WriteOptions, hex, read_d4rl, write_d4rl};
 pub use dataset::{

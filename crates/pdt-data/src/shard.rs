@@ -117,6 +117,19 @@ fn put_values(out: &mut Vec<u8>, v: &Values, range: std::ops::Range<usize>) {
     pad8(out);
 }
 
+/// Encodes `spans` as messages, in parallel, in order: how convert and the content check take
+/// a window of trajectories at a time.
+pub(crate) fn encode_trajectories(steps: &Steps, rewards: &[f32], spans: &[Span]) -> Vec<Vec<u8>> {
+    spans
+        .par_iter()
+        .map(|&span| {
+            let mut buf = Vec::new();
+            encode_trajectory(steps, rewards, span, &mut buf);
+            buf
+        })
+        .collect()
+}
+
 /// Encodes one trajectory as a `pdt.trajectory.v1` message.
 pub fn encode_trajectory(steps: &Steps, rewards: &[f32], span: Span, out: &mut Vec<u8>) {
     let (o, a) = (steps.obs_dim, steps.act_dim);

@@ -552,14 +552,11 @@ pub struct RunLock {
 impl RunLock {
     pub fn take(run_dir: &Path) -> Result<RunLock> {
         std::fs::create_dir_all(run_dir).map_err(|e| TrainError::io(run_dir, e))?;
-        let path = run_dir.join("lock");
-        let file = std::fs::File::create(&path).map_err(|e| TrainError::io(&path, e))?;
-        match file.try_lock() {
-            Ok(()) => Ok(RunLock { _file: file }),
-            Err(std::fs::TryLockError::WouldBlock) => Err(TrainError::Busy {
+        match pdt_data::lock_file(&run_dir.join("lock"))? {
+            Some(file) => Ok(RunLock { _file: file }),
+            None => Err(TrainError::Busy {
                 path: run_dir.to_path_buf(),
             }),
-            Err(std::fs::TryLockError::Error(e)) => Err(TrainError::io(&path, e)),
         }
     }
 }
