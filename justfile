@@ -22,19 +22,20 @@ setup:
 # Run the main job on the shipped hopper pool (datasets/): export it to D4RL HDF5 and convert it
 # back, pre-train reward-free, fine-tune on 10 labelled trajectories (with the RTG head, and
 # without it: the paper's ablation), train the Decision Transformer on the same 10, evaluate all
-# three in MuJoCo, and print the comparison.
+# three in MuJoCo (PDT with RTGs from its head, the other two aiming at the best return of the 10
+# labelled trajectories, the only returns they saw), and print the comparison.
 demo: setup
     @scripts/build.sh
     mkdir -p out/demo
-    {{pdt}} export datasets/hopper-medium-replay -o out/demo/hopper-medium-replay-v2.hdf5 --force
-    {{pdt}} convert out/demo/hopper-medium-replay-v2.hdf5 -o out/demo/hopper-mr --force
+    {{pdt}} export datasets/hopper-medium-replay -o out/demo/pdt-hopper-medium-replay.hdf5 --force
+    {{pdt}} convert out/demo/pdt-hopper-medium-replay.hdf5 -o out/demo/hopper-mr --force
     {{pdt}} pretrain --data out/demo/hopper-mr --steps 1500 --config configs/demo.toml --out out/demo/pre.mpk --force
     {{pdt}} finetune --checkpoint out/demo/pre.mpk --data out/demo/hopper-mr --trajectories 10 --steps 800 --config configs/demo.toml --out out/demo/ft.mpk --force
     {{pdt}} finetune --checkpoint out/demo/pre.mpk --data out/demo/hopper-mr --trajectories 10 --steps 800 --config configs/demo.toml --no-rtg-head --out out/demo/ft-no-rtg.mpk --force
     {{pdt}} train dt --data out/demo/hopper-mr --trajectories 10 --steps 800 --config configs/demo.toml --out out/demo/dt.mpk --force
     {{pdt}} eval --checkpoint out/demo/ft.mpk --episodes 10 --json > out/demo/eval-pdt.json
-    {{pdt}} eval --checkpoint out/demo/ft-no-rtg.mpk --episodes 10 --target-return 3600 --json > out/demo/eval-no-rtg.json
-    {{pdt}} eval --checkpoint out/demo/dt.mpk --episodes 10 --target-return 3600 --json > out/demo/eval-dt.json
+    {{pdt}} eval --checkpoint out/demo/ft-no-rtg.mpk --episodes 10 --json > out/demo/eval-no-rtg.json
+    {{pdt}} eval --checkpoint out/demo/dt.mpk --episodes 10 --json > out/demo/eval-dt.json
     {{python}} scripts/demo_table.py "PDT (pre-train + 10 traj.)=out/demo/eval-pdt.json" "PDT w/o RTG head=out/demo/eval-no-rtg.json" "DT (10 traj.)=out/demo/eval-dt.json"
 
 # Every test: Rust unit and integration tests, the end-to-end tests of the binary, then the
@@ -69,7 +70,8 @@ py-install: setup
 wheel:
     @scripts/wheel.sh
 
-# Benchmarks against the Python references (`just bench convert`, `train`, `eval`, `cql`); not tests.
+# Benchmarks against the Python references (`just bench convert`, `train`, `eval`, `cql`), and
+# `just bench equivalence`: pdt's DT and CQL against independent PyTorch references; not tests.
 bench what="convert": setup
     if [ "{{what}}" != convert ]; then bench/setup_bench.sh; fi
     cargo build --release -p pdt-cli

@@ -52,7 +52,7 @@ def checkpoint(pdt: Path) -> Path:
     ckpt = CACHE / "eval-halfcheetah-ft.mpk"
     if ckpt.exists():
         return ckpt
-    src = CACHE / "halfcheetah-medium-v2.hdf5"
+    src = CACHE / "eval-halfcheetah-random.hdf5"
     rng = np.random.default_rng(0)
     n, T = 20, 1000
     with h5py.File(src, "w") as f:

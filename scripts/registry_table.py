@@ -1,5 +1,6 @@
 """Prints datasets/README.md's registry table from the builds in a cache (`pdt datasets list
---json`), beside D4RL's published figures for the same names.
+--json`), beside D4RL's published figures for the datasets they regenerate (registry.toml's
+`regenerates`, which no listing of pdt's data carries).
 
     .venv/bin/python scripts/registry_table.py [--dir DIR]
 """
@@ -10,6 +11,7 @@ import argparse
 import json
 import os
 import subprocess
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -43,8 +45,10 @@ def main() -> None:
     args = ap.parse_args()
     cmd = [args.pdt, "datasets", "list", "--json"] + (["--dir", args.dir] if args.dir else [])
     listed = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)
+    registry = tomllib.loads((ROOT / "datasets" / "registry.toml").read_text())["dataset"]
+    regenerates = {d["name"]: d.get("regenerates") for d in registry}
     print("| dataset | transitions | trajectories | return min / mean / max | D4RL-norm. mean "
-          "| D4RL's: transitions, trajectories, norm. mean | behaviour (norm., medium / expert) "
+          "| regenerates: D4RL's transitions, trajectories, norm. mean | behaviour (norm., medium / expert) "
           "| build |")
     print("|---|---|---|---|---|---|---|---|")
     for e in listed:
@@ -53,14 +57,15 @@ def main() -> None:
             print(f"| {e['name']} | not built | | | | | | |")
             continue
         s = r["collect"]
-        t, n, norm = D4RL.get(e["name"], (None, None, None))
+        old = regenerates.get(e["name"])
+        t, n, norm = D4RL.get(old, (None, None, None))
         p = r.get("policy_eval")
         behaviour = e.get("behaviour") or "waypoint"
         pol = (f"{behaviour.upper()} {p['medium_normalized']:.1f} / {p['expert_normalized']:.1f}"
                if p else behaviour)
         print(f"| {e['name']} | {s['transitions']:,} | {s['trajectories']:,} "
               f"| {s['return_min']:,.0f} / {s['return_mean']:,.0f} / {s['return_max']:,.0f} "
-              f"| {s['d4rl_normalized_mean']:.1f} | {fmt(t)}, {fmt(n)}, {fmt(norm, '.1f')} "
+              f"| {s['d4rl_normalized_mean']:.1f} | {old}: {fmt(t)}, {fmt(n)}, {fmt(norm, '.1f')} "
               f"| {pol} | {r['seconds']:.0f} s |")
 
 

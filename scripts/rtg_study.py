@@ -46,15 +46,28 @@ CONFIRM = ["halfcheetah-medium", "walker2d-medium", "hopper-medium-replay"]
 VARIANTS = {
     "dt": ("dt", [], ["--target-return", "{target}"]),
     "no-rtg-head": ("ft", ["--no-rtg-head"], ["--mode", "dt", "--target-return", "{target}"]),
-    # The same checkpoints with `pdt eval`'s default DT target: the dataset's best trajectory
-    # return (Chen et al.'s targets are far above what these datasets reach).
-    "dt-best": ("same:dt", [], ["--mode", "dt"]),
-    "no-rtg-head-best": ("same:no-rtg-head", [], ["--mode", "dt"]),
+    # The same checkpoints aiming at the whole dataset's best trajectory return: an oracle,
+    # read from rewards a semi-supervised user does not have (Chen et al.'s targets are far
+    # above what these datasets reach).
+    "dt-best": ("same:dt", [], ["--mode", "dt", "--target-return", "{best}"]),
+    "no-rtg-head-best": ("same:no-rtg-head", [], ["--mode", "dt", "--target-return", "{best}"]),
+    # ... and at the labelled trajectories' best return: what such a user knows, and pdt's
+    # default DT target.
+    "dt-labelled": ("same:dt", [], ["--mode", "dt", "--target-return", "labelled-best"]),
+    "no-rtg-head-labelled": ("same:no-rtg-head", [], ["--mode", "dt", "--target-return", "labelled-best"]),
     "joint-w1": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "1"], []),
     "joint-w1-dt-eval": ("same:joint-w1", [], ["--mode", "dt", "--target-return", "{target}"]),
     "joint-w0.1": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "0.1"], []),
     "joint-w0.01": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "0.01"], []),
     "joint-w0.001": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "0.001"], []),
+    # The N sweep of `detached` below, for Eq. 2's joint gradient too: at the paper's weight and
+    # at the joint gradient's best.
+    "joint-w1-n1": ("same:joint-w1", [], ["--rtg-samples", "1"]),
+    "joint-w1-n10": ("same:joint-w1", [], ["--rtg-samples", "10"]),
+    "joint-w1-n50": ("same:joint-w1", [], ["--rtg-samples", "50"]),
+    "joint-w0.001-n1": ("same:joint-w0.001", [], ["--rtg-samples", "1"]),
+    "joint-w0.001-n10": ("same:joint-w0.001", [], ["--rtg-samples", "10"]),
+    "joint-w0.001-n50": ("same:joint-w0.001", [], ["--rtg-samples", "50"]),
     "clip-each": ("ft", ["--rtg-gradient", "clip-each", "--rtg-weight", "1"], []),
     "normalized-w1": ("ft", ["--rtg-gradient", "normalized", "--rtg-weight", "1"], []),
     "normalized-w0.1": ("ft", ["--rtg-gradient", "normalized", "--rtg-weight", "0.1"], []),
@@ -71,10 +84,13 @@ VARIANTS = {
     "detached-bins64": ("ft:bins64", ["--rtg-gradient", "detached"], []),
 }
 TUNE_VARIANTS = list(VARIANTS)
-# The baselines, the old default (joint-w1) and the chosen one (detached-n10), with detached at
-# the paper's N = 250 beside it.
-CONFIRM_VARIANTS = ["dt", "no-rtg-head", "joint-w1", "detached", "detached-n10", "dt-best",
-                    "no-rtg-head-best"]
+# The baselines (with the labelled-best and the oracle targets), Eq. 2 as written (joint-w1),
+# and both gradient rules at their best weights with the same N sweep (1, 10, 50, and the
+# paper's 250: `detached`, `joint-w0.001`).
+CONFIRM_VARIANTS = ["dt", "no-rtg-head", "dt-labelled", "no-rtg-head-labelled", "dt-best",
+                    "no-rtg-head-best", "joint-w1", "joint-w0.001", "joint-w0.001-n1",
+                    "joint-w0.001-n10", "joint-w0.001-n50", "detached", "detached-n1",
+                    "detached-n10", "detached-n50"]
 
 lock = threading.Lock()
 
@@ -129,6 +145,14 @@ def pretrain(args, name, bins=None):
     return ck
 
 
+def best_return(args, name):
+    """The dataset's best trajectory return (`pdt inspect`), for the oracle target."""
+    with lock:
+        info = json.loads(run([args.pdt, "inspect", Path(args.out) / "data" / name, "--json"],
+                              Path(args.out) / "log.txt"))
+    return info["return"]["max"]
+
+
 def done_cells(out):
     p = Path(out) / "results.jsonl"
     if not p.exists():
@@ -136,20 +160,25 @@ def done_cells(out):
     return {(r["dataset"], r["n"], r["seed"], r["variant"]) for r in map(json.loads, p.read_text().splitlines())}
 
 
-def cell(args, name, n, seed, variant):
+ckpt_locks = {}
+
+
+def checkpoint(args, name, n, seed, variant):
+    """The fine-tuned (or DT) checkpoint of one cell, trained unless it is there, and the
+    training's `--json` (kept beside it). One lock per checkpoint: evaluation-only variants
+    that read it wait for it instead of training it twice."""
     out = Path(args.out)
-    what, train_flags, eval_flags = VARIANTS[variant]
-    target = TARGET[env_of(name)]
-    log = out / "logs" / f"{name}-{n}-{seed}-{variant}.txt"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    if what.startswith("same:"):
-        ck = out / "ckpt" / f"{name}-{n}-{seed}-{what[5:]}.mpk"
-        if not ck.exists():
-            cell(args, name, n, seed, what[5:])
-        train = None
-    else:
-        ck = out / "ckpt" / f"{name}-{n}-{seed}-{variant}.mpk"
+    what, train_flags, _ = VARIANTS[variant]
+    ck = out / "ckpt" / f"{name}-{n}-{seed}-{variant}.mpk"
+    with lock:
+        ck_lock = ckpt_locks.setdefault(ck, threading.Lock())
+    with ck_lock:
+        summary = ck.with_suffix(".train.json")
+        if ck.exists() and summary.exists():
+            return ck, json.loads(summary.read_text())
         ck.parent.mkdir(parents=True, exist_ok=True)
+        log = out / "logs" / f"{name}-{n}-{seed}-{variant}.txt"
+        log.parent.mkdir(parents=True, exist_ok=True)
         common = ["--data", out / "data" / name, "--trajectories", n, "--subset-seed", seed,
                   "--steps", FINETUNE_STEPS, "--config", CONFIG, "--threads", "1",
                   "--out", ck, "--force", "--json", *train_flags]
@@ -158,15 +187,31 @@ def cell(args, name, n, seed, variant):
         else:
             bins = int(what[len("ft:bins"):]) if what.startswith("ft:bins") else None
             cmd = [args.pdt, "finetune", "--checkpoint", pretrain(args, name, bins), *common]
-        train = json.loads(run(cmd, log))
+        text = run(cmd, log)
+        summary.write_text(text)
+        return ck, json.loads(text)
+
+
+def cell(args, name, n, seed, variant):
+    out = Path(args.out)
+    what, _, eval_flags = VARIANTS[variant]
+    target = TARGET[env_of(name)]
+    best = best_return(args, name)
+    log = out / "logs" / f"{name}-{n}-{seed}-{variant}.txt"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    if what.startswith("same:"):
+        ck, _ = checkpoint(args, name, n, seed, what[5:])
+        train = None  # the training's losses belong to the variant that trained it
+    else:
+        ck, train = checkpoint(args, name, n, seed, variant)
     # Every variant names its N: the study's baseline is the paper's 250, whatever pdt's default.
     if "--mode" not in eval_flags and "--rtg-samples" not in eval_flags:
         eval_flags = [*eval_flags, "--rtg-samples", "250"]
     ev = json.loads(run([args.pdt, "eval", "--checkpoint", ck, "--episodes", EPISODES, "--threads", "1",
-                         "--json", *[f.format(target=target) for f in eval_flags]], log))
+                         "--json", *[f.format(target=target, best=best) for f in eval_flags]], log))
     row = {"dataset": name, "n": n, "seed": seed, "variant": variant,
            "d4rl": ev["d4rl_normalized_mean"], "return": ev["return_mean"],
-           "mode": ev.get("mode")}
+           "mode": ev.get("mode"), "target_return": ev.get("target_return")}
     if train is not None:
         row.update(loss_action=train["loss_action"], loss_rtg=train.get("loss_rtg"),
                    loss_action_early=train.get("loss_action_early"),

@@ -18,9 +18,9 @@ pub enum DatasetsCommand {
     List(ListArgs),
     /// Build registry datasets into the cache (collect in MuJoCo, then convert); an interrupted
     /// build resumes.
-    #[command(after_help = "Examples:\n  pdt datasets build hopper-medium-v2\n  \
+    #[command(after_help = "Examples:\n  pdt datasets build pdt/hopper-medium-v0\n  \
 pdt datasets build --all --jobs 2\n  \
-pdt datasets build walker2d-medium-replay-v2 --transitions 20k --dir /tmp/small")]
+pdt datasets build pdt/walker2d-medium-replay-v0 --transitions 20k --dir /tmp/small")]
     Build(BuildArgs),
     /// Print where a built dataset is (what `--data` takes; the name itself works too).
     Path(PathArgs),
@@ -127,7 +127,10 @@ fn list(args: ListArgs) -> Result<()> {
             .collect();
         return out(&serde_json::to_string_pretty(&rows)?);
     }
-    let mut text = format!("datasets in {}\n", root.display());
+    let mut text = format!(
+        "datasets in {} (pdt's regenerations in MuJoCo, not D4RL's files)\n",
+        root.display()
+    );
     for e in entries {
         let state = match e.built(&root) {
             Some(r) => format!(
@@ -144,7 +147,7 @@ fn list(args: ListArgs) -> Result<()> {
                 None => "not built".to_string(),
             },
         };
-        text.push_str(&format!("{:<29} {:<64} {state}\n", e.name, recipe(e, None)));
+        text.push_str(&format!("{:<32} {:<64} {state}\n", e.name, recipe(e, None)));
     }
     out(&text)
 }

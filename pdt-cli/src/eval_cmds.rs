@@ -29,9 +29,13 @@ pub struct EvalFlags {
     /// a cql or cql-bc checkpoint's MLP actor takes no R_t and no mode).
     #[arg(long, value_enum)]
     pub mode: Option<ModeArg>,
-    /// DT mode's target return (default: the best trajectory return of the fine-tuning data).
+    /// DT mode's target return: a number, labelled-best (the best return of the labelled
+    /// trajectories: what a user with those labels knows) or chen (Chen et al.'s per-env
+    /// target: hopper 3600, halfcheetah 6000, walker2d 5000). Default: the run's dt_target,
+    /// labelled-best unless its config said otherwise. The whole dataset's best return is never
+    /// a target: it is read from rewards a semi-supervised run does not have.
     #[arg(long)]
-    pub target_return: Option<f64>,
+    pub target_return: Option<pdt_model::DtTarget>,
     /// PDT mode: bins drawn from the RTG head each step; the largest is used (the paper's
     /// example is 250; docs/SCIENCE.md measured the default).
     #[arg(long, default_value_t = pdt_eval::DEFAULT_RTG_SAMPLES)]

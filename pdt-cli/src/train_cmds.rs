@@ -158,24 +158,49 @@ pub fn pretrain(args: PretrainArgs) -> Result<()> {
     if args.no_rtg_mask {
         cfg.train.rtg_mask = false;
     }
-    reward_free(&args.common, cfg, Kind::Pretrain)
-}
-
-/// Pre-training and BC: the data is opened reward-free, so no reward is ever decoded.
-fn reward_free(common: &Common, mut cfg: TrainConfig, kind: Kind) -> Result<()> {
     set_threads(&mut cfg)?;
-    let data = RewardFreeDataset::open(&common.data)?;
-    let bar = TrainBar::new(kind.name());
+    let data = RewardFreeDataset::open(&args.common.data)?;
+    let bar = TrainBar::new(Kind::Pretrain.name());
     let summary = pdt_train::pretrain(
         &data,
         &cfg,
-        kind,
-        &common.run_options(),
-        &common.device()?,
+        Kind::Pretrain,
+        &args.common.run_options(),
+        &args.common.device()?,
         &bar,
     )?;
     drop(bar);
-    report(&summary, common.output.json)
+    report(&summary, args.common.output.json)
+}
+
+/// BC: trained on the whole pool, opened reward-free so no reward is ever decoded, and scored
+/// by the paper's protocol as every other method is.
+fn bc(common: &Common, mut cfg: TrainConfig, p: &Protocol) -> Result<()> {
+    let mut opts = common.run_options();
+    let epochs = p.epochs.zip(p.steps_per_epoch);
+    plan_epochs(&mut cfg, &mut opts, p.eval_episodes, epochs, common.steps)
+        .map_err(anyhow::Error::msg)?;
+    let bar = TrainBar::new(Kind::Bc.name());
+    let request = p.eval.request(p.eval_episodes);
+    let observer = EpochEval {
+        inner: &bar,
+        request: &request,
+        out: &common.output.out,
+        seed: cfg.train.seed,
+        report: &|line| bar.println(line),
+    };
+    set_threads(&mut cfg)?;
+    let data = RewardFreeDataset::open(&common.data)?;
+    let summary = pdt_train::pretrain(
+        &data,
+        &cfg,
+        Kind::Bc,
+        &opts,
+        &common.device()?,
+        &observer,
+    )?;
+    drop(bar);
+    scored(&summary, common.output.json)
 }
 
 #[derive(Args, Debug)]
@@ -330,8 +355,13 @@ fn labelled(
     if let Some(w) = summary.action_loss_warning() {
         eprintln!("warning: {w}");
     }
-    report(&summary, common.output.json)?;
-    match Score::last_five(&summary.epochs).filter(|_| !common.output.json) {
+    scored(&summary, common.output.json)
+}
+
+/// A protocol run's summary, with the score line under it when epochs were evaluated.
+fn scored(summary: &Summary<pdt_lab::EpochScore>, json: bool) -> Result<()> {
+    report(summary, json)?;
+    match Score::last_five(&summary.epochs).filter(|_| !json) {
         Some(score) => print_score(&score),
         None => Ok(()),
     }
@@ -353,11 +383,13 @@ pub enum Baseline {
     },
     /// Behavioural cloning: actions only, on the whole reward-free data.
     #[command(
-        after_help = "Example:\n  pdt train bc --data data/hopper-mr --steps 100k --out bc.mpk"
+        after_help = "Example:\n  pdt train bc --data data/hopper-mr --out bc.mpk --eval-episodes 10 --epochs 10 --steps-per-epoch 10k"
     )]
     Bc {
         #[command(flatten)]
         common: Common,
+        #[command(flatten)]
+        protocol: Protocol,
     },
     /// Conservative Q-learning (CORL's CQL(H)): an MLP actor and two critics trained on the
     /// labelled trajectories only.
@@ -385,9 +417,9 @@ pub fn baseline(which: Baseline) -> Result<()> {
             l.apply(&mut cfg);
             labelled(&common, cfg, None, &protocol)
         }
-        Baseline::Bc { common } => {
+        Baseline::Bc { common, protocol } => {
             let cfg = common.config()?;
-            reward_free(&common, cfg, Kind::Bc)
+            bc(&common, cfg, &protocol)
         }
         Baseline::Cql(args) => crate::rl_cmds::cql(args),
         Baseline::CqlBc(args) => crate::rl_cmds::cql_bc(args),

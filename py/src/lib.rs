@@ -496,7 +496,7 @@ fn train(
     steps_per_epoch: Option<u64>,
     env: Option<String>,
     mode: Option<String>,
-    target_return: Option<f64>,
+    target_return: Option<TargetArg>,
     rtg_samples: Option<usize>,
     max_steps: Option<usize>,
 ) -> PyResult<String> {
@@ -516,9 +516,10 @@ fn train(
     let threads = thread_count(cfg.train.threads);
     cfg.train.threads = threads;
     let mut opts = run_options(&out, run_dir, resume, force);
-    if !matches!(kind, Kind::Finetune) && (eval_episodes > 0 || epochs.is_some()) {
+    if kind == Kind::Pretrain && (eval_episodes > 0 || epochs.is_some()) {
         return Err(Failure::value(
-            "eval_episodes and epochs belong to finetune (the paper's protocol)",
+            "eval_episodes and epochs belong to the scored runs (finetune, train_dt, train_bc: \
+             the paper's protocol), not to pre-training",
         )
         .into());
     }
@@ -567,23 +568,30 @@ fn train(
             cancel: stop.clone(),
             ..opts.clone()
         };
+        let protocol = EpochEval {
+            inner: &bar,
+            request: &request,
+            out: &out,
+            seed: cfg.train.seed,
+            report: &|line| bar.println(line),
+        };
         let summary = match kind {
-            Kind::Pretrain | Kind::Bc => {
+            Kind::Pretrain => {
                 let pool = pdt_data::RewardFreeDataset::open(&data)?;
                 train_json(&pdt_train::pretrain(
                     &pool, &cfg, kind, &opts, &device, &bar,
                 )?)
             }
+            // BC: reward-free, and scored by the protocol as every method is.
+            Kind::Bc => {
+                let pool = pdt_data::RewardFreeDataset::open(&data)?;
+                train_json(&pdt_train::pretrain(
+                    &pool, &cfg, kind, &opts, &device, &protocol,
+                )?)
+            }
             // Finetune and DT: the only other kinds parsed above (train_rl runs CQL).
             _ => {
                 let labelled = Dataset::open(&data)?;
-                let protocol = EpochEval {
-                    inner: &bar,
-                    request: &request,
-                    out: &out,
-                    seed: cfg.train.seed,
-                    report: &|line| bar.println(line),
-                };
                 let init = init.as_ref().zip(checkpoint.as_deref());
                 train_json(&pdt_train::finetune(
                     &labelled, init, &cfg, &opts, &device, &protocol,
@@ -732,12 +740,30 @@ fn refuse_reshape(
 // ---------------------------------------------------------------------------------------------
 // Evaluation.
 
+/// A target return as Python gives it: a number, `"labelled-best"` or `"chen"`.
+#[derive(FromPyObject)]
+enum TargetArg {
+    Return(f64),
+    Name(String),
+}
+
+impl TargetArg {
+    fn target(self) -> Outcome<pdt_model::DtTarget> {
+        let text = match self {
+            TargetArg::Return(r) => r.to_string(),
+            TargetArg::Name(s) => s,
+        };
+        text.parse()
+            .map_err(|e: pdt_model::BadTarget| Failure::value(e.to_string()))
+    }
+}
+
 /// The evaluation request of Python's keyword arguments (`mode` by name: "pdt" or "dt";
 /// `rtg_samples` None: [`pdt_eval::DEFAULT_RTG_SAMPLES`]).
 fn eval_request(
     env: Option<String>,
     mode: Option<String>,
-    target_return: Option<f64>,
+    target_return: Option<TargetArg>,
     rtg_samples: Option<usize>,
     max_steps: Option<usize>,
     episodes: usize,
@@ -745,7 +771,7 @@ fn eval_request(
     Ok(EvalRequest {
         env,
         mode: mode.as_deref().map(str::parse::<ModeChoice>).transpose()?,
-        target_return,
+        target_return: target_return.map(TargetArg::target).transpose()?,
         rtg_samples: rtg_samples.unwrap_or(pdt_eval::DEFAULT_RTG_SAMPLES),
         max_steps,
         episodes,
@@ -766,7 +792,7 @@ fn evaluate(
     episodes: usize,
     seed: u64,
     mode: Option<String>,
-    target_return: Option<f64>,
+    target_return: Option<TargetArg>,
     rtg_samples: Option<usize>,
     max_steps: Option<usize>,
     threads: usize,
@@ -824,7 +850,7 @@ impl PyPolicy {
     fn reset(
         &mut self,
         mode: Option<String>,
-        target_return: Option<f64>,
+        target_return: Option<TargetArg>,
         rtg_samples: Option<usize>,
         seed: u64,
     ) -> PyResult<String> {

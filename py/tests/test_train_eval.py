@@ -243,3 +243,17 @@ def test_cql_and_cql_bc_train_and_act_as_policies(tmp_path, hopper_dataset):
         pdt.train_cql(hopper_dataset, tmp_path / "x.mpk", steps=2, cql_alfa=3.0)
     with pytest.raises(pdt.PdtError, match="MLP actor"):
         policy.reset(mode="pdt")
+
+
+def test_dt_and_bc_run_the_same_protocol_and_dt_aims_at_its_labelled_best(tmp_path, hopper_dataset):
+    dt = pdt.train_dt(hopper_dataset, tmp_path / "dt.mpk", trajectories=5, eval_episodes=1,
+                      epochs=2, steps_per_epoch=2, max_steps=10, batch_size=8, threads=2)
+    bc = pdt.train_bc(hopper_dataset, tmp_path / "bc.mpk", eval_episodes=1, epochs=2,
+                      steps_per_epoch=2, max_steps=10, batch_size=8, threads=2)
+    for s in (dt, bc):
+        assert s["steps"] == 4 and len(s["epochs"]) == 2 and s["score"]["epochs_averaged"] == 2
+    ev = pdt.evaluate(tmp_path / "dt.mpk", episodes=1, max_steps=5)
+    assert ev["target_return"] == pytest.approx(dt["epochs"][0]["target_return"])
+    assert pdt.evaluate(tmp_path / "dt.mpk", episodes=1, max_steps=5, target_return="chen")["target_return"] == 3600
+    with pytest.raises(ValueError, match="labelled-best"):
+        pdt.evaluate(tmp_path / "dt.mpk", episodes=1, target_return="best")

@@ -123,7 +123,7 @@ def dataset_identity(pdt, out: Path):
     return json.loads((out / "manifest.json").read_text())["content_sha256"]
 
 
-BUILT = "halfcheetah-medium-v2"  # shipped SAC policies: a 20k build takes a second or two
+BUILT = "pdt/halfcheetah-medium-v0"  # shipped SAC policies: a 20k build takes a second or two
 
 
 def built_identity(pdt, cache: Path):

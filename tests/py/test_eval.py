@@ -140,3 +140,64 @@ embed_dim = 32
 batch_size = 8
 warmup_steps = 2
 """
+
+
+def episode_returns(path) -> list[float]:
+    """Each trajectory's return in a D4RL file, split where D4RL splits (terminals | timeouts)."""
+    import h5py
+
+    with h5py.File(path) as f:
+        rewards = f["rewards"][:].astype(np.float64)
+        ends = f["terminals"][:] | f["timeouts"][:]
+    out, start = [], 0
+    for i in np.flatnonzero(ends):
+        out.append(float(rewards[start:i + 1].sum()))
+        start = i + 1
+    return out
+
+
+def test_dt_targets_read_only_the_labelled_returns(env, run):
+    """DT's default target is the best return of its own labelled trajectories, as PDT's RTG bins
+    are theirs: a semi-supervised user has no rewards for the rest of the pool, so no method's
+    target may read them. Chen et al.'s fixed targets and a number are there on request."""
+    d, data, cfg = env
+    returns = episode_returns(d / "hopper-medium-v2.hdf5")
+    dt = d / "dt-target.mpk"
+    check_ok(run("train", "dt", "--data", data, "--trajectories", "5", "--subset-seed", "3",
+                 "--steps", "2", "--out", dt, "--config", cfg))
+    from test_train import read_checkpoint
+
+    labelled = read_checkpoint(dt)["dataset"]["labelled"]
+    best = max(returns[i] for i in labelled)
+    assert best < max(returns), "the fixture's labelled five should miss the pool's best"
+    s = json.loads(run("eval", "--checkpoint", dt, "--episodes", "1", "--max-steps", "5", "--json").stdout)
+    assert s["target_return"] == pytest.approx(best, rel=1e-5), (s["target_return"], best)
+    assert s["mode"].startswith("dt (target return")
+    s = json.loads(run("eval", "--checkpoint", dt, "--episodes", "1", "--max-steps", "5",
+                       "--target-return", "chen", "--json").stdout)
+    assert s["target_return"] == 3600
+    s = json.loads(run("eval", "--checkpoint", dt, "--episodes", "1", "--max-steps", "5",
+                       "--target-return", "1234.5", "--json").stdout)
+    assert s["target_return"] == 1234.5
+    assert_clean_error(run("eval", "--checkpoint", dt, "--target-return", "best"), "labelled-best", "chen")
+    # The no-RTG-head ablation reads a target the same way; a reward-free model reads none.
+    pre = d / "pre-target.mpk"
+    check_ok(run("pretrain", "--data", data, "--steps", "2", "--out", pre, "--config", cfg))
+    norh = d / "norh-target.mpk"
+    check_ok(run("finetune", "--checkpoint", pre, "--data", data, "--trajectories", "5", "--subset-seed", "3",
+                 "--steps", "2", "--no-rtg-head", "--out", norh, "--config", cfg))
+    s = json.loads(run("eval", "--checkpoint", norh, "--episodes", "1", "--max-steps", "5", "--json").stdout)
+    assert s["target_return"] == pytest.approx(best, rel=1e-5)
+    s = json.loads(run("eval", "--checkpoint", pre, "--episodes", "1", "--max-steps", "5", "--json").stdout)
+    assert s["target_return"] is None
+
+
+def test_bc_is_scored_by_the_same_protocol_as_every_method(env, run):
+    d, data, cfg = env
+    proc = run("train", "bc", "--data", data, "--config", cfg, "--epochs", "3", "--steps-per-epoch", "2",
+               "--eval-episodes", "2", "--max-steps", "10", "--out", d / "bc-epochs.mpk", "--json")
+    check_ok(proc)
+    s = json.loads(proc.stdout)
+    assert s["kind"] == "bc" and s["steps"] == 6 and [e["epoch"] for e in s["epochs"]] == [1, 2, 3]
+    assert s["score"]["epochs_averaged"] == 3
+    assert s["score"]["return_mean"] == pytest.approx(np.mean([e["return_mean"] for e in s["epochs"]]))

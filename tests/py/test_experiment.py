@@ -71,19 +71,23 @@ def mean_ci(xs):
 def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
     root, out, seconds = smoke
     run = out["run"]
-    # Per seed: pre-training, pdt x 2, dt x 2, bc + its evaluation, cql x 2, cql-bc x 2.
-    assert run["total"] == 2 * 11 and run["done"] == run["total"], run
+    # Per seed: pre-training, pdt x 2, pdt-joint x 2, dt x 2, bc, cql x 2, cql-bc x 2.
+    assert run["total"] == 2 * 12 and run["done"] == run["total"], run
     assert not run["failed"] and not run["blocked"], run
     assert seconds < 180, seconds
     for job in json.loads((root / "plan.json").read_text())["jobs"]:
         d = root / job["id"]
         assert (d / "command.txt").read_text().split()[1:3] == job["args"][:2], job["id"]
         assert not (d / "summary.json.partial").exists()
-        if job["kind"] in ("pretrain", "train", "train-bc"):
-            assert (d / "ckpt.mpk").is_file() and (d / "metrics.jsonl").is_file(), job["id"]
+        assert job["kind"] in ("pretrain", "train"), job
+        assert (d / "ckpt.mpk").is_file() and (d / "metrics.jsonl").is_file(), job["id"]
+        if job["cell"] is not None:
+            # One protocol for every method, BC included: E epochs, the last five scored.
+            s = json.loads((d / "summary.json").read_text())
+            assert s["score"]["epochs_averaged"] == 2, (job["id"], s["score"])
     cells = cell_values(root)
     rows = list(csv.DictReader((root / "table.csv").open()))
-    assert len(rows) == len(cells) == 2 * 4 + 1  # four labelled methods x 2 sizes, BC once
+    assert len(rows) == len(cells) == 2 * 5 + 1  # five labelled methods x 2 sizes, BC once
     for r in rows:
         vals = cells[(r["dataset"], r["method"], r["labels"])]
         assert int(r["seeds"]) == len(vals) == 2
@@ -92,7 +96,10 @@ def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
             assert float(r[f"{col}_mean"]) == pytest.approx(m, abs=1e-6), (r, col)
             assert float(r[f"{col}_ci95"]) == pytest.approx(ci, abs=1e-6), (r, col)
     md = (root / "table.md").read_text()
-    assert "| dataset | pdt 10 | pdt 25 | dt 10 | dt 25 | bc (pool) |" in md
+    # Named for what they are: the default is not the paper's Eq. 2, and says so.
+    assert ("| dataset | PDT (stop-gradient RTG head) 10 | PDT (stop-gradient RTG head) 25 "
+            "| PDT, Eq. 2 (joint gradient) 10 | PDT, Eq. 2 (joint gradient) 25 | DT 10 | DT 25 "
+            "| BC (pool) |") in md, md
     assert md.count("**") >= 2  # a best method at each label size
 
 
@@ -112,11 +119,12 @@ def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
         svg = ElementTree.parse(out["report"][f"{figure}_svg"]).getroot()
         assert svg.tag.endswith("svg")
         texts = {(t.text or "").strip() for t in svg.iter() if t.tag.endswith("text")}
-        assert {"pdt", "dt", "bc", "cql", "cql-bc", "10", "25", "labelled trajectories"} <= texts, texts
+        assert {"PDT (stop-gradient RTG head)", "PDT, Eq. 2 (joint gradient)", "DT", "BC", "CQL",
+                "CQL+BC", "10", "25", "labelled trajectories"} <= texts, texts
     assert not list(root.glob("*.partial*"))
-    # A learning-curve figure per training job (every job but BC's evaluations).
+    # A learning-curve figure per training job.
     curves = sorted((root / "curves").glob("*.png"))
-    assert out["report"]["curves"] == len(curves) == 22 - 2, curves
+    assert out["report"]["curves"] == len(curves) == 24, curves
     with Image.open(root / "curves" / "pdt-hopper-medium-replay-l10-s0.png") as im:
         im.load()
         assert im.size == (1000, 380)
@@ -124,17 +132,17 @@ def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
 
 def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
     """The paper-budget presets and cpu-small plan without running: Table 1's grid is 9
-    datasets x 3 seeds x (pre-training, BC + its evaluation, 3 label sizes x 4 methods)."""
+    datasets x 3 seeds x (pre-training, BC, 3 label sizes x 5 methods)."""
     counts = {}
     for f in sorted((ROOT / "experiments").glob("*.toml")):
         proc = check_ok(experiment(pdt, f, "--runs", tmp_path, "--dry-run", "--json"))
         jobs = json.loads(proc.stdout)
         counts[f.stem] = sum(j["kind"] != "build" for j in jobs)
         assert not (tmp_path / f.stem).exists(), "a dry run wrote nothing"
-    assert counts["table1"] == 9 * 3 * (1 + 2 + 3 * 4), counts
-    assert counts["cpu-small"] == 9 * 2 * (1 + 2 + 3 * 4), counts
+    assert counts["table1"] == 9 * 3 * (1 + 1 + 3 * 5), counts
+    assert counts["cpu-small"] == 9 * 2 * (1 + 1 + 3 * 5), counts
     assert counts["table2-mask"] == 3 * 3 * (2 + 3 * 2), counts
-    assert counts["maze2d-rtg-head"] == 3 * (1 + 4 * 3), counts
+    assert counts["maze2d-rtg-head"] == 3 * (1 + 4 * 4), counts
     assert counts["fig4-freeze"] == 6 * 3 * (1 + 3 * 3), counts
     # A registry dataset not built yet is built first, by the registry's own command.
     env = {**os.environ, "PDT_DATASETS_DIR": str(tmp_path / "empty")}
@@ -142,7 +150,7 @@ def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
                            "--runs", str(tmp_path), "--dry-run", "--json"],
                           capture_output=True, text=True, env=env, timeout=60)
     jobs = check_ok(proc) and json.loads(proc.stdout)
-    assert jobs[0]["kind"] == "build" and jobs[0]["args"][:3] == ["datasets", "build", "maze2d-large-v1"]
+    assert jobs[0]["kind"] == "build" and jobs[0]["args"][:3] == ["datasets", "build", "pdt/maze2d-large-v0"]
     assert "--json" in jobs[0]["args"]
     assert all(j["deps"] == [jobs[0]["id"]] for j in jobs if j["kind"] in ("pretrain", "train")
                and j["args"][0] != "finetune")
@@ -171,7 +179,7 @@ def test_killed_mid_way_and_run_again_gives_the_uninterrupted_table(pdt, smoke, 
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done = len(list((runs / "smoke").rglob("summary.json")))
-    assert 0 < done < 22, done
+    assert 0 < done < 24, done
     check_ok(experiment(pdt, SMOKE, "--runs", runs, "--jobs", "2"))
     assert (runs / "smoke" / "table.csv").read_text() == (whole / "table.csv").read_text()
 
@@ -194,7 +202,7 @@ def test_sigterm_stops_the_jobs_and_running_again_gives_the_uninterrupted_table(
     last = stderr.strip().splitlines()[-1]
     assert last.startswith("error: stopped with ") and "resumes" in last, stderr
     done = len(list((runs / "smoke").rglob("summary.json")))
-    assert 0 < done < 22, done
+    assert 0 < done < 24, done
     assert not list((runs / "smoke").rglob("error.txt")), "a stopped job is not a failed one"
     check_ok(experiment(pdt, SMOKE, "--runs", runs, "--jobs", "2"))
     assert (runs / "smoke" / "table.csv").read_text() == (whole / "table.csv").read_text()
@@ -212,6 +220,8 @@ def test_bad_experiment_files_are_refused_before_anything_runs(pdt, tmp_path):
     refused(data + 'methods = ["pdt", "td3"]', "unknown method `td3`", "cql-bc")
     refused(data + 'methods = ["pdt"]\nepochz = 3', "unknown field `epochz`")
     refused(data + 'methods = ["pdt"]\n[budget]\nepochs = "ten"', "epochs")
-    refused('datasets = ["hopper-medium-v9"]\nmethods = ["pdt"]', "hopper-medium-v2", "maze2d-large-v1")
+    refused('datasets = ["pdt/hopper-medium-v9"]\nmethods = ["pdt"]', "pdt/hopper-medium-v0",
+            "pdt/maze2d-large-v0")
+    refused('datasets = ["hopper-medium-v2"]\nmethods = ["pdt"]', "D4RL", "pdt/hopper-medium-v0")
     refused(data + 'methods = ["pdt"]\nlabels = [0]', "at least 1")
     assert_clean_error(run_pdt(pdt, "report", tmp_path), "no plan.json")

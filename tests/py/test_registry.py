@@ -76,7 +76,7 @@ def test_every_registry_dataset_builds_from_its_recipe_and_replays(built, pdt, r
         check_ok(run("inspect", r["path"]))
     # The SAC policies are the shipped ones: their weights are what the files say.
     by = {r["name"]: r for r in reports}
-    with h5py.File(by["halfcheetah-medium-v2"]["hdf5"]) as f:
+    with h5py.File(by["pdt/halfcheetah-medium-v0"]["hdf5"]) as f:
         assert f["metadata/algorithm"][()] == b"SAC (pdt)"
         assert f["metadata/policy/fc0/weight"].shape == (256, 17)
 
@@ -85,16 +85,16 @@ def test_a_rebuild_is_byte_identical_and_a_cut_build_resumes(built, run, tmp_pat
     root, cache, reports, _ = built
     by = {r["name"]: r for r in reports}
     other = tmp_path / "again"
-    for name in ("hopper-medium-replay-v2", "walker2d-medium-replay-v2", "maze2d-large-v1"):
+    for name in ("pdt/hopper-medium-replay-v0", "pdt/walker2d-medium-replay-v0", "pdt/maze2d-large-v0"):
         p = check_ok(run("datasets", "build", name, "--transitions", SMALL, "--dir", other,
                          "--policy-cache", cache, "--threads", "1", "--json"))
         assert json.loads(p.stdout)[0]["sha256"] == by[name]["sha256"], name
     # Built: a second build only reports it.
-    p = check_ok(run("datasets", "build", "maze2d-large-v1", "--transitions", SMALL,
+    p = check_ok(run("datasets", "build", "pdt/maze2d-large-v0", "--transitions", SMALL,
                      "--dir", other, "--json"))
-    assert json.loads(p.stdout)[0]["sha256"] == by["maze2d-large-v1"]["sha256"]
+    assert json.loads(p.stdout)[0]["sha256"] == by["pdt/maze2d-large-v0"]["sha256"]
     # Cut after collecting: the report and the converted directory are gone, the HDF5 stays.
-    name = "walker2d-medium-replay-v2"
+    name = "pdt/walker2d-medium-replay-v0"
     hdf5 = other / f"{name}.hdf5"
     collected_at = hdf5.stat().st_mtime_ns
     (other / f"{name}.json").unlink()
@@ -114,22 +114,38 @@ def test_a_rebuild_is_byte_identical_and_a_cut_build_resumes(built, run, tmp_pat
 def test_registry_names_work_where_a_dataset_directory_goes(built, run, monkeypatch):
     root, _, reports, _ = built
     monkeypatch.setenv("PDT_DATASETS_DIR", str(root))
-    p = check_ok(run("datasets", "path", "hopper-medium-v2"))
-    assert p.stdout.strip() == str(root / "hopper-medium-v2")
-    p = check_ok(run("inspect", "walker2d-medium-expert-v2", "--json"))
+    p = check_ok(run("datasets", "path", "pdt/hopper-medium-v0"))
+    assert p.stdout.strip() == str(root / "pdt" / "hopper-medium-v0")
+    p = check_ok(run("inspect", "pdt/walker2d-medium-expert-v0", "--json"))
     assert json.loads(p.stdout)["n_transitions"] == SMALL
-    check_ok(run("train", "dt", "--data", "hopper-medium-v2", "--trajectories", "2",
+    check_ok(run("train", "dt", "--data", "pdt/hopper-medium-v0", "--trajectories", "2",
                  "--steps", "2", "--config", "configs/demo.toml", "--out", root / "dt.mpk"))
 
 
 def test_registry_errors_are_one_line(run, tmp_path, monkeypatch):
     monkeypatch.setenv("PDT_DATASETS_DIR", str(tmp_path / "empty"))
-    assert_clean_error(run("datasets", "build", "hopper-medium-v9"), "hopper-medium-v2")
-    assert_clean_error(run("datasets", "path", "walker2d-medium-v2"),
-                       "not built", "pdt datasets build walker2d-medium-v2")
-    p = run("inspect", "halfcheetah-medium-v2")
-    assert p.returncode != 0 and "pdt datasets build halfcheetah-medium-v2" in p.stderr, p.stderr
+    assert_clean_error(run("datasets", "build", "pdt/hopper-medium-v9"), "pdt/hopper-medium-v0")
+    assert_clean_error(run("datasets", "path", "pdt/walker2d-medium-v0"),
+                       "not built", "pdt datasets build pdt/walker2d-medium-v0")
+    p = run("inspect", "pdt/halfcheetah-medium-v0")
+    assert p.returncode != 0 and "pdt datasets build pdt/halfcheetah-medium-v0" in p.stderr, p.stderr
     assert "panicked" not in p.stderr
+    # D4RL's names are D4RL's: asked of the registry, they name pdt's regeneration instead.
+    for old, new in (("hopper-medium-v2", "pdt/hopper-medium-v0"),
+                     ("maze2d-large-v1", "pdt/maze2d-large-v0")):
+        assert_clean_error(run("datasets", "build", old), "D4RL", new)
+        assert_clean_error(run("train", "dt", "--data", old, "--trajectories", "2"), "D4RL", new)
+
+
+def test_no_listing_of_pdts_data_wears_a_d4rl_name(run, tmp_path):
+    p = check_ok(run("datasets", "list", "--dir", tmp_path, "--json"))
+    rows = json.loads(p.stdout)
+    assert len(rows) == 10
+    for row in rows:
+        assert row["name"].startswith("pdt/") and row["name"].endswith("-v0"), row
+        assert "regenerates" not in row and "-v2" not in json.dumps(row), row
+    text = check_ok(run("datasets", "list", "--dir", tmp_path)).stdout
+    assert "not D4RL's files" in text and "-v2" not in text
 
 
 def test_sac_policies_saved_by_one_collection_are_recorded_by_another(run, tmp_path):

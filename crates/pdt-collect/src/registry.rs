@@ -3,9 +3,14 @@
 //! [`resolve`] turns a registry name, given where a dataset directory is expected, into the
 //! directory it was built in.
 //!
+//! Registry datasets are pdt's regenerations, named in pdt's own namespace and version
+//! (`pdt/hopper-medium-v0`) so that no table of them can pass for one of D4RL's files; an
+//! entry's `regenerates` names the D4RL dataset it imitates, and that old name, asked for, gets
+//! one line naming the new one ([`get`], [`resolve`]).
+//!
 //! In the cache, dataset `NAME` is three entries: `NAME.hdf5` (the collected D4RL file),
 //! `NAME/` (the converted pdt dataset, what `--data` takes) and `NAME.json` (the build's
-//! report). A build resumes where an interrupted one stopped: trained behaviour policies are
+//! report); `pdt/hopper-medium-v0`'s live in the cache's `pdt/` directory. A build resumes where an interrupted one stopped: trained behaviour policies are
 //! cached (ARS runs, SAC run directories), the HDF5 file is written atomically and kept with its
 //! collection summary, and the converted directory is made from a complete HDF5 file only.
 
@@ -43,7 +48,13 @@ pub const EVAL_EPISODES: usize = 10;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Entry {
+    /// `pdt/NAME-vN`: pdt's namespace, pdt's version.
     pub name: String,
+    /// The D4RL dataset this one regenerates (`hopper-medium-v2`): the paper's numbers for it
+    /// are the ones to read beside ours. Never serialized, so no listing of pdt's data (`pdt
+    /// datasets list --json`) carries a D4RL name.
+    #[serde(default, skip_serializing)]
+    pub regenerates: Option<String>,
     pub env: String,
     /// D4RL's quality name; maze2d's is `waypoint-controller`.
     pub quality: String,
@@ -78,6 +89,12 @@ struct Registry {
 static ENTRIES: LazyLock<std::result::Result<Vec<Entry>, String>> = LazyLock::new(|| {
     let reg: Registry = toml::from_str(REGISTRY).map_err(|e| e.to_string())?;
     for e in &reg.dataset {
+        if !e.name.starts_with(NAMESPACE) || e.name[NAMESPACE.len()..].contains('/') {
+            return Err(format!(
+                "{}: a registry name is {NAMESPACE}NAME (pdt's regenerations never wear D4RL's names)",
+                e.name
+            ));
+        }
         e.request(None, PathBuf::new(), Cancel::default())
             .map_err(|err| format!("{}: {err}", e.name))?;
     }
@@ -91,13 +108,39 @@ pub fn entries() -> Result<&'static [Entry]> {
     })
 }
 
+/// The namespace of every registry name.
+pub const NAMESPACE: &str = "pdt/";
+
 /// The registry dataset called `name`, if there is one.
 pub fn find(name: &str) -> Result<Option<&'static Entry>> {
     Ok(entries()?.iter().find(|e| e.name == name))
 }
 
-/// The registry dataset called `name`, or an error listing the names.
+/// The registry dataset that regenerates the D4RL dataset `d4rl_name`: what a registry name
+/// of old (pdt's datasets once carried D4RL's names) now is.
+pub fn regenerating(d4rl_name: &str) -> Result<Option<&'static Entry>> {
+    Ok(entries()?
+        .iter()
+        .find(|e| e.regenerates.as_deref() == Some(d4rl_name)))
+}
+
+/// The one line for a D4RL name asked of the registry.
+fn renamed(old: &str, entry: &Entry) -> CollectError {
+    CollectError::Registry {
+        detail: format!(
+            "{old} is D4RL's name; pdt's regeneration of it is {} (`pdt datasets build {}`), and a \
+             real D4RL file keeps its name through `pdt convert`",
+            entry.name, entry.name
+        ),
+    }
+}
+
+/// The registry dataset called `name`, or an error naming the new name of an old one, or
+/// listing the names.
 pub fn get(name: &str) -> Result<&'static Entry> {
+    if let Some(entry) = regenerating(name)? {
+        return Err(renamed(name, entry));
+    }
     find(name)?.ok_or_else(|| {
         let names: Vec<&str> = entries()
             .map(|es| es.iter().map(|e| e.name.as_str()).collect())
@@ -129,6 +172,9 @@ pub fn resolve(arg: &Path) -> Result<PathBuf> {
 pub fn resolve_in(arg: &Path, root: &Path) -> Result<PathBuf> {
     if arg.exists() {
         return Ok(arg.to_path_buf());
+    }
+    if let Some(entry) = arg.to_str().map(regenerating).transpose()?.flatten() {
+        return Err(renamed(&arg.display().to_string(), entry));
     }
     let Some(entry) = arg.to_str().map(find).transpose()?.flatten() else {
         return Ok(arg.to_path_buf());
@@ -327,7 +373,7 @@ pub fn build(
     }
     // Held to the end: a second build of this entry into this cache is refused while one
     // runs, and one that starts after it ends finds it built (so the check is made again).
-    let _lock = BuildLock::take(root, &entry.name)?;
+    let _lock = BuildLock::take(root, entry)?;
     if let Some(found) = found_built(entry, opts, resized, observer) {
         return found;
     }
@@ -442,9 +488,15 @@ struct BuildLock {
 }
 
 impl BuildLock {
-    fn take(root: &Path, name: &str) -> Result<BuildLock> {
-        std::fs::create_dir_all(root).map_err(|e| cache_err(root, e))?;
-        match pdt_data::lock_file(&root.join(format!(".{name}.lock")))? {
+    fn take(root: &Path, entry: &Entry) -> Result<BuildLock> {
+        let name = &entry.name;
+        // Beside the dataset's directory: `pdt/NAME`'s is `pdt/.NAME.lock`.
+        let dir = entry.dir(root);
+        let parent = dir.parent().unwrap_or(root);
+        std::fs::create_dir_all(parent).map_err(|e| cache_err(parent, e))?;
+        let file = dir.file_name().map(|f| f.to_string_lossy().into_owned());
+        let lock = parent.join(format!(".{}.lock", file.unwrap_or_default()));
+        match pdt_data::lock_file(&lock)? {
             Some(file) => Ok(BuildLock { _file: file }),
             None => Err(CollectError::Busy {
                 name: name.to_string(),
@@ -545,21 +597,47 @@ mod tests {
     fn a_name_resolves_only_when_built_and_says_how_to_build_it() {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path();
-        let err = resolve_in(Path::new("hopper-medium-v2"), root)
+        let err = resolve_in(Path::new("pdt/hopper-medium-v0"), root)
             .unwrap_err()
             .to_string();
-        assert!(err.contains("pdt datasets build hopper-medium-v2"), "{err}");
+        assert!(
+            err.contains("pdt datasets build pdt/hopper-medium-v0"),
+            "{err}"
+        );
         // Paths and unknown names pass through for the reader to judge.
         let odd = Path::new("no/such/dir");
         assert_eq!(resolve_in(odd, root).unwrap(), odd);
         assert_eq!(resolve_in(root, root).unwrap(), root);
-        let e = get("hopper-medium-v2").unwrap();
+        let e = get("pdt/hopper-medium-v0").unwrap();
+        assert_eq!(e.dir(root), root.join("pdt").join("hopper-medium-v0"));
         assert!(
-            get("hopper-medium-v9")
+            get("pdt/hopper-medium-v9")
                 .unwrap_err()
                 .to_string()
-                .contains("hopper-medium-v2")
+                .contains("pdt/hopper-medium-v0")
         );
         assert!(e.built(dir.path()).is_none());
+    }
+
+    #[test]
+    fn no_registry_name_is_d4rls_and_the_old_names_name_the_new_ones() {
+        for e in entries().unwrap() {
+            assert!(e.name.starts_with(NAMESPACE), "{}", e.name);
+            let old = e.regenerates.as_deref().expect("each says what it regenerates");
+            assert!(!old.starts_with(NAMESPACE), "{old}");
+            for err in [
+                get(old).unwrap_err().to_string(),
+                resolve_in(Path::new(old), Path::new("/nonexistent"))
+                    .unwrap_err()
+                    .to_string(),
+            ] {
+                assert!(err.contains(&e.name) && err.contains("D4RL"), "{err}");
+            }
+        }
+        // A real D4RL dataset directory of that name is the user's, and passes through.
+        let dir = tempfile::tempdir().unwrap();
+        let mine = dir.path().join("hopper-medium-v2");
+        std::fs::create_dir(&mine).unwrap();
+        assert_eq!(resolve_in(&mine, dir.path()).unwrap(), mine);
     }
 }

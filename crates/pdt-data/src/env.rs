@@ -73,6 +73,18 @@ impl EnvId {
         ReferenceScores { min, max }
     }
 
+    /// The fixed target return the Decision Transformer paper evaluates this env with (Chen et
+    /// al. 2021, its D4RL runs and its reference code); `None` where it gives none (maze2d,
+    /// kitchen).
+    pub fn chen_target(self) -> Option<f64> {
+        match self {
+            EnvId::Halfcheetah => Some(6000.0),
+            EnvId::Hopper => Some(3600.0),
+            EnvId::Walker2d => Some(5000.0),
+            _ => None,
+        }
+    }
+
     /// Returns-to-go are divided by this before they enter the model (SPEC.md §1).
     pub fn rtg_scale(self) -> f32 {
         match self {

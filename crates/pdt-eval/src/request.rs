@@ -6,6 +6,7 @@ use std::str::FromStr;
 
 use pdt_data::Cancel;
 use pdt_env::EnvName;
+use pdt_model::DtTarget;
 
 use crate::error::{EvalError, Result};
 use crate::rollout::{EvalOptions, EvalSummary, Evaluation, Mode, Policy};
@@ -40,8 +41,9 @@ pub struct EvalRequest {
     pub env: Option<String>,
     /// Default: PDT when the checkpoint has a trained RTG head, else DT.
     pub mode: Option<ModeChoice>,
-    /// DT's target (default: the best trajectory return of the fine-tuning data).
-    pub target_return: Option<f64>,
+    /// DT's target (default: the checkpoint's `dt_target`, the labelled subset's best return
+    /// unless its config says otherwise).
+    pub target_return: Option<DtTarget>,
     /// PDT: bins drawn from the RTG head each step.
     pub rtg_samples: usize,
     /// Stop each episode after this many steps (default: the env's limit).
@@ -66,23 +68,17 @@ impl EvalRequest {
     /// The env and mode for `policy`.
     pub fn resolve(&self, policy: &Policy) -> Result<(EnvName, Mode)> {
         let env = EnvName::parse(self.env.as_deref().unwrap_or(policy.env.name()))?;
-        let mode = match self.mode {
-            None => match self.target_return {
-                Some(target) => Mode::Dt { target },
-                None => policy.default_mode(self.rtg_samples),
-            },
-            Some(ModeChoice::Pdt) => Mode::Pdt {
+        let dt = |rule: DtTarget| -> Result<Mode> {
+            Ok(Mode::Dt {
+                target: policy.target(rule)?,
+            })
+        };
+        let mode = match (self.mode, self.target_return) {
+            (None, None) => policy.default_mode(self.rtg_samples)?,
+            (None | Some(ModeChoice::Dt), Some(rule)) => dt(rule)?,
+            (Some(ModeChoice::Dt), None) => dt(policy.dt_target)?,
+            (Some(ModeChoice::Pdt), _) => Mode::Pdt {
                 samples: self.rtg_samples,
-            },
-            Some(ModeChoice::Dt) => match self.target_return.or(policy.best_return) {
-                Some(target) => Mode::Dt { target },
-                None => {
-                    return Err(EvalError::Request(
-                        "dt mode needs a target return (the checkpoint does not know its data's \
-                         best return)"
-                            .into(),
-                    ));
-                }
             },
         };
         Ok((env, mode))
@@ -113,7 +109,11 @@ impl EvalRequest {
             cancel: cancel.clone(),
         };
         let ev = policy.evaluate_with(&opts, path, progress)?;
-        Ok((ev.summary(env.id, policy.best_return, mode), ev))
+        let mut summary = ev.summary(env.id, policy.best_return, mode);
+        if !policy.reads_returns() {
+            summary.target_return = None;
+        }
+        Ok((summary, ev))
     }
 }
 

@@ -18,7 +18,9 @@ use burn::prelude::*;
 use pdt_data::{Cancel, EnvId};
 use pdt_env::{EnvName, Environment, make_env};
 use pdt_model::mlp::Actor;
-use pdt_model::{Artifact, Inputs, Kind, Normalizer, Pdt, PolicyConfig, RtgBins, RtgMode};
+use pdt_model::{
+    Artifact, DtTarget, Inputs, Kind, Normalizer, Pdt, PolicyConfig, RtgBins, RtgMode,
+};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -79,8 +81,13 @@ pub struct Policy {
     pub act_dim: usize,
     /// The env of the checkpoint's dataset.
     pub env: EnvId,
-    /// The best trajectory return of the fine-tuning data, for the dataset-normalized score.
+    /// The best trajectory return of the whole dataset, for the paper's dataset-normalized
+    /// score only: it was read from trajectories the run had no rewards for.
     pub best_return: Option<f64>,
+    /// The best trajectory return of the labelled subset (labelled runs).
+    pub labelled_best_return: Option<f64>,
+    /// DT mode's target when none is asked for, as the run's config says.
+    pub dt_target: DtTarget,
     pub kind: Kind,
 }
 
@@ -120,23 +127,50 @@ impl Policy {
             act_dim: a.act_dim,
             env,
             best_return: a.dataset.best_return,
+            labelled_best_return: a.dataset.labelled_best_return,
+            dt_target: a.config.dt_target(),
             kind: a.kind,
         })
     }
 
     /// The mode a checkpoint is evaluated in when none is asked for: PDT where an RTG head was
-    /// trained, the actor's own action for an MLP actor, else DT with the dataset's best return
-    /// as target (or 0 for reward-free models, which ignore it).
-    pub fn default_mode(&self, samples: usize) -> Mode {
+    /// trained, the actor's own action for an MLP actor, else DT aiming at the run's target
+    /// ([`Policy::target`] of its `dt_target`; by default the labelled subset's best return).
+    pub fn default_mode(&self, samples: usize) -> Result<Mode> {
         if self.acts_alone() {
-            return Mode::Actor;
+            return Ok(Mode::Actor);
         }
-        match (self.rtg_mode, self.bins) {
+        Ok(match (self.rtg_mode, self.bins) {
             (RtgMode::Visible, Some(_)) => Mode::Pdt { samples },
             _ => Mode::Dt {
-                target: self.best_return.unwrap_or(0.0),
+                target: self.target(self.dt_target)?,
             },
+        })
+    }
+
+    /// DT mode's target return under `rule`. Reward-free models (pre-training, BC) read zeros
+    /// in place of every return, so theirs is 0 whatever the rule.
+    pub fn target(&self, rule: DtTarget) -> Result<f64> {
+        if !self.reads_returns {
+            return Ok(0.0);
         }
+        rule.resolve(self.env.chen_target(), self.labelled_best_return)
+            .ok_or_else(|| {
+                EvalError::Request(match rule {
+                    DtTarget::Chen => format!(
+                        "Chen et al. give no target return for {}: pass a return",
+                        self.env.name()
+                    ),
+                    _ => "the checkpoint does not record its labelled subset's best return \
+                          (written before pdt did): pass a target return"
+                        .into(),
+                })
+            })
+    }
+
+    /// Whether the model reads returns-to-go (labelled runs); reward-free models read zeros.
+    pub fn reads_returns(&self) -> bool {
+        self.reads_returns
     }
 
     fn check(&self, env: &dyn Environment, mode: Mode, path: &Path) -> Result<()> {
@@ -816,6 +850,10 @@ pub struct EvalSummary {
     /// Return / the best trajectory return of the dataset; null when the checkpoint does not
     /// know it (reward-free checkpoints).
     pub dataset_normalized_mean: Option<f64>,
+    /// DT mode's target return, as used; null in PDT mode, for an MLP actor and for models
+    /// that read no returns.
+    #[serde(default)]
+    pub target_return: Option<f64>,
     pub failures: usize,
     pub env_steps: usize,
     pub env_steps_per_s: f64,
@@ -840,6 +878,10 @@ impl Evaluation {
             length_mean: self.episodes.iter().map(|e| e.length as f64).sum::<f64>() / n,
             d4rl_normalized_mean: env.reference().normalize(mean),
             dataset_normalized_mean: best_return.filter(|b| *b > 0.0).map(|b| mean / b),
+            target_return: match mode {
+                Mode::Dt { target } => Some(target),
+                _ => None,
+            },
             failures: self.episodes.iter().filter(|e| e.failure.is_some()).count(),
             env_steps: self.env_steps,
             env_steps_per_s: self.env_steps as f64 / self.seconds.max(1e-9),

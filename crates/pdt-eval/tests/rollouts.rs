@@ -26,6 +26,7 @@ fn checkpoint(kind: Kind, env: EnvId, obs: usize, act: usize) -> Artifact {
             n_transitions: 1,
             labelled: None,
             best_return: Some(300.0),
+            labelled_best_return: Some(250.0),
         },
     );
     ckpt.state_dim = obs;

@@ -3,15 +3,18 @@
 //! A file names datasets, methods, label sizes, seeds and budgets; [`Experiment::plan`] turns it
 //! into [`Job`]s, each one `pdt` command line with the jobs it waits for: a registry dataset not
 //! built yet is built first; one reward-free pre-training per (dataset, seed, mask variant) is
-//! shared by every label size and freeze variant that fine-tunes from it; BC trains once on the
-//! pool and is evaluated by a job of its own; DT, CQL and CQL+BC run per label size. Label
-//! subsets and training seeds are both the experiment's seed, so every method of a seed sees the
-//! same labelled trajectories.
+//! shared by every label size and freeze variant that fine-tunes from it; BC trains once per
+//! seed on the pool; PDT's variants, DT, CQL and CQL+BC run per label size. Every method is
+//! scored by one protocol (the mean of the last five of E epoch evaluations, paper 4.1.2), from
+//! the same evaluation starts for the same seed ([`crate::protocol::epoch_seed`]). Label subsets
+//! and training seeds are both the experiment's seed, so every method of a seed sees the same
+//! labelled trajectories.
 
 use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
+use pdt_model::DtTarget;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{LabError, Result};
@@ -21,22 +24,26 @@ use crate::error::{LabError, Result};
 pub const EXAMPLE: &str = r#"# experiments/mine.toml: PDT against the baselines on two datasets.
 name = "mine"                       # runs/mine/ (default: the file's name)
 datasets = [
-    "hopper-medium-v2",             # a registry name (`pdt datasets list`; built first if needed)
+    "pdt/hopper-medium-v0",         # a registry name (`pdt datasets list`; built first if needed)
     "../datasets/hopper-medium-replay",  # or a dataset directory, relative to this file
 ]
-# pdt, pdt-no-mask, pdt-no-rtg-head, pdt-freeze-attn, pdt-freeze-attn-mlp, dt, bc, cql, cql-bc
-methods = ["pdt", "dt", "bc", "cql", "cql-bc"]
+# pdt (PDT with a stop-gradient RTG head, pdt's default), pdt-joint (Eq. 2 as written: one
+# joint gradient), pdt-no-mask, pdt-no-rtg-head, pdt-freeze-attn, pdt-freeze-attn-mlp, dt, bc,
+# cql, cql-bc
+methods = ["pdt", "pdt-joint", "dt", "bc", "cql", "cql-bc"]
 labels = [10, 25, "all"]            # reward-labelled trajectories; "all" is the paper's "full"
 seeds = [0, 1, 2]                   # each one the training seed and the labelled subset's
 # threads = 2                       # per job (default: the cores shared out among --jobs)
+dt_target = "labelled-best"         # DT's and pdt-no-rtg-head's target return: the labelled
+                                    #   trajectories' best (default), "chen" (Chen et al.'s) or a number
 
 [budget]                            # the paper's, unless given here
 pretrain_steps = 100000             # reward-free pre-training
-bc_steps = 100000                   # BC on the whole pool (default: pretrain_steps)
-epochs = 10                         # fine-tuning, DT, CQL, CQL+BC: evaluated after each epoch,
+bc_steps = 100000                   # BC on the whole pool (default: pretrain_steps), in `epochs` epochs
+epochs = 10                         # every method: evaluated after each epoch,
 steps_per_epoch = 1000              #   scored by the mean of the last five evaluations
 cql_steps_per_epoch = 1000          # CQL's and CQL+BC's (default: steps_per_epoch)
-eval_episodes = 10                  # rollouts per evaluation (BC: five times as many, once)
+eval_episodes = 10                  # rollouts per evaluation
 
 [model]                             # the transformer, as `pdt pretrain --config` reads it
 embed_dim = 128
@@ -56,7 +63,11 @@ hidden = 256
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
+    /// pdt's default PDT: pre-trained, fine-tuned with the RTG head behind a stop-gradient.
     Pdt,
+    /// The paper's Eq. 2 as written: one joint gradient of both losses, at
+    /// [`PDT_JOINT_RTG_WEIGHT`].
+    PdtJoint,
     PdtNoMask,
     PdtNoRtgHead,
     PdtFreezeAttn,
@@ -68,8 +79,9 @@ pub enum Method {
 }
 
 impl Method {
-    pub const ALL: [Method; 9] = [
+    pub const ALL: [Method; 10] = [
         Method::Pdt,
+        Method::PdtJoint,
         Method::PdtNoMask,
         Method::PdtNoRtgHead,
         Method::PdtFreezeAttn,
@@ -83,6 +95,7 @@ impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Pdt => "pdt",
+            Method::PdtJoint => "pdt-joint",
             Method::PdtNoMask => "pdt-no-mask",
             Method::PdtNoRtgHead => "pdt-no-rtg-head",
             Method::PdtFreezeAttn => "pdt-freeze-attn",
@@ -98,11 +111,28 @@ impl Method {
         Method::ALL.into_iter().find(|m| m.name() == s)
     }
 
+    /// What tables and figures call it: a deviation from the paper carries its own name.
+    pub fn label(self) -> &'static str {
+        match self {
+            Method::Pdt => "PDT (stop-gradient RTG head)",
+            Method::PdtJoint => "PDT, Eq. 2 (joint gradient)",
+            Method::PdtNoMask => "PDT w/o RTG mask",
+            Method::PdtNoRtgHead => "PDT w/o RTG head",
+            Method::PdtFreezeAttn => "PDT, attention frozen",
+            Method::PdtFreezeAttnMlp => "PDT, attention + MLP frozen",
+            Method::Dt => "DT",
+            Method::Bc => "BC",
+            Method::Cql => "CQL",
+            Method::CqlBc => "CQL+BC",
+        }
+    }
+
     /// Fine-tunes a pre-trained model (and so needs a pre-training job).
     pub fn fine_tunes(self) -> bool {
         matches!(
             self,
             Method::Pdt
+                | Method::PdtJoint
                 | Method::PdtNoMask
                 | Method::PdtNoRtgHead
                 | Method::PdtFreezeAttn
@@ -121,6 +151,10 @@ impl fmt::Display for Method {
         f.write_str(self.name())
     }
 }
+
+/// `pdt-joint`'s `rtg_weight`: Eq. 2 adds its two terms with weight 1. A smaller weight (the
+/// study in docs/SCIENCE.md measures 0.001) is a deviation, and would need its own method name.
+pub const PDT_JOINT_RTG_WEIGHT: f64 = 1.0;
 
 /// A label size: a number of reward-labelled trajectories, or all of them (the paper's "full").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
@@ -181,15 +215,23 @@ impl<'de> Deserialize<'de> for Labels {
 #[serde(default, deny_unknown_fields)]
 pub struct Budget {
     pub pretrain_steps: u64,
-    /// BC's steps on the pool (default: `pretrain_steps`).
+    /// BC's steps on the pool (default: `pretrain_steps`), in `epochs` epochs.
     pub bc_steps: Option<u64>,
-    /// Fine-tuning, DT, CQL and CQL+BC: epochs x steps per epoch, evaluated after each epoch.
+    /// Every method's epochs (fine-tuning, DT, CQL and CQL+BC: epochs x steps per epoch),
+    /// evaluated after each one.
     pub epochs: u64,
     pub steps_per_epoch: u64,
     /// CQL's and CQL+BC's steps per epoch, if not `steps_per_epoch`.
     pub cql_steps_per_epoch: Option<u64>,
-    /// Rollouts after each epoch (BC: five times as many, once).
+    /// Rollouts after each epoch.
     pub eval_episodes: usize,
+}
+
+impl Budget {
+    /// BC's steps per epoch: its whole budget shared out over the protocol's epochs.
+    pub fn bc_steps_per_epoch(&self) -> u64 {
+        (self.bc_steps.unwrap_or(self.pretrain_steps) / self.epochs.max(1)).max(1)
+    }
 }
 
 impl Default for Budget {
@@ -220,6 +262,9 @@ pub struct ExperimentFile {
     pub seeds: Vec<u64>,
     /// Compute threads per job (default: the cores shared out among concurrent jobs).
     pub threads: Option<usize>,
+    /// DT's and `pdt-no-rtg-head`'s target return (default: the labelled subset's best).
+    #[serde(default)]
+    pub dt_target: DtTarget,
     #[serde(default)]
     pub budget: Budget,
     /// The transformer's `[model]` settings (pre-training, DT and BC), as a config file's.
@@ -247,6 +292,22 @@ pub struct DatasetRef {
     pub name: String,
     /// A registry dataset that is not built yet: the plan builds it first.
     pub build: bool,
+    /// The D4RL dataset whose numbers in the paper stand beside this one's: what a registry
+    /// dataset regenerates, or a directory's own name.
+    #[serde(default)]
+    pub paper: Option<String>,
+}
+
+impl DatasetRef {
+    /// The name in job ids (`pdt/hopper-medium-v0` -> `pdt-hopper-medium-v0`).
+    pub fn key(&self) -> String {
+        self.name.replace('/', "-")
+    }
+
+    /// Whether it is one of pdt's regenerations (a registry dataset).
+    pub fn regenerated(&self) -> bool {
+        self.name.starts_with(pdt_collect::registry::NAMESPACE)
+    }
 }
 
 /// A checked experiment.
@@ -258,6 +319,8 @@ pub struct Experiment {
     pub labels: Vec<Labels>,
     pub seeds: Vec<u64>,
     pub threads: Option<usize>,
+    #[serde(default)]
+    pub dt_target: DtTarget,
     pub budget: Budget,
     pub model: Option<toml::Table>,
     pub train: Option<toml::Table>,
@@ -271,11 +334,8 @@ pub enum JobKind {
     /// `pdt datasets build`.
     Build,
     Pretrain,
-    /// `pdt finetune`, `pdt train dt|cql|cql-bc`: trained and scored by the protocol.
+    /// `pdt finetune`, `pdt train dt|bc|cql|cql-bc`: trained and scored by the protocol.
     Train,
-    /// `pdt train bc`: trained on the pool, scored by an [`JobKind::Eval`] job.
-    TrainBc,
-    Eval,
 }
 
 /// One node of the graph: a `pdt` command line and what it waits for.
@@ -383,7 +443,10 @@ impl Experiment {
         for d in &file.datasets {
             let r = dataset_ref(d, base)?;
             // Names key the jobs' directories and the table's rows.
-            if let Some(other) = datasets.iter().find(|o| o.name == r.name) {
+            if let Some(other) = datasets
+                .iter()
+                .find(|o| o.name == r.name || o.key() == r.key())
+            {
                 if other.arg == r.arg {
                     continue;
                 }
@@ -410,6 +473,7 @@ impl Experiment {
             labels: dedup(file.labels),
             seeds: dedup(file.seeds),
             threads: file.threads,
+            dt_target: file.dt_target,
             budget: file.budget,
             model: file.model,
             train: file.train,
@@ -439,15 +503,16 @@ impl Experiment {
         let path = |p: PathBuf| p.display().to_string();
         let b = &self.budget;
         let mut jobs: Vec<Job> = Vec::new();
-        // Pre-training, DT and BC read [model] and [train]; fine-tuning only [train] (the
-        // pre-trained weights fix the model).
-        let some = |t: &Option<toml::Table>| t.is_some();
-        let model_cfg =
-            (some(&self.model) || some(&self.train)).then(|| path(root.join("model.toml")));
-        let train_cfg = some(&self.train).then(|| path(root.join("train.toml")));
-        let cql_cfg = some(&self.cql).then(|| path(root.join("cql.toml")));
+        let configs = self.configs();
+        let config = |name: &str| configs.contains_key(name).then(|| path(root.join(name)));
+        // Pre-training, DT and BC read [model] and [train]; fine-tuning [train] only (the
+        // pre-trained weights fix the model); `pdt-joint` its own [finetune] besides.
+        let model_cfg = config(configs::MODEL);
+        let train_cfg = config(configs::TRAIN);
+        let joint_cfg = config(configs::JOINT);
+        let cql_cfg = config(configs::CQL);
         for d in &self.datasets {
-            let key = d.name.clone();
+            let key = d.key();
             let mut data_deps = Vec::new();
             if d.build {
                 let id = format!("build-{key}");
@@ -487,6 +552,7 @@ impl Experiment {
                 }
                 a
             };
+            // The protocol, the same for every method.
             let protocol = |steps_per_epoch: u64| {
                 vec![
                     "--epochs".into(),
@@ -528,7 +594,7 @@ impl Experiment {
                 }
                 for &method in &self.methods {
                     let cell = |labels| Cell {
-                        dataset: key.clone(),
+                        dataset: d.name.clone(),
                         method,
                         labels,
                         seed,
@@ -537,34 +603,12 @@ impl Experiment {
                         let id = format!("bc-{key}-s{seed}");
                         let mut args = vec!["train".into(), "bc".into()];
                         args.extend(train(&id, seed, &model_cfg));
-                        args.extend([
-                            "--steps".into(),
-                            b.bc_steps.unwrap_or(b.pretrain_steps).to_string(),
-                        ]);
+                        args.extend(protocol(b.bc_steps_per_epoch()));
                         jobs.push(Job {
-                            id: id.clone(),
-                            kind: JobKind::TrainBc,
+                            id,
+                            kind: JobKind::Train,
                             deps: data_deps.clone(),
                             args,
-                            cell: None,
-                        });
-                        let eval = format!("eval-{id}");
-                        jobs.push(Job {
-                            args: vec![
-                                "eval".into(),
-                                "--checkpoint".into(),
-                                path(dir(&id).join(files::CHECKPOINT)),
-                                "--episodes".into(),
-                                (5 * b.eval_episodes).to_string(),
-                                "--seed".into(),
-                                seed.to_string(),
-                                "--threads".into(),
-                                threads.clone(),
-                                "--json".into(),
-                            ],
-                            id: eval,
-                            kind: JobKind::Eval,
-                            deps: vec![id],
                             cell: Some(cell(None)),
                         });
                         continue;
@@ -608,7 +652,11 @@ impl Experiment {
                                         }
                                         _ => {}
                                     }
-                                    (a, vec![pre.clone()], &train_cfg, b.steps_per_epoch)
+                                    let config = match method {
+                                        Method::PdtJoint => &joint_cfg,
+                                        _ => &train_cfg,
+                                    };
+                                    (a, vec![pre.clone()], config, b.steps_per_epoch)
                                 }
                             };
                         args.extend(train(&id, seed, config));
@@ -632,6 +680,63 @@ impl Experiment {
             jobs,
         }
     }
+
+    /// The config files the jobs read besides their flags ([`configs`]'s names), each a TOML
+    /// document of the sections that are set; only the non-empty ones are written and passed.
+    pub fn configs(&self) -> BTreeMap<&'static str, toml::Table> {
+        let mut finetune = toml::Table::new();
+        if self.dt_target != DtTarget::default() {
+            finetune.insert("dt_target".into(), dt_target_value(self.dt_target));
+        }
+        let mut joint = finetune.clone();
+        joint.insert("rtg_gradient".into(), "joint".into());
+        joint.insert("rtg_weight".into(), PDT_JOINT_RTG_WEIGHT.into());
+        let doc = |sections: &[(&str, Option<&toml::Table>)]| {
+            let mut t = toml::Table::new();
+            for (name, section) in sections {
+                if let Some(s) = section.filter(|s| !s.is_empty()) {
+                    t.insert(name.to_string(), toml::Value::Table(s.clone()));
+                }
+            }
+            t
+        };
+        let (model, train, cql) = (self.model.as_ref(), self.train.as_ref(), self.cql.as_ref());
+        let ft = Some(&finetune);
+        let mut out = BTreeMap::from([
+            (
+                configs::MODEL,
+                doc(&[("model", model), ("train", train), ("finetune", ft)]),
+            ),
+            (configs::TRAIN, doc(&[("train", train), ("finetune", ft)])),
+            (
+                configs::JOINT,
+                doc(&[("train", train), ("finetune", Some(&joint))]),
+            ),
+            (configs::CQL, doc(&[("cql", cql)])),
+        ]);
+        out.retain(|_, t| !t.is_empty());
+        out
+    }
+}
+
+/// The names of [`Experiment::configs`]' files in `runs/NAME/`.
+pub mod configs {
+    /// Pre-training, DT and BC: `[model]`, `[train]`, `[finetune]`.
+    pub const MODEL: &str = "model.toml";
+    /// Fine-tuning: `[train]`, `[finetune]`.
+    pub const TRAIN: &str = "train.toml";
+    /// `pdt-joint`'s fine-tuning: `[train]` and its `[finetune]`.
+    pub const JOINT: &str = "train-joint.toml";
+    /// CQL and CQL+BC: `[cql]`.
+    pub const CQL: &str = "cql.toml";
+}
+
+/// A target as TOML writes it: a number, or its name.
+fn dt_target_value(t: DtTarget) -> toml::Value {
+    match t {
+        DtTarget::Return(r) => r.into(),
+        other => other.to_string().into(),
+    }
 }
 
 impl Plan {
@@ -641,35 +746,19 @@ impl Plan {
 
     /// The checkpoint a training job writes: present without a summary means interrupted.
     pub fn checkpoint(&self, job: &Job) -> Option<PathBuf> {
-        matches!(
-            job.kind,
-            JobKind::Pretrain | JobKind::Train | JobKind::TrainBc
-        )
-        .then(|| self.job_dir(job).join(files::CHECKPOINT))
+        matches!(job.kind, JobKind::Pretrain | JobKind::Train)
+            .then(|| self.job_dir(job).join(files::CHECKPOINT))
     }
 
-    /// Writes what the jobs read besides their flags (`model.toml`, `cql.toml`) and the plan
+    /// Writes what the jobs read besides their flags ([`Experiment::configs`]) and the plan
     /// itself, which `pdt report` reads.
     pub fn write_inputs(&self) -> Result<()> {
         std::fs::create_dir_all(&self.root).map_err(|e| LabError::io(&self.root, e))?;
-        let write = |name: &str, sections: &[(&str, &Option<toml::Table>)]| -> Result<()> {
-            let mut doc = toml::Table::new();
-            for (section, table) in sections {
-                if let Some(t) = table {
-                    doc.insert(section.to_string(), toml::Value::Table(t.clone()));
-                }
-            }
-            if doc.is_empty() {
-                return Ok(());
-            }
+        for (name, doc) in self.experiment.configs() {
             let path = self.root.join(name);
             let text = toml::to_string(&doc).map_err(|e| LabError::io(&path, e))?;
-            Ok(pdt_data::write_atomic(&path, text.as_bytes())?)
-        };
-        let x = &self.experiment;
-        write("model.toml", &[("model", &x.model), ("train", &x.train)])?;
-        write("train.toml", &[("train", &x.train)])?;
-        write("cql.toml", &[("cql", &x.cql)])?;
+            pdt_data::write_atomic(&path, text.as_bytes())?;
+        }
         let path = self.root.join(files::PLAN);
         let json = serde_json::to_vec_pretty(self).map_err(|e| LabError::io(&path, e))?;
         Ok(pdt_data::write_atomic(&path, &json)?)
@@ -723,19 +812,25 @@ fn dedup<T: PartialEq + Clone>(v: Vec<T>) -> Vec<T> {
 /// A registry name, else a dataset directory (relative to the file, then to the working
 /// directory).
 fn dataset_ref(arg: &str, base: &Path) -> std::result::Result<DatasetRef, String> {
-    if let Some(entry) = pdt_collect::registry::find(arg).map_err(|e| e.to_string())? {
-        let root = pdt_collect::registry::datasets_dir();
+    use pdt_collect::registry;
+    if let Some(entry) = registry::find(arg).map_err(|e| e.to_string())? {
+        let root = registry::datasets_dir();
         return Ok(DatasetRef {
             arg: arg.into(),
             name: entry.name.clone(),
             build: entry.built(&root).is_none(),
+            paper: entry.regenerates.clone(),
         });
     }
     let given = Path::new(arg);
-    let path = [base.join(given), given.to_path_buf()]
+    let found = [base.join(given), given.to_path_buf()]
         .into_iter()
-        .find(|p| p.join("manifest.json").is_file())
-        .ok_or_else(|| {
+        .find(|p| p.join("manifest.json").is_file());
+    // A D4RL name that is no directory here was a registry name once: name the new one.
+    if found.is_none() && registry::regenerating(arg).map_err(|e| e.to_string())?.is_some() {
+        return Err(registry::get(arg).err().map_or_else(String::new, |e| e.to_string()));
+    }
+    let path = found.ok_or_else(|| {
             let names: Vec<String> = pdt_collect::registry::entries()
                 .map(|es| es.iter().map(|e| e.name.clone()).collect())
                 .unwrap_or_default();
@@ -752,6 +847,7 @@ fn dataset_ref(arg: &str, base: &Path) -> std::result::Result<DatasetRef, String
         .to_string();
     Ok(DatasetRef {
         arg: path.display().to_string(),
+        paper: Some(name.clone()),
         name,
         build: false,
     })
@@ -778,7 +874,7 @@ mod tests {
         Experiment::check(f, "t", Path::new("."))
     }
 
-    const DATA: &str = "datasets = [\"hopper-medium-v2\"]\n";
+    const DATA: &str = "datasets = [\"pdt/hopper-medium-v0\"]\n";
 
     #[test]
     fn unknown_keys_methods_and_labels_are_refused_with_the_valid_ones() {
@@ -800,11 +896,14 @@ mod tests {
         assert!(e.contains("[cql]") && e.contains("alpha"), "{e}");
         let e = file(&format!("{DATA}methods = [\"pdt\"]\n[model]\nn_layer = 0")).unwrap_err();
         assert!(e.contains("model.n_layer"), "{e}");
-        let e = file("datasets = [\"hopper-medium-v9\"]\nmethods = [\"pdt\"]").unwrap_err();
+        let e = file("datasets = [\"pdt/hopper-medium-v9\"]\nmethods = [\"pdt\"]").unwrap_err();
         assert!(
-            e.contains("hopper-medium-v2") && e.contains("maze2d-large-v1"),
+            e.contains("pdt/hopper-medium-v0") && e.contains("pdt/maze2d-large-v0"),
             "{e}"
         );
+        // D4RL's name, once the registry's: one line naming pdt's.
+        let e = file("datasets = [\"hopper-medium-v2\"]\nmethods = [\"pdt\"]").unwrap_err();
+        assert!(e.contains("pdt/hopper-medium-v0") && e.contains("D4RL"), "{e}");
     }
 
     #[test]
@@ -814,17 +913,17 @@ mod tests {
         let x = Experiment::check(f, "mine", &experiments).expect("the example checks");
         assert_eq!(
             (x.datasets.len(), x.methods.len(), x.labels.len()),
-            (2, 5, 3)
+            (2, 6, 3)
         );
-        // 2 datasets x 3 seeds x (pre-training + bc + its eval + 4 methods x 3 label sizes)
+        // 2 datasets x 3 seeds x (pre-training + bc + 5 methods x 3 label sizes)
         let plan = x.plan(Path::new("/r"), 1);
         let built = x.datasets.iter().filter(|d| d.build).count();
-        assert_eq!(plan.jobs.len() - built, 2 * 3 * (1 + 2 + 4 * 3));
+        assert_eq!(plan.jobs.len() - built, 2 * 3 * (1 + 1 + 5 * 3));
     }
 
     #[test]
     fn a_dataset_given_twice_is_one() {
-        let x = file("datasets = [\"hopper-medium-v2\", \"hopper-medium-v2\"]\nmethods = [\"dt\"]")
+        let x = file("datasets = [\"pdt/hopper-medium-v0\", \"pdt/hopper-medium-v0\"]\nmethods = [\"dt\"]")
             .expect("a valid file");
         assert_eq!(x.datasets.len(), 1);
     }
@@ -847,33 +946,133 @@ mod tests {
         let ft = plan
             .jobs
             .iter()
-            .find(|j| j.id == "pdt-freeze-attn-hopper-medium-v2-lall-s1")
+            .find(|j| j.id == "pdt-freeze-attn-pdt-hopper-medium-v0-lall-s1")
             .expect("the job");
-        assert_eq!(ft.deps, ["pretrain-hopper-medium-v2-s1"]);
+        assert_eq!(ft.deps, ["pretrain-pdt-hopper-medium-v0-s1"]);
         assert!(ft.args.windows(2).any(|w| w == ["--trajectories", "all"]));
         let nm = plan
             .jobs
             .iter()
-            .find(|j| j.id == "pdt-no-mask-hopper-medium-v2-l10-s0")
+            .find(|j| j.id == "pdt-no-mask-pdt-hopper-medium-v0-l10-s0")
             .expect("the job");
-        assert_eq!(nm.deps, ["pretrain-no-mask-hopper-medium-v2-s0"]);
-        // BC: once per seed, scored by its eval job.
-        let bc_eval = plan
+        assert_eq!(nm.deps, ["pretrain-no-mask-pdt-hopper-medium-v0-s0"]);
+        // BC: once per seed, on the pool, scored by the protocol as every method is.
+        let bc = plan
             .jobs
             .iter()
-            .find(|j| j.id == "eval-bc-hopper-medium-v2-s0")
+            .find(|j| j.id == "bc-pdt-hopper-medium-v0-s0")
             .expect("bc");
-        assert_eq!(bc_eval.cell.as_ref().map(|c| c.labels), Some(None));
+        assert_eq!(bc.cell.as_ref().map(|c| c.labels), Some(None));
+        assert_eq!(bc.kind, JobKind::Train);
         // Ordered: every dependency comes first.
         for (i, j) in plan.jobs.iter().enumerate() {
             for d in &j.deps {
                 assert!(ids[..i].contains(&d.as_str()), "{} before {d}", j.id);
             }
         }
-        // 2 seeds x (2 pretrain + 3 fine-tune methods x 2 + dt x 2 + bc 2 + cql x 2)
+        // 2 seeds x (2 pretrain + 3 fine-tune methods x 2 + dt x 2 + bc on the pool + cql x 2)
         assert_eq!(
             plan.jobs.len() - usize::from(x.datasets[0].build),
-            2 * (2 + 6 + 2 + 2 + 2)
+            2 * (2 + 6 + 2 + 1 + 2)
         );
+    }
+
+    /// The flags that follow `flag` in a job's command line.
+    fn after<'a>(job: &'a Job, flag: &str) -> Option<&'a str> {
+        job.args
+            .windows(2)
+            .find(|w| w[0] == flag)
+            .map(|w| w[1].as_str())
+    }
+
+    #[test]
+    fn every_method_is_scored_by_one_protocol() {
+        let x = file(&format!(
+            "{DATA}methods = [\"pdt\", \"pdt-joint\", \"dt\", \"bc\", \"cql\"]\nlabels = [10]\nseeds = [0]\n[budget]\npretrain_steps = 1000\nbc_steps = 2000\nepochs = 10\nsteps_per_epoch = 50\neval_episodes = 10"
+        ))
+        .expect("a valid file");
+        let plan = x.plan(Path::new("/r"), 1);
+        let scored: Vec<&Job> = plan.jobs.iter().filter(|j| j.cell.is_some()).collect();
+        assert_eq!(scored.len(), 5);
+        for j in scored {
+            assert_eq!(j.kind, JobKind::Train, "{}", j.id);
+            assert_eq!(after(j, "--epochs"), Some("10"), "{}", j.id);
+            assert_eq!(after(j, "--eval-episodes"), Some("10"), "{}", j.id);
+        }
+        let bc = plan.jobs.iter().find(|j| j.id.starts_with("bc-")).unwrap();
+        assert_eq!(after(bc, "--steps-per-epoch"), Some("200"));
+    }
+
+    #[test]
+    fn pdt_joint_fine_tunes_with_eq_2s_joint_gradient_from_the_shared_pretraining() {
+        let x = file(&format!(
+            "{DATA}methods = [\"pdt\", \"pdt-joint\"]\nlabels = [10]\nseeds = [0]"
+        ))
+        .expect("a valid file");
+        let plan = x.plan(Path::new("/r"), 1);
+        let job = |id: &str| plan.jobs.iter().find(|j| j.id == id).expect(id);
+        let joint = job("pdt-joint-pdt-hopper-medium-v0-l10-s0");
+        let pdt = job("pdt-pdt-hopper-medium-v0-l10-s0");
+        assert_eq!(joint.deps, pdt.deps, "one pre-training serves both");
+        assert_eq!(after(joint, "--config"), Some("/r/train-joint.toml"));
+        assert_eq!(after(pdt, "--config"), None, "the defaults: no file");
+        let configs = x.configs();
+        let ft = configs[configs::JOINT]["finetune"].as_table().unwrap();
+        assert_eq!(ft["rtg_gradient"].as_str(), Some("joint"));
+        assert_eq!(ft["rtg_weight"].as_float(), Some(PDT_JOINT_RTG_WEIGHT));
+        // What the jobs will read parses as the training config, with the joint rule.
+        let cfg: pdt_train::TrainConfig = toml::Value::Table(configs[configs::JOINT].clone())
+            .try_into()
+            .unwrap();
+        assert_eq!(cfg.finetune.rtg_gradient, pdt_train::RtgGradient::Joint);
+    }
+
+    #[test]
+    fn the_dt_target_reaches_every_transformer_job_that_reads_returns() {
+        let x = file(&format!("{DATA}methods = [\"dt\", \"pdt-no-rtg-head\"]\ndt_target = \"chen\""))
+            .expect("a valid file");
+        let configs = x.configs();
+        for name in [configs::MODEL, configs::TRAIN, configs::JOINT] {
+            let cfg: pdt_train::TrainConfig = toml::Value::Table(configs[name].clone())
+                .try_into()
+                .unwrap();
+            assert_eq!(cfg.finetune.dt_target, DtTarget::Chen, "{name}");
+        }
+        let e = file(&format!("{DATA}methods = [\"dt\"]\ndt_target = \"best\"")).unwrap_err();
+        assert!(e.contains("labelled-best"), "{e}");
+    }
+
+    #[test]
+    fn every_preset_but_smoke_scores_the_last_five_of_at_least_ten_epochs_of_ten_episodes() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../experiments");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "toml") {
+                continue;
+            }
+            let f: ExperimentFile = toml::from_str(&std::fs::read_to_string(&path).unwrap())
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            seen += 1;
+            for d in &f.datasets {
+                assert!(
+                    pdt_collect::registry::regenerating(d).unwrap().is_none(),
+                    "{}: {d} is D4RL's name",
+                    path.display()
+                );
+            }
+            if path.file_stem().is_some_and(|s| s == "smoke") {
+                continue;
+            }
+            let b = &f.budget;
+            assert!(b.epochs >= 10, "{}: {} epochs", path.display(), b.epochs);
+            assert_eq!(b.eval_episodes, 10, "{}", path.display());
+            // Where PDT meets the baselines, Eq. 2 as written stands beside pdt's default.
+            let has = |m: &str| f.methods.iter().any(|x| x == m);
+            if has("pdt") && has("dt") {
+                assert!(has("pdt-joint"), "{}: pdt-joint beside pdt", path.display());
+            }
+        }
+        assert!(seen >= 6);
     }
 }

@@ -94,15 +94,39 @@ macro_rules! png_and_svg {
     }};
 }
 
-/// Writes Figure 2 to `png` and `svg`.
-pub fn write_fig2(lines: &[Line], sizes: &[Labels], png: &Path, svg: &Path) -> Result<()> {
-    png_and_svg!(png, svg, (900, 600), |area| draw(area, lines, sizes))
+/// Writes Figure 2 to `png` and `svg`; `data` says whose data it is, under the title.
+pub fn write_fig2(
+    lines: &[Line],
+    sizes: &[Labels],
+    data: &str,
+    png: &Path,
+    svg: &Path,
+) -> Result<()> {
+    let title = titled("Aggregate score against labelled trajectories", data);
+    png_and_svg!(png, svg, (900, 600), |area| draw(area, lines, sizes, &title))
+}
+
+/// `title`, with what the data is beside it when that needs saying.
+fn titled(title: &str, data: &str) -> String {
+    match data {
+        "" => title.to_string(),
+        d => format!("{title} ({d})"),
+    }
 }
 
 /// Writes the aggregates as grouped bars (a group per label size, a bar per method, its 95%
 /// interval as a whisker) to `png` and `svg`.
-pub fn write_bars(lines: &[Line], sizes: &[Labels], png: &Path, svg: &Path) -> Result<()> {
-    png_and_svg!(png, svg, (900, 600), |area| draw_bars(area, lines, sizes))
+pub fn write_bars(
+    lines: &[Line],
+    sizes: &[Labels],
+    data: &str,
+    png: &Path,
+    svg: &Path,
+) -> Result<()> {
+    let title = titled("Aggregate score by method", data);
+    png_and_svg!(png, svg, (900, 600), |area| draw_bars(
+        area, lines, sizes, &title
+    ))
 }
 
 /// The lowest and highest ends of the points' intervals (0..1 with none).
@@ -123,6 +147,7 @@ fn draw_bars<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     lines: &[Line],
     sizes: &[Labels],
+    title: &str,
 ) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
     let n = sizes.len().max(1);
@@ -130,7 +155,7 @@ fn draw_bars<DB: DrawingBackend>(
     let (lo, hi) = (lo.min(0.0), hi.max(0.0));
     let pad = ((hi - lo) * 0.08).max(0.02);
     let mut chart = ChartBuilder::on(&root)
-        .caption("Aggregate score by method", ("sans-serif", 22))
+        .caption(title, ("sans-serif", 22))
         .margin(16)
         .x_label_area_size(48)
         .y_label_area_size(64)
@@ -179,7 +204,7 @@ fn draw_bars<DB: DrawingBackend>(
                     color.filled(),
                 )
             }))?
-            .label(line.method.name())
+            .label(line.method.label())
             .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 16, y + 6)], color.filled()));
         chart.draw_series(bars.iter().filter_map(|&(x, s)| {
             s.ci95.map(|ci| {
@@ -204,6 +229,7 @@ fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     lines: &[Line],
     sizes: &[Labels],
+    title: &str,
 ) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
     let n = sizes.len().max(1);
@@ -211,10 +237,7 @@ fn draw<DB: DrawingBackend>(
     let (lo, hi) = extent(lines);
     let pad = ((hi - lo) * 0.08).max(0.02);
     let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "Aggregate score against labelled trajectories",
-            ("sans-serif", 22),
-        )
+        .caption(title, ("sans-serif", 22))
         .margin(16)
         .x_label_area_size(48)
         .y_label_area_size(64)
@@ -260,7 +283,7 @@ fn draw<DB: DrawingBackend>(
         let mean: Vec<(f64, f64)> = pts.iter().map(|(x, s)| (*x, s.mean)).collect();
         chart
             .draw_series(LineSeries::new(mean.clone(), color.stroke_width(2)))?
-            .label(line.method.name())
+            .label(line.method.label())
             .legend(move |(x, y)| {
                 PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
             });

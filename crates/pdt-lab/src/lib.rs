@@ -24,6 +24,6 @@ pub mod rtg_map;
 pub use error::LabError;
 pub use pdt_data::Cancel;
 pub use protocol::{
-    AsEpoch, EpochEval, EpochScore, Score, eval_json, plan_epochs, plan_steps, rl_json, score_of,
-    train_json,
+    AsEpoch, EpochEval, EpochScore, MAX_EPOCH_EPISODES, Score, epoch_seed, eval_json, plan_epochs,
+    plan_steps, rl_json, score_of, train_json,
 };

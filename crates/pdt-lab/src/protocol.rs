@@ -11,6 +11,18 @@ use pdt_rl::{RlConfig, RlSummary};
 use pdt_train::{Checkpoint, Observer, RunOptions, StepMetrics, Summary, TrainConfig};
 use serde::{Deserialize, Serialize};
 
+/// Most evaluation episodes per epoch, and most epochs, that [`epoch_seed`] keeps apart.
+pub const MAX_EPOCH_EPISODES: u64 = 1 << 16;
+
+/// The reset seed of the first evaluation episode of `epoch` in a run seeded `seed`; episode
+/// `i` resets with this + `i` (as `pdt eval --seed` does). The run seed fills the high 32 bits,
+/// the epoch the next 16 and the episode the low 16, so every episode of a run starts from its
+/// own seed, distinct across epochs and across run seeds (below 2^32), while the methods of one
+/// run seed see the same starts, which makes their comparison paired.
+pub fn epoch_seed(seed: u64, epoch: u64) -> u64 {
+    (seed << 32) | ((epoch % MAX_EPOCH_EPISODES) << 16)
+}
+
 /// One epoch's evaluation, as `metrics.jsonl` and the summaries hold it.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EpochScore {
@@ -61,7 +73,7 @@ pub struct EpochEval<'a, O: ?Sized = dyn Observer> {
     pub request: &'a EvalRequest,
     /// The run's checkpoint path, for error messages.
     pub out: &'a Path,
-    /// The run's seed; epoch `e` evaluates with seed `1000 seed + e`.
+    /// The run's seed; epoch `e` evaluates from [`epoch_seed`]`(seed, e)`.
     pub seed: u64,
     /// Receives one line per epoch (the CLI prints it above its bar).
     pub report: &'a dyn Fn(&str),
@@ -75,7 +87,7 @@ impl<O: ?Sized> EpochEval<'_, O> {
         cancel: &Cancel,
     ) -> Result<Option<EpochScore>, String> {
         let policy = Policy::from_artifact(snapshot, self.out).map_err(|e| e.to_string())?;
-        let seed = self.seed.wrapping_mul(1000).wrapping_add(epoch);
+        let seed = epoch_seed(self.seed, epoch);
         let (eval, _) = self
             .request
             .run(&policy, seed, false, self.out, &|_, _| (), cancel)
@@ -236,9 +248,20 @@ pub fn plan_steps(
     epochs: Option<(u64, u64)>,
     steps: Option<u64>,
 ) -> Result<(), String> {
+    if eval_episodes as u64 > MAX_EPOCH_EPISODES {
+        return Err(format!(
+            "at most {MAX_EPOCH_EPISODES} evaluation episodes per epoch (each starts from its own seed)"
+        ));
+    }
     if let Some((e, n)) = epochs {
         if e == 0 || n == 0 {
             return Err("epochs and steps per epoch must be at least 1".into());
+        }
+        if e >= MAX_EPOCH_EPISODES {
+            return Err(format!(
+                "at most {} epochs (each evaluates from its own seeds)",
+                MAX_EPOCH_EPISODES - 1
+            ));
         }
         if steps.is_some_and(|s| s != e * n) {
             return Err(format!(
@@ -269,6 +292,7 @@ mod tests {
                 length_mean: 0.0,
                 d4rl_normalized_mean: 10.0 * ret,
                 dataset_normalized_mean: dataset,
+                target_return: None,
                 failures: 0,
                 env_steps: 0,
                 env_steps_per_s: 0.0,
@@ -297,6 +321,29 @@ mod tests {
             (v["epoch"].as_u64(), v["return_mean"].as_f64()),
             (Some(1), Some(1.0))
         );
+    }
+
+    #[test]
+    fn every_evaluation_episode_of_a_run_starts_from_its_own_seed() {
+        // The protocol's grid: 3 run seeds x 10 epochs x 10 episodes, each one reset seed.
+        let mut starts = std::collections::BTreeSet::new();
+        for seed in 0..3 {
+            for epoch in 1..=10 {
+                for i in 0..10 {
+                    assert!(starts.insert(epoch_seed(seed, epoch) + i));
+                }
+            }
+        }
+        assert_eq!(starts.len(), 300);
+        // The largest epoch and episode counts allowed stay apart too.
+        let last = epoch_seed(0, MAX_EPOCH_EPISODES - 1) + MAX_EPOCH_EPISODES - 1;
+        assert!(last < epoch_seed(1, 1));
+        let mut cfg = TrainConfig::default();
+        let mut opts = RunOptions::new("ft.mpk");
+        let many = MAX_EPOCH_EPISODES as usize + 1;
+        assert!(plan_epochs(&mut cfg, &mut opts, many, Some((10, 5)), None).is_err());
+        let epochs = Some((MAX_EPOCH_EPISODES, 1));
+        assert!(plan_epochs(&mut cfg, &mut opts, 10, epochs, None).is_err());
     }
 
     #[test]

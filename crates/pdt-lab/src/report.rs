@@ -1,7 +1,7 @@
 //! `pdt report runs/NAME`: the per-job summaries of an experiment as the paper's Table 1.
 //!
 //! Rows are datasets, columns method x label size; a cell is the mean over seeds of the
-//! protocol's score (the mean of the last five epochs' evaluations; BC: its one evaluation)
+//! protocol's score (the mean of the last five epochs' evaluations, for every method)
 //! with a 95% confidence interval (Student t, n - 1 degrees of freedom). Two normalisations,
 //! each its own table: the paper's (the return over the dataset's best trajectory return) and
 //! D4RL's. The paper's own number stands beside each cell where Table 1 has one. In each row,
@@ -41,8 +41,10 @@ pub fn scores(plan: &Plan) -> Result<Vec<JobScore>> {
         };
         let v: serde_json::Value =
             serde_json::from_slice(&bytes).map_err(|e| LabError::io(&path, e))?;
-        // Training runs carry the protocol's `score`; an evaluation is its own score.
-        let s = v.get("score").unwrap_or(&v);
+        // Every method's run carries the protocol's `score`.
+        let s = v
+            .get("score")
+            .ok_or_else(|| LabError::io(&path, "no protocol score in the summary"))?;
         let d4rl = s
             .get("d4rl_normalized_mean")
             .and_then(|x| x.as_f64())
@@ -133,6 +135,10 @@ pub type Cells = BTreeMap<(String, Column), Stat>;
 #[derive(Clone, Debug, Serialize)]
 pub struct Table {
     pub datasets: Vec<String>,
+    /// Each dataset's name in the paper's Table 1 (what a registry dataset regenerates).
+    pub paper: BTreeMap<String, String>,
+    /// Some of the rows are pdt's regenerations, not D4RL's files.
+    pub regenerated: bool,
     pub columns: Vec<Column>,
     pub d4rl: Cells,
     /// As the paper prints it: a fraction of the dataset's best return.
@@ -143,6 +149,12 @@ impl Table {
     pub fn of(plan: &Plan, scores: &[JobScore]) -> Table {
         let x = &plan.experiment;
         let datasets: Vec<String> = x.datasets.iter().map(|d| d.name.clone()).collect();
+        let paper = x
+            .datasets
+            .iter()
+            .filter_map(|d| Some((d.name.clone(), d.paper.clone()?)))
+            .collect();
+        let regenerated = x.datasets.iter().any(|d| d.regenerated());
         let mut columns: Vec<Column> = Vec::new();
         for &m in &x.methods {
             match m.labelled() {
@@ -172,6 +184,8 @@ impl Table {
         }
         Table {
             datasets,
+            paper,
+            regenerated,
             columns,
             d4rl,
             dataset,
@@ -211,7 +225,7 @@ impl Table {
                         if best.contains(&c) {
                             cell = format!("**{cell}**");
                         }
-                        if paper && let Some(p) = paper_score(d, c.0, c.1) {
+                        if paper && let Some(p) = self.paper_score(d, c) {
                             let _ = write!(cell, " [{p:.2}]");
                         }
                         cell
@@ -232,14 +246,29 @@ impl Table {
             s,
             "Mean over seeds ({}) ± the 95% confidence interval (Student t); bold: the best \
              method at each label size in the row. The paper's numbers are its Table 1's \
-             (D4RL's data; its PDT cells are means over its own seeds).",
+             (D4RL's data; its PDT cells are means over its own seeds, and its PDT is Eq. 2, \
+             `pdt-joint` here: they stand beside both PDT columns).",
             match seeds {
                 Some((a, b)) if a == b => format!("{a} per cell"),
                 Some((a, b)) => format!("{a}-{b} per cell"),
                 None => "none yet".into(),
             }
         );
+        if self.regenerated {
+            let _ = writeln!(
+                s,
+                "\nRows named `pdt/...` are pdt's regenerations of D4RL's datasets in MuJoCo \
+                 (`pdt datasets`), not D4RL's files: the same recipe, other data. The bracketed \
+                 numbers are the paper's on D4RL's files, for orientation, not a like-for-like \
+                 comparison."
+            );
+        }
         s
+    }
+
+    /// The paper's number for a cell of `dataset`, read under its name in the paper.
+    fn paper_score(&self, dataset: &str, (method, labels): Column) -> Option<f64> {
+        paper_score(self.paper.get(dataset)?, method, labels)
     }
 
     /// `table.csv`: one line per cell.
@@ -262,7 +291,7 @@ impl Table {
                     num(a.and_then(|s| s.ci95)),
                     num(b.map(|s| s.mean)),
                     num(b.and_then(|s| s.ci95)),
-                    num(paper_score(d, c.0, c.1)),
+                    num(self.paper_score(d, c)),
                 );
             }
         }
@@ -272,8 +301,8 @@ impl Table {
 
 fn column_name((m, l): Column) -> String {
     match l {
-        Some(l) => format!("{m} {l}"),
-        None => format!("{m} (pool)"),
+        Some(l) => format!("{} {l}", m.label()),
+        None => format!("{} (pool)", m.label()),
     }
 }
 
@@ -399,10 +428,21 @@ pub fn paper_score(dataset: &str, method: Method, labels: Option<Labels>) -> Opt
     match method {
         Method::Bc => Some(row.1),
         Method::Dt => at(&row.2),
-        Method::Pdt => at(&row.3),
+        // The paper's PDT is Eq. 2 (`pdt-joint`); pdt's default stands beside it.
+        Method::Pdt | Method::PdtJoint => at(&row.3),
         Method::Cql => at(&row.4),
         Method::CqlBc => at(&row.5),
         _ => None,
+    }
+}
+
+/// What a report's figures say of its data: pdt's regenerations never pass for D4RL's files.
+pub fn data_note(plan: &Plan) -> &'static str {
+    let ds = &plan.experiment.datasets;
+    match ds.iter().filter(|d| d.regenerated()).count() {
+        0 => "",
+        n if n == ds.len() => "pdt's regenerated data",
+        _ => "partly pdt's regenerated data",
     }
 }
 
@@ -439,8 +479,9 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
         text("table.csv", table.csv().as_bytes())?;
         let lines = crate::figure::fig2_lines(&plan, &scores);
         let labels = &plan.experiment.labels;
-        crate::figure::write_fig2(&lines, labels, &at("fig2.png"), &at("fig2.svg"))?;
-        crate::figure::write_bars(&lines, labels, &at("bars.png"), &at("bars.svg"))?;
+        let data = data_note(&plan);
+        crate::figure::write_fig2(&lines, labels, data, &at("fig2.png"), &at("fig2.svg"))?;
+        crate::figure::write_bars(&lines, labels, data, &at("bars.png"), &at("bars.svg"))?;
         crate::figure::write_curves(&plan, &at("curves"))
     })()
     // Told of the files the user will see, not the temporary directory they never do.

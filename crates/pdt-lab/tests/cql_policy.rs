@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 use pdt_data::{Cancel, Dataset, RewardFreeDataset, Subset};
 use pdt_eval::{EvalOptions, EvalRequest, Mode, Policy, rollout_reference};
-use pdt_lab::{EpochEval, EpochScore, score_of};
+use pdt_lab::{EpochEval, EpochScore, epoch_seed, score_of};
 use pdt_rl::{RlConfig, RlSummary};
 use pdt_train::RunOptions;
 
@@ -60,7 +60,7 @@ fn cql_epochs_are_evaluated_and_the_checkpoint_is_a_policy() {
 
     let policy = Policy::read(&out).unwrap();
     assert_eq!(policy.kind, pdt_model::Kind::Cql);
-    let mode = policy.default_mode(10);
+    let mode = policy.default_mode(10).unwrap();
     assert_eq!(mode, Mode::Actor);
     let opts = EvalOptions {
         env: pdt_env::EnvName::parse("hopper").unwrap(),
@@ -81,14 +81,14 @@ fn cql_epochs_are_evaluated_and_the_checkpoint_is_a_policy() {
         assert!(a.iter().zip(b).all(|(x, y)| close(x, y)));
     }
     assert!(fast.episodes.iter().all(|e| e.length > 0));
-    // The last epoch evaluated the weights the checkpoint holds.
+    // The last epoch evaluated the weights the checkpoint holds, from its own seed.
     let ev = EvalRequest {
         episodes: 2,
         max_steps: Some(20),
         ..EvalRequest::default()
     };
     let (last, _) = ev
-        .run(&policy, 2, false, &out, &|_, _| (), &Cancel::default())
+        .run(&policy, epoch_seed(0, 2), false, &out, &|_, _| (), &Cancel::default())
         .unwrap();
     assert_eq!(last.return_mean, s.epochs[1].eval.return_mean);
 

@@ -109,10 +109,98 @@ pub struct DatasetIdentity {
     pub n_transitions: usize,
     /// Indices of the labelled trajectories (fine-tuning and DT only).
     pub labelled: Option<Vec<usize>>,
-    /// The best trajectory return of the whole dataset (fine-tuning and DT only; pre-training
-    /// never reads returns), for the paper's dataset-normalized score.
+    /// The best trajectory return of the whole dataset (labelled runs only; pre-training
+    /// never reads returns). Only the paper's dataset-normalized score divides by it: it is
+    /// read from trajectories a semi-supervised user has no rewards for, so no policy aims at it.
     #[serde(default)]
     pub best_return: Option<f64>,
+    /// The best trajectory return of the labelled subset: what a user with those labels knows,
+    /// and DT's default target ([`DtTarget::LabelledBest`]). `None` for reward-free runs and
+    /// for checkpoints written before pdt recorded it.
+    #[serde(default)]
+    pub labelled_best_return: Option<f64>,
+}
+
+/// The fixed target return a DT-mode evaluation (the DT baseline, the no-RTG-head ablation)
+/// aims at when none is asked for. Written `"labelled-best"`, `"chen"` or a number.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum DtTarget {
+    /// The best trajectory return of the labelled subset ([`DatasetIdentity::labelled_best_return`]):
+    /// the same information PDT's RTG bins come from.
+    #[default]
+    LabelledBest,
+    /// Chen et al.'s fixed per-env target (hopper 3600, halfcheetah 6000, walker2d 5000).
+    Chen,
+    /// This return.
+    Return(f64),
+}
+
+impl DtTarget {
+    pub const NAMES: &str = "labelled-best, chen, or a return";
+
+    /// The target as a number: `chen` is the env's Chen et al. target, when it has one.
+    pub fn resolve(self, chen: Option<f64>, labelled_best: Option<f64>) -> Option<f64> {
+        match self {
+            DtTarget::LabelledBest => labelled_best,
+            DtTarget::Chen => chen,
+            DtTarget::Return(r) => Some(r),
+        }
+    }
+}
+
+impl std::fmt::Display for DtTarget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DtTarget::LabelledBest => f.write_str("labelled-best"),
+            DtTarget::Chen => f.write_str("chen"),
+            DtTarget::Return(r) => write!(f, "{r}"),
+        }
+    }
+}
+
+/// A target that is neither `labelled-best`, `chen` nor a finite number.
+#[derive(Debug, thiserror::Error)]
+#[error("target return `{0}`: {names}", names = DtTarget::NAMES)]
+pub struct BadTarget(String);
+
+impl std::str::FromStr for DtTarget {
+    type Err = BadTarget;
+
+    fn from_str(s: &str) -> Result<Self, BadTarget> {
+        match s {
+            "labelled-best" => Ok(DtTarget::LabelledBest),
+            "chen" => Ok(DtTarget::Chen),
+            _ => match s.parse::<f64>() {
+                Ok(r) if r.is_finite() => Ok(DtTarget::Return(r)),
+                _ => Err(BadTarget(s.to_string())),
+            },
+        }
+    }
+}
+
+impl Serialize for DtTarget {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        match self {
+            DtTarget::Return(r) => s.serialize_f64(*r),
+            other => s.serialize_str(&other.to_string()),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for DtTarget {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            N(f64),
+            S(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::N(r) => r.to_string().parse(),
+            Raw::S(s) => s.parse(),
+        }
+        .map_err(serde::de::Error::custom)
+    }
 }
 
 /// `(s - mean) / (std + eps)`, per dimension.
@@ -224,6 +312,8 @@ pub trait PolicyConfig {
     fn rtg_mask(&self) -> bool;
     /// Fine-tuning trained the RTG head (`finetune.rtg_head`).
     fn rtg_head(&self) -> bool;
+    /// DT mode's default target (`finetune.dt_target`).
+    fn dt_target(&self) -> DtTarget;
 }
 
 /// The part of a checkpoint's config a policy reads; every other field is skipped.
@@ -245,6 +335,7 @@ pub struct TrainView {
 #[serde(default)]
 pub struct FinetuneView {
     pub rtg_head: bool,
+    pub dt_target: DtTarget,
 }
 
 // A config written without these fields is one from before the switches: both were on.
@@ -256,7 +347,10 @@ impl Default for TrainView {
 
 impl Default for FinetuneView {
     fn default() -> Self {
-        FinetuneView { rtg_head: true }
+        FinetuneView {
+            rtg_head: true,
+            dt_target: DtTarget::LabelledBest,
+        }
     }
 }
 
@@ -271,6 +365,10 @@ impl PolicyConfig for ConfigView {
 
     fn rtg_head(&self) -> bool {
         self.finetune.rtg_head
+    }
+
+    fn dt_target(&self) -> DtTarget {
+        self.finetune.dt_target
     }
 }
 

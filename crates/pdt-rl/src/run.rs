@@ -129,6 +129,10 @@ impl PolicyConfig for RlConfig {
     fn rtg_head(&self) -> bool {
         false
     }
+
+    fn dt_target(&self) -> pdt_model::DtTarget {
+        pdt_model::DtTarget::LabelledBest
+    }
 }
 
 /// What `--resume` needs beyond the actor: the critics, their targets and the temperature.
@@ -365,6 +369,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
                 n_transitions: m.n_transitions,
                 labelled: Some(labelled.indices().to_vec()),
                 best_return: Some(m.returns.max),
+                labelled_best_return: Some(labelled.max_return()),
             },
         )
     };

@@ -7,7 +7,7 @@ use std::str::FromStr;
 
 use pdt_data::Subset;
 pub use pdt_model::ModelSection;
-use pdt_model::PolicyConfig;
+use pdt_model::{DtTarget, PolicyConfig};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
@@ -61,6 +61,10 @@ pub struct FinetuneSection {
     pub rtg_weight: f64,
     /// How the RTG loss's gradient reaches the weights (docs/SCIENCE.md has the study).
     pub rtg_gradient: RtgGradient,
+    /// The fixed target a DT-mode evaluation of the run aims at when none is asked for (the DT
+    /// baseline, the `rtg_head = false` ablation): `"labelled-best"` (the labelled subset's
+    /// best return, the default), `"chen"` (Chen et al.'s per-env target) or a return.
+    pub dt_target: DtTarget,
 }
 
 /// How fine-tuning combines the action loss's gradient `g_a` with the RTG loss's `g_r`
@@ -156,6 +160,7 @@ impl Default for FinetuneSection {
             rtg_weight: 1.0,
             // Chosen by docs/SCIENCE.md's rule on its tuning data (the paper's Eq. 2 is `Joint`).
             rtg_gradient: RtgGradient::Detached,
+            dt_target: DtTarget::LabelledBest,
         }
     }
 }
@@ -171,6 +176,10 @@ impl PolicyConfig for TrainConfig {
 
     fn rtg_head(&self) -> bool {
         self.finetune.rtg_head
+    }
+
+    fn dt_target(&self) -> DtTarget {
+        self.finetune.dt_target
     }
 }
 

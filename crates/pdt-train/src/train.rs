@@ -150,15 +150,16 @@ impl<E> Summary<E> {
 }
 
 /// Reward-free runs: PDT pre-training and the BC baseline. They read `RewardFreeDataset`
-/// only, so no reward can reach them.
-pub fn pretrain(
+/// only, so no reward can reach them. BC is scored by the paper's protocol like every other
+/// method: `observer` evaluates its epochs.
+pub fn pretrain<E: Serialize + DeserializeOwned>(
     data: &RewardFreeDataset,
     cfg: &TrainConfig,
     kind: Kind,
     opts: &RunOptions,
     device: &Device,
-    observer: &dyn Observer,
-) -> Result<Summary> {
+    observer: &dyn Observer<E>,
+) -> Result<Summary<E>> {
     cfg.validate()?;
     assert!(
         matches!(kind, Kind::Pretrain | Kind::Bc),
@@ -188,6 +189,7 @@ pub fn pretrain(
                 n_transitions: info.n_transitions,
                 labelled: None,
                 best_return: None,
+                labelled_best_return: None,
             },
         )
     });
@@ -254,6 +256,15 @@ pub fn finetune<E: Serialize + DeserializeOwned>(
         }
     };
     cfg.validate()?;
+    if cfg.finetune.dt_target == pdt_model::DtTarget::Chen && m.env.chen_target().is_none() {
+        return Err(TrainError::BadSetting {
+            field: "finetune.dt_target".into(),
+            why: format!(
+                "Chen et al. give no target return for {} (use labelled-best or a return)",
+                m.env.name()
+            ),
+        });
+    }
     let labelled = data.labelled(cfg.finetune.trajectories, cfg.finetune.subset_seed)?;
     let pool = Pool::labelled(&labelled);
     let env: EnvId = m.env;
@@ -276,6 +287,7 @@ pub fn finetune<E: Serialize + DeserializeOwned>(
                 n_transitions: m.n_transitions,
                 labelled: Some(labelled.indices().to_vec()),
                 best_return: Some(m.returns.max),
+                labelled_best_return: Some(labelled.max_return()),
             },
         )
     });

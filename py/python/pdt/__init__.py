@@ -369,7 +369,7 @@ def finetune(
     steps_per_epoch: Optional[int] = None,
     env: Optional[str] = None,
     mode: Optional[str] = None,
-    target_return: Optional[float] = None,
+    target_return: Optional[Union[float, str]] = None,
     rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
     resume: bool = False,
@@ -421,13 +421,22 @@ def train_dt(
     steps: Optional[Steps] = None,
     *,
     config: Optional[PathLike] = None,
+    eval_episodes: int = 0,
+    epochs: Optional[int] = None,
+    steps_per_epoch: Optional[int] = None,
+    env: Optional[str] = None,
+    mode: Optional[str] = None,
+    target_return: Optional[Union[float, str]] = None,
+    max_steps: Optional[int] = None,
     resume: bool = False,
     force: bool = False,
     run_dir: Optional[PathLike] = None,
     **settings: Any,
 ) -> dict:
     """The Decision Transformer baseline: the same model from scratch on the labelled subset
-    only (actions loss, as Chen et al.)."""
+    only (actions loss, as Chen et al.). It aims at ``dt_target`` (a setting: "labelled-best",
+    the default, the best return of the labelled trajectories; "chen", Chen et al.'s per-env
+    target; or a number). The paper's protocol as :func:`finetune` takes it."""
     return _train(
         "dt",
         data,
@@ -437,6 +446,13 @@ def train_dt(
         resume=resume,
         force=force,
         run_dir=run_dir,
+        eval_episodes=eval_episodes,
+        epochs=epochs,
+        steps_per_epoch=steps_per_epoch,
+        env=env,
+        mode=mode,
+        target_return=target_return,
+        max_steps=max_steps,
     )
 
 
@@ -446,12 +462,19 @@ def train_bc(
     steps: Optional[Steps] = None,
     *,
     config: Optional[PathLike] = None,
+    eval_episodes: int = 0,
+    epochs: Optional[int] = None,
+    steps_per_epoch: Optional[int] = None,
+    env: Optional[str] = None,
+    max_steps: Optional[int] = None,
     resume: bool = False,
     force: bool = False,
     run_dir: Optional[PathLike] = None,
     **settings: Any,
 ) -> dict:
-    """Behavioural cloning baseline: actions only, on the whole reward-free data."""
+    """Behavioural cloning baseline: actions only, on the whole reward-free data, scored by
+    the paper's protocol (``eval_episodes``, ``epochs``, ``steps_per_epoch``) as every other
+    method is."""
     return _train(
         "bc",
         data,
@@ -461,6 +484,11 @@ def train_bc(
         resume=resume,
         force=force,
         run_dir=run_dir,
+        eval_episodes=eval_episodes,
+        epochs=epochs,
+        steps_per_epoch=steps_per_epoch,
+        env=env,
+        max_steps=max_steps,
     )
 
 
@@ -578,7 +606,7 @@ def evaluate(
     seed: int = 0,
     *,
     mode: Optional[str] = None,
-    target_return: Optional[float] = None,
+    target_return: Optional[Union[float, str]] = None,
     rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
     threads: int = 0,
@@ -589,8 +617,10 @@ def evaluate(
     ``env`` defaults to the checkpoint's dataset env (gymnasium v4; "hopper-v5" for v5).
     ``mode`` "pdt" takes R_t as the largest of ``rtg_samples`` bins drawn from the RTG head
     (paper Eq. 3; None: ``pdt.DEFAULT_RTG_SAMPLES``, docs/SCIENCE.md); "dt" uses
-    ``target_return`` decremented by each reward (default: the best return of the fine-tuning
-    data). Episode i resets with seed + i. ``record`` writes every step
+    ``target_return`` decremented by each reward: a number, "labelled-best" (the best return
+    of the labelled trajectories) or "chen" (Chen et al.'s per-env target); default: the run's
+    ``dt_target``, "labelled-best" unless set. The whole dataset's best return is never a
+    target: it comes from rewards a semi-supervised run does not have. Episode i resets with seed + i. ``record`` writes every step
     to an MCAP file (topics /joint_states, /observation, /action, /reward, /return_to_go).
 
     The dict has ``return_mean``, ``return_std``, ``d4rl_normalized_mean``,
@@ -644,7 +674,7 @@ class Policy:
         self,
         *,
         mode: Optional[str] = None,
-        target_return: Optional[float] = None,
+        target_return: Optional[Union[float, str]] = None,
         rtg_samples: Optional[int] = None,
         seed: int = 0,
     ) -> None:

@@ -36,7 +36,7 @@ def train(
     steps_per_epoch: Optional[int] = None,
     env: Optional[str] = None,
     mode: Optional[str] = None,
-    target_return: Optional[float] = None,
+    target_return: Optional[Union[float, str]] = None,
     rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
 ) -> str: ...
@@ -62,7 +62,7 @@ def evaluate(
     episodes: int = 10,
     seed: int = 0,
     mode: Optional[str] = None,
-    target_return: Optional[float] = None,
+    target_return: Optional[Union[float, str]] = None,
     rtg_samples: Optional[int] = None,
     max_steps: Optional[int] = None,
     threads: int = 0,
@@ -88,7 +88,7 @@ class _Policy:
     def reset(
         self,
         mode: Optional[str] = None,
-        target_return: Optional[float] = None,
+        target_return: Optional[Union[float, str]] = None,
         rtg_samples: Optional[int] = None,
         seed: int = 0,
     ) -> str: ...

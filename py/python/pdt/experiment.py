@@ -168,7 +168,7 @@ def _drive(ray: Any, plan: Dict[str, Any], progress: bool) -> Dict[str, Any]:
         data = _flag(job["args"], "--data")
         if data is not None:
             d = datasets[data]
-            build = f"build-{d['name']}"
+            build = f"build-{d['name'].replace('/', '-')}"
             if build in by_id:
                 # Built by a job of this graph: its result carries the files.
                 dataset = {"arg": data, "name": d["name"], "registry": True, "from": build}
@@ -176,7 +176,7 @@ def _drive(ray: Any, plan: Dict[str, Any], progress: bool) -> Dict[str, Any]:
                 registry = not Path(data).is_dir()
                 if data not in bundles:
                     src = Path(_pdt.datasets_dir()) / d["name"] if registry else Path(data)
-                    bundles[data] = ray.put(_bundle(src))
+                    bundles[data] = ray.put(_bundle(src, d["name"] if registry else src.name))
                 dataset = {"arg": data, "name": d["name"], "registry": registry, "from": None}
                 dataset_ref = bundles[data]
         spec = {
@@ -270,14 +270,15 @@ def _local_result(root: Path, job: Dict[str, Any]) -> Dict[str, Any]:
 
 def _resume_files(root: Path, job: Dict[str, Any]) -> Dict[str, bytes]:
     """An interrupted training job's checkpoint and run files, to go on from."""
-    if job["kind"] not in ("pretrain", "train", "train-bc"):
+    if job["kind"] not in ("pretrain", "train"):
         return {}
     files = _job_files(root / job["id"])
     return files if CHECKPOINT in files else {}
 
 
-def _bundle(src: Path) -> Dict[str, Any]:
-    """A dataset directory as bytes, keyed by its content (a node keeps one copy per key)."""
+def _bundle(src: Path, name: str) -> Dict[str, Any]:
+    """A dataset directory as bytes, keyed by its content (a node keeps one copy per key);
+    ``name`` is where it goes under a datasets directory (``pdt/hopper-medium-v0``)."""
     if not (src / "manifest.json").is_file():
         raise _pdt.PdtError(f"{src}: not a pdt dataset directory (no manifest.json)")
     files = {str(p.relative_to(src)): p.read_bytes()
@@ -285,7 +286,7 @@ def _bundle(src: Path) -> Dict[str, Any]:
     h = hashlib.sha256()
     for rel, data in files.items():
         h.update(rel.encode() + b"\0" + hashlib.sha256(data).digest())
-    return {"name": src.name, "key": h.hexdigest()[:16], "files": files}
+    return {"name": name, "key": h.hexdigest()[:16], "files": files}
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
@@ -299,8 +300,8 @@ def _materialize(bundle: Dict[str, Any], parent: Path) -> Path:
     dst = parent / bundle["name"]
     if (dst / "manifest.json").is_file():
         return dst
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{bundle['name']}.", dir=parent))
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dst.name}.", dir=dst.parent))
     for rel, data in bundle["files"].items():
         (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp / rel).write_bytes(data)
@@ -390,7 +391,7 @@ def _execute(spec: Dict[str, Any], dataset_bundle: Optional[Dict[str, Any]], *de
             if bundle is not None:
                 where = _materialize(bundle, cache / bundle["key"])
                 if ds["registry"]:
-                    env["PDT_DATASETS_DIR"] = str(where.parent)
+                    env["PDT_DATASETS_DIR"] = str(cache / bundle["key"])
                 else:
                     args = [str(where) if a == ds["arg"] else a for a in args]
         built = None
@@ -426,7 +427,7 @@ def _execute(spec: Dict[str, Any], dataset_bundle: Optional[Dict[str, Any]], *de
             result["error"] = err or ("printed no JSON summary" if proc.returncode == 0
                                       else "exited without a message")
         if built is not None and ok:
-            result["dataset"] = _bundle(built / job["args"][2])
+            result["dataset"] = _bundle(built / job["args"][2], job["args"][2])
         return result
 
 
