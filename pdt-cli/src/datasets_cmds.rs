@@ -18,9 +18,11 @@ pub enum DatasetsCommand {
     List(ListArgs),
     /// Build registry datasets into the cache (collect in MuJoCo, then convert); an interrupted
     /// build resumes.
-    #[command(after_help = "Examples:\n  pdt datasets build pdt/hopper-medium-v0\n  \
+    #[command(
+        after_help = "Examples:\n  pdt datasets build pdt/hopper-medium-v0\n  \
 pdt datasets build --all --jobs 2\n  \
-pdt datasets build pdt/walker2d-medium-replay-v0 --transitions 20k --dir /tmp/small")]
+pdt datasets build pdt/walker2d-medium-replay-v0 --transitions 20k --dir /tmp/small"
+    )]
     Build(BuildArgs),
     /// Print where a built dataset is (what `--data` takes; the name itself works too).
     Path(PathArgs),

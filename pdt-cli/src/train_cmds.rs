@@ -191,14 +191,7 @@ fn bc(common: &Common, mut cfg: TrainConfig, p: &Protocol) -> Result<()> {
     };
     set_threads(&mut cfg)?;
     let data = RewardFreeDataset::open(&common.data)?;
-    let summary = pdt_train::pretrain(
-        &data,
-        &cfg,
-        Kind::Bc,
-        &opts,
-        &common.device()?,
-        &observer,
-    )?;
+    let summary = pdt_train::pretrain(&data, &cfg, Kind::Bc, &opts, &common.device()?, &observer)?;
     drop(bar);
     scored(&summary, common.output.json)
 }

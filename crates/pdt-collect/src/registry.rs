@@ -623,7 +623,10 @@ mod tests {
     fn no_registry_name_is_d4rls_and_the_old_names_name_the_new_ones() {
         for e in entries().unwrap() {
             assert!(e.name.starts_with(NAMESPACE), "{}", e.name);
-            let old = e.regenerates.as_deref().expect("each says what it regenerates");
+            let old = e
+                .regenerates
+                .as_deref()
+                .expect("each says what it regenerates");
             assert!(!old.starts_with(NAMESPACE), "{old}");
             for err in [
                 get(old).unwrap_err().to_string(),

@@ -827,8 +827,14 @@ fn dataset_ref(arg: &str, base: &Path) -> std::result::Result<DatasetRef, String
         .into_iter()
         .find(|p| p.join("manifest.json").is_file());
     // A D4RL name that is no directory here was a registry name once: name the new one.
-    if found.is_none() && registry::regenerating(arg).map_err(|e| e.to_string())?.is_some() {
-        return Err(registry::get(arg).err().map_or_else(String::new, |e| e.to_string()));
+    if found.is_none()
+        && registry::regenerating(arg)
+            .map_err(|e| e.to_string())?
+            .is_some()
+    {
+        return Err(registry::get(arg)
+            .err()
+            .map_or_else(String::new, |e| e.to_string()));
     }
     let path = found.ok_or_else(|| {
             let names: Vec<String> = pdt_collect::registry::entries()
@@ -903,7 +909,10 @@ mod tests {
         );
         // D4RL's name, once the registry's: one line naming pdt's.
         let e = file("datasets = [\"hopper-medium-v2\"]\nmethods = [\"pdt\"]").unwrap_err();
-        assert!(e.contains("pdt/hopper-medium-v0") && e.contains("D4RL"), "{e}");
+        assert!(
+            e.contains("pdt/hopper-medium-v0") && e.contains("D4RL"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -923,8 +932,10 @@ mod tests {
 
     #[test]
     fn a_dataset_given_twice_is_one() {
-        let x = file("datasets = [\"pdt/hopper-medium-v0\", \"pdt/hopper-medium-v0\"]\nmethods = [\"dt\"]")
-            .expect("a valid file");
+        let x = file(
+            "datasets = [\"pdt/hopper-medium-v0\", \"pdt/hopper-medium-v0\"]\nmethods = [\"dt\"]",
+        )
+        .expect("a valid file");
         assert_eq!(x.datasets.len(), 1);
     }
 
@@ -1029,8 +1040,10 @@ mod tests {
 
     #[test]
     fn the_dt_target_reaches_every_transformer_job_that_reads_returns() {
-        let x = file(&format!("{DATA}methods = [\"dt\", \"pdt-no-rtg-head\"]\ndt_target = \"chen\""))
-            .expect("a valid file");
+        let x = file(&format!(
+            "{DATA}methods = [\"dt\", \"pdt-no-rtg-head\"]\ndt_target = \"chen\""
+        ))
+        .expect("a valid file");
         let configs = x.configs();
         for name in [configs::MODEL, configs::TRAIN, configs::JOINT] {
             let cfg: pdt_train::TrainConfig = toml::Value::Table(configs[name].clone())

@@ -103,7 +103,9 @@ pub fn write_fig2(
     svg: &Path,
 ) -> Result<()> {
     let title = titled("Aggregate score against labelled trajectories", data);
-    png_and_svg!(png, svg, (900, 600), |area| draw(area, lines, sizes, &title))
+    png_and_svg!(png, svg, (900, 600), |area| draw(
+        area, lines, sizes, &title
+    ))
 }
 
 /// `title`, with what the data is beside it when that needs saying.

@@ -88,7 +88,14 @@ fn cql_epochs_are_evaluated_and_the_checkpoint_is_a_policy() {
         ..EvalRequest::default()
     };
     let (last, _) = ev
-        .run(&policy, epoch_seed(0, 2), false, &out, &|_, _| (), &Cancel::default())
+        .run(
+            &policy,
+            epoch_seed(0, 2),
+            false,
+            &out,
+            &|_, _| (),
+            &Cancel::default(),
+        )
         .unwrap();
     assert_eq!(last.return_mean, s.epochs[1].eval.return_mean);
 

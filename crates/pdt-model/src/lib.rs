@@ -24,8 +24,8 @@ pub mod mlp;
 pub mod model;
 
 pub use artifact::{
-    ActorShape, Artifact, ArtifactError, BadTarget, ConfigView, DatasetIdentity, DtTarget, Kind, ModelSection,
-    Normalizer, PolicyConfig, RtgBins, STATE_STD_EPS, weights_bytes,
+    ActorShape, Artifact, ArtifactError, BadTarget, ConfigView, DatasetIdentity, DtTarget, Kind,
+    ModelSection, Normalizer, PolicyConfig, RtgBins, STATE_STD_EPS, weights_bytes,
 };
 pub use device::DeviceChoice;
 
