@@ -137,11 +137,15 @@ def pretrain(args, name, bins=None):
         text = Path(CONFIG).read_text().replace("rtg_bins = 32", f"rtg_bins = {bins}")
         assert f"rtg_bins = {bins}" in text
         config.write_text(text)
+    # An interrupted pre-training leaves a resumable checkpoint of the steps so far: only a
+    # finished one (its marker beside it) counts.
+    finished = ck.with_suffix(".finished")
     with lock:
-        if not ck.exists():
+        if not finished.exists():
             ck.parent.mkdir(parents=True, exist_ok=True)
             run([args.pdt, "pretrain", "--data", out / "data" / name, "--steps", PRETRAIN_STEPS,
                  "--config", config, "--threads", "1", "--out", ck, "--force"], out / "log.txt")
+            finished.touch()
     return ck
 
 

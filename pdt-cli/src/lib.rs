@@ -90,6 +90,13 @@ pub fn run(argv: impl IntoIterator<Item = OsString>, launcher: Vec<String>) -> u
     let signals = catch_stop_signals();
     let cli = match Cli::try_parse_from(argv) {
         Ok(cli) => cli,
+        Err(e) if e.kind() == clap::error::ErrorKind::ValueValidation => {
+            // A value its parser refused (a dataset name that is D4RL's) says why in one
+            // line, as every other error does; clap's "try --help" would add two.
+            let text = e.render().to_string();
+            let _ = writeln!(std::io::stderr(), "{}", text.lines().next().unwrap_or(""));
+            return e.exit_code().clamp(0, 255) as u8;
+        }
         Err(e) => {
             // --help and --version are "errors" that print to stdout and succeed.
             let _ = e.print();
