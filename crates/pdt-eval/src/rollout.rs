@@ -50,7 +50,11 @@ impl std::fmt::Display for Mode {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Mode::Pdt { samples } => write!(f, "pdt (max of {samples} RTG samples)"),
-            Mode::Dt { target } => write!(f, "dt (target return {target})"),
+            // The exact target is `EvalSummary::target_return`; one decimal reads.
+            Mode::Dt { target } if target.fract() == 0.0 => {
+                write!(f, "dt (target return {target})")
+            }
+            Mode::Dt { target } => write!(f, "dt (target return {target:.1})"),
             Mode::Actor => write!(f, "actor (tanh of the policy's mean)"),
         }
     }
