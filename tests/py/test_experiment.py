@@ -98,7 +98,7 @@ def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
     md = (root / "table.md").read_text()
     # Named for what they are: the default is not the paper's Eq. 2, and says so.
     assert ("| dataset | PDT (stop-gradient RTG head) 10 | PDT (stop-gradient RTG head) 25 "
-            "| PDT, Eq. 2 (joint gradient) 10 | PDT, Eq. 2 (joint gradient) 25 | DT 10 | DT 25 "
+            "| PDT, Eq. 2 (joint gradient, w 0.001) 10 | PDT, Eq. 2 (joint gradient, w 0.001) 25 | DT 10 | DT 25 "
             "| BC (pool) |") in md, md
     assert md.count("**") >= 2  # a best method at each label size
 
@@ -119,7 +119,7 @@ def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
         svg = ElementTree.parse(out["report"][f"{figure}_svg"]).getroot()
         assert svg.tag.endswith("svg")
         texts = {(t.text or "").strip() for t in svg.iter() if t.tag.endswith("text")}
-        assert {"PDT (stop-gradient RTG head)", "PDT, Eq. 2 (joint gradient)", "DT", "BC", "CQL",
+        assert {"PDT (stop-gradient RTG head)", "PDT, Eq. 2 (joint gradient, w 0.001)", "DT", "BC", "CQL",
                 "CQL+BC", "10", "25", "labelled trajectories"} <= texts, texts
     assert not list(root.glob("*.partial*"))
     # A learning-curve figure per training job.

@@ -27,8 +27,8 @@ datasets = [
     "pdt/hopper-medium-v0",         # a registry name (`pdt datasets list`; built first if needed)
     "../datasets/hopper-medium-replay",  # or a dataset directory, relative to this file
 ]
-# pdt (PDT with a stop-gradient RTG head, pdt's default), pdt-joint (Eq. 2 as written: one
-# joint gradient), pdt-no-mask, pdt-no-rtg-head, pdt-freeze-attn, pdt-freeze-attn-mlp, dt, bc,
+# pdt (PDT with a stop-gradient RTG head, pdt's default), pdt-joint (Eq. 2: one joint
+# gradient, RTG weight 0.001), pdt-no-mask, pdt-no-rtg-head, pdt-freeze-attn, pdt-freeze-attn-mlp, dt, bc,
 # cql, cql-bc
 methods = ["pdt", "pdt-joint", "dt", "bc", "cql", "cql-bc"]
 labels = [10, 25, "all"]            # reward-labelled trajectories; "all" is the paper's "full"
@@ -65,7 +65,7 @@ hidden = 256
 pub enum Method {
     /// pdt's default PDT: pre-trained, fine-tuned with the RTG head behind a stop-gradient.
     Pdt,
-    /// The paper's Eq. 2 as written: one joint gradient of both losses, at
+    /// The paper's Eq. 2: one joint gradient of both losses, the RTG loss weighted by
     /// [`PDT_JOINT_RTG_WEIGHT`].
     PdtJoint,
     PdtNoMask,
@@ -115,7 +115,7 @@ impl Method {
     pub fn label(self) -> &'static str {
         match self {
             Method::Pdt => "PDT (stop-gradient RTG head)",
-            Method::PdtJoint => "PDT, Eq. 2 (joint gradient)",
+            Method::PdtJoint => "PDT, Eq. 2 (joint gradient, w 0.001)",
             Method::PdtNoMask => "PDT w/o RTG mask",
             Method::PdtNoRtgHead => "PDT w/o RTG head",
             Method::PdtFreezeAttn => "PDT, attention frozen",
@@ -152,9 +152,12 @@ impl fmt::Display for Method {
     }
 }
 
-/// `pdt-joint`'s `rtg_weight`: Eq. 2 adds its two terms with weight 1. A smaller weight (the
-/// study in docs/SCIENCE.md measures 0.001) is a deviation, and would need its own method name.
-pub const PDT_JOINT_RTG_WEIGHT: f64 = 1.0;
+/// `pdt-joint`'s `rtg_weight`: the joint gradient's best weight in docs/SCIENCE.md's study
+/// (1, 0.1, 0.01 and 0.001 tuned; 0.001 best). Eq. 2 adds two log-likelihoods, and the action
+/// term's, an MSE, is one only up to a variance the paper does not give, so Eq. 2 does not fix
+/// the balance; at weight 1 the RTG loss takes over the trunk (the study's `joint-w1`). The
+/// label says the weight.
+pub const PDT_JOINT_RTG_WEIGHT: f64 = 0.001;
 
 /// A label size: a number of reward-labelled trajectories, or all of them (the paper's "full").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
