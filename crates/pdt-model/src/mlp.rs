@@ -314,6 +314,9 @@ mod tests {
 
     #[test]
     fn the_log_prob_of_a_sample_is_the_samples() {
+        let _guard = crate::model::tests::RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         let device = Device::flex();
         device.seed(2);
         let actor = ActorConfig::new(4, 2).with_hidden(8).init(&device);
@@ -341,6 +344,9 @@ mod tests {
     #[test]
     fn the_cpu_pass_is_autodiffs_forward_and_backward() {
         use crate::fused::relu_mlp::Workspace;
+        let _guard = crate::model::tests::RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         let device = Device::flex().autodiff();
         device.seed(3);
         for (d_out, layers) in [(1, 3), (2, 1)] {
@@ -395,6 +401,9 @@ mod tests {
     /// `tanh(mean)` without noise.
     #[test]
     fn the_cpu_actor_acts_as_the_actor() {
+        let _guard = crate::model::tests::RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
         let device = Device::flex();
         device.seed(4);
         let actor = ActorConfig::new(17, 6)

@@ -617,4 +617,4 @@ pub fn attention_mask(real: Tensor<2, Bool>, mode: RtgMode, n_head: usize) -> Te
 
 #[cfg(test)]
 #[path = "tests.rs"]
-mod tests;
+pub(crate) mod tests;

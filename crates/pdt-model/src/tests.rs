@@ -11,8 +11,8 @@ const S: usize = 3;
 const A: usize = 2;
 
 /// The backend RNG is process-global: every test that initialises a model holds this, so
-/// parallel tests never interleave their draws with the seeded one.
-static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+/// parallel tests never interleave their draws with the seeded one (mlp.rs's tests too).
+pub(crate) static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn tiny() -> (Pdt, Device) {
     let _guard = RNG.lock().unwrap_or_else(|e| e.into_inner());

@@ -58,7 +58,13 @@ fn erf_f64(x: f64) -> f64 {
 }
 
 fn layer(d_in: usize, d_out: usize, device: &Device) -> Linear {
-    let mut lin = LinearConfig::new(d_in, d_out).init(device);
+    // `init` draws from the process-global RNG, which a seeded test elsewhere holds.
+    let mut lin = {
+        let _guard = crate::model::tests::RNG
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        LinearConfig::new(d_in, d_out).init(device)
+    };
     lin.weight = Param::from_tensor(Tensor::from_data(
         TensorData::new(wave(d_in * d_out, 1.0), [d_in, d_out]),
         device,
