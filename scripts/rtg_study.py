@@ -243,6 +243,8 @@ def table(args, which):
     rows = [json.loads(l) for l in (Path(args.out) / "results.jsonl").read_text().splitlines()]
     datasets = TUNE if which == "tune" else CONFIRM
     rows = [r for r in rows if r["dataset"] in datasets]
+    if args.sizes:
+        rows = [r for r in rows if str(r["n"]) in args.sizes.split(",")]
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in rows)]
     cols = sorted({(r["dataset"], r["n"]) for r in rows}, key=lambda c: (datasets.index(c[0]), c[1]))
     # Mean and population std over subset seeds per column; the last column is the mean of the
