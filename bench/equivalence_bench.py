@@ -189,7 +189,7 @@ def compare(out: Path) -> dict:
 
 def table(summary: dict) -> str:
     lines = ["| method | dataset | labels | seeds | pdt | PyTorch reference | difference (90% CI) "
-             "| Welch p | equivalent (±%g) |" % summary["score_margin"],
+             f"| Welch p | equivalent (±{summary['score_margin']:g}) |",
              "|---|---|---|---:|---:|---:|---:|---:|---|"]
     for c in summary["cells"]:
         s = c["score"]
@@ -201,7 +201,7 @@ def table(summary: dict) -> str:
             f"| {s['diff']:+.1f} ({s['ci90'][0]:+.1f}, {s['ci90'][1]:+.1f}) | {s['p']:.2f} "
             f"| {'yes' if s['equivalent'] else 'no'} |")
     lines += ["", "| method | dataset | labels | metric (last epoch) | pdt | PyTorch reference "
-              "| ratio (90% CI) | Welch p | within ×%g |" % summary["curve_ratio"],
+              f"| ratio (90% CI) | Welch p | within ×{summary['curve_ratio']:g} |",
               "|---|---|---|---|---:|---:|---:|---:|---|"]
     for c in summary["cells"]:
         for m, v in c["curves"].items():

@@ -158,7 +158,9 @@ impl Default for FinetuneSection {
             freeze: Freeze::None,
             rtg_head: true,
             rtg_weight: 1.0,
-            // Chosen by docs/SCIENCE.md's rule on its tuning data (the paper's Eq. 2 is `Joint`).
+            // docs/SCIENCE.md: chosen by its rule before the grid was symmetric; with it, `Joint`
+            // at weight 0.001 leads on the tuning data and trails on the confirmation data (a tie),
+            // so this stays until the longer presets, which run `pdt-joint` beside it, decide.
             rtg_gradient: RtgGradient::Detached,
             dt_target: DtTarget::LabelledBest,
         }
