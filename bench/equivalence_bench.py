@@ -3,6 +3,7 @@
 
     python bench/equivalence_bench.py [--pdt target/release/pdt] [--seeds 5] [--jobs 2]
                                       [--out out/equivalence] [--only dt|cql] [--table]
+                                      [--rerun-pdt]
 
 For each of pdt's halfcheetah- and hopper-medium (`pdt datasets build`; exported to D4RL's HDF5
 layout by `pdt export` for the references), 10 labelled trajectories and all, and seeds 0..N-1
@@ -12,7 +13,9 @@ layout by `pdt export` for the references), 10 labelled trajectories and all, an
 on the same labelled trajectories (read from pdt's checkpoint), at the same sizes and budget,
 scored by the same protocol (10 epochs of 10 episodes from pdt's evaluation seeds, the mean of
 the last five; the DT aiming at the labelled trajectories' best return). Each run is one line
-of OUT/results.jsonl (finished runs are skipped, so a stopped bench resumes); then the
+of OUT/results.jsonl (finished runs are skipped, so a stopped bench resumes; with --rerun-pdt,
+a change to pdt retrains pdt's side of every finished cell against the reference runs already
+there, which are deterministic, and the newer line wins); then the
 comparison, stated before anything ran (MARGINS):
 - final scores: Welch's two-sided t-test, and equivalence when the 90% interval of the
   difference of means lies inside +-SCORE_MARGIN D4RL points (two one-sided tests at 5%);
@@ -95,7 +98,7 @@ def metrics_curve(run_dir: Path, names) -> list:
     return rows
 
 
-def run_cell(a, cfg, name, labels, seed, method) -> None:
+def run_cell(a, cfg, name, labels, seed, method, ref=None) -> None:
     out = Path(a.out)
     env = DATASETS[name]
     key = f"{name.split('/')[1]}-l{labels}-s{seed}-{method}"
@@ -117,6 +120,7 @@ def run_cell(a, cfg, name, labels, seed, method) -> None:
                "seconds": summary["wall_time"]}
     if method == "dt":
         pdt_row["target_return"] = summary["epochs"][-1].get("target_return")
+        pdt_row["token_order"] = info["config"]["model"].get("token_order", "state-first")
         flags = ["--embed-dim", DT["embed_dim"], "--n-layer", DT["n_layer"], "--n-head",
                  DT["n_head"], "--context", DT["context"], "--dropout", DT["dropout"],
                  "--batch-size", DT["batch_size"], "--lr", DT["lr"], "--warmup-steps",
@@ -126,14 +130,15 @@ def run_cell(a, cfg, name, labels, seed, method) -> None:
                  CQL["n_actions"], "--batch-size", CQL["batch_size"], "--actor-lr",
                  CQL["actor_lr"], "--alpha-lr", CQL["alpha_lr"], "--critic-lr", CQL["critic_lr"],
                  "--log-every", CQL["log_every"]]
-    ref = json.loads(sh([sys.executable, HERE / "equivalence" / f"ref_{method}.py",
+    rows = (pdt_row,) if ref else (pdt_row, None)
+    ref = ref or json.loads(sh([sys.executable, HERE / "equivalence" / f"ref_{method}.py",
                          "--hdf5", out / "data" / f"{name.split('/')[1]}.hdf5", "--env", env,
                          "--labelled", ",".join(map(str, labelled)), "--seed", seed,
                          "--epochs", EPOCHS, "--steps-per-epoch", budget["steps_per_epoch"],
                          "--eval-episodes", EVAL_EPISODES, "--threads", 1, *flags], one_thread()))
     with lock, open(out / "results.jsonl", "a") as f:
-        for row in (pdt_row, ref):
-            f.write(json.dumps({"dataset": name, "labels": labels, **row}) + "\n")
+        for row in rows:
+            f.write(json.dumps({"dataset": name, "labels": labels, **(row or ref)}) + "\n")
     print(f"{name:26} {labels:>3} seed {seed} {method:3}  pdt {pdt_row['score']:6.1f}  "
           f"torch {ref['score']:6.1f}  ({pdt_row['seconds']:.0f} s / {ref['seconds']:.0f} s)",
           flush=True)
@@ -228,21 +233,25 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="runs at once, one thread each")
     ap.add_argument("--only", choices=["dt", "cql"], default=None)
     ap.add_argument("--table", action="store_true", help="only compare what has run")
+    ap.add_argument("--rerun-pdt", action="store_true",
+                    help="retrain pdt's side of finished cells, keeping their reference runs")
     a = ap.parse_args(argv)
     a.pdt = a.pdt.resolve()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     if not a.table:
         cfg = prepare(a)
-        done = set()
+        done = {}
         if (out / "results.jsonl").exists():
             for l in (out / "results.jsonl").read_text().splitlines():
                 r = json.loads(l)
                 if r["impl"] == "torch":
-                    done.add((r["dataset"], r["labels"], r["seed"], r["method"]))
+                    done[(r["dataset"], r["labels"], r["seed"], r["method"])] = r
         methods = [a.only] if a.only else ["dt", "cql"]
-        todo = [(n, l, s, m) for m in methods for n in DATASETS for l in LABELS
-                for s in range(a.seeds) if (n, l, s, m) not in done]
+        cells = [(n, l, s, m) for m in methods for n in DATASETS for l in LABELS
+                 for s in range(a.seeds)]
+        todo = [(*c, done[c]) if a.rerun_pdt else c for c in cells
+                if (c in done) == a.rerun_pdt]
         with ThreadPoolExecutor(a.jobs) as pool:
             for f in [pool.submit(run_cell, a, cfg, *c) for c in todo]:
                 f.result()

@@ -7,9 +7,8 @@ use burn::module::Module;
 use burn::prelude::*;
 use clap::Args;
 use pdt_data::{Dataset, RewardFreeDataset};
-use pdt_lab::{EpochEval, plan_steps, rl_json, score_of};
+use pdt_lab::{plan_steps, rl_json, score_of};
 use pdt_model::{DeviceChoice, Kind};
-use pdt_progress::TrainBar;
 use pdt_rl::{RlCheckpoint, RlConfig, RlSummary};
 use pdt_train::parse_steps;
 use serde::Serialize;
@@ -138,18 +137,17 @@ fn run(args: &RlArgs, mut cfg: RlConfig, pool: Option<&PathBuf>) -> Result<()> {
     } else {
         Kind::Cql
     };
-    let bar = TrainBar::new(kind.name());
-    let request = p.eval.request(p.eval_episodes);
-    let observer = EpochEval {
-        inner: &bar,
-        request: &request,
-        out: &args.output.out,
-        seed: cfg.train.seed,
-        report: &|line| bar.println(line),
-    };
     let device = args.device.device(true).map_err(anyhow::Error::msg)?;
-    let summary = pdt_rl::train(&data, pool.as_ref(), &cfg, &opts, &device, &observer)?;
-    drop(bar);
+    let summary = p.observe(kind, &args.output.out, cfg.train.seed, |observer| {
+        Ok(pdt_rl::train(
+            &data,
+            pool.as_ref(),
+            &cfg,
+            &opts,
+            &device,
+            observer,
+        )?)
+    })?;
     report(&summary, args.output.json)
 }
 

@@ -180,19 +180,19 @@ fn bc(common: &Common, mut cfg: TrainConfig, p: &Protocol) -> Result<()> {
     let epochs = p.epochs.zip(p.steps_per_epoch);
     plan_epochs(&mut cfg, &mut opts, p.eval_episodes, epochs, common.steps)
         .map_err(anyhow::Error::msg)?;
-    let bar = TrainBar::new(Kind::Bc.name());
-    let request = p.eval.request(p.eval_episodes);
-    let observer = EpochEval {
-        inner: &bar,
-        request: &request,
-        out: &common.output.out,
-        seed: cfg.train.seed,
-        report: &|line| bar.println(line),
-    };
     set_threads(&mut cfg)?;
     let data = RewardFreeDataset::open(&common.data)?;
-    let summary = pdt_train::pretrain(&data, &cfg, Kind::Bc, &opts, &common.device()?, &observer)?;
-    drop(bar);
+    let device = common.device()?;
+    let summary = p.observe(Kind::Bc, &common.output.out, cfg.train.seed, |observer| {
+        Ok(pdt_train::pretrain(
+            &data,
+            &cfg,
+            Kind::Bc,
+            &opts,
+            &device,
+            observer,
+        )?)
+    })?;
     scored(&summary, common.output.json)
 }
 
@@ -243,6 +243,28 @@ pub struct Protocol {
     pub eval: EvalFlags,
 }
 
+impl Protocol {
+    /// Runs `train` with a progress bar for `kind` as its observer, each epoch scored by the
+    /// protocol from the run's `seed` (`out` names the run in errors).
+    pub fn observe<T>(
+        &self,
+        kind: Kind,
+        out: &std::path::Path,
+        seed: u64,
+        train: impl FnOnce(&EpochEval<'_, TrainBar>) -> Result<T>,
+    ) -> Result<T> {
+        let bar = TrainBar::new(kind.name());
+        let request = self.eval.request(self.eval_episodes);
+        train(&EpochEval {
+            inner: &bar,
+            request: &request,
+            out,
+            seed,
+            report: &|line| bar.println(line),
+        })
+    }
+}
+
 /// Which trajectories carry rewards.
 #[derive(Args, Debug)]
 pub struct Labelled {
@@ -286,7 +308,12 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
         std::fs::read_to_string(p).is_ok_and(|t| t.lines().any(|l| l.trim() == "[model]"))
     });
     let pre_model = &pre.config().model;
-    if asks_for_shape && cfg.model != *pre_model {
+    // A config silent on the order asks for none.
+    let asked = pdt_train::ModelSection {
+        token_order: cfg.model.token_order.or(pre_model.token_order),
+        ..cfg.model.clone()
+    };
+    if asks_for_shape && asked != *pre_model {
         // The weights fix the shape; say so rather than silently train another model.
         eprintln!(
             "warning: ignoring [model] from {}: fine-tuning keeps {}'s model ({} layers x {}, K {}, {} RTG bins)",
@@ -331,19 +358,14 @@ fn labelled(
     } else {
         Kind::Dt
     };
-    let bar = TrainBar::new(kind.name());
-    let request = p.eval.request(p.eval_episodes);
-    let observer = EpochEval {
-        inner: &bar,
-        request: &request,
-        out: &common.output.out,
-        seed: cfg.train.seed,
-        report: &|line| bar.println(line),
-    };
     set_threads(&mut cfg)?;
     let data = Dataset::open(&common.data)?;
-    let summary = pdt_train::finetune(&data, init, &cfg, &opts, &common.device()?, &observer)?;
-    drop(bar);
+    let device = common.device()?;
+    let summary = p.observe(kind, &common.output.out, cfg.train.seed, |observer| {
+        Ok(pdt_train::finetune(
+            &data, init, &cfg, &opts, &device, observer,
+        )?)
+    })?;
     // Fine-tuning that unlearns its actions says so: the pre-trained skill is being lost.
     if let Some(w) = summary.action_loss_warning() {
         eprintln!("warning: {w}");
@@ -362,7 +384,9 @@ fn scored(summary: &Summary<pdt_lab::EpochScore>, json: bool) -> Result<()> {
 
 #[derive(Subcommand, Debug)]
 pub enum Baseline {
-    /// The Decision Transformer: the same model from scratch on the labelled subset only.
+    /// The Decision Transformer (Chen et al.) from scratch on the labelled subset only: pdt's
+    /// transformer with DT's return-first tokens (R_t, s_t, a_t; `[model] token_order =
+    /// "state-first"` trains PDT's order instead).
     #[command(
         after_help = "Example:\n  pdt train dt --data data/hopper-mr --trajectories 10 --steps 5k --out dt.mpk"
     )]
@@ -516,7 +540,7 @@ pub fn checkpoint(args: CheckpointArgs) -> Result<()> {
         .map(|l| format!("{} labelled trajectories", l.len()))
         .unwrap_or_else(|| "reward-free".into());
     out(&format!(
-        "checkpoint   {}\nkind         {} at step {}\nmodel        {} layers x {} dims, {} heads, K {}, {} RTG bins ({} params)\n\
+        "checkpoint   {}\nkind         {} at step {}\nmodel        {} layers x {} dims, {} heads, K {}, {} RTG bins, {} tokens ({} params)\n\
          data         {} obs {} act {}, {} trajectories ({labelled}); source sha256 {}\n\
          rtg          scale {}{}\nweights      sha256 {} ({} bytes safetensors)",
         args.file.display(),
@@ -527,6 +551,7 @@ pub fn checkpoint(args: CheckpointArgs) -> Result<()> {
         m.n_head,
         m.context,
         m.rtg_bins,
+        m.token_order.unwrap_or_default().name(),
         info.n_params,
         c.artifact.dataset.env,
         c.artifact.state_dim,

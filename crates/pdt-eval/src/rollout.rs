@@ -19,7 +19,7 @@ use pdt_data::{Cancel, EnvId};
 use pdt_env::{EnvName, Environment, make_env};
 use pdt_model::mlp::Actor;
 use pdt_model::{
-    Artifact, DtTarget, Inputs, Kind, Normalizer, Pdt, PolicyConfig, RtgBins, RtgMode,
+    Artifact, DtTarget, Inputs, Kind, Normalizer, Pdt, PolicyConfig, RtgBins, RtgMode, TokenOrder,
 };
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -234,7 +234,8 @@ impl Policy {
                 })
                 .collect();
             let refs: Vec<&History> = hist.iter().collect();
-            let (logits, _) = model.rtg_pass(self.inputs(&refs), self.rtg_mode); // (B, bins)
+            let inputs = self.inputs(&refs, &vec![0.0; refs.len()]);
+            let (logits, _) = model.rtg_pass(inputs, self.rtg_mode); // (B, bins)
             let logits = values(logits, "RTG logits", path)?;
             rows.extend(logits.chunks(bins.n).map(softmax));
         }
@@ -285,8 +286,9 @@ impl Policy {
         Ok(())
     }
 
-    /// Model inputs for the last `k` steps of each history (all the same length).
-    fn inputs(&self, hist: &[&History]) -> Inputs {
+    /// Model inputs for the last `k` steps of each history (all the same length), with
+    /// `newest` (scaled) as each newest `R_t`.
+    fn inputs(&self, hist: &[&History], newest: &[f32]) -> Inputs {
         let b = hist.len();
         let len = hist[0].states.len() / self.state_dim;
         let k = len.min(self.context);
@@ -295,14 +297,15 @@ impl Policy {
         let mut actions = Vec::with_capacity(b * k * a);
         let mut rtg = Vec::with_capacity(b * k);
         let mut timesteps = Vec::with_capacity(b * k);
-        for h in hist {
+        for (h, &r_t) in hist.iter().zip(newest) {
             let from = len - k;
             states.extend_from_slice(&h.states[from * s..]);
-            // a_t and R_t of the newest step are placeholders the passes never read.
+            // The newest a_t is a placeholder no pass reads; so is the newest R_t of the
+            // state-first order's first pass.
             actions.extend_from_slice(&h.actions[from * a..]);
             actions.extend(std::iter::repeat_n(0.0, a));
             rtg.extend_from_slice(&h.rtg[from..]);
-            rtg.push(0.0);
+            rtg.push(r_t);
             timesteps.extend((from..len).map(|t| t.min(self.max_ep_len - 1) as i64));
         }
         let dev = &self.device;
@@ -327,8 +330,17 @@ impl Policy {
             Net::Transformer(model) => model,
             Net::Actor(actor) => return self.act_alone(actor, group, path),
         };
+        if model.token_order() == TokenOrder::ReturnFirst {
+            // No RTG head: R_t is the target, and one pass reads a_t at s_t.
+            let r_t = self.choose_rtg(None, group, mode);
+            let scaled: Vec<f32> = r_t.iter().map(|&r| self.scaled(r)).collect();
+            let refs: Vec<&History> = group.iter().map(|h| &**h).collect();
+            let actions = model.last_action(self.inputs(&refs, &scaled), self.rtg_mode); // (B, act_dim)
+            return Ok((r_t, values(actions, "actions", path)?));
+        }
         let refs: Vec<&History> = group.iter().map(|h| &**h).collect();
-        let (logits, cache) = model.rtg_pass(self.inputs(&refs), self.rtg_mode); // (B, bins)
+        let placeholders = vec![0.0; refs.len()];
+        let (logits, cache) = model.rtg_pass(self.inputs(&refs, &placeholders), self.rtg_mode); // (B, bins)
         let logits = match mode {
             Mode::Pdt { .. } => Some(values(logits, "RTG logits", path)?),
             Mode::Dt { .. } | Mode::Actor => None,
@@ -790,12 +802,14 @@ pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Re
             };
             let k = policy.context;
             let out = model.forward(policy.padded_inputs(&l.hist, 0.0), policy.rtg_mode);
-            let logits = values(
-                out.rtg_logits.slice(s![.., k - 1..k, ..]),
-                "RTG logits",
-                path,
-            )?;
-            let logits = matches!(opts.mode, Mode::Pdt { .. }).then_some(logits);
+            let logits = match (opts.mode, out.rtg_logits) {
+                (Mode::Pdt { .. }, Some(logits)) => Some(values(
+                    logits.slice(s![.., k - 1..k, ..]),
+                    "RTG logits",
+                    path,
+                )?),
+                _ => None,
+            };
             let r_t = policy.choose_rtg(logits, &mut [&mut l.hist], opts.mode)[0];
             // Second full pass with R_t in place.
             let inputs = policy.padded_inputs(&l.hist, policy.scaled(r_t));

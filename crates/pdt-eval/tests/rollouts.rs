@@ -7,10 +7,21 @@ use burn::prelude::*;
 use pdt_data::EnvId;
 use pdt_env::{EnvName, Version};
 use pdt_eval::{EvalOptions, Mode, Policy, rollout_reference};
-use pdt_model::{Artifact, ConfigView, DatasetIdentity, Kind, weights_bytes};
+use pdt_model::{Artifact, ConfigView, DatasetIdentity, Kind, TokenOrder, weights_bytes};
 
 fn checkpoint(kind: Kind, env: EnvId, obs: usize, act: usize) -> Artifact {
+    checkpoint_in(kind, env, obs, act, None)
+}
+
+fn checkpoint_in(
+    kind: Kind,
+    env: EnvId,
+    obs: usize,
+    act: usize,
+    order: Option<TokenOrder>,
+) -> Artifact {
     let mut cfg = ConfigView::default();
+    cfg.model.token_order = order;
     cfg.model.context = 4;
     cfg.model.embed_dim = 16;
     cfg.model.n_layer = 2;
@@ -104,6 +115,25 @@ fn the_fast_path_chooses_the_reference_loops_actions() {
         .evaluate(&opts(hopper, Mode::Pdt { samples: 10 }), path)
         .unwrap_err();
     assert!(err.to_string().contains("--mode dt"), "{err}");
+
+    // Chen et al.'s return-first DT acts in one pass with the target as R_t.
+    let dt = checkpoint_in(
+        Kind::Dt,
+        EnvId::Hopper,
+        11,
+        3,
+        Some(TokenOrder::ReturnFirst),
+    );
+    let policy = Policy::from_artifact(&dt, path).unwrap();
+    let mode = Mode::Dt { target: 250.0 };
+    let fast = policy.evaluate(&opts(hopper, mode), path).unwrap();
+    let slow = rollout_reference(&policy, &opts(hopper, mode), path).unwrap();
+    assert_same_actions(&fast, &slow);
+    // ... and the target is read: another one acts otherwise.
+    let other = policy
+        .evaluate(&opts(hopper, Mode::Dt { target: -40.0 }), path)
+        .unwrap();
+    assert_ne!(fast.actions, other.actions);
 }
 
 #[test]

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::mlp::{Actor, ActorConfig};
-use crate::model::{Pdt, PdtConfig, RtgMode};
+use crate::model::{Pdt, PdtConfig, RtgMode, TokenOrder};
 
 /// The value of `format` in every checkpoint.
 pub const FORMAT: &str = "pdt-checkpoint";
@@ -260,6 +260,11 @@ pub struct ModelSection {
     pub dropout: f64,
     /// B: return-to-go bins of the RTG head.
     pub rtg_bins: usize,
+    /// `"state-first"` (PDT's, SPEC.md §1) or `"return-first"` (Chen et al.'s DT). Unset, a run
+    /// takes its kind's default (return-first for the DT baseline) and saves it; a checkpoint
+    /// saved without one is state-first, as every model was before the choice existed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub token_order: Option<TokenOrder>,
 }
 
 impl Default for ModelSection {
@@ -280,6 +285,7 @@ impl Default for ModelSection {
             n_head,
             dropout,
             rtg_bins,
+            token_order: None,
         }
     }
 }
@@ -295,6 +301,7 @@ impl ModelSection {
             .with_n_head(self.n_head)
             .with_dropout(self.dropout)
             .with_rtg_bins(self.rtg_bins)
+            .with_token_order(self.token_order.unwrap_or_default())
     }
 }
 

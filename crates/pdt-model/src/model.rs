@@ -2,16 +2,24 @@
 //! pre-trained decision transformers" (paper §3.2), on a Decision Transformer (Chen et al. 2021)
 //! body. Read top-down like nanoGPT: dropout, attention, MLP, block, config, model, masks.
 //!
-//! Tokens per timestep t, in this order: `s_t`, `R_t`, `a_t` (SPEC.md §1). The action head
+//! Tokens per timestep t, in PDT's order: `s_t`, `R_t`, `a_t` (SPEC.md §1). The action head
 //! reads the output at `R_t` (it has seen `s_<=t`, `R_<=t`, `a_<t`); the RTG head reads the
 //! output at `s_t` (it has seen everything before `R_t`). In pre-training every RTG input is
 //! zero and no query may attend to an RTG key, so the model cannot see rewards at all.
+//!
+//! The Decision Transformer baseline may take Chen et al.'s order instead, `R_t`, `s_t`, `a_t`
+//! ([`TokenOrder::ReturnFirst`]): the action head then reads the output at `s_t`, which has
+//! seen the same tokens, and there is no RTG head. Either way the action is read at the second
+//! token of its timestep. The orders see the same information but do not learn alike: read at
+//! `R_t`, the action must be fetched from `s_t` through attention, and a small model learns
+//! that several times slower (docs/BASELINES.md).
 
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::nn::{
     Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig,
 };
 use burn::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use crate::fused::{self, DropMask};
 
@@ -277,6 +285,41 @@ impl Block {
     }
 }
 
+/// Where the return-to-go token sits among a timestep's three tokens.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TokenOrder {
+    /// `s_t, R_t, a_t`, PDT's: `R_t` is predicted at `s_t`, then `a_t` is read at `R_t`.
+    #[default]
+    StateFirst,
+    /// `R_t, s_t, a_t`, Chen et al.'s Decision Transformer: `a_t` is read at `s_t`. No RTG
+    /// head: every token from `s_t` on has seen `R_t`.
+    ReturnFirst,
+}
+
+impl TokenOrder {
+    /// The name config files use.
+    pub fn name(self) -> &'static str {
+        match self {
+            TokenOrder::StateFirst => "state-first",
+            TokenOrder::ReturnFirst => "return-first",
+        }
+    }
+
+    /// The slot (0, 1 or 2) of the `R_t` token within a timestep.
+    pub fn rtg_slot(self) -> usize {
+        match self {
+            TokenOrder::StateFirst => 1,
+            TokenOrder::ReturnFirst => 0,
+        }
+    }
+
+    /// Whether an RTG head can read a prediction of `R_t` from tokens that have not seen it.
+    pub fn has_rtg_head(self) -> bool {
+        self == TokenOrder::StateFirst
+    }
+}
+
 /// The model's shape. Training settings live in pdt-train's config; this is what the weights
 /// depend on, saved in every checkpoint.
 #[derive(Config, Debug, PartialEq)]
@@ -302,6 +345,8 @@ pub struct PdtConfig {
     /// B: return-to-go bins the RTG head predicts over.
     #[config(default = 64)]
     pub rtg_bins: usize,
+    #[config(default = "TokenOrder::StateFirst")]
+    pub token_order: TokenOrder,
 }
 
 impl PdtConfig {
@@ -326,6 +371,7 @@ impl PdtConfig {
             predict_action: linear(d, self.act_dim, device),
             predict_rtg: linear(d, self.rtg_bins, device),
             context: self.context,
+            rtg_slot: self.token_order.rtg_slot(),
         };
         model.map(&mut PathIds::default())
     }
@@ -404,8 +450,9 @@ pub struct Inputs {
 pub struct Outputs {
     /// `[B, K, act_dim]`: `a_t`, read at `R_t`, in (-1, 1).
     pub action: Tensor<3>,
-    /// `[B, K, rtg_bins]`: logits of `R_t`'s bin, read at `s_t`.
-    pub rtg_logits: Tensor<3>,
+    /// `[B, K, rtg_bins]`: logits of `R_t`'s bin, read at `s_t`; `None` in the return-first
+    /// order, which has no RTG head.
+    pub rtg_logits: Option<Tensor<3>>,
 }
 
 /// The Pre-trained Decision Transformer.
@@ -422,12 +469,21 @@ pub struct Pdt {
     predict_action: Linear,
     predict_rtg: Linear,
     context: usize,
+    /// [`TokenOrder::rtg_slot`] of the model's order (a plain number: burn modules hold no enums).
+    rtg_slot: usize,
 }
 
 impl Pdt {
     /// K, the context length the model was built for.
     pub fn context(&self) -> usize {
         self.context
+    }
+
+    pub fn token_order(&self) -> TokenOrder {
+        match self.rtg_slot {
+            0 => TokenOrder::ReturnFirst,
+            _ => TokenOrder::StateFirst,
+        }
     }
 
     /// Stops gradients to the attention layers and, with `mlp`, the MLPs of every block
@@ -449,7 +505,7 @@ impl Pdt {
         self
     }
 
-    /// The token sequence `s_0 R_0 a_0 s_1 ...` after embedding, LayerNorm and dropout, and the
+    /// The token sequence `s_0 R_0 a_0 s_1 ...` (`R_0 s_0 a_0 R_1 ...` return-first) after embedding, LayerNorm and dropout, and the
     /// timestep embedding (which the evaluation's second pass adds to its `R_t` token).
     ///
     /// Inputs `[B, K, ...]` -> `[B, 3K, d]` and `[B, K, d]`.
@@ -465,7 +521,11 @@ impl Pdt {
         let s = fused::linear(&self.embed_state, inputs.states.clone()) + time.clone(); // (B, K, d)
         let r = fused::linear(&self.embed_rtg, rtg) + time.clone(); // (B, K, d)
         let a = fused::linear(&self.embed_action, inputs.actions.clone()) + time.clone(); // (B, K, d)
-        let x = Tensor::stack::<4>(vec![s, r, a], 2).reshape([b, 3 * k, d]); // (B, 3K, d): s_0 R_0 a_0 s_1 ...
+        let slots = match self.token_order() {
+            TokenOrder::StateFirst => vec![s, r, a],
+            TokenOrder::ReturnFirst => vec![r, s, a],
+        };
+        let x = Tensor::stack::<4>(slots, 2).reshape([b, 3 * k, d]); // (B, 3K, d): s_0 R_0 a_0 s_1 ... (or R_0 s_0 a_0 ...)
         let key = inputs.dropout.map(|k| k.at(0));
         (
             dropout(fused::layer_norm(&self.embed_ln, x), self.dropout, key),
@@ -491,20 +551,22 @@ impl Pdt {
         let d = self.embed_ln.gamma.dims()[0];
         let (mut x, _) = self.embed(&inputs, mode); // (B, 3K, d)
         let key = inputs.dropout;
-        let blocked = attention_mask(inputs.real, mode, self.n_head()); // (B, nh, 3K, 3K)
+        let blocked = attention_mask(inputs.real, mode, self.token_order(), self.n_head()); // (B, nh, 3K, 3K)
         for (l, block) in self.blocks.iter().enumerate() {
             x = block.forward(x, blocked.clone(), key.map(|k| k.at(1 + l as u64))); // (B, 3K, d)
         }
         let x = fused::layer_norm(&self.ln_f, x).reshape([b, k, 3, d]); // (B, K, 3, d)
 
-        let at_s = x.clone().slice(s![.., .., 0..1, ..]).reshape([b, k, d]); // (B, K, d) outputs at s_t
-        let at_r = x.slice(s![.., .., 1..2, ..]).reshape([b, k, d]); // (B, K, d) outputs at R_t
+        // The second slot: R_t state-first, s_t return-first.
+        let at_second = x.clone().slice(s![.., .., 1..2, ..]).reshape([b, k, d]); // (B, K, d)
+        let rtg_logits = self.token_order().has_rtg_head().then(|| {
+            let at_s = x.slice(s![.., .., 0..1, ..]).reshape([b, k, d]); // (B, K, d) outputs at s_t
+            let at_s = if detach_rtg { at_s.detach() } else { at_s };
+            fused::linear(&self.predict_rtg, at_s) // (B, K, rtg_bins)
+        });
         Outputs {
-            action: fused::linear(&self.predict_action, at_r).tanh(), // (B, K, act_dim)
-            rtg_logits: fused::linear(
-                &self.predict_rtg,
-                if detach_rtg { at_s.detach() } else { at_s },
-            ), // (B, K, rtg_bins)
+            action: fused::linear(&self.predict_action, at_second).tanh(), // (B, K, act_dim)
+            rtg_logits,
         }
     }
 
@@ -520,6 +582,7 @@ impl Pdt {
     /// Evaluation, first pass (paper §3.2.3): the RTG logits at `s_t`, the last step of the
     /// context. The last step's `R_t` and `a_t` inputs are placeholders nothing reads (causality),
     /// and the keys and values up to `s_t` are kept so [`Pdt::action_pass`] runs only `R_t`.
+    /// State-first order only: a return-first model acts through [`Pdt::last_action`].
     ///
     /// Inputs `[B, K, ...]` (dropout ignored) -> `[B, rtg_bins]` and the cache.
     pub fn rtg_pass(&self, inputs: Inputs, mode: RtgMode) -> (Tensor<2>, KvCache) {
@@ -532,7 +595,7 @@ impl Pdt {
         };
         let (x, time) = self.embed(&inputs, mode); // (B, 3K, d), (B, K, d)
         let mut x = x.slice(s![.., 0..t, ..]); // (B, T, d)
-        let blocked = attention_mask(inputs.real, mode, self.n_head()); // (B, nh, 3K, 3K)
+        let blocked = attention_mask(inputs.real, mode, self.token_order(), self.n_head()); // (B, nh, 3K, 3K)
         let prefix_blocked = blocked.clone().slice(s![.., .., 0..t, 0..t]); // (B, nh, T, T)
         let mut layers = Vec::with_capacity(self.blocks.len());
         let n = self.blocks.len();
@@ -572,6 +635,21 @@ impl Pdt {
         let at_r = fused::layer_norm(&self.ln_f, x).reshape([b, d]); // (B, d)
         fused::linear(&self.predict_action, at_r).tanh() // (B, act_dim)
     }
+
+    /// Evaluation of a return-first model: the action at the last step of the context, whose
+    /// `R_t` input is the target (one full pass; its `a_t` input is a placeholder nothing reads).
+    ///
+    /// Inputs `[B, K, ...]` (dropout ignored) -> `[B, act_dim]`.
+    pub fn last_action(&self, inputs: Inputs, mode: RtgMode) -> Tensor<2> {
+        let [b, k, _] = inputs.states.dims();
+        let inputs = Inputs {
+            dropout: None,
+            ..inputs
+        };
+        let action = self.forward(inputs, mode).action; // (B, K, act_dim)
+        let act = action.dims()[2];
+        action.slice(s![.., k - 1..k, ..]).reshape([b, act]) // (B, act_dim)
+    }
 }
 
 /// What [`Pdt::rtg_pass`] leaves for [`Pdt::action_pass`]: every layer's keys and values of the
@@ -588,10 +666,15 @@ pub struct KvCache {
 }
 
 /// True where query i may not attend to key j: j > i (causal), j is a padded step, or, in
-/// pre-training, j is an RTG token (an extra mask on the RTG key columns).
+/// pre-training, j is an RTG token (an extra mask on the RTG key columns, placed by `order`).
 ///
 /// `real`: `[B, K]` -> `[B, n_head, 3K, 3K]`.
-pub fn attention_mask(real: Tensor<2, Bool>, mode: RtgMode, n_head: usize) -> Tensor<4, Bool> {
+pub fn attention_mask(
+    real: Tensor<2, Bool>,
+    mode: RtgMode,
+    order: TokenOrder,
+    n_head: usize,
+) -> Tensor<4, Bool> {
     let [b, k] = real.dims();
     let t = 3 * k;
     let device = real.device();
@@ -606,7 +689,7 @@ pub fn attention_mask(real: Tensor<2, Bool>, mode: RtgMode, n_head: usize) -> Te
         .expand([b, t, t])
         .bool_or(padded_key.expand([b, t, t])); // (B, 3K, 3K)
     if mode == RtgMode::Masked {
-        let is_rtg: Vec<bool> = (0..t).map(|j| j % 3 == 1).collect();
+        let is_rtg: Vec<bool> = (0..t).map(|j| j % 3 == order.rtg_slot()).collect();
         let rtg_key = Tensor::<1, Bool>::from_data(TensorData::new(is_rtg, [t]), &device)
             .reshape([1, 1, t])
             .expand([b, t, t]); // (B, 3K, 3K) true in RTG key columns

@@ -3,7 +3,7 @@
 
 use burn::prelude::*;
 
-use crate::{Inputs, Pdt, PdtConfig, RtgMode};
+use crate::{Inputs, Pdt, PdtConfig, RtgMode, TokenOrder};
 
 const B: usize = 2;
 const K: usize = 5;
@@ -15,6 +15,10 @@ const A: usize = 2;
 pub(crate) static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn tiny() -> (Pdt, Device) {
+    tiny_in(TokenOrder::StateFirst)
+}
+
+fn tiny_in(order: TokenOrder) -> (Pdt, Device) {
     let _guard = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     let cfg = PdtConfig::new(S, A)
@@ -23,7 +27,8 @@ fn tiny() -> (Pdt, Device) {
         .with_embed_dim(8)
         .with_n_layer(2)
         .with_n_head(2)
-        .with_rtg_bins(7);
+        .with_rtg_bins(7)
+        .with_token_order(order);
     (cfg.init(&device), device)
 }
 
@@ -69,7 +74,8 @@ impl Raw {
     }
 }
 
-/// `(action, rtg_logits)` per (sequence, timestep), as raw f32 bits.
+/// `(action, rtg_logits)` per (sequence, timestep), as raw f32 bits (no logits without an RTG
+/// head).
 fn run(model: &Pdt, raw: &Raw, mode: RtgMode, device: &Device) -> (Vec<Vec<u32>>, Vec<Vec<u32>>) {
     let out = model.forward(raw.inputs(device), mode);
     let split = |t: Tensor<3>| {
@@ -79,7 +85,10 @@ fn run(model: &Pdt, raw: &Raw, mode: RtgMode, device: &Device) -> (Vec<Vec<u32>>
             .map(|c| c.iter().map(|x| x.to_bits()).collect())
             .collect::<Vec<Vec<u32>>>()
     };
-    (split(out.action), split(out.rtg_logits))
+    (
+        split(out.action),
+        out.rtg_logits.map(split).unwrap_or_default(),
+    )
 }
 
 fn at(seq: usize, t: usize) -> usize {
@@ -227,6 +236,56 @@ fn action_head_reads_r_t_and_rtg_head_reads_s_t() {
 }
 
 #[test]
+fn return_first_reads_the_action_at_s_t_after_r_t_and_has_no_rtg_head() {
+    let (model, device) = tiny_in(TokenOrder::ReturnFirst);
+    assert_eq!(model.token_order(), TokenOrder::ReturnFirst);
+    let raw = Raw::new();
+    let t = 2;
+    let base = run(&model, &raw, RtgMode::Visible, &device);
+    assert!(base.1.is_empty(), "no RTG head in the return-first order");
+    let changed = |edit: &dyn Fn(&mut Raw)| {
+        let mut r = raw.clone();
+        edit(&mut r);
+        run(&model, &r, RtgMode::Visible, &device).0[at(0, t)] != base.0[at(0, t)]
+    };
+    assert!(changed(&|r| r.rtg[at(0, t)] += 2.0), "the action sees R_t");
+    assert!(
+        changed(&|r| r.states[at(0, t) * S] += 2.0),
+        "the action sees s_t"
+    );
+    assert!(
+        !changed(&|r| r.actions[at(0, t) * A] += 2.0),
+        "read before a_t"
+    );
+    assert!(!changed(&|r| r.rtg[at(0, t + 1)] += 2.0), "blind to R_t+1");
+
+    // Pre-training masks the RTG keys wherever they sit.
+    let mut other = raw.clone();
+    other.rtg.iter_mut().for_each(|r| *r = -*r * 50.0);
+    assert_eq!(
+        run(&model, &raw, RtgMode::Masked, &device),
+        run(&model, &other, RtgMode::Masked, &device)
+    );
+
+    // Evaluation's one pass is the full forward's last step.
+    let full: Vec<f32> = model
+        .forward(raw.inputs(&device), RtgMode::Visible)
+        .action
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    let last: Vec<f32> = model
+        .last_action(raw.inputs(&device), RtgMode::Visible)
+        .into_data()
+        .try_to_vec()
+        .unwrap();
+    for seq in 0..B {
+        let want = &full[at(seq, K - 1) * A..at(seq, K) * A];
+        assert_eq!(&last[seq * A..(seq + 1) * A], want, "sequence {seq}");
+    }
+}
+
+#[test]
 fn default_config_has_the_decision_transformer_size() {
     let device = Device::flex();
     let model = {
@@ -268,8 +327,12 @@ fn the_mask_blocks_future_padded_and_pretraining_rtg_keys() {
     let device = Device::flex();
     let real =
         Tensor::<2, Bool>::from_data(TensorData::new(vec![false, true, true], [1, 3]), &device);
-    for mode in [RtgMode::Masked, RtgMode::Visible] {
-        let m: Vec<bool> = crate::attention_mask(real.clone(), mode, 2)
+    let orders = [TokenOrder::StateFirst, TokenOrder::ReturnFirst];
+    for (mode, order) in [RtgMode::Masked, RtgMode::Visible]
+        .into_iter()
+        .flat_map(|m| orders.map(|o| (m, o)))
+    {
+        let m: Vec<bool> = crate::attention_mask(real.clone(), mode, order, 2)
             .into_data()
             .try_to_vec()
             .unwrap();
@@ -277,11 +340,12 @@ fn the_mask_blocks_future_padded_and_pretraining_rtg_keys() {
         for h in 0..2 {
             for i in 0..9 {
                 for j in 0..9 {
-                    let want = j > i || j < 3 || (mode == RtgMode::Masked && j % 3 == 1);
+                    let rtg_key = j % 3 == order.rtg_slot();
+                    let want = j > i || j < 3 || (mode == RtgMode::Masked && rtg_key);
                     assert_eq!(
                         m[h * 81 + i * 9 + j],
                         want,
-                        "{mode:?} head {h} query {i} key {j}"
+                        "{mode:?} {order:?} head {h} query {i} key {j}"
                     );
                 }
             }
@@ -386,7 +450,7 @@ fn two_pass_evaluation_matches_the_full_forward() {
     for mode in [RtgMode::Masked, RtgMode::Visible] {
         let full = model.forward(raw.inputs(&device), mode);
         let actions: Vec<f32> = full.action.into_data().try_to_vec().unwrap();
-        let logits: Vec<f32> = full.rtg_logits.into_data().try_to_vec().unwrap();
+        let logits: Vec<f32> = full.rtg_logits.unwrap().into_data().try_to_vec().unwrap();
         let (rtg_logits, cache) = model.rtg_pass(raw.inputs(&device), mode);
         let rtg_logits: Vec<f32> = rtg_logits.into_data().try_to_vec().unwrap();
         let last_rtg: Vec<f32> = (0..B).map(|i| raw.rtg[at(i, K - 1)]).collect();

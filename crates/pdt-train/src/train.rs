@@ -11,7 +11,9 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 use pdt_data::{Cancel, Dataset, EnvId, RewardFreeDataset};
-use pdt_model::{Artifact, DatasetIdentity, DropoutKey, Kind, Normalizer, Pdt, RtgMode};
+use pdt_model::{
+    Artifact, DatasetIdentity, DropoutKey, Kind, Normalizer, Pdt, RtgMode, TokenOrder,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -165,6 +167,8 @@ pub fn pretrain<E: Serialize + DeserializeOwned>(
         matches!(kind, Kind::Pretrain | Kind::Bc),
         "pretrain runs are reward-free"
     );
+    let mut cfg = cfg.clone();
+    cfg.model.token_order.get_or_insert(TokenOrder::StateFirst);
     let info = data.info();
     let max_ep_len = info.max_trajectory_length.max(info.env.max_episode_steps());
     let pool = Pool::reward_free(data);
@@ -181,7 +185,7 @@ pub fn pretrain<E: Serialize + DeserializeOwned>(
         rtg_scale: info.env.rtg_scale(),
         ..Artifact::fresh(
             kind,
-            cfg.clone(),
+            cfg,
             DatasetIdentity {
                 env: info.env.name().into(),
                 source_sha256: info.source_sha256.clone(),
@@ -241,9 +245,12 @@ pub fn finetune<E: Serialize + DeserializeOwned>(
             }
             // The weights fix the model's shape.
             cfg.model = a.config.model.clone();
+            cfg.model.token_order.get_or_insert(TokenOrder::StateFirst);
             (a.max_ep_len, a.normalizer(), Some(a.weights_sha256()))
         }
         None => {
+            // Chen et al.'s order unless the config asks for PDT's (docs/BASELINES.md).
+            cfg.model.token_order.get_or_insert(TokenOrder::ReturnFirst);
             let (mean, std) = data.state_mean_std();
             (
                 m.max_trajectory_length.max(m.env.max_episode_steps()),
@@ -256,6 +263,18 @@ pub fn finetune<E: Serialize + DeserializeOwned>(
         }
     };
     cfg.validate()?;
+    if kind == Kind::Finetune
+        && cfg.finetune.rtg_head
+        && cfg.model.token_order == Some(TokenOrder::ReturnFirst)
+    {
+        return Err(TrainError::BadSetting {
+            field: "finetune.rtg_head".into(),
+            why: "the pre-trained model's tokens are return-first, and an RTG head needs \
+                  state-first ones (R_t is predicted at s_t, before R_t): fine-tune with \
+                  rtg_head = false, or pre-train state-first"
+                .into(),
+        });
+    }
     if cfg.finetune.dt_target == pdt_model::DtTarget::Chen && m.env.chen_target().is_none() {
         return Err(TrainError::BadSetting {
             field: "finetune.dt_target".into(),
@@ -989,11 +1008,12 @@ fn losses(
     let err = out.action - target; // (B, K, act)
     let se = (err.clone() * err).sum_dim(2).reshape([b, k]); // (B, K)
     let loss_action = (se * real.clone()).sum() / (n_real * act as f32); // (1)
-    let Some(rtg_weight) = terms.rtg else {
+    // `finetune` refuses an RTG loss for a model without an RTG head (return-first).
+    let (Some(rtg_weight), Some(logits)) = (terms.rtg, out.rtg_logits) else {
         return (loss_action.clone(), loss_action, None);
     };
-    let bins = out.rtg_logits.dims()[2];
-    let logp = log_softmax(out.rtg_logits, 2); // (B, K, bins)
+    let bins = logits.dims()[2];
+    let logp = log_softmax(logits, 2); // (B, K, bins)
     let target_bin =
         Tensor::<3, Int>::from_data(TensorData::new(batch.rtg_bin.clone(), [b, k, 1]), device); // (B, K, 1)
     debug_assert!(batch.rtg_bin.iter().all(|&i| (i as usize) < bins));

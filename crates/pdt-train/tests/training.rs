@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
 use pdt_data::{Dataset, EnvId, RewardFreeDataset, synthetic};
+use pdt_model::TokenOrder;
 use pdt_train::{
     Checkpoint, Freeze, Kind, RtgGradient, RunOptions, TrainConfig, TrainError, finetune, pretrain,
 };
@@ -219,6 +220,46 @@ fn every_kind_of_run_learns_its_targets() {
     assert_eq!((s.kind, s.loss_rtg), (Kind::Dt, None));
     let (d0, d1, _, _) = first_and_last(&dt_out.with_extension("run"));
     assert!(d1 < 0.7 * d0, "DT action MSE {d0} -> {d1}");
+    // The DT baseline takes Chen et al.'s order and says so; PDT keeps its own.
+    let order = |path: &Path| {
+        Checkpoint::read(path)
+            .unwrap()
+            .artifact
+            .config
+            .model
+            .token_order
+    };
+    assert_eq!(order(&dt_out), Some(TokenOrder::ReturnFirst));
+    assert_eq!(order(&pre_out), Some(TokenOrder::StateFirst));
+    assert_eq!(order(&ft_out), Some(TokenOrder::StateFirst));
+
+    // An RTG head cannot be read before R_t in the return-first order: refused, with the fix.
+    let mut rf = tiny(5);
+    rf.model.token_order = Some(TokenOrder::ReturnFirst);
+    let rf_out = tmp.path().join("pre-rf.mpk");
+    pretrain(
+        &pool,
+        &rf,
+        Kind::Pretrain,
+        &RunOptions::new(&rf_out),
+        &device(),
+        &(),
+    )
+    .unwrap();
+    let rf_pre = Checkpoint::read(&rf_out).unwrap();
+    let err = finetune(
+        &data,
+        Some((&rf_pre, &rf_out)),
+        &rf,
+        &RunOptions::new(tmp.path().join("ft-rf.mpk")),
+        &device(),
+        &(),
+    )
+    .unwrap_err();
+    assert!(
+        matches!(err, TrainError::BadSetting { .. }) && err.to_string().contains("state-first"),
+        "{err}"
+    );
 
     let bc_out = tmp.path().join("bc.mpk");
     let s = pretrain(
