@@ -44,6 +44,7 @@ CONFIRM = ["halfcheetah-medium", "walker2d-medium", "hopper-medium-replay"]
 
 # variant -> (what trains, extra training flags, evaluation flags). `{target}` is the env's.
 VARIANTS = {
+    # DT in Chen et al.'s token order (pdt's default for DT; docs/BASELINES.md) ...
     "dt": ("dt", [], ["--target-return", "{target}"]),
     "no-rtg-head": ("ft", ["--no-rtg-head"], ["--mode", "dt", "--target-return", "{target}"]),
     # The same checkpoints aiming at the whole dataset's best trajectory return: an oracle,
@@ -54,6 +55,10 @@ VARIANTS = {
     # ... and at the labelled trajectories' best return: what such a user knows, and pdt's
     # default DT target.
     "dt-labelled": ("same:dt", [], ["--mode", "dt", "--target-return", "labelled-best"]),
+    # ... and in PDT's, the action read at R_t (DT's order before pdt took Chen et al.'s).
+    "dt-sf": ("dt", ["--token-order", "state-first"], ["--target-return", "{target}"]),
+    "dt-sf-best": ("same:dt-sf", [], ["--mode", "dt", "--target-return", "{best}"]),
+    "dt-sf-labelled": ("same:dt-sf", [], ["--mode", "dt", "--target-return", "labelled-best"]),
     "no-rtg-head-labelled": ("same:no-rtg-head", [], ["--mode", "dt", "--target-return", "labelled-best"]),
     "joint-w1": ("ft", ["--rtg-gradient", "joint", "--rtg-weight", "1"], []),
     "joint-w1-dt-eval": ("same:joint-w1", [], ["--mode", "dt", "--target-return", "{target}"]),
@@ -87,7 +92,8 @@ TUNE_VARIANTS = list(VARIANTS)
 # The baselines (with the labelled-best and the oracle targets), Eq. 2 as written (joint-w1),
 # and both gradient rules at their best weights with the same N sweep (1, 10, 50, and the
 # paper's 250: `detached`, `joint-w0.001`).
-CONFIRM_VARIANTS = ["dt", "no-rtg-head", "dt-labelled", "no-rtg-head-labelled", "dt-best",
+CONFIRM_VARIANTS = ["dt", "dt-sf", "no-rtg-head", "dt-labelled", "dt-sf-labelled",
+                    "no-rtg-head-labelled", "dt-best", "dt-sf-best",
                     "no-rtg-head-best", "joint-w1", "joint-w0.001", "joint-w0.001-n1",
                     "joint-w0.001-n10", "joint-w0.001-n50", "detached", "detached-n1",
                     "detached-n10", "detached-n50"]

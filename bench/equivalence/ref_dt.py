@@ -14,9 +14,11 @@ right-padded, their padded keys masked; the MSE over the whole padded batch time
 AdamW (0.9, 0.999), weight decay 1e-4 on every parameter, linear warm-up, grad-norm clip 0.25;
 returns-to-go scaled by 1/1000; states normalised by the data's mean and std (+1e-6).
 
-Where pdt's DT differs by design (SPEC.md §1): its tokens are (s_t, R_t, a_t) with the action
-read at R_t, contexts are left-padded, the loss is the mean over real steps. What is compared is
-whether the two learn alike, not whether they are the same program.
+Where pdt's DT differs by design: contexts are left-padded and the loss is the mean over real
+steps. pdt's DT takes Chen et al.'s token order, as here; PDT's order (s_t, R_t, a_t, the action
+read at R_t; SPEC.md §1) is `--token-order state-first`, which reproduces here how much more
+slowly that order learns (docs/BASELINES.md). What is compared is whether the two learn alike,
+not whether they are the same program.
 
 The labelled trajectories, the budget and the evaluation (pdt's seeds, the target the labelled
 trajectories' best return) are given on the command line by the driver; one JSON line out.
@@ -62,9 +64,10 @@ class Block(nn.Module):
 
 class DecisionTransformer(nn.Module):
     def __init__(self, obs: int, act: int, context: int, dim: int, layers: int, heads: int,
-                 dropout: float):
+                 dropout: float, state_first: bool = False):
         super().__init__()
         self.obs, self.act, self.context, self.dim = obs, act, context, dim
+        self.state_first = state_first
         self.timestep = nn.Embedding(EPISODE_LEN + context, dim)
         self.embed_state = nn.Linear(obs, dim)
         self.embed_action = nn.Linear(act, dim)
@@ -89,17 +92,17 @@ class DecisionTransformer(nn.Module):
     def forward(self, s, a, r, t, padding=None):
         b, k = s.shape[0], s.shape[1]
         time = self.timestep(t)  # (B, K, D)
-        tokens = torch.stack([self.embed_return(r.unsqueeze(-1)) + time,
-                              self.embed_state(s) + time,
-                              self.embed_action(a) + time], dim=2)  # (B, K, 3, D)
-        x = tokens.reshape(b, 3 * k, self.dim)  # (B, 3K, D): R_0, s_0, a_0, R_1, ...
+        ret, state = self.embed_return(r.unsqueeze(-1)) + time, self.embed_state(s) + time
+        first, second = (state, ret) if self.state_first else (ret, state)
+        tokens = torch.stack([first, second, self.embed_action(a) + time], dim=2)  # (B, K, 3, D)
+        x = tokens.reshape(b, 3 * k, self.dim)  # (B, 3K, D): R_0, s_0, a_0, R_1, ... (or s_0, R_0, ...)
         if padding is not None:
             padding = padding.repeat_interleave(3, dim=1)  # (B, 3K)
         x = self.emb_drop(self.emb_norm(x))
         for block in self.blocks:
             x = block(x, padding)
         x = self.out_norm(x)
-        return self.head(x[:, 1::3])  # (B, K, act): read at the state tokens
+        return self.head(x[:, 1::3])  # (B, K, act): read at the second token, s_t (or R_t)
 
 
 class Contexts:
@@ -188,6 +191,8 @@ def main() -> None:
     p.add_argument("--warmup-steps", type=int, default=500)
     p.add_argument("--log-every", type=int, default=50)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--token-order", choices=["return-first", "state-first"],
+                   default="return-first")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -196,7 +201,8 @@ def main() -> None:
     trajs = data.labelled([int(i) for i in a.labelled.split(",")])
     target = max(t.ret for t in trajs)  # pdt's default DT target: the labelled best return
     obs, act = trajs[0].observations.shape[1], trajs[0].actions.shape[1]
-    model = DecisionTransformer(obs, act, a.context, a.embed_dim, a.n_layer, a.n_head, a.dropout)
+    model = DecisionTransformer(obs, act, a.context, a.embed_dim, a.n_layer, a.n_head, a.dropout,
+                                a.token_order == "state-first")
     optim = torch.optim.AdamW(model.parameters(), lr=a.lr, betas=(0.9, 0.999), weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: min((s + 1) / a.warmup_steps, 1))
     contexts = Contexts(trajs, data.obs_mean, data.obs_std, a.context, rng)

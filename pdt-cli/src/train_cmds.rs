@@ -391,6 +391,10 @@ pub enum Baseline {
         after_help = "Example:\n  pdt train dt --data data/hopper-mr --trajectories 10 --steps 5k --out dt.mpk"
     )]
     Dt {
+        /// return-first (Chen et al.'s R_t, s_t, a_t; the default) or state-first (PDT's s_t,
+        /// R_t, a_t, the action read at R_t; learns more slowly, docs/BASELINES.md).
+        #[arg(long)]
+        token_order: Option<pdt_model::TokenOrder>,
         #[command(flatten)]
         labelled: Labelled,
         #[command(flatten)]
@@ -426,12 +430,14 @@ pub enum Baseline {
 pub fn baseline(which: Baseline) -> Result<()> {
     match which {
         Baseline::Dt {
+            token_order,
             labelled: l,
             common,
             protocol,
         } => {
             let mut cfg = common.config()?;
             l.apply(&mut cfg);
+            cfg.model.token_order = token_order.or(cfg.model.token_order);
             labelled(&common, cfg, None, &protocol)
         }
         Baseline::Bc { common, protocol } => {

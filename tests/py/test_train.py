@@ -121,6 +121,16 @@ def test_finetune_dt_bc_and_checkpoint_command(env, run):
     proc = run("train", "dt", "--data", data, "--trajectories", "10", "--steps", "5", "--out", d / "dt.mpk", "--config", cfg, "--json")
     check_ok(proc)
     assert json.loads(proc.stdout)["kind"] == "dt"
+    # DT takes Chen et al.'s token order unless asked for PDT's; the checkpoint and its
+    # description say which.
+    order = lambda ck: json.loads(run("checkpoint", ck, "--json").stdout)["config"]["model"]["token_order"]  # noqa: E731
+    assert (order(d / "dt.mpk"), order(pre), order(ft)) == ("return-first", "state-first", "state-first")
+    assert "return-first tokens" in run("checkpoint", d / "dt.mpk").stdout
+    check_ok(run("train", "dt", "--data", data, "--trajectories", "10", "--steps", "5", "--out", d / "dt-sf.mpk",
+                 "--config", cfg, "--token-order", "state-first"))
+    assert order(d / "dt-sf.mpk") == "state-first"
+    assert_clean_error(run("train", "dt", "--data", data, "--out", d / "dt-x.mpk", "--token-order", "sideways"),
+                       "sideways", "state-first, return-first")
     proc = run("train", "bc", "--data", data, "--steps", "5", "--out", d / "bc.mpk", "--config", cfg, "--json")
     check_ok(proc)
     assert json.loads(proc.stdout)["kind"] == "bc"

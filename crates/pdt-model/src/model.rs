@@ -298,7 +298,7 @@ pub enum TokenOrder {
 }
 
 impl TokenOrder {
-    /// The name config files use.
+    /// The name config files and flags use.
     pub fn name(self) -> &'static str {
         match self {
             TokenOrder::StateFirst => "state-first",
@@ -317,6 +317,20 @@ impl TokenOrder {
     /// Whether an RTG head can read a prediction of `R_t` from tokens that have not seen it.
     pub fn has_rtg_head(self) -> bool {
         self == TokenOrder::StateFirst
+    }
+}
+
+impl std::str::FromStr for TokenOrder {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "state-first" => Ok(TokenOrder::StateFirst),
+            "return-first" => Ok(TokenOrder::ReturnFirst),
+            _ => Err(format!(
+                "unknown token order '{s}' (state-first, return-first)"
+            )),
+        }
     }
 }
 
