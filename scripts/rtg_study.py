@@ -87,8 +87,18 @@ VARIANTS = {
     # The bin count is part of the model's shape, so these pre-train their own checkpoint.
     "detached-bins16": ("ft:bins16", ["--rtg-gradient", "detached"], []),
     "detached-bins64": ("ft:bins64", ["--rtg-gradient", "detached"], []),
+    # PyTorch's MultiheadAttention initialisation of the query, key and value weights
+    # (`qkv_init = "xavier"`), which learns PDT's token order faster (docs/BASELINES.md): its
+    # own pre-training, then the default PDT, the ablation and DT in PDT's order.
+    "xavier-detached": ("ft:xavier", ["--rtg-gradient", "detached"], []),
+    "xavier-detached-n10": ("same:xavier-detached", [], ["--rtg-samples", "10"]),
+    "xavier-no-rtg-head": ("ft:xavier", ["--no-rtg-head"], ["--mode", "dt", "--target-return", "{target}"]),
+    "xavier-no-rtg-head-labelled": ("same:xavier-no-rtg-head", [], ["--mode", "dt", "--target-return", "labelled-best"]),
+    "xavier-dt-sf": ("dt:xavier", ["--token-order", "state-first"], ["--target-return", "{target}"]),
+    "xavier-dt-sf-labelled": ("same:xavier-dt-sf", [], ["--mode", "dt", "--target-return", "labelled-best"]),
 }
-TUNE_VARIANTS = list(VARIANTS)
+XAVIER_VARIANTS = [v for v in VARIANTS if v.startswith("xavier-")]
+TUNE_VARIANTS = [v for v in VARIANTS if v not in XAVIER_VARIANTS]
 # The baselines (with the labelled-best and the oracle targets), Eq. 2 as written (joint-w1),
 # and both gradient rules at their best weights with the same N sweep (1, 10, 50, and the
 # paper's 250: `detached`, `joint-w0.001`).
@@ -132,17 +142,31 @@ def data(args):
               "D4RL-normalized mean", round(info["d4rl_normalized_return"]["mean"], 1), flush=True)
 
 
-def pretrain(args, name, bins=None):
-    """The pre-trained checkpoint of `name` (with `bins` RTG bins instead of CONFIG's)."""
+def config_for(args, model):
+    """CONFIG with `model` (a variant's `binsB` or `xavier`) applied: the file and its tag."""
+    if model is None:
+        return CONFIG, ""
+    text = Path(CONFIG).read_text()
+    if model == "xavier":
+        edited = text.replace("[model]\n", '[model]\nqkv_init = "xavier"\n')
+    else:
+        bins = int(model[len("bins"):])
+        edited = text.replace("rtg_bins = 32", f"rtg_bins = {bins}")
+    assert edited != text, model
+    config = Path(args.out) / f"{model}.toml"
+    with lock:  # whole, before any run reads it
+        if not config.exists() or config.read_text() != edited:
+            tmp = config.with_suffix(".tmp")
+            tmp.write_text(edited)
+            tmp.replace(config)
+    return config, f"-{model}"
+
+
+def pretrain(args, name, model=None):
+    """The pre-trained checkpoint of `name` (with a variant's change to CONFIG's model)."""
     out = Path(args.out)
-    config = CONFIG
-    ck = out / "pre" / f"{name}.mpk"
-    if bins is not None:
-        ck = out / "pre" / f"{name}-bins{bins}.mpk"
-        config = out / f"bins{bins}.toml"
-        text = Path(CONFIG).read_text().replace("rtg_bins = 32", f"rtg_bins = {bins}")
-        assert f"rtg_bins = {bins}" in text
-        config.write_text(text)
+    config, tag = config_for(args, model)
+    ck = out / "pre" / f"{name}{tag}.mpk"
     # An interrupted pre-training leaves a resumable checkpoint of the steps so far: only a
     # finished one (its marker beside it) counts.
     finished = ck.with_suffix(".finished")
@@ -189,14 +213,15 @@ def checkpoint(args, name, n, seed, variant):
         ck.parent.mkdir(parents=True, exist_ok=True)
         log = out / "logs" / f"{name}-{n}-{seed}-{variant}.txt"
         log.parent.mkdir(parents=True, exist_ok=True)
+        kind, _, model = what.partition(":")
+        model = model or None
         common = ["--data", out / "data" / name, "--trajectories", n, "--subset-seed", seed,
-                  "--steps", FINETUNE_STEPS, "--config", CONFIG, "--threads", "1",
-                  "--out", ck, "--force", "--json", *train_flags]
-        if what == "dt":
+                  "--steps", FINETUNE_STEPS, "--config", config_for(args, model)[0],
+                  "--threads", "1", "--out", ck, "--force", "--json", *train_flags]
+        if kind == "dt":
             cmd = [args.pdt, "train", "dt", *common]
         else:
-            bins = int(what[len("ft:bins"):]) if what.startswith("ft:bins") else None
-            cmd = [args.pdt, "finetune", "--checkpoint", pretrain(args, name, bins), *common]
+            cmd = [args.pdt, "finetune", "--checkpoint", pretrain(args, name, model), *common]
         text = run(cmd, log)
         summary.write_text(text)
         return ck, json.loads(text)

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::mlp::{Actor, ActorConfig};
-use crate::model::{Pdt, PdtConfig, RtgMode, TokenOrder};
+use crate::model::{Pdt, PdtConfig, QkvInit, RtgMode, TokenOrder};
 
 /// The value of `format` in every checkpoint.
 pub const FORMAT: &str = "pdt-checkpoint";
@@ -265,6 +265,9 @@ pub struct ModelSection {
     /// saved without one is state-first, as every model was before the choice existed.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub token_order: Option<TokenOrder>,
+    /// `"gpt2"` (N(0, 0.02), the default) or `"xavier"` (PyTorch's `MultiheadAttention`'s)
+    /// for the attention's query, key and value weights; a checkpoint saved without one is gpt2.
+    pub qkv_init: QkvInit,
 }
 
 impl Default for ModelSection {
@@ -276,6 +279,7 @@ impl Default for ModelSection {
             n_head,
             dropout,
             rtg_bins,
+            qkv_init,
             ..
         } = PdtConfig::new(0, 0);
         ModelSection {
@@ -286,6 +290,7 @@ impl Default for ModelSection {
             dropout,
             rtg_bins,
             token_order: None,
+            qkv_init,
         }
     }
 }
@@ -302,6 +307,7 @@ impl ModelSection {
             .with_dropout(self.dropout)
             .with_rtg_bins(self.rtg_bins)
             .with_token_order(self.token_order.unwrap_or_default())
+            .with_qkv_init(self.qkv_init)
     }
 }
 

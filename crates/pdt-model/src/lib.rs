@@ -30,6 +30,6 @@ pub use artifact::{
 pub use device::DeviceChoice;
 
 pub use model::{
-    DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, RtgMode, TokenOrder, attention_mask,
-    with_path_ids,
+    DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, QkvInit, RtgMode, TokenOrder,
+    attention_mask, with_path_ids,
 };

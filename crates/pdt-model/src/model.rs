@@ -95,8 +95,14 @@ pub struct CausalSelfAttention {
 impl CausalSelfAttention {
     fn new(cfg: &PdtConfig, device: &Device) -> Self {
         let d = cfg.embed_dim;
+        let c_attn = match cfg.qkv_init {
+            QkvInit::Gpt2 => linear(d, 3 * d, device),
+            QkvInit::Xavier => LinearConfig::new(d, 3 * d)
+                .with_initializer(Initializer::XavierUniform { gain: 1.0 })
+                .init(device),
+        };
         CausalSelfAttention {
-            c_attn: linear(d, 3 * d, device),
+            c_attn,
             c_proj: linear(d, d, device),
             dropout: cfg.dropout,
             n_head: cfg.n_head,
@@ -334,6 +340,30 @@ impl std::str::FromStr for TokenOrder {
     }
 }
 
+/// How the attention's query, key and value projections start.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum QkvInit {
+    /// N(0, 0.02), as every other weight (GPT-2's, the original DT's).
+    #[default]
+    Gpt2,
+    /// Glorot's uniform, what PyTorch's `nn.MultiheadAttention` (and so CORL's DT) starts
+    /// from: about 4x the scale at 64 dims, so attention is sharper from the first step.
+    Xavier,
+}
+
+impl std::str::FromStr for QkvInit {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "gpt2" => Ok(QkvInit::Gpt2),
+            "xavier" => Ok(QkvInit::Xavier),
+            _ => Err(format!("unknown qkv init '{s}' (gpt2, xavier)")),
+        }
+    }
+}
+
 /// The model's shape. Training settings live in pdt-train's config; this is what the weights
 /// depend on, saved in every checkpoint.
 #[derive(Config, Debug, PartialEq)]
@@ -361,6 +391,8 @@ pub struct PdtConfig {
     pub rtg_bins: usize,
     #[config(default = "TokenOrder::StateFirst")]
     pub token_order: TokenOrder,
+    #[config(default = "QkvInit::Gpt2")]
+    pub qkv_init: QkvInit,
 }
 
 impl PdtConfig {

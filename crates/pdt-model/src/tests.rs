@@ -286,6 +286,35 @@ fn return_first_reads_the_action_at_s_t_after_r_t_and_has_no_rtg_head() {
 }
 
 #[test]
+fn xavier_qkv_init_scales_only_the_attention_projections() {
+    let _guard = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let device = Device::flex();
+    let std_of = |t: Tensor<2>| {
+        let v: Vec<f32> = t.into_data().try_to_vec().unwrap();
+        (v.iter().map(|x| x * x).sum::<f32>() / v.len() as f32).sqrt()
+    };
+    let (d, n) = (32, 8);
+    let stds = |init: crate::QkvInit| {
+        device.seed(5);
+        let m = PdtConfig::new(n, 2)
+            .with_embed_dim(d)
+            .with_n_layer(1)
+            .with_max_ep_len(10)
+            .with_qkv_init(init)
+            .init(&device);
+        let attn = &m.blocks[0].attn;
+        (std_of(attn.c_attn.weight.val()), std_of(attn.c_proj.weight.val()))
+    };
+    let (qkv, proj) = stds(crate::QkvInit::Gpt2);
+    assert!((qkv - 0.02).abs() < 0.003 && (proj - 0.02).abs() < 0.003, "{qkv} {proj}");
+    // Glorot: uniform of bound sqrt(6 / (d + 3d)), std sqrt(2 / (d + 3d)).
+    let (qkv, proj) = stds(crate::QkvInit::Xavier);
+    let want = (2.0 / (4 * d) as f32).sqrt();
+    assert!((qkv - want).abs() < 0.1 * want, "{qkv} vs {want}");
+    assert!((proj - 0.02).abs() < 0.003, "{proj}");
+}
+
+#[test]
 fn default_config_has_the_decision_transformer_size() {
     let device = Device::flex();
     let model = {
