@@ -17,7 +17,8 @@ returns-to-go scaled by 1/1000; states normalised by the data's mean and std (+1
 Where pdt's DT differs by design: contexts are left-padded and the loss is the mean over real
 steps. pdt's DT takes Chen et al.'s token order, as here; PDT's order (s_t, R_t, a_t, the action
 read at R_t; SPEC.md §1) is `--token-order state-first`, which reproduces here how much more
-slowly that order learns (docs/BASELINES.md). What is compared is whether the two learn alike,
+slowly that order learns, and `--qkv-init gpt2` starts attention from pdt's N(0, 0.02) instead
+of MultiheadAttention's Glorot init (docs/BASELINES.md). What is compared is whether the two learn alike,
 not whether they are the same program.
 
 The labelled trajectories, the budget and the evaluation (pdt's seeds, the target the labelled
@@ -64,7 +65,7 @@ class Block(nn.Module):
 
 class DecisionTransformer(nn.Module):
     def __init__(self, obs: int, act: int, context: int, dim: int, layers: int, heads: int,
-                 dropout: float, state_first: bool = False):
+                 dropout: float, state_first: bool = False, gpt2_qkv: bool = False):
         super().__init__()
         self.obs, self.act, self.context, self.dim = obs, act, context, dim
         self.state_first = state_first
@@ -78,6 +79,9 @@ class DecisionTransformer(nn.Module):
         self.out_norm = nn.LayerNorm(dim)
         self.head = nn.Sequential(nn.Linear(dim, act), nn.Tanh())
         self.apply(self._init)
+        if gpt2_qkv:  # pdt's start; by default MultiheadAttention keeps its own Glorot init
+            for block in self.blocks:
+                nn.init.normal_(block.attention.in_proj_weight, 0.0, 0.02)
 
     @staticmethod
     def _init(m: nn.Module) -> None:
@@ -193,6 +197,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--token-order", choices=["return-first", "state-first"],
                    default="return-first")
+    p.add_argument("--qkv-init", choices=["xavier", "gpt2"], default="xavier",
+                   help="the attention's q/k/v weights: MultiheadAttention's own, or N(0, 0.02)")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -202,7 +208,7 @@ def main() -> None:
     target = max(t.ret for t in trajs)  # pdt's default DT target: the labelled best return
     obs, act = trajs[0].observations.shape[1], trajs[0].actions.shape[1]
     model = DecisionTransformer(obs, act, a.context, a.embed_dim, a.n_layer, a.n_head, a.dropout,
-                                a.token_order == "state-first")
+                                a.token_order == "state-first", a.qkv_init == "gpt2")
     optim = torch.optim.AdamW(model.parameters(), lr=a.lr, betas=(0.9, 0.999), weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: min((s + 1) / a.warmup_steps, 1))
     contexts = Contexts(trajs, data.obs_mean, data.obs_std, a.context, rng)
