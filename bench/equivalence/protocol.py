@@ -7,8 +7,10 @@ seeds, and D4RL's normalisation. Nothing here is an algorithm; ref_dt.py and ref
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
+import time
 from dataclasses import dataclass
 from typing import Callable, Dict, List, Sequence
 
@@ -112,6 +114,56 @@ def evaluate(env: str, seed: int, epoch: int, episodes: int,
         t += 1
     mean = float(returns.mean())
     return {"epoch": epoch, "return_mean": mean, "d4rl": d4rl_normalized(env, mean)}
+
+
+def arguments(doc: str, steps_per_epoch: int, log_every: int) -> argparse.ArgumentParser:
+    """The flags every reference takes: the data, the labels, the seed and the budget."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    p.add_argument("--hdf5", required=True)
+    p.add_argument("--env", required=True, choices=sorted(REF))
+    p.add_argument("--labelled", required=True, help="trajectory indices, comma-separated")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--steps-per-epoch", type=int, default=steps_per_epoch)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--log-every", type=int, default=log_every)
+    p.add_argument("--threads", type=int, default=1)
+    return p
+
+
+def setup(a) -> "tuple[np.random.Generator, Data, List[Trajectory]]":
+    """Threads and seeds (torch's, then the batches' generator), the data and its labelled
+    trajectories, in the order both references draw them."""
+    import torch
+
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    data = load(a.hdf5)
+    return rng, data, data.labelled([int(i) for i in a.labelled.split(",")])
+
+
+def run(a, method: str, update: Callable[[bool], "Dict[str, float] | None"],
+        act: Callable[[np.ndarray, int, np.ndarray], np.ndarray],
+        reset: Callable[[int], None] = lambda n: None,
+        observe: Callable[[np.ndarray, np.ndarray], None] = lambda r, live: None,
+        training: Callable[[bool], None] = lambda on: None, **extra) -> None:
+    """The protocol's loop: each epoch `a.steps_per_epoch` calls of `update(log)` (the step's
+    metrics when `log`, every `a.log_every` steps), then an evaluation; `training(on)` switches
+    dropout around it. Prints the one JSON line the driver reads."""
+    curve, epochs, started, step = [], [], time.monotonic(), 0
+    for epoch in range(1, a.epochs + 1):
+        training(True)
+        for _ in range(a.steps_per_epoch):
+            step += 1
+            metrics = update(step % a.log_every == 0)
+            if metrics is not None:
+                curve.append({"step": step, **metrics})
+        training(False)
+        epochs.append(evaluate(a.env, a.seed, epoch, a.eval_episodes, act, reset, observe))
+    print(json.dumps({"impl": "torch", "method": method, "seed": a.seed, **extra,
+                      "epochs": epochs, "score": score(epochs), "curve": curve,
+                      "seconds": time.monotonic() - started}))
 
 
 def score(epochs: List[Dict[str, float]]) -> float:

@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import math
-import time
 
 import numpy as np
 import torch
@@ -150,14 +148,7 @@ class Cql:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--hdf5", required=True)
-    p.add_argument("--env", required=True, choices=sorted(protocol.REF))
-    p.add_argument("--labelled", required=True, help="trajectory indices, comma-separated")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--steps-per-epoch", type=int, default=1000)
-    p.add_argument("--eval-episodes", type=int, default=10)
+    p = protocol.arguments(__doc__, steps_per_epoch=1000, log_every=100)
     p.add_argument("--hidden", type=int, default=256)
     p.add_argument("--layers", type=int, default=3)
     p.add_argument("--n-actions", type=int, default=10)
@@ -168,14 +159,8 @@ def main() -> None:
     p.add_argument("--cql-alpha", type=float, default=10.0)
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--tau", type=float, default=5e-3)
-    p.add_argument("--log-every", type=int, default=100)
-    p.add_argument("--threads", type=int, default=1)
     a = p.parse_args()
-    torch.set_num_threads(a.threads)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
-    data = protocol.load(a.hdf5)
-    trajs = data.labelled([int(i) for i in a.labelled.split(",")])
+    rng, data, trajs = protocol.setup(a)
     mean, std = data.obs_mean, data.obs_std + 1e-3
     cat = lambda f: np.concatenate([getattr(t, f) for t in trajs])  # noqa: E731
     s, s2 = (cat("observations") - mean) / std, (cat("next_observations") - mean) / std
@@ -189,19 +174,12 @@ def main() -> None:
         x = torch.from_numpy(((o - mean) / std).astype(np.float32))
         return cql.actor(x, deterministic=True)[0].numpy()
 
-    curve, epochs, started, step = [], [], time.monotonic(), 0
-    for epoch in range(1, a.epochs + 1):
-        for _ in range(a.steps_per_epoch):
-            idx = torch.from_numpy(rng.integers(0, len(replay[0]), a.batch_size))
-            m = cql.update(*(x[idx] for x in replay))
-            step += 1
-            if step % a.log_every == 0:
-                curve.append({"step": step, **m})
-        epochs.append(protocol.evaluate(a.env, a.seed, epoch, a.eval_episodes, act_fn,
-                                        lambda n: None, lambda r, live: None))
-    print(json.dumps({"impl": "torch", "method": "cql", "seed": a.seed, "epochs": epochs,
-                      "score": protocol.score(epochs), "curve": curve,
-                      "seconds": time.monotonic() - started}))
+    def update(log: bool):
+        idx = torch.from_numpy(rng.integers(0, len(replay[0]), a.batch_size))
+        m = cql.update(*(x[idx] for x in replay))
+        return m if log else None
+
+    protocol.run(a, "cql", update, act_fn)
 
 
 if __name__ == "__main__":

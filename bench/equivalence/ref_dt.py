@@ -27,10 +27,6 @@ trajectories' best return) are given on the command line by the driver; one JSON
 
 from __future__ import annotations
 
-import argparse
-import json
-import math
-import time
 
 import numpy as np
 import torch
@@ -177,14 +173,7 @@ class Rollouts:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--hdf5", required=True)
-    p.add_argument("--env", required=True, choices=sorted(protocol.REF))
-    p.add_argument("--labelled", required=True, help="trajectory indices, comma-separated")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--epochs", type=int, default=10)
-    p.add_argument("--steps-per-epoch", type=int, default=500)
-    p.add_argument("--eval-episodes", type=int, default=10)
+    p = protocol.arguments(__doc__, steps_per_epoch=500, log_every=50)
     p.add_argument("--embed-dim", type=int, default=64)
     p.add_argument("--n-layer", type=int, default=2)
     p.add_argument("--n-head", type=int, default=1)
@@ -193,18 +182,12 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--warmup-steps", type=int, default=500)
-    p.add_argument("--log-every", type=int, default=50)
-    p.add_argument("--threads", type=int, default=1)
     p.add_argument("--token-order", choices=["return-first", "state-first"],
                    default="return-first")
     p.add_argument("--qkv-init", choices=["xavier", "gpt2"], default="xavier",
                    help="the attention's q/k/v weights: MultiheadAttention's own, or N(0, 0.02)")
     a = p.parse_args()
-    torch.set_num_threads(a.threads)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
-    data = protocol.load(a.hdf5)
-    trajs = data.labelled([int(i) for i in a.labelled.split(",")])
+    rng, data, trajs = protocol.setup(a)
     target = max(t.ret for t in trajs)  # pdt's default DT target: the labelled best return
     obs, act = trajs[0].observations.shape[1], trajs[0].actions.shape[1]
     model = DecisionTransformer(obs, act, a.context, a.embed_dim, a.n_layer, a.n_head, a.dropout,
@@ -213,31 +196,23 @@ def main() -> None:
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: min((s + 1) / a.warmup_steps, 1))
     contexts = Contexts(trajs, data.obs_mean, data.obs_std, a.context, rng)
     rollouts = Rollouts(model, data.obs_mean, data.obs_std, target)
-    curve, epochs, started = [], [], time.monotonic()
-    step = 0
-    for epoch in range(1, a.epochs + 1):
-        model.train()
-        for _ in range(a.steps_per_epoch):
-            s, acts, r, t, mask = contexts.batch(a.batch_size)
-            pred = model(s, acts, r, t, padding=~mask.bool())  # (B, K, act)
-            se = F.mse_loss(pred, acts, reduction="none")  # (B, K, act)
-            loss = (se * mask.unsqueeze(-1)).mean()  # CORL's: padded steps count as zeros
-            optim.zero_grad()
-            loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), 0.25)
-            optim.step()
-            sched.step()
-            step += 1
-            if step % a.log_every == 0:
-                # pdt's action MSE: over the real steps only, for the comparison.
-                real = float((se * mask.unsqueeze(-1)).sum() / (mask.sum() * act))
-                curve.append({"step": step, "loss_action": real})
-        model.eval()
-        epochs.append(protocol.evaluate(a.env, a.seed, epoch, a.eval_episodes, rollouts.act,
-                                        rollouts.reset, rollouts.observe))
-    print(json.dumps({"impl": "torch", "method": "dt", "seed": a.seed, "target_return": target,
-                      "epochs": epochs, "score": protocol.score(epochs), "curve": curve,
-                      "seconds": time.monotonic() - started}))
+
+    def update(log: bool):
+        s, acts, r, t, mask = contexts.batch(a.batch_size)
+        pred = model(s, acts, r, t, padding=~mask.bool())  # (B, K, act)
+        se = F.mse_loss(pred, acts, reduction="none")  # (B, K, act)
+        loss = (se * mask.unsqueeze(-1)).mean()  # CORL's: padded steps count as zeros
+        optim.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), 0.25)
+        optim.step()
+        sched.step()
+        if log:  # pdt's action MSE: over the real steps only, for the comparison
+            return {"loss_action": float((se * mask.unsqueeze(-1)).sum() / (mask.sum() * act))}
+        return None
+
+    protocol.run(a, "dt", update, rollouts.act, rollouts.reset, rollouts.observe,
+                 training=model.train, target_return=target)
 
 
 if __name__ == "__main__":
