@@ -303,10 +303,16 @@ fn xavier_qkv_init_scales_only_the_attention_projections() {
             .with_qkv_init(init)
             .init(&device);
         let attn = &m.blocks[0].attn;
-        (std_of(attn.c_attn.weight.val()), std_of(attn.c_proj.weight.val()))
+        (
+            std_of(attn.c_attn.weight.val()),
+            std_of(attn.c_proj.weight.val()),
+        )
     };
     let (qkv, proj) = stds(crate::QkvInit::Gpt2);
-    assert!((qkv - 0.02).abs() < 0.003 && (proj - 0.02).abs() < 0.003, "{qkv} {proj}");
+    assert!(
+        (qkv - 0.02).abs() < 0.003 && (proj - 0.02).abs() < 0.003,
+        "{qkv} {proj}"
+    );
     // Glorot: uniform of bound sqrt(6 / (d + 3d)), std sqrt(2 / (d + 3d)).
     let (qkv, proj) = stds(crate::QkvInit::Xavier);
     let want = (2.0 / (4 * d) as f32).sqrt();
