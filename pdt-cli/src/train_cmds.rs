@@ -253,14 +253,9 @@ impl Protocol {
         seed: u64,
         train: impl FnOnce(&EpochEval<'_, TrainBar>) -> Result<T>,
     ) -> Result<T> {
-        let bar = TrainBar::new(kind.name());
         let request = self.eval.request(self.eval_episodes);
-        train(&EpochEval {
-            inner: &bar,
-            request: &request,
-            out,
-            seed,
-            report: &|line| bar.println(line),
+        TrainBar::scored(kind.name(), &request, out, seed, |_, observer| {
+            train(observer)
         })
     }
 }

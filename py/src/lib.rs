@@ -26,8 +26,9 @@ use pyo3::types::{PyDict, PyList};
 use pdt_data::{Cancel, ConvertOptions, DataError, Dataset, EnvId, ExportOptions, Values};
 use pdt_env::{EnvError, Environment};
 use pdt_eval::{Episode, EvalError, EvalRequest, ModeChoice, Policy};
-use pdt_lab::{EpochEval, eval_json, plan_epochs, plan_steps, rl_json, train_json};
+use pdt_lab::{eval_json, plan_epochs, plan_steps, rl_json, train_json};
 use pdt_model::ArtifactError;
+use pdt_progress::TrainBar;
 use pdt_train::{Checkpoint, Kind, RunOptions, TrainConfig, TrainError, thread_count};
 
 create_exception!(
@@ -563,42 +564,36 @@ fn train(
         let device = pdt_model::DeviceChoice::Cpu
             .device(true)
             .map_err(Failure::value)?;
-        let bar = pdt_progress::TrainBar::new(kind.name());
         let opts = RunOptions {
             cancel: stop.clone(),
             ..opts.clone()
         };
-        let protocol = EpochEval {
-            inner: &bar,
-            request: &request,
-            out: &out,
-            seed: cfg.train.seed,
-            report: &|line| bar.println(line),
-        };
-        let summary = match kind {
-            Kind::Pretrain => {
-                let pool = pdt_data::RewardFreeDataset::open(&data)?;
-                train_json(&pdt_train::pretrain(
-                    &pool, &cfg, kind, &opts, &device, &bar,
-                )?)
-            }
-            // BC: reward-free, and scored by the protocol as every method is.
-            Kind::Bc => {
-                let pool = pdt_data::RewardFreeDataset::open(&data)?;
-                train_json(&pdt_train::pretrain(
-                    &pool, &cfg, kind, &opts, &device, &protocol,
-                )?)
-            }
-            // Finetune and DT: the only other kinds parsed above (train_rl runs CQL).
-            _ => {
-                let labelled = Dataset::open(&data)?;
-                let init = init.as_ref().zip(checkpoint.as_deref());
-                train_json(&pdt_train::finetune(
-                    &labelled, init, &cfg, &opts, &device, &protocol,
-                )?)
-            }
-        };
-        drop(bar);
+        let seed = cfg.train.seed;
+        let summary = TrainBar::scored(kind.name(), &request, &out, seed, |bar, protocol| {
+            Ok::<_, Failure>(match kind {
+                Kind::Pretrain => {
+                    let pool = pdt_data::RewardFreeDataset::open(&data)?;
+                    train_json(&pdt_train::pretrain(
+                        &pool, &cfg, kind, &opts, &device, bar,
+                    )?)
+                }
+                // BC: reward-free, and scored by the protocol as every method is.
+                Kind::Bc => {
+                    let pool = pdt_data::RewardFreeDataset::open(&data)?;
+                    train_json(&pdt_train::pretrain(
+                        &pool, &cfg, kind, &opts, &device, protocol,
+                    )?)
+                }
+                // Finetune and DT: the only other kinds parsed above (train_rl runs CQL).
+                _ => {
+                    let labelled = Dataset::open(&data)?;
+                    let init = init.as_ref().zip(checkpoint.as_deref());
+                    train_json(&pdt_train::finetune(
+                        &labelled, init, &cfg, &opts, &device, protocol,
+                    )?)
+                }
+            })
+        })?;
         Ok(to_json(&summary))
     })
 }
@@ -695,20 +690,13 @@ fn train_rl(
             .map(pdt_data::RewardFreeDataset::open)
             .transpose()?;
         let name = if pool.is_some() { "cql-bc" } else { "cql" };
-        let bar = pdt_progress::TrainBar::new(name);
         let opts = RunOptions {
             cancel: stop.clone(),
             ..opts.clone()
         };
-        let protocol = EpochEval {
-            inner: &bar,
-            request: &request,
-            out: &out,
-            seed: cfg.train.seed,
-            report: &|line| bar.println(line),
-        };
-        let summary = pdt_rl::train(&labelled, pool.as_ref(), &cfg, &opts, &device, &protocol)?;
-        drop(bar);
+        let summary = TrainBar::scored(name, &request, &out, cfg.train.seed, |_, protocol| {
+            pdt_rl::train(&labelled, pool.as_ref(), &cfg, &opts, &device, protocol)
+        })?;
         Ok(to_json(&rl_json(&summary)))
     })
 }

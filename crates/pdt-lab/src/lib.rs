@@ -23,6 +23,7 @@ pub mod rtg_map;
 
 pub use error::LabError;
 pub use pdt_data::Cancel;
+pub use pdt_eval::EvalRequest;
 pub use protocol::{
     AsEpoch, EpochEval, EpochScore, MAX_EPOCH_EPISODES, Score, epoch_seed, eval_json, plan_epochs,
     plan_steps, rl_json, score_of, train_json,

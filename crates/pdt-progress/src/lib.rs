@@ -76,6 +76,28 @@ impl TrainBar {
 }
 
 impl TrainBar {
+    /// Runs `train` with a bar for `kind` and the protocol's epoch evaluation around it (each
+    /// epoch scored from [`pdt_lab::epoch_seed`]`(seed, e)`, its line printed above the bar;
+    /// `out` names the run in errors). `train` gets both: a run that evaluates nothing takes
+    /// the bar alone. The bar is gone when this returns.
+    pub fn scored<T>(
+        kind: &str,
+        request: &pdt_lab::EvalRequest,
+        out: &std::path::Path,
+        seed: u64,
+        train: impl FnOnce(&TrainBar, &pdt_lab::EpochEval<'_, TrainBar>) -> T,
+    ) -> T {
+        let bar = TrainBar::new(kind);
+        let observer = pdt_lab::EpochEval {
+            inner: &bar,
+            request,
+            out,
+            seed,
+            report: &|line| bar.println(line),
+        };
+        train(&bar, &observer)
+    }
+
     /// Position and message, for work that is not a training run (ARS steps).
     pub fn set(&self, pos: u64, msg: &str) {
         self.bar.set_position(pos);
