@@ -319,7 +319,9 @@ _TRAIN_DOC = """
     Settings are the config's fields by name, as in a ``--config`` TOML file: ``seed``,
     ``batch_size``, ``lr``, ``warmup_steps``, ``threads``, ``weight_decay``, ``grad_clip``,
     ``log_every``, ``save_every``, ``n_layer``, ``embed_dim``, ``n_head``, ``context``,
-    ``dropout``, ``rtg_bins``, ... (``model.n_layer`` works too); an unknown name is a
+    ``dropout``, ``rtg_bins``, ``token_order`` (``"return-first"``, DT's default, or
+    ``"state-first"``, PDT's), ``qkv_init`` (``"gpt2"`` or ``"xavier"``), ...
+    (``model.n_layer`` works too); an unknown name is a
     ``ValueError`` that lists the known ones. ``steps`` takes 2500, "100k" or "1m". ``config``
     is a TOML file applied before the settings. The checkpoint ``out`` must not exist unless
     ``force``; ``resume`` continues it. ``metrics.jsonl`` and ``config.toml`` go to ``run_dir``
