@@ -263,7 +263,7 @@ pub struct ModelSection {
     /// `"state-first"` (PDT's, SPEC.md §1) or `"return-first"` (Chen et al.'s DT). Unset, a run
     /// takes its kind's default (return-first for the DT baseline) and saves it; a checkpoint
     /// saved without one is state-first, as every model was before the choice existed.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    /// (Serialised even when unset, so that Python's `token_order=` finds it by name.)
     pub token_order: Option<TokenOrder>,
     /// `"gpt2"` (N(0, 0.02), the default) or `"xavier"` (PyTorch's `MultiheadAttention`'s)
     /// for the attention's query, key and value weights; a checkpoint saved without one is gpt2.

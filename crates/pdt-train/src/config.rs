@@ -386,6 +386,22 @@ mod tests {
         c.set("steps", "2.5k".into()).unwrap();
         c.set("trajectories", 25.into()).unwrap();
         c.set("freeze", "attention-mlp".into()).unwrap();
+        c.set("token_order", "state-first".into()).unwrap();
+        c.set("qkv_init", "xavier".into()).unwrap();
+        assert_eq!(c.model.token_order, Some(pdt_model::TokenOrder::StateFirst));
+        assert_eq!(c.model.qkv_init, pdt_model::QkvInit::Xavier);
+        assert!(c.to_toml().contains("token_order = \"state-first\""));
+        assert!(c.set("token_order", "sideways".into()).is_err());
+        // Unset, the order is left out of the TOML rather than breaking it.
+        let text = TrainConfig::default().to_toml();
+        assert!(
+            text.contains("n_layer") && !text.contains("token_order"),
+            "{text}"
+        );
+        assert_eq!(
+            toml::from_str::<TrainConfig>(&text).ok(),
+            Some(TrainConfig::default())
+        );
         assert_eq!(c.model.n_layer, 2);
         assert_eq!(c.train.lr, 3e-4);
         assert_eq!(c.train.steps, 2500);
