@@ -120,7 +120,7 @@ def run_cell(a, cfg, name, labels, seed, method, ref=None) -> None:
                "seconds": summary["wall_time"]}
     if method == "dt":
         pdt_row["target_return"] = summary["epochs"][-1].get("target_return")
-        pdt_row["token_order"] = info["config"]["model"].get("token_order", "state-first")
+        pdt_row["token_order"] = info["config"]["model"].get("token_order") or "state-first"
         flags = ["--embed-dim", DT["embed_dim"], "--n-layer", DT["n_layer"], "--n-head",
                  DT["n_head"], "--context", DT["context"], "--dropout", DT["dropout"],
                  "--batch-size", DT["batch_size"], "--lr", DT["lr"], "--warmup-steps",
@@ -130,15 +130,15 @@ def run_cell(a, cfg, name, labels, seed, method, ref=None) -> None:
                  CQL["n_actions"], "--batch-size", CQL["batch_size"], "--actor-lr",
                  CQL["actor_lr"], "--alpha-lr", CQL["alpha_lr"], "--critic-lr", CQL["critic_lr"],
                  "--log-every", CQL["log_every"]]
-    rows = (pdt_row,) if ref else (pdt_row, None)
+    fresh = ref is None  # a reference run to record beside pdt's (--rerun-pdt keeps the old)
     ref = ref or json.loads(sh([sys.executable, HERE / "equivalence" / f"ref_{method}.py",
                          "--hdf5", out / "data" / f"{name.split('/')[1]}.hdf5", "--env", env,
                          "--labelled", ",".join(map(str, labelled)), "--seed", seed,
                          "--epochs", EPOCHS, "--steps-per-epoch", budget["steps_per_epoch"],
                          "--eval-episodes", EVAL_EPISODES, "--threads", 1, *flags], one_thread()))
     with lock, open(out / "results.jsonl", "a") as f:
-        for row in rows:
-            f.write(json.dumps({"dataset": name, "labels": labels, **(row or ref)}) + "\n")
+        for row in (pdt_row, ref) if fresh else (pdt_row,):
+            f.write(json.dumps({"dataset": name, "labels": labels, **row}) + "\n")
     print(f"{name:26} {labels:>3} seed {seed} {method:3}  pdt {pdt_row['score']:6.1f}  "
           f"torch {ref['score']:6.1f}  ({pdt_row['seconds']:.0f} s / {ref['seconds']:.0f} s)",
           flush=True)

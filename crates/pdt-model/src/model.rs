@@ -494,7 +494,8 @@ pub struct Inputs {
 /// What the heads say at every timestep of the context.
 #[derive(Clone, Debug)]
 pub struct Outputs {
-    /// `[B, K, act_dim]`: `a_t`, read at `R_t`, in (-1, 1).
+    /// `[B, K, act_dim]`: `a_t`, read at the second token (`R_t`, or `s_t` return-first), in
+    /// (-1, 1).
     pub action: Tensor<3>,
     /// `[B, K, rtg_bins]`: logits of `R_t`'s bin, read at `s_t`; `None` in the return-first
     /// order, which has no RTG head.
@@ -551,8 +552,9 @@ impl Pdt {
         self
     }
 
-    /// The token sequence `s_0 R_0 a_0 s_1 ...` (`R_0 s_0 a_0 R_1 ...` return-first) after embedding, LayerNorm and dropout, and the
-    /// timestep embedding (which the evaluation's second pass adds to its `R_t` token).
+    /// The token sequence `s_0 R_0 a_0 s_1 ...` (`R_0 s_0 a_0 R_1 ...` return-first) after
+    /// embedding, LayerNorm and dropout, and the timestep embedding (which the evaluation's
+    /// second pass adds to its `R_t` token).
     ///
     /// Inputs `[B, K, ...]` -> `[B, 3K, d]` and `[B, K, d]`.
     fn embed(&self, inputs: &Inputs, mode: RtgMode) -> (Tensor<3>, Tensor<3>) {
