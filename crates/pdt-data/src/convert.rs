@@ -602,6 +602,15 @@ impl Staging {
             if replacing {
                 let _ = std::fs::rename(&old, &self.target);
             }
+            // Another writer's directory landed between the check above and this rename
+            // (rename refuses a non-empty directory): that writer won.
+            let landed = matches!(
+                e.kind(),
+                std::io::ErrorKind::DirectoryNotEmpty | std::io::ErrorKind::AlreadyExists
+            );
+            if landed && !replacing {
+                return Err(self.taken());
+            }
             return Err(DataError::io(&self.target, e));
         }
         if replacing {
