@@ -10,7 +10,7 @@ use pdt_collect::{CollectRequest, Quality, default_cache_dir};
 use pdt_env::EnvName;
 
 use crate::out;
-use crate::train_cmds::size_pool;
+use crate::flags::size_pool;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum QualityArg {
@@ -126,7 +126,7 @@ impl CollectBar {
 impl pdt_collect::CollectObserver for CollectBar {
     fn ars_start(&self, budget_steps: u64) {
         let bar = self.bar.get_or_init(|| pdt_progress::TrainBar::new("ars"));
-        pdt_train::Observer::start(bar, 0, budget_steps);
+        pdt_train::Observer::<()>::start(bar, 0, budget_steps);
     }
 
     fn ars_progress(&self, iteration: usize, env_steps: u64, best: f64) {
@@ -159,7 +159,7 @@ impl pdt_collect::CollectObserver for CollectBar {
 
     fn sac_start(&self, dir: &std::path::Path, total_steps: u64) {
         let bar = self.bar.get_or_init(|| pdt_progress::TrainBar::new("sac"));
-        pdt_train::Observer::start(bar, 0, total_steps);
+        pdt_train::Observer::<()>::start(bar, 0, total_steps);
         if !self.quiet {
             bar.println(&format!("SAC run in {}", dir.display()));
         }
@@ -184,7 +184,7 @@ impl pdt_collect::CollectObserver for CollectBar {
         let bar = self
             .record
             .get_or_init(|| pdt_progress::TrainBar::new("record"));
-        pdt_train::Observer::start(bar, 0, total);
+        pdt_train::Observer::<()>::start(bar, 0, total);
     }
 
     fn recorded(&self, done: u64) {

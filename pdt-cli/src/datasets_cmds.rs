@@ -10,7 +10,7 @@ use pdt_progress::Bars;
 
 use crate::collect_cmds::CollectBar;
 use crate::out;
-use crate::train_cmds::size_pool;
+use crate::flags::size_pool;
 
 #[derive(Subcommand, Debug)]
 pub enum DatasetsCommand {
@@ -169,7 +169,7 @@ fn path(args: PathArgs) -> Result<()> {
 }
 
 /// One collect bar per dataset and one conversion bar for all.
-struct BuildBars {
+pub(crate) struct BuildBars {
     collect: Vec<(String, CollectBar)>,
     convert: Bars,
     transitions: Option<u64>,
@@ -218,6 +218,18 @@ impl registry::BuildObserver for BuildBars {
             s.d4rl_normalized_mean,
             r.path.display()
         );
+    }
+}
+
+impl BuildBars {
+    /// The bars of one dataset's build (an experiment's build job).
+    pub(crate) fn one(entry: &Entry) -> BuildBars {
+        BuildBars {
+            collect: vec![(entry.name.clone(), CollectBar::new(false))],
+            convert: Bars::new(),
+            transitions: None,
+            quiet: false,
+        }
     }
 }
 

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clap::Args;
 use pdt_lab::experiment::{Experiment, Plan};
-use pdt_lab::local::{RunSummary, command_line, is_done, run_local};
+use pdt_lab::local::{RunSummary, command_of, is_done, run_local};
 use pdt_lab::report;
 
 use crate::out;
@@ -26,7 +26,7 @@ pub struct ExperimentArgs {
     /// Where experiments keep their jobs: DIR/NAME/ (default runs/).
     #[arg(long, default_value = "runs")]
     pub runs: PathBuf,
-    /// Print the jobs (id, waits for, command line) and run nothing.
+    /// Print the jobs (id, waits for, command line; with --json the typed jobs) and run nothing.
     #[arg(long)]
     pub dry_run: bool,
     /// Print one JSON summary on stdout.
@@ -58,6 +58,8 @@ pub struct ReportArgs {
 }
 
 pub fn experiment(args: ExperimentArgs, launcher: &[String]) -> Result<()> {
+    // Each job is `pdt job SPEC.json`, started as this same program.
+    let launcher = &[launcher, &["job".to_string()]].concat();
     let x = Experiment::load(&args.file)?;
     if args.jobs == 0 || args.threads == Some(0) {
         bail!("--jobs and --threads: at least 1");
@@ -142,7 +144,7 @@ fn dry_run(plan: &Plan, launcher: &[String], json: bool) -> Result<()> {
         out(&format!(
             "{} [{state}]{waits}\n  {}",
             j.id,
-            command_line(launcher, &j.args)
+            command_of(plan, launcher, j)
         ))?;
     }
     out(&format!("{} jobs", plan.jobs.len()))

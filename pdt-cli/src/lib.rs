@@ -10,6 +10,8 @@ mod data_cmds;
 mod datasets_cmds;
 mod env_cmds;
 mod eval_cmds;
+mod flags;
+mod front;
 mod lab_cmds;
 mod rl_cmds;
 mod train_cmds;
@@ -57,6 +59,8 @@ enum Command {
     Eval(eval_cmds::EvalArgs),
     /// Run an experiment file: datasets x methods x label sizes x seeds as a job graph, then its report.
     Experiment(lab_cmds::ExperimentArgs),
+    /// Run one typed job (an experiment's `job.json`) and print its result as JSON.
+    Job(front::JobArgs),
     /// Write an experiment's table (table.md, table.csv) from its jobs' summaries.
     Report(lab_cmds::ReportArgs),
     /// Figure 3 (right): the RTG head's best return-to-go from each free cell of a maze, as a heat map.
@@ -116,6 +120,7 @@ pub fn run(argv: impl IntoIterator<Item = OsString>, launcher: Vec<String>) -> u
         Command::Env(cmd) => env_cmds::run(cmd),
         Command::Eval(args) => eval_cmds::eval(args),
         Command::Experiment(args) => lab_cmds::experiment(args, &launcher),
+        Command::Job(args) => front::job(args),
         Command::Report(args) => lab_cmds::report(args),
         Command::RtgMap(args) => lab_cmds::rtg_map(args),
     };

@@ -6,48 +6,24 @@ use anyhow::Result;
 use burn::module::Module;
 use burn::prelude::*;
 use clap::Args;
-use pdt_data::{Dataset, RewardFreeDataset};
-use pdt_lab::{plan_steps, rl_json, score_of};
-use pdt_model::{DeviceChoice, Kind};
-use pdt_rl::{RlCheckpoint, RlConfig, RlSummary};
-use pdt_train::parse_steps;
+use pdt_job::TrainRequest;
+use pdt_model::Kind;
+use pdt_rl::{RlCheckpoint, RlConfig};
 use serde::Serialize;
 
+use crate::flags::{Common, Labelled, Protocol, set};
 use crate::out;
-use crate::train_cmds::{Labelled, Output, Protocol, print_score, size_pool};
 
-/// Flags of both TD-learning baselines; each overrides the `--config` file.
+/// Flags of both TD-learning baselines; each overrides the `--config` file ([cql]: cql_alpha,
+/// n_actions, lrs, batch_size, hidden, layers, gamma, tau, bc_weight, lagrange,
+/// target_action_gap; [train]: steps, seed, threads, log_every, save_every, trajectories,
+/// subset_seed).
 #[derive(Args, Debug)]
 pub struct RlArgs {
-    /// A pdt dataset directory (from `pdt convert` or `pdt collect`): the labelled trajectories
-    /// come from it. A registry name (`pdt datasets list`) works too.
-    #[arg(long, value_parser = crate::dataset_arg)]
-    pub data: PathBuf,
+    #[command(flatten)]
+    pub common: Common,
     #[command(flatten)]
     pub labelled: Labelled,
-    #[command(flatten)]
-    pub output: Output,
-    /// Updates: 20k, 100k, 1m (default 1m, CORL's; at a few updates per second on a laptop
-    /// CPU, docs/BASELINES.md says what a budget costs).
-    #[arg(long, value_parser = parse_steps)]
-    pub steps: Option<u64>,
-    /// A TOML file with [cql] (the algorithm: cql_alpha, n_actions, lrs, batch_size, hidden,
-    /// layers, gamma, tau, bc_weight, lagrange, target_action_gap) and [train] (steps, seed, threads, log_every, save_every,
-    /// trajectories, subset_seed).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Seed of the initialisation, the batches and the policy's noise (default 0).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Transitions per update (default 256).
-    #[arg(long)]
-    pub batch_size: Option<usize>,
-    /// Compute threads (default: every core). Results are reproducible for a given count.
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// Where to train: cpu, or cuda / wgpu in a pdt built with that cargo feature.
-    #[arg(long, default_value = "cpu")]
-    pub device: DeviceChoice,
     /// CQL-Lagrange: learn the conservative weight so that the gap (logsumexp of the sampled
     /// actions' Q minus the data's) tends to GAP (off by default, as CORL's locomotion runs).
     #[arg(long, value_name = "GAP")]
@@ -70,117 +46,24 @@ pub struct CqlBcArgs {
 }
 
 impl RlArgs {
-    /// Default -> `--config` -> flags.
-    fn config(&self) -> Result<RlConfig> {
-        let mut cfg = match &self.config {
-            Some(path) => RlConfig::from_toml_file(path)?,
-            None => RlConfig::default(),
-        };
-        let t = &mut cfg.train;
-        if let Some(v) = self.steps {
-            t.steps = v;
-        }
-        if let Some(v) = self.seed {
-            t.seed = v;
-        }
-        if let Some(v) = self.threads {
-            t.threads = v;
-        }
-        if let Some(v) = self.labelled.trajectories {
-            t.trajectories = v;
-        }
-        if let Some(v) = self.labelled.subset_seed {
-            t.subset_seed = v;
-        }
-        if let Some(v) = self.batch_size {
-            cfg.cql.batch_size = v;
-        }
+    pub fn request(&self) -> TrainRequest {
+        let mut r = self.common.request();
+        self.labelled.apply(&mut r);
+        self.protocol.apply(&mut r);
         if let Some(gap) = self.lagrange_gap {
-            cfg.cql.lagrange = true;
-            cfg.cql.target_action_gap = gap;
+            set(&mut r, "lagrange", Some(true));
+            set(&mut r, "target_action_gap", Some(gap));
         }
-        Ok(cfg)
+        r
     }
 }
 
-pub fn cql(args: RlArgs) -> Result<()> {
-    let cfg = args.config()?;
-    run(&args, cfg, None)
-}
-
-pub fn cql_bc(args: CqlBcArgs) -> Result<()> {
-    let mut cfg = args.rl.config()?;
-    if let Some(w) = args.bc_weight {
-        cfg.cql.bc_weight = w;
-    }
-    let pool = args.pool.as_ref().unwrap_or(&args.rl.data);
-    run(&args.rl, cfg, Some(pool))
-}
-
-fn run(args: &RlArgs, mut cfg: RlConfig, pool: Option<&PathBuf>) -> Result<()> {
-    let mut opts = args.output.run_options();
-    let p = &args.protocol;
-    plan_steps(
-        &mut cfg.train.steps,
-        &mut opts,
-        p.eval_episodes,
-        p.epochs.zip(p.steps_per_epoch),
-        args.steps,
-    )
-    .map_err(anyhow::Error::msg)?;
-    cfg.train.threads = size_pool(cfg.train.threads)?;
-    let data = Dataset::open(&args.data)?;
-    // The pool is opened reward-free: no reward of it is ever decoded.
-    let pool = pool.map(RewardFreeDataset::open).transpose()?;
-    let kind = if pool.is_some() {
-        Kind::CqlBc
-    } else {
-        Kind::Cql
-    };
-    let device = args.device.device(true).map_err(anyhow::Error::msg)?;
-    let summary = p.observe(kind, &args.output.out, cfg.train.seed, |observer| {
-        Ok(pdt_rl::train(
-            &data,
-            pool.as_ref(),
-            &cfg,
-            &opts,
-            &device,
-            observer,
-        )?)
-    })?;
-    report(&summary, args.output.json)
-}
-
-fn report(s: &RlSummary<pdt_lab::EpochScore>, json: bool) -> Result<()> {
-    if json {
-        return out(&serde_json::to_string_pretty(&rl_json(s))?);
-    }
-    let last = s
-        .last
-        .map(|m| {
-            let bc = m
-                .bc_nll
-                .map(|l| format!(", pool NLL {l:.3}"))
-                .unwrap_or_default();
-            format!(
-                ", TD loss {:.4}, CQL gap {:.3}, Q(s, a) {:.2}, alpha {:.4}{bc}",
-                m.td_loss, m.cql_gap, m.q_data, m.alpha
-            )
-        })
-        .unwrap_or_default();
-    out(&format!(
-        "{} done: {} updates in {:.1} s ({:.2} updates/s){last}\ncheckpoint   {} (weights sha256 {})\nrun dir      {}",
-        s.kind.name(),
-        s.steps,
-        s.wall_time,
-        s.steps_per_s,
-        s.checkpoint.display(),
-        &s.weights_sha256[..16],
-        s.run_dir.display()
-    ))?;
-    match score_of(&s.epochs) {
-        Some(score) => print_score(&score),
-        None => Ok(()),
+impl CqlBcArgs {
+    pub fn request(&self) -> TrainRequest {
+        let mut r = self.rl.request();
+        r.pool = self.pool.clone();
+        set(&mut r, "bc_weight", self.bc_weight);
+        r
     }
 }
 

@@ -1,145 +1,17 @@
-//! `pdt pretrain`, `pdt finetune`, `pdt train dt|bc` (`cql|cql-bc` are in rl_cmds), `pdt checkpoint`.
+//! `pdt pretrain`, `pdt finetune`, `pdt train dt|bc|cql|cql-bc`, `pdt checkpoint`: each
+//! training command's flags made into a typed job ([`pdt_job::TrainRequest`]) and run.
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use burn::prelude::*;
 use clap::{Args, Subcommand};
-use pdt_data::{Dataset, RewardFreeDataset, Subset};
-use pdt_lab::{AsEpoch, EpochEval, Score, plan_epochs, train_json};
-use pdt_model::DeviceChoice;
-use pdt_train::{
-    Checkpoint, Freeze, Kind, RtgGradient, RunOptions, Summary, TrainConfig, parse_steps,
-};
+use pdt_job::TrainKind;
+use pdt_train::{Checkpoint, Freeze, Kind, RtgGradient, TrainConfig};
 use serde::Serialize;
 
-use crate::eval_cmds::EvalFlags;
+use crate::flags::{Common, Labelled, Optim, Protocol, set};
 use crate::out;
-use pdt_progress::TrainBar;
-
-/// Flags every training command shares; each overrides the `--config` file.
-#[derive(Args, Debug)]
-pub struct Common {
-    /// A pdt dataset directory (from `pdt convert`), or a registry name (`pdt datasets list`).
-    #[arg(long, value_parser = crate::dataset_arg)]
-    pub data: PathBuf,
-    #[command(flatten)]
-    pub output: Output,
-    /// Optimisation steps: 2500, 100k, 1m (default 100k).
-    #[arg(long, value_parser = parse_steps)]
-    pub steps: Option<u64>,
-    /// A TOML file with any of the config's fields ([model], [train], [finetune]).
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Seed of the initialisation, the batches and the dropout masks (default 0).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Contexts per step (default 64).
-    #[arg(long)]
-    pub batch_size: Option<usize>,
-    /// Peak learning rate, reached after warm-up (default 1e-4).
-    #[arg(long)]
-    pub lr: Option<f64>,
-    /// Steps of linear learning-rate warm-up (default 10k).
-    #[arg(long, value_parser = parse_steps)]
-    pub warmup_steps: Option<u64>,
-    /// Compute threads (default: every core). Results are reproducible for a given count.
-    #[arg(long)]
-    pub threads: Option<usize>,
-    /// Where to train: cpu, or cuda / wgpu in a pdt built with that cargo feature.
-    #[arg(long, default_value = "cpu")]
-    pub device: DeviceChoice,
-}
-
-/// Where a run writes and whether it continues: every training command's.
-#[derive(Args, Debug)]
-pub struct Output {
-    /// Where to write the checkpoint (`.mpk`); its run directory (`metrics.jsonl`,
-    /// `config.toml`) goes beside it as `NAME.run/` unless --run-dir says otherwise.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Continue from --out if it exists (same config; --steps may grow).
-    #[arg(long)]
-    pub resume: bool,
-    /// Replace an existing --out.
-    #[arg(long, conflicts_with = "resume")]
-    pub force: bool,
-    /// Directory for metrics.jsonl and config.toml.
-    #[arg(long)]
-    pub run_dir: Option<PathBuf>,
-    /// Print one JSON summary on stdout.
-    #[arg(long)]
-    pub json: bool,
-}
-
-impl Output {
-    pub fn run_options(&self) -> RunOptions {
-        let mut opts = RunOptions::new(&self.out);
-        if let Some(dir) = &self.run_dir {
-            opts.run_dir = dir.clone();
-        }
-        opts.resume = self.resume;
-        opts.force = self.force;
-        opts.cancel = crate::stop();
-        opts
-    }
-}
-
-impl Common {
-    /// Default -> `--config` -> flags.
-    fn config(&self) -> Result<TrainConfig> {
-        let mut cfg = match &self.config {
-            Some(path) => TrainConfig::from_toml_file(path)?,
-            None => TrainConfig::default(),
-        };
-        let t = &mut cfg.train;
-        if let Some(v) = self.steps {
-            t.steps = v;
-        }
-        if let Some(v) = self.seed {
-            t.seed = v;
-        }
-        if let Some(v) = self.batch_size {
-            t.batch_size = v;
-        }
-        if let Some(v) = self.lr {
-            t.lr = v;
-        }
-        if let Some(v) = self.warmup_steps {
-            t.warmup_steps = v;
-        }
-        if let Some(v) = self.threads {
-            t.threads = v;
-        }
-        Ok(cfg)
-    }
-
-    fn run_options(&self) -> RunOptions {
-        self.output.run_options()
-    }
-}
-
-/// Sizes the global thread pool before any parallel work, and records the count in the config.
-fn set_threads(cfg: &mut TrainConfig) -> Result<()> {
-    cfg.train.threads = size_pool(cfg.train.threads)?;
-    Ok(())
-}
-
-/// Sizes rayon's global pool (0 = every core) and returns the count.
-pub(crate) fn size_pool(threads: usize) -> Result<usize> {
-    let n = pdt_train::thread_count(threads);
-    rayon::ThreadPoolBuilder::new()
-        .num_threads(n)
-        .build_global()
-        .context("cannot size the thread pool")?;
-    Ok(n)
-}
-
-impl Common {
-    fn device(&self) -> Result<Device> {
-        self.device.device(true).map_err(anyhow::Error::msg)
-    }
-}
 
 #[derive(Args, Debug)]
 #[command(
@@ -148,52 +20,20 @@ impl Common {
 pub struct PretrainArgs {
     #[command(flatten)]
     pub common: Common,
+    #[command(flatten)]
+    pub optim: Optim,
     /// Ablation (paper Table 2): let queries attend to the (zeroed) RTG tokens.
     #[arg(long)]
     pub no_rtg_mask: bool,
 }
 
 pub fn pretrain(args: PretrainArgs) -> Result<()> {
-    let mut cfg = args.common.config()?;
+    let mut r = args.common.request();
+    args.optim.apply(&mut r);
     if args.no_rtg_mask {
-        cfg.train.rtg_mask = false;
+        set(&mut r, "rtg_mask", Some(false));
     }
-    set_threads(&mut cfg)?;
-    let data = RewardFreeDataset::open(&args.common.data)?;
-    let bar = TrainBar::new(Kind::Pretrain.name());
-    let summary = pdt_train::pretrain(
-        &data,
-        &cfg,
-        Kind::Pretrain,
-        &args.common.run_options(),
-        &args.common.device()?,
-        &bar,
-    )?;
-    drop(bar);
-    report(&summary, args.common.output.json)
-}
-
-/// BC: trained on the whole pool, opened reward-free so no reward is ever decoded, and scored
-/// by the paper's protocol as every other method is.
-fn bc(common: &Common, mut cfg: TrainConfig, p: &Protocol) -> Result<()> {
-    let mut opts = common.run_options();
-    let epochs = p.epochs.zip(p.steps_per_epoch);
-    plan_epochs(&mut cfg, &mut opts, p.eval_episodes, epochs, common.steps)
-        .map_err(anyhow::Error::msg)?;
-    set_threads(&mut cfg)?;
-    let data = RewardFreeDataset::open(&common.data)?;
-    let device = common.device()?;
-    let summary = p.observe(Kind::Bc, &common.output.out, cfg.train.seed, |observer| {
-        Ok(pdt_train::pretrain(
-            &data,
-            &cfg,
-            Kind::Bc,
-            &opts,
-            &device,
-            observer,
-        )?)
-    })?;
-    scored(&summary, common.output.json)
+    crate::front::run(&r.job(TrainKind::Pretrain)?, args.common.output.json)
 }
 
 #[derive(Args, Debug)]
@@ -208,6 +48,8 @@ pub struct FinetuneArgs {
     pub labelled: Labelled,
     #[command(flatten)]
     pub common: Common,
+    #[command(flatten)]
+    pub optim: Optim,
     /// Parameters left unchanged: none, attention, attention-mlp (paper Figure 4).
     #[arg(long)]
     pub freeze: Option<Freeze>,
@@ -227,154 +69,19 @@ pub struct FinetuneArgs {
     pub protocol: Protocol,
 }
 
-/// The paper's protocol (4.1.2): evaluate after every epoch, report the mean of the last five.
-#[derive(Args, Debug)]
-pub struct Protocol {
-    /// Rollouts in MuJoCo after each epoch (0: no evaluation).
-    #[arg(long, default_value_t = 0)]
-    pub eval_episodes: usize,
-    /// Epochs; with --steps-per-epoch this sets the run length (epochs x steps per epoch).
-    #[arg(long, requires = "steps_per_epoch")]
-    pub epochs: Option<u64>,
-    /// Optimisation steps per epoch.
-    #[arg(long, value_parser = parse_steps, requires = "epochs")]
-    pub steps_per_epoch: Option<u64>,
-    #[command(flatten)]
-    pub eval: EvalFlags,
-}
-
-impl Protocol {
-    /// Runs `train` with a progress bar for `kind` as its observer, each epoch scored by the
-    /// protocol from the run's `seed` (`out` names the run in errors).
-    pub fn observe<T>(
-        &self,
-        kind: Kind,
-        out: &std::path::Path,
-        seed: u64,
-        train: impl FnOnce(&EpochEval<'_, TrainBar>) -> Result<T>,
-    ) -> Result<T> {
-        let request = self.eval.request(self.eval_episodes);
-        TrainBar::scored(kind.name(), &request, out, seed, |_, observer| {
-            train(observer)
-        })
-    }
-}
-
-/// Which trajectories carry rewards.
-#[derive(Args, Debug)]
-pub struct Labelled {
-    /// Labelled trajectories to train on: a number (10, 25) or all.
-    #[arg(long)]
-    pub trajectories: Option<Subset>,
-    /// Seed of the labelled subset's sample.
-    #[arg(long)]
-    pub subset_seed: Option<u64>,
-}
-
-impl Labelled {
-    fn apply(&self, cfg: &mut TrainConfig) {
-        if let Some(t) = self.trajectories {
-            cfg.finetune.trajectories = t;
-        }
-        if let Some(s) = self.subset_seed {
-            cfg.finetune.subset_seed = s;
-        }
-    }
-}
-
 pub fn finetune(args: FinetuneArgs) -> Result<()> {
-    let mut cfg = args.common.config()?;
-    args.labelled.apply(&mut cfg);
-    if let Some(f) = args.freeze {
-        cfg.finetune.freeze = f;
-    }
+    let mut r = args.common.request();
+    args.optim.apply(&mut r);
+    args.labelled.apply(&mut r);
+    args.protocol.apply(&mut r);
+    r.checkpoint = Some(args.checkpoint.clone());
+    set(&mut r, "freeze", args.freeze);
     if args.no_rtg_head {
-        cfg.finetune.rtg_head = false;
+        set(&mut r, "rtg_head", Some(false));
     }
-    if let Some(w) = args.rtg_weight {
-        cfg.finetune.rtg_weight = w;
-    }
-    if let Some(g) = args.rtg_gradient {
-        cfg.finetune.rtg_gradient = g;
-    }
-    let pre = Checkpoint::read(&args.checkpoint)?;
-    // Only a config that has a [model] table asks for a shape (the rest is defaults).
-    let asks_for_shape = args.common.config.as_ref().is_some_and(|p| {
-        std::fs::read_to_string(p).is_ok_and(|t| t.lines().any(|l| l.trim() == "[model]"))
-    });
-    let pre_model = &pre.config().model;
-    // A config silent on the order asks for none.
-    let asked = pdt_train::ModelSection {
-        token_order: cfg.model.token_order.or(pre_model.token_order),
-        ..cfg.model.clone()
-    };
-    if asks_for_shape && asked != *pre_model {
-        // The weights fix the shape; say so rather than silently train another model.
-        eprintln!(
-            "warning: ignoring [model] from {}: fine-tuning keeps {}'s model ({} layers x {}, K {}, {} RTG bins)",
-            args.common
-                .config
-                .as_ref()
-                .map_or(String::new(), |p| p.display().to_string()),
-            args.checkpoint.display(),
-            pre_model.n_layer,
-            pre_model.embed_dim,
-            pre_model.context,
-            pre_model.rtg_bins
-        );
-    }
-    labelled(
-        &args.common,
-        cfg,
-        Some((&pre, args.checkpoint.as_path())),
-        &args.protocol,
-    )
-}
-
-/// Fine-tuning and DT: trained on the labelled subset under the paper's protocol (evaluated
-/// after every epoch when --eval-episodes asks for it), the score under the summary.
-fn labelled(
-    common: &Common,
-    mut cfg: TrainConfig,
-    init: Option<(&Checkpoint, &std::path::Path)>,
-    p: &Protocol,
-) -> Result<()> {
-    let mut opts = common.run_options();
-    plan_epochs(
-        &mut cfg,
-        &mut opts,
-        p.eval_episodes,
-        p.epochs.zip(p.steps_per_epoch),
-        common.steps,
-    )
-    .map_err(anyhow::Error::msg)?;
-    let kind = if init.is_some() {
-        Kind::Finetune
-    } else {
-        Kind::Dt
-    };
-    set_threads(&mut cfg)?;
-    let data = Dataset::open(&common.data)?;
-    let device = common.device()?;
-    let summary = p.observe(kind, &common.output.out, cfg.train.seed, |observer| {
-        Ok(pdt_train::finetune(
-            &data, init, &cfg, &opts, &device, observer,
-        )?)
-    })?;
-    // Fine-tuning that unlearns its actions says so: the pre-trained skill is being lost.
-    if let Some(w) = summary.action_loss_warning() {
-        eprintln!("warning: {w}");
-    }
-    scored(&summary, common.output.json)
-}
-
-/// A protocol run's summary, with the score line under it when epochs were evaluated.
-fn scored(summary: &Summary<pdt_lab::EpochScore>, json: bool) -> Result<()> {
-    report(summary, json)?;
-    match Score::last_five(&summary.epochs).filter(|_| !json) {
-        Some(score) => print_score(&score),
-        None => Ok(()),
-    }
+    set(&mut r, "rtg_weight", args.rtg_weight);
+    set(&mut r, "rtg_gradient", args.rtg_gradient);
+    crate::front::run(&r.job(TrainKind::Finetune)?, args.common.output.json)
 }
 
 #[derive(Subcommand, Debug)]
@@ -395,6 +102,8 @@ pub enum Baseline {
         #[command(flatten)]
         common: Common,
         #[command(flatten)]
+        optim: Optim,
+        #[command(flatten)]
         protocol: Protocol,
     },
     /// Behavioural cloning: actions only, on the whole reward-free data.
@@ -404,6 +113,8 @@ pub enum Baseline {
     Bc {
         #[command(flatten)]
         common: Common,
+        #[command(flatten)]
+        optim: Optim,
         #[command(flatten)]
         protocol: Protocol,
     },
@@ -423,54 +134,35 @@ pub enum Baseline {
 }
 
 pub fn baseline(which: Baseline) -> Result<()> {
-    match which {
+    let (r, json, kind) = match which {
         Baseline::Dt {
             token_order,
-            labelled: l,
+            labelled,
             common,
+            optim,
             protocol,
         } => {
-            let mut cfg = common.config()?;
-            l.apply(&mut cfg);
-            cfg.model.token_order = token_order.or(cfg.model.token_order);
-            labelled(&common, cfg, None, &protocol)
+            let mut r = common.request();
+            optim.apply(&mut r);
+            labelled.apply(&mut r);
+            protocol.apply(&mut r);
+            set(&mut r, "token_order", token_order);
+            (r, common.output.json, TrainKind::Dt)
         }
-        Baseline::Bc { common, protocol } => {
-            let cfg = common.config()?;
-            bc(&common, cfg, &protocol)
+        Baseline::Bc {
+            common,
+            optim,
+            protocol,
+        } => {
+            let mut r = common.request();
+            optim.apply(&mut r);
+            protocol.apply(&mut r);
+            (r, common.output.json, TrainKind::Bc)
         }
-        Baseline::Cql(args) => crate::rl_cmds::cql(args),
-        Baseline::CqlBc(args) => crate::rl_cmds::cql_bc(args),
-    }
-}
-
-/// The protocol's score line under a run's summary.
-pub(crate) fn print_score(score: &Score) -> Result<()> {
-    out(&format!(
-        "score (mean of the last {} epochs): return {:.2}, D4RL-normalized {:.2}",
-        score.epochs_averaged, score.return_mean, score.d4rl_normalized_mean
-    ))
-}
-
-fn report<E: Serialize + AsEpoch>(s: &Summary<E>, json: bool) -> Result<()> {
-    if json {
-        return out(&serde_json::to_string_pretty(&train_json(s))?);
-    }
-    let rtg = s
-        .loss_rtg
-        .map(|l| format!(", RTG cross-entropy {l:.4}"))
-        .unwrap_or_default();
-    out(&format!(
-        "{} done: {} steps in {:.1} s ({:.2} steps/s), action MSE {:.4}{rtg}\ncheckpoint   {} (weights sha256 {})\nrun dir      {}",
-        s.kind.name(),
-        s.steps,
-        s.wall_time,
-        s.steps_per_s,
-        s.loss_action,
-        s.checkpoint.display(),
-        &s.weights_sha256[..16],
-        s.run_dir.display()
-    ))
+        Baseline::Cql(args) => (args.request(), args.common.output.json, TrainKind::Cql),
+        Baseline::CqlBc(args) => (args.request(), args.rl.common.output.json, TrainKind::CqlBc),
+    };
+    crate::front::run(&r.job(kind)?, json)
 }
 
 #[derive(Args, Debug)]

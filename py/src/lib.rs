@@ -11,7 +11,7 @@
 //! half-written outputs; an interrupted training run saves its checkpoint for `resume`), then
 //! raises. Progress bars are the CLI's, on stderr, and only when stderr is a terminal.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -25,11 +25,11 @@ use pyo3::types::{PyDict, PyList};
 
 use pdt_data::{Cancel, ConvertOptions, DataError, Dataset, EnvId, ExportOptions, Values};
 use pdt_env::{EnvError, Environment};
-use pdt_eval::{Episode, EvalError, EvalRequest, ModeChoice, Policy};
-use pdt_lab::{eval_json, plan_epochs, plan_steps, rl_json, train_json};
+use pdt_eval::{Episode, EvalError, Policy};
+use pdt_job::{EvalJob, Job, JobError, TrainKind, TrainRequest};
 use pdt_model::ArtifactError;
 use pdt_progress::TrainBar;
-use pdt_train::{Checkpoint, Kind, RunOptions, TrainConfig, TrainError, thread_count};
+use pdt_train::{Kind, TrainError, thread_count};
 
 create_exception!(
     _pdt,
@@ -115,6 +115,26 @@ fn eval_class(e: &EvalError) -> Class {
         EvalError::Request(_) => Class::Value,
         EvalError::Interrupted { .. } => Class::Interrupted,
         _ => Class::Other,
+    }
+}
+
+fn job_class(e: &JobError) -> Class {
+    match e {
+        JobError::Protocol(_) | JobError::Request(_) | JobError::Device(_) => Class::Value,
+        JobError::Spec { .. } => Class::Value,
+        JobError::Train(t) => train_class(t),
+        JobError::Data(d) => data_class(d),
+        JobError::Eval(e) => eval_class(e),
+        JobError::Collect(_) => Class::Other,
+    }
+}
+
+impl From<JobError> for Failure {
+    fn from(e: JobError) -> Self {
+        Failure {
+            class: job_class(&e),
+            message: e.to_string(),
+        }
     }
 }
 
@@ -471,262 +491,58 @@ impl PyDataset {
 // ---------------------------------------------------------------------------------------------
 // Training.
 
-/// One training run of any kind (`pdt.pretrain`, `pdt.finetune`, `pdt.train_dt`,
-/// `pdt.train_bc`): default config -> `config` file -> `settings` (a JSON object of field
-/// names, as [`TrainConfig::set`] takes them). Returns the CLI's `--json` summary.
+/// Any job of keyword arguments (`pdt.pretrain`, `pdt.finetune`, `pdt.train_dt`,
+/// `pdt.train_bc`, `pdt.train_cql`, `pdt.train_cql_bc`, `pdt.evaluate`): `kind` names it,
+/// `keywords` is a JSON object. A training job's keywords are pdt-job's request fields (data,
+/// out, checkpoint, pool, config, resume, force, run_dir, eval_episodes, epochs,
+/// steps_per_epoch, env, mode, target_return, rtg_samples, max_steps) and settings by the
+/// config's field names, made into a job by the one rule the CLI's flags go through. Returns
+/// the result's JSON, the CLI's `--json` object.
 #[pyfunction]
-#[pyo3(signature = (
-    kind, data, out, settings, checkpoint=None, config=None, resume=false, force=false,
-    run_dir=None, eval_episodes=0, epochs=None, steps_per_epoch=None, env=None, mode=None,
-    target_return=None, rtg_samples=None, max_steps=None
-))]
-#[allow(clippy::too_many_arguments)]
-fn train(
-    py: Python<'_>,
-    kind: &str,
-    data: PathBuf,
-    out: PathBuf,
-    settings: &str,
-    checkpoint: Option<PathBuf>,
-    config: Option<PathBuf>,
-    resume: bool,
-    force: bool,
-    run_dir: Option<PathBuf>,
-    eval_episodes: usize,
-    epochs: Option<u64>,
-    steps_per_epoch: Option<u64>,
-    env: Option<String>,
-    mode: Option<String>,
-    target_return: Option<TargetArg>,
-    rtg_samples: Option<usize>,
-    max_steps: Option<usize>,
-) -> PyResult<String> {
-    let kind = match kind {
-        "pretrain" => Kind::Pretrain,
-        "bc" => Kind::Bc,
-        "finetune" => Kind::Finetune,
-        "dt" => Kind::Dt,
-        other => return Err(Failure::value(format!("unknown run kind '{other}'")).into()),
-    };
-    let mut cfg = match &config {
-        Some(path) => TrainConfig::from_toml_file(path).map_err(Failure::from)?,
-        None => TrainConfig::default(),
-    };
-    let settings = apply_settings(settings, |key, value| cfg.set(key, value))?;
-    let steps_given = settings.contains_key("steps").then_some(cfg.train.steps);
-    let threads = thread_count(cfg.train.threads);
-    cfg.train.threads = threads;
-    let mut opts = run_options(&out, run_dir, resume, force);
-    if kind == Kind::Pretrain && (eval_episodes > 0 || epochs.is_some()) {
-        return Err(Failure::value(
-            "eval_episodes and epochs belong to the scored runs (finetune, train_dt, train_bc: \
-             the paper's protocol), not to pre-training",
-        )
-        .into());
-    }
-    if epochs.is_some() != steps_per_epoch.is_some() {
-        return Err(Failure::value("epochs and steps_per_epoch go together").into());
-    }
-    let request = eval_request(
-        env,
-        mode,
-        target_return,
-        rtg_samples,
-        max_steps,
-        eval_episodes,
-    )?;
-    plan_epochs(
-        &mut cfg,
-        &mut opts,
-        eval_episodes,
-        epochs.zip(steps_per_epoch),
-        steps_given,
-    )
-    .map_err(Failure::value)?;
-    let init = match (kind, &checkpoint) {
-        (Kind::Finetune, Some(path)) => {
-            let pre = Checkpoint::read(path).map_err(Failure::from)?;
-            refuse_reshape(&settings, &cfg, &pre, path)?;
-            Some(pre)
+fn run_job(py: Python<'_>, kind: &str, keywords: &str) -> PyResult<String> {
+    let keywords: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_str(keywords).map_err(|e| Failure::value(format!("keywords: {e}")))?;
+    let job = match kind {
+        "eval" => Job::Eval(EvalJob::from_keywords(keywords).map_err(Failure::from)?),
+        _ => {
+            let kind: TrainKind = serde_json::from_value(kind.into())
+                .map_err(|_| Failure::value(format!("unknown run kind '{kind}'")))?;
+            let request = TrainRequest::from_keywords(keywords).map_err(Failure::from)?;
+            request.job(kind).map_err(Failure::from)?
         }
-        (Kind::Finetune, None) => {
-            return Err(Failure::value("finetune needs the pre-trained checkpoint").into());
-        }
-        (_, Some(_)) => {
-            return Err(Failure::value(
-                "only finetune starts from a checkpoint (resume=True continues a run)",
-            )
-            .into());
-        }
-        (_, None) => None,
     };
-    run_blocking(py, threads, |stop| {
-        let device = pdt_model::DeviceChoice::Cpu
-            .device(true)
-            .map_err(Failure::value)?;
-        let opts = RunOptions {
-            cancel: stop.clone(),
-            ..opts.clone()
-        };
-        let seed = cfg.train.seed;
-        let summary = TrainBar::scored(kind.name(), &request, &out, seed, |bar, protocol| {
-            Ok::<_, Failure>(match kind {
-                Kind::Pretrain => {
-                    let pool = pdt_data::RewardFreeDataset::open(&data)?;
-                    train_json(&pdt_train::pretrain(
-                        &pool, &cfg, kind, &opts, &device, bar,
-                    )?)
-                }
-                // BC: reward-free, and scored by the protocol as every method is.
-                Kind::Bc => {
-                    let pool = pdt_data::RewardFreeDataset::open(&data)?;
-                    train_json(&pdt_train::pretrain(
-                        &pool, &cfg, kind, &opts, &device, protocol,
-                    )?)
-                }
-                // Finetune and DT: the only other kinds parsed above (train_rl runs CQL).
-                _ => {
-                    let labelled = Dataset::open(&data)?;
-                    let init = init.as_ref().zip(checkpoint.as_deref());
-                    train_json(&pdt_train::finetune(
-                        &labelled, init, &cfg, &opts, &device, protocol,
-                    )?)
-                }
-            })
-        })?;
-        Ok(to_json(&summary))
+    run_blocking(py, job.threads(), |stop| {
+        let result = pdt_job::execute(&job, &PyFront { stop }).map_err(Failure::from)?;
+        serde_json::to_string(&result).map_err(|e| Failure::value(e.to_string()))
     })
 }
 
-/// Parses `settings` (a JSON object of field names, as the configs' `set` take them) and
-/// applies each; returns them, so the caller can tell which were given.
-fn apply_settings(
-    settings: &str,
-    mut set: impl FnMut(&str, serde_json::Value) -> Result<(), TrainError>,
-) -> Outcome<serde_json::Map<String, serde_json::Value>> {
-    let settings: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_str(settings).map_err(|e| Failure::value(format!("settings: {e}")))?;
-    for (key, value) in &settings {
-        set(key, value.clone())?;
-    }
-    Ok(settings)
+/// The CLI's bars on stderr (shown only on a terminal), and Ctrl-C's stop request.
+struct PyFront<'a> {
+    stop: &'a Cancel,
 }
 
-/// Where a run writes and whether it continues, from Python's keywords.
-fn run_options(out: &Path, run_dir: Option<PathBuf>, resume: bool, force: bool) -> RunOptions {
-    let mut opts = RunOptions::new(out);
-    if let Some(dir) = run_dir {
-        opts.run_dir = dir;
+impl pdt_job::Front for PyFront<'_> {
+    fn training(&self, kind: Kind) -> Box<dyn pdt_job::Watch + '_> {
+        Box::new(TrainBar::new(kind.name()))
     }
-    opts.resume = resume;
-    opts.force = force;
-    opts
-}
 
-/// A TD-learning baseline's run (`pdt.train_cql`, `pdt.train_cql_bc`): default config ->
-/// `config` file -> `settings`; `pool` (CQL+BC only) defaults to `data`'s reward-free view.
-/// Returns the CLI's `--json` summary.
-#[pyfunction]
-#[pyo3(signature = (
-    kind, data, out, settings, pool=None, config=None, resume=false, force=false,
-    run_dir=None, eval_episodes=0, epochs=None, steps_per_epoch=None, env=None,
-    max_steps=None
-))]
-#[allow(clippy::too_many_arguments)]
-fn train_rl(
-    py: Python<'_>,
-    kind: &str,
-    data: PathBuf,
-    out: PathBuf,
-    settings: &str,
-    pool: Option<PathBuf>,
-    config: Option<PathBuf>,
-    resume: bool,
-    force: bool,
-    run_dir: Option<PathBuf>,
-    eval_episodes: usize,
-    epochs: Option<u64>,
-    steps_per_epoch: Option<u64>,
-    env: Option<String>,
-    max_steps: Option<usize>,
-) -> PyResult<String> {
-    let pool = match (kind, pool) {
-        ("cql", None) => None,
-        ("cql", Some(_)) => {
-            return Err(Failure::value("only cql-bc imitates a pool").into());
-        }
-        ("cql-bc", pool) => Some(pool.unwrap_or_else(|| data.clone())),
-        (other, _) => return Err(Failure::value(format!("unknown run kind '{other}'")).into()),
-    };
-    let mut cfg = match &config {
-        Some(path) => pdt_rl::RlConfig::from_toml_file(path).map_err(Failure::from)?,
-        None => pdt_rl::RlConfig::default(),
-    };
-    let settings = apply_settings(settings, |key, value| cfg.set(key, value))?;
-    let steps_given = settings.contains_key("steps").then_some(cfg.train.steps);
-    let threads = thread_count(cfg.train.threads);
-    cfg.train.threads = threads;
-    let mut opts = run_options(&out, run_dir, resume, force);
-    if epochs.is_some() != steps_per_epoch.is_some() {
-        return Err(Failure::value("epochs and steps_per_epoch go together").into());
+    fn evaluating(&self, episodes: usize) -> Box<dyn Fn(usize, usize) + Sync + '_> {
+        let bar = pdt_progress::EvalBar::new(episodes);
+        Box::new(move |t, live| bar.update(t, live))
     }
-    let request = eval_request(env, None, None, None, max_steps, eval_episodes)?;
-    plan_steps(
-        &mut cfg.train.steps,
-        &mut opts,
-        eval_episodes,
-        epochs.zip(steps_per_epoch),
-        steps_given,
-    )
-    .map_err(Failure::value)?;
-    run_blocking(py, threads, |stop| {
-        let device = pdt_model::DeviceChoice::Cpu
-            .device(true)
-            .map_err(Failure::value)?;
-        let labelled = Dataset::open(&data)?;
-        // Opened reward-free: no reward of the pool is ever decoded.
-        let pool = pool
-            .as_deref()
-            .map(pdt_data::RewardFreeDataset::open)
-            .transpose()?;
-        let name = if pool.is_some() { "cql-bc" } else { "cql" };
-        let opts = RunOptions {
-            cancel: stop.clone(),
-            ..opts.clone()
-        };
-        let summary = TrainBar::scored(name, &request, &out, cfg.train.seed, |_, protocol| {
-            pdt_rl::train(&labelled, pool.as_ref(), &cfg, &opts, &device, protocol)
-        })?;
-        Ok(to_json(&rl_json(&summary)))
-    })
-}
 
-/// Fine-tuning keeps the pre-trained model's shape; a keyword that asks for another one is an
-/// error rather than silently ignored.
-fn refuse_reshape(
-    settings: &serde_json::Map<String, serde_json::Value>,
-    cfg: &TrainConfig,
-    pre: &Checkpoint,
-    path: &Path,
-) -> Outcome<()> {
-    let asked = serde_json::to_value(&cfg.model).unwrap_or_default();
-    let has = serde_json::to_value(&pre.config().model).unwrap_or_default();
-    for key in settings.keys() {
-        let field = key.strip_prefix("model.").unwrap_or(key);
-        if let (Some(a), Some(h)) = (asked.get(field), has.get(field))
-            && a != h
-        {
-            return Err(Failure::value(format!(
-                "{field}={a}: fine-tuning keeps the model of {} ({field}={h})",
-                path.display()
-            )));
-        }
+    fn building(
+        &self,
+        _entry: &pdt_collect::registry::Entry,
+    ) -> Box<dyn pdt_collect::registry::BuildObserver + '_> {
+        Box::new(())
     }
-    Ok(())
-}
 
-// ---------------------------------------------------------------------------------------------
-// Evaluation.
+    fn cancel(&self) -> Cancel {
+        self.stop.clone()
+    }
+}
 
 /// A target return as Python gives it: a number, `"labelled-best"` or `"chen"`.
 #[derive(FromPyObject)]
@@ -744,71 +560,6 @@ impl TargetArg {
         text.parse()
             .map_err(|e: pdt_model::BadTarget| Failure::value(e.to_string()))
     }
-}
-
-/// The evaluation request of Python's keyword arguments (`mode` by name: "pdt" or "dt";
-/// `rtg_samples` None: [`pdt_eval::DEFAULT_RTG_SAMPLES`]).
-fn eval_request(
-    env: Option<String>,
-    mode: Option<String>,
-    target_return: Option<TargetArg>,
-    rtg_samples: Option<usize>,
-    max_steps: Option<usize>,
-    episodes: usize,
-) -> Outcome<EvalRequest> {
-    Ok(EvalRequest {
-        env,
-        mode: mode.as_deref().map(str::parse::<ModeChoice>).transpose()?,
-        target_return: target_return.map(TargetArg::target).transpose()?,
-        rtg_samples: rtg_samples.unwrap_or(pdt_eval::DEFAULT_RTG_SAMPLES),
-        max_steps,
-        episodes,
-    })
-}
-
-/// `pdt.evaluate`: rollouts in MuJoCo; the CLI's `pdt eval --json` object.
-#[pyfunction]
-#[pyo3(signature = (
-    checkpoint, env=None, episodes=pdt_eval::DEFAULT_EPISODES, seed=0, mode=None,
-    target_return=None, rtg_samples=None, max_steps=None, threads=0, record=None
-))]
-#[allow(clippy::too_many_arguments)]
-fn evaluate(
-    py: Python<'_>,
-    checkpoint: PathBuf,
-    env: Option<String>,
-    episodes: usize,
-    seed: u64,
-    mode: Option<String>,
-    target_return: Option<TargetArg>,
-    rtg_samples: Option<usize>,
-    max_steps: Option<usize>,
-    threads: usize,
-    record: Option<PathBuf>,
-) -> PyResult<String> {
-    let request = eval_request(env, mode, target_return, rtg_samples, max_steps, episodes)?;
-    run_blocking(py, threads, |stop| {
-        let policy = Policy::read(&checkpoint)?;
-        let bar = pdt_progress::EvalBar::new(episodes);
-        let (summary, ev) = request.run(
-            &policy,
-            seed,
-            record.is_some(),
-            &checkpoint,
-            &|t, live| bar.update(t, live),
-            stop,
-        )?;
-        drop(bar);
-        if let Some(path) = &record {
-            pdt_eval::write_recording(path, &summary.env, &ev.steps)?;
-        }
-        Ok(to_json(&eval_json(
-            &summary,
-            &checkpoint,
-            seed,
-            record.as_deref(),
-        )))
-    })
 }
 
 /// A checkpoint acting in the caller's own loop (`pdt.Policy` wraps it).
@@ -842,8 +593,16 @@ impl PyPolicy {
         rtg_samples: Option<usize>,
         seed: u64,
     ) -> PyResult<String> {
-        let episodes = EvalRequest::default().episodes;
-        let request = eval_request(None, mode, target_return, rtg_samples, None, episodes)?;
+        let request = pdt_eval::EvalRequest {
+            mode: mode
+                .as_deref()
+                .map(str::parse)
+                .transpose()
+                .map_err(Failure::from)?,
+            target_return: target_return.map(TargetArg::target).transpose()?,
+            rtg_samples: rtg_samples.unwrap_or(pdt_eval::DEFAULT_RTG_SAMPLES),
+            ..pdt_eval::EvalRequest::default()
+        };
         let (_, mode) = request.resolve(&self.policy).map_err(Failure::from)?;
         self.episode = Some(
             self.policy
@@ -1048,6 +807,35 @@ fn experiment_plan(file: PathBuf, runs: PathBuf, threads: Option<usize>) -> PyRe
     serde_json::to_string(&plan).map_err(|e| PdtError::new_err(e.to_string()))
 }
 
+/// The contract of an experiment's job directories, as the local executor keeps it (the Ray
+/// executor writes the same files): the file names, the "done" rule, the command line.
+#[pyfunction]
+fn experiment_files() -> std::collections::BTreeMap<&'static str, &'static str> {
+    use pdt_lab::experiment::files;
+    [
+        ("summary", files::SUMMARY),
+        ("job", files::JOB),
+        ("command", files::COMMAND),
+        ("stderr", files::STDERR),
+        ("error", files::ERROR),
+        ("checkpoint", files::CHECKPOINT),
+    ]
+    .into_iter()
+    .collect()
+}
+
+/// Whether the job whose directory `dir` is finished (the local executor's rule).
+#[pyfunction]
+fn job_finished(dir: PathBuf) -> bool {
+    pdt_lab::local::finished(&dir)
+}
+
+/// `command.txt` of job `id` under `root`, started by `launcher` (`python -m pdt job`).
+#[pyfunction]
+fn job_command(root: PathBuf, id: &str, launcher: Vec<String>) -> String {
+    pdt_lab::local::command_in(&root, &launcher, id)
+}
+
 /// Where registry datasets are built (`$PDT_DATASETS_DIR`, else the user's cache).
 #[pyfunction]
 fn datasets_dir() -> PathBuf {
@@ -1083,13 +871,14 @@ fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(convert, m)?)?;
     m.add_function(wrap_pyfunction!(export, m)?)?;
     m.add_function(wrap_pyfunction!(export_minari, m)?)?;
-    m.add_function(wrap_pyfunction!(train, m)?)?;
-    m.add_function(wrap_pyfunction!(train_rl, m)?)?;
-    m.add_function(wrap_pyfunction!(evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(run_job, m)?)?;
     m.add_function(wrap_pyfunction!(set_assets_dir, m)?)?;
     m.add_function(wrap_pyfunction!(cli, m)?)?;
     m.add_function(wrap_pyfunction!(experiment_plan, m)?)?;
     m.add_function(wrap_pyfunction!(experiment_report, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_files, m)?)?;
+    m.add_function(wrap_pyfunction!(job_finished, m)?)?;
+    m.add_function(wrap_pyfunction!(job_command, m)?)?;
     m.add_function(wrap_pyfunction!(datasets_dir, m)?)?;
     m.add_class::<PyDataset>()?;
     m.add_class::<PyPolicy>()?;

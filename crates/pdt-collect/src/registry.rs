@@ -351,6 +351,17 @@ pub trait BuildObserver: Sync {
     fn done(&self, _report: &BuildReport, _was_built: bool) {}
 }
 
+/// Nothing shown.
+impl BuildObserver for () {
+    fn collecting(&self, _entry: &Entry) -> &dyn CollectObserver {
+        &()
+    }
+
+    fn converting(&self, _entry: &Entry) -> &dyn Progress {
+        &()
+    }
+}
+
 fn cache_err(path: &Path, e: impl std::fmt::Display) -> CollectError {
     CollectError::Cache {
         path: path.to_path_buf(),

@@ -19,7 +19,7 @@ pub mod rollout;
 
 pub use error::{EvalError, Result};
 pub use record::write_recording;
-pub use request::{EvalRequest, ModeChoice};
+pub use request::{EvalReport, EvalRequest, ModeChoice};
 pub use rollout::{
     DEFAULT_EPISODES, DEFAULT_RTG_SAMPLES, Episode, EpisodeResult, EvalOptions, EvalSummary,
     Evaluation, Mode, Policy, StepRecord, rollout_reference,

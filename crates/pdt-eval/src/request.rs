@@ -12,7 +12,8 @@ use crate::error::{EvalError, Result};
 use crate::rollout::{EvalOptions, EvalSummary, Evaluation, Mode, Policy};
 
 /// How `R_t` is chosen, as asked for; [`EvalRequest::resolve`] turns it into a [`Mode`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ModeChoice {
     /// The largest of `rtg_samples` bins drawn from the RTG head (paper Eq. 3).
     Pdt,
@@ -34,8 +35,21 @@ impl FromStr for ModeChoice {
     }
 }
 
+/// What `pdt eval --json` prints and `pdt.evaluate` returns: the summary, the checkpoint, the
+/// seed and the recording, if any.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct EvalReport {
+    #[serde(flatten)]
+    pub summary: crate::EvalSummary,
+    pub checkpoint: std::path::PathBuf,
+    pub seed: u64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<std::path::PathBuf>,
+}
+
 /// What a user asks of an evaluation; what is left unset follows the checkpoint.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct EvalRequest {
     /// `hopper`, `Hopper-v5`, `maze2d-umaze`, ... (default: the checkpoint's dataset env, v4).
     pub env: Option<String>,

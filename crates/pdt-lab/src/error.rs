@@ -18,6 +18,8 @@ pub enum LabError {
     Data(#[from] pdt_data::DataError),
     #[error(transparent)]
     Eval(#[from] pdt_eval::EvalError),
+    #[error(transparent)]
+    Job(#[from] pdt_job::JobError),
 }
 
 impl LabError {

@@ -1,7 +1,7 @@
 //! Experiment files (`experiments/*.toml`) and the job graph they make.
 //!
 //! A file names datasets, methods, label sizes, seeds and budgets; [`Experiment::plan`] turns it
-//! into [`Job`]s, each one `pdt` command line with the jobs it waits for: a registry dataset not
+//! into [`Node`]s, each one typed [`Job`] with the jobs it waits for: a registry dataset not
 //! built yet is built first; one reward-free pre-training per (dataset, seed, mask variant) is
 //! shared by every label size and freeze variant that fine-tunes from it; BC trains once per
 //! seed on the pool; PDT's variants, DT, CQL and CQL+BC run per label size. Every method is
@@ -14,7 +14,9 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use pdt_model::DtTarget;
+use pdt_job::{BuildJob, Job, TrainKind, TrainRequest};
+use pdt_model::{DtTarget, TokenOrder};
+use pdt_train::ModelSection;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{LabError, Result};
@@ -330,27 +332,15 @@ pub struct Experiment {
     pub cql: Option<toml::Table>,
 }
 
-/// What a job does (its outputs follow from it).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum JobKind {
-    /// `pdt datasets build`.
-    Build,
-    Pretrain,
-    /// `pdt finetune`, `pdt train dt|bc|cql|cql-bc`: trained and scored by the protocol.
-    Train,
-}
-
-/// One node of the graph: a `pdt` command line and what it waits for.
+/// One node of the graph: a job, and the jobs it waits for. The job's paths are relative to
+/// the plan's root (`runs/NAME/`), where it runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Job {
+pub struct Node {
     /// Unique in the experiment; also its directory's name under `runs/NAME/`.
     pub id: String,
-    pub kind: JobKind,
     /// The jobs that must finish first.
     pub deps: Vec<String>,
-    /// `pdt`'s arguments (the program not included).
-    pub args: Vec<String>,
+    pub job: Job,
     /// What its score is of (the jobs that produce one).
     pub cell: Option<Cell>,
 }
@@ -372,12 +362,16 @@ pub struct Plan {
     pub root: PathBuf,
     /// Compute threads per job.
     pub threads: usize,
-    pub jobs: Vec<Job>,
+    pub jobs: Vec<Node>,
 }
 
 /// The files a job leaves in its directory.
 pub mod files {
+    /// Its [`JobResult`](pdt_job::JobResult), renamed into place when the job succeeded.
     pub const SUMMARY: &str = "summary.json";
+    /// The job itself, as `pdt job` reads it.
+    pub const JOB: &str = "job.json";
+    /// The command line that runs it again.
     pub const COMMAND: &str = "command.txt";
     pub const STDERR: &str = "stderr.log";
     pub const ERROR: &str = "error.txt";
@@ -494,80 +488,53 @@ impl Experiment {
             .or(self.threads)
             .or_else(|| Plan::read(&root).ok().map(|p| p.threads))
             .unwrap_or(fallback);
-        Ok(self.plan(&root, threads))
+        self.plan(&root, threads)
     }
 
     /// The job graph under `root` (`runs/NAME`), each job given `threads` compute threads.
-    pub fn plan(&self, root: &Path, threads: usize) -> Plan {
-        let root = root.to_path_buf();
-        let per_job = threads.max(1);
-        let threads = per_job.to_string();
-        let dir = |id: &str| root.join(id);
-        let path = |p: PathBuf| p.display().to_string();
-        let b = &self.budget;
-        let mut jobs: Vec<Job> = Vec::new();
-        let configs = self.configs();
-        let config = |name: &str| configs.contains_key(name).then(|| path(root.join(name)));
-        // Pre-training, DT and BC read [model] and [train]; fine-tuning [train] only (the
-        // pre-trained weights fix the model); `pdt-joint` its own [finetune] besides.
-        let model_cfg = config(configs::MODEL);
-        let train_cfg = config(configs::TRAIN);
-        let joint_cfg = config(configs::JOINT);
-        let cql_cfg = config(configs::CQL);
+    pub fn plan(&self, root: &Path, threads: usize) -> Result<Plan> {
+        let threads = threads.max(1);
+        let mut jobs: Vec<Node> = Vec::new();
         for d in &self.datasets {
             let key = d.key();
             let mut data_deps = Vec::new();
             if d.build {
                 let id = format!("build-{key}");
-                jobs.push(Job {
+                let job = Job::Build(BuildJob {
+                    dataset: d.arg.clone(),
+                    threads,
+                });
+                jobs.push(Node {
                     id: id.clone(),
-                    kind: JobKind::Build,
                     deps: Vec::new(),
-                    args: vec![
-                        "datasets".into(),
-                        "build".into(),
-                        d.arg.clone(),
-                        "--threads".into(),
-                        threads.clone(),
-                        "--json".into(),
-                    ],
+                    job,
                     cell: None,
                 });
                 data_deps.push(id);
             }
-            // Every training job's shared flags.
-            let train = |id: &str, seed: u64, config: &Option<String>| {
-                let mut a = vec![
-                    "--data".into(),
-                    d.arg.clone(),
-                    "--out".into(),
-                    path(dir(id).join(files::CHECKPOINT)),
-                    "--run-dir".into(),
-                    path(dir(id)),
-                    "--seed".into(),
-                    seed.to_string(),
-                    "--threads".into(),
-                    threads.clone(),
-                    "--json".into(),
-                ];
-                if let Some(c) = config {
-                    a.extend(["--config".into(), c.clone()]);
-                }
-                a
-            };
-            // The protocol, the same for every method.
-            let protocol = |steps_per_epoch: u64| {
-                vec![
-                    "--epochs".into(),
-                    b.epochs.to_string(),
-                    "--steps-per-epoch".into(),
-                    steps_per_epoch.to_string(),
-                    "--eval-episodes".into(),
-                    b.eval_episodes.to_string(),
-                ]
-            };
             for &seed in &self.seeds {
-                let mut pretrained: BTreeMap<bool, String> = BTreeMap::new();
+                let runs = Runs {
+                    x: self,
+                    data: d,
+                    seed,
+                    threads,
+                };
+                let node = |id: String,
+                            deps: Vec<String>,
+                            job: Job,
+                            labels: Option<(Method, Option<Labels>)>| Node {
+                    id,
+                    deps,
+                    job,
+                    cell: labels.map(|(method, labels)| Cell {
+                        dataset: d.name.clone(),
+                        method,
+                        labels,
+                        seed,
+                    }),
+                };
+                // One pre-training per mask variant, shared by every method that fine-tunes.
+                let mut pretrained: BTreeMap<bool, (String, ModelSection)> = BTreeMap::new();
                 for mask in [true, false] {
                     let wanted = self
                         .methods
@@ -580,158 +547,193 @@ impl Experiment {
                         true => format!("pretrain-{key}-s{seed}"),
                         false => format!("pretrain-no-mask-{key}-s{seed}"),
                     };
-                    let mut args = vec!["pretrain".into()];
-                    args.extend(train(&id, seed, &model_cfg));
-                    args.extend(["--steps".into(), b.pretrain_steps.to_string()]);
-                    if !mask {
-                        args.push("--no-rtg-mask".into());
-                    }
-                    jobs.push(Job {
-                        id: id.clone(),
-                        kind: JobKind::Pretrain,
-                        deps: data_deps.clone(),
-                        args,
-                        cell: None,
-                    });
-                    pretrained.insert(mask, id);
+                    let job = runs.pretrain(&id, mask)?;
+                    pretrained.insert(mask, (id.clone(), pretrained_model(&job)));
+                    jobs.push(node(id, data_deps.clone(), job, None));
                 }
                 for &method in &self.methods {
-                    let cell = |labels| Cell {
-                        dataset: d.name.clone(),
-                        method,
-                        labels,
-                        seed,
-                    };
                     if method == Method::Bc {
                         let id = format!("bc-{key}-s{seed}");
-                        let mut args = vec!["train".into(), "bc".into()];
-                        args.extend(train(&id, seed, &model_cfg));
-                        args.extend(protocol(b.bc_steps_per_epoch()));
-                        jobs.push(Job {
-                            id,
-                            kind: JobKind::Train,
-                            deps: data_deps.clone(),
-                            args,
-                            cell: Some(cell(None)),
-                        });
+                        let job = runs.bc(&id)?;
+                        jobs.push(node(id, data_deps.clone(), job, Some((method, None))));
                         continue;
                     }
                     for &labels in &self.labels {
                         let id = format!("{method}-{key}-l{}-s{seed}", labels.arg());
-                        let subset = [
-                            "--trajectories".into(),
-                            labels.arg(),
-                            "--subset-seed".into(),
-                            seed.to_string(),
-                        ];
-                        let (mut args, deps, config, per_epoch): (Vec<String>, _, _, _) =
-                            match method {
-                                Method::Dt => (
-                                    vec!["train".into(), "dt".into()],
-                                    data_deps.clone(),
-                                    &model_cfg,
-                                    b.steps_per_epoch,
-                                ),
-                                Method::Cql | Method::CqlBc => (
-                                    vec!["train".into(), method.name().into()],
-                                    data_deps.clone(),
-                                    &cql_cfg,
-                                    b.cql_steps_per_epoch.unwrap_or(b.steps_per_epoch),
-                                ),
-                                _ => {
-                                    let pre = &pretrained[&(method != Method::PdtNoMask)];
-                                    let mut a: Vec<String> = vec![
-                                        "finetune".into(),
-                                        "--checkpoint".into(),
-                                        path(dir(pre).join(files::CHECKPOINT)),
-                                    ];
-                                    match method {
-                                        Method::PdtNoRtgHead => a.push("--no-rtg-head".into()),
-                                        Method::PdtFreezeAttn => {
-                                            a.extend(["--freeze".into(), "attention".into()])
-                                        }
-                                        Method::PdtFreezeAttnMlp => {
-                                            a.extend(["--freeze".into(), "attention-mlp".into()])
-                                        }
-                                        _ => {}
-                                    }
-                                    let config = match method {
-                                        Method::PdtJoint => &joint_cfg,
-                                        _ => &train_cfg,
-                                    };
-                                    (a, vec![pre.clone()], config, b.steps_per_epoch)
-                                }
-                            };
-                        args.extend(train(&id, seed, config));
-                        args.extend(subset);
-                        args.extend(protocol(per_epoch));
-                        jobs.push(Job {
-                            id,
-                            kind: JobKind::Train,
-                            deps,
-                            args,
-                            cell: Some(cell(Some(labels))),
-                        });
+                        let (job, deps) = match method {
+                            Method::Dt => (runs.dt(&id, labels)?, data_deps.clone()),
+                            Method::Cql | Method::CqlBc => {
+                                (runs.cql(&id, method, labels)?, data_deps.clone())
+                            }
+                            _ => {
+                                let (pre, model) = &pretrained[&(method != Method::PdtNoMask)];
+                                (runs.finetune(&id, method, labels, pre, model)?, vec![pre.clone()])
+                            }
+                        };
+                        jobs.push(node(id, deps, job, Some((method, Some(labels)))));
                     }
                 }
             }
         }
-        Plan {
+        Ok(Plan {
             experiment: self.clone(),
-            root,
-            threads: per_job,
+            root: root.to_path_buf(),
+            threads,
             jobs,
-        }
+        })
     }
 
-    /// The config files the jobs read besides their flags ([`configs`]'s names), each a TOML
-    /// document of the sections that are set; only the non-empty ones are written and passed.
-    pub fn configs(&self) -> BTreeMap<&'static str, toml::Table> {
-        let mut finetune = toml::Table::new();
-        if self.dt_target != DtTarget::default() {
-            finetune.insert("dt_target".into(), dt_target_value(self.dt_target));
-        }
-        let mut joint = finetune.clone();
-        joint.insert("rtg_gradient".into(), "joint".into());
-        joint.insert("rtg_weight".into(), PDT_JOINT_RTG_WEIGHT.into());
-        let doc = |sections: &[(&str, Option<&toml::Table>)]| {
-            let mut t = toml::Table::new();
-            for (name, section) in sections {
-                if let Some(s) = section.filter(|s| !s.is_empty()) {
-                    t.insert(name.to_string(), toml::Value::Table(s.clone()));
-                }
+    /// `[model]`, `[train]` and a `[finetune]` of the target return: what every transformer
+    /// job from scratch reads (fine-tuning leaves `[model]` out: the weights fix it).
+    fn sections(&self, model: bool, finetune: toml::Table) -> toml::Table {
+        let mut doc = toml::Table::new();
+        let mut add = |name: &str, section: Option<&toml::Table>| {
+            if let Some(s) = section.filter(|s| !s.is_empty()) {
+                doc.insert(name.into(), toml::Value::Table(s.clone()));
             }
-            t
         };
-        let (model, train, cql) = (self.model.as_ref(), self.train.as_ref(), self.cql.as_ref());
-        let ft = Some(&finetune);
-        let mut out = BTreeMap::from([
-            (
-                configs::MODEL,
-                doc(&[("model", model), ("train", train), ("finetune", ft)]),
-            ),
-            (configs::TRAIN, doc(&[("train", train), ("finetune", ft)])),
-            (
-                configs::JOINT,
-                doc(&[("train", train), ("finetune", Some(&joint))]),
-            ),
-            (configs::CQL, doc(&[("cql", cql)])),
-        ]);
-        out.retain(|_, t| !t.is_empty());
-        out
+        add("model", self.model.as_ref().filter(|_| model));
+        add("train", self.train.as_ref());
+        add("finetune", Some(&finetune));
+        doc
+    }
+
+    /// The `[finetune]` settings of every transformer job: a target return other than the
+    /// default.
+    fn finetune_section(&self) -> toml::Table {
+        let mut t = toml::Table::new();
+        if self.dt_target != DtTarget::default() {
+            t.insert("dt_target".into(), dt_target_value(self.dt_target));
+        }
+        t
     }
 }
 
-/// The names of [`Experiment::configs`]' files in `runs/NAME/`.
-pub mod configs {
-    /// Pre-training, DT and BC: `[model]`, `[train]`, `[finetune]`.
-    pub const MODEL: &str = "model.toml";
-    /// Fine-tuning: `[train]`, `[finetune]`.
-    pub const TRAIN: &str = "train.toml";
-    /// `pdt-joint`'s fine-tuning: `[train]` and its `[finetune]`.
-    pub const JOINT: &str = "train-joint.toml";
-    /// CQL and CQL+BC: `[cql]`.
-    pub const CQL: &str = "cql.toml";
+/// The model a pre-training job will save, which the fine-tunings it serves keep.
+fn pretrained_model(job: &Job) -> ModelSection {
+    let mut model = match job {
+        Job::Pretrain(t) => t.config.model.clone(),
+        _ => ModelSection::default(),
+    };
+    model.token_order.get_or_insert(TokenOrder::StateFirst);
+    model
+}
+
+/// The per-method builders of one (dataset, seed): each job through pdt-job's one rule
+/// ([`TrainRequest::job`]), as a user's flags would make it.
+struct Runs<'a> {
+    x: &'a Experiment,
+    data: &'a DatasetRef,
+    seed: u64,
+    threads: usize,
+}
+
+impl Runs<'_> {
+    /// What every training job shares: its data, its files under its directory, its seed and
+    /// threads, the sections it reads.
+    fn request(&self, id: &str, sections: toml::Table) -> TrainRequest {
+        let mut settings = serde_json::Map::new();
+        settings.insert("seed".into(), self.seed.into());
+        settings.insert("threads".into(), self.threads.into());
+        TrainRequest {
+            data: self.data.arg.clone().into(),
+            out: Path::new(id).join(files::CHECKPOINT),
+            run_dir: Some(id.into()),
+            sections: Some(sections).filter(|s| !s.is_empty()),
+            settings,
+            ..TrainRequest::default()
+        }
+    }
+
+    /// Scored by the protocol, the same for every method: evaluated after each of the epochs.
+    fn scored(&self, mut r: TrainRequest, steps_per_epoch: u64) -> TrainRequest {
+        let b = &self.x.budget;
+        r.epochs = Some(b.epochs);
+        r.steps_per_epoch = Some(steps_per_epoch);
+        r.eval_episodes = b.eval_episodes;
+        r
+    }
+
+    /// On `labels` labelled trajectories, the subset the seed picks.
+    fn labelled(&self, mut r: TrainRequest, labels: Labels) -> TrainRequest {
+        r.settings.insert("trajectories".into(), labels.arg().into());
+        r.settings.insert("subset_seed".into(), self.seed.into());
+        r
+    }
+
+    fn transformer(&self, id: &str) -> TrainRequest {
+        let x = self.x;
+        self.request(id, x.sections(true, x.finetune_section()))
+    }
+
+    fn pretrain(&self, id: &str, mask: bool) -> Result<Job> {
+        let mut r = self.transformer(id);
+        r.settings
+            .insert("steps".into(), self.x.budget.pretrain_steps.into());
+        if !mask {
+            r.settings.insert("rtg_mask".into(), false.into());
+        }
+        Ok(r.job(TrainKind::Pretrain)?)
+    }
+
+    fn bc(&self, id: &str) -> Result<Job> {
+        let r = self.scored(self.transformer(id), self.x.budget.bc_steps_per_epoch());
+        Ok(r.job(TrainKind::Bc)?)
+    }
+
+    fn dt(&self, id: &str, labels: Labels) -> Result<Job> {
+        let r = self.transformer(id);
+        let r = self.scored(self.labelled(r, labels), self.x.budget.steps_per_epoch);
+        Ok(r.job(TrainKind::Dt)?)
+    }
+
+    fn cql(&self, id: &str, method: Method, labels: Labels) -> Result<Job> {
+        let b = &self.x.budget;
+        let mut sections = toml::Table::new();
+        if let Some(cql) = self.x.cql.as_ref().filter(|c| !c.is_empty()) {
+            sections.insert("cql".into(), toml::Value::Table(cql.clone()));
+        }
+        let r = self.labelled(self.request(id, sections), labels);
+        let r = self.scored(r, b.cql_steps_per_epoch.unwrap_or(b.steps_per_epoch));
+        let kind = match method {
+            Method::CqlBc => TrainKind::CqlBc,
+            _ => TrainKind::Cql,
+        };
+        Ok(r.job(kind)?)
+    }
+
+    /// PDT and its variants, from the pre-training `pre` whose model is `model`.
+    fn finetune(
+        &self,
+        id: &str,
+        method: Method,
+        labels: Labels,
+        pre: &str,
+        model: &ModelSection,
+    ) -> Result<Job> {
+        let x = self.x;
+        let mut finetune = x.finetune_section();
+        if method == Method::PdtJoint {
+            finetune.insert("rtg_gradient".into(), "joint".into());
+            finetune.insert("rtg_weight".into(), PDT_JOINT_RTG_WEIGHT.into());
+        }
+        let mut r = self.request(id, x.sections(false, finetune));
+        r.checkpoint = Some(Path::new(pre).join(files::CHECKPOINT));
+        match method {
+            Method::PdtNoRtgHead => {
+                r.settings.insert("rtg_head".into(), false.into());
+            }
+            Method::PdtFreezeAttn => {
+                r.settings.insert("freeze".into(), "attention".into());
+            }
+            Method::PdtFreezeAttnMlp => {
+                r.settings.insert("freeze".into(), "attention-mlp".into());
+            }
+            _ => {}
+        }
+        let r = self.scored(self.labelled(r, labels), x.budget.steps_per_epoch);
+        Ok(r.job_from(TrainKind::Finetune, Some(model))?)
+    }
 }
 
 /// A target as TOML writes it: a number, or its name.
@@ -743,25 +745,18 @@ fn dt_target_value(t: DtTarget) -> toml::Value {
 }
 
 impl Plan {
-    pub fn job_dir(&self, job: &Job) -> PathBuf {
-        self.root.join(&job.id)
+    pub fn job_dir(&self, node: &Node) -> PathBuf {
+        self.root.join(&node.id)
     }
 
     /// The checkpoint a training job writes: present without a summary means interrupted.
-    pub fn checkpoint(&self, job: &Job) -> Option<PathBuf> {
-        matches!(job.kind, JobKind::Pretrain | JobKind::Train)
-            .then(|| self.job_dir(job).join(files::CHECKPOINT))
+    pub fn checkpoint(&self, node: &Node) -> Option<PathBuf> {
+        node.job.checkpoint_out().map(|c| self.root.join(c))
     }
 
-    /// Writes what the jobs read besides their flags ([`Experiment::configs`]) and the plan
-    /// itself, which `pdt report` reads.
+    /// Writes the plan, which `pdt report` and the executors read.
     pub fn write_inputs(&self) -> Result<()> {
         std::fs::create_dir_all(&self.root).map_err(|e| LabError::io(&self.root, e))?;
-        for (name, doc) in self.experiment.configs() {
-            let path = self.root.join(name);
-            let text = toml::to_string(&doc).map_err(|e| LabError::io(&path, e))?;
-            pdt_data::write_atomic(&path, text.as_bytes())?;
-        }
         let path = self.root.join(files::PLAN);
         let json = serde_json::to_vec_pretty(self).map_err(|e| LabError::io(&path, e))?;
         Ok(pdt_data::write_atomic(&path, &json)?)
@@ -775,7 +770,7 @@ impl Plan {
             _ => LabError::io(&path, e),
         })?;
         serde_json::from_slice(&bytes)
-            .map_err(|e| LabError::io(&path, format!("not a pdt plan: {e}")))
+            .map_err(|e| LabError::io(&path, format!("not a pdt plan of this version: {e}")))
     }
 }
 
@@ -928,7 +923,7 @@ mod tests {
             (2, 6, 3)
         );
         // 2 datasets x 3 seeds x (pre-training + bc + 5 methods x 3 label sizes)
-        let plan = x.plan(Path::new("/r"), 1);
+        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
         let built = x.datasets.iter().filter(|d| d.build).count();
         assert_eq!(plan.jobs.len() - built, 2 * 3 * (1 + 1 + 5 * 3));
     }
@@ -948,12 +943,12 @@ mod tests {
             "{DATA}methods = [\"pdt\", \"pdt-freeze-attn\", \"pdt-no-mask\", \"dt\", \"bc\", \"cql\"]\nlabels = [10, \"all\"]\nseeds = [0, 1]"
         ))
         .expect("a valid file");
-        let plan = x.plan(Path::new("/r"), 1);
+        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
         let ids: Vec<&str> = plan.jobs.iter().map(|j| j.id.as_str()).collect();
         let pretrains = plan
             .jobs
             .iter()
-            .filter(|j| j.kind == JobKind::Pretrain)
+            .filter(|j| matches!(j.job, Job::Pretrain(_)))
             .count();
         // Per seed: masked and unmasked pre-training.
         assert_eq!(pretrains, 4, "{ids:?}");
@@ -963,7 +958,15 @@ mod tests {
             .find(|j| j.id == "pdt-freeze-attn-pdt-hopper-medium-v0-lall-s1")
             .expect("the job");
         assert_eq!(ft.deps, ["pretrain-pdt-hopper-medium-v0-s1"]);
-        assert!(ft.args.windows(2).any(|w| w == ["--trajectories", "all"]));
+        let Job::Finetune(t) = &ft.job else {
+            panic!("{:?}", ft.job)
+        };
+        assert_eq!(t.config.finetune.trajectories, pdt_data::Subset::All);
+        assert_eq!(t.config.finetune.freeze, pdt_train::Freeze::Attention);
+        assert_eq!(
+            t.checkpoint.as_deref(),
+            Some(Path::new("pretrain-pdt-hopper-medium-v0-s1/ckpt.mpk"))
+        );
         let nm = plan
             .jobs
             .iter()
@@ -977,7 +980,7 @@ mod tests {
             .find(|j| j.id == "bc-pdt-hopper-medium-v0-s0")
             .expect("bc");
         assert_eq!(bc.cell.as_ref().map(|c| c.labels), Some(None));
-        assert_eq!(bc.kind, JobKind::Train);
+        assert!(matches!(bc.job, Job::Bc(_)));
         // Ordered: every dependency comes first.
         for (i, j) in plan.jobs.iter().enumerate() {
             for d in &j.deps {
@@ -991,12 +994,13 @@ mod tests {
         );
     }
 
-    /// The flags that follow `flag` in a job's command line.
-    fn after<'a>(job: &'a Job, flag: &str) -> Option<&'a str> {
-        job.args
-            .windows(2)
-            .find(|w| w[0] == flag)
-            .map(|w| w[1].as_str())
+    /// A scored job's protocol.
+    fn protocol(job: &Job) -> &pdt_job::Protocol {
+        match job {
+            Job::Finetune(t) | Job::Dt(t) | Job::Bc(t) | Job::Pretrain(t) => &t.protocol,
+            Job::Cql(r) | Job::CqlBc(r) => &r.protocol,
+            other => panic!("{other:?} has no protocol"),
+        }
     }
 
     #[test]
@@ -1005,16 +1009,18 @@ mod tests {
             "{DATA}methods = [\"pdt\", \"pdt-joint\", \"dt\", \"bc\", \"cql\"]\nlabels = [10]\nseeds = [0]\n[budget]\npretrain_steps = 1000\nbc_steps = 2000\nepochs = 10\nsteps_per_epoch = 50\neval_episodes = 10"
         ))
         .expect("a valid file");
-        let plan = x.plan(Path::new("/r"), 1);
-        let scored: Vec<&Job> = plan.jobs.iter().filter(|j| j.cell.is_some()).collect();
+        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        let scored: Vec<&Node> = plan.jobs.iter().filter(|j| j.cell.is_some()).collect();
         assert_eq!(scored.len(), 5);
         for j in scored {
-            assert_eq!(j.kind, JobKind::Train, "{}", j.id);
-            assert_eq!(after(j, "--epochs"), Some("10"), "{}", j.id);
-            assert_eq!(after(j, "--eval-episodes"), Some("10"), "{}", j.id);
+            let p = protocol(&j.job);
+            assert_eq!(p.epochs.map(|e| e.count), Some(10), "{}", j.id);
+            assert_eq!(p.eval.episodes, 10, "{}", j.id);
         }
         let bc = plan.jobs.iter().find(|j| j.id.starts_with("bc-")).unwrap();
-        assert_eq!(after(bc, "--steps-per-epoch"), Some("200"));
+        assert_eq!(protocol(&bc.job).epochs.map(|e| e.steps), Some(200));
+        let Job::Bc(t) = &bc.job else { panic!() };
+        assert_eq!(t.config.train.steps, 2000, "epochs x steps per epoch");
     }
 
     #[test]
@@ -1023,22 +1029,25 @@ mod tests {
             "{DATA}methods = [\"pdt\", \"pdt-joint\"]\nlabels = [10]\nseeds = [0]"
         ))
         .expect("a valid file");
-        let plan = x.plan(Path::new("/r"), 1);
+        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
         let job = |id: &str| plan.jobs.iter().find(|j| j.id == id).expect(id);
         let joint = job("pdt-joint-pdt-hopper-medium-v0-l10-s0");
         let pdt = job("pdt-pdt-hopper-medium-v0-l10-s0");
         assert_eq!(joint.deps, pdt.deps, "one pre-training serves both");
-        assert_eq!(after(joint, "--config"), Some("/r/train-joint.toml"));
-        assert_eq!(after(pdt, "--config"), None, "the defaults: no file");
-        let configs = x.configs();
-        let ft = configs[configs::JOINT]["finetune"].as_table().unwrap();
-        assert_eq!(ft["rtg_gradient"].as_str(), Some("joint"));
-        assert_eq!(ft["rtg_weight"].as_float(), Some(PDT_JOINT_RTG_WEIGHT));
-        // What the jobs will read parses as the training config, with the joint rule.
-        let cfg: pdt_train::TrainConfig = toml::Value::Table(configs[configs::JOINT].clone())
-            .try_into()
-            .unwrap();
-        assert_eq!(cfg.finetune.rtg_gradient, pdt_train::RtgGradient::Joint);
+        let finetune = |n: &Node| match &n.job {
+            Job::Finetune(t) => t.config.finetune.clone(),
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(finetune(joint).rtg_gradient, pdt_train::RtgGradient::Joint);
+        assert_eq!(finetune(joint).rtg_weight, PDT_JOINT_RTG_WEIGHT);
+        assert_eq!(
+            finetune(pdt),
+            pdt_train::FinetuneSection {
+                trajectories: pdt_data::Subset::Count(10),
+                ..pdt_train::FinetuneSection::default()
+            },
+            "the defaults"
+        );
     }
 
     #[test]
@@ -1047,12 +1056,11 @@ mod tests {
             "{DATA}methods = [\"dt\", \"pdt-no-rtg-head\"]\ndt_target = \"chen\""
         ))
         .expect("a valid file");
-        let configs = x.configs();
-        for name in [configs::MODEL, configs::TRAIN, configs::JOINT] {
-            let cfg: pdt_train::TrainConfig = toml::Value::Table(configs[name].clone())
-                .try_into()
-                .unwrap();
-            assert_eq!(cfg.finetune.dt_target, DtTarget::Chen, "{name}");
+        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        for node in &plan.jobs {
+            if let Job::Pretrain(t) | Job::Finetune(t) | Job::Dt(t) = &node.job {
+                assert_eq!(t.config.finetune.dt_target, DtTarget::Chen, "{}", node.id);
+            }
         }
         let e = file(&format!("{DATA}methods = [\"dt\"]\ndt_target = \"best\"")).unwrap_err();
         assert!(e.contains("labelled-best"), "{e}");

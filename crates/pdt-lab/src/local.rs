@@ -1,11 +1,13 @@
-//! The local executor: a [`Plan`]'s jobs as `pdt` processes on this machine, `jobs` at a time.
+//! The local executor: a [`Plan`]'s jobs as `pdt job SPEC.json` processes on this machine,
+//! `jobs` at a time, each in the plan's root, where its relative paths point.
 //!
-//! Each job runs in `runs/NAME/JOB-ID/`: `command.txt` (the command line that reproduces it),
-//! `summary.json` (its `--json` output, renamed into place only when the process succeeded),
-//! `stderr.log`, and on failure `error.txt` (its last line). A job with a `summary.json` is done
-//! and is skipped by a later run; one whose checkpoint exists without it was interrupted and is
-//! continued with `--resume` (checkpoints are written atomically, so a kill at any moment leaves
-//! the last one whole). A failed job is recorded and the jobs that need it are blocked; the rest
+//! Each job runs in `runs/NAME/JOB-ID/`: `job.json` (the typed job), `command.txt` (the command
+//! line that runs it again), `summary.json` (its result, renamed into place only when the
+//! process succeeded), `stderr.log`, and on failure `error.txt` (its last line). A job with a
+//! `summary.json` is done and is skipped by a later run; one whose checkpoint exists without it
+//! was interrupted, and continues it (an experiment's jobs resume when their checkpoint is
+//! there; checkpoints are written atomically, so a kill at any moment leaves the last one
+//! whole). A failed job is recorded and the jobs that need it are blocked; the rest
 //! go on. Processes keep a failure, a crash or a stray panic out of the experiment itself.
 
 use std::collections::BTreeMap;
@@ -18,7 +20,7 @@ use pdt_data::Cancel;
 use serde::Serialize;
 
 use crate::error::{LabError, Result};
-use crate::experiment::{Job, Plan, files};
+use crate::experiment::{Node, Plan, files};
 
 /// How a job ended in this run.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -38,8 +40,8 @@ pub enum Outcome {
 pub trait ExperimentObserver: Sync {
     /// Before the first job: how many there are and how many an earlier run finished.
     fn planned(&self, _total: usize, _already_done: usize) {}
-    fn started(&self, _job: &Job, _running: usize) {}
-    fn finished(&self, _job: &Job, _outcome: &Outcome, _seconds: f64) {}
+    fn started(&self, _job: &Node, _running: usize) {}
+    fn finished(&self, _job: &Node, _outcome: &Outcome, _seconds: f64) {}
 }
 
 impl ExperimentObserver for () {}
@@ -84,16 +86,22 @@ pub fn command_line(launcher: &[String], args: &[String]) -> String {
         .join(" ")
 }
 
-/// A job's `--json` output counts as its summary only when it is one whole JSON document.
+/// A job's output counts as its summary only when it reads as a job's result.
 fn is_summary(path: &Path) -> bool {
     std::fs::read(path)
         .ok()
-        .is_some_and(|b| serde_json::from_slice::<serde_json::Value>(&b).is_ok())
+        .is_some_and(|b| serde_json::from_slice::<pdt_job::JobResult>(&b).is_ok())
 }
 
 /// Whether a job finished in an earlier run.
-pub fn is_done(plan: &Plan, job: &Job) -> bool {
-    is_summary(&plan.job_dir(job).join(files::SUMMARY))
+pub fn is_done(plan: &Plan, job: &Node) -> bool {
+    finished(&plan.job_dir(job))
+}
+
+/// The executors' one rule: the job whose directory this is finished (its summary reads as a
+/// job's result). pdt-py's Ray executor asks it too.
+pub fn finished(job_dir: &Path) -> bool {
+    is_summary(&job_dir.join(files::SUMMARY))
 }
 
 struct Running {
@@ -102,8 +110,9 @@ struct Running {
     tmp: PathBuf,
 }
 
-/// Runs the plan's unfinished jobs, at most `jobs` at once, each started by `launcher` (the
-/// `pdt` binary's path, or `python -m pdt`).
+/// Runs the plan's unfinished jobs, at most `jobs` at once, each started by `launcher` and its
+/// job file's path (`launcher` runs `pdt job`: the binary's path and `job`, or
+/// `python -m pdt job`).
 /// Stops launching when `cancel` is set and asks the running processes to stop (SIGTERM):
 /// each saves its checkpoint, and the next run resumes it.
 pub fn run_local(
@@ -247,26 +256,42 @@ pub fn run_local(
     })
 }
 
-fn spawn(plan: &Plan, job: &Job, launcher: &[String]) -> Result<Running> {
+/// A job's command line, as `command.txt` keeps it: run from the plan's root.
+pub fn command_of(plan: &Plan, launcher: &[String], node: &Node) -> String {
+    command_in(&plan.root, launcher, &node.id)
+}
+
+/// [`command_of`] for the job `id` of the plan under `root`.
+pub fn command_in(root: &Path, launcher: &[String], id: &str) -> String {
+    let spec = Path::new(id).join(files::JOB).display().to_string();
+    let root = root.display().to_string();
+    format!(
+        "cd {} && {}",
+        command_line(&[], &[root]),
+        command_line(launcher, &[spec])
+    )
+}
+
+fn spawn(plan: &Plan, node: &Node, launcher: &[String]) -> Result<Running> {
     let (program, prefix) = launcher
         .split_first()
         .ok_or_else(|| LabError::io(&plan.root, "no program to start jobs with"))?;
-    let dir = plan.job_dir(job);
+    let dir = plan.job_dir(node);
     std::fs::create_dir_all(&dir).map_err(|e| LabError::io(&dir, e))?;
     let _ = std::fs::remove_file(dir.join(files::ERROR));
-    let command = command_line(launcher, &job.args) + "\n";
+    let spec = dir.join(files::JOB);
+    let json = serde_json::to_vec_pretty(&node.job).map_err(|e| LabError::io(&spec, e))?;
+    pdt_data::write_atomic(&spec, &json)?;
+    let command = command_of(plan, launcher, node) + "\n";
     pdt_data::write_atomic(&dir.join(files::COMMAND), command.as_bytes())?;
-    let mut args = job.args.clone();
-    if plan.checkpoint(job).is_some_and(|c| c.exists()) {
-        args.push("--resume".into());
-    }
     let tmp = dir.join(format!("{}.partial", files::SUMMARY));
     let stdout = File::create(&tmp).map_err(|e| LabError::io(&tmp, e))?;
     let log = dir.join(files::STDERR);
     let stderr = File::create(&log).map_err(|e| LabError::io(&log, e))?;
     let child = Command::new(program)
         .args(prefix)
-        .args(&args)
+        .arg(Path::new(&node.id).join(files::JOB))
+        .current_dir(&plan.root)
         .stdin(Stdio::null())
         .stdout(stdout)
         .stderr(stderr)
@@ -293,7 +318,7 @@ fn terminate(child: &Child) {
 }
 
 /// Renames a successful job's output into place, or records its error line.
-fn finish(plan: &Plan, job: &Job, success: bool, tmp: &Path) -> Outcome {
+fn finish(plan: &Plan, job: &Node, success: bool, tmp: &Path) -> Outcome {
     let dir = plan.job_dir(job);
     let summary = dir.join(files::SUMMARY);
     if success && is_summary(tmp) && std::fs::rename(tmp, &summary).is_ok() {

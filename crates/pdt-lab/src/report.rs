@@ -39,27 +39,20 @@ pub fn scores(plan: &Plan) -> Result<Vec<JobScore>> {
         let Ok(bytes) = std::fs::read(&path) else {
             continue;
         };
-        let v: serde_json::Value =
-            serde_json::from_slice(&bytes).map_err(|e| LabError::io(&path, e))?;
-        // Every method's run carries the protocol's `score`.
-        let s = v
-            .get("score")
+        let result: pdt_job::JobResult = serde_json::from_slice(&bytes)
+            .map_err(|e| LabError::io(&path, format!("not a job's result: {e}")))?;
+        // Every method's run carries the protocol's score.
+        let s = result
+            .score()
             .ok_or_else(|| LabError::io(&path, "no protocol score in the summary"))?;
-        let d4rl = s
-            .get("d4rl_normalized_mean")
-            .and_then(|x| x.as_f64())
-            .ok_or_else(|| LabError::io(&path, "no d4rl_normalized_mean in the summary"))?;
+        let d4rl = s.d4rl_normalized_mean;
         // A reward-free policy (BC) does not know its data's best return; the manifest does.
-        let dataset_normalized = s
-            .get("dataset_normalized_mean")
-            .and_then(|x| x.as_f64())
-            .or_else(|| {
-                let best = *best
-                    .entry(cell.dataset.clone())
-                    .or_insert_with(|| best_return(plan, &cell.dataset));
-                let ret = s.get("return_mean").and_then(|x| x.as_f64())?;
-                best.filter(|b| *b > 0.0).map(|b| ret / b)
-            });
+        let dataset_normalized = s.dataset_normalized_mean.or_else(|| {
+            let best = *best
+                .entry(cell.dataset.clone())
+                .or_insert_with(|| best_return(plan, &cell.dataset));
+            best.filter(|b| *b > 0.0).map(|b| s.return_mean / b)
+        });
         out.push(JobScore {
             job: job.id.clone(),
             dataset: cell.dataset.clone(),

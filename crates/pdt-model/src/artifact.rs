@@ -296,6 +296,21 @@ impl Default for ModelSection {
 }
 
 impl ModelSection {
+    /// One line naming the shape, as errors quote it.
+    pub fn shape(&self) -> String {
+        format!(
+            "{} layers x {}, {} heads, K {}, {} RTG bins, dropout {}, {} tokens, {} q/k/v start",
+            self.n_layer,
+            self.embed_dim,
+            self.n_head,
+            self.context,
+            self.rtg_bins,
+            self.dropout,
+            self.token_order.map_or("unset", |t| t.name()),
+            format!("{:?}", self.qkv_init).to_lowercase()
+        )
+    }
+
     /// The model for data of these dims.
     pub fn pdt_config(&self, state_dim: usize, act_dim: usize, max_ep_len: usize) -> PdtConfig {
         PdtConfig::new(state_dim, act_dim)
@@ -413,6 +428,46 @@ pub struct Artifact<C = ConfigView> {
     /// safetensors bytes of the weights.
     #[serde(with = "serde_bytes")]
     pub weights: Vec<u8>,
+}
+
+impl ConfigView {
+    /// What a policy reads of `config`.
+    pub fn of(config: &impl PolicyConfig) -> ConfigView {
+        ConfigView {
+            model: config.model().clone(),
+            train: TrainView {
+                rtg_mask: config.rtg_mask(),
+            },
+            finetune: FinetuneView {
+                rtg_head: config.rtg_head(),
+                dt_target: config.dt_target(),
+            },
+        }
+    }
+}
+
+impl<C: PolicyConfig> Artifact<C> {
+    /// The same artifact with only the config a policy reads: what every run's epoch snapshot
+    /// is, whichever trainer made it.
+    pub fn view(&self) -> Artifact<ConfigView> {
+        Artifact {
+            format: self.format.clone(),
+            version: self.version,
+            kind: self.kind,
+            config: ConfigView::of(&self.config),
+            state_dim: self.state_dim,
+            act_dim: self.act_dim,
+            max_ep_len: self.max_ep_len,
+            dataset: self.dataset.clone(),
+            pretrained_from: self.pretrained_from.clone(),
+            state_mean: self.state_mean.clone(),
+            state_std: self.state_std.clone(),
+            rtg_scale: self.rtg_scale,
+            rtg_range: self.rtg_range,
+            actor: self.actor,
+            weights: self.weights.clone(),
+        }
+    }
 }
 
 impl<C> Artifact<C> {

@@ -7,9 +7,11 @@ use std::str::FromStr;
 use burn::prelude::*;
 
 /// A compute device by name.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum DeviceChoice {
     /// burn's Flex backend: pure Rust, every core (`--threads` sizes it).
+    #[default]
     Cpu,
     /// The first CUDA GPU (needs the `cuda` feature).
     Cuda,
@@ -17,42 +19,46 @@ pub enum DeviceChoice {
     Wgpu,
 }
 
-impl FromStr for DeviceChoice {
-    type Err = String;
+/// A device that is not there.
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    #[error("unknown device '{0}' (cpu, cuda, wgpu)")]
+    Unknown(String),
+    #[error(
+        "this pdt was built without the {0} device; rebuild it with `cargo build --release -p pdt-cli --features {0}`"
+    )]
+    NotBuilt(&'static str),
+}
 
-    fn from_str(s: &str) -> Result<Self, String> {
+impl FromStr for DeviceChoice {
+    type Err = DeviceError;
+
+    fn from_str(s: &str) -> Result<Self, DeviceError> {
         match s {
             "cpu" => Ok(DeviceChoice::Cpu),
             "cuda" => Ok(DeviceChoice::Cuda),
             "wgpu" => Ok(DeviceChoice::Wgpu),
-            _ => Err(format!("unknown device '{s}' (cpu, cuda, wgpu)")),
+            _ => Err(DeviceError::Unknown(s.into())),
         }
     }
 }
 
 impl DeviceChoice {
     /// The device, with autodiff for training.
-    pub fn device(self, autodiff: bool) -> Result<Device, String> {
+    pub fn device(self, autodiff: bool) -> Result<Device, DeviceError> {
         let device = match self {
             DeviceChoice::Cpu => Device::flex(),
             #[cfg(feature = "cuda")]
             DeviceChoice::Cuda => Device::cuda(0),
             #[cfg(not(feature = "cuda"))]
-            DeviceChoice::Cuda => return Err(missing("cuda")),
+            DeviceChoice::Cuda => return Err(DeviceError::NotBuilt("cuda")),
             #[cfg(feature = "wgpu")]
             DeviceChoice::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
             #[cfg(not(feature = "wgpu"))]
-            DeviceChoice::Wgpu => return Err(missing("wgpu")),
+            DeviceChoice::Wgpu => return Err(DeviceError::NotBuilt("wgpu")),
         };
         Ok(if autodiff { device.autodiff() } else { device })
     }
-}
-
-#[cfg(not(all(feature = "cuda", feature = "wgpu")))]
-fn missing(feature: &str) -> String {
-    format!(
-        "this pdt was built without the {feature} device; rebuild it with `cargo build --release -p pdt-cli --features {feature}`"
-    )
 }
 
 #[cfg(test)]
@@ -69,6 +75,7 @@ mod tests {
             DeviceChoice::Cuda
                 .device(true)
                 .unwrap_err()
+                .to_string()
                 .contains("--features cuda")
         );
     }

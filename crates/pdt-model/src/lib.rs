@@ -27,7 +27,7 @@ pub use artifact::{
     ActorShape, Artifact, ArtifactError, BadTarget, ConfigView, DatasetIdentity, DtTarget, Kind,
     ModelSection, Normalizer, PolicyConfig, RtgBins, STATE_STD_EPS, weights_bytes,
 };
-pub use device::DeviceChoice;
+pub use device::{DeviceChoice, DeviceError};
 
 pub use model::{
     DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, QkvInit, RtgMode, TokenOrder,

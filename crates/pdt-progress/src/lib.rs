@@ -2,8 +2,9 @@
 //!
 //! Progress bars for pdt's long work, on stderr, shared by the `pdt` binary and the Python
 //! package: [`Bars`] for a [`pdt_data::Progress`] report (convert, export), [`TrainBar`] for a
-//! training run ([`pdt_train::Observer`], [`pdt_rl::Observer`]), [`EvalBar`] for rollouts, [`JobsBar`] for an experiment. They are hidden when stderr
-//! is not a terminal, so logs and tests see only the final summary.
+//! training run (every trainer's [`pdt_train::Observer`], and pdt-job's [`pdt_job::Watch`]),
+//! [`EvalBar`] for rollouts, [`JobsBar`] for an experiment. They are hidden when stderr is not a
+//! terminal, so logs and tests see only the final summary.
 
 use std::sync::Mutex;
 
@@ -76,28 +77,6 @@ impl TrainBar {
 }
 
 impl TrainBar {
-    /// Runs `train` with a bar for `kind` and the protocol's epoch evaluation around it (each
-    /// epoch scored from [`pdt_lab::epoch_seed`]`(seed, e)`, its line printed above the bar;
-    /// `out` names the run in errors). `train` gets both: a run that evaluates nothing takes
-    /// the bar alone. The bar is gone when this returns.
-    pub fn scored<T>(
-        kind: &str,
-        request: &pdt_lab::EvalRequest,
-        out: &std::path::Path,
-        seed: u64,
-        train: impl FnOnce(&TrainBar, &pdt_lab::EpochEval<'_, TrainBar>) -> T,
-    ) -> T {
-        let bar = TrainBar::new(kind);
-        let observer = pdt_lab::EpochEval {
-            inner: &bar,
-            request,
-            out,
-            seed,
-            report: &|line| bar.println(line),
-        };
-        train(&bar, &observer)
-    }
-
     /// Position and message, for work that is not a training run (ARS steps).
     pub fn set(&self, pos: u64, msg: &str) {
         self.bar.set_position(pos);
@@ -114,47 +93,22 @@ impl TrainBar {
     }
 }
 
-impl pdt_train::Observer for TrainBar {
+impl<E> pdt_train::Observer<E> for TrainBar {
     fn start(&self, done: u64, total: u64) {
         self.bar.set_length(total);
         self.bar.set_position(done);
     }
 
-    fn step(&self, m: &pdt_train::StepMetrics) {
-        self.bar.set_position(m.step);
-        // Each loss with its own gradient norm, so an RTG loss that swamps the action loss
-        // shows at once (docs/SCIENCE.md).
-        let rtg = match (m.loss_rtg, m.grad_norm_rtg) {
-            (Some(l), Some(g)) => format!(" ce {l:.3} |g| {g:.3}"),
-            (Some(l), None) => format!(" ce {l:.3}"),
-            _ => String::new(),
-        };
-        let ga = if m.grad_norm_action.is_finite() {
-            format!(" |g| {:.3}", m.grad_norm_action)
-        } else {
-            String::new()
-        };
-        self.bar.set_message(format!(
-            "mse {:.4}{ga}{rtg} {:.2} steps/s",
-            m.loss_action, m.steps_per_s
-        ));
+    fn step(&self, step: u64, line: &dyn std::fmt::Display) {
+        self.bar.set_position(step);
+        self.bar.set_message(line.to_string());
     }
 }
 
-impl pdt_rl::Observer for TrainBar {
-    fn start(&self, done: u64, total: u64) {
-        self.bar.set_length(total);
-        self.bar.set_position(done);
-    }
-
-    fn step(&self, m: &pdt_rl::StepLine) {
-        let u = &m.update;
-        self.bar.set_position(u.step);
-        let bc = u.bc_nll.map(|l| format!(" bc {l:.3}")).unwrap_or_default();
-        self.bar.set_message(format!(
-            "td {:.3} gap {:.2} q {:.1} alpha {:.3}{bc} {:.2} steps/s",
-            u.td_loss, u.cql_gap, u.q_data, u.alpha, m.steps_per_s
-        ));
+/// Each epoch's score goes above the bar.
+impl pdt_job::Watch for TrainBar {
+    fn note(&self, line: &str) {
+        self.println(line);
     }
 }
 
@@ -247,7 +201,7 @@ impl pdt_lab::local::ExperimentObserver for JobsBar {
         self.bar.reset_eta();
     }
 
-    fn started(&self, job: &pdt_lab::experiment::Job, _running: usize) {
+    fn started(&self, job: &pdt_lab::experiment::Node, _running: usize) {
         if let Ok(mut r) = self.running.lock() {
             r.push(job.id.clone());
         }
@@ -256,7 +210,7 @@ impl pdt_lab::local::ExperimentObserver for JobsBar {
 
     fn finished(
         &self,
-        job: &pdt_lab::experiment::Job,
+        job: &pdt_lab::experiment::Node,
         outcome: &pdt_lab::local::Outcome,
         seconds: f64,
     ) {

@@ -17,8 +17,8 @@
 //!
 //! [`run`] is the training loop: `[cql]` and `[train]` config, checkpoints that are pdt-model
 //! policy artifacts (the actor; pdt-eval evaluates them without this crate) plus the learner's
-//! state, metrics, exact resume, and an [`Observer`] that pdt-lab's protocol uses to evaluate
-//! each epoch. It shares pdt-train's run options, errors and epoch log.
+//! state, metrics, exact resume; pdt-train's one `Observer` watches it, as pdt-job's protocol does
+//! to evaluate each epoch. It shares pdt-train's run options, errors and epoch log.
 
 pub mod cql;
 pub mod replay;
@@ -31,5 +31,5 @@ pub use cql::{
     sample_targets,
 };
 pub use replay::{Batch, PairBatch, Pairs, Transitions};
-pub use run::{Observer, RlCheckpoint, RlConfig, RlSummary, RlTrain, StepLine, train};
+pub use run::{RlCheckpoint, RlConfig, RlSummary, RlTrain, StepLine, train};
 pub use sac::{SacConfig, SacLearner, SacMetrics, SacState, td_loss, td_target};

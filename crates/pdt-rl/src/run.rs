@@ -1,7 +1,7 @@
 //! A CQL or CQL+BC run: its config (`[cql]`, `[train]`), its checkpoint (pdt-model's policy
 //! artifact holding the actor, plus the critics, the temperatures and four optimizers for
-//! `--resume`), and the loop: sample, update, log, evaluate each epoch through an
-//! [`Observer`], save, resume exactly.
+//! `--resume`), and the loop: sample, update, log, evaluate each epoch through pdt-train's
+//! [`Observer`] (every trainer's), save, resume exactly.
 
 use std::path::{Path, PathBuf};
 use std::sync::LazyLock;
@@ -9,13 +9,13 @@ use std::time::Instant;
 
 use burn::module::Module;
 use burn::prelude::*;
-use pdt_data::{Cancel, Dataset, RewardFreeDataset, Subset};
+use pdt_data::{Dataset, RewardFreeDataset, Subset};
 use pdt_model::artifact::{self, ModelSection};
 use pdt_model::mlp::{Actor, TrainedScalar};
 use pdt_model::{ActorShape, Artifact, DatasetIdentity, Kind, Normalizer, PolicyConfig};
 use pdt_train::{
-    Result, RunLock, RunLog, RunOptions, TrainError, check_pending_epoch, check_resume,
-    median_rate, stopped_epoch,
+    Observer, Result, RunLock, RunLog, RunOptions, Snapshot, TrainError, check_pending_epoch,
+    check_resume, median_rate, stopped_epoch,
 };
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
@@ -245,28 +245,24 @@ pub struct StepLine {
     pub wall_time: f64,
 }
 
-/// Receives progress and, at the end of each epoch, may evaluate the actor (pdt-lab's
-/// protocol): as pdt-train's observer, for CQL's metrics and artifacts.
-pub trait Observer<E = ()> {
-    fn start(&self, _done: u64, _total: u64) {}
-    fn step(&self, _m: &StepLine) {}
-    /// An error stops the run after saving the checkpoint at this step (marked so that the
-    /// resumed run evaluates this epoch first); a cancelled evaluation ends it as
-    /// [`TrainError::Interrupted`].
-    fn epoch(
-        &self,
-        _epoch: u64,
-        _snapshot: &Artifact<RlConfig>,
-        _cancel: &Cancel,
-    ) -> std::result::Result<Option<E>, String> {
-        Ok(None)
+/// The line a progress bar shows.
+impl std::fmt::Display for StepLine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let u = &self.update;
+        write!(
+            f,
+            "td {:.3} gap {:.2} q {:.1} alpha {:.3}",
+            u.td_loss, u.cql_gap, u.q_data, u.alpha
+        )?;
+        if let Some(l) = u.bc_nll {
+            write!(f, " bc {l:.3}")?;
+        }
+        write!(f, " {:.2} steps/s", self.steps_per_s)
     }
 }
 
-impl Observer for () {}
-
 /// What a finished run reports (`--json` prints it).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
 pub struct RlSummary<E = ()> {
     pub kind: Kind,
     pub checkpoint: PathBuf,
@@ -283,7 +279,7 @@ pub struct RlSummary<E = ()> {
     pub n_params: usize,
     pub weights_sha256: String,
     pub wall_time: f64,
-    #[serde(skip_serializing_if = "Vec::is_empty")]
+    #[serde(default = "Vec::new", skip_serializing_if = "Vec::is_empty")]
     pub epochs: Vec<E>,
 }
 
@@ -423,7 +419,10 @@ pub fn train<E: Serialize + DeserializeOwned>(
     // resumed run evaluates this epoch again.
     let evaluate = |learner: &CqlLearner, epoch: u64, log: &mut RunLog| match observer.epoch(
         epoch,
-        &snapshot(&learner.nets.actor)?,
+        &Snapshot {
+            step: learner.step,
+            artifact: snapshot(&learner.nets.actor)?.view(),
+        },
         &opts.cancel,
     ) {
         Ok(Some(v)) => {
@@ -433,7 +432,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
         Ok(None) => Ok(None),
         Err(detail) => {
             save(learner, Some(epoch))?;
-            Err(stopped_epoch(opts, epoch, learner.step, detail))
+            Err(stopped_epoch(opts, epoch, learner.step, detail.to_string()))
         }
     };
     let every = opts.epoch_steps.filter(|&e| e > 0);
@@ -479,7 +478,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
                 wall_time: started.elapsed().as_secs_f64(),
             };
             log.line(&line)?;
-            observer.step(&line);
+            observer.step(line.update.step, &line);
             window = (Instant::now(), 0);
         }
         if let Some(every) = every.filter(|e| done % e == 0) {

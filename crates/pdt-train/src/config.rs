@@ -247,14 +247,58 @@ impl TrainConfig {
     }
 }
 
-/// Every field name, for the error that names an unknown one.
 /// A config read from a TOML file; an unknown field or a bad value names the file.
 pub fn read_toml<T: DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-    toml::from_str(&text).map_err(|e| TrainError::Config {
+    parse_toml(&text, path)
+}
+
+fn parse_toml<T: DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
+    toml::from_str(text).map_err(|e| TrainError::Config {
         path: path.to_path_buf(),
         detail: e.message().to_string(),
     })
+}
+
+/// Sets the fields a TOML config file sets onto `base` and leaves the others as `base` has
+/// them (a fine-tuning's base holds the pre-trained model). The file is read as a whole config
+/// first, so an unknown field or a bad value names the file.
+pub fn overlay_toml<T: Serialize + DeserializeOwned>(base: &mut T, path: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+    let written: toml::Table = parse_toml(&text, path)?;
+    overlay(base, &written).map_err(|e| match e {
+        TrainError::BadSetting { field, why } => TrainError::Config {
+            path: path.to_path_buf(),
+            detail: format!("{field}: {why}"),
+        },
+        e => e,
+    })
+}
+
+/// [`overlay_toml`] of a document already read (an experiment file's sections).
+pub fn overlay<T: Serialize + DeserializeOwned>(base: &mut T, doc: &toml::Table) -> Result<()> {
+    let sections = doc.keys().cloned().collect::<Vec<_>>().join("], [");
+    let bad = |why: String| TrainError::BadSetting {
+        field: format!("[{sections}]"),
+        why,
+    };
+    let parsed: T = toml::Value::Table(doc.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| bad(e.message().to_string()))?;
+    let parsed = serde_json::to_value(&parsed).map_err(|e| bad(e.to_string()))?;
+    let mut tree = serde_json::to_value(&*base).map_err(|e| bad(e.to_string()))?;
+    for (section, table) in doc {
+        for key in table.as_table().into_iter().flat_map(|t| t.keys()) {
+            if let (Some(slot), Some(value)) = (
+                tree.get_mut(section).and_then(|s| s.get_mut(key)),
+                parsed.get(section).and_then(|s| s.get(key)),
+            ) {
+                *slot = value.clone();
+            }
+        }
+    }
+    *base = serde_json::from_value(tree).map_err(|e| bad(e.to_string()))?;
+    Ok(())
 }
 
 /// Sets one field of a config of TOML-style sections by name, `field` or `section.field` (a

@@ -689,9 +689,9 @@ impl pdt_train::Observer<u64> for Epochs {
     fn epoch(
         &self,
         epoch: u64,
-        snapshot: &Checkpoint,
+        snapshot: &pdt_train::Snapshot,
         cancel: &pdt_data::Cancel,
-    ) -> Result<Option<u64>, String> {
+    ) -> Result<Option<u64>, pdt_train::EpochError> {
         self.seen.borrow_mut().push(epoch);
         if self.fail_at == Some(epoch) {
             if self.cancel {

@@ -286,265 +286,99 @@ class LabelledSubset:
 # Training
 
 
-def _train(
-    kind: str,
-    data: Any,
-    out: PathLike,
-    settings: dict,
-    *,
-    checkpoint: Optional[PathLike] = None,
-    config: Optional[PathLike] = None,
-    resume: bool = False,
-    force: bool = False,
-    run_dir: Optional[PathLike] = None,
-    **protocol: Any,
-) -> dict:
-    settings = {k: v for k, v in settings.items() if v is not None}
-    summary = _pdt.train(
-        kind,
-        _path(data, "data"),
-        _path(out, "out"),
-        json.dumps(settings, default=_jsonable),
-        checkpoint=_opt_path(checkpoint, "checkpoint"),
-        config=_opt_path(config, "config"),
-        resume=resume,
-        force=force,
-        run_dir=_opt_path(run_dir, "run_dir"),
-        **protocol,
-    )
-    return json.loads(summary)
+# Keyword arguments that name files: given as paths, a Dataset or a LabelledSubset.
+_PATH_KEYWORDS = ("data", "out", "checkpoint", "pool", "config", "run_dir", "record")
+
+
+def _run(kind: str, **keywords: Any) -> dict:
+    """One job of ``kind`` from keyword arguments, through the rule the CLI's flags go through
+    (pdt-job's ``TrainRequest``): the request's own keywords, every other one a setting by the
+    config's field name. Returns the result, the CLI's ``--json`` dict."""
+    for k in _PATH_KEYWORDS:
+        if keywords.get(k) is not None:
+            keywords[k] = _path(keywords[k], k)
+    return json.loads(_pdt.run_job(kind, json.dumps(keywords, default=_jsonable)))
 
 
 _TRAIN_DOC = """
-    Settings are the config's fields by name, as in a ``--config`` TOML file: ``seed``,
-    ``batch_size``, ``lr``, ``warmup_steps``, ``threads``, ``weight_decay``, ``grad_clip``,
-    ``log_every``, ``save_every``, ``n_layer``, ``embed_dim``, ``n_head``, ``context``,
-    ``dropout``, ``rtg_bins``, ``token_order`` (``"return-first"``, DT's default, or
-    ``"state-first"``, PDT's), ``qkv_init`` (``"gpt2"`` or ``"xavier"``), ...
-    (``model.n_layer`` works too); an unknown name is a
-    ``ValueError`` that lists the known ones. ``steps`` takes 2500, "100k" or "1m". ``config``
-    is a TOML file applied before the settings. The checkpoint ``out`` must not exist unless
-    ``force``; ``resume`` continues it. ``metrics.jsonl`` and ``config.toml`` go to ``run_dir``
-    (default: ``out`` with the extension ``.run``).
+    Keywords: ``config`` (a TOML file applied first), then settings, the config's fields by
+    name as in a ``--config`` file: ``seed``, ``batch_size``, ``lr``, ``warmup_steps``,
+    ``threads``, ``weight_decay``, ``grad_clip``, ``log_every``, ``save_every``, ``n_layer``,
+    ``embed_dim``, ``n_head``, ``context``, ``dropout``, ``rtg_bins``, ``token_order``
+    (``"return-first"``, DT's default, or ``"state-first"``, PDT's), ``qkv_init`` (``"gpt2"``
+    or ``"xavier"``), ... (``model.n_layer`` works too); an unknown name is a ``ValueError``
+    that lists the known ones. ``steps`` takes 2500, "100k" or "1m". The checkpoint ``out``
+    must not exist unless ``force``; ``resume`` continues it. ``metrics.jsonl`` and
+    ``config.toml`` go to ``run_dir`` (default: ``out`` with the extension ``.run``).
+
+    The paper's protocol, for every scored run (not pre-training): ``eval_episodes`` > 0
+    evaluates in MuJoCo after every epoch (``epochs`` x ``steps_per_epoch`` steps; one epoch
+    without them) with ``env``, ``mode``, ``target_return``, ``rtg_samples`` and ``max_steps``
+    as :func:`evaluate` takes them, and the summary's ``score`` is the mean of the last five.
 
     Returns the summary ``pdt ... --json`` prints: kind, checkpoint, steps, losses, steps/s,
-    weights sha256, ...
+    weights sha256, epochs, score, ...
 """
 
 
-def pretrain(
-    data: Union[PathLike, Dataset],
-    out: PathLike,
-    steps: Optional[Steps] = None,
-    *,
-    config: Optional[PathLike] = None,
-    resume: bool = False,
-    force: bool = False,
-    run_dir: Optional[PathLike] = None,
-    **settings: Any,
-) -> dict:
+def pretrain(data: Union[PathLike, Dataset], out: PathLike, steps: Optional[Steps] = None,
+             **keywords: Any) -> dict:
     """Pre-trains on the reward-free data: RTG tokens zeroed and masked, action loss only
     (``rtg_mask=False`` is the paper's Table 2 ablation). The rewards are never read.
     """
-    return _train(
-        "pretrain",
-        data,
-        out,
-        {"steps": steps, **settings},
-        config=config,
-        resume=resume,
-        force=force,
-        run_dir=run_dir,
-    )
+    return _run("pretrain", data=data, out=out, steps=steps, **keywords)
 
 
-def finetune(
-    checkpoint: PathLike,
-    data: Union[PathLike, Dataset],
-    out: PathLike,
-    trajectories: Optional[Union[int, str]] = None,
-    steps: Optional[Steps] = None,
-    *,
-    config: Optional[PathLike] = None,
-    eval_episodes: int = 0,
-    epochs: Optional[int] = None,
-    steps_per_epoch: Optional[int] = None,
-    env: Optional[str] = None,
-    mode: Optional[str] = None,
-    target_return: Optional[Union[float, str]] = None,
-    rtg_samples: Optional[int] = None,
-    max_steps: Optional[int] = None,
-    resume: bool = False,
-    force: bool = False,
-    run_dir: Optional[PathLike] = None,
-    **settings: Any,
-) -> dict:
+def finetune(checkpoint: PathLike, data: Union[PathLike, Dataset], out: PathLike,
+             trajectories: Optional[Union[int, str]] = None, steps: Optional[Steps] = None,
+             **keywords: Any) -> dict:
     """Fine-tunes a pre-trained checkpoint on ``trajectories`` labelled trajectories (a number
     or "all"; ``subset_seed`` picks them): action MSE plus the RTG head's cross-entropy (paper
     Eq. 2). ``freeze`` ("none", "attention", "attention-mlp") leaves parameters unchanged
     (Figure 4); ``rtg_head=False`` is the "w/o RTG prediction" ablation. ``rtg_weight`` and
     ``rtg_gradient`` ("joint", "clip-each", "normalized", "detached") set how the RTG loss's
-    gradient joins the action loss's (docs/SCIENCE.md). The model's shape is the checkpoint's.
-    A ``UserWarning`` says when the action loss grew over the run.
-
-    The paper's protocol: ``eval_episodes`` > 0 evaluates in MuJoCo after every epoch
-    (``epochs`` x ``steps_per_epoch`` steps; one epoch without them) with ``env``, ``mode``,
-    ``target_return``, ``rtg_samples`` and ``max_steps`` as :func:`evaluate` takes them, and
-    the summary's ``score`` is the mean of the last five epochs.
+    gradient joins the action loss's (docs/SCIENCE.md). The model is the checkpoint's: a
+    setting that asks for another shape is a ``ValueError``. A ``UserWarning`` says when the
+    action loss grew over the run.
     """
-    summary = _train(
-        "finetune",
-        data,
-        out,
-        {"trajectories": trajectories, "steps": steps, **settings},
-        checkpoint=checkpoint,
-        config=config,
-        resume=resume,
-        force=force,
-        run_dir=run_dir,
-        eval_episodes=eval_episodes,
-        epochs=epochs,
-        steps_per_epoch=steps_per_epoch,
-        env=env,
-        mode=mode,
-        target_return=target_return,
-        rtg_samples=rtg_samples,
-        max_steps=max_steps,
-    )
+    summary = _run("finetune", checkpoint=checkpoint, data=data, out=out,
+                   trajectories=trajectories, steps=steps, **keywords)
     if summary.get("action_loss_warning"):
         warnings.warn(summary["action_loss_warning"], stacklevel=2)
     return summary
 
 
-def train_dt(
-    data: Union[PathLike, Dataset],
-    out: PathLike,
-    trajectories: Optional[Union[int, str]] = None,
-    steps: Optional[Steps] = None,
-    *,
-    config: Optional[PathLike] = None,
-    eval_episodes: int = 0,
-    epochs: Optional[int] = None,
-    steps_per_epoch: Optional[int] = None,
-    env: Optional[str] = None,
-    mode: Optional[str] = None,
-    target_return: Optional[Union[float, str]] = None,
-    max_steps: Optional[int] = None,
-    resume: bool = False,
-    force: bool = False,
-    run_dir: Optional[PathLike] = None,
-    **settings: Any,
-) -> dict:
+def train_dt(data: Union[PathLike, Dataset], out: PathLike,
+             trajectories: Optional[Union[int, str]] = None, steps: Optional[Steps] = None,
+             **keywords: Any) -> dict:
     """The Decision Transformer baseline: the same model from scratch on the labelled subset
     only (actions loss, as Chen et al.). It aims at ``dt_target`` (a setting: "labelled-best",
     the default, the best return of the labelled trajectories; "chen", Chen et al.'s per-env
-    target; or a number). The paper's protocol as :func:`finetune` takes it."""
-    return _train(
-        "dt",
-        data,
-        out,
-        {"trajectories": trajectories, "steps": steps, **settings},
-        config=config,
-        resume=resume,
-        force=force,
-        run_dir=run_dir,
-        eval_episodes=eval_episodes,
-        epochs=epochs,
-        steps_per_epoch=steps_per_epoch,
-        env=env,
-        mode=mode,
-        target_return=target_return,
-        max_steps=max_steps,
-    )
+    target; or a number)."""
+    return _run("dt", data=data, out=out, trajectories=trajectories, steps=steps, **keywords)
 
 
-def train_bc(
-    data: Union[PathLike, Dataset],
-    out: PathLike,
-    steps: Optional[Steps] = None,
-    *,
-    config: Optional[PathLike] = None,
-    eval_episodes: int = 0,
-    epochs: Optional[int] = None,
-    steps_per_epoch: Optional[int] = None,
-    env: Optional[str] = None,
-    max_steps: Optional[int] = None,
-    resume: bool = False,
-    force: bool = False,
-    run_dir: Optional[PathLike] = None,
-    **settings: Any,
-) -> dict:
+def train_bc(data: Union[PathLike, Dataset], out: PathLike, steps: Optional[Steps] = None,
+             **keywords: Any) -> dict:
     """Behavioural cloning baseline: actions only, on the whole reward-free data, scored by
-    the paper's protocol (``eval_episodes``, ``epochs``, ``steps_per_epoch``) as every other
-    method is."""
-    return _train(
-        "bc",
-        data,
-        out,
-        {"steps": steps, **settings},
-        config=config,
-        resume=resume,
-        force=force,
-        run_dir=run_dir,
-        eval_episodes=eval_episodes,
-        epochs=epochs,
-        steps_per_epoch=steps_per_epoch,
-        env=env,
-        max_steps=max_steps,
-    )
+    the paper's protocol as every other method is."""
+    return _run("bc", data=data, out=out, steps=steps, **keywords)
 
 
 for _f in (pretrain, finetune, train_dt, train_bc):
     _f.__doc__ = (_f.__doc__ or "") + _TRAIN_DOC
 
 
-def _train_rl(
-    kind: str,
-    data: Any,
-    out: PathLike,
-    settings: dict,
-    *,
-    pool: Optional[Any] = None,
-    config: Optional[PathLike] = None,
-    resume: bool = False,
-    force: bool = False,
-    run_dir: Optional[PathLike] = None,
-    eval_episodes: int = 0,
-    epochs: Optional[int] = None,
-    steps_per_epoch: Optional[int] = None,
-    env: Optional[str] = None,
-    max_steps: Optional[int] = None,
-) -> dict:
-    settings = {k: v for k, v in settings.items() if v is not None}
-    summary = _pdt.train_rl(
-        kind,
-        _path(data, "data"),
-        _path(out, "out"),
-        json.dumps(settings, default=_jsonable),
-        pool=None if pool is None else _path(pool, "pool"),
-        config=_opt_path(config, "config"),
-        resume=resume,
-        force=force,
-        run_dir=_opt_path(run_dir, "run_dir"),
-        eval_episodes=eval_episodes,
-        epochs=epochs,
-        steps_per_epoch=steps_per_epoch,
-        env=env,
-        max_steps=max_steps,
-    )
-    return json.loads(summary)
-
-
 _RL_DOC = """
-    Settings are the config's fields by name, as in a ``--config`` TOML file's ``[cql]`` and
-    ``[train]`` tables: ``cql_alpha``, ``n_actions``, ``actor_lr``, ``critic_lr``,
-    ``alpha_lr``, ``batch_size``, ``hidden``, ``layers``, ``gamma``, ``tau``, ``seed``,
-    ``threads``, ``log_every``, ``save_every``, ``subset_seed``; an unknown name is a
-    ``ValueError`` that lists the known ones. ``steps`` takes 2500, "20k" or "1m" (CORL's 1M is
-    days on a laptop CPU: docs/BASELINES.md). The paper's protocol: ``eval_episodes`` > 0
-    evaluates the actor in MuJoCo after every epoch (``epochs`` x ``steps_per_epoch``), and
-    the summary's ``score`` is the mean of the last five. ``out`` must not exist unless
-    ``force``; ``resume`` continues it exactly.
+    Keywords: ``config`` (a TOML file with ``[cql]`` and ``[train]`` tables), then settings by
+    name: ``cql_alpha``, ``n_actions``, ``actor_lr``, ``critic_lr``, ``alpha_lr``,
+    ``batch_size``, ``hidden``, ``layers``, ``gamma``, ``tau``, ``lagrange``,
+    ``target_action_gap``, ``seed``, ``threads``, ``log_every``, ``save_every``,
+    ``subset_seed``; an unknown name is a ``ValueError`` that lists the known ones. ``steps``
+    takes 2500, "20k" or "1m" (CORL's 1M is days on a laptop CPU: docs/BASELINES.md). The
+    paper's protocol as :func:`finetune` takes it (``eval_episodes``, ``epochs``,
+    ``steps_per_epoch``, ``env``, ``max_steps``). ``out`` must not exist unless ``force``;
+    ``resume`` continues it exactly.
 
     Returns the summary ``pdt train cql --json`` prints: kind, steps, the last update's TD loss,
     CQL gap, Q, alpha (and the pool's NLL for CQL+BC), updates/s, weights sha256, epochs, score.
@@ -552,45 +386,22 @@ _RL_DOC = """
 """
 
 
-def train_cql(
-    data: Union[PathLike, Dataset],
-    out: PathLike,
-    trajectories: Optional[Union[int, str]] = None,
-    steps: Optional[Steps] = None,
-    **kwargs: Any,
-) -> dict:
+def train_cql(data: Union[PathLike, Dataset], out: PathLike,
+              trajectories: Optional[Union[int, str]] = None, steps: Optional[Steps] = None,
+              **keywords: Any) -> dict:
     """CQL (CORL's CQL(H)): an MLP actor and two critics trained on ``trajectories`` labelled
     trajectories (a number or "all") of ``data`` only."""
-    settings, options = _split_rl(kwargs)
-    return _train_rl("cql", data, out, {"trajectories": trajectories, "steps": steps, **settings}, **options)
+    return _run("cql", data=data, out=out, trajectories=trajectories, steps=steps, **keywords)
 
 
-def train_cql_bc(
-    data: Union[PathLike, Dataset],
-    out: PathLike,
-    trajectories: Optional[Union[int, str]] = None,
-    steps: Optional[Steps] = None,
-    *,
-    pool: Optional[Union[PathLike, Dataset]] = None,
-    bc_weight: Optional[float] = None,
-    **kwargs: Any,
-) -> dict:
+def train_cql_bc(data: Union[PathLike, Dataset], out: PathLike,
+                 trajectories: Optional[Union[int, str]] = None, steps: Optional[Steps] = None,
+                 **keywords: Any) -> dict:
     """CQL+BC: CQL on the labelled trajectories while the actor imitates every (s, a) of the
     reward-free ``pool`` (default: ``data`` itself, read without rewards), weighted by
     ``bc_weight`` (default 1)."""
-    settings, options = _split_rl(kwargs)
-    settings.update({"trajectories": trajectories, "steps": steps, "bc_weight": bc_weight})
-    return _train_rl("cql-bc", data, out, settings, pool=pool, **options)
-
-
-_RL_OPTIONS = (
-    "config", "resume", "force", "run_dir", "eval_episodes", "epochs", "steps_per_epoch", "env", "max_steps",
-)
-
-
-def _split_rl(kwargs: dict) -> tuple:
-    options = {k: kwargs.pop(k) for k in _RL_OPTIONS if k in kwargs}
-    return kwargs, options
+    return _run("cql-bc", data=data, out=out, trajectories=trajectories, steps=steps,
+                **keywords)
 
 
 for _f in (train_cql, train_cql_bc):
@@ -601,19 +412,8 @@ for _f in (train_cql, train_cql_bc):
 # Evaluation
 
 
-def evaluate(
-    checkpoint: PathLike,
-    env: Optional[str] = None,
-    episodes: int = DEFAULT_EPISODES,
-    seed: int = 0,
-    *,
-    mode: Optional[str] = None,
-    target_return: Optional[Union[float, str]] = None,
-    rtg_samples: Optional[int] = None,
-    max_steps: Optional[int] = None,
-    threads: int = 0,
-    record: Optional[PathLike] = None,
-) -> dict:
+def evaluate(checkpoint: PathLike, env: Optional[str] = None, episodes: int = DEFAULT_EPISODES,
+             seed: int = 0, **keywords: Any) -> dict:
     """Rolls a checkpoint out in MuJoCo, all episodes side by side; ``pdt eval --json``'s dict.
 
     ``env`` defaults to the checkpoint's dataset env (gymnasium v4; "hopper-v5" for v5).
@@ -622,26 +422,15 @@ def evaluate(
     ``target_return`` decremented by each reward: a number, "labelled-best" (the best return
     of the labelled trajectories) or "chen" (Chen et al.'s per-env target); default: the run's
     ``dt_target``, "labelled-best" unless set. The whole dataset's best return is never a
-    target: it comes from rewards a semi-supervised run does not have. Episode i resets with seed + i. ``record`` writes every step
-    to an MCAP file (topics /joint_states, /observation, /action, /reward, /return_to_go).
+    target: it comes from rewards a semi-supervised run does not have. Episode i resets with
+    seed + i. ``max_steps`` ends each episode early; ``threads`` (0: every core) sizes the
+    pool; ``record`` writes every step to an MCAP file (topics /joint_states, /observation,
+    /action, /reward, /return_to_go).
 
     The dict has ``return_mean``, ``return_std``, ``d4rl_normalized_mean``,
     ``dataset_normalized_mean``, ``episodes`` (return, length, failure), ``env_steps_per_s``, ...
     """
-    return json.loads(
-        _pdt.evaluate(
-            _path(checkpoint, "checkpoint"),
-            env,
-            episodes,
-            seed,
-            mode,
-            target_return,
-            rtg_samples,
-            max_steps,
-            threads,
-            _opt_path(record, "record"),
-        )
-    )
+    return _run("eval", checkpoint=checkpoint, env=env, episodes=episodes, seed=seed, **keywords)
 
 
 class Policy:

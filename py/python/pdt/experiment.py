@@ -9,15 +9,17 @@
     python -m pdt.experiment experiments/table1.toml --ray auto     # a running cluster
     python -m pdt.experiment experiments/smoke.toml --ray           # a Ray started here
 
-The graph, its job ids, command lines and thread counts are ``pdt experiment``'s (``--dry-run``
+The graph, its job ids, typed jobs and thread counts are ``pdt experiment``'s (``--dry-run``
 prints them); both executors write the same ``runs/NAME/JOB-ID/`` files and end with the same
-``pdt report``, and since a job's result depends only on its command line (seeds and thread
-count included) both give the same table.
+``pdt report``, and since a job's result depends only on the job (seeds and thread count
+included) both give the same table.
 
 On Ray every job is one task (``num_cpus`` = the job's threads) that waits for its dependencies'
-results as object refs. A worker runs the job as ``python -m pdt ARGS`` in a temporary directory
-and returns its files (summary, metrics, config, checkpoint; a dataset it built) through the
-object store; only the driver writes ``runs/``, so the cluster needs no shared filesystem. The
+results as object refs. The task is the typed job itself (the plan's JSON value): a worker
+writes it as ``JOB-ID/job.json`` in a temporary directory laid out as ``runs/NAME/`` (the job's
+paths are relative to it), runs ``python -m pdt job JOB-ID/job.json`` there, and returns the
+job's files (summary, metrics, config, checkpoint; a dataset it built) through the object
+store; only the driver writes ``runs/``, so the cluster needs no shared filesystem. The
 datasets the jobs read go the same way, sent once each and kept on every node under the
 temporary directory, keyed by their content. Each node needs ``pip install "pdt-py[ray]"``.
 """
@@ -29,7 +31,6 @@ import fcntl
 import hashlib
 import json
 import os
-import shlex
 import shutil
 import subprocess
 import sys
@@ -42,14 +43,12 @@ from . import _pdt
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-# The files of a job directory (crates/pdt-lab/src/experiment.rs, `files`).
-SUMMARY = "summary.json"
-COMMAND = "command.txt"
-STDERR = "stderr.log"
-ERROR = "error.txt"
-CHECKPOINT = "ckpt.mpk"
+# The files of a job directory, as pdt-lab names them.
+_FILES = _pdt.experiment_files()
+SUMMARY, JOB, COMMAND = _FILES["summary"], _FILES["job"], _FILES["command"]
+STDERR, ERROR, CHECKPOINT = _FILES["stderr"], _FILES["error"], _FILES["checkpoint"]
 # What a worker hands back and a dependent reads; the driver writes the rest itself.
-_OUTPUTS_SKIPPED = {SUMMARY, COMMAND, STDERR, ERROR}
+_OUTPUTS_SKIPPED = {SUMMARY, JOB, COMMAND, STDERR, ERROR}
 
 
 def run(
@@ -150,7 +149,6 @@ def _drive(ray: Any, plan: Dict[str, Any], progress: bool) -> Dict[str, Any]:
     jobs: List[Dict[str, Any]] = plan["jobs"]
     by_id = {j["id"]: j for j in jobs}
     task = ray.remote(_execute)
-    inputs = {p.name: p.read_bytes() for p in sorted(root.glob("*.toml"))}
     datasets = {d["arg"]: d for d in plan["experiment"]["datasets"]}
     bundles: Dict[str, Any] = {}
     refs: Dict[str, Any] = {}
@@ -158,14 +156,14 @@ def _drive(ray: Any, plan: Dict[str, Any], progress: bool) -> Dict[str, Any]:
     failed: List[List[str]] = []
     blocked: List[str] = []
     waiting: Dict[Any, str] = {}
-    for job in jobs:
-        jid = job["id"]
-        if _is_done(root / jid):
+    for node in jobs:
+        jid = node["id"]
+        if _pdt.job_finished(str(root / jid)):
             outcome[jid] = "already-done"
-            refs[jid] = ray.put(_local_result(root, job))
+            refs[jid] = ray.put(_local_result(root, node))
             continue
         dataset, dataset_ref = None, None
-        data = _flag(job["args"], "--data")
+        data = node["job"].get("data")
         if data is not None:
             d = datasets[data]
             build = f"build-{d['name'].replace('/', '-')}"
@@ -180,13 +178,12 @@ def _drive(ray: Any, plan: Dict[str, Any], progress: bool) -> Dict[str, Any]:
                 dataset = {"arg": data, "name": d["name"], "registry": registry, "from": None}
                 dataset_ref = bundles[data]
         spec = {
-            "job": job,
+            "node": node,
             "root": str(root),
-            "inputs": inputs,
             "dataset": dataset,
-            "resume": _resume_files(root, job),
+            "resume": _resume_files(root, node),
         }
-        deps = [refs[d] for d in job["deps"]]
+        deps = [refs[d] for d in node["deps"]]
         ref = task.options(num_cpus=plan["threads"], max_retries=0).remote(spec, dataset_ref, *deps)
         refs[jid] = ref
         waiting[ref] = jid
@@ -239,22 +236,6 @@ def _drive(ray: Any, plan: Dict[str, Any], progress: bool) -> Dict[str, Any]:
     }
 
 
-def _flag(args: List[str], name: str) -> Optional[str]:
-    for i, a in enumerate(args[:-1]):
-        if a == name:
-            return args[i + 1]
-    return None
-
-
-def _is_done(job_dir: Path) -> bool:
-    """The executors' one rule: a job is done when its summary is one whole JSON document."""
-    try:
-        json.loads((job_dir / SUMMARY).read_bytes())
-        return True
-    except (OSError, ValueError):
-        return False
-
-
 def _job_files(job_dir: Path) -> Dict[str, bytes]:
     if not job_dir.is_dir():
         return {}
@@ -268,11 +249,10 @@ def _local_result(root: Path, job: Dict[str, Any]) -> Dict[str, Any]:
     return {"id": job["id"], "ok": True, "files": _job_files(root / job["id"])}
 
 
-def _resume_files(root: Path, job: Dict[str, Any]) -> Dict[str, bytes]:
-    """An interrupted training job's checkpoint and run files, to go on from."""
-    if job["kind"] not in ("pretrain", "train"):
-        return {}
-    files = _job_files(root / job["id"])
+def _resume_files(root: Path, node: Dict[str, Any]) -> Dict[str, bytes]:
+    """An interrupted training job's checkpoint and run files, which it goes on from (an
+    experiment's jobs resume when their checkpoint is there)."""
+    files = _job_files(root / node["id"])
     return files if CHECKPOINT in files else {}
 
 
@@ -312,14 +292,16 @@ def _materialize(bundle: Dict[str, Any], parent: Path) -> Path:
     return dst
 
 
-def _write_result(root: Path, job: Dict[str, Any], result: Dict[str, Any], plan: Dict[str, Any]) -> str:
+def _write_result(root: Path, node: Dict[str, Any], result: Dict[str, Any], plan: Dict[str, Any]) -> str:
     """Writes a job's files into runs/NAME/JOB-ID/ as the local executor would; its outcome."""
     if result.get("blocked"):
         return "blocked"
-    job_dir = root / job["id"]
+    job_dir = root / node["id"]
     job_dir.mkdir(parents=True, exist_ok=True)
     (job_dir / ERROR).unlink(missing_ok=True)
-    _write_atomic(job_dir / COMMAND, (_command_line(job["args"]) + "\n").encode())
+    _write_atomic(job_dir / JOB, json.dumps(node["job"], indent=2).encode())
+    command = _pdt.job_command(str(root), node["id"], [sys.executable, "-m", "pdt", "job"])
+    _write_atomic(job_dir / COMMAND, (command + "\n").encode())
     for fname, data in result.get("files", {}).items():
         _write_atomic(job_dir / fname, data)
     _write_atomic(job_dir / STDERR, result.get("stderr", b""))
@@ -330,10 +312,6 @@ def _write_result(root: Path, job: Dict[str, Any], result: Dict[str, Any], plan:
         return "done"
     _write_atomic(job_dir / ERROR, (result.get("error", "failed") + "\n").encode())
     return "failed"
-
-
-def _command_line(args: List[str]) -> str:
-    return shlex.join([sys.executable, "-m", "pdt", *args])
 
 
 def _one_line(e: BaseException) -> str:
@@ -355,21 +333,20 @@ def _last_line(text: str) -> str:
 
 
 def _execute(spec: Dict[str, Any], dataset_bundle: Optional[Dict[str, Any]], *deps: Dict[str, Any]) -> Dict[str, Any]:
-    """Runs one job as ``python -m pdt ARGS`` in a temporary directory; returns its files."""
+    """Runs one job as ``python -m pdt job JOB-ID/job.json`` in a temporary directory laid out
+    as the experiment's; returns its files."""
     started = time.monotonic()
-    job = spec["job"]
-    jid = job["id"]
+    node = spec["node"]
+    jid = node["id"]
+    job = dict(node["job"])
     for d in deps:
         if not d.get("ok"):
             return {"id": jid, "ok": False, "blocked": d["id"], "files": {}}
-    root = spec["root"]
     cache = Path(tempfile.gettempdir()) / "pdt-ray" / "datasets"
     env = dict(os.environ)
     with tempfile.TemporaryDirectory(prefix="pdt-job-") as tmp:
         here = Path(tmp) / "run"
         here.mkdir()
-        for fname, data in spec["inputs"].items():
-            (here / fname).write_bytes(data)
         for d in deps:
             (here / d["id"]).mkdir(exist_ok=True)
             for fname, data in d.get("files", {}).items():
@@ -378,11 +355,6 @@ def _execute(spec: Dict[str, Any], dataset_bundle: Optional[Dict[str, Any]], *de
         job_dir.mkdir(exist_ok=True)
         for fname, data in spec["resume"].items():
             (job_dir / fname).write_bytes(data)
-
-        def local(a: str) -> str:
-            return str(here) + a[len(root):] if a == root or a.startswith(root + "/") else a
-
-        args = [local(a) for a in job["args"]]
         ds = spec["dataset"]
         if ds is not None:
             bundle = dataset_bundle
@@ -393,21 +365,24 @@ def _execute(spec: Dict[str, Any], dataset_bundle: Optional[Dict[str, Any]], *de
                 if ds["registry"]:
                     env["PDT_DATASETS_DIR"] = str(cache / bundle["key"])
                 else:
-                    args = [str(where) if a == ds["arg"] else a for a in args]
+                    # The one field that names a directory outside the experiment's.
+                    for key in ("data", "pool"):
+                        if job.get(key) == ds["arg"]:
+                            job[key] = str(where)
         built = None
-        if job["kind"] == "build":
+        if job["job"] == "build":
             built = Path(tmp) / "datasets"
             env["PDT_DATASETS_DIR"] = str(built)
-        if spec["resume"].get(CHECKPOINT) is not None:
-            args.append("--resume")
-        proc = subprocess.run([sys.executable, "-m", "pdt", *args], stdin=subprocess.DEVNULL,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+        (job_dir / JOB).write_text(json.dumps(job))
+        proc = subprocess.run([sys.executable, "-m", "pdt", "job", str(Path(jid) / JOB)],
+                              cwd=here, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, env=env)
 
         def back(data: bytes) -> bytes:
-            # Paths in messages and summaries name the driver's directory, not this one.
-            return data.replace(str(here).encode(), root.encode())
+            # Paths in messages name the driver's directory, not this one.
+            return data.replace(str(here).encode(), spec["root"].encode())
 
-        summary = back(proc.stdout)
+        summary = proc.stdout
         ok = proc.returncode == 0
         try:
             json.loads(summary)
@@ -427,7 +402,7 @@ def _execute(spec: Dict[str, Any], dataset_bundle: Optional[Dict[str, Any]], *de
             result["error"] = err or ("printed no JSON summary" if proc.returncode == 0
                                       else "exited without a message")
         if built is not None and ok:
-            result["dataset"] = _bundle(built / job["args"][2], job["args"][2])
+            result["dataset"] = _bundle(built / job["dataset"], job["dataset"])
         return result
 
 

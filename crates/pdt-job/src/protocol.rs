@@ -1,15 +1,15 @@
-//! The paper's fine-tuning protocol (4.1.2): the per-epoch evaluation of fine-tuning
-//! ([`EpochEval`]) and the score the paper reports, the mean over the last five epochs
-//! ([`Score`]); and the JSON summaries every front end shares.
+//! The paper's fine-tuning protocol (4.1.2): the per-epoch evaluation of every scored run
+//! ([`EpochEval`]), the score the paper reports, the mean over the last five epochs
+//! ([`Score`]), and the run length epochs make ([`plan_epochs`]).
 
 use std::path::Path;
 
 use pdt_data::Cancel;
 use pdt_eval::{EvalRequest, EvalSummary, Policy};
-use pdt_model::{Artifact, PolicyConfig};
-use pdt_rl::{RlConfig, RlSummary};
-use pdt_train::{Checkpoint, Observer, RunOptions, StepMetrics, Summary, TrainConfig};
+use pdt_train::{EpochError, Observer, RunOptions, Snapshot, TrainConfig};
 use serde::{Deserialize, Serialize};
+
+use crate::error::JobError;
 
 /// Most evaluation episodes per epoch, and most epochs, that [`epoch_seed`] keeps apart.
 pub const MAX_EPOCH_EPISODES: u64 = 1 << 16;
@@ -33,7 +33,7 @@ pub struct EpochScore {
 
 /// The paper's reported score: the means over the last five epochs' evaluations (fewer when
 /// the run had fewer).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Score {
     pub epochs_averaged: usize,
     pub return_mean: f64,
@@ -66,142 +66,45 @@ impl Score {
 }
 
 /// A training run's observer under the paper's protocol: it passes steps on to `inner` (a
-/// progress bar) and evaluates each epoch's weights in MuJoCo. It observes pdt-train's runs
-/// (fine-tuning, DT) and pdt-rl's (CQL, CQL+BC) alike.
-pub struct EpochEval<'a, O: ?Sized = dyn Observer> {
+/// progress bar) and evaluates each epoch's weights in MuJoCo. It observes every trainer's runs
+/// (fine-tuning, DT and BC; CQL and CQL+BC) alike.
+pub struct EpochEval<'a, O: ?Sized = dyn Observer<EpochScore>> {
     pub inner: &'a O,
     pub request: &'a EvalRequest,
     /// The run's checkpoint path, for error messages.
     pub out: &'a Path,
     /// The run's seed; epoch `e` evaluates from [`epoch_seed`]`(seed, e)`.
     pub seed: u64,
-    /// Receives one line per epoch (the CLI prints it above its bar).
+    /// Receives one line per epoch (a front end prints it above its bar).
     pub report: &'a dyn Fn(&str),
 }
 
-impl<O: ?Sized> EpochEval<'_, O> {
-    fn evaluate<C: PolicyConfig>(
+impl<O: Observer<EpochScore> + ?Sized> Observer<EpochScore> for EpochEval<'_, O> {
+    fn start(&self, done: u64, total: u64) {
+        self.inner.start(done, total);
+    }
+
+    fn step(&self, step: u64, line: &dyn std::fmt::Display) {
+        self.inner.step(step, line);
+    }
+
+    fn epoch(
         &self,
         epoch: u64,
-        snapshot: &Artifact<C>,
+        snapshot: &Snapshot,
         cancel: &Cancel,
-    ) -> Result<Option<EpochScore>, String> {
-        let policy = Policy::from_artifact(snapshot, self.out).map_err(|e| e.to_string())?;
+    ) -> Result<Option<EpochScore>, EpochError> {
+        let policy = Policy::from_artifact(&snapshot.artifact, self.out)?;
         let seed = epoch_seed(self.seed, epoch);
         let (eval, _) = self
             .request
-            .run(&policy, seed, false, self.out, &|_, _| (), cancel)
-            .map_err(|e| e.to_string())?;
+            .run(&policy, seed, false, self.out, &|_, _| (), cancel)?;
         (self.report)(&format!(
             "epoch {epoch}: return {:.1} +- {:.1}, D4RL-normalized {:.1}",
             eval.return_mean, eval.return_std, eval.d4rl_normalized_mean
         ));
         Ok(Some(EpochScore { epoch, eval }))
     }
-}
-
-impl<O: Observer + ?Sized> Observer<EpochScore> for EpochEval<'_, O> {
-    fn start(&self, done: u64, total: u64) {
-        self.inner.start(done, total);
-    }
-
-    fn step(&self, m: &StepMetrics) {
-        self.inner.step(m);
-    }
-
-    fn epoch(
-        &self,
-        epoch: u64,
-        snapshot: &Checkpoint,
-        cancel: &Cancel,
-    ) -> Result<Option<EpochScore>, String> {
-        self.evaluate(epoch, &snapshot.artifact, cancel)
-    }
-}
-
-impl<O: pdt_rl::Observer + ?Sized> pdt_rl::Observer<EpochScore> for EpochEval<'_, O> {
-    fn start(&self, done: u64, total: u64) {
-        self.inner.start(done, total);
-    }
-
-    fn step(&self, m: &pdt_rl::StepLine) {
-        self.inner.step(m);
-    }
-
-    fn epoch(
-        &self,
-        epoch: u64,
-        snapshot: &Artifact<RlConfig>,
-        cancel: &Cancel,
-    ) -> Result<Option<EpochScore>, String> {
-        self.evaluate(epoch, snapshot, cancel)
-    }
-}
-
-/// What `pdt eval --json` prints and `pdt.evaluate` returns: the summary, the checkpoint, the
-/// seed and the recording, if any.
-#[derive(Serialize)]
-struct EvalJson<'a> {
-    #[serde(flatten)]
-    summary: &'a EvalSummary,
-    checkpoint: String,
-    seed: u64,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    record: Option<String>,
-}
-
-pub fn eval_json(
-    summary: &EvalSummary,
-    checkpoint: &Path,
-    seed: u64,
-    record: Option<&Path>,
-) -> serde_json::Value {
-    serde_json::to_value(EvalJson {
-        summary,
-        checkpoint: checkpoint.display().to_string(),
-        seed,
-        record: record.map(|p| p.display().to_string()),
-    })
-    .unwrap_or_default()
-}
-
-/// What `pdt finetune --json` prints and `pdt.finetune` returns: the run's summary, with the
-/// protocol's `score` ([`Score::last_five`]) when epochs were evaluated.
-#[derive(Serialize)]
-struct TrainJson<'a, E> {
-    #[serde(flatten)]
-    summary: &'a Summary<E>,
-    action_loss_grew: bool,
-    action_loss_warning: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    score: Option<Score>,
-}
-
-pub fn train_json<E: Serialize + AsEpoch>(summary: &Summary<E>) -> serde_json::Value {
-    serde_json::to_value(TrainJson {
-        summary,
-        action_loss_grew: summary.action_loss_grew(),
-        action_loss_warning: summary.action_loss_warning(),
-        score: score_of(&summary.epochs),
-    })
-    .unwrap_or_default()
-}
-
-/// What `pdt train cql --json` prints and `pdt.train_cql` returns: the run's summary with the
-/// protocol's `score` when epochs were evaluated.
-pub fn rl_json<E: Serialize + AsEpoch>(summary: &RlSummary<E>) -> serde_json::Value {
-    #[derive(Serialize)]
-    struct RlJson<'a, E> {
-        #[serde(flatten)]
-        summary: &'a RlSummary<E>,
-        #[serde(skip_serializing_if = "Option::is_none")]
-        score: Option<Score>,
-    }
-    serde_json::to_value(RlJson {
-        summary,
-        score: score_of(&summary.epochs),
-    })
-    .unwrap_or_default()
 }
 
 /// The protocol's score of a run's epochs, where they were evaluated.
@@ -236,7 +139,7 @@ pub fn plan_epochs(
     eval_episodes: usize,
     epochs: Option<(u64, u64)>,
     steps: Option<u64>,
-) -> Result<(), String> {
+) -> Result<(), JobError> {
     plan_steps(&mut cfg.train.steps, opts, eval_episodes, epochs, steps)
 }
 
@@ -247,24 +150,25 @@ pub fn plan_steps(
     eval_episodes: usize,
     epochs: Option<(u64, u64)>,
     steps: Option<u64>,
-) -> Result<(), String> {
+) -> Result<(), JobError> {
+    let bad = |why: String| Err(JobError::Protocol(why));
     if eval_episodes as u64 > MAX_EPOCH_EPISODES {
-        return Err(format!(
+        return bad(format!(
             "at most {MAX_EPOCH_EPISODES} evaluation episodes per epoch (each starts from its own seed)"
         ));
     }
     if let Some((e, n)) = epochs {
         if e == 0 || n == 0 {
-            return Err("epochs and steps per epoch must be at least 1".into());
+            return bad("epochs and steps per epoch must be at least 1".into());
         }
         if e >= MAX_EPOCH_EPISODES {
-            return Err(format!(
+            return bad(format!(
                 "at most {} epochs (each evaluates from its own seeds)",
                 MAX_EPOCH_EPISODES - 1
             ));
         }
         if steps.is_some_and(|s| s != e * n) {
-            return Err(format!(
+            return bad(format!(
                 "steps disagrees with epochs x steps per epoch ({e} x {n})"
             ));
         }
@@ -361,7 +265,7 @@ mod tests {
         plan_epochs(&mut cfg, &mut opts, 0, None, None).unwrap();
         assert_eq!(opts.epoch_steps, None);
         let err = plan_epochs(&mut cfg, &mut opts, 1, Some((6, 2)), Some(7)).unwrap_err();
-        assert!(err.contains("6 x 2"), "{err}");
+        assert!(err.to_string().contains("6 x 2"), "{err}");
         assert!(plan_epochs(&mut cfg, &mut opts, 1, Some((0, 2)), None).is_err());
     }
 }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 use pdt_data::{Cancel, Dataset, RewardFreeDataset, Subset};
 use pdt_eval::{EvalOptions, EvalRequest, Mode, Policy, rollout_reference};
-use pdt_lab::{EpochEval, EpochScore, epoch_seed, score_of};
+use pdt_job::{EpochEval, EpochScore, epoch_seed, score_of};
 use pdt_rl::{RlConfig, RlSummary};
 use pdt_train::RunOptions;
 
@@ -38,7 +38,7 @@ fn run(out: &Path, pool: bool) -> RlSummary<EpochScore> {
         ..EvalRequest::default()
     };
     let protocol = EpochEval {
-        inner: &(),
+        inner: &pdt_job::Silent,
         request: &request,
         out,
         seed: 0,
