@@ -33,7 +33,7 @@ pub struct EvalArgs {
     pub json: bool,
 }
 
-pub fn eval(args: EvalArgs) -> Result<()> {
+pub fn eval(args: EvalArgs) -> Result<(Job, bool)> {
     let job = Job::Eval(EvalJob {
         checkpoint: args.checkpoint,
         request: args.flags.request(args.episodes),
@@ -41,5 +41,5 @@ pub fn eval(args: EvalArgs) -> Result<()> {
         threads: args.threads,
         record: args.record,
     });
-    crate::front::run(&job, args.json)
+    Ok((job, args.json))
 }

@@ -66,8 +66,8 @@ pub struct JobArgs {
     pub spec: PathBuf,
 }
 
-pub fn job(args: JobArgs) -> Result<()> {
-    run(&Job::read(&args.spec)?, true)
+pub fn job(args: JobArgs) -> Result<(Job, bool)> {
+    Ok((Job::read(&args.spec)?, true))
 }
 
 /// A result as one JSON document, or for a person.

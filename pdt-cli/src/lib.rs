@@ -45,6 +45,24 @@ enum Command {
     Inspect(data_cmds::InspectArgs),
     /// Write a converted dataset back to a D4RL HDF5 file or a Minari dataset, for other tools.
     Export(data_cmds::ExportArgs),
+    #[command(flatten)]
+    Run(JobCommand),
+    /// Show what a checkpoint holds.
+    Checkpoint(train_cmds::CheckpointArgs),
+    /// Run an experiment file: datasets x methods x label sizes x seeds as a job graph, then its report.
+    Experiment(lab_cmds::ExperimentArgs),
+    /// Write an experiment's table (table.md, table.csv) from its jobs' summaries.
+    Report(lab_cmds::ReportArgs),
+    /// Figure 3 (right): the RTG head's best return-to-go from each free cell of a maze, as a heat map.
+    RtgMap(lab_cmds::RtgMapArgs),
+    /// The MuJoCo environments: list them, replay recorded actions, time raw stepping.
+    #[command(subcommand)]
+    Env(env_cmds::EnvCommand),
+}
+
+/// The commands that run one typed job: their flags make it, [`front::run`] runs it.
+#[derive(Subcommand, Debug)]
+enum JobCommand {
     /// Pre-train on the reward-free data: RTG tokens zeroed and masked, action loss only.
     Pretrain(train_cmds::PretrainArgs),
     /// Fine-tune a pre-trained checkpoint on labelled trajectories (actions + RTG bins).
@@ -53,21 +71,34 @@ enum Command {
     /// actor-critics, TD learning).
     #[command(subcommand)]
     Train(train_cmds::Baseline),
-    /// Show what a checkpoint holds.
-    Checkpoint(train_cmds::CheckpointArgs),
     /// Roll a checkpoint out in MuJoCo: returns, D4RL- and dataset-normalized scores.
     Eval(eval_cmds::EvalArgs),
-    /// Run an experiment file: datasets x methods x label sizes x seeds as a job graph, then its report.
-    Experiment(lab_cmds::ExperimentArgs),
     /// Run one typed job (an experiment's `job.json`) and print its result as JSON.
     Job(front::JobArgs),
-    /// Write an experiment's table (table.md, table.csv) from its jobs' summaries.
-    Report(lab_cmds::ReportArgs),
-    /// Figure 3 (right): the RTG head's best return-to-go from each free cell of a maze, as a heat map.
-    RtgMap(lab_cmds::RtgMapArgs),
-    /// The MuJoCo environments: list them, replay recorded actions, time raw stepping.
-    #[command(subcommand)]
-    Env(env_cmds::EnvCommand),
+}
+
+impl JobCommand {
+    /// The typed job the flags describe, and whether `--json` asked for JSON.
+    fn job(self) -> anyhow::Result<(pdt_job::Job, bool)> {
+        match self {
+            JobCommand::Pretrain(args) => train_cmds::pretrain(args),
+            JobCommand::Finetune(args) => train_cmds::finetune(args),
+            JobCommand::Train(which) => train_cmds::baseline(which),
+            JobCommand::Eval(args) => eval_cmds::eval(args),
+            JobCommand::Job(args) => front::job(args),
+        }
+    }
+}
+
+/// The typed job a `pdt` command line runs, without running it (`argv` with the program's
+/// name first): the CLI's flags as pdt-job's one rule makes them a job.
+pub fn job_of(
+    argv: impl IntoIterator<Item = impl Into<OsString> + Clone>,
+) -> anyhow::Result<pdt_job::Job> {
+    match Cli::try_parse_from(argv)?.command {
+        Command::Run(command) => Ok(command.job()?.0),
+        _ => anyhow::bail!("not a command that runs a job"),
+    }
 }
 
 /// Runs `pdt` with `argv` (the program's name first, as `std::env::args_os` gives it) and
@@ -113,14 +144,10 @@ pub fn run(argv: impl IntoIterator<Item = OsString>, launcher: Vec<String>) -> u
         Command::Convert(args) => data_cmds::convert(args),
         Command::Inspect(args) => data_cmds::inspect(args),
         Command::Export(args) => data_cmds::export(args),
-        Command::Pretrain(args) => train_cmds::pretrain(args),
-        Command::Finetune(args) => train_cmds::finetune(args),
-        Command::Train(which) => train_cmds::baseline(which),
+        Command::Run(command) => command.job().and_then(|(job, json)| front::run(&job, json)),
         Command::Checkpoint(args) => train_cmds::checkpoint(args),
         Command::Env(cmd) => env_cmds::run(cmd),
-        Command::Eval(args) => eval_cmds::eval(args),
         Command::Experiment(args) => lab_cmds::experiment(args, &launcher),
-        Command::Job(args) => front::job(args),
         Command::Report(args) => lab_cmds::report(args),
         Command::RtgMap(args) => lab_cmds::rtg_map(args),
     };

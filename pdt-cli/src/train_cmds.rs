@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use burn::prelude::*;
 use clap::{Args, Subcommand};
-use pdt_job::TrainKind;
+use pdt_job::{Job, TrainKind};
 use pdt_train::{Checkpoint, Freeze, Kind, RtgGradient, TrainConfig};
 use serde::Serialize;
 
@@ -27,13 +27,13 @@ pub struct PretrainArgs {
     pub no_rtg_mask: bool,
 }
 
-pub fn pretrain(args: PretrainArgs) -> Result<()> {
+pub fn pretrain(args: PretrainArgs) -> Result<(Job, bool)> {
     let mut r = args.common.request();
     args.optim.apply(&mut r);
     if args.no_rtg_mask {
         set(&mut r, "rtg_mask", Some(false));
     }
-    crate::front::run(&r.job(TrainKind::Pretrain)?, args.common.output.json)
+    Ok((r.job(TrainKind::Pretrain)?, args.common.output.json))
 }
 
 #[derive(Args, Debug)]
@@ -69,7 +69,7 @@ pub struct FinetuneArgs {
     pub protocol: Protocol,
 }
 
-pub fn finetune(args: FinetuneArgs) -> Result<()> {
+pub fn finetune(args: FinetuneArgs) -> Result<(Job, bool)> {
     let mut r = args.common.request();
     args.optim.apply(&mut r);
     args.labelled.apply(&mut r);
@@ -81,7 +81,7 @@ pub fn finetune(args: FinetuneArgs) -> Result<()> {
     }
     set(&mut r, "rtg_weight", args.rtg_weight);
     set(&mut r, "rtg_gradient", args.rtg_gradient);
-    crate::front::run(&r.job(TrainKind::Finetune)?, args.common.output.json)
+    Ok((r.job(TrainKind::Finetune)?, args.common.output.json))
 }
 
 #[derive(Subcommand, Debug)]
@@ -133,7 +133,7 @@ pub enum Baseline {
     CqlBc(crate::rl_cmds::CqlBcArgs),
 }
 
-pub fn baseline(which: Baseline) -> Result<()> {
+pub fn baseline(which: Baseline) -> Result<(Job, bool)> {
     let (r, json, kind) = match which {
         Baseline::Dt {
             token_order,
@@ -162,7 +162,7 @@ pub fn baseline(which: Baseline) -> Result<()> {
         Baseline::Cql(args) => (args.request(), args.common.output.json, TrainKind::Cql),
         Baseline::CqlBc(args) => (args.request(), args.rl.common.output.json, TrainKind::CqlBc),
     };
-    crate::front::run(&r.job(kind)?, json)
+    Ok((r.job(kind)?, json))
 }
 
 #[derive(Args, Debug)]
