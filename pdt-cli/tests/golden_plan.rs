@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use pdt_job::{Job, Quiet, Resume};
+use pdt_job::{Job, Quiet};
 use pdt_lab::experiment::{Experiment, Node};
 use serde::Deserialize;
 
@@ -33,8 +33,8 @@ fn repo() -> PathBuf {
 /// Where a job's run is resumed is the executor's business; the command lines never said.
 fn without_resume(mut job: Job) -> Job {
     match &mut job {
-        Job::Pretrain(t) | Job::Finetune(t) | Job::Dt(t) | Job::Bc(t) => t.output.resume = Resume::No,
-        Job::Cql(r) | Job::CqlBc(r) => r.output.resume = Resume::No,
+        Job::Pretrain(t) | Job::Finetune(t) | Job::Dt(t) | Job::Bc(t) => t.output.resume = false,
+        Job::Cql(r) | Job::CqlBc(r) => r.output.resume = false,
         Job::Build(_) | Job::Eval(_) => {}
     }
     job
@@ -81,6 +81,13 @@ fn smoke_plans_the_jobs_the_command_line_planner_planned() {
         }));
         let parsed = pdt_cli::job_of(argv).unwrap_or_else(|e| panic!("{}: {e:#}", old.id));
         let planned = node.job.under(&root);
+        // A later run of the experiment continues every training job where a stop left it.
+        let resumes = match &planned {
+            Job::Pretrain(t) | Job::Finetune(t) | Job::Dt(t) | Job::Bc(t) => t.output.resume,
+            Job::Cql(r) | Job::CqlBc(r) => r.output.resume,
+            Job::Build(_) | Job::Eval(_) => true,
+        };
+        assert!(resumes, "{}", old.id);
         assert_eq!(
             without_resume(parsed),
             without_resume(planned),

@@ -118,15 +118,18 @@ def test_bad_eval_inputs_fail_in_one_line(trained, run, tmp_path):
     assert_clean_error(run("eval", "--checkpoint", ft, "--episodes", "0"), "episodes must be at least 1")
 
 
-def test_finetune_says_when_it_ignores_a_configs_model_shape(trained, run, tmp_path):
+def test_finetune_refuses_a_config_that_asks_for_another_model(trained, run, tmp_path):
+    """One rule in every front end: fine-tuning keeps the pre-trained model, and a config
+    that asks for another shape is refused in one line, naming the field (Python raises the
+    same: py/tests)."""
     d, data, cfg, pre, ft = trained
     other = tmp_path / "wider.toml"
     other.write_text(TINY_WIDER)
     proc = run("finetune", "--checkpoint", pre, "--data", data, "--trajectories", "10", "--steps", "2",
                "--config", other, "--out", tmp_path / "w.mpk")
-    check_ok(proc)
-    assert "warning: ignoring [model]" in proc.stderr and "16" in proc.stderr
-    # The same shape, or no [model] table at all, says nothing.
+    assert_clean_error(proc, "model.embed_dim=32", "fine-tuning keeps the model", "model.embed_dim=16")
+    assert not (tmp_path / "w.mpk").exists()
+    # The same shape, or no [model] table at all, trains.
     proc = run("finetune", "--checkpoint", pre, "--data", data, "--trajectories", "10", "--steps", "2",
                "--config", cfg, "--out", tmp_path / "s.mpk")
     check_ok(proc)

@@ -77,9 +77,11 @@ def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
     assert seconds < 180, seconds
     for job in json.loads((root / "plan.json").read_text())["jobs"]:
         d = root / job["id"]
-        assert (d / "command.txt").read_text().split()[1:3] == job["args"][:2], job["id"]
+        # The typed job, and the command line that runs it again from the experiment's root.
+        assert json.loads((d / "job.json").read_text()) == job["job"], job["id"]
+        assert (d / "command.txt").read_text().split()[-2:] == ["job", f"{job['id']}/job.json"]
         assert not (d / "summary.json.partial").exists()
-        assert job["kind"] in ("pretrain", "train"), job
+        assert job["job"]["job"] in ("pretrain", "finetune", "dt", "bc", "cql", "cql-bc"), job
         assert (d / "ckpt.mpk").is_file() and (d / "metrics.jsonl").is_file(), job["id"]
         if job["cell"] is not None:
             # One protocol for every method, BC included: E epochs, the last five scored.
@@ -137,7 +139,7 @@ def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
     for f in sorted((ROOT / "experiments").glob("*.toml")):
         proc = check_ok(experiment(pdt, f, "--runs", tmp_path, "--dry-run", "--json"))
         jobs = json.loads(proc.stdout)
-        counts[f.stem] = sum(j["kind"] != "build" for j in jobs)
+        counts[f.stem] = sum(j["job"]["job"] != "build" for j in jobs)
         assert not (tmp_path / f.stem).exists(), "a dry run wrote nothing"
     assert counts["table1"] == 9 * 3 * (1 + 1 + 3 * 5), counts
     assert counts["cpu-small"] == 9 * 2 * (1 + 1 + 3 * 5), counts
@@ -150,10 +152,8 @@ def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
                            "--runs", str(tmp_path), "--dry-run", "--json"],
                           capture_output=True, text=True, env=env, timeout=60)
     jobs = check_ok(proc) and json.loads(proc.stdout)
-    assert jobs[0]["kind"] == "build" and jobs[0]["args"][:3] == ["datasets", "build", "pdt/maze2d-large-v0"]
-    assert "--json" in jobs[0]["args"]
-    assert all(j["deps"] == [jobs[0]["id"]] for j in jobs if j["kind"] in ("pretrain", "train")
-               and j["args"][0] != "finetune")
+    assert (jobs[0]["job"]["job"], jobs[0]["job"]["dataset"]) == ("build", "pdt/maze2d-large-v0")
+    assert all(j["deps"] == [jobs[0]["id"]] for j in jobs[1:] if j["job"]["job"] != "finetune")
 
 
 def test_a_second_run_does_nothing_and_says_so(pdt, smoke):

@@ -126,25 +126,14 @@ pub struct Output {
     /// `metrics.jsonl` and `config.toml` (default: `out` with the extension `.run`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub run_dir: Option<PathBuf>,
+    /// Continue the checkpoint if there is one (checked once the run holds its directory, so
+    /// that a run started beside another sees what that one wrote). An experiment's jobs all
+    /// do: the next run of the experiment continues them wherever a stop left them.
     #[serde(default)]
-    pub resume: Resume,
-    /// Replace an existing checkpoint.
+    pub resume: bool,
+    /// Replace an existing checkpoint (without `resume`).
     #[serde(default)]
     pub force: bool,
-}
-
-/// Whether a run continues its checkpoint.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Resume {
-    /// A new run; an existing checkpoint is refused unless [`Output::force`].
-    #[default]
-    No,
-    /// Continue the checkpoint.
-    Yes,
-    /// Continue the checkpoint if there is one, else start: an experiment's jobs, which the
-    /// next run of the experiment continues wherever a stop left them.
-    IfPresent,
 }
 
 /// The paper's protocol (4.1.2) for a scored run: evaluate after every epoch, score the last
@@ -189,12 +178,8 @@ impl Protocol {
         if let Some(dir) = &output.run_dir {
             opts.run_dir = dir.clone();
         }
-        opts.resume = match output.resume {
-            Resume::No => false,
-            Resume::Yes => true,
-            Resume::IfPresent => output.out.exists(),
-        };
-        opts.force = output.force && !opts.resume;
+        opts.resume = output.resume;
+        opts.force = output.force;
         opts.cancel = cancel.clone();
         let epochs = self.epochs.map(|e| (e.count, e.steps));
         plan_steps(steps, &mut opts, self.eval.episodes, epochs, None)?;
@@ -421,7 +406,7 @@ impl TrainRequest {
         let output = Output {
             out: self.out.clone(),
             run_dir: self.run_dir.clone(),
-            resume: if self.resume { Resume::Yes } else { Resume::No },
+            resume: self.resume,
             force: self.force,
         };
         let explicit_steps = |steps: u64| {
@@ -747,4 +732,113 @@ fn build(b: &BuildJob, front: &dyn Front, cancel: &Cancel) -> Result<JobResult> 
         .pop()
         .ok_or_else(|| JobError::Request(format!("{}: nothing was built", b.dataset)))??;
     Ok(JobResult::Build(report))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn keywords(v: serde_json::Value) -> serde_json::Map<String, serde_json::Value> {
+        v.as_object().cloned().unwrap()
+    }
+
+    fn request() -> TrainRequest {
+        TrainRequest::from_keywords(keywords(serde_json::json!({
+            "data": "d", "out": "o.mpk", "lr": 3e-4, "trajectories": 10, "steps": null,
+            "eval_episodes": 4, "epochs": 3, "steps_per_epoch": 7, "rtg_samples": 5,
+            "target_return": "chen", "threads": 1,
+        })))
+        .unwrap()
+    }
+
+    #[test]
+    fn keywords_split_into_the_request_and_settings_by_name() {
+        let r = request();
+        assert_eq!((r.eval_episodes, r.epochs, r.rtg_samples), (4, Some(3), Some(5)));
+        assert_eq!(r.target_return, Some(pdt_model::DtTarget::Chen));
+        let mut names: Vec<&str> = r.settings.keys().map(String::as_str).collect();
+        names.sort_unstable();
+        assert_eq!(names, ["lr", "threads", "trajectories"], "nulls are left out");
+        let Job::Dt(t) = r.job(TrainKind::Dt).unwrap() else {
+            panic!()
+        };
+        assert_eq!(t.config.train.lr, 3e-4);
+        assert_eq!(t.config.train.steps, 21, "epochs x steps per epoch");
+        assert_eq!(t.protocol.eval.episodes, 4);
+        // Unknown names are refused by the config, naming the known ones.
+        let mut bad = request();
+        bad.settings.insert("lrr".into(), 1.into());
+        let e = bad.job(TrainKind::Dt).unwrap_err().to_string();
+        assert!(e.contains("lrr") && e.contains("warmup_steps"), "{e}");
+        // Evaluation keywords land in the request.
+        let e = EvalJob::from_keywords(keywords(serde_json::json!({
+            "checkpoint": "c.mpk", "episodes": 3, "mode": "dt", "seed": 2,
+        })))
+        .unwrap();
+        assert_eq!((e.request.episodes, e.request.mode, e.seed), (3, Some(pdt_eval::ModeChoice::Dt), 2));
+        let e = EvalJob::from_keywords(keywords(serde_json::json!({"checkpoint": "c", "epsiodes": 3})));
+        assert!(e.unwrap_err().to_string().contains("epsiodes"));
+    }
+
+    #[test]
+    fn the_rule_refuses_what_no_run_of_the_kind_can_use() {
+        let refused = |r: &TrainRequest, kind, needle: &str| {
+            let e = r.job(kind).unwrap_err().to_string();
+            assert!(e.contains(needle), "{e}");
+        };
+        let mut r = request();
+        r.settings.insert("steps".into(), 20.into());
+        refused(&r, TrainKind::Dt, "3 x 7");
+        refused(&request(), TrainKind::Pretrain, "not to pre-training");
+        refused(&request(), TrainKind::Finetune, "needs the pre-trained checkpoint");
+        let mut r = request();
+        r.pool = Some("p".into());
+        refused(&r, TrainKind::Cql, "only cql-bc");
+        let mut r = request();
+        r.steps_per_epoch = None;
+        refused(&r, TrainKind::Bc, "go together");
+        // CQL+BC imitates the data's own pool unless told otherwise.
+        let mut r = request();
+        r.settings.remove("lr");
+        let Job::CqlBc(j) = r.job(TrainKind::CqlBc).unwrap() else {
+            panic!()
+        };
+        assert_eq!(j.pool.as_deref(), Some(Path::new("d")));
+    }
+
+    #[test]
+    fn fine_tuning_keeps_the_pre_trained_model() {
+        let pre = ModelSection {
+            embed_dim: 16,
+            token_order: Some(pdt_model::TokenOrder::StateFirst),
+            ..ModelSection::default()
+        };
+        let mut r = request();
+        r.checkpoint = Some("pre.mpk".into());
+        let Job::Finetune(t) = r.job_from(TrainKind::Finetune, Some(&pre)).unwrap() else {
+            panic!()
+        };
+        assert_eq!(t.config.model, pre, "the checkpoint's, not the default");
+        r.settings.insert("embed_dim".into(), 32.into());
+        let e = r.job_from(TrainKind::Finetune, Some(&pre)).unwrap_err().to_string();
+        assert!(e.contains("model.embed_dim=32") && e.contains("model.embed_dim=16"), "{e}");
+        // Restating the checkpoint's own shape is no request for another.
+        r.settings.insert("embed_dim".into(), 16.into());
+        assert!(r.job_from(TrainKind::Finetune, Some(&pre)).is_ok());
+    }
+
+    #[test]
+    fn a_job_is_its_json() {
+        let job = request().job(TrainKind::Dt).unwrap();
+        let text = serde_json::to_string(&job).unwrap();
+        assert!(text.starts_with(r#"{"job":"dt","#), "{text}");
+        assert_eq!(serde_json::from_str::<Job>(&text).unwrap(), job);
+        let e = serde_json::from_str::<Job>(r#"{"job":"dt","data":"d"}"#).unwrap_err();
+        assert!(e.to_string().contains("config"), "{e}");
+        // Relative paths are the directory's it runs in; `under` anchors them.
+        let Job::Dt(t) = job.under(Path::new("/r")) else {
+            panic!()
+        };
+        assert_eq!((t.data, t.output.out), ("/r/d".into(), "/r/o.mpk".into()));
+    }
 }

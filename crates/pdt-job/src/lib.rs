@@ -19,7 +19,7 @@ pub mod protocol;
 
 pub use error::{JobError, Result};
 pub use job::{
-    BuildJob, Epochs, EvalJob, Front, Job, JobResult, Output, Protocol, Quiet, Resume, RlJob,
+    BuildJob, Epochs, EvalJob, Front, Job, JobResult, Output, Protocol, Quiet, RlJob,
     RlReport, Silent, TrainJob, TrainKind, TrainReport, TrainRequest, Watch, execute,
 };
 pub use protocol::{

@@ -639,6 +639,8 @@ impl Runs<'_> {
             data: self.data.arg.clone().into(),
             out: Path::new(id).join(files::CHECKPOINT),
             run_dir: Some(id.into()),
+            // Continued where a stop left it, when the experiment runs again.
+            resume: true,
             sections: Some(sections).filter(|s| !s.is_empty()),
             settings,
             ..TrainRequest::default()
