@@ -6,7 +6,7 @@ use anyhow::{Result, bail};
 use clap::Args;
 use pdt_lab::experiment::{Experiment, Plan};
 use pdt_lab::local::{RunSummary, command_of, is_done, run_local};
-use pdt_lab::report;
+use pdt_report::report;
 
 use crate::out;
 
@@ -222,8 +222,8 @@ pub fn rtg_map(args: RtgMapArgs) -> Result<()> {
             env.name()
         );
     };
-    let map = pdt_lab::rtg_map::RtgMap::of(&policy, layout, args.samples, &args.checkpoint)?;
-    pdt_lab::figure::write_rtg_map(&map, layout.rows(), &args.out)?;
+    let map = pdt_report::rtg_map::RtgMap::of(&policy, layout, args.samples, &args.checkpoint)?;
+    pdt_report::figure::write_rtg_map(&map, layout.rows(), &args.out)?;
     if args.json {
         let mut v = serde_json::to_value(&map)?;
         v["out"] = serde_json::json!(args.out);

@@ -845,7 +845,7 @@ fn datasets_dir() -> PathBuf {
 /// `pdt report DIR`: writes the table, Figure 2 and the curves; what it wrote, as JSON.
 #[pyfunction]
 fn experiment_report(dir: PathBuf) -> PyResult<String> {
-    let (files, _) = pdt_lab::report::write(&dir).map_err(Failure::from)?;
+    let (files, _) = pdt_report::report::write(&dir).map_err(Failure::from)?;
     serde_json::to_string(&files).map_err(|e| PdtError::new_err(e.to_string()))
 }
 

@@ -109,8 +109,9 @@ impl Trajectory<'_> {
     }
 }
 
-/// How many labelled trajectories fine-tuning gets: `10`, `25`, ..., or `all`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// How many labelled trajectories fine-tuning gets: `10`, `25`, ..., or `all` (the paper's
+/// "full"; ordered by size, `all` last).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Subset {
     Count(usize),
     All,

@@ -14,6 +14,7 @@ use std::collections::BTreeMap;
 use std::fmt;
 use std::path::{Path, PathBuf};
 
+use pdt_data::Subset;
 use pdt_job::{BuildJob, Job, TrainKind, TrainRequest};
 use pdt_model::{DtTarget, TokenOrder};
 use pdt_train::ModelSection;
@@ -63,7 +64,7 @@ hidden = 256
 /// The methods an experiment compares (the paper's Table 1, Table 2, Figure 4 and maze2d's
 /// ablation).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+#[serde(rename_all = "kebab-case", try_from = "String")]
 pub enum Method {
     /// pdt's default PDT: pre-trained, fine-tuned with the RTG head behind a stop-gradient.
     Pdt,
@@ -148,6 +149,19 @@ impl Method {
     }
 }
 
+/// A name that is no method, with the valid ones.
+#[derive(Debug, thiserror::Error)]
+#[error("unknown method `{0}` (valid: {valid})", valid = Method::ALL.map(Method::name).join(", "))]
+pub struct UnknownMethod(String);
+
+impl TryFrom<String> for Method {
+    type Error = UnknownMethod;
+
+    fn try_from(s: String) -> std::result::Result<Method, UnknownMethod> {
+        Method::parse(&s).ok_or(UnknownMethod(s))
+    }
+}
+
 impl fmt::Display for Method {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
@@ -161,56 +175,11 @@ impl fmt::Display for Method {
 /// label says the weight.
 pub const PDT_JOINT_RTG_WEIGHT: f64 = 0.001;
 
-/// A label size: a number of reward-labelled trajectories, or all of them (the paper's "full").
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Labels {
-    Count(usize),
-    All,
-}
-
-impl Labels {
-    pub fn arg(self) -> String {
-        match self {
-            Labels::Count(n) => n.to_string(),
-            Labels::All => "all".into(),
-        }
-    }
-}
-
-impl fmt::Display for Labels {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Labels::Count(n) => write!(f, "{n}"),
-            Labels::All => f.write_str("full"),
-        }
-    }
-}
-
-impl Serialize for Labels {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
-        match self {
-            Labels::Count(n) => s.serialize_u64(*n as u64),
-            Labels::All => s.serialize_str("all"),
-        }
-    }
-}
-
-impl<'de> Deserialize<'de> for Labels {
-    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
-        #[derive(Deserialize)]
-        #[serde(untagged)]
-        enum Raw {
-            N(u64),
-            S(String),
-        }
-        match Raw::deserialize(d)? {
-            Raw::N(0) => Err(serde::de::Error::custom("a label size must be at least 1")),
-            Raw::N(n) => Ok(Labels::Count(n as usize)),
-            Raw::S(s) if s == "all" || s == "full" => Ok(Labels::All),
-            Raw::S(s) => Err(serde::de::Error::custom(format!(
-                "label size `{s}`: a number of trajectories, or \"all\""
-            ))),
-        }
+/// What tables and figures call a label size: its number, or the paper's "full" for all.
+pub fn labels_name(labels: Subset) -> String {
+    match labels {
+        Subset::Count(n) => n.to_string(),
+        Subset::All => "full".into(),
     }
 }
 
@@ -260,9 +229,9 @@ pub struct ExperimentFile {
     pub name: Option<String>,
     /// Registry names (`pdt datasets list`) or dataset directories.
     pub datasets: Vec<String>,
-    pub methods: Vec<String>,
+    pub methods: Vec<Method>,
     #[serde(default = "default_labels")]
-    pub labels: Vec<Labels>,
+    pub labels: Vec<Subset>,
     #[serde(default = "default_seeds")]
     pub seeds: Vec<u64>,
     /// Compute threads per job (default: the cores shared out among concurrent jobs).
@@ -280,8 +249,8 @@ pub struct ExperimentFile {
     pub cql: Option<toml::Table>,
 }
 
-fn default_labels() -> Vec<Labels> {
-    vec![Labels::Count(10), Labels::Count(25), Labels::All]
+fn default_labels() -> Vec<Subset> {
+    vec![Subset::Count(10), Subset::Count(25), Subset::All]
 }
 
 fn default_seeds() -> Vec<u64> {
@@ -321,7 +290,7 @@ pub struct Experiment {
     pub name: String,
     pub datasets: Vec<DatasetRef>,
     pub methods: Vec<Method>,
-    pub labels: Vec<Labels>,
+    pub labels: Vec<Subset>,
     pub seeds: Vec<u64>,
     pub threads: Option<usize>,
     #[serde(default)]
@@ -351,7 +320,7 @@ pub struct Cell {
     pub dataset: String,
     pub method: Method,
     /// `None` for BC (the whole pool, no labels).
-    pub labels: Option<Labels>,
+    pub labels: Option<Subset>,
     pub seed: u64,
 }
 
@@ -426,16 +395,6 @@ impl Experiment {
         nonempty("methods", file.methods.len())?;
         nonempty("labels", file.labels.len())?;
         nonempty("seeds", file.seeds.len())?;
-        let methods = file
-            .methods
-            .iter()
-            .map(|m| {
-                Method::parse(m).ok_or_else(|| {
-                    let valid: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
-                    format!("unknown method `{m}` (valid: {})", valid.join(", "))
-                })
-            })
-            .collect::<std::result::Result<Vec<_>, _>>()?;
         let mut datasets: Vec<DatasetRef> = Vec::new();
         for d in &file.datasets {
             let r = dataset_ref(d, base)?;
@@ -466,7 +425,7 @@ impl Experiment {
         Ok(Experiment {
             name,
             datasets,
-            methods: dedup(methods),
+            methods: dedup(file.methods),
             labels: dedup(file.labels),
             seeds: dedup(file.seeds),
             threads: file.threads,
@@ -522,7 +481,7 @@ impl Experiment {
                 let node = |id: String,
                             deps: Vec<String>,
                             job: Job,
-                            labels: Option<(Method, Option<Labels>)>| Node {
+                            labels: Option<(Method, Option<Subset>)>| Node {
                     id,
                     deps,
                     job,
@@ -559,7 +518,7 @@ impl Experiment {
                         continue;
                     }
                     for &labels in &self.labels {
-                        let id = format!("{method}-{key}-l{}-s{seed}", labels.arg());
+                        let id = format!("{method}-{key}-l{labels}-s{seed}");
                         let (job, deps) = match method {
                             Method::Dt => (runs.dt(&id, labels)?, data_deps.clone()),
                             Method::Cql | Method::CqlBc => {
@@ -657,8 +616,8 @@ impl Runs<'_> {
     }
 
     /// On `labels` labelled trajectories, the subset the seed picks.
-    fn labelled(&self, mut r: TrainRequest, labels: Labels) -> TrainRequest {
-        r.settings.insert("trajectories".into(), labels.arg().into());
+    fn labelled(&self, mut r: TrainRequest, labels: Subset) -> TrainRequest {
+        r.settings.insert("trajectories".into(), labels.to_string().into());
         r.settings.insert("subset_seed".into(), self.seed.into());
         r
     }
@@ -683,13 +642,13 @@ impl Runs<'_> {
         Ok(r.job(TrainKind::Bc)?)
     }
 
-    fn dt(&self, id: &str, labels: Labels) -> Result<Job> {
+    fn dt(&self, id: &str, labels: Subset) -> Result<Job> {
         let r = self.transformer(id);
         let r = self.scored(self.labelled(r, labels), self.x.budget.steps_per_epoch);
         Ok(r.job(TrainKind::Dt)?)
     }
 
-    fn cql(&self, id: &str, method: Method, labels: Labels) -> Result<Job> {
+    fn cql(&self, id: &str, method: Method, labels: Subset) -> Result<Job> {
         let b = &self.x.budget;
         let mut sections = toml::Table::new();
         if let Some(cql) = self.x.cql.as_ref().filter(|c| !c.is_empty()) {
@@ -709,7 +668,7 @@ impl Runs<'_> {
         &self,
         id: &str,
         method: Method,
-        labels: Labels,
+        labels: Subset,
         pre: &str,
         model: &ModelSection,
     ) -> Result<Job> {
@@ -892,7 +851,7 @@ mod tests {
         let e = file(&format!("{DATA}methods = [\"pdt\"]\nepochs = 3")).unwrap_err();
         assert!(e.contains("unknown field `epochs`"), "{e}");
         let e = file(&format!("{DATA}methods = [\"pdt\"]\nlabels = [\"many\"]")).unwrap_err();
-        assert!(e.contains("label size `many`"), "{e}");
+        assert!(e.contains("invalid subset 'many'"), "{e}");
         let e = file(&format!(
             "{DATA}methods = [\"pdt\"]\n[model]\nembed_dimm = 8"
         ))
@@ -1094,7 +1053,7 @@ mod tests {
             assert!(b.epochs >= 10, "{}: {} epochs", path.display(), b.epochs);
             assert_eq!(b.eval_episodes, 10, "{}", path.display());
             // Where PDT meets the baselines, Eq. 2 as written stands beside pdt's default.
-            let has = |m: &str| f.methods.iter().any(|x| x == m);
+            let has = |m: &str| f.methods.iter().any(|x| x.name() == m);
             if has("pdt") && has("dt") {
                 assert!(has("pdt-joint"), "{}: pdt-joint beside pdt", path.display());
             }

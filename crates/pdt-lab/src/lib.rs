@@ -6,15 +6,12 @@
 //!   which builds each method's jobs through pdt-job's one rule, as a user's flags would.
 //! - [`local`]: the plan on this machine, each job a `pdt job SPEC.json` process (pdt-py's Ray
 //!   executor ships the same values to a cluster).
-//! - [`report`]: the jobs' typed results as the paper's Table 1, [`figure`] as its Figure 2;
-//!   [`rtg_map`] is Figure 3 (right), the RTG head's value of each maze cell.
+//!
+//! pdt-report turns the jobs' results into the paper's tables and figures.
 
 pub mod error;
 pub mod experiment;
-pub mod figure;
 pub mod local;
-pub mod report;
-pub mod rtg_map;
 
 pub use error::LabError;
 pub use pdt_data::Cancel;

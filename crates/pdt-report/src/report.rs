@@ -13,113 +13,14 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::error::{LabError, Result};
-use crate::experiment::{Labels, Method, Plan, files};
+use pdt_lab::error::{LabError, Result};
+use pdt_data::Subset;
+use pdt_lab::experiment::{Method, Plan, labels_name};
 
-/// One scored job.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct JobScore {
-    pub job: String,
-    pub dataset: String,
-    pub method: Method,
-    pub labels: Option<Labels>,
-    pub seed: u64,
-    pub d4rl: f64,
-    /// Over the dataset's best trajectory return, as a fraction (the paper's Table 1).
-    pub dataset_normalized: Option<f64>,
-}
-
-/// The scores of every job of the plan that has a summary.
-pub fn scores(plan: &Plan) -> Result<Vec<JobScore>> {
-    let mut out = Vec::new();
-    let mut best: BTreeMap<String, Option<f64>> = BTreeMap::new();
-    for job in &plan.jobs {
-        let Some(cell) = &job.cell else { continue };
-        let path = plan.job_dir(job).join(files::SUMMARY);
-        let Ok(bytes) = std::fs::read(&path) else {
-            continue;
-        };
-        let result: pdt_job::JobResult = serde_json::from_slice(&bytes)
-            .map_err(|e| LabError::io(&path, format!("not a job's result: {e}")))?;
-        // Every method's run carries the protocol's score.
-        let s = result
-            .score()
-            .ok_or_else(|| LabError::io(&path, "no protocol score in the summary"))?;
-        let d4rl = s.d4rl_normalized_mean;
-        // A reward-free policy (BC) does not know its data's best return; the manifest does.
-        let dataset_normalized = s.dataset_normalized_mean.or_else(|| {
-            let best = *best
-                .entry(cell.dataset.clone())
-                .or_insert_with(|| best_return(plan, &cell.dataset));
-            best.filter(|b| *b > 0.0).map(|b| s.return_mean / b)
-        });
-        out.push(JobScore {
-            job: job.id.clone(),
-            dataset: cell.dataset.clone(),
-            method: cell.method,
-            labels: cell.labels,
-            seed: cell.seed,
-            d4rl,
-            dataset_normalized,
-        });
-    }
-    Ok(out)
-}
-
-/// The best trajectory return of one of the plan's datasets, from its manifest.
-fn best_return(plan: &Plan, dataset: &str) -> Option<f64> {
-    let d = plan
-        .experiment
-        .datasets
-        .iter()
-        .find(|d| d.name == dataset)?;
-    let dir = pdt_collect::registry::resolve(Path::new(&d.arg)).ok()?;
-    let bytes = std::fs::read(dir.join("manifest.json")).ok()?;
-    let m: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
-    m.get("return")?.get("max")?.as_f64()
-}
-
-/// Mean and 95% half-width over seeds.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct Stat {
-    pub n: usize,
-    pub mean: f64,
-    /// `None` for a single seed.
-    pub ci95: Option<f64>,
-}
-
-impl Stat {
-    pub fn of(xs: &[f64]) -> Option<Stat> {
-        let n = xs.len();
-        if n == 0 {
-            return None;
-        }
-        let mean = xs.iter().sum::<f64>() / n as f64;
-        let ci95 = (n > 1).then(|| {
-            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-            t975(n - 1) * (var / n as f64).sqrt()
-        });
-        Some(Stat { n, mean, ci95 })
-    }
-}
-
-/// Student t's 0.975 quantile for `df` degrees of freedom.
-pub fn t975(df: usize) -> f64 {
-    const T: [f64; 30] = [
-        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
-        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
-        2.052, 2.048, 2.045, 2.042,
-    ];
-    match df {
-        0 => f64::NAN,
-        1..=30 => T[df - 1],
-        // Cornish-Fisher's first term beyond the normal's 1.96: within 1e-3 from 30 on.
-        _ => 1.959964 + (1.959964f64.powi(3) + 1.959964) / (4.0 * df as f64),
-    }
-}
+use crate::scores::{JobScore, Stat, scores};
 
 /// A column: a method at a label size (BC: none).
-pub type Column = (Method, Option<Labels>);
+pub type Column = (Method, Option<Subset>);
 
 /// A table's cells by (dataset, column).
 pub type Cells = BTreeMap<(String, Column), Stat>;
@@ -279,7 +180,7 @@ impl Table {
                     s,
                     "{d},{},{},{n},{},{},{},{},{}",
                     c.0,
-                    c.1.map_or("pool".into(), |l| l.to_string()),
+                    c.1.map_or("pool".into(), labels_name),
                     num(a.map(|s| s.mean)),
                     num(a.and_then(|s| s.ci95)),
                     num(b.map(|s| s.mean)),
@@ -294,7 +195,7 @@ impl Table {
 
 fn column_name((m, l): Column) -> String {
     match l {
-        Some(l) => format!("{} {l}", m.label()),
+        Some(l) => format!("{} {}", m.label(), labels_name(l)),
         None => format!("{} (pool)", m.label()),
     }
 }
@@ -307,7 +208,7 @@ fn best_methods(
     columns: &[Column],
 ) -> Vec<Column> {
     let mut best = Vec::new();
-    let sizes: Vec<Labels> = columns.iter().filter_map(|c| c.1).collect();
+    let sizes: Vec<Subset> = columns.iter().filter_map(|c| c.1).collect();
     for size in sizes
         .iter()
         .copied()
@@ -334,7 +235,7 @@ fn best_methods(
 
 /// The paper's Table 1 (scores over the dataset's best return): BC, DT, PDT, CQL, CQL+BC at
 /// full, 25 and 10 labelled trajectories.
-pub fn paper_score(dataset: &str, method: Method, labels: Option<Labels>) -> Option<f64> {
+pub fn paper_score(dataset: &str, method: Method, labels: Option<Subset>) -> Option<f64> {
     // (dataset, BC, [DT; full 25 10], [PDT], [CQL], [CQL+BC])
     type Row = (&'static str, f64, [f64; 3], [f64; 3], [f64; 3], [f64; 3]);
     const TABLE: [Row; 9] = [
@@ -413,9 +314,9 @@ pub fn paper_score(dataset: &str, method: Method, labels: Option<Labels>) -> Opt
     ];
     let row = TABLE.iter().find(|r| r.0 == dataset)?;
     let at = |v: &[f64; 3]| match labels? {
-        Labels::All => Some(v[0]),
-        Labels::Count(25) => Some(v[1]),
-        Labels::Count(10) => Some(v[2]),
+        Subset::All => Some(v[0]),
+        Subset::Count(25) => Some(v[1]),
+        Subset::Count(10) => Some(v[2]),
         _ => None,
     };
     match method {
@@ -507,22 +408,12 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_interval_is_students() {
-        // Three seeds: mean 2, sd 1, t(2) = 4.303.
-        let s = Stat::of(&[1.0, 2.0, 3.0]).expect("a stat");
-        assert_eq!(s.mean, 2.0);
-        assert!((s.ci95.expect("an interval") - 4.303 / 3f64.sqrt()).abs() < 1e-12);
-        assert_eq!(Stat::of(&[5.0]).expect("a stat").ci95, None);
-        assert!((t975(100) - 1.984).abs() < 2e-3);
-    }
-
-    #[test]
     fn the_papers_numbers_are_read_by_label_size() {
         let p = |m, l| paper_score("walker2d-medium-v2", m, l);
-        assert_eq!(p(Method::Pdt, Some(Labels::Count(10))), Some(0.44));
-        assert_eq!(p(Method::CqlBc, Some(Labels::All)), Some(0.80));
+        assert_eq!(p(Method::Pdt, Some(Subset::Count(10))), Some(0.44));
+        assert_eq!(p(Method::CqlBc, Some(Subset::All)), Some(0.80));
         assert_eq!(p(Method::Bc, None), Some(0.70));
-        assert_eq!(p(Method::Pdt, Some(Labels::Count(5))), None);
+        assert_eq!(p(Method::Pdt, Some(Subset::Count(5))), None);
         assert_eq!(paper_score("hopper-medium-replay", Method::Pdt, None), None);
     }
 }

@@ -15,17 +15,19 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use crate::error::{LabError, Result};
-use crate::experiment::{Labels, Method, Plan};
-use crate::report::{JobScore, Stat};
+use pdt_lab::error::{LabError, Result};
+use pdt_data::Subset;
+use pdt_lab::experiment::{Method, Plan, labels_name};
+
 use crate::rtg_map::RtgMap;
+use crate::scores::{JobScore, Stat};
 
 /// One method's line.
 #[derive(Clone, Debug, Serialize)]
 pub struct Line {
     pub method: Method,
     /// Per label size (the experiment's order): the aggregate over datasets, over seeds.
-    pub points: Vec<(Labels, Stat)>,
+    pub points: Vec<(Subset, Stat)>,
 }
 
 /// The lines of Figure 2.
@@ -97,7 +99,7 @@ macro_rules! png_and_svg {
 /// Writes Figure 2 to `png` and `svg`; `data` says whose data it is, under the title.
 pub fn write_fig2(
     lines: &[Line],
-    sizes: &[Labels],
+    sizes: &[Subset],
     data: &str,
     png: &Path,
     svg: &Path,
@@ -120,7 +122,7 @@ fn titled(title: &str, data: &str) -> String {
 /// interval as a whisker) to `png` and `svg`.
 pub fn write_bars(
     lines: &[Line],
-    sizes: &[Labels],
+    sizes: &[Subset],
     data: &str,
     png: &Path,
     svg: &Path,
@@ -148,7 +150,7 @@ fn extent(lines: &[Line]) -> (f64, f64) {
 fn draw_bars<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     lines: &[Line],
-    sizes: &[Labels],
+    sizes: &[Subset],
     title: &str,
 ) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
@@ -165,7 +167,7 @@ fn draw_bars<DB: DrawingBackend>(
             -0.5..(n as f64 - 0.5),
             (lo - pad.min(-lo + pad))..(hi + pad),
         )?;
-    let names: Vec<String> = sizes.iter().map(|l| l.to_string()).collect();
+    let names: Vec<String> = sizes.iter().map(|&l| labels_name(l)).collect();
     chart
         .configure_mesh()
         .disable_x_mesh()
@@ -230,12 +232,12 @@ fn draw_bars<DB: DrawingBackend>(
 fn draw<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     lines: &[Line],
-    sizes: &[Labels],
+    sizes: &[Subset],
     title: &str,
 ) -> std::result::Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
     let n = sizes.len().max(1);
-    let pos = |l: Labels| sizes.iter().position(|&s| s == l).unwrap_or(0) as f64;
+    let pos = |l: Subset| sizes.iter().position(|&s| s == l).unwrap_or(0) as f64;
     let (lo, hi) = extent(lines);
     let pad = ((hi - lo) * 0.08).max(0.02);
     let mut chart = ChartBuilder::on(&root)
@@ -244,7 +246,7 @@ fn draw<DB: DrawingBackend>(
         .x_label_area_size(48)
         .y_label_area_size(64)
         .build_cartesian_2d(-0.25..(n as f64 - 0.75), (lo - pad)..(hi + pad))?;
-    let names: Vec<String> = sizes.iter().map(|l| l.to_string()).collect();
+    let names: Vec<String> = sizes.iter().map(|&l| labels_name(l)).collect();
     chart
         .configure_mesh()
         .x_labels(n + 1)

@@ -15,7 +15,7 @@ use pdt_env::MazeLayout;
 use pdt_eval::Policy;
 use serde::Serialize;
 
-use crate::error::Result;
+use pdt_lab::error::Result;
 
 /// One free cell of the maze.
 #[derive(Clone, Debug, PartialEq, Serialize)]

@@ -1,0 +1,127 @@
+//! Each scored job's result, read typed from its `summary.json`, and the statistics over
+//! seeds every table and figure shows.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use pdt_lab::error::{LabError, Result};
+use pdt_data::Subset;
+use pdt_lab::experiment::{Method, Plan, files};
+use serde::Serialize;
+
+/// One scored job.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct JobScore {
+    pub job: String,
+    pub dataset: String,
+    pub method: Method,
+    pub labels: Option<Subset>,
+    pub seed: u64,
+    pub d4rl: f64,
+    /// Over the dataset's best trajectory return, as a fraction (the paper's Table 1).
+    pub dataset_normalized: Option<f64>,
+}
+
+/// The scores of every job of the plan that has a summary.
+pub fn scores(plan: &Plan) -> Result<Vec<JobScore>> {
+    let mut out = Vec::new();
+    let mut best: BTreeMap<String, Option<f64>> = BTreeMap::new();
+    for job in &plan.jobs {
+        let Some(cell) = &job.cell else { continue };
+        let path = plan.job_dir(job).join(files::SUMMARY);
+        let Ok(bytes) = std::fs::read(&path) else {
+            continue;
+        };
+        let result: pdt_job::JobResult = serde_json::from_slice(&bytes)
+            .map_err(|e| LabError::io(&path, format!("not a job's result: {e}")))?;
+        // Every method's run carries the protocol's score.
+        let s = result
+            .score()
+            .ok_or_else(|| LabError::io(&path, "no protocol score in the summary"))?;
+        let d4rl = s.d4rl_normalized_mean;
+        // A reward-free policy (BC) does not know its data's best return; the manifest does.
+        let dataset_normalized = s.dataset_normalized_mean.or_else(|| {
+            let best = *best
+                .entry(cell.dataset.clone())
+                .or_insert_with(|| best_return(plan, &cell.dataset));
+            best.filter(|b| *b > 0.0).map(|b| s.return_mean / b)
+        });
+        out.push(JobScore {
+            job: job.id.clone(),
+            dataset: cell.dataset.clone(),
+            method: cell.method,
+            labels: cell.labels,
+            seed: cell.seed,
+            d4rl,
+            dataset_normalized,
+        });
+    }
+    Ok(out)
+}
+
+/// The best trajectory return of one of the plan's datasets, from its manifest.
+fn best_return(plan: &Plan, dataset: &str) -> Option<f64> {
+    let d = plan
+        .experiment
+        .datasets
+        .iter()
+        .find(|d| d.name == dataset)?;
+    let dir = pdt_collect::registry::resolve(Path::new(&d.arg)).ok()?;
+    let bytes = std::fs::read(dir.join("manifest.json")).ok()?;
+    let m: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
+    m.get("return")?.get("max")?.as_f64()
+}
+
+/// Mean and 95% half-width over seeds.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Stat {
+    pub n: usize,
+    pub mean: f64,
+    /// `None` for a single seed.
+    pub ci95: Option<f64>,
+}
+
+impl Stat {
+    pub fn of(xs: &[f64]) -> Option<Stat> {
+        let n = xs.len();
+        if n == 0 {
+            return None;
+        }
+        let mean = xs.iter().sum::<f64>() / n as f64;
+        let ci95 = (n > 1).then(|| {
+            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            t975(n - 1) * (var / n as f64).sqrt()
+        });
+        Some(Stat { n, mean, ci95 })
+    }
+}
+
+/// Student t's 0.975 quantile for `df` degrees of freedom.
+pub fn t975(df: usize) -> f64 {
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160,
+        2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056,
+        2.052, 2.048, 2.045, 2.042,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=30 => T[df - 1],
+        // Cornish-Fisher's first term beyond the normal's 1.96: within 1e-3 from 30 on.
+        _ => 1.959964 + (1.959964f64.powi(3) + 1.959964) / (4.0 * df as f64),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_interval_is_students() {
+        // Three seeds: mean 2, sd 1, t(2) = 4.303.
+        let s = Stat::of(&[1.0, 2.0, 3.0]).expect("a stat");
+        assert_eq!(s.mean, 2.0);
+        assert!((s.ci95.expect("an interval") - 4.303 / 3f64.sqrt()).abs() < 1e-12);
+        assert_eq!(Stat::of(&[5.0]).expect("a stat").ci95, None);
+        assert!((t975(100) - 1.984).abs() < 2e-3);
+    }
+}
