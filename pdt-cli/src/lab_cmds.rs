@@ -1,6 +1,6 @@
 //! `pdt experiment FILE` and `pdt report runs/NAME`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Result, bail};
 use clap::Args;
@@ -58,50 +58,100 @@ pub struct ReportArgs {
 }
 
 pub fn experiment(args: ExperimentArgs, launcher: &[String]) -> Result<()> {
-    // Each job is `pdt job SPEC.json`, started as this same program.
-    let launcher = &[launcher, &["job".to_string()]].concat();
-    let x = Experiment::load(&args.file)?;
-    if args.jobs == 0 || args.threads == Some(0) {
+    let launcher = job_launcher(launcher);
+    if args.dry_run {
+        let plan = plan(&args.file, &args.runs, args.jobs, args.threads)?;
+        return dry_run(&plan, &launcher, args.json);
+    }
+    let ran = run_experiment(
+        &args.file,
+        &args.runs,
+        args.jobs,
+        args.threads,
+        &launcher,
+        &crate::stop(),
+    )?;
+    match args.json {
+        true => out(&serde_json::to_string_pretty(&ran.json)?)?,
+        false => out(&ran.line)?,
+    }
+    ran.failure.map_or(Ok(()), Err)
+}
+
+/// Each job is `pdt job SPEC.json`, started as this same program.
+pub fn job_launcher(launcher: &[String]) -> Vec<String> {
+    [launcher, &["job".to_string()]].concat()
+}
+
+fn plan(file: &Path, runs: &Path, jobs: usize, threads: Option<usize>) -> Result<Plan> {
+    let x = Experiment::load(file)?;
+    if jobs == 0 || threads == Some(0) {
         bail!("--jobs and --threads: at least 1");
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let plan = x.plan_under(&args.runs, args.threads, (cores / args.jobs).max(1))?;
-    let root = plan.root.clone();
-    if args.dry_run {
-        return dry_run(&plan, launcher, args.json);
-    }
+    Ok(x.plan_under(runs, threads, (cores / jobs).max(1))?)
+}
+
+/// A finished `pdt experiment`: its `--json` object, its line, and the error it ends with
+/// when jobs failed or it was stopped (the report is written either way).
+pub struct Ran {
+    pub json: serde_json::Value,
+    pub line: String,
+    pub failure: Option<anyhow::Error>,
+}
+
+/// `pdt experiment FILE` on this machine, `jobs` at a time, each job started by `launcher`
+/// (how this program runs `pdt job`) until `cancel` asks them to stop; pdt-py's local executor
+/// is this too.
+pub fn run_experiment(
+    file: &Path,
+    runs: &Path,
+    jobs: usize,
+    threads: Option<usize>,
+    launcher: &[String],
+    cancel: &pdt_data::Cancel,
+) -> Result<Ran> {
+    let plan = plan(file, runs, jobs, threads)?;
+    let (root, name) = (plan.root.clone(), plan.experiment.name.clone());
     let pending = plan.jobs.iter().filter(|j| !is_done(&plan, j)).count();
     if pending == 0 {
         let (files, _) = report::write(&root)?;
         let line = format!(
-            "{}: all {} jobs finished earlier; nothing to do (table: {})",
-            x.name,
+            "{name}: all {} jobs finished earlier; nothing to do (table: {})",
             plan.jobs.len(),
             files.table_md.display()
         );
-        return finish_json(args.json, &line, None, &files);
+        return Ok(Ran {
+            json: serde_json::json!({ "run": null, "report": files, "message": line }),
+            line,
+            failure: None,
+        });
     }
     let bar = pdt_progress::JobsBar::new();
-    let summary = run_local(&plan, launcher, args.jobs, &bar, &crate::stop())?;
+    let summary = run_local(&plan, launcher, jobs, &bar, cancel)?;
     drop(bar);
     let (files, _) = report::write(&root)?;
-    let line = summary_line(&x.name, &summary, &files);
-    finish_json(args.json, &line, Some(&summary), &files)?;
-    match summary.failed.first() {
-        Some((id, e)) => bail!(
+    let line = summary_line(&name, &summary, &files);
+    let failure = match summary.failed.first() {
+        Some((id, e)) => Some(anyhow::anyhow!(
             "{} of {} jobs failed (first: {id}: {e}); see {}/JOB-ID/stderr.log",
             summary.failed.len(),
             summary.total,
             root.display()
-        ),
+        )),
         // Ctrl-C or SIGTERM: the jobs saved their checkpoints; say so and exit as a stop.
-        None if summary.stopped => bail!(
+        None if summary.stopped => Some(anyhow::anyhow!(
             "stopped with {} of {} jobs finished; the same command resumes the rest",
             summary.already_done + summary.done,
             summary.total
-        ),
-        None => Ok(()),
-    }
+        )),
+        None => None,
+    };
+    Ok(Ran {
+        json: serde_json::json!({ "run": summary, "report": files, "message": line }),
+        line,
+        failure,
+    })
 }
 
 fn summary_line(name: &str, s: &RunSummary, files: &report::ReportFiles) -> String {
@@ -116,19 +166,6 @@ fn summary_line(name: &str, s: &RunSummary, files: &report::ReportFiles) -> Stri
         files.jobs_scored,
         files.jobs_with_a_score
     )
-}
-
-fn finish_json(
-    json: bool,
-    line: &str,
-    summary: Option<&RunSummary>,
-    files: &report::ReportFiles,
-) -> Result<()> {
-    if json {
-        let v = serde_json::json!({ "run": summary, "report": files, "message": line });
-        return out(&serde_json::to_string_pretty(&v)?);
-    }
-    out(line)
 }
 
 fn dry_run(plan: &Plan, launcher: &[String], json: bool) -> Result<()> {

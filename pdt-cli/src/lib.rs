@@ -23,6 +23,8 @@ use std::sync::{Arc, OnceLock};
 
 use clap::{Parser, Subcommand};
 
+pub use lab_cmds::{Ran, job_launcher, run_experiment};
+
 /// Pre-trained Decision Transformers for semi-supervised offline RL: convert D4RL data, pre-train
 /// on reward-free logs, fine-tune on a few labelled trajectories, evaluate in MuJoCo.
 #[derive(Parser, Debug)]

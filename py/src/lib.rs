@@ -190,6 +190,13 @@ impl Failure {
             message: message.into(),
         }
     }
+
+    fn other(message: impl Into<String>) -> Self {
+        Failure {
+            class: Class::Other,
+            message: message.into(),
+        }
+    }
 }
 
 impl From<Failure> for PyErr {
@@ -776,6 +783,30 @@ fn cli(py: Python<'_>, argv: Vec<String>) -> PyResult<u8> {
     Ok(py.detach(|| pdt_cli::run(argv, launcher)))
 }
 
+/// `pdt experiment FILE` on this machine (pdt.experiment's local executor): the CLI's own run,
+/// each job started as `python -m pdt job`; returns `--json`'s object. Failed jobs or a stop
+/// raise after the report is written.
+#[pyfunction]
+#[pyo3(signature = (file, runs, jobs, threads=None))]
+fn experiment_local(
+    py: Python<'_>,
+    file: PathBuf,
+    runs: PathBuf,
+    jobs: usize,
+    threads: Option<usize>,
+) -> PyResult<String> {
+    let exe: String = py.import("sys")?.getattr("executable")?.extract()?;
+    let launcher = pdt_cli::job_launcher(&[exe, "-m".into(), "pdt".into()]);
+    let ran = run_blocking(py, 1, |stop| {
+        pdt_cli::run_experiment(&file, &runs, jobs, threads, &launcher, stop)
+            .map_err(|e| Failure::other(format!("{e:#}")))
+    })?;
+    match ran.failure {
+        Some(e) => Err(PdtError::new_err(format!("{e:#}"))),
+        None => Ok(ran.json.to_string()),
+    }
+}
+
 impl From<pdt_lab::LabError> for Failure {
     fn from(e: pdt_lab::LabError) -> Self {
         let class = match &e {
@@ -877,6 +908,7 @@ fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(experiment_plan, m)?)?;
     m.add_function(wrap_pyfunction!(experiment_report, m)?)?;
     m.add_function(wrap_pyfunction!(experiment_files, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_local, m)?)?;
     m.add_function(wrap_pyfunction!(job_finished, m)?)?;
     m.add_function(wrap_pyfunction!(job_command, m)?)?;
     m.add_function(wrap_pyfunction!(datasets_dir, m)?)?;

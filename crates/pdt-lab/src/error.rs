@@ -6,8 +6,12 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum LabError {
+    /// An experiment file that does not parse.
     #[error("{}: {detail}", path.display())]
     Experiment { path: PathBuf, detail: String },
+    /// An experiment file that parses but no run can use.
+    #[error("{}: {why}", path.display())]
+    Invalid { path: PathBuf, why: Invalid },
     #[error("{}: {detail}", path.display())]
     Io { path: PathBuf, detail: String },
     #[error("{}: not an experiment's run directory (no plan.json: `pdt experiment FILE` writes one)", .0.display())]
@@ -32,3 +36,34 @@ impl LabError {
 }
 
 pub type Result<T, E = LabError> = std::result::Result<T, E>;
+
+/// What makes a parsed experiment file one no run can use.
+#[derive(Debug, Error)]
+pub enum Invalid {
+    #[error("name `{0}`: letters, digits, `-`, `_` and `.` only (it names runs/NAME)")]
+    Name(String),
+    #[error("`{0}` is empty")]
+    Empty(&'static str),
+    #[error("datasets `{0}` and `{1}` are both named `{2}` (rename a directory)")]
+    SameName(String, String, String),
+    #[error(
+        "budget: pretrain_steps, epochs, steps_per_epoch and eval_episodes must be at least 1"
+    )]
+    Budget,
+    #[error("threads: at least 1 (leave it out to share the cores among jobs)")]
+    Threads,
+    /// A `[model]`, `[train]` or `[cql]` the jobs could not read.
+    #[error("{section}: {detail}")]
+    Section {
+        section: &'static str,
+        detail: String,
+    },
+    #[error(transparent)]
+    Setting(#[from] pdt_train::TrainError),
+    #[error(
+        "dataset `{arg}` is neither a registry name ({names}) nor a pdt dataset directory (no manifest.json)"
+    )]
+    UnknownDataset { arg: String, names: String },
+    #[error(transparent)]
+    Registry(#[from] pdt_collect::CollectError),
+}

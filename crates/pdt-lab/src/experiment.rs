@@ -20,7 +20,7 @@ use pdt_model::{DtTarget, TokenOrder};
 use pdt_train::ModelSection;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{LabError, Result};
+use crate::error::{Invalid, LabError, Result};
 
 /// A complete experiment file, every key with its meaning (`pdt experiment --help` and README
 /// show it; a test plans it, so it stays valid).
@@ -362,10 +362,10 @@ impl Experiment {
             .file_stem()
             .and_then(|s| s.to_str())
             .unwrap_or("experiment");
-        Experiment::check(file, stem, path.parent().unwrap_or(Path::new("."))).map_err(|detail| {
-            LabError::Experiment {
+        Experiment::check(file, stem, path.parent().unwrap_or(Path::new("."))).map_err(|why| {
+            LabError::Invalid {
                 path: path.to_path_buf(),
-                detail,
+                why,
             }
         })
     }
@@ -376,19 +376,17 @@ impl Experiment {
         file: ExperimentFile,
         stem: &str,
         base: &Path,
-    ) -> std::result::Result<Self, String> {
+    ) -> std::result::Result<Self, Invalid> {
         let name = file.name.clone().unwrap_or_else(|| stem.to_string());
         if name.is_empty()
             || !name
                 .chars()
                 .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
         {
-            return Err(format!(
-                "name `{name}`: letters, digits, `-`, `_` and `.` only (it names runs/NAME)"
-            ));
+            return Err(Invalid::Name(name));
         }
-        let nonempty = |what: &str, n: usize| match n {
-            0 => Err(format!("`{what}` is empty")),
+        let nonempty = |what: &'static str, n: usize| match n {
+            0 => Err(Invalid::Empty(what)),
             _ => Ok(()),
         };
         nonempty("datasets", file.datasets.len())?;
@@ -406,9 +404,10 @@ impl Experiment {
                 if other.arg == r.arg {
                     continue;
                 }
-                return Err(format!(
-                    "datasets `{}` and `{d}` are both named `{}` (rename a directory)",
-                    other.arg, r.name
+                return Err(Invalid::SameName(
+                    other.arg.clone(),
+                    d.clone(),
+                    r.name.clone(),
                 ));
             }
             datasets.push(r);
@@ -416,11 +415,11 @@ impl Experiment {
         let b = &file.budget;
         if b.epochs == 0 || b.steps_per_epoch == 0 || b.eval_episodes == 0 || b.pretrain_steps == 0
         {
-            return Err("budget: pretrain_steps, epochs, steps_per_epoch and eval_episodes must be at least 1".into());
+            return Err(Invalid::Budget);
         }
         check_sections(&file)?;
         if file.threads == Some(0) {
-            return Err("threads: at least 1 (leave it out to share the cores among jobs)".into());
+            return Err(Invalid::Threads);
         }
         Ok(Experiment {
             name,
@@ -737,7 +736,7 @@ impl Plan {
 
 /// `[model]`, `[train]` and `[cql]` as the jobs will read them: a typo fails here, not in every
 /// job an hour later.
-fn check_sections(file: &ExperimentFile) -> std::result::Result<(), String> {
+fn check_sections(file: &ExperimentFile) -> std::result::Result<(), Invalid> {
     let doc = |sections: &[(&str, &Option<toml::Table>)]| {
         let mut t = toml::Table::new();
         for (name, section) in sections {
@@ -747,14 +746,19 @@ fn check_sections(file: &ExperimentFile) -> std::result::Result<(), String> {
         }
         toml::Value::Table(t)
     };
-    let transformer: pdt_train::TrainConfig =
-        doc(&[("model", &file.model), ("train", &file.train)])
-            .try_into()
-            .map_err(|e: toml::de::Error| format!("[model] / [train]: {}", e.message()))?;
-    transformer.validate().map_err(|e| e.to_string())?;
+    let unread = |section: &'static str| {
+        move |e: toml::de::Error| Invalid::Section {
+            section,
+            detail: e.message().to_string(),
+        }
+    };
+    let transformer: pdt_train::TrainConfig = doc(&[("model", &file.model), ("train", &file.train)])
+        .try_into()
+        .map_err(unread("[model] / [train]"))?;
+    transformer.validate()?;
     let _: pdt_rl::RlConfig = doc(&[("cql", &file.cql)])
         .try_into()
-        .map_err(|e: toml::de::Error| format!("[cql]: {}", e.message()))?;
+        .map_err(unread("[cql]"))?;
     Ok(())
 }
 
@@ -770,9 +774,9 @@ fn dedup<T: PartialEq + Clone>(v: Vec<T>) -> Vec<T> {
 
 /// A registry name, else a dataset directory (relative to the file, then to the working
 /// directory).
-fn dataset_ref(arg: &str, base: &Path) -> std::result::Result<DatasetRef, String> {
+fn dataset_ref(arg: &str, base: &Path) -> std::result::Result<DatasetRef, Invalid> {
     use pdt_collect::registry;
-    if let Some(entry) = registry::find(arg).map_err(|e| e.to_string())? {
+    if let Some(entry) = registry::find(arg)? {
         let root = registry::datasets_dir();
         return Ok(DatasetRef {
             arg: arg.into(),
@@ -785,25 +789,17 @@ fn dataset_ref(arg: &str, base: &Path) -> std::result::Result<DatasetRef, String
     let found = [base.join(given), given.to_path_buf()]
         .into_iter()
         .find(|p| p.join("manifest.json").is_file());
-    // A D4RL name that is no directory here was a registry name once: name the new one.
-    if found.is_none()
-        && registry::regenerating(arg)
-            .map_err(|e| e.to_string())?
-            .is_some()
-    {
-        return Err(registry::get(arg)
-            .err()
-            .map_or_else(String::new, |e| e.to_string()));
+    // A D4RL name that is no directory here was a registry name once: the error names the new one.
+    if found.is_none() && registry::regenerating(arg)?.is_some() {
+        registry::get(arg)?;
     }
-    let path = found.ok_or_else(|| {
-            let names: Vec<String> = pdt_collect::registry::entries()
-                .map(|es| es.iter().map(|e| e.name.clone()).collect())
-                .unwrap_or_default();
-            format!(
-                "dataset `{arg}` is neither a registry name ({}) nor a pdt dataset directory (no manifest.json)",
-                names.join(", ")
-            )
-        })?;
+    let path = found.ok_or_else(|| Invalid::UnknownDataset {
+        arg: arg.into(),
+        names: registry::entries()
+            .map(|es| es.iter().map(|e| e.name.clone()).collect::<Vec<_>>())
+            .unwrap_or_default()
+            .join(", "),
+    })?;
     let path = path.canonicalize().unwrap_or(path);
     let name = path
         .file_name()
@@ -834,40 +830,44 @@ fn toml_where(text: &str, span: Option<std::ops::Range<usize>>) -> String {
 mod tests {
     use super::*;
 
-    fn file(text: &str) -> std::result::Result<Experiment, String> {
-        let f: ExperimentFile = toml::from_str(text).map_err(|e| e.to_string())?;
-        Experiment::check(f, "t", Path::new("."))
+    fn file(text: &str) -> std::result::Result<Experiment, Box<dyn std::error::Error>> {
+        let f: ExperimentFile = toml::from_str(text)?;
+        Ok(Experiment::check(f, "t", Path::new("."))?)
+    }
+
+    /// The one line a file is refused with.
+    fn refused(text: &str) -> String {
+        file(text).err().expect("refused").to_string()
     }
 
     const DATA: &str = "datasets = [\"pdt/hopper-medium-v0\"]\n";
 
     #[test]
     fn unknown_keys_methods_and_labels_are_refused_with_the_valid_ones() {
-        let e = file(&format!("{DATA}methods = [\"pdt\", \"td3\"]")).unwrap_err();
+        let e = refused(&format!("{DATA}methods = [\"pdt\", \"td3\"]"));
         assert!(
             e.contains("unknown method `td3`") && e.contains("cql-bc"),
             "{e}"
         );
-        let e = file(&format!("{DATA}methods = [\"pdt\"]\nepochs = 3")).unwrap_err();
+        let e = refused(&format!("{DATA}methods = [\"pdt\"]\nepochs = 3"));
         assert!(e.contains("unknown field `epochs`"), "{e}");
-        let e = file(&format!("{DATA}methods = [\"pdt\"]\nlabels = [\"many\"]")).unwrap_err();
+        let e = refused(&format!("{DATA}methods = [\"pdt\"]\nlabels = [\"many\"]"));
         assert!(e.contains("invalid subset 'many'"), "{e}");
-        let e = file(&format!(
+        let e = refused(&format!(
             "{DATA}methods = [\"pdt\"]\n[model]\nembed_dimm = 8"
-        ))
-        .unwrap_err();
+        ));
         assert!(e.contains("[model]") && e.contains("embed_dimm"), "{e}");
-        let e = file(&format!("{DATA}methods = [\"cql\"]\n[cql]\nalpha = 8")).unwrap_err();
+        let e = refused(&format!("{DATA}methods = [\"cql\"]\n[cql]\nalpha = 8"));
         assert!(e.contains("[cql]") && e.contains("alpha"), "{e}");
-        let e = file(&format!("{DATA}methods = [\"pdt\"]\n[model]\nn_layer = 0")).unwrap_err();
+        let e = refused(&format!("{DATA}methods = [\"pdt\"]\n[model]\nn_layer = 0"));
         assert!(e.contains("model.n_layer"), "{e}");
-        let e = file("datasets = [\"pdt/hopper-medium-v9\"]\nmethods = [\"pdt\"]").unwrap_err();
+        let e = refused("datasets = [\"pdt/hopper-medium-v9\"]\nmethods = [\"pdt\"]");
         assert!(
             e.contains("pdt/hopper-medium-v0") && e.contains("pdt/maze2d-large-v0"),
             "{e}"
         );
         // D4RL's name, once the registry's: one line naming pdt's.
-        let e = file("datasets = [\"hopper-medium-v2\"]\nmethods = [\"pdt\"]").unwrap_err();
+        let e = refused("datasets = [\"hopper-medium-v2\"]\nmethods = [\"pdt\"]");
         assert!(
             e.contains("pdt/hopper-medium-v0") && e.contains("D4RL"),
             "{e}"
@@ -1023,7 +1023,7 @@ mod tests {
                 assert_eq!(t.config.finetune.dt_target, DtTarget::Chen, "{}", node.id);
             }
         }
-        let e = file(&format!("{DATA}methods = [\"dt\"]\ndt_target = \"best\"")).unwrap_err();
+        let e = refused(&format!("{DATA}methods = [\"dt\"]\ndt_target = \"best\""));
         assert!(e.contains("labelled-best"), "{e}");
     }
 

@@ -82,15 +82,7 @@ def run(
 
 
 def _run_local(file: PathLike, runs: PathLike, jobs: int, threads: Optional[int]) -> Dict[str, Any]:
-    argv = [sys.executable, "-m", "pdt", "experiment", os.fspath(file), "--runs", os.fspath(runs),
-            "--jobs", str(jobs), "--json"]
-    if threads is not None:
-        argv += ["--threads", str(threads)]
-    proc = subprocess.run(argv, stdout=subprocess.PIPE, stderr=None, stdin=subprocess.DEVNULL)
-    out = proc.stdout.decode(errors="replace")
-    if proc.returncode != 0:
-        raise _pdt.PdtError(f"pdt experiment {os.fspath(file)} exited with status {proc.returncode}")
-    return json.loads(out)
+    return json.loads(_pdt.experiment_local(os.fspath(file), os.fspath(runs), jobs, threads))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -432,14 +424,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     a = p.parse_args(argv)
     if a.threads is not None and a.threads < 1:
         p.error("--threads: at least 1")
-    if a.ray is None:
-        # pdt experiment itself, in this process: its bars, its messages, its exit status.
-        from .__main__ import main as pdt_main
-        argv = ["experiment", a.file, "--runs", a.runs, "--jobs", str(a.jobs)]
-        argv += ["--threads", str(a.threads)] if a.threads is not None else []
-        return pdt_main(argv + (["--json"] if a.json else []))
+    executor, address = ("local", None) if a.ray is None else ("ray", a.ray or None)
     try:
-        result = run(a.file, "ray", runs=a.runs, threads=a.threads, address=a.ray or None)
+        result = run(a.file, executor, runs=a.runs, jobs=a.jobs, threads=a.threads, address=address)
     except (_pdt.PdtError, ValueError, FileNotFoundError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
