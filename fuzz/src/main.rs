@@ -395,11 +395,7 @@ fn fuzz(t: &Target, a: &Args, heartbeat: &Arc<AtomicU64>) -> Result<Tally, Strin
                 let _ = std::fs::remove_file(&kept);
             }
             Err(panic) => {
-                let msg = panic
-                    .downcast_ref::<&str>()
-                    .map(|s| s.to_string())
-                    .or_else(|| panic.downcast_ref::<String>().cloned())
-                    .unwrap_or_default();
+                let msg = pdt_cli::panic_message(&*panic);
                 tally
                     .failures
                     .push(format!("panic: {msg} (input: {})", kept.display()));

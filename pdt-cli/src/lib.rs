@@ -103,18 +103,22 @@ pub fn job_of(
     }
 }
 
+/// What a panic said: its message when it carried one (every front end's one line for a bug).
+pub fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_default()
+}
+
 /// Runs `pdt` with `argv` (the program's name first, as `std::env::args_os` gives it) and
 /// returns the exit status. `launcher` is how a job of `pdt experiment` starts this same
 /// program: the binary's path, or `python -m pdt`.
 pub fn run(argv: impl IntoIterator<Item = OsString>, launcher: Vec<String>) -> u8 {
     // A bug must still end in one line, not a backtrace dump.
     std::panic::set_hook(Box::new(|info| {
-        let msg = info
-            .payload()
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| info.payload().downcast_ref::<String>().cloned())
-            .unwrap_or_default();
+        let msg = panic_message(info.payload());
         let at = info
             .location()
             .map(|l| format!(" at {}:{}", l.file(), l.line()))
