@@ -1,8 +1,8 @@
 """pdt.experiment: the smoke experiment on this machine and on a local Ray cluster, same table.
 
 The local executor runs as ``python -m pdt experiment`` (the package's own command line); the
-Ray one as tasks on ``ray.init(num_cpus=2)``, whose workers send every file back through the
-object store. One thread per job in both, so the jobs compute the same thing.
+Ray one ships each typed job as a task on ``ray.init(num_cpus=2)``, whose workers send every file
+back through the object store. One thread per job in both, so the jobs compute the same thing.
 """
 
 from __future__ import annotations
@@ -91,7 +91,9 @@ def test_ray_gives_the_local_table(cluster, local_run, tmp_path):
     for job in plan["jobs"]:
         ours, theirs = here / job["id"], local_run / job["id"]
         assert json.loads((ours / "summary.json").read_text())
-        assert (ours / "command.txt").read_text().split()[1:3] == ["-m", "pdt"]
+        # The typed job, and `cd runs/NAME && python -m pdt job JOB-ID/job.json`.
+        assert json.loads((ours / "job.json").read_text()) == job["job"], job["id"]
+        assert (ours / "command.txt").read_text().split()[-4:] == ["-m", "pdt", "job", f"{job['id']}/job.json"]
         if (theirs / "ckpt.mpk").exists():
             assert weights(ours / "ckpt.mpk") == weights(theirs / "ckpt.mpk"), job["id"]
             assert logged(ours) == logged(theirs), job["id"]

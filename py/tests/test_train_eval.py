@@ -245,6 +245,23 @@ def test_cql_and_cql_bc_train_and_act_as_policies(tmp_path, hopper_dataset):
         policy.reset(mode="pdt")
 
 
+def test_keywords_and_flags_make_one_job(tmp_path, hopper_dataset):
+    """Python's keywords and the CLI's flags go through one rule (pdt-job's TrainRequest): the
+    same run either way, down to the config it records and the weights it learns."""
+    flags = subprocess.run(
+        [sys.executable, "-m", "pdt", "train", "dt", "--data", str(hopper_dataset), "--trajectories", "5",
+         "--steps", "4", "--batch-size", "8", "--threads", "1", "--lr", "3e-4", "--eval-episodes", "1",
+         "--max-steps", "5", "--rtg-samples", "3", "--out", str(tmp_path / "a.mpk"), "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, check=False)
+    assert flags.returncode == 0, flags.stderr.decode()[-2000:]
+    a = json.loads(flags.stdout)
+    b = pdt.train_dt(hopper_dataset, tmp_path / "b.mpk", trajectories=5, steps=4, batch_size=8, threads=1,
+                     lr=3e-4, eval_episodes=1, max_steps=5, rtg_samples=3)
+    assert a["weights_sha256"] == b["weights_sha256"]
+    assert (tmp_path / "a.run" / "config.toml").read_text() == (tmp_path / "b.run" / "config.toml").read_text()
+    assert a["epochs"][0]["return_mean"] == b["epochs"][0]["return_mean"]
+
+
 def test_dt_and_bc_run_the_same_protocol_and_dt_aims_at_its_labelled_best(tmp_path, hopper_dataset):
     dt = pdt.train_dt(hopper_dataset, tmp_path / "dt.mpk", trajectories=5, eval_episodes=1,
                       epochs=2, steps_per_epoch=2, max_steps=10, batch_size=8, threads=2)

@@ -13,7 +13,7 @@ use crate::rollout::{EvalOptions, EvalSummary, Evaluation, Mode, Policy};
 
 /// How `R_t` is chosen, as asked for; [`EvalRequest::resolve`] turns it into a [`Mode`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "lowercase", try_from = "String")]
 pub enum ModeChoice {
     /// The largest of `rtg_samples` bins drawn from the RTG head (paper Eq. 3).
     Pdt,
@@ -32,6 +32,15 @@ impl FromStr for ModeChoice {
                 "unknown mode '{s}' (pdt or dt)"
             ))),
         }
+    }
+}
+
+// Read as the flag is, so that a bad name is refused in the same words everywhere.
+impl TryFrom<String> for ModeChoice {
+    type Error = EvalError;
+
+    fn try_from(s: String) -> Result<Self> {
+        s.parse()
     }
 }
 
