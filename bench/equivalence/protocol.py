@@ -30,7 +30,7 @@ def d4rl_normalized(env: str, ret: float) -> float:
 
 
 def epoch_seed(seed: int, epoch: int) -> int:
-    """pdt_lab::epoch_seed: episode i of `epoch` in a run seeded `seed` resets with this + i."""
+    """pdt_job::epoch_seed: episode i of `epoch` in a run seeded `seed` resets with this + i."""
     return (seed << 32) | ((epoch % (1 << 16)) << 16)
 
 
