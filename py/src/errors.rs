@@ -2,9 +2,7 @@
 //! CLI's message.
 
 use pyo3::create_exception;
-use pyo3::exceptions::{
-    PyException, PyFileExistsError, PyFileNotFoundError, PyValueError,
-};
+use pyo3::exceptions::{PyException, PyFileExistsError, PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
 
 use pdt_data::DataError;
@@ -199,7 +197,9 @@ pub(crate) type Outcome<T> = std::result::Result<T, Failure>;
 impl From<pdt_lab::LabError> for Failure {
     fn from(e: pdt_lab::LabError) -> Self {
         let class = match &e {
-            pdt_lab::LabError::Experiment { .. } | pdt_lab::LabError::Invalid { .. } => Class::Value,
+            pdt_lab::LabError::Experiment { .. } | pdt_lab::LabError::Invalid { .. } => {
+                Class::Value
+            }
             pdt_lab::LabError::NotARun(_) => Class::NotFound,
             _ => Class::Other,
         };

@@ -51,7 +51,11 @@ pub(crate) fn experiment_local(
 /// earlier run's, else one per job.
 #[pyfunction]
 #[pyo3(signature = (file, runs, threads=None))]
-pub(crate) fn experiment_plan(file: PathBuf, runs: PathBuf, threads: Option<usize>) -> PyResult<String> {
+pub(crate) fn experiment_plan(
+    file: PathBuf,
+    runs: PathBuf,
+    threads: Option<usize>,
+) -> PyResult<String> {
     let plan = (|| -> std::result::Result<_, pdt_lab::LabError> {
         let x = pdt_lab::experiment::Experiment::load(&file)?;
         let plan = x.plan_under(&runs, threads, 1)?;

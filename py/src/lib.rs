@@ -18,10 +18,10 @@
 
 mod blocking;
 mod data;
+mod env;
 mod errors;
 mod eval;
 mod experiment;
-mod env;
 mod train;
 
 use pyo3::prelude::*;

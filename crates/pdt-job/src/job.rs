@@ -375,7 +375,9 @@ impl TrainRequest {
             }
             (TrainKind::Finetune, Some(_), _) => {}
             (_, Some(_), _) => {
-                return refuse("only fine-tuning starts from a checkpoint (resume continues a run)");
+                return refuse(
+                    "only fine-tuning starts from a checkpoint (resume continues a run)",
+                );
             }
             (TrainKind::CqlBc, _, _) | (_, _, None) => {}
             (_, _, Some(_)) => return refuse("only cql-bc imitates a pool"),
@@ -421,7 +423,13 @@ impl TrainRequest {
             let mut config = RlConfig::default();
             self.configure(&mut config, |c, k, v| c.set(k, v))?;
             let given = explicit_steps(config.train.steps);
-            plan_steps(&mut config.train.steps, &mut dry, self.eval_episodes, epochs, given)?;
+            plan_steps(
+                &mut config.train.steps,
+                &mut dry,
+                self.eval_episodes,
+                epochs,
+                given,
+            )?;
             config.train.threads = pdt_train::thread_count(config.train.threads);
             config.validate()?;
             let job = RlJob {
@@ -620,7 +628,9 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
         Job::Eval(e) => eval(e, front, &cancel),
         Job::Pretrain(t) | Job::Bc(t) | Job::Finetune(t) | Job::Dt(t) => {
             let mut cfg = t.config.clone();
-            let opts = t.protocol.run_options(&t.output, &mut cfg.train.steps, &cancel)?;
+            let opts = t
+                .protocol
+                .run_options(&t.output, &mut cfg.train.steps, &cancel)?;
             let device = t.device.device(true)?;
             let data = registry::resolve(&t.data)?;
             let kind = match job {
@@ -643,7 +653,11 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
                 }
                 _ => {
                     let labelled = Dataset::open(&data)?;
-                    let pre = t.checkpoint.as_ref().map(|p| Checkpoint::read(p)).transpose()?;
+                    let pre = t
+                        .checkpoint
+                        .as_ref()
+                        .map(|p| Checkpoint::read(p))
+                        .transpose()?;
                     let init = pre.as_ref().zip(t.checkpoint.as_deref());
                     pdt_train::finetune(&labelled, init, &cfg, &opts, &device, observer)?
                 }
@@ -652,7 +666,9 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
         }
         Job::Cql(r) | Job::CqlBc(r) => {
             let mut cfg = r.config.clone();
-            let opts = r.protocol.run_options(&r.output, &mut cfg.train.steps, &cancel)?;
+            let opts = r
+                .protocol
+                .run_options(&r.output, &mut cfg.train.steps, &cancel)?;
             let device = r.device.device(true)?;
             let labelled = Dataset::open(&registry::resolve(&r.data)?)?;
             // The pool is opened reward-free: no reward of it is ever decoded.
@@ -660,7 +676,11 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
                 Some(p) => Some(RewardFreeDataset::open(&registry::resolve(p)?)?),
                 None => None,
             };
-            let kind = if pool.is_some() { Kind::CqlBc } else { Kind::Cql };
+            let kind = if pool.is_some() {
+                Kind::CqlBc
+            } else {
+                Kind::Cql
+            };
             let watch = front.training(kind);
             let note = |line: &str| watch.note(line);
             let scored = scorer(&*watch, &r.protocol, &r.output.out, cfg.train.seed, &note);
@@ -727,8 +747,8 @@ fn build(b: &BuildJob, front: &dyn Front, cancel: &Cancel) -> Result<JobResult> 
         force: false,
         cancel: cancel.clone(),
     };
-    let observer = front.building(&entry);
-    let report = registry::build_all(&[&entry], &opts, 1, &*observer)
+    let observer = front.building(entry);
+    let report = registry::build_all(&[entry], &opts, 1, &*observer)
         .pop()
         .ok_or_else(|| JobError::Request(format!("{}: nothing was built", b.dataset)))??;
     Ok(JobResult::Build(report))
@@ -754,11 +774,18 @@ mod tests {
     #[test]
     fn keywords_split_into_the_request_and_settings_by_name() {
         let r = request();
-        assert_eq!((r.eval_episodes, r.epochs, r.rtg_samples), (4, Some(3), Some(5)));
+        assert_eq!(
+            (r.eval_episodes, r.epochs, r.rtg_samples),
+            (4, Some(3), Some(5))
+        );
         assert_eq!(r.target_return, Some(pdt_model::DtTarget::Chen));
         let mut names: Vec<&str> = r.settings.keys().map(String::as_str).collect();
         names.sort_unstable();
-        assert_eq!(names, ["lr", "threads", "trajectories"], "nulls are left out");
+        assert_eq!(
+            names,
+            ["lr", "threads", "trajectories"],
+            "nulls are left out"
+        );
         let Job::Dt(t) = r.job(TrainKind::Dt).unwrap() else {
             panic!()
         };
@@ -775,8 +802,13 @@ mod tests {
             "checkpoint": "c.mpk", "episodes": 3, "mode": "dt", "seed": 2,
         })))
         .unwrap();
-        assert_eq!((e.request.episodes, e.request.mode, e.seed), (3, Some(pdt_eval::ModeChoice::Dt), 2));
-        let e = EvalJob::from_keywords(keywords(serde_json::json!({"checkpoint": "c", "epsiodes": 3})));
+        assert_eq!(
+            (e.request.episodes, e.request.mode, e.seed),
+            (3, Some(pdt_eval::ModeChoice::Dt), 2)
+        );
+        let e = EvalJob::from_keywords(keywords(
+            serde_json::json!({"checkpoint": "c", "epsiodes": 3}),
+        ));
         assert!(e.unwrap_err().to_string().contains("epsiodes"));
     }
 
@@ -790,7 +822,11 @@ mod tests {
         r.settings.insert("steps".into(), 20.into());
         refused(&r, TrainKind::Dt, "3 x 7");
         refused(&request(), TrainKind::Pretrain, "not to pre-training");
-        refused(&request(), TrainKind::Finetune, "needs the pre-trained checkpoint");
+        refused(
+            &request(),
+            TrainKind::Finetune,
+            "needs the pre-trained checkpoint",
+        );
         let mut r = request();
         r.pool = Some("p".into());
         refused(&r, TrainKind::Cql, "only cql-bc");
@@ -820,8 +856,14 @@ mod tests {
         };
         assert_eq!(t.config.model, pre, "the checkpoint's, not the default");
         r.settings.insert("embed_dim".into(), 32.into());
-        let e = r.job_from(TrainKind::Finetune, Some(&pre)).unwrap_err().to_string();
-        assert!(e.contains("model.embed_dim=32") && e.contains("model.embed_dim=16"), "{e}");
+        let e = r
+            .job_from(TrainKind::Finetune, Some(&pre))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("model.embed_dim=32") && e.contains("model.embed_dim=16"),
+            "{e}"
+        );
         // Restating the checkpoint's own shape is no request for another.
         r.settings.insert("embed_dim".into(), 16.into());
         assert!(r.job_from(TrainKind::Finetune, Some(&pre)).is_ok());

@@ -19,10 +19,10 @@ pub mod protocol;
 
 pub use error::{JobError, Result};
 pub use job::{
-    BuildJob, Epochs, EvalJob, Front, Job, JobResult, Output, Protocol, Quiet, RlJob,
-    RlReport, Silent, TrainJob, TrainKind, TrainReport, TrainRequest, Watch, execute,
+    BuildJob, Epochs, EvalJob, Front, Job, JobResult, Output, Protocol, Quiet, RlJob, RlReport,
+    Silent, TrainJob, TrainKind, TrainReport, TrainRequest, Watch, execute,
 };
 pub use protocol::{
-    AsEpoch, EpochEval, EpochScore, MAX_EPOCH_EPISODES, Score, epoch_seed, plan_epochs,
-    plan_steps, score_of,
+    AsEpoch, EpochEval, EpochScore, MAX_EPOCH_EPISODES, Score, epoch_seed, plan_epochs, plan_steps,
+    score_of,
 };

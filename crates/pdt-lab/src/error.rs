@@ -11,7 +11,7 @@ pub enum LabError {
     Experiment { path: PathBuf, detail: String },
     /// An experiment file that parses but no run can use.
     #[error("{}: {why}", path.display())]
-    Invalid { path: PathBuf, why: Invalid },
+    Invalid { path: PathBuf, why: Box<Invalid> },
     #[error("{}: {detail}", path.display())]
     Io { path: PathBuf, detail: String },
     #[error("{}: not an experiment's run directory (no plan.json: `pdt experiment FILE` writes one)", .0.display())]
@@ -46,9 +46,7 @@ pub enum Invalid {
     Empty(&'static str),
     #[error("datasets `{0}` and `{1}` are both named `{2}` (rename a directory)")]
     SameName(String, String, String),
-    #[error(
-        "budget: pretrain_steps, epochs, steps_per_epoch and eval_episodes must be at least 1"
-    )]
+    #[error("budget: pretrain_steps, epochs, steps_per_epoch and eval_episodes must be at least 1")]
     Budget,
     #[error("threads: at least 1 (leave it out to share the cores among jobs)")]
     Threads,

@@ -365,7 +365,7 @@ impl Experiment {
         Experiment::check(file, stem, path.parent().unwrap_or(Path::new("."))).map_err(|why| {
             LabError::Invalid {
                 path: path.to_path_buf(),
-                why,
+                why: Box::new(why),
             }
         })
     }
@@ -477,20 +477,21 @@ impl Experiment {
                     seed,
                     threads,
                 };
-                let node = |id: String,
-                            deps: Vec<String>,
-                            job: Job,
-                            labels: Option<(Method, Option<Subset>)>| Node {
-                    id,
-                    deps,
-                    job,
-                    cell: labels.map(|(method, labels)| Cell {
-                        dataset: d.name.clone(),
-                        method,
-                        labels,
-                        seed,
-                    }),
-                };
+                let node =
+                    |id: String,
+                     deps: Vec<String>,
+                     job: Job,
+                     labels: Option<(Method, Option<Subset>)>| Node {
+                        id,
+                        deps,
+                        job,
+                        cell: labels.map(|(method, labels)| Cell {
+                            dataset: d.name.clone(),
+                            method,
+                            labels,
+                            seed,
+                        }),
+                    };
                 // One pre-training per mask variant, shared by every method that fine-tunes.
                 let mut pretrained: BTreeMap<bool, (String, ModelSection)> = BTreeMap::new();
                 for mask in [true, false] {
@@ -525,7 +526,10 @@ impl Experiment {
                             }
                             _ => {
                                 let (pre, model) = &pretrained[&(method != Method::PdtNoMask)];
-                                (runs.finetune(&id, method, labels, pre, model)?, vec![pre.clone()])
+                                (
+                                    runs.finetune(&id, method, labels, pre, model)?,
+                                    vec![pre.clone()],
+                                )
                             }
                         };
                         jobs.push(node(id, deps, job, Some((method, Some(labels)))));
@@ -616,7 +620,8 @@ impl Runs<'_> {
 
     /// On `labels` labelled trajectories, the subset the seed picks.
     fn labelled(&self, mut r: TrainRequest, labels: Subset) -> TrainRequest {
-        r.settings.insert("trajectories".into(), labels.to_string().into());
+        r.settings
+            .insert("trajectories".into(), labels.to_string().into());
         r.settings.insert("subset_seed".into(), self.seed.into());
         r
     }
@@ -752,9 +757,10 @@ fn check_sections(file: &ExperimentFile) -> std::result::Result<(), Invalid> {
             detail: e.message().to_string(),
         }
     };
-    let transformer: pdt_train::TrainConfig = doc(&[("model", &file.model), ("train", &file.train)])
-        .try_into()
-        .map_err(unread("[model] / [train]"))?;
+    let transformer: pdt_train::TrainConfig =
+        doc(&[("model", &file.model), ("train", &file.train)])
+            .try_into()
+            .map_err(unread("[model] / [train]"))?;
     transformer.validate()?;
     let _: pdt_rl::RlConfig = doc(&[("cql", &file.cql)])
         .try_into()
@@ -837,7 +843,7 @@ mod tests {
 
     /// The one line a file is refused with.
     fn refused(text: &str) -> String {
-        file(text).err().expect("refused").to_string()
+        file(text).expect_err("refused").to_string()
     }
 
     const DATA: &str = "datasets = [\"pdt/hopper-medium-v0\"]\n";

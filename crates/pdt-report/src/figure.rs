@@ -15,8 +15,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use serde::Serialize;
 
-use pdt_lab::error::{LabError, Result};
 use pdt_data::Subset;
+use pdt_lab::error::{LabError, Result};
 use pdt_lab::experiment::{Method, Plan, labels_name};
 
 use crate::rtg_map::RtgMap;

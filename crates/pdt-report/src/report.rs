@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use pdt_lab::error::{LabError, Result};
 use pdt_data::Subset;
+use pdt_lab::error::{LabError, Result};
 use pdt_lab::experiment::{Method, Plan, labels_name};
 
 use crate::scores::{JobScore, Stat, scores};

@@ -4,8 +4,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use pdt_lab::error::{LabError, Result};
 use pdt_data::Subset;
+use pdt_lab::error::{LabError, Result};
 use pdt_lab::experiment::{Method, Plan, files};
 use serde::Serialize;
 
