@@ -22,8 +22,8 @@ pub enum DeviceChoice {
 /// A device that is not there.
 #[derive(Debug, thiserror::Error)]
 pub enum DeviceError {
-    #[error("unknown device '{0}' (cpu, cuda, wgpu)")]
-    Unknown(String),
+    #[error(transparent)]
+    Unknown(#[from] crate::NameError),
     #[error(
         "this pdt was built without the {0} device; rebuild it with `cargo build --release -p pdt-cli --features {0}`"
     )]
@@ -34,12 +34,7 @@ impl FromStr for DeviceChoice {
     type Err = DeviceError;
 
     fn from_str(s: &str) -> Result<Self, DeviceError> {
-        match s {
-            "cpu" => Ok(DeviceChoice::Cpu),
-            "cuda" => Ok(DeviceChoice::Cuda),
-            "wgpu" => Ok(DeviceChoice::Wgpu),
-            _ => Err(DeviceError::Unknown(s.into())),
-        }
+        Ok(crate::parse_name("device", s)?)
     }
 }
 
@@ -69,7 +64,10 @@ mod tests {
     fn the_cpu_is_always_there_and_gpus_need_their_feature() {
         assert!(DeviceChoice::Cpu.device(true).unwrap().is_autodiff());
         assert!(!DeviceChoice::Cpu.device(false).unwrap().is_autodiff());
-        assert!("tpu".parse::<DeviceChoice>().is_err());
+        assert_eq!(
+            "tpu".parse::<DeviceChoice>().unwrap_err().to_string(),
+            "unknown device 'tpu' (cpu, cuda, wgpu)"
+        );
         #[cfg(not(feature = "cuda"))]
         assert!(
             DeviceChoice::Cuda

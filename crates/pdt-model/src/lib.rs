@@ -22,12 +22,14 @@ pub mod device;
 pub mod fused;
 pub mod mlp;
 pub mod model;
+pub mod names;
 
 pub use artifact::{
     ActorShape, Artifact, ArtifactError, BadTarget, ConfigView, DatasetIdentity, DtTarget, Kind,
     ModelSection, Normalizer, PolicyConfig, RtgBins, STATE_STD_EPS, weights_bytes,
 };
 pub use device::{DeviceChoice, DeviceError};
+pub use names::{NameError, names, parse_name};
 
 pub use model::{
     DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, QkvInit, RtgMode, TokenOrder,

@@ -327,16 +327,10 @@ impl TokenOrder {
 }
 
 impl std::str::FromStr for TokenOrder {
-    type Err = String;
+    type Err = crate::NameError;
 
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "state-first" => Ok(TokenOrder::StateFirst),
-            "return-first" => Ok(TokenOrder::ReturnFirst),
-            _ => Err(format!(
-                "unknown token order '{s}' (state-first, return-first)"
-            )),
-        }
+    fn from_str(s: &str) -> Result<Self, crate::NameError> {
+        crate::parse_name("token order", s)
     }
 }
 
@@ -353,14 +347,10 @@ pub enum QkvInit {
 }
 
 impl std::str::FromStr for QkvInit {
-    type Err = String;
+    type Err = crate::NameError;
 
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "gpt2" => Ok(QkvInit::Gpt2),
-            "xavier" => Ok(QkvInit::Xavier),
-            _ => Err(format!("unknown qkv init '{s}' (gpt2, xavier)")),
-        }
+    fn from_str(s: &str) -> Result<Self, crate::NameError> {
+        crate::parse_name("qkv init", s)
     }
 }
 

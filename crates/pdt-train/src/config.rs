@@ -11,7 +11,7 @@ use pdt_model::{DtTarget, PolicyConfig};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Result, TrainError};
+use crate::error::{BadSteps, Result, TrainError};
 
 /// Everything a run depends on besides the data.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -87,24 +87,11 @@ pub enum RtgGradient {
     Detached,
 }
 
-impl RtgGradient {
-    pub const NAMES: &str = "joint, clip-each, normalized, detached";
-}
-
 impl FromStr for RtgGradient {
-    type Err = String;
+    type Err = pdt_model::NameError;
 
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "joint" => Ok(RtgGradient::Joint),
-            "clip-each" => Ok(RtgGradient::ClipEach),
-            "normalized" => Ok(RtgGradient::Normalized),
-            "detached" => Ok(RtgGradient::Detached),
-            _ => Err(format!(
-                "unknown rtg gradient '{s}' ({})",
-                RtgGradient::NAMES
-            )),
-        }
+    fn from_str(s: &str) -> std::result::Result<Self, pdt_model::NameError> {
+        pdt_model::parse_name("rtg gradient", s)
     }
 }
 
@@ -118,17 +105,10 @@ pub enum Freeze {
 }
 
 impl FromStr for Freeze {
-    type Err = String;
+    type Err = pdt_model::NameError;
 
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "none" => Ok(Freeze::None),
-            "attention" => Ok(Freeze::Attention),
-            "attention-mlp" => Ok(Freeze::AttentionMlp),
-            _ => Err(format!(
-                "unknown freeze '{s}' (none, attention, attention-mlp)"
-            )),
-        }
+    fn from_str(s: &str) -> std::result::Result<Self, pdt_model::NameError> {
+        pdt_model::parse_name("freeze", s)
     }
 }
 
@@ -331,7 +311,7 @@ pub fn set_field<T: Serialize + DeserializeOwned>(
     };
     let value = match (field, value) {
         ("steps" | "warmup_steps" | "log_every" | "save_every", serde_json::Value::String(v)) => {
-            parse_steps(&v).map_err(bad)?.into()
+            parse_steps(&v).map_err(|e| bad(e.to_string()))?.into()
         }
         (_, v) => v,
     };
@@ -364,7 +344,7 @@ pub fn thread_count(threads: usize) -> usize {
 }
 
 /// Parses step counts the way people write them: `100k`, `1m`, `2500`, `1_000`.
-pub fn parse_steps(s: &str) -> std::result::Result<u64, String> {
+pub fn parse_steps(s: &str) -> std::result::Result<u64, BadSteps> {
     let t = s.trim().to_ascii_lowercase().replace('_', "");
     let (num, mult) = match t.strip_suffix('k') {
         Some(n) => (n, 1_000f64),
@@ -375,7 +355,7 @@ pub fn parse_steps(s: &str) -> std::result::Result<u64, String> {
     };
     match num.parse::<f64>() {
         Ok(v) if v >= 0.0 && v.is_finite() && (v * mult).fract() == 0.0 => Ok((v * mult) as u64),
-        _ => Err(format!("'{s}' is not a step count (e.g. 2500, 100k, 1m)")),
+        _ => Err(BadSteps(s.to_string())),
     }
 }
 
@@ -391,6 +371,24 @@ mod tests {
         assert_eq!(parse_steps("2_500"), Ok(2_500));
         assert!(parse_steps("ten").is_err());
         assert!(parse_steps("1.0001k").is_err());
+        assert_eq!(
+            parse_steps("ten").unwrap_err().to_string(),
+            "'ten' is not a step count (e.g. 2500, 100k, 1m)"
+        );
+    }
+
+    #[test]
+    fn the_fine_tuning_enums_name_what_they_take() {
+        assert_eq!("clip-each".parse(), Ok(RtgGradient::ClipEach));
+        assert_eq!("attention-mlp".parse(), Ok(Freeze::AttentionMlp));
+        assert_eq!(
+            "x".parse::<RtgGradient>().unwrap_err().to_string(),
+            "unknown rtg gradient 'x' (joint, clip-each, normalized, detached)"
+        );
+        assert_eq!(
+            "x".parse::<Freeze>().unwrap_err().to_string(),
+            "unknown freeze 'x' (none, attention, attention-mlp)"
+        );
     }
 
     #[test]

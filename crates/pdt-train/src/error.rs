@@ -70,3 +70,8 @@ impl TrainError {
         TrainError::io(path, std::io::Error::other(detail.to_string()))
     }
 }
+
+/// A step count that does not read ([`crate::parse_steps`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("'{0}' is not a step count (e.g. 2500, 100k, 1m)")]
+pub struct BadSteps(pub String);

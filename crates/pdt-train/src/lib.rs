@@ -35,7 +35,7 @@ pub use config::{
     FinetuneSection, Freeze, ModelSection, RtgGradient, TrainConfig, TrainSection, overlay,
     overlay_toml, parse_steps, read_toml, set_field, thread_count,
 };
-pub use error::{Result, TrainError};
+pub use error::{BadSteps, Result, TrainError};
 pub use pdt_model::{DatasetIdentity, Kind};
 pub use run::{
     EpochError, Observer, RunLock, RunLog, RunOptions, Snapshot, check_pending_epoch, check_resume,
