@@ -43,6 +43,16 @@ pub enum ArtifactError {
 
 pub type Result<T, E = ArtifactError> = std::result::Result<T, E>;
 
+/// Writing a model's weights as safetensors ([`weights_bytes`]).
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    /// burn-store's own message; the caller names the file.
+    #[error("{0}")]
+    Store(burn::store::SafetensorsStoreError),
+    #[error("burn-store wrote malformed safetensors")]
+    Malformed,
+}
+
 /// What produced the weights.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -680,11 +690,11 @@ impl<C> AsRef<Artifact<C>> for Artifact<C> {
 
 /// The safetensors bytes of a model's weights, in a canonical form: the same weights always
 /// give the same bytes (so `weights_sha256` identifies what was learned).
-pub fn weights_bytes<M: ModuleSnapshot>(model: &M) -> std::result::Result<Vec<u8>, String> {
+pub fn weights_bytes<M: ModuleSnapshot>(model: &M) -> Result<Vec<u8>, WeightsError> {
     let mut store = SafetensorsStore::from_bytes(None);
-    model.save_into(&mut store).map_err(|e| e.to_string())?;
-    let bytes = store.get_bytes().map_err(|e| e.to_string())?;
-    canonical_safetensors(&bytes).ok_or_else(|| "burn-store wrote malformed safetensors".into())
+    model.save_into(&mut store).map_err(WeightsError::Store)?;
+    let bytes = store.get_bytes().map_err(WeightsError::Store)?;
+    canonical_safetensors(&bytes).ok_or(WeightsError::Malformed)
 }
 
 /// Rewrites a safetensors header with sorted keys (burn-store fills `__metadata__` from a

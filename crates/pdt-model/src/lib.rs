@@ -26,7 +26,7 @@ pub mod names;
 
 pub use artifact::{
     ActorShape, Artifact, ArtifactError, BadTarget, ConfigView, DatasetIdentity, DtTarget, Kind,
-    ModelSection, Normalizer, PolicyConfig, RtgBins, STATE_STD_EPS, weights_bytes,
+    ModelSection, Normalizer, PolicyConfig, RtgBins, STATE_STD_EPS, WeightsError, weights_bytes,
 };
 pub use device::{DeviceChoice, DeviceError};
 pub use names::{NameError, names, parse_name};

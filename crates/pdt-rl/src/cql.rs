@@ -27,6 +27,7 @@
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
+use burn::store::RecordError;
 use pdt_model::fused::relu_mlp::{BLOCK_ROWS, DenseGrad, ReluMlp, Workspace};
 use pdt_model::mlp::{Actor, ActorConfig, Critic, CriticConfig, TrainedScalar, tanh_gaussian};
 use rand::{RngExt, SeedableRng};
@@ -691,7 +692,7 @@ impl CqlLearner {
     }
 
     /// The optimizers' states (actor, critics, temperature, Lagrange weight), for a checkpoint.
-    pub fn optimizer_bytes(&self) -> Result<[Vec<u8>; 4], String> {
+    pub fn optimizer_bytes(&self) -> Result<[Vec<u8>; 4], RecordError> {
         let bytes = optimizer_bytes;
         Ok([
             bytes(&self.actor_opt)?,
@@ -702,7 +703,7 @@ impl CqlLearner {
     }
 
     /// Restores what [`CqlLearner::optimizer_bytes`] saved.
-    pub fn load_optimizers(&mut self, saved: [&Vec<u8>; 4]) -> Result<(), String> {
+    pub fn load_optimizers(&mut self, saved: [&Vec<u8>; 4]) -> Result<(), RecordError> {
         let load = load_optimizer;
         self.actor_opt = load(&self.actor_opt, saved[0])?;
         self.critic_opt = load(&self.critic_opt, saved[1])?;
@@ -804,17 +805,17 @@ impl CqlLearner {
 }
 
 /// An optimizer's state as bytes, for a checkpoint.
-pub(crate) fn optimizer_bytes(o: &ModuleOptimizer) -> Result<Vec<u8>, String> {
-    o.into_bytes()
-        .map(|b| b.to_vec())
-        .map_err(|e| e.to_string())
+pub(crate) fn optimizer_bytes(o: &ModuleOptimizer) -> Result<Vec<u8>, RecordError> {
+    o.into_bytes().map(|b| b.to_vec())
 }
 
 /// `o` with the state [`optimizer_bytes`] saved.
-pub(crate) fn load_optimizer(o: &ModuleOptimizer, b: &[u8]) -> Result<ModuleOptimizer, String> {
+pub(crate) fn load_optimizer(
+    o: &ModuleOptimizer,
+    b: &[u8],
+) -> Result<ModuleOptimizer, RecordError> {
     o.clone()
         .from_bytes(burn::tensor::Bytes::from_bytes_vec(b.to_vec()))
-        .map_err(|e| e.to_string())
 }
 
 /// `target <- (1 - tau) target + tau online`, parameter by parameter (same structure, so the

@@ -21,6 +21,7 @@
 //! to evaluate each epoch. It shares pdt-train's run options, errors and epoch log.
 
 pub mod cql;
+pub mod error;
 pub mod replay;
 pub mod run;
 pub mod sac;
@@ -30,6 +31,7 @@ pub use cql::{
     UpdateMetrics, actor_losses, conservative_weight, critic_grads_cpu, critic_loss, lagrange_loss,
     sample_targets,
 };
+pub use error::StateError;
 pub use replay::{Batch, PairBatch, Pairs, Transitions};
 pub use run::{RlCheckpoint, RlConfig, RlSummary, RlTrain, StepLine, train};
 pub use sac::{SacConfig, SacLearner, SacMetrics, SacState, td_loss, td_target};

@@ -28,6 +28,7 @@ use crate::cql::{
     ActorSide, CqlNets, Critics, RowStats, StateLoss, critic_pass, host, load_optimizer,
     optimizer_bytes, polyak,
 };
+use crate::error::StateError;
 use crate::replay::{Batch, BatchTensors};
 
 /// SAC's settings: rlkit's for MuJoCo locomotion (two hidden layers of 256, Adam at 3e-4).
@@ -229,8 +230,8 @@ impl SacLearner {
     }
 
     /// The learner as a checkpoint holds it.
-    pub fn state(&self) -> Result<SacState, String> {
-        let bytes = optimizer_bytes;
+    pub fn state(&self) -> Result<SacState, StateError> {
+        let bytes = |o| optimizer_bytes(o).map_err(StateError::Optimizer);
         Ok(SacState {
             step: self.step,
             rng_word_pos: self.rng.get_word_pos(),
@@ -242,15 +243,14 @@ impl SacLearner {
     }
 
     /// Restores what [`SacLearner::state`] saved (`path` names the file in errors).
-    pub fn restore(&mut self, state: &SacState, path: &std::path::Path) -> Result<(), String> {
-        let saved = pdt_model::artifact::load_weights(self.saved(), &state.nets, path)
-            .map_err(|e| e.to_string())?;
+    pub fn restore(&mut self, state: &SacState, path: &std::path::Path) -> Result<(), StateError> {
+        let saved = pdt_model::artifact::load_weights(self.saved(), &state.nets, path)?;
         self.nets.actor = saved.actor;
         self.nets.critics = saved.critics;
         self.nets.targets = saved.targets.no_grad();
         self.nets.log_alpha = saved.log_alpha;
         let load = |o: &ModuleOptimizer, b: &Vec<u8>| {
-            load_optimizer(o, b).map_err(|e| format!("optimizer state: {e}"))
+            load_optimizer(o, b).map_err(StateError::LoadOptimizer)
         };
         self.actor_opt = load(&self.actor_opt, &state.actor_optimizer)?;
         self.critic_opt = load(&self.critic_opt, &state.critic_optimizer)?;
