@@ -632,7 +632,7 @@ pub fn write_d4rl(path: &Path, data: &D4rlFile, opts: WriteOptions) -> Result<()
     let n = data.steps.len() as u64;
     let s = &data.steps;
     let mut fb = h5::FileBuilder::new();
-    let bool_type = bool_enum_type().map_err(|detail| write_err(path, detail))?;
+    let bool_type = bool_enum_type(path)?;
 
     let chunk_rows = n.clamp(1, 10_000);
     let put_f32 = |fb: &mut h5::FileBuilder, name: &str, v: &[f32], cols: usize| {
@@ -665,7 +665,7 @@ pub fn write_d4rl(path: &Path, data: &D4rlFile, opts: WriteOptions) -> Result<()
             let mut shape = vec![n];
             shape.extend(info.step_shape.iter().map(|&d| u64::from(d)));
             let ds = group.create_dataset(&info.name);
-            put_values(ds, &info.values, &bool_type).map_err(|d| write_err(path, d))?;
+            put_values(ds, &info.values, &bool_type);
             ds.with_shape(&shape);
             compress(ds, &shape, chunk_rows, opts);
         }
@@ -673,7 +673,7 @@ pub fn write_d4rl(path: &Path, data: &D4rlFile, opts: WriteOptions) -> Result<()
     }
     if !data.metadata.is_empty() {
         let mut group = fb.create_group("metadata");
-        write_meta(&mut group, &data.metadata, &bool_type).map_err(|d| write_err(path, d))?;
+        write_meta(&mut group, &data.metadata, &bool_type);
         fb.add_group(group.finish());
     }
     fb.write(path).map_err(|e| write_err(path, e.to_string()))
@@ -686,13 +686,14 @@ pub(crate) fn write_err(path: &Path, detail: String) -> DataError {
     }
 }
 
-/// h5py's bool: an enum over int8 with FALSE = 0 and TRUE = 1.
-pub(crate) fn bool_enum_type() -> std::result::Result<h5::Datatype, String> {
+/// h5py's bool: an enum over int8 with FALSE = 0 and TRUE = 1 (`path`, the file being written,
+/// names it in the error).
+pub(crate) fn bool_enum_type(path: &Path) -> Result<h5::Datatype> {
     h5::EnumTypeBuilder::with_base(h5::make_i8_type())
         .value("FALSE", 0)
         .value("TRUE", 1)
         .build()
-        .map_err(|e| e.to_string())
+        .map_err(|e| write_err(path, e.to_string()))
 }
 
 fn compress(ds: &mut h5::DatasetBuilder, shape: &[u64], chunk_rows: u64, opts: WriteOptions) {
@@ -703,11 +704,7 @@ fn compress(ds: &mut h5::DatasetBuilder, shape: &[u64], chunk_rows: u64, opts: W
     }
 }
 
-fn put_values(
-    ds: &mut h5::DatasetBuilder,
-    values: &Values,
-    bool_type: &h5::Datatype,
-) -> std::result::Result<(), String> {
+fn put_values(ds: &mut h5::DatasetBuilder, values: &Values, bool_type: &h5::Datatype) {
     match values {
         Values::F32(v) => ds.with_f32_data(v),
         Values::F64(v) => ds.with_f64_data(v),
@@ -728,29 +725,27 @@ fn put_values(
             ds.with_vlen_strings(&refs)
         }
     };
-    Ok(())
 }
 
 fn write_meta(
     group: &mut h5::GroupBuilder,
     tree: &BTreeMap<String, MetaNode>,
     bool_type: &h5::Datatype,
-) -> std::result::Result<(), String> {
+) {
     for (name, node) in tree {
         match node {
             MetaNode::Array(arr) => {
                 let ds = group.create_dataset(name);
-                put_values(ds, &arr.values, bool_type)?;
+                put_values(ds, &arr.values, bool_type);
                 ds.with_shape(&arr.shape);
             }
             MetaNode::Group(sub) => {
                 let mut child = group.create_group(name);
-                write_meta(&mut child, sub, bool_type)?;
+                write_meta(&mut child, sub, bool_type);
                 group.add_group(child.finish());
             }
         }
     }
-    Ok(())
 }
 
 #[cfg(test)]

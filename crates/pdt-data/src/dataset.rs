@@ -490,7 +490,10 @@ fn load(dir: &Path, with_rewards: bool) -> Result<Loaded> {
                     detail,
                 };
                 let bytes = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
-                let shard = read_shard(&bytes, with_rewards).map_err(corrupt)?;
+                let shard = read_shard(&bytes, with_rewards).map_err(|err| DataError::Shard {
+                    path: path.clone(),
+                    err,
+                })?;
                 let d = &shard.decoded;
                 if d.trajectories.len() != entry.n_trajectories
                     || d.steps.len() != entry.n_transitions
@@ -522,9 +525,9 @@ fn load(dir: &Path, with_rewards: bool) -> Result<Loaded> {
             let first = decoded.trajectories.is_empty();
             decoded
                 .append(shard.decoded)
-                .map_err(|detail| DataError::CorruptShard {
+                .map_err(|err| DataError::Shard {
                     path: dir.join(&entry.file),
-                    detail,
+                    err,
                 })?;
             if first {
                 decoded.reserve_steps(manifest.n_transitions);

@@ -70,6 +70,11 @@ pub enum DataError {
     #[error("{}: corrupt shard ({detail})", path.display())]
     CorruptShard { path: PathBuf, detail: String },
 
+    /// A shard whose bytes do not decode, where [`DataError::CorruptShard`] is one that decodes
+    /// but disagrees with the manifest.
+    #[error("{}: corrupt shard ({err})", path.display())]
+    Shard { path: PathBuf, err: ShardError },
+
     #[error("asked for {requested} labelled trajectories but the dataset has {available}")]
     SubsetTooLarge { requested: usize, available: usize },
 
@@ -96,4 +101,76 @@ impl DataError {
             err: source,
         }
     }
+}
+
+/// Why a shard's bytes are not a pdt shard ([`DataError::CorruptShard`] names the file).
+#[derive(Debug, thiserror::Error)]
+pub enum ShardError {
+    #[error("not a whole MCAP file (cut short?)")]
+    NotWholeMcap,
+    #[error("no MCAP footer where it belongs (cut short?)")]
+    NoFooter,
+    #[error("the footer points outside the file")]
+    FooterOutside,
+    #[error("the summary section does not match its CRC (the file is corrupt)")]
+    SummaryCrc,
+    #[error("no MCAP data-end record before the summary (the file is corrupt)")]
+    NoDataEnd,
+    #[error("the data section does not match its CRC (the file is corrupt)")]
+    DataCrc,
+    /// The MCAP reader's own message.
+    #[error("{0}")]
+    Mcap(mcap::McapError),
+    #[error("the MCAP file has no summary section (was it cut short?)")]
+    NoSummary,
+    #[error("the chunk at byte {at}: {fault}")]
+    Chunk { at: u64, fault: ChunkFault },
+    #[error("a message is not a pdt.trajectory.v1 trajectory (bad magic)")]
+    BadMagic,
+    #[error("message ends early (needs {needs} bytes at {at})")]
+    EndsEarly { needs: usize, at: usize },
+    #[error("column size overflows")]
+    ColumnOverflow,
+    #[error("an info name is not UTF-8")]
+    InfoName,
+    #[error("unknown dtype code {0}")]
+    UnknownDtype(u8),
+    #[error("bad header length {0}")]
+    HeaderLength(usize),
+    #[error("{0} bytes after the last column")]
+    Trailing(usize),
+    #[error("trajectories disagree on their layout")]
+    Layout,
+    #[error("trajectories disagree on infos/{0}")]
+    Infos(String),
+}
+
+/// What is wrong with one chunk of a shard.
+#[derive(Debug, thiserror::Error)]
+pub enum ChunkFault {
+    #[error("the index points outside the file or at another record")]
+    OutsideFile,
+    #[error("not a chunk")]
+    NotAChunk,
+    /// The MCAP parser's own message.
+    #[error("{0}")]
+    Parse(mcap::McapError),
+    #[error("it claims {size} bytes uncompressed, its index {index} (at most {max})")]
+    Size { size: u64, index: u64, max: u64 },
+    #[error("zstd: {0}")]
+    Zstd(std::io::Error),
+    #[error("unsupported compression `{0}`")]
+    Compression(String),
+    #[error("{got} bytes uncompressed, not {size}")]
+    Decompressed { got: usize, size: u64 },
+    #[error("its CRC does not match its content")]
+    Crc,
+    #[error("a record cut short")]
+    RecordCut,
+    #[error("a record of {0} bytes runs past the chunk's end")]
+    RecordOverrun(u64),
+    #[error("a message that does not parse")]
+    Message,
+    #[error("a message on channel {0}, which the file does not declare")]
+    UnknownChannel(u16),
 }

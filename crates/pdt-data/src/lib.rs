@@ -45,7 +45,7 @@ pub use dataset::{
     Dataset, LabelledSubset, RewardFreeDataset, RewardFreeInfo, StateActions, Subset, Trajectory,
 };
 pub use env::{EnvId, ReferenceScores, UnknownEnv};
-pub use error::{DataError, Result};
+pub use error::{ChunkFault, DataError, Result, ShardError};
 pub use manifest::{
     InfoSpec, MANIFEST, Manifest, ManifestSummary, MemoryPlan, ReturnStats, ShardEntry,
 };

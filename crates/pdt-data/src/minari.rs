@@ -252,16 +252,17 @@ pub fn read_minari(path: &Path) -> Result<(SourceFile, MinariInfo)> {
     Ok((source, info))
 }
 
-/// gymnasium's EnvSpec of a pdt env, as `EnvSpec.to_json()` writes it (gymnasium 1.x).
-fn env_spec_json(env: EnvId, version: u32) -> Result<String, String> {
+/// gymnasium's EnvSpec of a pdt env, as `EnvSpec.to_json()` writes it (gymnasium 1.x); `dir`,
+/// the dataset being written, names it in the error.
+fn env_spec_json(env: EnvId, version: u32, dir: &Path) -> Result<String> {
     let (class, module) = match env {
         EnvId::Halfcheetah => ("HalfCheetah", "half_cheetah"),
         EnvId::Hopper => ("Hopper", "hopper"),
         EnvId::Walker2d => ("Walker2d", "walker2d"),
         other => {
-            return Err(format!(
-                "{} has no gymnasium env Minari knows",
-                other.name()
+            return Err(unwritable(
+                dir,
+                format!("{} has no gymnasium env Minari knows", other.name()),
             ));
         }
     };
@@ -329,7 +330,7 @@ pub fn write_minari(
             "the dataset has no next_observations: an episode's last state is unknown",
         )
     })?;
-    env_spec_json(env, version).map_err(|d| unwritable(&dir, d))?;
+    env_spec_json(env, version, &dir)?;
     let staging = dir.with_file_name(format!(
         ".{}.tmp-{}",
         dir.file_name()
@@ -361,12 +362,12 @@ fn write_files(
 ) -> Result<()> {
     let s = &data.steps;
     let data_dir = staging.join("data");
-    let spec = env_spec_json(env, version).map_err(|d| unwritable(&data_dir, d))?;
+    let spec = env_spec_json(env, version, &data_dir)?;
     let (o, a) = (s.obs_dim, s.act_dim);
     let spans = crate::split_trajectories(&s.terminals, &s.timeouts);
     std::fs::create_dir_all(&data_dir).map_err(|e| DataError::io(&data_dir, e))?;
     let file_path = data_dir.join(DATA_FILE);
-    let bool_type = bool_enum_type().map_err(|d| write_err(&file_path, d))?;
+    let bool_type = bool_enum_type(&file_path)?;
     let mut fb = h5::FileBuilder::new();
     for (i, span) in spans.iter().enumerate() {
         let (start, end) = (span.start, span.start + span.len);

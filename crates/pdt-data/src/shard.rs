@@ -8,6 +8,7 @@ use std::io::Cursor;
 use rayon::prelude::*;
 
 use crate::d4rl::Steps;
+use crate::error::{ChunkFault, ShardError};
 use crate::values::{DType, InfoColumn, Values};
 
 /// The channel every trajectory message is written to.
@@ -195,7 +196,7 @@ impl Decoded {
     }
 
     /// Appends `other`; fails when the two disagree on dims or infos.
-    pub fn append(&mut self, other: Decoded) -> Result<(), String> {
+    pub fn append(&mut self, other: Decoded) -> Result<(), ShardError> {
         if other.trajectories.is_empty() {
             return Ok(());
         }
@@ -213,7 +214,7 @@ impl Decoded {
             || s.next_observations.is_some() != o.next_observations.is_some()
             || s.infos.len() != o.infos.len()
         {
-            return Err("trajectories disagree on their layout".into());
+            return Err(ShardError::Layout);
         }
         s.observations.extend_from_slice(&o.observations);
         s.actions.extend_from_slice(&o.actions);
@@ -225,7 +226,7 @@ impl Decoded {
         for (a, b) in s.infos.iter_mut().zip(&o.infos) {
             if a.name != b.name || a.step_shape != b.step_shape || !a.values.extend_from(&b.values)
             {
-                return Err(format!("trajectories disagree on infos/{}", a.name));
+                return Err(ShardError::Infos(a.name.clone()));
             }
         }
         if let (Some(a), Some(b)) = (&mut self.rewards, &other.rewards) {
@@ -254,7 +255,7 @@ impl Decoded {
     }
 
     /// Decodes one message and appends it.
-    pub fn push_message(&mut self, msg: &[u8]) -> Result<(), String> {
+    pub fn push_message(&mut self, msg: &[u8]) -> Result<(), ShardError> {
         let mut one = Decoded::new(self.rewards.is_some());
         decode_into(msg, &mut one)?;
         self.append(one)
@@ -268,33 +269,35 @@ struct Bytes<'a> {
 }
 
 impl<'a> Bytes<'a> {
-    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8], ShardError> {
         let end = self.pos.checked_add(n).filter(|&e| e <= self.buf.len());
-        let end =
-            end.ok_or_else(|| format!("message ends early (needs {n} bytes at {})", self.pos))?;
+        let end = end.ok_or(ShardError::EndsEarly {
+            needs: n,
+            at: self.pos,
+        })?;
         let out = &self.buf[self.pos..end];
         self.pos = end;
         Ok(out)
     }
 
-    fn u32(&mut self) -> Result<u32, String> {
+    fn u32(&mut self) -> Result<u32, ShardError> {
         let b = self.take(4)?;
         Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
     }
 
-    fn u8(&mut self) -> Result<u8, String> {
+    fn u8(&mut self) -> Result<u8, ShardError> {
         Ok(self.take(1)?[0])
     }
 
     /// A column of `n` elements of `size` bytes, then the padding to 8.
-    fn column(&mut self, n: usize, size: usize) -> Result<&'a [u8], String> {
-        let bytes = n.checked_mul(size).ok_or("column size overflows")?;
+    fn column(&mut self, n: usize, size: usize) -> Result<&'a [u8], ShardError> {
+        let bytes = n.checked_mul(size).ok_or(ShardError::ColumnOverflow)?;
         let col = self.take(bytes)?;
         self.take(self.pos.next_multiple_of(8) - self.pos)?;
         Ok(col)
     }
 
-    fn f32s(&mut self, n: usize) -> Result<Vec<f32>, String> {
+    fn f32s(&mut self, n: usize) -> Result<Vec<f32>, ShardError> {
         Ok(self
             .column(n, 4)?
             .chunks_exact(4)
@@ -302,7 +305,7 @@ impl<'a> Bytes<'a> {
             .collect())
     }
 
-    fn flags(&mut self, n: usize) -> Result<Vec<bool>, String> {
+    fn flags(&mut self, n: usize) -> Result<Vec<bool>, ShardError> {
         Ok(self.column(n, 1)?.iter().map(|&b| b != 0).collect())
     }
 }
@@ -334,10 +337,10 @@ fn decode_values(dtype: DType, bytes: &[u8]) -> Values {
 }
 
 /// Decodes one message into an empty `Decoded`.
-fn decode_into(msg: &[u8], out: &mut Decoded) -> Result<(), String> {
+fn decode_into(msg: &[u8], out: &mut Decoded) -> Result<(), ShardError> {
     let mut b = Bytes { buf: msg, pos: 0 };
     if b.take(4)? != MAGIC {
-        return Err("a message is not a pdt.trajectory.v1 trajectory (bad magic)".into());
+        return Err(ShardError::BadMagic);
     }
     let header_len = b.u32()? as usize;
     let t = b.u32()? as usize;
@@ -349,16 +352,16 @@ fn decode_into(msg: &[u8], out: &mut Decoded) -> Result<(), String> {
     for _ in 0..n_infos {
         let name_len = b.u32()? as usize;
         let name = std::str::from_utf8(b.take(name_len)?)
-            .map_err(|_| "an info name is not UTF-8")?
+            .map_err(|_| ShardError::InfoName)?
             .to_string();
         let code = b.u8()?;
-        let dtype = DType::from_code(code).ok_or_else(|| format!("unknown dtype code {code}"))?;
+        let dtype = DType::from_code(code).ok_or(ShardError::UnknownDtype(code))?;
         let ndim = b.u8()? as usize;
         let step_shape = (0..ndim).map(|_| b.u32()).collect::<Result<Vec<_>, _>>()?;
         infos.push((name, dtype, step_shape));
     }
     if header_len < b.pos || !header_len.is_multiple_of(8) {
-        return Err(format!("bad header length {header_len}"));
+        return Err(ShardError::HeaderLength(header_len));
     }
     b.pos = header_len;
 
@@ -397,7 +400,7 @@ fn decode_into(msg: &[u8], out: &mut Decoded) -> Result<(), String> {
         }
     }
     if b.pos != msg.len() {
-        return Err(format!("{} bytes after the last column", msg.len() - b.pos));
+        return Err(ShardError::Trailing(msg.len() - b.pos));
     }
     out.trajectories.push((t, flags & FLAG_TRUNCATED != 0));
     Ok(())
@@ -491,44 +494,45 @@ fn chunk_messages(
     buf: &[u8],
     summary: &mcap::Summary,
     idx: &mcap::records::ChunkIndex,
-    mut each: impl FnMut(u64, &[u8]) -> Result<(), String>,
-) -> Result<(), String> {
+    mut each: impl FnMut(u64, &[u8]) -> Result<(), ShardError>,
+) -> Result<(), ShardError> {
     use mcap::records::{Record, op};
     let at = idx.chunk_start_offset;
-    let bad = |what: String| format!("the chunk at byte {at}: {what}");
+    let bad = |fault: ChunkFault| ShardError::Chunk { at, fault };
     let record = usize::try_from(at)
         .ok()
         .zip(usize::try_from(idx.chunk_length).ok())
         .and_then(|(from, len)| buf.get(from..from.checked_add(len)?))
         .filter(|r| r.len() >= 9 && r[0] == op::CHUNK)
-        .ok_or_else(|| bad("the index points outside the file or at another record".into()))?;
+        .ok_or_else(|| bad(ChunkFault::OutsideFile))?;
     let (header, data) = match mcap::parse_record(op::CHUNK, &record[9..]) {
         Ok(Record::Chunk { header, data }) => (header, data),
-        Ok(_) => return Err(bad("not a chunk".into())),
-        Err(e) => return Err(bad(e.to_string())),
+        Ok(_) => return Err(bad(ChunkFault::NotAChunk)),
+        Err(e) => return Err(bad(ChunkFault::Parse(e))),
     };
     let size = header.uncompressed_size;
     if size != idx.uncompressed_size || size > MAX_CHUNK_BYTES {
-        return Err(bad(format!(
-            "it claims {size} bytes uncompressed, its index {} (at most {MAX_CHUNK_BYTES})",
-            idx.uncompressed_size
-        )));
+        return Err(bad(ChunkFault::Size {
+            size,
+            index: idx.uncompressed_size,
+            max: MAX_CHUNK_BYTES,
+        }));
     }
     let content: std::borrow::Cow<[u8]> = match header.compression.as_str() {
         "" => data,
         "zstd" => zstd::bulk::decompress(&data, size as usize)
-            .map_err(|e| bad(format!("zstd: {e}")))?
+            .map_err(|e| bad(ChunkFault::Zstd(e)))?
             .into(),
-        other => return Err(bad(format!("unsupported compression `{other}`"))),
+        other => return Err(bad(ChunkFault::Compression(other.to_string()))),
     };
     if content.len() as u64 != size {
-        return Err(bad(format!(
-            "{} bytes uncompressed, not {size}",
-            content.len()
-        )));
+        return Err(bad(ChunkFault::Decompressed {
+            got: content.len(),
+            size,
+        }));
     }
     if header.uncompressed_crc != 0 && crc32fast::hash(&content) != header.uncompressed_crc {
-        return Err(bad("its CRC does not match its content".into()));
+        return Err(bad(ChunkFault::Crc));
     }
     let mut rest: &[u8] = &content;
     while !rest.is_empty() {
@@ -538,25 +542,23 @@ fn chunk_messages(
                 le.copy_from_slice(&len[..8]);
                 (*opcode, u64::from_le_bytes(le))
             }
-            _ => return Err(bad("a record cut short".into())),
+            _ => return Err(bad(ChunkFault::RecordCut)),
         };
         let body = usize::try_from(len)
             .ok()
             .and_then(|len| rest.get(9..9usize.checked_add(len)?))
-            .ok_or_else(|| bad(format!("a record of {len} bytes runs past the chunk's end")))?;
+            .ok_or_else(|| bad(ChunkFault::RecordOverrun(len)))?;
         rest = &rest[9 + body.len()..];
         if opcode != op::MESSAGE {
             continue;
         }
         let Ok(Record::Message { header, data }) = mcap::parse_record(opcode, body) else {
-            return Err(bad("a message that does not parse".into()));
+            return Err(bad(ChunkFault::Message));
         };
-        let channel = summary.channels.get(&header.channel_id).ok_or_else(|| {
-            bad(format!(
-                "a message on channel {}, which the file does not declare",
-                header.channel_id
-            ))
-        })?;
+        let channel = summary
+            .channels
+            .get(&header.channel_id)
+            .ok_or_else(|| bad(ChunkFault::UnknownChannel(header.channel_id)))?;
         if channel.topic == TOPIC {
             each(header.log_time, &data)?;
         }
@@ -569,12 +571,12 @@ fn chunk_messages(
 /// trusts the lengths it reads (a string's, a record's) and allocates them before it reads
 /// the bytes, so a corrupt length must never reach it; a CRC that matches means the bytes are
 /// the ones the writer wrote.
-fn check_crcs(buf: &[u8]) -> Result<(), String> {
+fn check_crcs(buf: &[u8]) -> Result<(), ShardError> {
     const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
     let n = buf.len();
     // magic | data section | DataEnd (opcode, length 4, crc) | summary | footer | magic
     if n < 2 * MCAP_MAGIC.len() + 29 || !buf.starts_with(MCAP_MAGIC) || !buf.ends_with(MCAP_MAGIC) {
-        return Err("not a whole MCAP file (cut short?)".into());
+        return Err(ShardError::NotWholeMcap);
     }
     let u64_at = |at: usize| {
         let mut le = [0u8; 8];
@@ -588,40 +590,40 @@ fn check_crcs(buf: &[u8]) -> Result<(), String> {
     };
     let footer = n - MCAP_MAGIC.len() - 29;
     if buf[footer] != mcap::records::op::FOOTER || u64_at(footer + 1) != 20 {
-        return Err("no MCAP footer where it belongs (cut short?)".into());
+        return Err(ShardError::NoFooter);
     }
     let summary_start = usize::try_from(u64_at(footer + 9))
         .ok()
         .filter(|&s| s >= MCAP_MAGIC.len() + 13 && s <= footer)
-        .ok_or("the footer points outside the file")?;
+        .ok_or(ShardError::FooterOutside)?;
     let summary_crc = u32_at(footer + 25);
     if summary_crc == 0 || crc32fast::hash(&buf[summary_start..footer + 25]) != summary_crc {
-        return Err("the summary section does not match its CRC (the file is corrupt)".into());
+        return Err(ShardError::SummaryCrc);
     }
     let data_end = summary_start - 13;
     if buf[data_end] != mcap::records::op::DATA_END || u64_at(data_end + 1) != 4 {
-        return Err("no MCAP data-end record before the summary (the file is corrupt)".into());
+        return Err(ShardError::NoDataEnd);
     }
     let data_crc = u32_at(data_end + 9);
     if data_crc == 0 || crc32fast::hash(&buf[..data_end]) != data_crc {
-        return Err("the data section does not match its CRC (the file is corrupt)".into());
+        return Err(ShardError::DataCrc);
     }
     Ok(())
 }
 
 /// Reads a whole shard, decompressing its chunks on all cores.
-pub fn read_shard(buf: &[u8], with_rewards: bool) -> Result<ReadShard, String> {
+pub fn read_shard(buf: &[u8], with_rewards: bool) -> Result<ReadShard, ShardError> {
     check_crcs(buf)?;
     let summary = mcap::Summary::read(buf)
-        .map_err(|e| e.to_string())?
-        .ok_or("the MCAP file has no summary section (was it cut short?)")?;
+        .map_err(ShardError::Mcap)?
+        .ok_or(ShardError::NoSummary)?;
     let attachment = summary
         .attachment_indexes
         .iter()
         .find(|a| a.name == METADATA_ATTACHMENT)
         .map(|idx| mcap::read::attachment(buf, idx).map(|a| a.data.into_owned()))
         .transpose()
-        .map_err(|e| e.to_string())?;
+        .map_err(ShardError::Mcap)?;
 
     struct Part {
         decoded: Decoded,
@@ -641,7 +643,7 @@ pub fn read_shard(buf: &[u8], with_rewards: bool) -> Result<ReadShard, String> {
             })?;
             Ok(part)
         })
-        .collect::<Result<_, String>>()?;
+        .collect::<Result<_, ShardError>>()?;
 
     let steps = parts.iter().map(|p| p.decoded.steps.len()).sum();
     let mut decoded = Decoded::new(with_rewards);
@@ -662,17 +664,17 @@ pub fn read_shard(buf: &[u8], with_rewards: bool) -> Result<ReadShard, String> {
 #[cfg(test)]
 pub fn read_shard_metadata(
     buf: &[u8],
-) -> Result<BTreeMap<String, BTreeMap<String, String>>, String> {
+) -> Result<BTreeMap<String, BTreeMap<String, String>>, ShardError> {
     let summary = mcap::Summary::read(buf)
-        .map_err(|e| e.to_string())?
-        .ok_or("the MCAP file has no summary section")?;
+        .map_err(ShardError::Mcap)?
+        .ok_or(ShardError::NoSummary)?;
     summary
         .metadata_indexes
         .iter()
         .map(|idx| {
             mcap::read::metadata(buf, idx)
                 .map(|m| (m.name, m.metadata))
-                .map_err(|e| e.to_string())
+                .map_err(ShardError::Mcap)
         })
         .collect()
 }
