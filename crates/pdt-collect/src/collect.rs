@@ -321,7 +321,7 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 
-fn scalar(v: Values) -> MetaNode {
+pub(crate) fn scalar(v: Values) -> MetaNode {
     MetaNode::Array(MetaArray {
         shape: Vec::new(),
         values: v,
@@ -355,59 +355,6 @@ pub fn policy_metadata(snapshot: &crate::ars::Snapshot) -> MetaNode {
             scalar(Values::F64(vec![eval_return])),
         ),
     ]))
-}
-
-/// A SAC snapshot's actor as D4RL's `metadata/policy` group names rlkit's: `fc0`, `fc1`, ...
-/// for the hidden layers, `last_fc` (the mean) and `last_fc_log_std`, each `weight`
-/// `[out, in]` (torch's layout) and `bias` `[out]`; and its evaluated return.
-pub fn sac_policy_metadata(snapshot: &crate::sac::SacSnapshot) -> MetaNode {
-    let layer = |k: usize, w: Vec<f64>, b: Vec<f64>| {
-        let n = b.len();
-        MetaNode::Group(BTreeMap::from([
-            (
-                "weight".to_string(),
-                MetaNode::Array(MetaArray {
-                    shape: vec![n as u64, k as u64],
-                    values: Values::F64(w),
-                }),
-            ),
-            (
-                "bias".to_string(),
-                MetaNode::Array(MetaArray {
-                    shape: vec![n as u64],
-                    values: Values::F64(b),
-                }),
-            ),
-        ]))
-    };
-    // Columns `cols` of a [k, n] row-major layer, transposed to [out, in].
-    let torch = |d: &pdt_model::fused::relu_mlp::Dense, cols: std::ops::Range<usize>| {
-        let w = cols
-            .clone()
-            .flat_map(|j| (0..d.k).map(move |i| f64::from(d.w[i * d.n + j])))
-            .collect();
-        let b = cols.map(|j| f64::from(d.b[j])).collect();
-        layer(d.k, w, b)
-    };
-    let layers = &snapshot.actor.net.layers;
-    let act = snapshot.actor.act_dim;
-    let mut group = BTreeMap::new();
-    if let Some((last, hidden)) = layers.split_last() {
-        for (i, d) in hidden.iter().enumerate() {
-            group.insert(format!("fc{i}"), torch(d, 0..d.n));
-        }
-        group.insert("last_fc".to_string(), torch(last, 0..act));
-        group.insert("last_fc_log_std".to_string(), torch(last, act..2 * act));
-    }
-    group.insert(
-        "eval_return".to_string(),
-        scalar(Values::F64(vec![snapshot.eval_return])),
-    );
-    group.insert(
-        "env_steps".to_string(),
-        scalar(Values::I64(vec![snapshot.env_steps as i64])),
-    );
-    MetaNode::Group(group)
 }
 
 /// Transitions -> the D4RL layout: observations, actions, rewards, terminals, timeouts,

@@ -263,9 +263,9 @@ pub fn collect(req: &CollectRequest, observer: &dyn CollectObserver) -> Result<C
             _ => unreachable!("random is handled above; medium-replay always trains"),
         };
         let policy = if q == Quality::Expert { expert } else { medium };
-        meta.insert("policy".into(), collect::sac_policy_metadata(policy));
+        meta.insert("policy".into(), online::policy_metadata(policy));
         if q == Quality::MediumExpert {
-            meta.insert("expert_policy".into(), collect::sac_policy_metadata(expert));
+            meta.insert("expert_policy".into(), online::policy_metadata(expert));
         }
         let returns = PolicyReturns {
             medium: medium.eval_return,

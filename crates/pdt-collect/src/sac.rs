@@ -15,12 +15,13 @@
 //! from seeds that are functions of the run's seed and the episode's index, so nothing of the
 //! env but its physics state needs saving, and a save is only ever at an episode's end.
 
+use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::{BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use pdt_data::Cancel;
+use pdt_data::{Cancel, MetaArray, MetaNode, Values};
 use pdt_env::{EnvName, Environment, make_env};
 use pdt_model::mlp::CpuActor;
 use pdt_rl::{SacConfig, SacLearner, SacState, Transitions};
@@ -31,7 +32,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::ars::{Transition, rollout_with};
-use crate::collect::{Recorded, Size, episodes_of};
+use crate::collect::{Recorded, Size, episodes_of, scalar};
 use crate::error::{CollectError, Result};
 
 /// A SAC run's budget and cadence (env steps), and the learner's settings.
@@ -68,6 +69,59 @@ pub struct SacSnapshot {
     pub env_steps: u64,
     pub eval_return: f64,
     pub actor: CpuActor,
+}
+
+/// A SAC snapshot's actor as D4RL's `metadata/policy` group names rlkit's: `fc0`, `fc1`, ...
+/// for the hidden layers, `last_fc` (the mean) and `last_fc_log_std`, each `weight`
+/// `[out, in]` (torch's layout) and `bias` `[out]`; and its evaluated return.
+pub fn policy_metadata(snapshot: &SacSnapshot) -> MetaNode {
+    let layer = |k: usize, w: Vec<f64>, b: Vec<f64>| {
+        let n = b.len();
+        MetaNode::Group(BTreeMap::from([
+            (
+                "weight".to_string(),
+                MetaNode::Array(MetaArray {
+                    shape: vec![n as u64, k as u64],
+                    values: Values::F64(w),
+                }),
+            ),
+            (
+                "bias".to_string(),
+                MetaNode::Array(MetaArray {
+                    shape: vec![n as u64],
+                    values: Values::F64(b),
+                }),
+            ),
+        ]))
+    };
+    // Columns `cols` of a [k, n] row-major layer, transposed to [out, in].
+    let torch = |d: &pdt_model::fused::relu_mlp::Dense, cols: std::ops::Range<usize>| {
+        let w = cols
+            .clone()
+            .flat_map(|j| (0..d.k).map(move |i| f64::from(d.w[i * d.n + j])))
+            .collect();
+        let b = cols.map(|j| f64::from(d.b[j])).collect();
+        layer(d.k, w, b)
+    };
+    let layers = &snapshot.actor.net.layers;
+    let act = snapshot.actor.act_dim;
+    let mut group = BTreeMap::new();
+    if let Some((last, hidden)) = layers.split_last() {
+        for (i, d) in hidden.iter().enumerate() {
+            group.insert(format!("fc{i}"), torch(d, 0..d.n));
+        }
+        group.insert("last_fc".to_string(), torch(last, 0..act));
+        group.insert("last_fc_log_std".to_string(), torch(last, act..2 * act));
+    }
+    group.insert(
+        "eval_return".to_string(),
+        scalar(Values::F64(vec![snapshot.eval_return])),
+    );
+    group.insert(
+        "env_steps".to_string(),
+        scalar(Values::I64(vec![snapshot.env_steps as i64])),
+    );
+    MetaNode::Group(group)
 }
 
 /// What a run has produced so far.
