@@ -4,30 +4,33 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Result, bail};
-use clap::{Args, ValueEnum};
+use clap::Args;
+use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 use pdt_collect::ars::ArsRun;
-use pdt_collect::{CollectRequest, Quality, default_cache_dir};
+use pdt_collect::{Behaviour, CollectRequest, Quality, default_cache_dir};
 use pdt_env::EnvName;
 
-use crate::out;
 use crate::flags::size_pool;
+use crate::out;
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum QualityArg {
-    Random,
-    Medium,
-    MediumReplay,
-    Expert,
-    MediumExpert,
+/// `--quality`: [`Quality`]'s names, listed in `--help` and in the error for any other.
+fn quality_parser() -> impl TypedValueParser<Value = Quality> {
+    PossibleValuesParser::new(pdt_model::names::<Quality>()).try_map(|s| s.parse::<Quality>())
 }
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
-pub enum BehaviourArg {
-    /// Augmented Random Search: linear policies, minutes to train.
-    Ars,
-    /// Online SAC, as D4RL made its data: hours for 1M steps on two cores; the run is kept and
-    /// resumes where a killed one stopped.
-    Sac,
+/// `--behaviour`: [`Behaviour`]'s names, each with what it costs in `--help`.
+fn behaviour_parser() -> impl TypedValueParser<Value = Behaviour> {
+    let help = |b: Behaviour| match b {
+        Behaviour::Ars => "Augmented Random Search: linear policies, minutes to train",
+        Behaviour::Sac => {
+            "Online SAC, as D4RL made its data: hours for 1M steps on two cores; the run is kept \
+             and resumes where a killed one stopped"
+        }
+    };
+    PossibleValuesParser::new(
+        [Behaviour::Ars, Behaviour::Sac].map(|b| PossibleValue::new(b.name()).help(help(b))),
+    )
+    .try_map(|s| s.parse::<Behaviour>())
 }
 
 #[derive(Args, Debug)]
@@ -40,11 +43,11 @@ pub struct CollectArgs {
     /// hopper, halfcheetah, walker2d (gymnasium v4, or -v5), maze2d-umaze|medium|large.
     pub env: String,
     /// The behaviour policy (locomotion; maze2d always uses the waypoint controller).
-    #[arg(long, value_enum, default_value = "medium")]
-    pub quality: QualityArg,
+    #[arg(long, value_parser = quality_parser(), default_value = "medium")]
+    pub quality: Quality,
     /// The algorithm that trains the medium and expert policies (locomotion).
-    #[arg(long, value_enum, default_value = "ars")]
-    pub behaviour: BehaviourArg,
+    #[arg(long, value_parser = behaviour_parser(), default_value = "ars")]
+    pub behaviour: Behaviour,
     /// SAC's env-step budget (default 1M, D4RL's). The run lives in the policy cache's `sac/`
     /// directory: a longer budget later continues it.
     #[arg(long, value_parser = pdt_train::parse_steps)]
@@ -93,16 +96,6 @@ pub struct CollectArgs {
     /// Print one JSON summary on stdout.
     #[arg(long)]
     pub json: bool,
-}
-
-fn quality(q: QualityArg) -> Quality {
-    match q {
-        QualityArg::Random => Quality::Random,
-        QualityArg::Medium => Quality::Medium,
-        QualityArg::MediumReplay => Quality::MediumReplay,
-        QualityArg::Expert => Quality::Expert,
-        QualityArg::MediumExpert => Quality::MediumExpert,
-    }
 }
 
 /// The ARS or SAC bar (made only when one trains) and the line after training.
@@ -217,16 +210,15 @@ pub fn collect(args: CollectArgs) -> Result<()> {
     let started = Instant::now();
     size_pool(args.threads)?;
     match (args.behaviour, args.budget_steps, args.sac_steps) {
-        (BehaviourArg::Sac, Some(_), _) => {
+        (Behaviour::Sac, Some(_), _) => {
             bail!("--budget-steps is ARS's budget; SAC's is --sac-steps")
         }
-        (BehaviourArg::Ars, _, Some(_)) => {
+        (Behaviour::Ars, _, Some(_)) => {
             bail!("--sac-steps needs --behaviour sac (ARS's budget is --budget-steps)")
         }
         _ => {}
     }
-    if matches!(args.behaviour, BehaviourArg::Ars)
-        && (args.policies.is_some() || args.save_policies.is_some())
+    if args.behaviour == Behaviour::Ars && (args.policies.is_some() || args.save_policies.is_some())
     {
         bail!("--policies and --save-policies are SAC's (use --behaviour sac)");
     }
@@ -240,11 +232,8 @@ pub fn collect(args: CollectArgs) -> Result<()> {
     }
     let req = CollectRequest {
         env: EnvName::parse(&args.env)?,
-        quality: quality(args.quality),
-        behaviour: match args.behaviour {
-            BehaviourArg::Ars => pdt_collect::Behaviour::Ars,
-            BehaviourArg::Sac => pdt_collect::Behaviour::Sac,
-        },
+        quality: args.quality,
+        behaviour: args.behaviour,
         sac_steps: args.sac_steps,
         episodes: args.episodes,
         steps: args.steps,
@@ -291,4 +280,45 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         s.d4rl_normalized_mean,
         wall_time
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::{Args, Command, FromArgMatches};
+
+    use super::*;
+
+    fn command() -> Command {
+        CollectArgs::augment_args(Command::new("collect"))
+    }
+
+    #[test]
+    fn quality_and_behaviour_take_their_names_and_list_them() {
+        let m = command()
+            .try_get_matches_from(["collect", "hopper", "--quality", "medium-replay", "-o", "x"])
+            .unwrap();
+        let args = CollectArgs::from_arg_matches(&m).unwrap();
+        assert_eq!(args.quality, Quality::MediumReplay);
+        assert_eq!(args.behaviour, Behaviour::Ars);
+        let help = command().render_long_help().to_string();
+        assert!(
+            help.contains(
+                "[possible values: random, medium, medium-replay, expert, medium-expert]"
+            ),
+            "{help}"
+        );
+        assert!(
+            help.contains("- sac: Online SAC, as D4RL made its data"),
+            "{help}"
+        );
+        let err = command()
+            .try_get_matches_from(["collect", "hopper", "--quality", "best", "-o", "x"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("invalid value 'best' for '--quality <QUALITY>'")
+                && err.contains("[possible values: random, medium, medium-replay"),
+            "{err}"
+        );
+    }
 }

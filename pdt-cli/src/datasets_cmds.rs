@@ -5,12 +5,12 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
 use pdt_collect::registry::{self, BuildOptions, BuildReport, Entry, human_duration};
-use pdt_collect::{CollectObserver, default_cache_dir};
+use pdt_collect::{Behaviour, CollectObserver, default_cache_dir};
 use pdt_progress::Bars;
 
 use crate::collect_cmds::CollectBar;
-use crate::out;
 use crate::flags::size_pool;
+use crate::out;
 
 #[derive(Subcommand, Debug)]
 pub enum DatasetsCommand {
@@ -106,9 +106,10 @@ fn recipe(e: &Entry, transitions: Option<u64>) -> String {
         Some(n) => format!("{n} transitions"),
         None => "whole replay".to_string(),
     };
-    let what = match (e.behaviour.as_deref(), &e.policies) {
-        (Some("sac"), Some(_)) => format!("{} {}, SAC, shipped policies", e.env, e.quality),
-        (Some(b), _) => format!("{} {}, {}", e.env, e.quality, b.to_uppercase()),
+    let quality = e.quality_name();
+    let what = match (e.behaviour, &e.policies) {
+        (Some(Behaviour::Sac), Some(_)) => format!("{} {quality}, SAC, shipped policies", e.env),
+        (Some(b), _) => format!("{} {quality}, {}", e.env, b.name().to_uppercase()),
         (None, _) => format!("{}, waypoint controller", e.env),
     };
     format!("{what}, seed {}, {size}", e.seed)

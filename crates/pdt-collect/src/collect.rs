@@ -20,6 +20,7 @@ use std::collections::{BTreeMap, VecDeque};
 use pdt_data::{D4rlFile, InfoColumn, MetaArray, MetaNode, Steps, Values};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
 use crate::ars::{ArsRun, LinearPolicy, Transition, rollout, rollout_with};
 use crate::error::{CollectError, Result};
@@ -42,7 +43,8 @@ pub fn medium_target(env: &str, run_expert: f64) -> f64 {
 }
 
 /// D4RL's dataset qualities.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Quality {
     Random,
     Medium,
@@ -60,6 +62,20 @@ impl Quality {
             Quality::Expert => "expert",
             Quality::MediumExpert => "medium-expert",
         }
+    }
+}
+
+impl std::str::FromStr for Quality {
+    type Err = pdt_model::NameError;
+
+    fn from_str(s: &str) -> std::result::Result<Self, pdt_model::NameError> {
+        pdt_model::parse_name("quality", s)
+    }
+}
+
+impl std::fmt::Display for Quality {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -487,6 +503,33 @@ mod tests {
                 truncated: false,
             })
             .collect()
+    }
+
+    #[test]
+    fn qualities_read_by_their_d4rl_names() {
+        for q in [
+            Quality::Random,
+            Quality::Medium,
+            Quality::MediumReplay,
+            Quality::Expert,
+            Quality::MediumExpert,
+        ] {
+            assert_eq!(q.name().parse::<Quality>(), Ok(q));
+        }
+        assert_eq!(
+            pdt_model::names::<Quality>(),
+            [
+                "random",
+                "medium",
+                "medium-replay",
+                "expert",
+                "medium-expert"
+            ]
+        );
+        assert_eq!(
+            "best".parse::<Quality>().unwrap_err().to_string(),
+            "unknown quality 'best' (random, medium, medium-replay, expert, medium-expert)"
+        );
     }
 
     #[test]

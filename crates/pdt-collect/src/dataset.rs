@@ -14,13 +14,38 @@ use crate::error::{CollectError, Result};
 use crate::sac::{self as online, SacPolicies, SacProgress, SacRun, SacRunConfig};
 
 /// Which algorithm trains the locomotion behaviour policies.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Behaviour {
     /// Augmented Random Search: minutes, linear policies.
     #[default]
     Ars,
     /// Online SAC, as D4RL: hours for the full 1M steps, resumable.
     Sac,
+}
+
+impl Behaviour {
+    /// The name flags and the registry use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Behaviour::Ars => "ars",
+            Behaviour::Sac => "sac",
+        }
+    }
+}
+
+impl std::str::FromStr for Behaviour {
+    type Err = pdt_model::NameError;
+
+    fn from_str(s: &str) -> std::result::Result<Self, pdt_model::NameError> {
+        pdt_model::parse_name("behaviour", s)
+    }
+}
+
+impl std::fmt::Display for Behaviour {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 /// What to collect.

@@ -24,3 +24,22 @@ pub enum CollectError {
 }
 
 pub type Result<T> = std::result::Result<T, CollectError>;
+
+/// Why `datasets/registry.toml`, compiled in, does not read.
+#[derive(Debug, thiserror::Error)]
+pub enum RegistryError {
+    /// The TOML parser's own message.
+    #[error("{0}")]
+    Toml(toml::de::Error),
+    #[error(
+        "{name}: a registry name is {ns}NAME (pdt's regenerations never wear D4RL's names)",
+        ns = crate::registry::NAMESPACE
+    )]
+    Name { name: String },
+    /// An entry whose recipe is no collection request.
+    #[error("{name}: {err}")]
+    Recipe {
+        name: String,
+        err: Box<CollectError>,
+    },
+}

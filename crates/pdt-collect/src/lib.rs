@@ -27,4 +27,4 @@ pub use collect::Quality;
 pub use dataset::{
     Behaviour, CollectObserver, CollectRequest, CollectSummary, Collected, default_cache_dir,
 };
-pub use error::{CollectError, Result};
+pub use error::{CollectError, RegistryError, Result};

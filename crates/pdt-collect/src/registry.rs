@@ -18,13 +18,13 @@ use std::path::{Path, PathBuf};
 use std::sync::LazyLock;
 use std::time::Instant;
 
-use pdt_data::{Cancel, ConvertOptions, Progress};
+use pdt_data::{Cancel, ConvertOptions, EnvId, Progress};
 use pdt_env::EnvName;
 use serde::{Deserialize, Serialize};
 
 use crate::collect::Quality;
 use crate::dataset::{self, Behaviour, CollectObserver, CollectRequest, CollectSummary};
-use crate::error::{CollectError, Result};
+use crate::error::{CollectError, RegistryError, Result};
 use crate::sac::SacPolicies;
 
 const REGISTRY: &str = include_str!("../../../datasets/registry.toml");
@@ -55,12 +55,14 @@ pub struct Entry {
     /// datasets list --json`) carries a D4RL name.
     #[serde(default, skip_serializing)]
     pub regenerates: Option<String>,
-    pub env: String,
-    /// D4RL's quality name; maze2d's is `waypoint-controller`.
-    pub quality: String,
-    /// `ars` or `sac` (locomotion).
+    pub env: EnvId,
+    /// D4RL's quality; `None` is maze2d's waypoint controller, which the registry writes as
+    /// D4RL's files do, `waypoint-controller`.
+    #[serde(with = "quality_field")]
+    pub quality: Option<Quality>,
+    /// `ars` (the default) or `sac` (locomotion).
     #[serde(default)]
-    pub behaviour: Option<String>,
+    pub behaviour: Option<Behaviour>,
     pub seed: u64,
     /// The dataset's size; medium-replay without it keeps the whole replay.
     #[serde(default)]
@@ -80,23 +82,47 @@ pub struct Entry {
     pub build_seconds: Option<f64>,
 }
 
+/// What D4RL's maze2d files record as their quality.
+const WAYPOINT_CONTROLLER: &str = "waypoint-controller";
+
+/// An entry's `quality`: a [`Quality`]'s name, or [`WAYPOINT_CONTROLLER`] for `None`.
+mod quality_field {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    use super::{Quality, WAYPOINT_CONTROLLER};
+
+    pub fn serialize<S: Serializer>(q: &Option<Quality>, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(q.map_or(WAYPOINT_CONTROLLER, Quality::name))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Quality>, D::Error> {
+        let name = String::deserialize(d)?;
+        if name == WAYPOINT_CONTROLLER {
+            return Ok(None);
+        }
+        name.parse().map(Some).map_err(serde::de::Error::custom)
+    }
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct Registry {
     dataset: Vec<Entry>,
 }
 
-static ENTRIES: LazyLock<std::result::Result<Vec<Entry>, String>> = LazyLock::new(|| {
-    let reg: Registry = toml::from_str(REGISTRY).map_err(|e| e.to_string())?;
+static ENTRIES: LazyLock<std::result::Result<Vec<Entry>, RegistryError>> = LazyLock::new(|| {
+    let reg: Registry = toml::from_str(REGISTRY).map_err(RegistryError::Toml)?;
     for e in &reg.dataset {
         if !e.name.starts_with(NAMESPACE) || e.name[NAMESPACE.len()..].contains('/') {
-            return Err(format!(
-                "{}: a registry name is {NAMESPACE}NAME (pdt's regenerations never wear D4RL's names)",
-                e.name
-            ));
+            return Err(RegistryError::Name {
+                name: e.name.clone(),
+            });
         }
         e.request(None, PathBuf::new(), Cancel::default())
-            .map_err(|err| format!("{}: {err}", e.name))?;
+            .map_err(|err| RegistryError::Recipe {
+                name: e.name.clone(),
+                err: Box::new(err),
+            })?;
     }
     Ok(reg.dataset)
 });
@@ -209,7 +235,12 @@ pub fn human_duration(seconds: f64) -> String {
 
 impl Entry {
     pub fn env_name(&self) -> Result<EnvName> {
-        Ok(EnvName::parse(&self.env)?)
+        Ok(EnvName::parse(self.env.name())?)
+    }
+
+    /// The quality's name as the registry writes it (`medium`, `waypoint-controller`).
+    pub fn quality_name(&self) -> &'static str {
+        self.quality.map_or(WAYPOINT_CONTROLLER, Quality::name)
     }
 
     /// The converted dataset's directory under `root`.
@@ -250,20 +281,19 @@ impl Entry {
         let bad = |what: String| CollectError::Registry {
             detail: format!("{}: {what}", self.name),
         };
-        let quality = match (env.is_maze(), self.quality.as_str()) {
-            (true, "waypoint-controller") => Quality::Medium,
-            (false, "random") => Quality::Random,
-            (false, "medium") => Quality::Medium,
-            (false, "medium-replay") => Quality::MediumReplay,
-            (false, "expert") => Quality::Expert,
-            (false, "medium-expert") => Quality::MediumExpert,
-            (_, q) => return Err(bad(format!("quality {q:?} is not one {} has", self.env))),
+        // maze2d's waypoint controller takes no quality; the request's is unused.
+        let quality = match (env.is_maze(), self.quality) {
+            (true, None) => Quality::Medium,
+            (false, Some(q)) => q,
+            _ => {
+                return Err(bad(format!(
+                    "quality {:?} is not one {} has",
+                    self.quality_name(),
+                    self.env
+                )));
+            }
         };
-        let behaviour = match self.behaviour.as_deref() {
-            None | Some("ars") => Behaviour::Ars,
-            Some("sac") => Behaviour::Sac,
-            Some(b) => return Err(bad(format!("behaviour {b:?} is neither ars nor sac"))),
-        };
+        let behaviour = self.behaviour.unwrap_or_default();
         let sac_policies = match &self.policies {
             Some(file) => {
                 let bytes = SHIPPED
@@ -534,11 +564,11 @@ pub fn build_all(
     jobs: usize,
     observer: &dyn BuildObserver,
 ) -> Vec<Result<BuildReport>> {
-    let mut groups: Vec<(String, Vec<usize>)> = Vec::new();
+    let mut groups: Vec<(EnvId, Vec<usize>)> = Vec::new();
     for (i, e) in entries.iter().enumerate() {
         match groups.iter_mut().find(|(env, _)| *env == e.env) {
             Some((_, members)) => members.push(i),
-            None => groups.push((e.env.clone(), vec![i])),
+            None => groups.push((e.env, vec![i])),
         }
     }
     let results: std::sync::Mutex<Vec<Option<Result<BuildReport>>>> =
@@ -593,7 +623,7 @@ mod tests {
         for e in all {
             let req = e.request(None, PathBuf::new(), Cancel::default()).unwrap();
             assert_eq!(req.seed, e.seed);
-            if e.behaviour.as_deref() == Some("sac") {
+            if e.behaviour == Some(Behaviour::Sac) {
                 let p = req.sac_policies.expect("SAC datasets ship their policies");
                 assert_eq!(p.env, req.env.display(), "{}", e.name);
                 assert!(p.expert.eval_return >= p.medium.eval_return);
@@ -602,6 +632,28 @@ mod tests {
         let mut names: Vec<&str> = all.iter().map(|e| e.name.as_str()).collect();
         names.dedup();
         assert_eq!(names.len(), all.len(), "names are unique");
+    }
+
+    #[test]
+    fn an_entry_writes_its_fields_as_the_registry_spells_them() {
+        let by = |name: &str| entries().unwrap().iter().find(|e| e.name == name).unwrap();
+        let maze = serde_json::to_value(by("pdt/maze2d-large-v0")).unwrap();
+        assert_eq!(maze["env"], "maze2d-large");
+        assert_eq!(maze["quality"], "waypoint-controller");
+        assert!(maze["behaviour"].is_null());
+        let cheetah = serde_json::to_value(by("pdt/halfcheetah-medium-replay-v0")).unwrap();
+        assert_eq!(cheetah["env"], "halfcheetah");
+        assert_eq!(cheetah["quality"], "medium-replay");
+        assert_eq!(cheetah["behaviour"], "sac");
+        let back: Entry = serde_json::from_value(cheetah).unwrap();
+        assert_eq!(
+            (back.env, back.quality, back.behaviour),
+            (
+                EnvId::Halfcheetah,
+                Some(Quality::MediumReplay),
+                Some(Behaviour::Sac)
+            )
+        );
     }
 
     #[test]
