@@ -7,16 +7,48 @@
 //!
 //! Nothing here knows a policy: pdt-eval drives these envs with models, pdt-collect with
 //! behaviour policies. This is the only crate with `unsafe`, at its FFI boundary (MuJoCo's log
-//! handler); the physics goes through mujoco-rs's safe wrappers. The MuJoCo library and
-//! gymnasium's robot XMLs come from the Python wheels `just setup` installs; nothing is
-//! downloaded. Crates whose tests step MuJoCo use `rpath_tests.rs` as their build script.
+//! handler, in the private `sim` module both kinds of env build on); the physics goes through
+//! mujoco-rs's safe wrappers. The MuJoCo library and gymnasium's robot XMLs come from the Python
+//! wheels `just setup` installs; nothing is downloaded. Crates whose tests step MuJoCo use `rpath_tests.rs` as their build script.
 
 pub mod env;
 pub mod error;
 pub mod maze;
+mod sim;
 
-pub use env::{
-    EnvName, Environment, Robot, Step, Version, assets_dir, make, make_env, set_assets_dir,
-};
+pub use env::{EnvName, Robot, Version, assets_dir, make, make_env, set_assets_dir};
 pub use error::{EnvError, Result};
 pub use maze::{Maze, MazeLayout};
+
+/// What one `step` returns (gymnasium's tuple without `info`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Step {
+    pub obs: Vec<f64>,
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+}
+
+/// One environment in gymnasium's shape.
+pub trait Environment: Send {
+    /// The env's name (`Hopper-v4`).
+    fn name(&self) -> String;
+    fn obs_dim(&self) -> usize;
+    fn act_dim(&self) -> usize;
+    /// Seconds per `step` (timestep x frame skip).
+    fn dt(&self) -> f64;
+    /// The action space: per-dimension lower and upper bounds (the actuators' control ranges).
+    fn action_bounds(&self) -> (Vec<f64>, Vec<f64>);
+    /// Steps after which an episode is truncated.
+    fn max_episode_steps(&self) -> usize;
+    /// Starts an episode. `Some(seed)` reseeds the reset noise; `None` continues its stream.
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f64>;
+    /// Advances one step. Errors on a wrong-length or non-finite action, on MuJoCo instability
+    /// warnings, and after the episode ended.
+    fn step(&mut self, action: &[f32]) -> Result<Step>;
+    /// Sets the physics state and returns the observation it gives (gymnasium's `set_state`,
+    /// then `_get_obs`).
+    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>>;
+    fn qpos(&self) -> Vec<f64>;
+    fn qvel(&self) -> Vec<f64>;
+}

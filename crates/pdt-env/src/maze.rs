@@ -8,8 +8,9 @@
 //! - reset: a uniformly chosen free or goal cell + U(+-0.1), velocity 0.1 N(0, 1);
 //! - episodes truncate at 300 (umaze), 600 (medium), 800 (large) steps.
 
-use crate::env::{Environment, Sim, Step, load_model_str};
 use crate::error::Result;
+use crate::sim::{Sim, load_model_str};
+use crate::{Environment, Step};
 
 /// D4RL's three evaluation mazes (`U_MAZE`, `MEDIUM_MAZE`, `LARGE_MAZE`); `G` is the goal.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
