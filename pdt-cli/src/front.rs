@@ -59,7 +59,9 @@ pub fn execute(job: &Job) -> Result<JobResult> {
 
 /// `pdt job SPEC.json`: the job an experiment's executor wrote, its result on stdout as JSON.
 #[derive(Args, Debug)]
-#[command(after_help = "Example:\n  cd runs/smoke && pdt job pdt-hopper-medium-replay-l10-s0/job.json")]
+#[command(
+    after_help = "Example:\n  cd runs/smoke && pdt job pdt-hopper-medium-replay-l10-s0/job.json"
+)]
 pub struct JobArgs {
     /// A job file (`job.json` in an experiment's job directory); its relative paths are taken
     /// from the working directory.

@@ -58,11 +58,19 @@ fn smoke_plans_the_jobs_the_command_line_planner_planned() {
     let plan = x.plan(&root, 1).unwrap();
     assert_eq!(
         plan.jobs.iter().map(|n| n.id.as_str()).collect::<Vec<_>>(),
-        golden.jobs.iter().map(|j| j.id.as_str()).collect::<Vec<_>>(),
+        golden
+            .jobs
+            .iter()
+            .map(|j| j.id.as_str())
+            .collect::<Vec<_>>(),
         "the same jobs, in the same order"
     );
     // The old command lines of fine-tuning read their pre-trained checkpoints: make them.
-    for node in plan.jobs.iter().filter(|n| matches!(n.job, Job::Pretrain(_))) {
+    for node in plan
+        .jobs
+        .iter()
+        .filter(|n| matches!(n.job, Job::Pretrain(_)))
+    {
         pdt_job::execute(&node.job.under(&root), &Quiet).unwrap();
     }
     let by_id = |id: &str| -> &Node { plan.jobs.iter().find(|n| n.id == id).unwrap() };

@@ -16,16 +16,16 @@ use pdt_model::{
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
-use serde::de::DeserializeOwned;
 use serde::Serialize;
+use serde::de::DeserializeOwned;
 
 use crate::batch::{BatchShape, HostBatch, Pool};
 use crate::checkpoint::{Checkpoint, weights_bytes};
 use crate::config::{Freeze, RtgGradient, TrainConfig};
 use crate::error::{Result, TrainError};
 use crate::run::{
-    Observer, RunLock, RunLog, RunOptions, Snapshot, check_pending_epoch, check_resume, median_rate,
-    stopped_epoch,
+    Observer, RunLock, RunLog, RunOptions, Snapshot, check_pending_epoch, check_resume,
+    median_rate, stopped_epoch,
 };
 
 /// One line of `metrics.jsonl`.
