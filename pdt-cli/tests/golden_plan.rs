@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use pdt_job::{Job, Quiet};
-use pdt_lab::experiment::{Experiment, Node};
+use pdt_lab::experiment::{Cell, Experiment, Node};
 use serde::Deserialize;
 
 #[derive(Deserialize)]
@@ -20,7 +20,7 @@ struct OldJob {
     id: String,
     deps: Vec<String>,
     args: Vec<String>,
-    cell: Option<serde_json::Value>,
+    cell: Option<Cell>,
 }
 
 fn repo() -> PathBuf {
@@ -77,12 +77,7 @@ fn smoke_plans_the_jobs_the_command_line_planner_planned() {
     for old in &golden.jobs {
         let node = by_id(&old.id);
         assert_eq!(node.deps, old.deps, "{}", old.id);
-        assert_eq!(
-            serde_json::to_value(&node.cell).unwrap(),
-            old.cell.clone().unwrap_or_default(),
-            "{}",
-            old.id
-        );
+        assert_eq!(node.cell, old.cell, "{}", old.id);
         let argv = std::iter::once("pdt".to_string()).chain(old.args.iter().map(|a| {
             a.replace("{root}", &root.display().to_string())
                 .replace("{repo}", &repo.display().to_string())

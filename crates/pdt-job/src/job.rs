@@ -411,43 +411,30 @@ impl TrainRequest {
             resume: self.resume,
             force: self.force,
         };
-        let explicit_steps = |steps: u64| {
-            ["steps", "train.steps"]
-                .iter()
-                .any(|k| self.settings.contains_key(*k))
-                .then_some(steps)
-        };
-        let epochs = protocol.epochs.map(|e| (e.count, e.steps));
-        let mut dry = RunOptions::new(&self.out);
-        if matches!(kind, TrainKind::Cql | TrainKind::CqlBc) {
-            let mut config = RlConfig::default();
-            self.configure(&mut config, |c, k, v| c.set(k, v))?;
-            let given = explicit_steps(config.train.steps);
-            plan_steps(
-                &mut config.train.steps,
-                &mut dry,
-                self.eval_episodes,
-                epochs,
-                given,
-            )?;
-            config.train.threads = pdt_train::thread_count(config.train.threads);
-            config.validate()?;
-            let job = RlJob {
-                data: self.data.clone(),
-                pool: match kind {
-                    TrainKind::CqlBc => Some(self.pool.clone().unwrap_or(self.data.clone())),
-                    _ => None,
-                },
-                config,
-                output,
-                protocol,
-                device: self.device,
-            };
-            return Ok(match kind {
-                TrainKind::Cql => Job::Cql(job),
-                _ => Job::CqlBc(job),
-            });
+        let given = ["steps", "train.steps"]
+            .iter()
+            .any(|k| self.settings.contains_key(*k));
+        let shared = (protocol, output, given);
+        match kind {
+            TrainKind::Pretrain => self.transformer(Job::Pretrain, None, shared),
+            TrainKind::Finetune => self.transformer(Job::Finetune, pre_model, shared),
+            TrainKind::Dt => self.transformer(Job::Dt, None, shared),
+            TrainKind::Bc => self.transformer(Job::Bc, None, shared),
+            TrainKind::Cql => self.rl(Job::Cql, None, shared),
+            TrainKind::CqlBc => {
+                let pool = self.pool.clone().unwrap_or(self.data.clone());
+                self.rl(Job::CqlBc, Some(pool), shared)
+            }
         }
+    }
+
+    /// A transformer job, `wrap`ped as its kind; `pre_model` is fine-tuning's.
+    fn transformer(
+        &self,
+        wrap: fn(TrainJob) -> Job,
+        pre_model: Option<&ModelSection>,
+        (protocol, output, steps_given): (Protocol, Output, bool),
+    ) -> Result<Job> {
         let mut config = TrainConfig::default();
         let pre = self.checkpoint.as_deref().zip(pre_model);
         if let Some((_, model)) = pre {
@@ -457,25 +444,46 @@ impl TrainRequest {
         if let Some((path, model)) = pre {
             keeps_the_model(&config.model, model, path)?;
         }
-        let given = explicit_steps(config.train.steps);
+        let given = steps_given.then_some(config.train.steps);
+        let epochs = protocol.epochs.map(|e| (e.count, e.steps));
+        let mut dry = RunOptions::new(&self.out);
         crate::protocol::plan_epochs(&mut config, &mut dry, self.eval_episodes, epochs, given)?;
         config.train.threads = pdt_train::thread_count(config.train.threads);
         config.validate()?;
-        let job = TrainJob {
+        Ok(wrap(TrainJob {
             data: self.data.clone(),
             checkpoint: self.checkpoint.clone(),
             config,
             output,
             protocol,
             device: self.device,
-        };
-        Ok(match kind {
-            TrainKind::Pretrain => Job::Pretrain(job),
-            TrainKind::Finetune => Job::Finetune(job),
-            TrainKind::Dt => Job::Dt(job),
-            TrainKind::Bc => Job::Bc(job),
-            TrainKind::Cql | TrainKind::CqlBc => unreachable!("made above"),
-        })
+        }))
+    }
+
+    /// A TD-learning job, `wrap`ped as its kind.
+    fn rl(
+        &self,
+        wrap: fn(RlJob) -> Job,
+        pool: Option<PathBuf>,
+        (protocol, output, steps_given): (Protocol, Output, bool),
+    ) -> Result<Job> {
+        let mut config = RlConfig::default();
+        self.configure(&mut config, |c, k, v| c.set(k, v))?;
+        let given = steps_given.then_some(config.train.steps);
+        let epochs = protocol.epochs.map(|e| (e.count, e.steps));
+        let mut dry = RunOptions::new(&self.out);
+        let steps = &mut config.train.steps;
+        plan_steps(steps, &mut dry, self.eval_episodes, epochs, given)?;
+        config.train.threads = pdt_train::thread_count(config.train.threads);
+        config.validate()?;
+        Ok(wrap(RlJob {
+            data: self.data.clone(),
+            pool,
+            config,
+            output,
+            protocol,
+            device: self.device,
+        }))
     }
 }
 

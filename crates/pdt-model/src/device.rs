@@ -74,7 +74,7 @@ mod tests {
                 .device(true)
                 .unwrap_err()
                 .to_string()
-                .contains("--features cuda")
+                .contains("built without the cuda device")
         );
     }
 }
