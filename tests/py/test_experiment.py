@@ -223,5 +223,6 @@ def test_bad_experiment_files_are_refused_before_anything_runs(pdt, tmp_path):
     refused('datasets = ["pdt/hopper-medium-v9"]\nmethods = ["pdt"]', "pdt/hopper-medium-v0",
             "pdt/maze2d-large-v0")
     refused('datasets = ["hopper-medium-v2"]\nmethods = ["pdt"]', "D4RL", "pdt/hopper-medium-v0")
-    refused(data + 'methods = ["pdt"]\nlabels = [0]', "at least 1")
+    # A label size is pdt-data's Subset, refused in its words wherever one is read.
+    refused(data + 'methods = ["pdt"]\nlabels = [0]', "invalid subset '0'", "positive number", "labels = [0]")
     assert_clean_error(run_pdt(pdt, "report", tmp_path), "no plan.json")
