@@ -316,11 +316,21 @@ struct Setup<'a, E> {
     observer: &'a dyn Observer<E>,
 }
 
-fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
-    let started = Instant::now();
+/// What a run starts from: its directory, held; the checkpoint it continues, if any; the model,
+/// the optimizer and the batch stream, where that checkpoint left them (or fresh).
+struct Start {
+    lock: RunLock,
+    resume: Option<Checkpoint>,
+    model: Pdt,
+    optim: burn::optim::ModuleOptimizer,
+    rng: ChaCha8Rng,
+}
+
+/// Takes the run's directory and refuses what it cannot run (an output in the way, no steps,
+/// a checkpoint of another run), then sets up what [`run`] trains.
+fn start<E>(s: &Setup<'_, E>) -> Result<Start> {
     let opts = s.opts;
-    let cfg = &s.base.artifact.config;
-    let t = &cfg.train;
+    let t = &s.base.artifact.config.train;
     let lock = RunLock::take(&opts.run_dir)?;
     if opts.out.exists() && !opts.resume && !opts.force {
         return Err(TrainError::Data(pdt_data::DataError::OutputExists {
@@ -340,7 +350,6 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
 
     // Same seed, same thread count -> same weights: the seeded backend RNG drives the
     // initialisation, a ChaCha8 stream the batches, and (seed, step) keys the dropout masks.
-    let step0 = resume.as_ref().map_or(0, |c| c.step);
     s.device.seed(t.seed);
     let mut model = match (&resume, &s.init) {
         (Some(c), _) => c.load_model(s.device, &opts.out)?,
@@ -375,6 +384,28 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
         })?;
         rng.set_word_pos(pos);
     }
+    Ok(Start {
+        lock,
+        resume,
+        model,
+        optim,
+        rng,
+    })
+}
+
+fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
+    let started = Instant::now();
+    let opts = s.opts;
+    let cfg = &s.base.artifact.config;
+    let t = &cfg.train;
+    let Start {
+        lock,
+        resume,
+        mut model,
+        mut optim,
+        mut rng,
+    } = start(&s)?;
+    let step0 = resume.as_ref().map_or(0, |c| c.step);
 
     // A resumed run's summary keeps the epochs evaluated before it stopped (the paper's score
     // averages the last five, whichever invocation evaluated them).
