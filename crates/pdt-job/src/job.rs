@@ -647,29 +647,25 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
                 Job::Finetune(_) => Kind::Finetune,
                 _ => Kind::Dt,
             };
-            let watch = front.training(kind);
-            let note = |line: &str| watch.note(line);
-            let scored = scorer(&*watch, &t.protocol, &t.output.out, cfg.train.seed, &note);
-            let observer: &dyn Observer<EpochScore> = match t.protocol.scored() {
-                true => &scored,
-                false => &*watch,
-            };
-            let summary = match kind {
-                Kind::Pretrain | Kind::Bc => {
-                    let pool = RewardFreeDataset::open(&data)?;
-                    pdt_train::pretrain(&pool, &cfg, kind, &opts, &device, observer)?
-                }
-                _ => {
-                    let labelled = Dataset::open(&data)?;
-                    let pre = t
-                        .checkpoint
-                        .as_ref()
-                        .map(|p| Checkpoint::read(p))
-                        .transpose()?;
-                    let init = pre.as_ref().zip(t.checkpoint.as_deref());
-                    pdt_train::finetune(&labelled, init, &cfg, &opts, &device, observer)?
-                }
-            };
+            let seed = cfg.train.seed;
+            let summary = observed(front, kind, &t.protocol, &t.output.out, seed, |observer| {
+                Ok(match kind {
+                    Kind::Pretrain | Kind::Bc => {
+                        let pool = RewardFreeDataset::open(&data)?;
+                        pdt_train::pretrain(&pool, &cfg, kind, &opts, &device, observer)?
+                    }
+                    _ => {
+                        let labelled = Dataset::open(&data)?;
+                        let pre = t
+                            .checkpoint
+                            .as_ref()
+                            .map(|p| Checkpoint::read(p))
+                            .transpose()?;
+                        let init = pre.as_ref().zip(t.checkpoint.as_deref());
+                        pdt_train::finetune(&labelled, init, &cfg, &opts, &device, observer)?
+                    }
+                })
+            })?;
             Ok(JobResult::Train(TrainReport::of(summary)))
         }
         Job::Cql(r) | Job::CqlBc(r) => {
@@ -689,14 +685,17 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
             } else {
                 Kind::Cql
             };
-            let watch = front.training(kind);
-            let note = |line: &str| watch.note(line);
-            let scored = scorer(&*watch, &r.protocol, &r.output.out, cfg.train.seed, &note);
-            let observer: &dyn Observer<EpochScore> = match r.protocol.scored() {
-                true => &scored,
-                false => &*watch,
-            };
-            let summary = pdt_rl::train(&labelled, pool.as_ref(), &cfg, &opts, &device, observer)?;
+            let seed = cfg.train.seed;
+            let summary = observed(front, kind, &r.protocol, &r.output.out, seed, |observer| {
+                Ok(pdt_rl::train(
+                    &labelled,
+                    pool.as_ref(),
+                    &cfg,
+                    &opts,
+                    &device,
+                    observer,
+                )?)
+            })?;
             Ok(JobResult::Rl(RlReport {
                 score: score_of(&summary.epochs),
                 summary,
@@ -705,22 +704,29 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
     }
 }
 
-/// The protocol's observer over a front end's watcher: each epoch evaluated from the run's
-/// seed, its line (`note`) shown above the bar.
-fn scorer<'a>(
-    watch: &'a dyn Watch,
-    protocol: &'a Protocol,
-    out: &'a Path,
+/// Runs `train` watched by the front end's watcher for `kind`, and, when the run is scored,
+/// by the protocol over it: each epoch evaluated from the run's seed, its line shown above the
+/// bar. Every trainer's run is observed this one way.
+fn observed<T>(
+    front: &dyn Front,
+    kind: Kind,
+    protocol: &Protocol,
+    out: &Path,
     seed: u64,
-    note: &'a dyn Fn(&str),
-) -> EpochEval<'a, dyn Watch + 'a> {
-    EpochEval {
-        inner: watch,
+    train: impl FnOnce(&dyn Observer<EpochScore>) -> Result<T>,
+) -> Result<T> {
+    let watch = front.training(kind);
+    if !protocol.scored() {
+        return train(&*watch);
+    }
+    let note = |line: &str| watch.note(line);
+    train(&EpochEval {
+        inner: &*watch,
         request: &protocol.eval,
         out,
         seed,
-        report: note,
-    }
+        report: &note,
+    })
 }
 
 fn eval(e: &EvalJob, front: &dyn Front, cancel: &Cancel) -> Result<JobResult> {
