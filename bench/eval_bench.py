@@ -3,15 +3,16 @@
 (bench/torch_eval.py), and raw MuJoCo stepping against gymnasium (`just bench eval`).
 
     python bench/eval_bench.py [--pdt target/release/pdt] [--episodes 10] [--threads 2]
-                               [--repeats 1] [--env-steps 20000] [--json]
+                               [--rtg-samples 10] [--repeats 1] [--env-steps 20000] [--json]
 
 1. Writes (once, under target/bench/) a HalfCheetah-shaped D4RL HDF5 file (obs 17, act 6,
    random values), converts it, and trains a default-size model for 2 steps each with
    `pdt pretrain` and `pdt finetune` (the weights' values do not change the cost of a rollout; HalfCheetah never
    terminates, so every episode is 1000 steps).
 2. Policy + env, same machine, same thread count, interleaved:
-     pdt eval --checkpoint C --episodes 10 --mode pdt --threads N --json   (env_steps_per_s)
-     python bench/torch_eval.py --checkpoint C --episodes 10 --threads N   (same weights)
+     pdt eval --checkpoint C --episodes 10 --mode pdt --rtg-samples R --threads N --json
+     python bench/torch_eval.py --checkpoint C --episodes 10 --rtg-samples R --threads N
+   (the same weights and the same N of RTG samples: the same policy; env_steps_per_s)
 3. Raw stepping, one thread, uniform random actions: `pdt env bench ENV --steps S` against a
    gymnasium loop of the same length, for HalfCheetah, Hopper and Walker2d (v4).
 Prints markdown tables with the ratios; --json puts the numbers on stdout.
@@ -94,6 +95,7 @@ def main() -> int:
     ap.add_argument("--pdt", default=str(ROOT / "target" / "release" / "pdt"))
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--threads", default="2", help="comma-separated thread counts")
+    ap.add_argument("--rtg-samples", type=int, default=10, help="N of paper Eq. 3, both sides (pdt's default)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--env-steps", type=int, default=20000)
     ap.add_argument("--json", action="store_true")
@@ -110,10 +112,12 @@ def main() -> int:
             for side in sides:
                 if side == "pdt":
                     r = run_json([pdt, "eval", "--checkpoint", ckpt, "--episodes", args.episodes,
-                                  "--mode", "pdt", "--threads", t, "--json"], env)
+                                  "--mode", "pdt", "--rtg-samples", args.rtg_samples,
+                                  "--threads", t, "--json"], env)
                 else:
                     r = run_json([sys.executable, ROOT / "bench" / "torch_eval.py", "--checkpoint", ckpt,
-                                  "--episodes", args.episodes, "--threads", t, "--json"], env)
+                                  "--episodes", args.episodes, "--rtg-samples", args.rtg_samples,
+                                  "--threads", t, "--json"], env)
                     if r["unloaded"] or r["unexpected"]:
                         sys.exit(f"error: torch model did not take the checkpoint's weights: {r}")
                 policy[t][side].append(r["env_steps_per_s"])
@@ -134,7 +138,8 @@ def main() -> int:
                             "ratio": med(v["pdt"]) / med(v["torch"])} for t, v in policy.items()},
         "raw_env": raw,
     }
-    table = [f"HalfCheetah-v4, {args.episodes} episodes x 1000 steps, policy + env (env-steps/s, median of {args.repeats})",
+    table = [f"HalfCheetah-v4, {args.episodes} episodes x 1000 steps, {args.rtg_samples} RTG samples, policy + env "
+             f"(env-steps/s, median of {args.repeats})",
              "", "| threads | pdt eval | Python DT loop | pdt/Python |", "|---|---|---|---|"]
     for t, v in result["policy"].items():
         table.append(f"| {t} | {v['pdt']:.0f} | {v['torch']:.0f} | {v['ratio']:.1f}x |")

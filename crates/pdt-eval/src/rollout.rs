@@ -5,9 +5,10 @@
 //! decremented by each reward; (2) with `R_t` in the context, the action. Contexts keep the last
 //! K steps.
 //!
-//! The fast path runs the episodes side by side: one batched model call per pass for all live
-//! episodes (they are always at the same step), the action pass reusing the RTG pass's keys and
-//! values ([`Pdt::action_pass`]), and the environments stepped in parallel with rayon.
+//! The fast path runs the episodes side by side, always at the same step, through the model on
+//! plain buffers ([`pdt_model::fused::step`]): each token's embedding and first-layer keys and
+//! values computed once, the action pass reusing the RTG pass's keys and values, one group of
+//! episodes per thread, and the environments stepped in parallel with rayon.
 //! [`rollout_reference`] is the plain one-episode, two-full-forwards loop the fast path is
 //! tested against.
 
@@ -17,6 +18,7 @@ use std::time::Instant;
 use burn::prelude::*;
 use pdt_data::{Cancel, EnvId};
 use pdt_env::{EnvName, Environment, make_env};
+use pdt_model::fused::step::{Head, Scratch, Slot, StepModel, Window};
 use pdt_model::mlp::Actor;
 use pdt_model::{
     Artifact, DtTarget, Inputs, Kind, Normalizer, Pdt, PolicyConfig, RtgBins, RtgMode, TokenOrder,
@@ -60,9 +62,10 @@ impl std::fmt::Display for Mode {
     }
 }
 
-/// The net that acts: the transformer, or the MLP actor of the TD-learning baselines.
+/// The net that acts: the transformer (burn's, for the reference loop, and the same weights as
+/// plain buffers for the fast path), or the MLP actor of the TD-learning baselines.
 enum Net {
-    Transformer(Box<Pdt>),
+    Transformer(Box<Pdt>, Box<StepModel>),
     Actor(Actor),
 }
 
@@ -107,7 +110,11 @@ impl Policy {
         let device = Device::flex();
         let net = match a.kind.is_actor() {
             true => Net::Actor(a.load_actor(&device, path)?),
-            false => Net::Transformer(Box::new(a.load_model(&device, path)?)),
+            false => {
+                let model = a.load_model(&device, path)?;
+                let step = model.step_model(a.rtg_mode());
+                Net::Transformer(Box::new(model), Box::new(step))
+            }
         };
         let env = a
             .dataset
@@ -202,7 +209,7 @@ impl Policy {
         observations: &[Vec<f64>],
         path: &Path,
     ) -> Result<(Vec<Vec<f64>>, Vec<f64>)> {
-        let (Net::Transformer(model), Some(bins), RtgMode::Visible) =
+        let (Net::Transformer(_, step), Some(bins), RtgMode::Visible) =
             (&self.net, self.bins, self.rtg_mode)
         else {
             return Err(EvalError::Checkpoint {
@@ -224,19 +231,18 @@ impl Policy {
             });
         }
         let mut rows = Vec::with_capacity(observations.len());
+        let mut scratch = Scratch::default();
         for chunk in observations.chunks(256) {
-            let hist: Vec<History> = chunk
+            let windows: Vec<Window> = chunk
                 .iter()
                 .map(|o| {
-                    let mut h = self.history(Mode::Pdt { samples: 1 }, 0);
-                    self.push_state(&mut h, o);
-                    h
+                    let mut w = Window::default();
+                    step.push(&mut w, Slot::State, &self.normalized(o), 0);
+                    w
                 })
                 .collect();
-            let refs: Vec<&History> = hist.iter().collect();
-            let inputs = self.inputs(&refs, &vec![0.0; refs.len()]);
-            let (logits, _) = model.rtg_pass(inputs, self.rtg_mode); // (B, bins)
-            let logits = values(logits, "RTG logits", path)?;
+            let refs: Vec<&Window> = windows.iter().collect();
+            let logits = step.read(&refs, &mut scratch, Head::Rtg); // (B, bins)
             rows.extend(logits.chunks(bins.n).map(softmax));
         }
         let centres = (0..bins.n).map(|i| f64::from(bins.centre(i))).collect();
@@ -286,70 +292,61 @@ impl Policy {
         Ok(())
     }
 
-    /// Model inputs for the last `k` steps of each history (all the same length), with
-    /// `newest` (scaled) as each newest `R_t`.
-    fn inputs(&self, hist: &[&History], newest: &[f32]) -> Inputs {
-        let b = hist.len();
-        let len = hist[0].states.len() / self.state_dim;
-        let k = len.min(self.context);
-        let (s, a) = (self.state_dim, self.act_dim);
-        let mut states = Vec::with_capacity(b * k * s);
-        let mut actions = Vec::with_capacity(b * k * a);
-        let mut rtg = Vec::with_capacity(b * k);
-        let mut timesteps = Vec::with_capacity(b * k);
-        for (h, &r_t) in hist.iter().zip(newest) {
-            let from = len - k;
-            states.extend_from_slice(&h.states[from * s..]);
-            // The newest a_t is a placeholder no pass reads; so is the newest R_t of the
-            // state-first order's first pass.
-            actions.extend_from_slice(&h.actions[from * a..]);
-            actions.extend(std::iter::repeat_n(0.0, a));
-            rtg.extend_from_slice(&h.rtg[from..]);
-            rtg.push(r_t);
-            timesteps.extend((from..len).map(|t| t.min(self.max_ep_len - 1) as i64));
-        }
-        let dev = &self.device;
-        Inputs {
-            states: Tensor::from_data(TensorData::new(states, [b, k, s]), dev),
-            actions: Tensor::from_data(TensorData::new(actions, [b, k, a]), dev),
-            rtg: Tensor::from_data(TensorData::new(rtg, [b, k, 1]), dev),
-            timesteps: Tensor::from_data(TensorData::new(timesteps, [b, k]), dev),
-            real: Tensor::from_data(TensorData::new(vec![true; b * k], [b, k]), dev),
-            dropout: None,
-        }
-    }
-
-    /// Both passes for one group of histories: `R_t` (raw units) and the actions, flattened.
+    /// Both passes for one group of histories, all at the same step: `R_t` (raw units) and the
+    /// actions, flattened. The windows take step t's tokens as they become known; the action
+    /// token is the caller's to push ([`Policy::record_action`]).
     fn act_batch(
         &self,
         group: &mut [&mut History],
         mode: Mode,
+        scratch: &mut Scratch,
         path: &Path,
     ) -> Result<(Vec<f64>, Vec<f32>)> {
-        let model = match &self.net {
-            Net::Transformer(model) => model,
+        let step = match &self.net {
+            Net::Transformer(_, step) => step,
             Net::Actor(actor) => return self.act_alone(actor, group, path),
         };
-        if model.token_order() == TokenOrder::ReturnFirst {
-            // No RTG head: R_t is the target, and one pass reads a_t at s_t.
+        let sd = self.state_dim;
+        let newest = |h: &History| h.states[h.states.len() - sd..].to_vec();
+        if step.order() == TokenOrder::ReturnFirst {
+            // No RTG head: R_t is the target, then s_t, where one pass reads a_t.
             let r_t = self.choose_rtg(None, group, mode);
-            let scaled: Vec<f32> = r_t.iter().map(|&r| self.scaled(r)).collect();
-            let refs: Vec<&History> = group.iter().map(|h| &**h).collect();
-            let actions = model.last_action(self.inputs(&refs, &scaled), self.rtg_mode); // (B, act_dim)
-            return Ok((r_t, values(actions, "actions", path)?));
+            for (h, &r) in group.iter_mut().zip(&r_t) {
+                let t = h.rtg.len();
+                let s_t = newest(h);
+                step.push(&mut h.window, Slot::Rtg, &[self.scaled(r)], t);
+                step.push(&mut h.window, Slot::State, &s_t, t);
+            }
+            let windows: Vec<&Window> = group.iter().map(|h| &h.window).collect();
+            let actions = step.read(&windows, scratch, Head::Action); // (B, act_dim)
+            return Ok((r_t, actions));
         }
-        let refs: Vec<&History> = group.iter().map(|h| &**h).collect();
-        let placeholders = vec![0.0; refs.len()];
-        let (logits, cache) = model.rtg_pass(self.inputs(&refs, &placeholders), self.rtg_mode); // (B, bins)
-        let logits = match mode {
-            Mode::Pdt { .. } => Some(values(logits, "RTG logits", path)?),
-            Mode::Dt { .. } | Mode::Actor => None,
-        };
+        for h in group.iter_mut() {
+            let (t, s_t) = (h.rtg.len(), newest(h));
+            step.push(&mut h.window, Slot::State, &s_t, t);
+        }
+        let windows: Vec<&Window> = group.iter().map(|h| &h.window).collect();
+        let logits = step.read(&windows, scratch, Head::Rtg); // (B, bins)
+        let logits = matches!(mode, Mode::Pdt { .. }).then_some(logits);
         let r_t = self.choose_rtg(logits, group, mode);
-        let scaled: Vec<f32> = r_t.iter().map(|&r| self.scaled(r)).collect();
-        let rtg = Tensor::<2>::from_data(TensorData::new(scaled, [group.len(), 1]), &self.device);
-        let actions = model.action_pass(&cache, rtg); // (B, act_dim)
-        Ok((r_t, values(actions, "actions", path)?))
+        for (h, &r) in group.iter_mut().zip(&r_t) {
+            let t = h.rtg.len();
+            step.push(&mut h.window, Slot::Rtg, &[self.scaled(r)], t);
+        }
+        let windows: Vec<&Window> = group.iter().map(|h| &h.window).collect();
+        let actions = step.extend(&windows, scratch); // (B, act_dim)
+        Ok((r_t, actions))
+    }
+
+    /// Step t's `R_t` and action, taken: into the history, and the action token into the
+    /// window (the next step's passes read it).
+    fn record_action(&self, h: &mut History, r_t: f64, action: &[f32]) {
+        if let Net::Transformer(_, step) = &self.net {
+            let t = h.rtg.len();
+            step.push(&mut h.window, Slot::Action, action, t);
+        }
+        h.rtg.push(self.scaled(r_t));
+        h.actions.extend_from_slice(action);
     }
 
     /// The MLP actor's actions from each history's newest state; `R_t` is 0 (none is read).
@@ -447,6 +444,7 @@ pub struct Episode {
     hist: History,
     mode: Mode,
     started: bool,
+    scratch: Scratch,
 }
 
 impl Episode {
@@ -474,6 +472,7 @@ impl Policy {
             hist: self.history(mode, episode_seeds(seed, 0).1),
             mode,
             started: false,
+            scratch: Scratch::default(),
         })
     }
 
@@ -495,9 +494,8 @@ impl Policy {
         }
         ep.started = true;
         self.push_state(&mut ep.hist, obs);
-        let (r_t, action) = self.act_batch(&mut [&mut ep.hist], ep.mode, path)?;
-        ep.hist.rtg.push(self.scaled(r_t[0]));
-        ep.hist.actions.extend_from_slice(&action);
+        let (r_t, action) = self.act_batch(&mut [&mut ep.hist], ep.mode, &mut ep.scratch, path)?;
+        self.record_action(&mut ep.hist, r_t[0], &action);
         Ok(action)
     }
 
@@ -511,6 +509,7 @@ impl Policy {
                 Mode::Pdt { .. } | Mode::Actor => 0.0,
             },
             rng: ChaCha8Rng::seed_from_u64(rng_seed),
+            window: Window::default(),
         }
     }
 }
@@ -523,6 +522,8 @@ struct History {
     /// DT: the return still to collect.
     target: f64,
     rng: ChaCha8Rng,
+    /// The transformer's tokens of the last K steps (the fast path's).
+    window: Window,
 }
 
 /// What happened in one episode.
@@ -616,10 +617,16 @@ impl Policy {
     }
 
     fn push_state(&self, hist: &mut History, obs: &[f64]) {
+        let s = self.normalized(obs);
+        hist.states.extend_from_slice(&s);
+    }
+
+    /// An observation as the model reads it.
+    fn normalized(&self, obs: &[f64]) -> Vec<f32> {
         let raw: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
         let mut s = vec![0.0; self.state_dim];
         self.norm.apply(&raw, &mut s);
-        hist.states.extend_from_slice(&s);
+        s
     }
 
     /// Steps one live episode with its chosen `R_t` and action.
@@ -633,8 +640,7 @@ impl Policy {
         episode: usize,
     ) {
         let t = live.len;
-        live.hist.rtg.push(self.scaled(r_t));
-        live.hist.actions.extend_from_slice(&action);
+        self.record_action(&mut live.hist, r_t, &action);
         // The physics state the action was taken in, for the recording.
         let state = record.as_ref().map(|_| (live.env.qpos(), live.env.qvel()));
         match live.env.step(&action) {
@@ -694,6 +700,7 @@ impl Policy {
             .unwrap_or(usize::MAX)
             .min(live.first().map_or(0, |l| l.env.max_episode_steps()));
         let mut records = Vec::new();
+        let mut scratch: Vec<Scratch> = Vec::new();
         loop {
             let n_live = live.iter().filter(|l| !l.done).count();
             let Some(first) = live.iter().find(|l| !l.done) else {
@@ -713,9 +720,11 @@ impl Policy {
                 .filter(|l| !l.done)
                 .map(|l| &mut l.hist)
                 .collect();
+            scratch.resize_with(groups, Scratch::default);
             let per_group: Vec<(Vec<f64>, Vec<f32>)> = hist
                 .par_chunks_mut(chunk)
-                .map(|group| self.act_batch(group, opts.mode, path))
+                .zip(scratch.par_iter_mut())
+                .map(|(group, scratch)| self.act_batch(group, opts.mode, scratch, path))
                 .collect::<Result<_>>()?;
             let (mut r_t, mut actions) = (Vec::new(), Vec::new());
             for (r, a) in per_group {
@@ -792,10 +801,12 @@ pub fn rollout_reference(policy: &Policy, opts: &EvalOptions, path: &Path) -> Re
             .min(l.env.max_episode_steps());
         while !l.done {
             let model = match &policy.net {
-                Net::Transformer(model) => model,
+                Net::Transformer(model, _) => model,
                 // An MLP actor has no context to pad: its one path is the reference.
                 Net::Actor(_) => {
-                    let (r_t, action) = policy.act_batch(&mut [&mut l.hist], opts.mode, path)?;
+                    let mut scratch = Scratch::default();
+                    let (r_t, action) =
+                        policy.act_batch(&mut [&mut l.hist], opts.mode, &mut scratch, path)?;
                     policy.advance(&mut l, r_t[0], action, limit, None, i);
                     continue;
                 }

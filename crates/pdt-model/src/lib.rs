@@ -32,6 +32,6 @@ pub use device::{DeviceChoice, DeviceError};
 pub use names::{NameError, names, parse_name};
 
 pub use model::{
-    DropoutKey, Inputs, KvCache, Outputs, Pdt, PdtConfig, QkvInit, RtgMode, TokenOrder,
-    attention_mask, with_path_ids,
+    DropoutKey, Inputs, Outputs, Pdt, PdtConfig, QkvInit, RtgMode, TokenOrder, attention_mask,
+    with_path_ids,
 };

@@ -109,13 +109,6 @@ impl CausalSelfAttention {
         }
     }
 
-    /// Queries, keys and values, split by head.
-    ///
-    /// `x`: `[B, T, d]` -> three `[B, nh, T, hs]`.
-    fn qkv(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        self.split(fused::linear(&self.c_attn, x))
-    }
-
     /// `qkv`: `[B, T, 3d]` -> three `[B, nh, T, hs]`.
     fn split(&self, qkv: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [b, t, d3] = qkv.dims();
@@ -248,46 +241,6 @@ impl Block {
         let x = self.attn.forward(ln_1, x, blocked, key.map(|k| k.at(0))); // (B, T, d)
         let ln_2 = fused::layer_norm(&self.ln_2, x.clone()); // (B, T, d)
         self.mlp.forward(ln_2, x, key.map(|k| k.at(1))) // (B, T, d)
-    }
-
-    /// [`Block::forward`] at evaluation over new tokens whose earlier keys and values are
-    /// `past` (none in the first pass); returns the output and this call's full keys/values.
-    /// With `last_only`, only the last token's output is computed (every token's keys and
-    /// values still are): the last layer of the RTG pass needs nothing else.
-    ///
-    /// # Shapes
-    /// - `x`: `[B, Tn, d]`; `past`: two `[B, nh, Tp, hs]`; `blocked`: `[B, nh, Tn, Tp + Tn]`;
-    /// - -> `[B, Tn, d]` (`[B, 1, d]` with `last_only`) and two `[B, nh, Tp + Tn, hs]`.
-    fn forward_cached(
-        &self,
-        x: Tensor<3>,
-        past: Option<&(Tensor<4>, Tensor<4>)>,
-        blocked: Tensor<4, Bool>,
-        last_only: bool,
-    ) -> (Tensor<3>, (Tensor<4>, Tensor<4>)) {
-        let (q, k, v) = self.attn.qkv(fused::layer_norm(&self.ln_1, x.clone())); // (B, nh, Tn, hs) each
-        let [_, _, tn, _] = q.dims();
-        let (x, q, blocked) = match last_only {
-            true => (
-                x.slice(s![.., tn - 1..tn, ..]),           // (B, 1, d)
-                q.slice(s![.., .., tn - 1..tn, ..]),       // (B, nh, 1, hs)
-                blocked.slice(s![.., .., tn - 1..tn, ..]), // (B, nh, 1, Tp + Tn)
-            ),
-            false => (x, q, blocked),
-        };
-        let (k, v) = match past {
-            Some((pk, pv)) => (
-                Tensor::cat(vec![pk.clone(), k], 2), // (B, nh, Tp + Tn, hs)
-                Tensor::cat(vec![pv.clone(), v], 2), // (B, nh, Tp + Tn, hs)
-            ),
-            None => (k, v),
-        };
-        let y = self.attn.attend(q, k.clone(), v.clone(), blocked, None); // (B, Tn, d)
-        let x = project(&self.attn.c_proj, y, x, 0.0, None); // (B, Tn, d)
-        let x = self
-            .mlp
-            .forward(fused::layer_norm(&self.ln_2, x.clone()), x, None); // (B, Tn, d)
-        (x, (k, v))
     }
 }
 
@@ -616,91 +569,73 @@ impl Pdt {
             .chain(head.bias.as_ref().map(|b| b.id))
             .collect()
     }
+}
 
-    /// Evaluation, first pass (paper §3.2.3): the RTG logits at `s_t`, the last step of the
-    /// context. The last step's `R_t` and `a_t` inputs are placeholders nothing reads (causality),
-    /// and the keys and values up to `s_t` are kept so [`Pdt::action_pass`] runs only `R_t`.
-    /// State-first order only: a return-first model acts through [`Pdt::last_action`].
-    ///
-    /// Inputs `[B, K, ...]` (dropout ignored) -> `[B, rtg_bins]` and the cache.
-    pub fn rtg_pass(&self, inputs: Inputs, mode: RtgMode) -> (Tensor<2>, KvCache) {
-        let [b, k, _] = inputs.states.dims();
+impl Pdt {
+    /// The model as plain buffers for rollouts on the CPU ([`fused::step`]), in `mode`'s view
+    /// of returns.
+    pub fn step_model(&self, mode: RtgMode) -> fused::step::StepModel {
         let d = self.embed_ln.gamma.dims()[0];
-        let t = 3 * k - 2; // tokens up to and including s_t
-        let inputs = Inputs {
-            dropout: None,
-            ..inputs
-        };
-        let (x, time) = self.embed(&inputs, mode); // (B, 3K, d), (B, K, d)
-        let mut x = x.slice(s![.., 0..t, ..]); // (B, T, d)
-        let blocked = attention_mask(inputs.real, mode, self.token_order(), self.n_head()); // (B, nh, 3K, 3K)
-        let prefix_blocked = blocked.clone().slice(s![.., .., 0..t, 0..t]); // (B, nh, T, T)
-        let mut layers = Vec::with_capacity(self.blocks.len());
-        let n = self.blocks.len();
-        for (l, block) in self.blocks.iter().enumerate() {
-            // (B, T, d); the last layer only at s_t: (B, 1, d)
-            let (y, kv) = block.forward_cached(x, None, prefix_blocked.clone(), l + 1 == n);
-            x = y;
-            layers.push(kv);
+        fused::step::StepModel {
+            d,
+            n_head: self.n_head(),
+            context: self.context,
+            order: self.token_order(),
+            masked: mode == RtgMode::Masked,
+            time: floats(self.embed_timestep.weight.val()),
+            embed_state: affine(&self.embed_state),
+            embed_rtg: affine(&self.embed_rtg),
+            embed_action: affine(&self.embed_action),
+            embed_ln: norm(&self.embed_ln),
+            layers: self
+                .blocks
+                .iter()
+                .map(|bl| fused::step::Layer {
+                    ln_1: norm(&bl.ln_1),
+                    c_attn: affine(&bl.attn.c_attn),
+                    attn_proj: affine(&bl.attn.c_proj),
+                    ln_2: norm(&bl.ln_2),
+                    c_fc: affine(&bl.mlp.c_fc),
+                    mlp_proj: affine(&bl.mlp.c_proj),
+                })
+                .collect(),
+            ln_f: norm(&self.ln_f),
+            predict_action: affine(&self.predict_action),
+            predict_rtg: affine(&self.predict_rtg),
         }
-        let [_, tx, _] = x.dims();
-        let at_s = fused::layer_norm(&self.ln_f, x.slice(s![.., tx - 1..tx, ..])).reshape([b, d]); // (B, d)
-        let cache = KvCache {
-            layers,
-            time: time.slice(s![.., k - 1..k, ..]), // (B, 1, d)
-            blocked: blocked.slice(s![.., .., t..t + 1, 0..t + 1]), // (B, nh, 1, T + 1)
-            mode,
-        };
-        (fused::linear(&self.predict_rtg, at_s), cache) // (B, rtg_bins)
-    }
-
-    /// Evaluation, second pass: the action `a_t` with `rtg` (`[B, 1]`, divided by `rtg_scale`)
-    /// as `R_t`, from the first pass's cache. -> `[B, act_dim]`.
-    pub fn action_pass(&self, cache: &KvCache, rtg: Tensor<2>) -> Tensor<2> {
-        let [b, _] = rtg.dims();
-        let d = self.embed_ln.gamma.dims()[0];
-        let rtg = match cache.mode {
-            RtgMode::Masked => rtg.zeros_like(),
-            RtgMode::Visible => rtg,
-        };
-        let r = fused::linear(&self.embed_rtg, rtg.reshape([b, 1, 1])) + cache.time.clone(); // (B, 1, d)
-        let mut x = fused::layer_norm(&self.embed_ln, r); // (B, 1, d)
-        for (block, past) in self.blocks.iter().zip(&cache.layers) {
-            x = block
-                .forward_cached(x, Some(past), cache.blocked.clone(), false)
-                .0; // (B, 1, d)
-        }
-        let at_r = fused::layer_norm(&self.ln_f, x).reshape([b, d]); // (B, d)
-        fused::linear(&self.predict_action, at_r).tanh() // (B, act_dim)
-    }
-
-    /// Evaluation of a return-first model: the action at the last step of the context, whose
-    /// `R_t` input is the target (one full pass; its `a_t` input is a placeholder nothing reads).
-    ///
-    /// Inputs `[B, K, ...]` (dropout ignored) -> `[B, act_dim]`.
-    pub fn last_action(&self, inputs: Inputs, mode: RtgMode) -> Tensor<2> {
-        let [b, k, _] = inputs.states.dims();
-        let inputs = Inputs {
-            dropout: None,
-            ..inputs
-        };
-        let action = self.forward(inputs, mode).action; // (B, K, act_dim)
-        let act = action.dims()[2];
-        action.slice(s![.., k - 1..k, ..]).reshape([b, act]) // (B, act_dim)
     }
 }
 
-/// What [`Pdt::rtg_pass`] leaves for [`Pdt::action_pass`]: every layer's keys and values of the
-/// tokens up to `s_t`, the timestep embedding of step t, and which keys `R_t` may see.
-#[derive(Clone, Debug)]
-pub struct KvCache {
-    /// Per layer, keys and values `[B, nh, 3K - 2, hs]`.
-    layers: Vec<(Tensor<4>, Tensor<4>)>,
-    /// `[B, 1, d]`.
-    time: Tensor<3>,
-    /// `[B, nh, 1, 3K - 1]`.
-    blocked: Tensor<4, Bool>,
-    mode: RtgMode,
+fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("converted to f32")
+}
+
+fn affine(lin: &Linear) -> fused::step::Affine {
+    let [k, n] = lin.weight.dims();
+    fused::step::Affine {
+        w: floats(lin.weight.val()),
+        b: lin
+            .bias
+            .as_ref()
+            .map_or_else(|| vec![0.0; n], |b| floats(b.val())),
+        k,
+        n,
+    }
+}
+
+fn norm(ln: &LayerNorm) -> fused::step::Norm {
+    let d = ln.gamma.dims()[0];
+    fused::step::Norm {
+        gamma: floats(ln.gamma.val()),
+        beta: ln
+            .beta
+            .as_ref()
+            .map_or_else(|| vec![0.0; d], |b| floats(b.val())),
+        eps: fused::LN_EPS as f32,
+    }
 }
 
 /// True where query i may not attend to key j: j > i (causal), j is a padded step, or, in

@@ -266,23 +266,6 @@ fn return_first_reads_the_action_at_s_t_after_r_t_and_has_no_rtg_head() {
         run(&model, &raw, RtgMode::Masked, &device),
         run(&model, &other, RtgMode::Masked, &device)
     );
-
-    // Evaluation's one pass is the full forward's last step.
-    let full: Vec<f32> = model
-        .forward(raw.inputs(&device), RtgMode::Visible)
-        .action
-        .into_data()
-        .try_to_vec()
-        .unwrap();
-    let last: Vec<f32> = model
-        .last_action(raw.inputs(&device), RtgMode::Visible)
-        .into_data()
-        .try_to_vec()
-        .unwrap();
-    for seq in 0..B {
-        let want = &full[at(seq, K - 1) * A..at(seq, K) * A];
-        assert_eq!(&last[seq * A..(seq + 1) * A], want, "sequence {seq}");
-    }
 }
 
 #[test]
@@ -470,44 +453,112 @@ fn biases_start_at_zero_and_every_parameter_has_its_own_id() {
     );
 }
 
-/// The evaluation passes equal the training forward at the last step of every context length,
-/// with and without padding, in both modes: the cache is a shortcut, not a second model.
+/// The rollout's forward on plain buffers ([`crate::fused::step`]) equals the training forward
+/// at the newest step of every window an episode passes through, filling and then sliding, in
+/// both token orders and both views of returns, for two episodes batched together.
 #[test]
-fn two_pass_evaluation_matches_the_full_forward() {
-    let (model, device) = tiny();
-    let raw = Raw::new();
+fn the_step_model_equals_the_full_forward_along_an_episode() {
+    use crate::fused::step::{Head, Scratch, Slot, Window};
     let close = |a: &[f32], b: &[f32], what: &str| {
         assert_eq!(a.len(), b.len());
         for (x, y) in a.iter().zip(b) {
             assert!((x - y).abs() < 1e-5, "{what}: {x} vs {y}");
         }
     };
-    for mode in [RtgMode::Masked, RtgMode::Visible] {
-        let full = model.forward(raw.inputs(&device), mode);
-        let actions: Vec<f32> = full.action.into_data().try_to_vec().unwrap();
-        let logits: Vec<f32> = full.rtg_logits.unwrap().into_data().try_to_vec().unwrap();
-        let (rtg_logits, cache) = model.rtg_pass(raw.inputs(&device), mode);
-        let rtg_logits: Vec<f32> = rtg_logits.into_data().try_to_vec().unwrap();
-        let last_rtg: Vec<f32> = (0..B).map(|i| raw.rtg[at(i, K - 1)]).collect();
-        let rtg = Tensor::<2>::from_data(TensorData::new(last_rtg, [B, 1]), &device);
-        let action: Vec<f32> = model
-            .action_pass(&cache, rtg)
-            .into_data()
-            .try_to_vec()
-            .unwrap();
-        for i in 0..B {
-            let bins = 7;
-            let last = at(i, K - 1);
-            close(
-                &rtg_logits[i * bins..(i + 1) * bins],
-                &logits[last * bins..(last + 1) * bins],
-                "rtg logits",
-            );
-            close(
-                &action[i * A..(i + 1) * A],
-                &actions[last * A..(last + 1) * A],
-                "action",
-            );
+    let steps = 2 * K + 2;
+    let wave = |i: usize, k: f32| ((i as f32 + k) * 0.7).sin();
+    let state = |e: usize, t: usize| {
+        (0..S)
+            .map(|j| wave(t * S + j, e as f32))
+            .collect::<Vec<_>>()
+    };
+    let action = |e: usize, t: usize| {
+        (0..A)
+            .map(|j| wave(t * A + j, 3.0 + e as f32))
+            .collect::<Vec<_>>()
+    };
+    let rtg = |e: usize, t: usize| wave(t, 5.0 + e as f32) * 3.0;
+    for order in [TokenOrder::StateFirst, TokenOrder::ReturnFirst] {
+        let (model, device) = tiny_in(order);
+        for mode in [RtgMode::Masked, RtgMode::Visible] {
+            let step = model.step_model(mode);
+            let mut windows = [Window::default(), Window::default()];
+            let mut scratch = Scratch::default();
+            for t in 0..steps {
+                // The full forward over the window's k steps, the newest a_t a zero placeholder.
+                let k = (t + 1).min(K);
+                let from = t + 1 - k;
+                let (mut st, mut ac, mut rt, mut ts) = (vec![], vec![], vec![], vec![]);
+                for e in 0..B {
+                    for u in from..=t {
+                        st.extend(state(e, u));
+                        ac.extend(if u < t { action(e, u) } else { vec![0.0; A] });
+                        rt.push(rtg(e, u));
+                        ts.push(u as i64);
+                    }
+                }
+                let inputs = Inputs {
+                    states: Tensor::from_data(TensorData::new(st, [B, k, S]), &device),
+                    actions: Tensor::from_data(TensorData::new(ac, [B, k, A]), &device),
+                    rtg: Tensor::from_data(TensorData::new(rt, [B, k, 1]), &device),
+                    timesteps: Tensor::from_data(TensorData::new(ts, [B, k]), &device),
+                    real: Tensor::from_data(TensorData::new(vec![true; B * k], [B, k]), &device),
+                    dropout: None,
+                };
+                let full = model.forward(inputs, mode);
+                let want: Vec<f32> = full.action.into_data().try_to_vec().unwrap();
+                let want_action = |e: usize| &want[((e * k) + k - 1) * A..(e * k + k) * A];
+                let what = format!("{order:?} {mode:?} step {t}");
+                match order {
+                    TokenOrder::StateFirst => {
+                        let logits: Vec<f32> =
+                            full.rtg_logits.unwrap().into_data().try_to_vec().unwrap();
+                        for (e, w) in windows.iter_mut().enumerate() {
+                            step.push(w, Slot::State, &state(e, t), t);
+                        }
+                        let refs: Vec<&Window> = windows.iter().collect();
+                        let got = step.read(&refs, &mut scratch, Head::Rtg);
+                        for e in 0..B {
+                            let want = &logits[(e * k + k - 1) * 7..(e * k + k) * 7];
+                            close(
+                                &got[e * 7..(e + 1) * 7],
+                                want,
+                                &format!("{what}: RTG logits"),
+                            );
+                        }
+                        for (e, w) in windows.iter_mut().enumerate() {
+                            step.push(w, Slot::Rtg, &[rtg(e, t)], t);
+                        }
+                        let refs: Vec<&Window> = windows.iter().collect();
+                        let got = step.extend(&refs, &mut scratch);
+                        for e in 0..B {
+                            close(
+                                &got[e * A..(e + 1) * A],
+                                want_action(e),
+                                &format!("{what}: action"),
+                            );
+                        }
+                    }
+                    TokenOrder::ReturnFirst => {
+                        for (e, w) in windows.iter_mut().enumerate() {
+                            step.push(w, Slot::Rtg, &[rtg(e, t)], t);
+                            step.push(w, Slot::State, &state(e, t), t);
+                        }
+                        let refs: Vec<&Window> = windows.iter().collect();
+                        let got = step.read(&refs, &mut scratch, Head::Action);
+                        for e in 0..B {
+                            close(
+                                &got[e * A..(e + 1) * A],
+                                want_action(e),
+                                &format!("{what}: action"),
+                            );
+                        }
+                    }
+                }
+                for (e, w) in windows.iter_mut().enumerate() {
+                    step.push(w, Slot::Action, &action(e, t), t);
+                }
+            }
         }
     }
 }

@@ -32,6 +32,7 @@ mod autodiff;
 mod flex;
 mod kernels;
 pub mod relu_mlp;
+pub mod step;
 #[cfg(test)]
 mod tests;
 
@@ -214,7 +215,7 @@ pub fn linear_gelu<const D: usize>(lin: &Linear, x: Tensor<D>) -> Tensor<D> {
 
 /// `burn::nn::LayerNormConfig`'s default epsilon, which every LayerNorm of the model uses (the
 /// module keeps its own private; the tests check they agree).
-const LN_EPS: f64 = 1e-5;
+pub(crate) const LN_EPS: f64 = 1e-5;
 
 /// `ln.forward(x)`, one op with a one-pass backward on the CPU (burn's autodiff records
 /// LayerNorm as about ten elementwise ops and walks twice as many back).
