@@ -194,11 +194,16 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     out(&std::fs::read_to_string(&files.table_md)?)?;
     out(&format!(
-        "wrote {} and {} ({} of {} scores)",
+        "wrote {} and {} ({} of {} scores); plateaus: {}{}",
         files.table_md.display(),
         files.table_csv.display(),
         files.jobs_scored,
-        files.jobs_with_a_score
+        files.jobs_with_a_score,
+        files.plateau_md.display(),
+        match files.still_rising.len() {
+            0 => String::new(),
+            n => format!(" ({n} curves still rising)"),
+        }
     ))
 }
 

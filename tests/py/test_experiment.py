@@ -130,6 +130,11 @@ def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
     with Image.open(root / "curves" / "pdt-hopper-medium-replay-l10-s0.png") as im:
         im.load()
         assert im.size == (1000, 380)
+    # The plateau rule's line for every curve with evaluations; smoke's 2 epochs make no window.
+    plateau = (root / "plateau.md").read_text()
+    assert out["report"]["plateau_md"] == str(root / "plateau.md")
+    assert out["report"]["still_rising"] == []
+    assert "| pdt-hopper-medium-replay-l10-s0 | | no full window |" in plateau, plateau
 
 
 def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
@@ -146,6 +151,7 @@ def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
     assert counts["table2-mask"] == 3 * 3 * (2 + 3 * 2), counts
     assert counts["maze2d-rtg-head"] == 3 * (1 + 4 * 4), counts
     assert counts["fig4-freeze"] == 6 * 3 * (1 + 3 * 3), counts
+    assert counts["budget-study"] == 3 * (1 + 1 + 2 * 5), counts
     # A registry dataset not built yet is built first, by the registry's own command.
     env = {**os.environ, "PDT_DATASETS_DIR": str(tmp_path / "empty")}
     proc = subprocess.run([str(pdt), "experiment", str(ROOT / "experiments" / "maze2d-rtg-head.toml"),

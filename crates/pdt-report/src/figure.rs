@@ -345,10 +345,11 @@ impl Curves {
     }
 }
 
-/// Draws `DIR/JOB-ID.png` for every job of the plan that logged metrics; returns how many.
-pub fn write_curves(plan: &Plan, dir: &Path) -> Result<usize> {
+/// Draws `DIR/JOB-ID.png` for every job of the plan that logged metrics; returns how many, and
+/// the plateau rule's verdict on each one that logged evaluations ([`crate::plateau`]).
+pub fn write_curves(plan: &Plan, dir: &Path) -> Result<(usize, Vec<crate::plateau::Row>)> {
     register_font();
-    let mut written = 0;
+    let (mut written, mut rows) = (0, Vec::new());
     for job in &plan.jobs {
         let metrics = plan.job_dir(job).join("metrics.jsonl");
         if !metrics.is_file() {
@@ -357,6 +358,19 @@ pub fn write_curves(plan: &Plan, dir: &Path) -> Result<usize> {
         let curves = Curves::read(&metrics)?;
         if curves.loss.is_empty() && curves.eval.is_empty() {
             continue;
+        }
+        if !curves.eval.is_empty() {
+            let plateau = crate::plateau::Plateau::of_curves(&curves);
+            let steps = curves.loss.last().map(|&(s, _)| s as u64);
+            let steps_per_epoch = match (steps, &plateau) {
+                (Some(s), Some(p)) if p.epochs > 0 => Some(s / p.epochs as u64),
+                _ => None,
+            };
+            rows.push(crate::plateau::Row {
+                job: job.id.clone(),
+                steps_per_epoch,
+                plateau,
+            });
         }
         std::fs::create_dir_all(dir).map_err(|e| LabError::io(dir, e))?;
         let png = dir.join(format!("{}.png", job.id));
@@ -368,7 +382,7 @@ pub fn write_curves(plan: &Plan, dir: &Path) -> Result<usize> {
         std::fs::rename(&tmp, &png).map_err(|e| LabError::io(&png, e))?;
         written += 1;
     }
-    Ok(written)
+    Ok((written, rows))
 }
 
 fn draw_curves<DB: DrawingBackend>(

@@ -352,12 +352,16 @@ pub struct ReportFiles {
     pub bars_svg: PathBuf,
     /// `curves/JOB-ID.png` drawn.
     pub curves: usize,
+    /// The plateau rule's verdict on each curve (docs/BUDGET.md).
+    pub plateau_md: PathBuf,
+    /// The jobs whose curves the rule calls still rising.
+    pub still_rising: Vec<String>,
     pub jobs_scored: usize,
     pub jobs_with_a_score: usize,
 }
 
-/// Writes `table.md`, `table.csv`, `fig2.png|svg`, `bars.png|svg` and `curves/*.png` into the
-/// experiment's directory, together: every one is written first, and they replace the earlier
+/// Writes `table.md`, `table.csv`, `fig2.png|svg`, `bars.png|svg`, `curves/*.png` and
+/// `plateau.md` (the plateau rule's verdict on every curve) into the experiment's directory, together: every one is written first, and they replace the earlier
 /// report only once all are, so a failure part-way (a full disk) leaves that report whole.
 pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let plan = Plan::read(root)?;
@@ -368,7 +372,7 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let text = |name: &str, bytes: &[u8]| {
         std::fs::write(at(name), bytes).map_err(|e| LabError::io(&at(name), e))
     };
-    let curves = (|| {
+    let (drawn, curves) = (|| {
         text("table.md", table.markdown(&plan.experiment.name).as_bytes())?;
         text("table.csv", table.csv().as_bytes())?;
         let lines = crate::figure::fig2_lines(&plan, &scores);
@@ -376,7 +380,12 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
         let data = data_note(&plan);
         crate::figure::write_fig2(&lines, labels, data, &at("fig2.png"), &at("fig2.svg"))?;
         crate::figure::write_bars(&lines, labels, data, &at("bars.png"), &at("bars.svg"))?;
-        crate::figure::write_curves(&plan, &at("curves"))
+        let (drawn, rows) = crate::figure::write_curves(&plan, &at("curves"))?;
+        text(
+            "plateau.md",
+            crate::plateau::markdown(&plan.experiment.name, &rows).as_bytes(),
+        )?;
+        Ok((drawn, rows))
     })()
     // Told of the files the user will see, not the temporary directory they never do.
     .map_err(|e| match e {
@@ -395,7 +404,17 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
             fig2_svg: root.join("fig2.svg"),
             bars_png: root.join("bars.png"),
             bars_svg: root.join("bars.svg"),
-            curves,
+            curves: drawn,
+            plateau_md: root.join("plateau.md"),
+            still_rising: curves
+                .iter()
+                .filter(|r| {
+                    r.plateau
+                        .as_ref()
+                        .is_some_and(|p| p.verdict == crate::plateau::Verdict::StillRising)
+                })
+                .map(|r| r.job.clone())
+                .collect(),
             jobs_scored: scores.len(),
             jobs_with_a_score: plan.jobs.iter().filter(|j| j.cell.is_some()).count(),
         },
