@@ -112,7 +112,12 @@ impl Policy {
             true => Net::Actor(a.load_actor(&device, path)?),
             false => {
                 let model = a.load_model(&device, path)?;
-                let step = model.step_model(a.rtg_mode());
+                let step = model
+                    .step_model(a.rtg_mode())
+                    .ok_or_else(|| EvalError::Checkpoint {
+                        path: path.to_path_buf(),
+                        detail: "the model's weights do not read as float32".into(),
+                    })?;
                 Net::Transformer(Box::new(model), Box::new(step))
             }
         };
@@ -306,24 +311,21 @@ impl Policy {
             Net::Transformer(_, step) => step,
             Net::Actor(actor) => return self.act_alone(actor, group, path),
         };
-        let sd = self.state_dim;
-        let newest = |h: &History| h.states[h.states.len() - sd..].to_vec();
         if step.order() == TokenOrder::ReturnFirst {
             // No RTG head: R_t is the target, then s_t, where one pass reads a_t.
             let r_t = self.choose_rtg(None, group, mode);
             for (h, &r) in group.iter_mut().zip(&r_t) {
-                let t = h.rtg.len();
-                let s_t = newest(h);
+                let (t, s_t) = (h.rtg.len(), h.states.len() - self.state_dim);
                 step.push(&mut h.window, Slot::Rtg, &[self.scaled(r)], t);
-                step.push(&mut h.window, Slot::State, &s_t, t);
+                step.push(&mut h.window, Slot::State, &h.states[s_t..], t);
             }
             let windows: Vec<&Window> = group.iter().map(|h| &h.window).collect();
             let actions = step.read(&windows, scratch, Head::Action); // (B, act_dim)
             return Ok((r_t, actions));
         }
         for h in group.iter_mut() {
-            let (t, s_t) = (h.rtg.len(), newest(h));
-            step.push(&mut h.window, Slot::State, &s_t, t);
+            let (t, s_t) = (h.rtg.len(), h.states.len() - self.state_dim);
+            step.push(&mut h.window, Slot::State, &h.states[s_t..], t);
         }
         let windows: Vec<&Window> = group.iter().map(|h| &h.window).collect();
         let logits = step.read(&windows, scratch, Head::Rtg); // (B, bins)

@@ -573,68 +573,42 @@ impl Pdt {
 
 impl Pdt {
     /// The model as plain buffers for rollouts on the CPU ([`fused::step`]), in `mode`'s view
-    /// of returns.
-    pub fn step_model(&self, mode: RtgMode) -> fused::step::StepModel {
-        let d = self.embed_ln.gamma.dims()[0];
-        fused::step::StepModel {
-            d,
+    /// of returns; `None` when its weights do not read as float32.
+    pub fn step_model(&self, mode: RtgMode) -> Option<fused::step::StepModel> {
+        use fused::relu_mlp::{Dense, values};
+        let norm = |ln: &LayerNorm| {
+            Some(fused::step::Norm {
+                gamma: values(ln.gamma.val())?,
+                beta: values(ln.beta.as_ref()?.val())?,
+                eps: fused::LN_EPS as f32,
+            })
+        };
+        let layers = self.blocks.iter().map(|bl| {
+            Some(fused::step::Layer {
+                ln_1: norm(&bl.ln_1)?,
+                c_attn: Dense::of(&bl.attn.c_attn)?,
+                attn_proj: Dense::of(&bl.attn.c_proj)?,
+                ln_2: norm(&bl.ln_2)?,
+                c_fc: Dense::of(&bl.mlp.c_fc)?,
+                mlp_proj: Dense::of(&bl.mlp.c_proj)?,
+            })
+        });
+        Some(fused::step::StepModel {
+            d: self.embed_ln.gamma.dims()[0],
             n_head: self.n_head(),
             context: self.context,
             order: self.token_order(),
             masked: mode == RtgMode::Masked,
-            time: floats(self.embed_timestep.weight.val()),
-            embed_state: affine(&self.embed_state),
-            embed_rtg: affine(&self.embed_rtg),
-            embed_action: affine(&self.embed_action),
-            embed_ln: norm(&self.embed_ln),
-            layers: self
-                .blocks
-                .iter()
-                .map(|bl| fused::step::Layer {
-                    ln_1: norm(&bl.ln_1),
-                    c_attn: affine(&bl.attn.c_attn),
-                    attn_proj: affine(&bl.attn.c_proj),
-                    ln_2: norm(&bl.ln_2),
-                    c_fc: affine(&bl.mlp.c_fc),
-                    mlp_proj: affine(&bl.mlp.c_proj),
-                })
-                .collect(),
-            ln_f: norm(&self.ln_f),
-            predict_action: affine(&self.predict_action),
-            predict_rtg: affine(&self.predict_rtg),
-        }
-    }
-}
-
-fn floats<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("converted to f32")
-}
-
-fn affine(lin: &Linear) -> fused::step::Affine {
-    let [k, n] = lin.weight.dims();
-    fused::step::Affine {
-        w: floats(lin.weight.val()),
-        b: lin
-            .bias
-            .as_ref()
-            .map_or_else(|| vec![0.0; n], |b| floats(b.val())),
-        k,
-        n,
-    }
-}
-
-fn norm(ln: &LayerNorm) -> fused::step::Norm {
-    let d = ln.gamma.dims()[0];
-    fused::step::Norm {
-        gamma: floats(ln.gamma.val()),
-        beta: ln
-            .beta
-            .as_ref()
-            .map_or_else(|| vec![0.0; d], |b| floats(b.val())),
-        eps: fused::LN_EPS as f32,
+            time: values(self.embed_timestep.weight.val())?,
+            embed_state: Dense::of(&self.embed_state)?,
+            embed_rtg: Dense::of(&self.embed_rtg)?,
+            embed_action: Dense::of(&self.embed_action)?,
+            embed_ln: norm(&self.embed_ln)?,
+            layers: layers.collect::<Option<_>>()?,
+            ln_f: norm(&self.ln_f)?,
+            predict_action: Dense::of(&self.predict_action)?,
+            predict_rtg: Dense::of(&self.predict_rtg)?,
+        })
     }
 }
 

@@ -481,7 +481,7 @@ fn the_step_model_equals_the_full_forward_along_an_episode() {
     for order in [TokenOrder::StateFirst, TokenOrder::ReturnFirst] {
         let (model, device) = tiny_in(order);
         for mode in [RtgMode::Masked, RtgMode::Visible] {
-            let step = model.step_model(mode);
+            let step = model.step_model(mode).unwrap();
             let mut windows = [Window::default(), Window::default()];
             let mut scratch = Scratch::default();
             for t in 0..steps {

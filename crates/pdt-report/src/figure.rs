@@ -172,13 +172,7 @@ fn draw_bars<DB: DrawingBackend>(
         .configure_mesh()
         .disable_x_mesh()
         .x_labels(n + 1)
-        .x_label_formatter(&|x| {
-            let i = x.round();
-            match (x - i).abs() < 1e-6 && i >= 0.0 {
-                true => names.get(i as usize).cloned().unwrap_or_default(),
-                false => String::new(),
-            }
-        })
+        .x_label_formatter(&|x| group_name(&names, *x))
         .light_line_style(RGBColor(238, 238, 238))
         .x_desc("labelled trajectories")
         .y_desc("score / dataset's best return (mean over datasets)")
@@ -250,13 +244,7 @@ fn draw<DB: DrawingBackend>(
     chart
         .configure_mesh()
         .x_labels(n + 1)
-        .x_label_formatter(&|x| {
-            let i = x.round();
-            match (x - i).abs() < 1e-6 && i >= 0.0 {
-                true => names.get(i as usize).cloned().unwrap_or_default(),
-                false => String::new(),
-            }
-        })
+        .x_label_formatter(&|x| group_name(&names, *x))
         .light_line_style(RGBColor(238, 238, 238))
         .x_desc("labelled trajectories")
         .y_desc("score / dataset's best return (mean over datasets)")
@@ -303,6 +291,15 @@ fn draw<DB: DrawingBackend>(
         .border_style(BLACK)
         .draw()?;
     root.present()
+}
+
+/// The label size of the group at axis position `x` (groups sit at 0, 1, ...), blank between.
+fn group_name(names: &[String], x: f64) -> String {
+    let i = x.round();
+    match (x - i).abs() < 1e-6 && i >= 0.0 {
+        true => names.get(i as usize).cloned().unwrap_or_default(),
+        false => String::new(),
+    }
 }
 
 /// A job's learning curves from its `metrics.jsonl`: the training loss by step (the action MSE

@@ -93,7 +93,7 @@ fn mat_mut(v: &mut [f32], rows: usize, cols: usize) -> MatMut<'_, f32> {
 }
 
 /// A burn tensor's f32 values, row-major; `None` when it does not read as f32.
-fn values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
+pub(crate) fn values<const D: usize>(t: Tensor<D>) -> Option<Vec<f32>> {
     t.into_data().try_into_vec::<f32>().ok()
 }
 

@@ -24,18 +24,11 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
 use super::kernels::{gelu_in_place, lane_dot, lane_sum, softmax_rows};
+use super::relu_mlp::Dense;
 use crate::model::TokenOrder;
 
-/// `x @ w + b` of one Linear: `w` `[k, n]` row-major (burn's layout), `b` `[n]`.
-#[derive(Clone, Debug)]
-pub struct Affine {
-    pub(crate) w: Vec<f32>,
-    pub(crate) b: Vec<f32>,
-    pub(crate) k: usize,
-    pub(crate) n: usize,
-}
-
-impl Affine {
+// The rollout's ways of applying a Linear's [`Dense`] weights into reused buffers.
+impl Dense {
     /// `out` (`[rows, n]`) = `x` (`[rows, k]`) @ w + b.
     fn apply(&self, x: &[f32], rows: usize, out: &mut Vec<f32>) {
         out.clear();
@@ -45,7 +38,7 @@ impl Affine {
         self.add_product(x, rows, out);
     }
 
-    /// [`Affine::apply`] of a `[d, 3d]` query-key-value projection; with `every = Some(t)`, the
+    /// [`Dense::apply`] of a `[d, 3d]` query-key-value projection; with `every = Some(t)`, the
     /// queries (the first d columns) only of every t-th row, the last of each context of `t`.
     fn apply_qkv(&self, x: &[f32], rows: usize, every: Option<usize>, out: &mut Vec<f32>) {
         let Some(t) = every else {
@@ -143,11 +136,11 @@ impl pulp::WithSimd for LayerNormKernel<'_> {
 #[derive(Clone, Debug)]
 pub struct Layer {
     pub(crate) ln_1: Norm,
-    pub(crate) c_attn: Affine,
-    pub(crate) attn_proj: Affine,
+    pub(crate) c_attn: Dense,
+    pub(crate) attn_proj: Dense,
     pub(crate) ln_2: Norm,
-    pub(crate) c_fc: Affine,
-    pub(crate) mlp_proj: Affine,
+    pub(crate) c_fc: Dense,
+    pub(crate) mlp_proj: Dense,
 }
 
 /// The model's weights as plain buffers, made by [`crate::Pdt::step_model`].
@@ -161,14 +154,14 @@ pub struct StepModel {
     pub(crate) masked: bool,
     /// `[max_ep_len, d]`.
     pub(crate) time: Vec<f32>,
-    pub(crate) embed_state: Affine,
-    pub(crate) embed_rtg: Affine,
-    pub(crate) embed_action: Affine,
+    pub(crate) embed_state: Dense,
+    pub(crate) embed_rtg: Dense,
+    pub(crate) embed_action: Dense,
     pub(crate) embed_ln: Norm,
     pub(crate) layers: Vec<Layer>,
     pub(crate) ln_f: Norm,
-    pub(crate) predict_action: Affine,
-    pub(crate) predict_rtg: Affine,
+    pub(crate) predict_action: Dense,
+    pub(crate) predict_rtg: Dense,
 }
 
 /// What a token is.
@@ -313,6 +306,8 @@ impl StepModel {
             w.qkv0.iter().for_each(|q| s.qkv[0].extend_from_slice(q)); // (B*T, 3d)
         }
         let last = self.layers.len() - 1;
+        // Every layer's causal mask over the window; the last layer reads its last row.
+        self.fill_mask(&mut s.mask, 0, t, t);
         for (l, layer) in self.layers.iter().enumerate() {
             if l > 0 {
                 layer.ln_1.apply(&s.x, &mut s.h); // (B*T, d)
@@ -322,7 +317,6 @@ impl StepModel {
             }
             if l < last {
                 // Every token's output: the next layer's keys and values need them all.
-                self.fill_mask(&mut s.mask, 0, t, t);
                 s.y.resize(n * d, 0.0);
                 for e in 0..b {
                     let qkv = &s.qkv[l][e * t * 3 * d..(e + 1) * t * 3 * d];
@@ -336,7 +330,7 @@ impl StepModel {
                 layer.mlp_proj.add_to(&s.u, n, &mut s.x); // (B*T, d)
             } else {
                 // The newest token only.
-                self.fill_mask(&mut s.mask, t - 1, 1, t);
+                let mask = &s.mask[(t - 1) * t..];
                 s.rows.clear();
                 s.y.resize(b * d, 0.0);
                 for e in 0..b {
@@ -344,7 +338,7 @@ impl StepModel {
                         .extend_from_slice(&s.x[(e * t + t - 1) * d..(e * t + t) * d]); // (B, d)
                     let qkv = &s.qkv[l][e * t * 3 * d..(e + 1) * t * 3 * d];
                     let y = &mut s.y[e * d..(e + 1) * d];
-                    self.attend(qkv, t, t - 1, 1, None, &s.mask, &mut s.scores, y);
+                    self.attend(qkv, t, t - 1, 1, None, mask, &mut s.scores, y);
                 }
                 self.finish_block(layer, b, s);
             }
