@@ -89,6 +89,10 @@ pub struct Protocol {
     /// Optimisation steps per epoch.
     #[arg(long, value_parser = parse_steps, requires = "epochs")]
     pub steps_per_epoch: Option<u64>,
+    /// Seed of the epochs' evaluations: epoch e's episodes start from their own seeds derived
+    /// from it (default: --seed). Runs compared pairwise want the same one.
+    #[arg(long)]
+    pub eval_seed: Option<u64>,
     #[command(flatten)]
     pub eval: EvalFlags,
 }
@@ -202,6 +206,7 @@ impl Protocol {
         r.target_return = e.target_return;
         r.rtg_samples = Some(e.rtg_samples);
         r.max_steps = e.max_steps;
+        r.eval_seed = self.eval_seed;
     }
 }
 

@@ -146,6 +146,11 @@ pub struct Protocol {
     pub epochs: Option<Epochs>,
     /// Each evaluation; `episodes` 0 evaluates nothing.
     pub eval: EvalRequest,
+    /// Epoch `e`'s episodes start from [`epoch_seed`](crate::protocol::epoch_seed)`(seed, e)`; absent, `seed` is the
+    /// training seed. An experiment gives every method of a seed the same one, apart from
+    /// their training seeds, so that its paired tests compare the same evaluation starts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -163,6 +168,7 @@ impl Default for Protocol {
                 episodes: 0,
                 ..EvalRequest::default()
             },
+            seed: None,
         }
     }
 }
@@ -322,6 +328,8 @@ pub struct TrainRequest {
     pub target_return: Option<pdt_model::DtTarget>,
     pub rtg_samples: Option<usize>,
     pub max_steps: Option<usize>,
+    /// The evaluations' seed (the training seed when absent).
+    pub eval_seed: Option<u64>,
     pub device: DeviceChoice,
 }
 
@@ -404,6 +412,7 @@ impl TrainRequest {
                 max_steps: self.max_steps,
                 episodes: self.eval_episodes,
             },
+            seed: self.eval_seed,
         };
         let output = Output {
             out: self.out.clone(),
@@ -647,7 +656,7 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
                 Job::Finetune(_) => Kind::Finetune,
                 _ => Kind::Dt,
             };
-            let seed = cfg.train.seed;
+            let seed = t.protocol.seed.unwrap_or(cfg.train.seed);
             let summary = observed(front, kind, &t.protocol, &t.output.out, seed, |observer| {
                 Ok(match kind {
                     Kind::Pretrain | Kind::Bc => {
@@ -685,7 +694,7 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
             } else {
                 Kind::Cql
             };
-            let seed = cfg.train.seed;
+            let seed = r.protocol.seed.unwrap_or(cfg.train.seed);
             let summary = observed(front, kind, &r.protocol, &r.output.out, seed, |observer| {
                 Ok(pdt_rl::train(
                     &labelled,

@@ -48,6 +48,8 @@ pub enum Invalid {
     SameName(String, String, String),
     #[error("budget: pretrain_steps, epochs, steps_per_epoch and eval_episodes must be at least 1")]
     Budget,
+    #[error("seeds: {0} is above {max}, the largest seed whose streams stay distinct", max = crate::experiment::MAX_SEED)]
+    Seed(u64),
     #[error("threads: at least 1 (leave it out to share the cores among jobs)")]
     Threads,
     /// A `[model]`, `[train]` or `[cql]` the jobs could not read.

@@ -6,9 +6,10 @@
 //! shared by every label size and freeze variant that fine-tunes from it; BC trains once per
 //! seed on the pool; PDT's variants, DT, CQL and CQL+BC run per label size. Every method is
 //! scored by one protocol (the mean of the last five of E epoch evaluations, paper 4.1.2), from
-//! the same evaluation starts for the same seed ([`crate::protocol::epoch_seed`]). Label subsets
-//! and training seeds are both the experiment's seed, so every method of a seed sees the same
-//! labelled trajectories.
+//! the same evaluation starts for the same seed ([`pdt_job::protocol::epoch_seed`]). Each
+//! experiment seed seeds four independent streams ([`stream_seed`]): the labelled subset, the
+//! pre-training, every method's training, the evaluations. Every method of a seed sees the
+//! same labelled trajectories and the same evaluation starts, the pairs of the paired tests.
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -35,7 +36,8 @@ datasets = [
 # cql, cql-bc
 methods = ["pdt", "pdt-joint", "dt", "bc", "cql", "cql-bc"]
 labels = [10, 25, "all"]            # reward-labelled trajectories; "all" is the paper's "full"
-seeds = [0, 1, 2]                   # each one the training seed and the labelled subset's
+seeds = [0, 1, 2]                   # each one seeds the labelled subset, the pre-training,
+                                    #   the training and the evaluations, each its own stream
 # threads = 2                       # per job (default: the cores shared out among --jobs)
 dt_target = "labelled-best"         # DT's and pdt-no-rtg-head's target return: the labelled
                                     #   trajectories' best (default), "chen" (Chen et al.'s) or a number
@@ -393,6 +395,9 @@ impl Experiment {
         nonempty("methods", file.methods.len())?;
         nonempty("labels", file.labels.len())?;
         nonempty("seeds", file.seeds.len())?;
+        if let Some(&seed) = file.seeds.iter().find(|&&s| s > MAX_SEED) {
+            return Err(Invalid::Seed(seed));
+        }
         let mut datasets: Vec<DatasetRef> = Vec::new();
         for d in &file.datasets {
             let r = dataset_ref(d, base)?;
@@ -581,6 +586,29 @@ fn pretrained_model(job: &Job) -> ModelSection {
     model
 }
 
+/// The largest experiment seed: its streams' seeds, and the evaluations' episode seeds derived
+/// from them, stay distinct ([`pdt_job::protocol::epoch_seed`] keeps 32 bits for a seed).
+pub const MAX_SEED: u64 = (u32::MAX as u64) / 4;
+
+/// What an experiment seed seeds, each a stream of its own: reusing one seed would make, for
+/// instance, fine-tuning draw the very batch indices pre-training drew.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stream {
+    /// Which trajectories carry rewards: the same for every method of the seed.
+    Subset = 0,
+    /// Pre-training's initialisation and batches.
+    Pretrain = 1,
+    /// Each method's initialisation and batches (fine-tuning, DT, BC, CQL, CQL+BC).
+    Train = 2,
+    /// The evaluations' episode starts and RTG draws: the same for every method of the seed.
+    Eval = 3,
+}
+
+/// `seed`'s seed for `stream`: distinct for every (seed, stream) up to [`MAX_SEED`].
+pub fn stream_seed(seed: u64, stream: Stream) -> u64 {
+    seed * 4 + stream as u64
+}
+
 /// The per-method builders of one (dataset, seed): each job through pdt-job's one rule
 /// ([`TrainRequest::job`]), as a user's flags would make it.
 struct Runs<'a> {
@@ -595,7 +623,8 @@ impl Runs<'_> {
     /// threads, the sections it reads.
     fn request(&self, id: &str, sections: toml::Table) -> TrainRequest {
         let mut settings = serde_json::Map::new();
-        settings.insert("seed".into(), self.seed.into());
+        let seed = stream_seed(self.seed, Stream::Train);
+        settings.insert("seed".into(), seed.into());
         settings.insert("threads".into(), self.threads.into());
         TrainRequest {
             data: self.data.arg.clone().into(),
@@ -615,6 +644,7 @@ impl Runs<'_> {
         r.epochs = Some(b.epochs);
         r.steps_per_epoch = Some(steps_per_epoch);
         r.eval_episodes = b.eval_episodes;
+        r.eval_seed = Some(stream_seed(self.seed, Stream::Eval));
         r
     }
 
@@ -622,7 +652,8 @@ impl Runs<'_> {
     fn labelled(&self, mut r: TrainRequest, labels: Subset) -> TrainRequest {
         r.settings
             .insert("trajectories".into(), labels.to_string().into());
-        r.settings.insert("subset_seed".into(), self.seed.into());
+        let seed = stream_seed(self.seed, Stream::Subset);
+        r.settings.insert("subset_seed".into(), seed.into());
         r
     }
 
@@ -635,6 +666,8 @@ impl Runs<'_> {
         let mut r = self.transformer(id);
         r.settings
             .insert("steps".into(), self.x.budget.pretrain_steps.into());
+        let seed = stream_seed(self.seed, Stream::Pretrain);
+        r.settings.insert("seed".into(), seed.into());
         if !mask {
             r.settings.insert("rtg_mask".into(), false.into());
         }
@@ -834,6 +867,8 @@ fn toml_where(text: &str, span: Option<std::ops::Range<usize>>) -> String {
 
 #[cfg(test)]
 mod tests {
+    use std::collections::BTreeSet;
+
     use super::*;
 
     fn file(text: &str) -> std::result::Result<Experiment, Box<dyn std::error::Error>> {
@@ -988,6 +1023,72 @@ mod tests {
         assert_eq!(protocol(&bc.job).epochs.map(|e| e.steps), Some(200));
         let Job::Bc(t) = &bc.job else { panic!() };
         assert_eq!(t.config.train.steps, 2000, "epochs x steps per epoch");
+    }
+
+    /// A job's (training seed, labelled subset's seed) as its config will read them.
+    fn seeds(job: &Job) -> (u64, Option<u64>) {
+        match job {
+            Job::Pretrain(t) | Job::Bc(t) => (t.config.train.seed, None),
+            Job::Finetune(t) | Job::Dt(t) => {
+                (t.config.train.seed, Some(t.config.finetune.subset_seed))
+            }
+            Job::Cql(r) | Job::CqlBc(r) => (r.config.train.seed, Some(r.config.train.subset_seed)),
+            other => panic!("{other:?} is not trained"),
+        }
+    }
+
+    #[test]
+    fn each_seed_seeds_subset_pretraining_training_and_evaluation_independently() {
+        let x = file(&format!(
+            "{DATA}methods = [\"pdt\", \"pdt-joint\", \"dt\", \"bc\", \"cql\", \"cql-bc\"]\nlabels = [10, \"all\"]\nseeds = [0, 1, 2]"
+        ))
+        .expect("a valid file");
+        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        let mut streams = BTreeSet::new();
+        for &seed in &x.seeds {
+            let of_seed = || {
+                plan.jobs
+                    .iter()
+                    .filter(move |j| j.id.ends_with(&format!("-s{seed}")))
+            };
+            let pretrain: Vec<u64> = of_seed()
+                .filter(|j| matches!(j.job, Job::Pretrain(_)))
+                .map(|j| seeds(&j.job).0)
+                .collect();
+            let scored: Vec<&Node> = of_seed().filter(|j| j.cell.is_some()).collect();
+            assert_eq!(scored.len(), 1 + 5 * 2);
+            let train: BTreeSet<u64> = scored.iter().map(|j| seeds(&j.job).0).collect();
+            let subset: BTreeSet<u64> = scored.iter().filter_map(|j| seeds(&j.job).1).collect();
+            let eval: BTreeSet<Option<u64>> =
+                scored.iter().map(|j| protocol(&j.job).seed).collect();
+            // One of each per seed: every method sees the same labels and evaluation starts.
+            assert_eq!(
+                (pretrain.len(), train.len(), subset.len(), eval.len()),
+                (1, 1, 1, 1)
+            );
+            let eval = eval
+                .into_iter()
+                .next()
+                .flatten()
+                .expect("an evaluation seed");
+            for s in [
+                pretrain[0],
+                *train.first().unwrap(),
+                *subset.first().unwrap(),
+                eval,
+            ] {
+                assert!(streams.insert(s), "seed {seed}: stream seed {s} used twice");
+            }
+        }
+        assert_eq!(streams.len(), 3 * 4);
+        let e = refused(&format!(
+            "{DATA}methods = [\"dt\"]\nseeds = [0, {}]",
+            MAX_SEED + 1
+        ));
+        assert!(
+            e.contains("seeds") && e.contains(&MAX_SEED.to_string()),
+            "{e}"
+        );
     }
 
     #[test]
