@@ -194,7 +194,7 @@ pub fn report(args: ReportArgs) -> Result<()> {
     }
     out(&std::fs::read_to_string(&files.table_md)?)?;
     out(&format!(
-        "wrote {} and {} ({} of {} scores); plateaus: {}{}",
+        "wrote {} and {} ({} of {} scores); plateaus: {}{}; paired tests: {}",
         files.table_md.display(),
         files.table_csv.display(),
         files.jobs_scored,
@@ -203,7 +203,8 @@ pub fn report(args: ReportArgs) -> Result<()> {
         match files.still_rising.len() {
             0 => String::new(),
             n => format!(" ({n} curves still rising)"),
-        }
+        },
+        files.paired_md.display(),
     ))
 }
 

@@ -135,6 +135,15 @@ def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
     assert out["report"]["plateau_md"] == str(root / "plateau.md")
     assert out["report"]["still_rising"] == []
     assert "| pdt-hopper-medium-replay-l10-s0 | | no full window |" in plateau, plateau
+    # Paired tests over smoke's two seeds: every PDT against every baseline it ran beside.
+    paired = (root / "paired.md").read_text()
+    assert out["report"]["paired_md"] == str(root / "paired.md")
+    got = {(c["a"], c["b"], c["labels"]) for c in out["report"]["paired"]}
+    want = {(a, b, l) for a in ("pdt", "pdt-joint") for b in ("dt", "bc", "cql-bc") for l in ("10", "25")}
+    assert got == want | {("pdt", "pdt-joint", "10"), ("pdt", "pdt-joint", "25")}, got
+    for c in out["report"]["paired"]:
+        assert c["pairs"] == 2, c
+        assert f"| {c['labels']} | {c['a']} vs {c['b']} | 2 |" in paired, paired
 
 
 def test_every_preset_is_a_valid_experiment(pdt, tmp_path):

@@ -133,3 +133,54 @@ fn a_cql_bc_run_imitates_the_pool_and_is_scored_the_same_way() {
     assert_eq!(s.epochs.len(), 2);
     assert_eq!(Policy::read(&out).unwrap().kind, pdt_model::Kind::CqlBc);
 }
+
+#[test]
+fn a_scored_job_evaluates_from_its_evaluation_seed_apart_from_its_training_seed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("cql.mpk");
+    let mut settings = serde_json::Map::new();
+    for (k, v) in [
+        ("hidden", 32),
+        ("layers", 2),
+        ("n_actions", 3),
+        ("batch_size", 32),
+    ] {
+        settings.insert(k.into(), v.into());
+    }
+    settings.insert("seed".into(), 5.into());
+    settings.insert("trajectories".into(), "10".into());
+    let request = pdt_job::TrainRequest {
+        data: hopper(),
+        out: out.clone(),
+        settings,
+        epochs: Some(2),
+        steps_per_epoch: Some(10),
+        eval_episodes: 2,
+        max_steps: Some(20),
+        eval_seed: Some(9),
+        ..pdt_job::TrainRequest::default()
+    };
+    let job = request.job(pdt_job::TrainKind::Cql).unwrap();
+    let pdt_job::JobResult::Rl(report) = pdt_job::execute(&job, &pdt_job::Quiet).unwrap() else {
+        panic!("not a CQL report")
+    };
+    let policy = Policy::read(&out).unwrap();
+    let ev = EvalRequest {
+        episodes: 2,
+        max_steps: Some(20),
+        ..EvalRequest::default()
+    };
+    let at = |seed| {
+        let (e, _) = ev
+            .run(&policy, seed, false, &out, &|_, _| (), &Cancel::default())
+            .unwrap();
+        e.return_mean
+    };
+    let last = report.summary.epochs[1].eval.return_mean;
+    assert_eq!(
+        last,
+        at(epoch_seed(9, 2)),
+        "epoch 2 from the evaluation seed's starts"
+    );
+    assert_ne!(last, at(epoch_seed(5, 2)), "not from the training seed's");
+}

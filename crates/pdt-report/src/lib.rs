@@ -7,9 +7,11 @@
 //! - [`report`]: `pdt report runs/NAME`: Table 1 as Markdown and CSV, the paper's numbers
 //!   beside; [`figure`]: Figure 2, the bar charts and each job's curves (plotters).
 //! - [`plateau`]: the budget study's rule, whether each job had stopped improving.
+//! - [`paired`]: paired t-tests and sign tests between methods, at each label size.
 //! - [`rtg_map`]: Figure 3 (right), the RTG head's value of each maze cell (`pdt rtg-map`).
 
 pub mod figure;
+pub mod paired;
 pub mod plateau;
 pub mod report;
 pub mod rtg_map;

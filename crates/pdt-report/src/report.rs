@@ -356,17 +356,23 @@ pub struct ReportFiles {
     pub plateau_md: PathBuf,
     /// The jobs whose curves the rule calls still rising.
     pub still_rising: Vec<String>,
+    /// Each PDT against the baselines, and pdt against `pdt-joint`, at each label size.
+    pub paired_md: PathBuf,
+    pub paired: Vec<crate::paired::Comparison>,
     pub jobs_scored: usize,
     pub jobs_with_a_score: usize,
 }
 
-/// Writes `table.md`, `table.csv`, `fig2.png|svg`, `bars.png|svg`, `curves/*.png` and
-/// `plateau.md` (the plateau rule's verdict on every curve) into the experiment's directory, together: every one is written first, and they replace the earlier
-/// report only once all are, so a failure part-way (a full disk) leaves that report whole.
+/// Writes `table.md`, `table.csv`, `fig2.png|svg`, `bars.png|svg`, `curves/*.png`,
+/// `plateau.md` (the plateau rule's verdict on every curve) and `paired.md` (the paired tests)
+/// into the experiment's directory, together: every one is written first, and they replace the
+/// earlier report only once all are, so a failure part-way (a full disk) leaves that report
+/// whole.
 pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
     let plan = Plan::read(root)?;
     let scores = scores(&plan)?;
     let table = Table::of(&plan, &scores);
+    let paired = crate::paired::comparisons(&scores, &plan.experiment.labels);
     let group = pdt_data::OutputGroup::new(root, "report")?;
     let at = |name: &str| group.dir().join(name);
     let text = |name: &str, bytes: &[u8]| {
@@ -384,6 +390,10 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
         text(
             "plateau.md",
             crate::plateau::markdown(&plan.experiment.name, &rows).as_bytes(),
+        )?;
+        text(
+            "paired.md",
+            crate::paired::markdown(&plan.experiment.name, &paired).as_bytes(),
         )?;
         Ok((drawn, rows))
     })()
@@ -415,6 +425,8 @@ pub fn write(root: &Path) -> Result<(ReportFiles, Table)> {
                 })
                 .map(|r| r.job.clone())
                 .collect(),
+            paired_md: root.join("paired.md"),
+            paired,
             jobs_scored: scores.len(),
             jobs_with_a_score: plan.jobs.iter().filter(|j| j.cell.is_some()).count(),
         },
