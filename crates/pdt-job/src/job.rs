@@ -227,6 +227,15 @@ impl Job {
         }
     }
 
+    /// A training job's protocol (every training job has one; pre-training's scores nothing).
+    pub fn protocol(&self) -> Option<&Protocol> {
+        match self {
+            Job::Pretrain(t) | Job::Finetune(t) | Job::Dt(t) | Job::Bc(t) => Some(&t.protocol),
+            Job::Cql(r) | Job::CqlBc(r) => Some(&r.protocol),
+            Job::Build(_) | Job::Eval(_) => None,
+        }
+    }
+
     /// The same job with its relative paths taken from `root` (a registry name stays a name).
     pub fn under(&self, root: &Path) -> Job {
         let at = |p: &PathBuf| match p.is_relative() {

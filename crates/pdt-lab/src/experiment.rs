@@ -998,11 +998,7 @@ mod tests {
 
     /// A scored job's protocol.
     fn protocol(job: &Job) -> &pdt_job::Protocol {
-        match job {
-            Job::Finetune(t) | Job::Dt(t) | Job::Bc(t) | Job::Pretrain(t) => &t.protocol,
-            Job::Cql(r) | Job::CqlBc(r) => &r.protocol,
-            other => panic!("{other:?} has no protocol"),
-        }
+        job.protocol().expect("a training job")
     }
 
     #[test]

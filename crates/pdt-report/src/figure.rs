@@ -357,16 +357,12 @@ pub fn write_curves(plan: &Plan, dir: &Path) -> Result<(usize, Vec<crate::platea
             continue;
         }
         if !curves.eval.is_empty() {
-            let plateau = crate::plateau::Plateau::of_curves(&curves);
-            let steps = curves.loss.last().map(|&(s, _)| s as u64);
-            let steps_per_epoch = match (steps, &plateau) {
-                (Some(s), Some(p)) if p.epochs > 0 => Some(s / p.epochs as u64),
-                _ => None,
-            };
+            // The plan's, not the log's: a run still going has logged steps past its last epoch.
+            let steps_per_epoch = job.job.protocol().and_then(|p| p.epochs).map(|e| e.steps);
             rows.push(crate::plateau::Row {
                 job: job.id.clone(),
                 steps_per_epoch,
-                plateau,
+                plateau: crate::plateau::Plateau::of_curves(&curves),
             });
         }
         std::fs::create_dir_all(dir).map_err(|e| LabError::io(dir, e))?;

@@ -1,0 +1,105 @@
+"""Copies an experiment's report and its per-job results into docs/results/NAME/, to commit.
+
+    .venv/bin/python scripts/publish_results.py runs/cpu-table1 [--out docs/results/cpu-table1]
+        [--pdt target/debug/pdt]
+
+It runs `pdt report RUN --json` (the table, Figure 2, the bars, plateau.md, paired.md, every
+curve), then writes under OUT:
+- the report's files: table.md, table.csv, paired.md, plateau.md, fig2.png|svg, bars.png|svg;
+- curves/JOB.png for every job the plateau rule calls still rising (the table's cells to read
+  with their curve);
+- raw/JOB.json for every finished job: its typed job (job.json), its cell, the protocol's
+  score, each epoch's mean return and D4RL-normalized score, its losses and wall time: what a
+  later reader needs to recompute every number of the table, without the checkpoints;
+- raw/scores.csv: one line per (dataset, method, labels, seed), the per-seed results.
+
+Run it as jobs finish: a later run replaces the files and adds the new jobs, so nothing
+measured is lost if the machine changes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+REPORT_FILES = ["table.md", "table.csv", "paired.md", "plateau.md", "fig2.png", "fig2.svg",
+                "bars.png", "bars.svg"]
+
+# What a training summary keeps beside its epochs (the rest is per-episode detail).
+KEEP = ["kind", "steps", "steps_per_s", "loss_action", "loss_rtg", "loss_action_early",
+        "loss_action_late", "n_params", "weights_sha256", "wall_time", "score"]
+
+
+def compact(job_dir: Path, node: dict) -> dict:
+    summary = json.loads((job_dir / "summary.json").read_text())
+    epochs = [
+        {"epoch": e["epoch"], "return_mean": e["return_mean"],
+         "d4rl_normalized_mean": e["d4rl_normalized_mean"], "mode": e.get("mode")}
+        for e in summary.get("epochs", [])
+        if "return_mean" in e
+    ]
+    out = {"id": node["id"], "cell": node.get("cell"), "job": node["job"]}
+    out.update({k: summary[k] for k in KEEP if k in summary})
+    out["epochs"] = epochs
+    return out
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=path.parent, prefix=path.name + ".", suffix=".partial",
+                                     delete=False) as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(f.name, path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", type=Path, help="an experiment's directory (runs/NAME)")
+    ap.add_argument("--out", type=Path, help="default: docs/results/NAME")
+    ap.add_argument("--pdt", default=os.environ.get("PDT_BIN", str(ROOT / "target/debug/pdt")))
+    args = ap.parse_args()
+    out = args.out or ROOT / "docs/results" / args.run.resolve().name
+    report = json.loads(subprocess.run([args.pdt, "report", str(args.run), "--json"],
+                                       check=True, capture_output=True, text=True).stdout)
+    for name in REPORT_FILES:
+        write_atomic(out / name, (args.run / name).read_bytes())
+    for job in report.get("still_rising", []):
+        png = args.run / "curves" / f"{job}.png"
+        if png.exists():
+            write_atomic(out / "curves" / png.name, png.read_bytes())
+    plan = json.loads((args.run / "plan.json").read_text())
+    rows = []
+    for node in plan["jobs"]:
+        job_dir = args.run / node["id"]
+        if not (job_dir / "summary.json").exists():
+            continue
+        raw = compact(job_dir, node)
+        write_atomic(out / "raw" / f"{node['id']}.json",
+                     (json.dumps(raw, indent=1) + "\n").encode())
+        cell, score = node.get("cell"), raw.get("score")
+        if cell and score:
+            rows.append([cell["dataset"], cell["method"], cell.get("labels") or "pool",
+                         cell["seed"], node["id"], f"{score['d4rl_normalized_mean']:.3f}",
+                         f"{score['return_mean']:.2f}", raw.get("wall_time", "")])
+    lines = [["dataset", "method", "labels", "seed", "job", "d4rl_normalized", "return",
+              "wall_time_s"]] + sorted(rows, key=lambda r: tuple(map(str, r[:4])))
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp) / "scores.csv"
+        with p.open("w", newline="") as f:
+            csv.writer(f).writerows(lines)
+        write_atomic(out / "raw" / "scores.csv", p.read_bytes())
+    print(f"{out}: {len(REPORT_FILES)} report files, {len(rows)} scored jobs in raw/, "
+          f"{len(report.get('still_rising', []))} still rising")
+
+
+if __name__ == "__main__":
+    main()
