@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use pdt_data::Subset;
 use thiserror::Error;
 
 #[derive(Debug, Error)]
@@ -46,8 +47,10 @@ pub enum Invalid {
     Empty(&'static str),
     #[error("datasets `{0}` and `{1}` are both named `{2}` (rename a directory)")]
     SameName(String, String, String),
-    #[error("budget: pretrain_steps, epochs, steps_per_epoch and eval_episodes must be at least 1")]
+    #[error("budget: pretrain_steps, epochs, steps per epoch and eval_episodes must be at least 1")]
     Budget,
+    #[error("budget.for_labels.{0}: {0} is not one of the experiment's labels")]
+    BudgetLabels(Subset),
     #[error("seeds: {0} is above {max}, the largest seed whose streams stay distinct", max = crate::experiment::MAX_SEED)]
     Seed(u64),
     #[error("threads: at least 1 (leave it out to share the cores among jobs)")]

@@ -50,6 +50,9 @@ steps_per_epoch = 1000              #   scored by the mean of the last five eval
 cql_steps_per_epoch = 1000          # CQL's and CQL+BC's (default: steps_per_epoch)
 eval_episodes = 10                  # rollouts per evaluation
 
+[budget.for_labels.all]             # one label size's steps per epoch, over the ones above
+steps_per_epoch = 1000              #   (a budget that grows with the labelled data)
+
 [model]                             # the transformer, as `pdt pretrain --config` reads it
 embed_dim = 128
 n_layer = 3
@@ -201,12 +204,40 @@ pub struct Budget {
     pub cql_steps_per_epoch: Option<u64>,
     /// Rollouts after each epoch.
     pub eval_episodes: usize,
+    /// Steps per epoch of one label size, over the ones above (`[budget.for_labels.all]`): a
+    /// budget that grows with the labelled data, where a budget study shows it must.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub for_labels: BTreeMap<Subset, LabelBudget>,
+}
+
+/// One label size's steps per epoch (`[budget.for_labels.N]`); the epochs stay the protocol's.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LabelBudget {
+    pub steps_per_epoch: Option<u64>,
+    pub cql_steps_per_epoch: Option<u64>,
 }
 
 impl Budget {
     /// BC's steps per epoch: its whole budget shared out over the protocol's epochs.
     pub fn bc_steps_per_epoch(&self) -> u64 {
         (self.bc_steps.unwrap_or(self.pretrain_steps) / self.epochs.max(1)).max(1)
+    }
+
+    /// Fine-tuning's and DT's steps per epoch at `labels`.
+    pub fn steps_per_epoch(&self, labels: Subset) -> u64 {
+        let at = self.for_labels.get(&labels);
+        at.and_then(|b| b.steps_per_epoch)
+            .unwrap_or(self.steps_per_epoch)
+    }
+
+    /// CQL's and CQL+BC's at `labels`: the label size's, else `cql_steps_per_epoch`, else
+    /// the transformers' at that size.
+    pub fn cql_steps_per_epoch(&self, labels: Subset) -> u64 {
+        let at = self.for_labels.get(&labels);
+        at.and_then(|b| b.cql_steps_per_epoch)
+            .or(self.cql_steps_per_epoch)
+            .unwrap_or_else(|| self.steps_per_epoch(labels))
     }
 }
 
@@ -219,6 +250,7 @@ impl Default for Budget {
             steps_per_epoch: 1_000,
             cql_steps_per_epoch: None,
             eval_episodes: 10,
+            for_labels: BTreeMap::new(),
         }
     }
 }
@@ -418,9 +450,21 @@ impl Experiment {
             datasets.push(r);
         }
         let b = &file.budget;
-        if b.epochs == 0 || b.steps_per_epoch == 0 || b.eval_episodes == 0 || b.pretrain_steps == 0
+        let zero = b
+            .for_labels
+            .values()
+            .any(|l| [l.steps_per_epoch, l.cql_steps_per_epoch].contains(&Some(0)));
+        if b.epochs == 0
+            || b.steps_per_epoch == 0
+            || b.cql_steps_per_epoch == Some(0)
+            || b.eval_episodes == 0
+            || b.pretrain_steps == 0
+            || zero
         {
             return Err(Invalid::Budget);
+        }
+        if let Some(l) = b.for_labels.keys().find(|l| !file.labels.contains(l)) {
+            return Err(Invalid::BudgetLabels(*l));
         }
         check_sections(&file)?;
         if file.threads == Some(0) {
@@ -681,7 +725,10 @@ impl Runs<'_> {
 
     fn dt(&self, id: &str, labels: Subset) -> Result<Job> {
         let r = self.transformer(id);
-        let r = self.scored(self.labelled(r, labels), self.x.budget.steps_per_epoch);
+        let r = self.scored(
+            self.labelled(r, labels),
+            self.x.budget.steps_per_epoch(labels),
+        );
         Ok(r.job(TrainKind::Dt)?)
     }
 
@@ -692,7 +739,7 @@ impl Runs<'_> {
             sections.insert("cql".into(), toml::Value::Table(cql.clone()));
         }
         let r = self.labelled(self.request(id, sections), labels);
-        let r = self.scored(r, b.cql_steps_per_epoch.unwrap_or(b.steps_per_epoch));
+        let r = self.scored(r, b.cql_steps_per_epoch(labels));
         let kind = match method {
             Method::CqlBc => TrainKind::CqlBc,
             _ => TrainKind::Cql,
@@ -729,7 +776,7 @@ impl Runs<'_> {
             }
             _ => {}
         }
-        let r = self.scored(self.labelled(r, labels), x.budget.steps_per_epoch);
+        let r = self.scored(self.labelled(r, labels), x.budget.steps_per_epoch(labels));
         Ok(r.job_from(TrainKind::Finetune, Some(model))?)
     }
 }
@@ -1085,6 +1132,52 @@ mod tests {
             e.contains("seeds") && e.contains(&MAX_SEED.to_string()),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_label_size_can_have_steps_per_epoch_of_its_own() {
+        let budget = "[budget]\nepochs = 10\nsteps_per_epoch = 50\ncql_steps_per_epoch = 70";
+        let methods = "methods = [\"pdt\", \"dt\", \"cql\"]\nlabels = [10, \"all\"]\nseeds = [0]";
+        let steps = |extra: &str| {
+            let x = file(&format!("{DATA}{methods}\n{budget}\n{extra}")).expect("a valid file");
+            let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+            let mut by_id = BTreeMap::new();
+            for n in plan.jobs.iter().filter(|n| n.cell.is_some()) {
+                let key =
+                    n.id.split("-pdt-hopper-medium-v0-")
+                        .collect::<Vec<_>>()
+                        .join(" ");
+                by_id.insert(key, protocol(&n.job).epochs.map(|e| (e.count, e.steps)));
+            }
+            by_id
+        };
+        let all = steps("[budget.for_labels.all]\nsteps_per_epoch = 200");
+        assert_eq!(all["pdt l10-s0"], Some((10, 50)));
+        assert_eq!(all["pdt lall-s0"], Some((10, 200)));
+        assert_eq!(all["dt lall-s0"], Some((10, 200)));
+        assert_eq!(all["cql l10-s0"], Some((10, 70)));
+        assert_eq!(
+            all["cql lall-s0"],
+            Some((10, 70)),
+            "the file's CQL steps, not the size's"
+        );
+        let cql = steps("[budget.for_labels.all]\ncql_steps_per_epoch = 300");
+        assert_eq!(
+            (cql["pdt lall-s0"], cql["cql lall-s0"]),
+            (Some((10, 50)), Some((10, 300)))
+        );
+        let e = refused(&format!(
+            "{DATA}{methods}\n[budget.for_labels.25]\nsteps_per_epoch = 9"
+        ));
+        assert!(e.contains("budget.for_labels.25"), "{e}");
+        let e = refused(&format!(
+            "{DATA}{methods}\n[budget.for_labels.10]\nsteps_per_epoch = 0"
+        ));
+        assert!(e.contains("at least 1"), "{e}");
+        let e = refused(&format!(
+            "{DATA}{methods}\n[budget.for_labels.10]\nstep = 9"
+        ));
+        assert!(e.contains("unknown field `step`"), "{e}");
     }
 
     #[test]
