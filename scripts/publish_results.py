@@ -1,13 +1,14 @@
 """Copies an experiment's report and its per-job results into docs/results/NAME/, to commit.
 
     .venv/bin/python scripts/publish_results.py runs/cpu-table1 [--out docs/results/cpu-table1]
-        [--pdt target/debug/pdt]
+        [--pdt target/debug/pdt] [--all-curves]
 
 It runs `pdt report RUN --json` (the table, Figure 2, the bars, plateau.md, paired.md, every
 curve), then writes under OUT:
 - the report's files: table.md, table.csv, paired.md, plateau.md, fig2.png|svg, bars.png|svg;
 - curves/JOB.png for every job the plateau rule calls still rising (the table's cells to read
-  with their curve);
+  with their curve), or for every job with --all-curves (a budget study's curves are its
+  result), re-encoded with a 256-colour palette (~15 KB instead of ~225 KB);
 - raw/JOB.json for every finished job: its typed job (job.json), its cell, the protocol's
   score, each epoch's mean return and D4RL-normalized score, its losses and wall time: what a
   later reader needs to recompute every number of the table, without the checkpoints;
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import os
 import subprocess
@@ -61,21 +63,34 @@ def write_atomic(path: Path, data: bytes) -> None:
     os.replace(f.name, path)
 
 
+def small_png(path: Path) -> bytes:
+    """The figure with a 256-colour palette: line plots lose nothing visible."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        out = io.BytesIO()
+        im.convert("RGB").quantize(colors=256).save(out, "PNG", optimize=True)
+        return out.getvalue()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("run", type=Path, help="an experiment's directory (runs/NAME)")
     ap.add_argument("--out", type=Path, help="default: docs/results/NAME")
     ap.add_argument("--pdt", default=os.environ.get("PDT_BIN", str(ROOT / "target/debug/pdt")))
+    ap.add_argument("--all-curves", action="store_true",
+                    help="every job's curve, not only the still-rising ones'")
     args = ap.parse_args()
     out = args.out or ROOT / "docs/results" / args.run.resolve().name
     report = json.loads(subprocess.run([args.pdt, "report", str(args.run), "--json"],
                                        check=True, capture_output=True, text=True).stdout)
     for name in REPORT_FILES:
         write_atomic(out / name, (args.run / name).read_bytes())
-    for job in report.get("still_rising", []):
-        png = args.run / "curves" / f"{job}.png"
+    curves = sorted((args.run / "curves").glob("*.png")) if args.all_curves else [
+        args.run / "curves" / f"{job}.png" for job in report.get("still_rising", [])]
+    for png in curves:
         if png.exists():
-            write_atomic(out / "curves" / png.name, png.read_bytes())
+            write_atomic(out / "curves" / png.name, small_png(png))
     plan = json.loads((args.run / "plan.json").read_text())
     rows = []
     for node in plan["jobs"]:
@@ -98,7 +113,7 @@ def main() -> None:
             csv.writer(f).writerows(lines)
         write_atomic(out / "raw" / "scores.csv", p.read_bytes())
     print(f"{out}: {len(REPORT_FILES)} report files, {len(rows)} scored jobs in raw/, "
-          f"{len(report.get('still_rising', []))} still rising")
+          f"{len(curves)} curves, {len(report.get('still_rising', []))} still rising")
 
 
 if __name__ == "__main__":

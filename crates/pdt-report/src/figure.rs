@@ -426,6 +426,9 @@ fn draw_curves<DB: DrawingBackend>(
             .light_line_style(RGBColor(238, 238, 238))
             .x_desc(x_desc)
             .y_desc(y_desc)
+            // Whole steps and epochs, few enough that 20,000 does not run into 24,000.
+            .x_labels(6)
+            .x_label_formatter(&|x| format!("{x:.0}"))
             .label_style(("sans-serif", 13))
             .draw()?;
         chart.draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))?;
