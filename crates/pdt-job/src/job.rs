@@ -146,9 +146,10 @@ pub struct Protocol {
     pub epochs: Option<Epochs>,
     /// Each evaluation; `episodes` 0 evaluates nothing.
     pub eval: EvalRequest,
-    /// Epoch `e`'s episodes start from [`epoch_seed`](crate::protocol::epoch_seed)`(seed, e)`; absent, `seed` is the
-    /// training seed. An experiment gives every method of a seed the same one, apart from
-    /// their training seeds, so that its paired tests compare the same evaluation starts.
+    /// Epoch `e`'s episodes start from [`epoch_seed`](crate::protocol::epoch_seed)`(seed, e)`;
+    /// absent, `seed` is the training seed. An experiment gives every method of a seed the same
+    /// one, apart from their training seeds, so that its paired tests compare the same
+    /// evaluation starts.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
 }
