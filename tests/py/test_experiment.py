@@ -146,6 +146,32 @@ def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
         assert f"| {c['labels']} | {c['a']} vs {c['b']} | 2 |" in paired, paired
 
 
+def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, tmp_path):
+    root, _, _ = smoke
+    script = Path(__file__).resolve().parents[2] / "scripts" / "publish_results.py"
+    out = tmp_path / "published"
+    import sys
+
+    proc = subprocess.run([sys.executable, script, root, "--out", out, "--pdt", pdt, "--all-curves"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    for name in ("table.md", "table.csv", "paired.md", "plateau.md", "fig2.png", "bars.svg"):
+        assert (out / name).read_bytes() == (root / name).read_bytes(), name
+    assert len(list((out / "curves").glob("*.png"))) == len(list((root / "curves").glob("*.png")))
+    plan = json.loads((root / "plan.json").read_text())
+    raw = sorted(p.stem for p in (out / "raw").glob("*.json"))
+    assert raw == sorted(j["id"] for j in plan["jobs"]), raw
+    rows = list(csv.DictReader((out / "raw" / "scores.csv").open()))
+    assert len(rows) == sum(j["cell"] is not None for j in plan["jobs"]) == 22
+    for r in rows:
+        s = json.loads((root / r["job"] / "summary.json").read_text())
+        assert float(r["d4rl_normalized"]) == pytest.approx(s["score"]["d4rl_normalized_mean"], abs=1e-3)
+        one = json.loads((out / "raw" / f"{r['job']}.json").read_text())
+        assert [e["d4rl_normalized_mean"] for e in one["epochs"]] == [
+            e["d4rl_normalized_mean"] for e in s["epochs"]]
+    assert not list(out.rglob("*.partial"))
+
+
 def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
     """The paper-budget presets and cpu-small plan without running: Table 1's grid is 9
     datasets x 3 seeds x (pre-training, BC, 3 label sizes x 5 methods)."""

@@ -88,9 +88,15 @@ pub fn command_line(launcher: &[String], args: &[String]) -> String {
 
 /// A job's output counts as its summary only when it reads as a job's result.
 fn is_summary(path: &Path) -> bool {
-    std::fs::read(path)
-        .ok()
-        .is_some_and(|b| serde_json::from_slice::<pdt_job::JobResult>(&b).is_ok())
+    read_summary(path).is_ok()
+}
+
+/// Why `path` is not a job's result, if it is not.
+fn read_summary(path: &Path) -> std::result::Result<(), String> {
+    let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
+    serde_json::from_slice::<pdt_job::JobResult>(&bytes)
+        .map(|_| ())
+        .map_err(|e| e.to_string())
 }
 
 /// Whether a job finished in an earlier run.
@@ -167,13 +173,7 @@ pub fn run_local(
                 .child
                 .wait()
                 .map_err(|e| LabError::io(&plan.job_dir(job), e))?;
-            let o = match status.success() || !cancel.is_cancelled() {
-                true => finish(plan, job, status.success(), &r.tmp),
-                false => {
-                    let _ = std::fs::remove_file(&r.tmp);
-                    Outcome::Stopped
-                }
-            };
+            let o = finish(plan, job, status.success(), cancel.is_cancelled(), &r.tmp);
             observer.finished(job, &o, r.started.elapsed().as_secs_f64());
             outcome.insert(id, o);
         }
@@ -318,25 +318,76 @@ fn terminate(child: &Child) {
 }
 
 /// Renames a successful job's output into place, or records its error line.
-fn finish(plan: &Plan, job: &Node, success: bool, tmp: &Path) -> Outcome {
+/// A job that ended: done when it succeeded and printed its result; stopped when the
+/// experiment was told to stop (whatever it managed to print first: the next run resumes it);
+/// failed otherwise, with the reason in `error.txt`.
+fn finish(plan: &Plan, job: &Node, success: bool, cancelled: bool, tmp: &Path) -> Outcome {
     let dir = plan.job_dir(job);
     let summary = dir.join(files::SUMMARY);
-    if success && is_summary(tmp) && std::fs::rename(tmp, &summary).is_ok() {
+    let printed = read_summary(tmp);
+    if success && printed.is_ok() && std::fs::rename(tmp, &summary).is_ok() {
         return Outcome::Done;
     }
     let _ = std::fs::remove_file(tmp);
-    let log = std::fs::read_to_string(dir.join(files::STDERR)).unwrap_or_default();
-    let line = log
-        .lines()
-        .rev()
-        .map(|l| l.rsplit('\r').next().unwrap_or(l).trim())
-        .find(|l| !l.is_empty())
-        .unwrap_or(if success {
-            "printed no JSON summary"
-        } else {
-            "exited without a message"
-        })
-        .to_string();
+    if cancelled {
+        return Outcome::Stopped;
+    }
+    let line = match (success, printed) {
+        // Its own last line says nothing of this: say what stdout held.
+        (true, Err(why)) => format!("exited 0 but printed no job result on stdout ({why})"),
+        _ => {
+            let log = std::fs::read_to_string(dir.join(files::STDERR)).unwrap_or_default();
+            log.lines()
+                .rev()
+                .map(|l| l.rsplit('\r').next().unwrap_or(l).trim())
+                .find(|l| !l.is_empty())
+                .unwrap_or("exited without a message")
+                .to_string()
+        }
+    };
     let _ = std::fs::write(dir.join(files::ERROR), format!("{line}\n"));
     Outcome::Failed(line)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiment::{Experiment, ExperimentFile};
+
+    #[test]
+    fn a_job_without_its_result_is_stopped_when_told_to_stop_else_failed_saying_why() {
+        let text = "datasets = [\"pdt/hopper-medium-v0\"]\nmethods = [\"dt\"]\nlabels = [10]";
+        let f: ExperimentFile = toml::from_str(text).expect("a file");
+        let x = Experiment::check(f, "t", Path::new(".")).expect("valid");
+        let root = tempfile::tempdir().expect("a directory");
+        let plan = x.plan(root.path(), 1).expect("a plan");
+        let job = plan
+            .jobs
+            .iter()
+            .find(|j| j.cell.is_some())
+            .expect("a scored job");
+        let dir = plan.job_dir(job);
+        std::fs::create_dir_all(&dir).expect("its directory");
+        let out = root.path().join("stdout.json");
+        let cut = |o: &Path| std::fs::write(o, b"{\"job\": \"dt\", \"steps\":").expect("written");
+        // Exited 0 as it was told to stop, before its whole result was out: resumed next run.
+        cut(&out);
+        assert_eq!(finish(&plan, job, true, true, &out), Outcome::Stopped);
+        assert!(!dir.join(files::ERROR).exists() && !out.exists());
+        cut(&out);
+        let Outcome::Failed(why) = finish(&plan, job, true, false, &out) else {
+            panic!("not failed")
+        };
+        assert!(
+            why.starts_with("exited 0 but printed no job result"),
+            "{why}"
+        );
+        std::fs::write(dir.join(files::STDERR), "epoch 2: fine\nerror: disk full\n").expect("log");
+        let Outcome::Failed(why) = finish(&plan, job, false, false, &out) else {
+            panic!("not failed")
+        };
+        assert_eq!(why, "error: disk full");
+        let error = std::fs::read_to_string(dir.join(files::ERROR)).expect("error.txt");
+        assert_eq!(error, "error: disk full\n");
+    }
 }
