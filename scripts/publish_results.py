@@ -107,11 +107,9 @@ def main() -> None:
                          f"{score['return_mean']:.2f}", raw.get("wall_time", "")])
     lines = [["dataset", "method", "labels", "seed", "job", "d4rl_normalized", "return",
               "wall_time_s"]] + sorted(rows, key=lambda r: tuple(map(str, r[:4])))
-    with tempfile.TemporaryDirectory() as tmp:
-        p = Path(tmp) / "scores.csv"
-        with p.open("w", newline="") as f:
-            csv.writer(f).writerows(lines)
-        write_atomic(out / "raw" / "scores.csv", p.read_bytes())
+    text = io.StringIO(newline="")
+    csv.writer(text).writerows(lines)
+    write_atomic(out / "raw" / "scores.csv", text.getvalue().encode())
     print(f"{out}: {len(REPORT_FILES)} report files, {len(rows)} scored jobs in raw/, "
           f"{len(curves)} curves, {len(report.get('still_rising', []))} still rising")
 

@@ -666,7 +666,7 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
                 Job::Finetune(_) => Kind::Finetune,
                 _ => Kind::Dt,
             };
-            let seed = t.protocol.seed.unwrap_or(cfg.train.seed);
+            let seed = cfg.train.seed;
             let summary = observed(front, kind, &t.protocol, &t.output.out, seed, |observer| {
                 Ok(match kind {
                     Kind::Pretrain | Kind::Bc => {
@@ -704,7 +704,7 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
             } else {
                 Kind::Cql
             };
-            let seed = r.protocol.seed.unwrap_or(cfg.train.seed);
+            let seed = cfg.train.seed;
             let summary = observed(front, kind, &r.protocol, &r.output.out, seed, |observer| {
                 Ok(pdt_rl::train(
                     &labelled,
@@ -724,14 +724,15 @@ pub fn execute(job: &Job, front: &dyn Front) -> Result<JobResult> {
 }
 
 /// Runs `train` watched by the front end's watcher for `kind`, and, when the run is scored,
-/// by the protocol over it: each epoch evaluated from the run's seed, its line shown above the
-/// bar. Every trainer's run is observed this one way.
+/// by the protocol over it: each epoch evaluated from the protocol's seed (the run's training
+/// seed `train_seed` when it has none), its line shown above the bar. Every trainer's run is
+/// observed this one way.
 fn observed<T>(
     front: &dyn Front,
     kind: Kind,
     protocol: &Protocol,
     out: &Path,
-    seed: u64,
+    train_seed: u64,
     train: impl FnOnce(&dyn Observer<EpochScore>) -> Result<T>,
 ) -> Result<T> {
     let watch = front.training(kind);
@@ -743,7 +744,7 @@ fn observed<T>(
         inner: &*watch,
         request: &protocol.eval,
         out,
-        seed,
+        seed: protocol.seed.unwrap_or(train_seed),
         report: &note,
     })
 }

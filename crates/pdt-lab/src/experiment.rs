@@ -663,11 +663,11 @@ struct Runs<'a> {
 }
 
 impl Runs<'_> {
-    /// What every training job shares: its data, its files under its directory, its seed and
-    /// threads, the sections it reads.
-    fn request(&self, id: &str, sections: toml::Table) -> TrainRequest {
+    /// What every training job shares: its data, its files under its directory, its seed (the
+    /// `stream`'s) and threads, the sections it reads.
+    fn request(&self, id: &str, sections: toml::Table, stream: Stream) -> TrainRequest {
         let mut settings = serde_json::Map::new();
-        let seed = stream_seed(self.seed, Stream::Train);
+        let seed = stream_seed(self.seed, stream);
         settings.insert("seed".into(), seed.into());
         settings.insert("threads".into(), self.threads.into());
         TrainRequest {
@@ -701,17 +701,15 @@ impl Runs<'_> {
         r
     }
 
-    fn transformer(&self, id: &str) -> TrainRequest {
+    fn transformer(&self, id: &str, stream: Stream) -> TrainRequest {
         let x = self.x;
-        self.request(id, x.sections(true, x.finetune_section()))
+        self.request(id, x.sections(true, x.finetune_section()), stream)
     }
 
     fn pretrain(&self, id: &str, mask: bool) -> Result<Job> {
-        let mut r = self.transformer(id);
+        let mut r = self.transformer(id, Stream::Pretrain);
         r.settings
             .insert("steps".into(), self.x.budget.pretrain_steps.into());
-        let seed = stream_seed(self.seed, Stream::Pretrain);
-        r.settings.insert("seed".into(), seed.into());
         if !mask {
             r.settings.insert("rtg_mask".into(), false.into());
         }
@@ -719,12 +717,13 @@ impl Runs<'_> {
     }
 
     fn bc(&self, id: &str) -> Result<Job> {
-        let r = self.scored(self.transformer(id), self.x.budget.bc_steps_per_epoch());
+        let r = self.transformer(id, Stream::Train);
+        let r = self.scored(r, self.x.budget.bc_steps_per_epoch());
         Ok(r.job(TrainKind::Bc)?)
     }
 
     fn dt(&self, id: &str, labels: Subset) -> Result<Job> {
-        let r = self.transformer(id);
+        let r = self.transformer(id, Stream::Train);
         let r = self.scored(
             self.labelled(r, labels),
             self.x.budget.steps_per_epoch(labels),
@@ -738,7 +737,7 @@ impl Runs<'_> {
         if let Some(cql) = self.x.cql.as_ref().filter(|c| !c.is_empty()) {
             sections.insert("cql".into(), toml::Value::Table(cql.clone()));
         }
-        let r = self.labelled(self.request(id, sections), labels);
+        let r = self.labelled(self.request(id, sections, Stream::Train), labels);
         let r = self.scored(r, b.cql_steps_per_epoch(labels));
         let kind = match method {
             Method::CqlBc => TrainKind::CqlBc,
@@ -762,7 +761,7 @@ impl Runs<'_> {
             finetune.insert("rtg_gradient".into(), "joint".into());
             finetune.insert("rtg_weight".into(), PDT_JOINT_RTG_WEIGHT.into());
         }
-        let mut r = self.request(id, x.sections(false, finetune));
+        let mut r = self.request(id, x.sections(false, finetune), Stream::Train);
         r.checkpoint = Some(Path::new(pre).join(files::CHECKPOINT));
         match method {
             Method::PdtNoRtgHead => {
@@ -923,6 +922,13 @@ mod tests {
         Ok(Experiment::check(f, "t", Path::new("."))?)
     }
 
+    /// A valid file and its plan under `/r`, one thread per job.
+    fn planned(text: &str) -> (Experiment, Plan) {
+        let x = file(text).expect("a valid file");
+        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        (x, plan)
+    }
+
     /// The one line a file is refused with.
     fn refused(text: &str) -> String {
         file(text).expect_err("refused").to_string()
@@ -988,11 +994,9 @@ mod tests {
 
     #[test]
     fn one_pretraining_serves_every_label_size_and_freeze_variant() {
-        let x = file(&format!(
+        let (x, plan) = planned(&format!(
             "{DATA}methods = [\"pdt\", \"pdt-freeze-attn\", \"pdt-no-mask\", \"dt\", \"bc\", \"cql\"]\nlabels = [10, \"all\"]\nseeds = [0, 1]"
-        ))
-        .expect("a valid file");
-        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        ));
         let ids: Vec<&str> = plan.jobs.iter().map(|j| j.id.as_str()).collect();
         let pretrains = plan
             .jobs
@@ -1050,11 +1054,9 @@ mod tests {
 
     #[test]
     fn every_method_is_scored_by_one_protocol() {
-        let x = file(&format!(
+        let (_, plan) = planned(&format!(
             "{DATA}methods = [\"pdt\", \"pdt-joint\", \"dt\", \"bc\", \"cql\"]\nlabels = [10]\nseeds = [0]\n[budget]\npretrain_steps = 1000\nbc_steps = 2000\nepochs = 10\nsteps_per_epoch = 50\neval_episodes = 10"
-        ))
-        .expect("a valid file");
-        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        ));
         let scored: Vec<&Node> = plan.jobs.iter().filter(|j| j.cell.is_some()).collect();
         assert_eq!(scored.len(), 5);
         for j in scored {
@@ -1082,11 +1084,9 @@ mod tests {
 
     #[test]
     fn each_seed_seeds_subset_pretraining_training_and_evaluation_independently() {
-        let x = file(&format!(
+        let (x, plan) = planned(&format!(
             "{DATA}methods = [\"pdt\", \"pdt-joint\", \"dt\", \"bc\", \"cql\", \"cql-bc\"]\nlabels = [10, \"all\"]\nseeds = [0, 1, 2]"
-        ))
-        .expect("a valid file");
-        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        ));
         let mut streams = BTreeSet::new();
         for &seed in &x.seeds {
             let of_seed = || {
@@ -1139,8 +1139,7 @@ mod tests {
         let budget = "[budget]\nepochs = 10\nsteps_per_epoch = 50\ncql_steps_per_epoch = 70";
         let methods = "methods = [\"pdt\", \"dt\", \"cql\"]\nlabels = [10, \"all\"]\nseeds = [0]";
         let steps = |extra: &str| {
-            let x = file(&format!("{DATA}{methods}\n{budget}\n{extra}")).expect("a valid file");
-            let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+            let (_, plan) = planned(&format!("{DATA}{methods}\n{budget}\n{extra}"));
             let mut by_id = BTreeMap::new();
             for n in plan.jobs.iter().filter(|n| n.cell.is_some()) {
                 let key =
@@ -1182,11 +1181,9 @@ mod tests {
 
     #[test]
     fn pdt_joint_fine_tunes_with_eq_2s_joint_gradient_from_the_shared_pretraining() {
-        let x = file(&format!(
+        let (_, plan) = planned(&format!(
             "{DATA}methods = [\"pdt\", \"pdt-joint\"]\nlabels = [10]\nseeds = [0]"
-        ))
-        .expect("a valid file");
-        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        ));
         let job = |id: &str| plan.jobs.iter().find(|j| j.id == id).expect(id);
         let joint = job("pdt-joint-pdt-hopper-medium-v0-l10-s0");
         let pdt = job("pdt-pdt-hopper-medium-v0-l10-s0");
@@ -1209,11 +1206,9 @@ mod tests {
 
     #[test]
     fn the_dt_target_reaches_every_transformer_job_that_reads_returns() {
-        let x = file(&format!(
+        let (_, plan) = planned(&format!(
             "{DATA}methods = [\"dt\", \"pdt-no-rtg-head\"]\ndt_target = \"chen\""
-        ))
-        .expect("a valid file");
-        let plan = x.plan(Path::new("/r"), 1).expect("a plan");
+        ));
         for node in &plan.jobs {
             if let Job::Pretrain(t) | Job::Finetune(t) | Job::Dt(t) = &node.job {
                 assert_eq!(t.config.finetune.dt_target, DtTarget::Chen, "{}", node.id);

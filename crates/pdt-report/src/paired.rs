@@ -18,7 +18,7 @@ use pdt_lab::experiment::Method;
 use serde::Serialize;
 use statrs::distribution::{Binomial, ContinuousCDF, DiscreteCDF, StudentsT};
 
-use crate::scores::{JobScore, Stat};
+use crate::scores::{JobScore, Stat, mean_var};
 
 /// The comparisons the table is read by: each PDT against each baseline, and pdt's default
 /// against the paper's Eq. 2.
@@ -108,15 +108,9 @@ fn compare(scores: &[JobScore], a: Method, b: Method, labels: Subset) -> Option<
 
 /// Two-sided p of the one-sample t-test of `d`'s mean against 0.
 pub fn paired_t_p(d: &[f64]) -> Option<f64> {
+    let (mean, var) = mean_var(d)?;
+    let var = var.filter(|v| *v > 0.0 && v.is_finite())?;
     let n = d.len();
-    if n < 2 {
-        return None;
-    }
-    let mean = d.iter().sum::<f64>() / n as f64;
-    let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    if var <= 0.0 || !var.is_finite() {
-        return None;
-    }
     let t = mean / (var / n as f64).sqrt();
     let dist = StudentsT::new(0.0, 1.0, (n - 1) as f64).ok()?;
     Some((2.0 * dist.cdf(-t.abs())).min(1.0))

@@ -83,17 +83,22 @@ pub struct Stat {
 
 impl Stat {
     pub fn of(xs: &[f64]) -> Option<Stat> {
+        let (mean, var) = mean_var(xs)?;
         let n = xs.len();
-        if n == 0 {
-            return None;
-        }
-        let mean = xs.iter().sum::<f64>() / n as f64;
-        let ci95 = (n > 1).then(|| {
-            let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-            t975(n - 1) * (var / n as f64).sqrt()
-        });
+        let ci95 = var.map(|var| t975(n - 1) * (var / n as f64).sqrt());
         Some(Stat { n, mean, ci95 })
     }
+}
+
+/// The mean of `xs` and their sample variance (over n - 1; none for a single value).
+pub fn mean_var(xs: &[f64]) -> Option<(f64, Option<f64>)> {
+    let n = xs.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = xs.iter().sum::<f64>() / n as f64;
+    let var = (n > 1).then(|| xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64);
+    Some((mean, var))
 }
 
 /// Student t's 0.975 quantile for `df` degrees of freedom.
