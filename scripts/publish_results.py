@@ -12,7 +12,10 @@ curve), then writes under OUT:
 - raw/JOB.json for every finished job: its typed job (job.json), its cell, the protocol's
   score, each epoch's mean return and D4RL-normalized score, its losses and wall time: what a
   later reader needs to recompute every number of the table, without the checkpoints;
-- raw/scores.csv: one line per (dataset, method, labels, seed), the per-seed results.
+- raw/scores.csv: one line per (dataset, method, labels, seed), the per-seed results;
+- resume/JOB.summary.json.gz and resume/JOB.metrics.jsonl.gz: the job's whole result and its
+  log, exactly as the run wrote them, so that scripts/restore_results.py can put them back
+  into a fresh runs/NAME/ on another machine and `pdt experiment` goes on from there.
 
 Run it as jobs finish: a later run replaces the files and adds the new jobs, so nothing
 measured is lost if the machine changes.
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gzip
 import io
 import json
 import os
@@ -100,6 +104,11 @@ def main() -> None:
         raw = compact(job_dir, node)
         write_atomic(out / "raw" / f"{node['id']}.json",
                      (json.dumps(raw, indent=1) + "\n").encode())
+        for name in ["summary.json", "metrics.jsonl"]:
+            if (job_dir / name).exists():
+                # mtime=0: the same bytes give the same archive, so git sees no change.
+                write_atomic(out / "resume" / f"{node['id']}.{name}.gz",
+                             gzip.compress((job_dir / name).read_bytes(), mtime=0))
         cell, score = node.get("cell"), raw.get("score")
         if cell and score:
             rows.append([cell["dataset"], cell["method"], cell.get("labels") or "pool",

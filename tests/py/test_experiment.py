@@ -10,6 +10,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import time
@@ -170,6 +171,38 @@ def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, t
         assert [e["d4rl_normalized_mean"] for e in one["epochs"]] == [
             e["d4rl_normalized_mean"] for e in s["epochs"]]
     assert not list(out.rglob("*.partial"))
+
+    # On a fresh machine the published jobs go back into runs/ and the experiment goes on from
+    # there: all restored, nothing runs and the report is the original one.
+    restore = Path(__file__).resolve().parents[2] / "scripts" / "restore_results.py"
+    fresh = tmp_path / "fresh"
+
+    def restored(src):
+        proc = subprocess.run([sys.executable, restore, SMOKE, "--from", src, "--runs", fresh,
+                               "--jobs", "2", "--pdt", pdt], capture_output=True, text=True,
+                              timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stderr
+
+    assert f"restored {len(plan['jobs'])} of {len(plan['jobs'])}" in restored(out)
+    run = check_ok(experiment(pdt, SMOKE, "--runs", fresh, "--jobs", "2", "--json"))
+    ran = json.loads(run.stdout)["run"]
+    assert ran["already_done"] == ran["total"] == len(plan["jobs"]) and ran["done"] == 0, ran
+    check_ok(run_pdt(pdt, "report", fresh / "smoke"))
+    for name in ("table.md", "plateau.md", "paired.md"):
+        assert (fresh / "smoke" / name).read_text() == (root / name).read_text(), name
+    # A fine-tuning not published: its pre-training (whose checkpoint is not published) runs
+    # again, and the rest of what it trained is restored.
+    finetune = next(j for j in plan["jobs"] if j["job"]["job"] == "finetune")
+    pre = finetune["deps"][0]
+    for f in (out / "resume").glob(f"{finetune['id']}.*"):
+        f.unlink()
+    shutil.rmtree(fresh)
+    restored(out)
+    listed = check_ok(experiment(pdt, SMOKE, "--runs", fresh, "--jobs", "2", "--dry-run")).stdout
+    for j in plan["jobs"]:
+        waiting = j["id"] in (pre, finetune["id"])
+        assert f"{j['id']} [{'to run' if waiting else 'done'}]" in listed, (j["id"], listed)
 
 
 def test_every_preset_is_a_valid_experiment(pdt, tmp_path):

@@ -150,6 +150,23 @@ impl RunLog {
         ))
     }
 
+    /// The last line before `step0` that reads as `L` (a step's metrics, say): what a run resumed
+    /// at its end, which takes no step, reports as its last losses.
+    pub fn last_before<L: DeserializeOwned>(&self, step0: u64) -> Option<L> {
+        #[derive(Deserialize)]
+        struct Line<L> {
+            step: u64,
+            #[serde(flatten)]
+            line: L,
+        }
+        let text = std::fs::read_to_string(&self.path).unwrap_or_default();
+        text.lines()
+            .filter_map(|l| serde_json::from_str::<Line<L>>(l).ok())
+            .filter(|l| l.step <= step0)
+            .last()
+            .map(|l| l.line)
+    }
+
     /// One line: a step's metrics.
     pub fn line(&mut self, value: &impl Serialize) -> Result<()> {
         let text = serde_json::to_string(value).unwrap_or_default();
@@ -194,12 +211,15 @@ pub fn stopped_epoch(opts: &RunOptions, epoch: u64, step: u64, detail: String) -
 }
 
 /// Steps per second: 1 / the median step time after warm-up (the first 10 or 10%, whichever
-/// is fewer).
+/// is fewer); 0 when this invocation took no step (a run resumed at its end), since a summary
+/// is JSON and JSON has no NaN (serde writes it as `null`, which no reader takes for a number).
 pub fn median_rate(durations: &[f64]) -> f64 {
     let warm = (durations.len() / 10).min(10);
     let mut after = durations[warm..].to_vec();
     after.sort_by(f64::total_cmp);
-    1.0 / after.get(after.len() / 2).copied().unwrap_or(f64::NAN)
+    after
+        .get(after.len() / 2)
+        .map_or(0.0, |d| 1.0 / d.max(1e-9))
 }
 
 /// The epoch results `metrics.jsonl` holds up to `step0` (a later line for the same epoch

@@ -424,7 +424,15 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
     let norm = a.normalizer();
     s.observer.start(step0, t.steps);
     let mut durations = Vec::new();
-    let mut last = (f32::NAN, None);
+    // A run resumed at its end takes no step here: its last losses are its log's.
+    #[derive(serde::Deserialize)]
+    struct Losses {
+        loss_action: f32,
+        loss_rtg: Option<f32>,
+    }
+    let mut last = log
+        .last_before::<Losses>(step0)
+        .map_or((f32::NAN, None), |l| (l.loss_action, l.loss_rtg));
     let mut logged_action = Vec::new();
     let mut window = (Instant::now(), 0u64);
     let save = |model: &Pdt,
