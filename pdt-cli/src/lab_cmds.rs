@@ -115,6 +115,8 @@ pub fn run_experiment(
     let (root, name) = (plan.root.clone(), plan.experiment.name.clone());
     let pending = plan.jobs.iter().filter(|j| !is_done(&plan, j)).count();
     if pending == 0 {
+        // Jobs restored from a published run (scripts/restore_results.py) come without it.
+        plan.write_inputs()?;
         let (files, _) = report::write(&root)?;
         let line = format!(
             "{name}: all {} jobs finished earlier; nothing to do (table: {})",

@@ -186,9 +186,8 @@ def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, t
 
     assert f"restored {len(plan['jobs'])} of {len(plan['jobs'])}" in restored(out)
     run = check_ok(experiment(pdt, SMOKE, "--runs", fresh, "--jobs", "2", "--json"))
-    ran = json.loads(run.stdout)["run"]
-    assert ran["already_done"] == ran["total"] == len(plan["jobs"]) and ran["done"] == 0, ran
-    check_ok(run_pdt(pdt, "report", fresh / "smoke"))
+    said = json.loads(run.stdout)["message"]
+    assert f"all {len(plan['jobs'])} jobs finished earlier; nothing to do" in said, said
     for name in ("table.md", "plateau.md", "paired.md"):
         assert (fresh / "smoke" / name).read_text() == (root / name).read_text(), name
     # A fine-tuning not published: its pre-training (whose checkpoint is not published) runs
