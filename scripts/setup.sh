@@ -36,3 +36,13 @@ PY
     mkdir -p "$link"
     ln -sf "$lib" "$link/libmujoco.so"
 fi
+
+# strace: tests/py/test_durable.py watches the system calls that put outputs in place.
+if ! command -v strace >/dev/null 2>&1; then
+    echo "setup: installing strace (apt)" >&2
+    sudo=""
+    [ "$(id -u)" -eq 0 ] || sudo="sudo"
+    $sudo apt-get install -y -qq strace >/dev/null || {
+        $sudo apt-get update -qq && $sudo apt-get install -y -qq strace >/dev/null
+    }
+fi

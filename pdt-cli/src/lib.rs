@@ -28,7 +28,15 @@ pub use lab_cmds::{Ran, job_launcher, run_experiment};
 /// Pre-trained Decision Transformers for semi-supervised offline RL: convert D4RL data, pre-train
 /// on reward-free logs, fine-tune on a few labelled trajectories, evaluate in MuJoCo.
 #[derive(Parser, Debug)]
-#[command(name = "pdt", version, propagate_version = true)]
+#[command(
+    name = "pdt",
+    version,
+    propagate_version = true,
+    after_help = "Environment:\n  \
+    PDT_DATASETS_DIR  the registry datasets' cache (default ~/.cache/pdt/datasets)\n  \
+    PDT_NO_FSYNC=1    skip the syncs that make an output survive a power cut (scratch runs;\n                    \
+    a kill is still survived)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -562,10 +562,13 @@ pub fn train(
                 log: &mut BufWriter<File>,
                 seconds: f64|
      -> Result<()> {
+        // The records the state counts are on disk before the state is (crate docs).
         log.flush().map_err(|err| io_err(&rpath, err))?;
-        log.get_ref()
-            .sync_data()
-            .map_err(|err| io_err(&rpath, err))?;
+        if pdt_data::durable::fsync_enabled() {
+            log.get_ref()
+                .sync_data()
+                .map_err(|err| io_err(&rpath, err))?;
+        }
         let mut run = run.clone();
         run.seconds = seconds;
         let saved = SavedRun {

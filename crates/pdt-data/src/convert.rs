@@ -12,6 +12,7 @@ use crate::Cancel;
 use crate::Progress;
 use crate::d4rl::{SourceFile, WriteOptions, read_d4rl, write_d4rl};
 use crate::dataset::{Dataset, content_sha256_of, metadata_bytes};
+use crate::durable;
 use crate::env::EnvId;
 use crate::error::{DataError, Result};
 use crate::manifest::{
@@ -540,10 +541,7 @@ impl Staging {
             })?
             .to_string_lossy()
             .into_owned();
-        let parent = match target.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
+        let parent = durable::parent_of(target).to_path_buf();
         if !parent.is_dir() {
             return Err(DataError::io(
                 &parent,
@@ -566,11 +564,14 @@ impl Staging {
     /// (never a moment without it: checkpoints are rewritten this way all run long); a directory
     /// needs two, the old one moved aside first.
     fn commit(mut self) -> Result<()> {
+        // Synced before it is named, and its directory after (crate::durable): a power cut
+        // never leaves the name on a torn output.
         if self.tmp.is_dir() {
             self.commit_dir()?;
         } else if self.replace {
-            std::fs::rename(&self.tmp, &self.target).map_err(|e| DataError::io(&self.target, e))?;
+            durable::place(&self.tmp, &self.target)?;
         } else {
+            durable::sync_file(&self.tmp)?;
             // A hard link never replaces: a writer that finished first keeps its output.
             match std::fs::hard_link(&self.tmp, &self.target) {
                 Ok(()) => remove_any(&self.tmp),
@@ -582,6 +583,7 @@ impl Staging {
                     .map_err(|e| DataError::io(&self.target, e))?,
                 Err(_) => return Err(self.taken()),
             }
+            durable::sync_dir(durable::parent_of(&self.target))?;
         }
         self.committed = true;
         Ok(())
@@ -592,6 +594,7 @@ impl Staging {
         if replacing && !self.replace {
             return Err(self.taken());
         }
+        durable::sync_tree(&self.tmp)?;
         let mut old = self.tmp.clone().into_os_string();
         old.push(".old");
         let old = PathBuf::from(old);
@@ -613,6 +616,7 @@ impl Staging {
             }
             return Err(DataError::io(&self.target, e));
         }
+        durable::sync_dir(durable::parent_of(&self.target))?;
         if replacing {
             remove_any(&old);
         }
@@ -672,7 +676,7 @@ fn sweep_stale(parent: &Path, name: &str, target: &Path) {
         }
         let path = entry.path();
         if old && !target.exists() {
-            let _ = std::fs::rename(&path, target);
+            let _ = durable::place(&path, target);
         } else {
             remove_any(&path);
         }

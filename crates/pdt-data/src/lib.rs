@@ -27,6 +27,7 @@ mod cancel;
 mod convert;
 mod d4rl;
 mod dataset;
+pub mod durable;
 mod env;
 mod error;
 mod manifest;

@@ -346,7 +346,7 @@ pub fn write_minari(
     if dir.exists() {
         std::fs::remove_dir_all(&dir).map_err(|e| DataError::io(&dir, e))?;
     }
-    std::fs::rename(&staging, &dir).map_err(|e| DataError::io(&dir, e))?;
+    crate::durable::place(&staging, &dir)?;
     Ok(dir)
 }
 

@@ -325,7 +325,7 @@ fn finish(plan: &Plan, job: &Node, success: bool, cancelled: bool, tmp: &Path) -
     let dir = plan.job_dir(job);
     let summary = dir.join(files::SUMMARY);
     let printed = read_summary(tmp);
-    if success && printed.is_ok() && std::fs::rename(tmp, &summary).is_ok() {
+    if success && printed.is_ok() && pdt_data::durable::place(tmp, &summary).is_ok() {
         return Outcome::Done;
     }
     let _ = std::fs::remove_file(tmp);

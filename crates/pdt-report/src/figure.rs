@@ -468,7 +468,7 @@ pub fn write_rtg_map(map: &RtgMap, rows: &[&str], out: &Path) -> Result<()> {
         }
     };
     // A map that failed to draw (a full disk) leaves no part of itself behind.
-    let placed = drawn.and_then(|()| std::fs::rename(&tmp, out).map_err(|e| LabError::io(out, e)));
+    let placed = drawn.and_then(|()| Ok(pdt_data::durable::place(&tmp, out)?));
     if placed.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }

@@ -389,7 +389,9 @@ pub fn train<E: Serialize + DeserializeOwned>(
             ..base.clone()
         })
     };
+    let log_sync = log.syncer()?;
     let save = |learner: &CqlLearner, pending_epoch: Option<u64>| -> Result<String> {
+        log_sync.sync()?;
         let nets = &learner.nets;
         let learned = Learned::of(nets);
         let [

@@ -38,7 +38,7 @@ pub use config::{
 pub use error::{BadSteps, Result, TrainError};
 pub use pdt_model::{DatasetIdentity, Kind};
 pub use run::{
-    EpochError, Observer, RunLock, RunLog, RunOptions, Snapshot, check_pending_epoch, check_resume,
-    earlier_epochs, median_rate, stopped_epoch,
+    EpochError, LogSync, Observer, RunLock, RunLog, RunOptions, Snapshot, check_pending_epoch,
+    check_resume, earlier_epochs, median_rate, stopped_epoch,
 };
 pub use train::{StepMetrics, Summary, finetune, pretrain};

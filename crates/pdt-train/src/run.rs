@@ -167,6 +167,19 @@ impl RunLog {
             .map(|l| l.line)
     }
 
+    /// A handle that puts the log's lines on disk: a checkpoint is written after it syncs, so
+    /// the epochs a resume reads back from the log are never lost to a power cut the checkpoint
+    /// survived.
+    pub fn syncer(&self) -> Result<LogSync> {
+        Ok(LogSync {
+            file: self
+                .file
+                .try_clone()
+                .map_err(|e| TrainError::io(&self.path, e))?,
+            path: self.path.clone(),
+        })
+    }
+
     /// One line: a step's metrics.
     pub fn line(&mut self, value: &impl Serialize) -> Result<()> {
         let text = serde_json::to_string(value).unwrap_or_default();
@@ -176,6 +189,23 @@ impl RunLog {
     /// One line: an epoch's evaluation, as [`earlier_epochs`] reads it back.
     pub fn epoch(&mut self, epoch: u64, step: u64, eval: &impl Serialize) -> Result<()> {
         self.line(&serde_json::json!({"epoch": epoch, "step": step, "eval": eval}))
+    }
+}
+
+/// [`RunLog::syncer`]'s handle.
+pub struct LogSync {
+    file: std::fs::File,
+    path: PathBuf,
+}
+
+impl LogSync {
+    pub fn sync(&self) -> Result<()> {
+        if !pdt_data::durable::fsync_enabled() {
+            return Ok(());
+        }
+        self.file
+            .sync_data()
+            .map_err(|e| TrainError::io(&self.path, e))
     }
 }
 

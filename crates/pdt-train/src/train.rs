@@ -435,12 +435,14 @@ fn run<E: Serialize + DeserializeOwned>(s: Setup<'_, E>) -> Result<Summary<E>> {
         .map_or((f32::NAN, None), |l| (l.loss_action, l.loss_rtg));
     let mut logged_action = Vec::new();
     let mut window = (Instant::now(), 0u64);
+    let log_sync = log.syncer()?;
     let save = |model: &Pdt,
                 optim: &burn::optim::ModuleOptimizer,
                 step: u64,
                 rng: &ChaCha8Rng,
                 pending_epoch: Option<u64>|
      -> Result<String> {
+        log_sync.sync()?;
         let mut ckpt = Checkpoint {
             step,
             sampler_word_pos: rng.get_word_pos().to_string(),

@@ -397,7 +397,10 @@ fn resume_continues_from_the_saved_step() {
     let end = pretrain(&data, &tiny(16), Kind::Pretrain, &opts, &device(), &()).unwrap();
     assert_eq!((end.resumed_from, end.steps), (16, 16));
     assert_eq!(end.loss_action, s.loss_action);
-    assert_eq!((end.steps_per_s, end.weights_sha256), (0.0, s.weights_sha256.clone()));
+    assert_eq!(
+        (end.steps_per_s, end.weights_sha256),
+        (0.0, s.weights_sha256.clone())
+    );
     // A corrupt sampler position is refused, not read as 0 (a silently restarted batch stream).
     let mut corrupt = Checkpoint::read(&out).unwrap();
     corrupt.sampler_word_pos = "12x".into();
