@@ -5,7 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use pdt_env::EnvName;
+use pdt_data::EnvId;
+use pdt_env::{EnvName, Environment, Kitchen, KitchenOptions};
 use serde::{Deserialize, Serialize};
 
 use crate::out;
@@ -17,8 +18,14 @@ pub enum EnvCommand {
     /// Replay recorded actions from recorded initial states and print what pdt's env returns.
     ///
     /// Input JSON: {"env": "Hopper-v4", "episodes": [{"qpos": [..], "qvel": [..],
-    /// "actions": [[..], ..]}]}. Output JSON: per episode "obs0", "obs", "rewards",
-    /// "terminated", "truncated", and "error" if the env refused a step.
+    /// "actions": [[..], ..]}]}. An episode without qpos and qvel starts from `reset(seed)`
+    /// ("seed": N; FrankaKitchen-v1's noise then follows numpy's stream for N, as
+    /// gymnasium-robotics' does). "options": {..} takes FrankaKitchen-v1's keyword arguments
+    /// (tasks_to_complete, robot_noise_ratio, object_noise_ratio, remove_task_when_completed,
+    /// terminate_on_tasks_completed, max_episode_steps). Output JSON: per episode "obs0",
+    /// "obs", "rewards", "terminated", "truncated", "error" if the env refused a step, and for
+    /// kitchen "infos" (each step's task completions); kitchen's obs is gymnasium-robotics'
+    /// 59-dim `observation`.
     Replay(ReplayArgs),
     /// Time raw stepping with uniform random actions on one thread (resetting at episode ends).
     Bench(BenchArgs),
@@ -54,14 +61,55 @@ pub struct ReplayArgs {
 #[derive(Deserialize)]
 struct Recorded {
     env: String,
+    #[serde(default)]
+    options: Option<KitchenOptions>,
     episodes: Vec<RecordedEpisode>,
 }
 
 #[derive(Deserialize)]
 struct RecordedEpisode {
-    qpos: Vec<f64>,
-    qvel: Vec<f64>,
+    #[serde(default)]
+    seed: Option<u64>,
+    #[serde(default)]
+    qpos: Option<Vec<f64>>,
+    #[serde(default)]
+    qvel: Option<Vec<f64>>,
     actions: Vec<Vec<f32>>,
+}
+
+/// The env a replay steps: any env through [`Environment`], or kitchen itself, whose replay
+/// reports gymnasium-robotics' observation and task completions.
+enum Replaying {
+    Any(Box<dyn Environment>),
+    Kitchen(Box<Kitchen>),
+}
+
+impl Replaying {
+    fn env(&mut self) -> &mut dyn Environment {
+        match self {
+            Replaying::Any(e) => e.as_mut(),
+            Replaying::Kitchen(k) => k.as_mut(),
+        }
+    }
+
+    /// The observation as the reference returns it.
+    fn seen(&self, obs: Vec<f64>) -> Vec<f64> {
+        match self {
+            Replaying::Any(_) => obs,
+            Replaying::Kitchen(k) => k.observation().to_vec(),
+        }
+    }
+
+    fn info(&self) -> Option<serde_json::Value> {
+        match self {
+            Replaying::Any(_) => None,
+            Replaying::Kitchen(k) => Some(serde_json::json!({
+                "tasks_to_complete": k.tasks_to_complete(),
+                "step_task_completions": k.step_task_completions(),
+                "episode_task_completions": k.episode_task_completions(),
+            })),
+        }
+    }
 }
 
 #[derive(Serialize)]
@@ -71,6 +119,8 @@ struct Replayed {
     rewards: Vec<f64>,
     terminated: Vec<bool>,
     truncated: Vec<bool>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    infos: Vec<serde_json::Value>,
     #[serde(skip_serializing_if = "Option::is_none")]
     error: Option<String>,
 }
@@ -132,27 +182,49 @@ fn replay(args: ReplayArgs) -> Result<()> {
     let rec: Recorded = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a recorded-episodes JSON", args.file.display()))?;
     let name = EnvName::parse(&rec.env)?;
-    let mut env = pdt_env::make_env(name)?;
+    let mut env = match (name.id, rec.options) {
+        (EnvId::Kitchen, options) => {
+            Replaying::Kitchen(Box::new(Kitchen::new(options.unwrap_or_default())?))
+        }
+        (_, None) => Replaying::Any(pdt_env::make_env(name)?),
+        (_, Some(_)) => anyhow::bail!(
+            "{}: \"options\" are FrankaKitchen-v1's keyword arguments; {} takes none",
+            args.file.display(),
+            name.display()
+        ),
+    };
     let mut episodes = Vec::new();
-    for ep in rec.episodes {
-        // gymnasium's reset: mj_resetData, then set_state.
-        env.reset(Some(0));
-        let obs0 = env.set_state(&ep.qpos, &ep.qvel)?;
+    for (i, ep) in rec.episodes.into_iter().enumerate() {
+        let obs0 = match (&ep.qpos, &ep.qvel) {
+            // gymnasium's reset: mj_resetData, then set_state.
+            (Some(qpos), Some(qvel)) => {
+                env.env().reset(Some(ep.seed.unwrap_or(0)));
+                env.env().set_state(qpos, qvel)?
+            }
+            (None, None) => env.env().reset(ep.seed),
+            _ => anyhow::bail!(
+                "{}: episode {i} gives one of qpos and qvel; give both, or neither to start \
+                 from reset(seed)",
+                args.file.display()
+            ),
+        };
         let mut r = Replayed {
-            obs0,
+            obs0: env.seen(obs0),
             obs: Vec::new(),
             rewards: Vec::new(),
             terminated: Vec::new(),
             truncated: Vec::new(),
+            infos: Vec::new(),
             error: None,
         };
         for a in &ep.actions {
-            match env.step(a) {
+            match env.env().step(a) {
                 Ok(step) => {
-                    r.obs.push(step.obs);
+                    r.obs.push(env.seen(step.obs));
                     r.rewards.push(step.reward);
                     r.terminated.push(step.terminated);
                     r.truncated.push(step.truncated);
+                    r.infos.extend(env.info());
                 }
                 Err(e) => {
                     r.error = Some(e.to_string());
@@ -163,7 +235,7 @@ fn replay(args: ReplayArgs) -> Result<()> {
         episodes.push(r);
     }
     out(&serde_json::to_string(&serde_json::json!({
-        "env": env.name(),
+        "env": env.env().name(),
         "episodes": episodes,
     }))?)
 }

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use pdt_data::EnvId;
 
 use crate::error::{EnvError, Result};
+use crate::kitchen::{Kitchen, KitchenOptions};
 use crate::maze::{Maze, MazeLayout};
 use crate::sim::{Sim, load_model};
 use crate::{Environment, Step};
@@ -36,16 +37,13 @@ impl EnvName {
         let unknown = || EnvError::UnknownEnv {
             name: name.to_string(),
             known: "halfcheetah, hopper, walker2d (each -v4 or -v5), maze2d-umaze, \
-                    maze2d-medium, maze2d-large"
+                    maze2d-medium, maze2d-large, FrankaKitchen-v1"
                 .into(),
         };
-        let id = EnvId::guess_from_file_name(&lower).ok_or_else(unknown)?;
-        if id == EnvId::Kitchen {
-            return Err(EnvError::Unsupported {
-                env: name.into(),
-                what: "kitchen needs the Franka kitchen scene, which pdt does not simulate".into(),
-            });
-        }
+        let id = match lower.starts_with("frankakitchen") {
+            true => EnvId::Kitchen,
+            false => EnvId::guess_from_file_name(&lower).ok_or_else(unknown)?,
+        };
         // `-v5` selects gymnasium v5; D4RL's `-v2` (and everything else) means v4.
         let version = if lower.ends_with("-v5") {
             Version::V5
@@ -69,6 +67,7 @@ impl EnvName {
             EnvId::Halfcheetah => format!("HalfCheetah-{v}"),
             EnvId::Hopper => format!("Hopper-{v}"),
             EnvId::Walker2d => format!("Walker2d-{v}"),
+            EnvId::Kitchen => "FrankaKitchen-v1".into(),
             other => format!("{}-v1", other.name()),
         }
     }
@@ -87,10 +86,12 @@ pub fn make_env(name: EnvName) -> Result<Box<dyn Environment>> {
         EnvId::Halfcheetah => Box::new(Locomotion::new(Robot::HalfCheetah, name.version)?),
         EnvId::Hopper => Box::new(Locomotion::new(Robot::Hopper, name.version)?),
         EnvId::Walker2d => Box::new(Locomotion::new(Robot::Walker2d, name.version)?),
-        EnvId::Maze2dUmaze | EnvId::Maze2dMedium | EnvId::Maze2dLarge | EnvId::Kitchen => {
+        EnvId::Kitchen => Box::new(Kitchen::new(KitchenOptions::default())?),
+        // Every maze has its layout, built above.
+        EnvId::Maze2dUmaze | EnvId::Maze2dMedium | EnvId::Maze2dLarge => {
             return Err(EnvError::Unsupported {
-                env: "kitchen".into(),
-                what: "no simulator".into(),
+                env: name.display(),
+                what: "no maze layout".into(),
             });
         }
     })

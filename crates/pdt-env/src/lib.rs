@@ -3,7 +3,8 @@
 //! The environments pdt simulates in real MuJoCo (3.17, stepped through mujoco-rs), SPEC.md §3,
 //! behind one gymnasium-shaped [`Environment`] trait:
 //! - [`env`]: HalfCheetah, Hopper, Walker2d (gymnasium v4/v5 semantics, bit-exact);
-//! - [`maze`]: D4RL's maze2d (umaze, medium, large) and its waypoint layouts.
+//! - [`maze`]: D4RL's maze2d (umaze, medium, large) and its waypoint layouts;
+//! - [`kitchen`]: FrankaKitchen-v1 (gymnasium-robotics 1.4.2, bit-exact, its noise included).
 //!
 //! Nothing here knows a policy: pdt-eval drives these envs with models, pdt-collect with
 //! behaviour policies. This is the only crate with `unsafe`, at its FFI boundary (MuJoCo's log
@@ -13,12 +14,16 @@
 
 pub mod env;
 pub mod error;
+pub mod kitchen;
 pub mod maze;
+mod numpy_rng;
 mod sim;
 
 pub use env::{EnvName, Robot, Version, assets_dir, make, make_env, set_assets_dir};
 pub use error::{EnvError, Result};
+pub use kitchen::{Kitchen, KitchenOptions};
 pub use maze::{Maze, MazeLayout};
+pub use numpy_rng::NumpyRng;
 
 /// What one `step` returns (gymnasium's tuple without `info`).
 #[derive(Clone, Debug, PartialEq)]

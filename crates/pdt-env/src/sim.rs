@@ -192,9 +192,19 @@ impl Sim {
         frame_skip: usize,
         rne: bool,
     ) -> Result<()> {
-        for (c, &a) in self.data.ctrl_mut().iter_mut().zip(action) {
-            *c = f64::from(a);
-        }
+        let ctrl: Vec<f64> = action.iter().map(|&a| f64::from(a)).collect();
+        self.simulate_ctrl(env, &ctrl, frame_skip, rne)
+    }
+
+    /// [`Sim::simulate`] with the controls already made (kitchen's position targets).
+    pub fn simulate_ctrl(
+        &mut self,
+        env: &str,
+        ctrl: &[f64],
+        frame_skip: usize,
+        rne: bool,
+    ) -> Result<()> {
+        self.data.ctrl_mut().copy_from_slice(ctrl);
         for _ in 0..frame_skip {
             self.data.step();
         }
