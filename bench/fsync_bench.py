@@ -8,6 +8,10 @@ checkpoints every 500 steps, with the syncs (the default) and with `PDT_NO_FSYNC
 The input is convert_bench.py's cached hopper-shaped D4RL file. Runs are interleaved (synced,
 unsynced, synced, ...) so the machine's drift falls on both; medians are reported, with the
 syncs' cost as a percentage of the unsynced time (the issue's bound: under 2% of either).
+A busy machine's run-to-run spread (several %) can hide a 1% cost, so each command also runs
+once under `strace -f -c -w -e trace=fsync,fdatasync`: the wall-clock time spent inside the
+syncs themselves, and how many there were, against that run's time (`--repeats 0` does only
+this).
 The pre-training uses a small model (2 x 64, K 10, batch 32, one thread): the cheaper each
 step, the larger the syncs' share, so this errs towards overstating their cost.
 """
@@ -84,14 +88,43 @@ def main() -> int:
                 times["pretrain"].setdefault(key, []).append(t)
                 print(f"repeat {r + 1} {key}: convert {times['convert'][key][-1]:.2f} s, "
                       f"pretrain {times['pretrain'][key][-1]:.2f} s", file=sys.stderr, flush=True)
+        traced = {
+            "convert": [args.pdt, "convert", src, "-o", data, "--env", "hopper"],
+            "pretrain": [args.pdt, "pretrain", "--data", data, "--steps", args.steps, "--out",
+                         tmp / "pre.mpk", "--config", cfg],
+        }
+        inside = {}
+        for what, cmd in traced.items():
+            if what == "convert":
+                shutil.rmtree(data, ignore_errors=True)
+            else:
+                shutil.rmtree(tmp / "pre.run", ignore_errors=True)
+                (tmp / "pre.mpk").unlink(missing_ok=True)
+            log = tmp / f"{what}.strace"
+            t = timed(["strace", "-f", "-c", "-w", "-e", "trace=fsync,fdatasync", "-o", log,
+                       *cmd], True)
+            total = [line.split() for line in log.read_text().splitlines()
+                     if line.rstrip().endswith("total")]
+            secs, calls = (float(total[0][1]), int(total[0][2])) if total else (0.0, 0)
+            inside[what] = {"run_s": t, "in_syncs_s": secs, "syncs": calls,
+                            "share_pct": 100 * secs / t}
+            print(f"{what} under strace: {t:.2f} s, {calls} syncs taking {secs:.3f} s",
+                  file=sys.stderr, flush=True)
     result = {}
     for what, by in times.items():
-        s, u = statistics.median(by["synced"]), statistics.median(by["unsynced"])
-        result[what] = {"synced_s": s, "unsynced_s": u, "cost_pct": 100 * (s - u) / u,
-                        "runs": by}
-    lines = ["| command | with syncs (s) | PDT_NO_FSYNC=1 (s) | syncs cost |", "|---|---:|---:|---:|"]
-    lines += [f"| {w} | {r['synced_s']:.2f} | {r['unsynced_s']:.2f} | {r['cost_pct']:+.1f}% |"
-              for w, r in result.items()]
+        r = {"inside_syncs": inside[what]}
+        if by:
+            s, u = statistics.median(by["synced"]), statistics.median(by["unsynced"])
+            r.update({"synced_s": s, "unsynced_s": u, "cost_pct": 100 * (s - u) / u, "runs": by})
+        result[what] = r
+    lines = ["| command | with syncs (s) | PDT_NO_FSYNC=1 (s) | difference | syncs | inside them |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for w, r in result.items():
+        i = r["inside_syncs"]
+        medians = (f"{r['synced_s']:.2f} | {r['unsynced_s']:.2f} | {r['cost_pct']:+.1f}%"
+                   if "synced_s" in r else "- | - | -")
+        lines.append(f"| {w} | {medians} | {i['syncs']} | {i['in_syncs_s']:.3f} s "
+                     f"({i['share_pct']:.2f}%) |")
     print("\n".join(lines), file=sys.stderr if args.json else sys.stdout)
     if args.json:
         print(json.dumps(result, indent=1))

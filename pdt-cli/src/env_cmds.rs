@@ -144,10 +144,19 @@ fn list(args: ListArgs) -> Result<()> {
         "maze2d-umaze",
         "maze2d-medium",
         "maze2d-large",
+        "FrankaKitchen-v1",
     ];
     let mut rows = Vec::new();
     for name in names {
-        let env = pdt_env::make(name)?;
+        let env = match pdt_env::make(name) {
+            Ok(env) => env,
+            // Kitchen's scene comes from an optional wheel: say why it is missing, list the rest.
+            Err(e @ pdt_env::EnvError::Unsupported { .. }) => {
+                eprintln!("note: {e}");
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
         rows.push(serde_json::json!({
             "env": env.name(),
             "obs_dim": env.obs_dim(),

@@ -197,6 +197,15 @@ pub fn cache_base() -> PathBuf {
 pub fn collect(req: &CollectRequest, observer: &dyn CollectObserver) -> Result<Collected> {
     let env = req.env;
     let name = env.display();
+    if env.id == pdt_data::EnvId::Kitchen {
+        // ARS or SAC would train for hours and learn nothing of the tasks.
+        return Err(CollectError::Unsupported {
+            env: name,
+            what: "kitchen data come from a scripted controller, which pdt does not have yet; \
+                   convert D4RL's or Minari's kitchen files with `pdt convert`"
+                .into(),
+        });
+    }
     let q = req.quality;
     let size = match req.transitions {
         Some(n) => Size::Transitions(n as usize),

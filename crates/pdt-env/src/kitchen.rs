@@ -31,7 +31,11 @@ pub const TASKS: [(&str, &[usize], &[f64]); 7] = [
     ("slide cabinet", &[19], &[0.37]),
     ("hinge cabinet", &[20, 21], &[0.0, 1.45]),
     ("microwave", &[22], &[-0.75]),
-    ("kettle", &[23, 24, 25, 26, 27, 28, 29], &[-0.23, 0.75, 1.62, 0.99, 0.0, 0.0, -0.06]),
+    (
+        "kettle",
+        &[23, 24, 25, 26, 27, 28, 29],
+        &[-0.23, 0.75, 1.62, 0.99, 0.0, 0.0, -0.06],
+    ),
 ];
 
 /// A task is done within this L2 distance of its goal (`BONUS_THRESH`).
@@ -211,15 +215,17 @@ impl Kitchen {
     pub fn new(opts: KitchenOptions) -> Result<Kitchen> {
         let mut goal = Vec::new();
         for name in &opts.tasks_to_complete {
-            let i = TASKS.iter().position(|t| t.0 == name).ok_or_else(|| {
-                EnvError::Unsupported {
-                    env: "FrankaKitchen-v1".into(),
-                    what: format!(
-                        "no task {name:?}; the tasks are {}",
-                        TASKS.map(|t| format!("{:?}", t.0)).join(", ")
-                    ),
-                }
-            })?;
+            let i =
+                TASKS
+                    .iter()
+                    .position(|t| t.0 == name)
+                    .ok_or_else(|| EnvError::Unsupported {
+                        env: "FrankaKitchen-v1".into(),
+                        what: format!(
+                            "no task {name:?}; the tasks are {}",
+                            TASKS.map(|t| format!("{:?}", t.0)).join(", ")
+                        ),
+                    })?;
             if !goal.contains(&i) {
                 goal.push(i);
             }
@@ -361,7 +367,9 @@ impl Environment for Kitchen {
             self.rng = NumpyRng::new(u128::from(seed));
         }
         self.sim.begin(None);
-        let _ = self.sim.set_state("FrankaKitchen-v1", &INIT_QPOS, &[0.0; NV]);
+        let _ = self
+            .sim
+            .set_state("FrankaKitchen-v1", &INIT_QPOS, &[0.0; NV]);
         self.observe();
         self.remaining = self.goal.clone();
         self.step_done.clear();
@@ -390,7 +398,11 @@ impl Environment for Kitchen {
             .copied()
             .filter(|&i| {
                 let (_, idx, goal) = TASKS[i];
-                let d2: f64 = idx.iter().zip(goal).map(|(&j, g)| (qpos[j] - g).powi(2)).sum();
+                let d2: f64 = idx
+                    .iter()
+                    .zip(goal)
+                    .map(|(&j, g)| (qpos[j] - g).powi(2))
+                    .sum();
                 d2.sqrt() < BONUS_THRESH
             })
             .collect();
@@ -441,6 +453,9 @@ mod tests {
             ..KitchenOptions::default()
         };
         let err = Kitchen::new(opts).err().expect("refused").to_string();
-        assert!(err.contains("\"dishes\"") && err.contains("\"kettle\""), "{err}");
+        assert!(
+            err.contains("\"dishes\"") && err.contains("\"kettle\""),
+            "{err}"
+        );
     }
 }

@@ -109,12 +109,16 @@ fn maze2d_pays_one_within_half_a_cell_of_the_goal_and_truncates() {
 }
 
 #[test]
-fn unknown_and_unsimulated_envs_are_named() {
+fn unknown_envs_are_named_and_d4rl_names_find_their_env() {
     let e = make("ant").err().unwrap().to_string();
     assert!(
         e.contains("unknown env 'ant'") && e.contains("hopper"),
         "{e}"
     );
-    let e = make("kitchen-partial-v0").err().unwrap().to_string();
-    assert!(e.contains("kitchen"), "{e}");
+    // D4RL's kitchen names are FrankaKitchen-v1, in D4RL's 60-dim layout.
+    let k = make("kitchen-partial-v0").unwrap();
+    assert_eq!(
+        (k.name(), k.obs_dim(), k.act_dim()),
+        ("FrankaKitchen-v1".into(), 60, 9)
+    );
 }
