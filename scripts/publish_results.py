@@ -11,7 +11,11 @@ curve), then writes under OUT:
   result), re-encoded with a 256-colour palette (~15 KB instead of ~225 KB);
 - raw/JOB.json for every finished job: its typed job (job.json), its cell, the protocol's
   score, each epoch's mean return and D4RL-normalized score, its losses and wall time: what a
-  later reader needs to recompute every number of the table, without the checkpoints;
+  later reader needs to recompute every number of the table, without the checkpoints; and the
+  machine that ran it (CPU model, whether it has AVX-512; a job that restore_results.py put
+  back names its own in JOB/machine.json):
+  float sums differ between SIMD widths, so a seed's run is reproduced exactly only on the
+  same kind of CPU, with the same thread count;
 - raw/scores.csv: one line per (dataset, method, labels, seed), the per-seed results;
 - resume/JOB.summary.json.gz and resume/JOB.metrics.jsonl.gz: the job's whole result and its
   log, exactly as the run wrote them, so that scripts/restore_results.py can put them back
@@ -57,6 +61,22 @@ def compact(job_dir: Path, node: dict) -> dict:
     return out
 
 
+def this_machine() -> dict:
+    """What a run's exact numbers depend on besides its seeds and threads."""
+    model, flags = "unknown", set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() == "model name":
+                model = value.strip()
+            elif key.strip() == "flags":
+                flags = set(value.split())
+    except OSError:
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "avx512f": "avx512f" in flags,
+            "avx2": "avx2" in flags}
+
+
 def write_atomic(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile(dir=path.parent, prefix=path.name + ".", suffix=".partial",
@@ -96,12 +116,16 @@ def main() -> None:
         if png.exists():
             write_atomic(out / "curves" / png.name, small_png(png))
     plan = json.loads((args.run / "plan.json").read_text())
+    machine = this_machine()
     rows = []
     for node in plan["jobs"]:
         job_dir = args.run / node["id"]
         if not (job_dir / "summary.json").exists():
             continue
         raw = compact(job_dir, node)
+        # A job restored from an earlier publication ran there, not here.
+        restored = job_dir / "machine.json"
+        raw["machine"] = json.loads(restored.read_text()) if restored.exists() else machine
         write_atomic(out / "raw" / f"{node['id']}.json",
                      (json.dumps(raw, indent=1) + "\n").encode())
         for name in ["summary.json", "metrics.jsonl"]:

@@ -80,7 +80,10 @@ def main() -> None:
         job_dir = run / id
         if (job_dir / "summary.json").exists():
             continue
-        # The log first: a job dir whose summary is there is done, and reads its curves.
+        # Where it ran (publish_results.py keeps it), then the log, then the summary: a job dir
+        # whose summary is there is done.
+        if published[id].get("machine"):
+            write_atomic(job_dir / "machine.json", json.dumps(published[id]["machine"]).encode())
         for file in ["metrics.jsonl", "summary.json"]:
             packed = src / "resume" / f"{id}.{file}.gz"
             if packed.exists():

@@ -185,6 +185,11 @@ def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, t
         return proc.stderr
 
     assert f"restored {len(plan['jobs'])} of {len(plan['jobs'])}" in restored(out)
+    # Each job keeps the machine it ran on (exact floats depend on the CPU's SIMD width).
+    first = plan["jobs"][0]["id"]
+    ran_on = json.loads((out / "raw" / f"{first}.json").read_text())["machine"]
+    assert ran_on["cores"] >= 1 and isinstance(ran_on["avx512f"], bool), ran_on
+    assert json.loads((fresh / "smoke" / first / "machine.json").read_text()) == ran_on
     run = check_ok(experiment(pdt, SMOKE, "--runs", fresh, "--jobs", "2", "--json"))
     said = json.loads(run.stdout)["message"]
     assert f"all {len(plan['jobs'])} jobs finished earlier; nothing to do" in said, said
