@@ -3,7 +3,8 @@
 use numpy::{PyArray1, PyReadonlyArray1};
 use pyo3::prelude::*;
 
-use pdt_env::{EnvError, Environment};
+use pdt_data::EnvId;
+use pdt_env::{EnvError, EnvName, Environment, Kitchen, KitchenOptions};
 
 use crate::errors::{Class, Failure};
 
@@ -11,21 +12,124 @@ use crate::errors::{Class, Failure};
 // Not thread-safe, like a gymnasium env: pyo3 refuses use from another thread.
 #[pyclass(name = "_Env", module = "pdt._pdt", unsendable)]
 pub(crate) struct PyEnv {
-    env: Box<dyn Environment>,
+    env: Inner,
+}
+
+/// FrankaKitchen-v1 is kept as itself: its dict observation and task completions.
+enum Inner {
+    Any(Box<dyn Environment>),
+    Kitchen(Box<Kitchen>),
+}
+
+impl PyEnv {
+    fn env(&self) -> &dyn Environment {
+        match &self.env {
+            Inner::Any(e) => e.as_ref(),
+            Inner::Kitchen(k) => k.as_ref(),
+        }
+    }
+
+    fn env_mut(&mut self) -> &mut dyn Environment {
+        match &mut self.env {
+            Inner::Any(e) => e.as_mut(),
+            Inner::Kitchen(k) => k.as_mut(),
+        }
+    }
+
+    fn kitchen(&self) -> PyResult<&Kitchen> {
+        match &self.env {
+            Inner::Kitchen(k) => Ok(k),
+            Inner::Any(e) => Err(usage(format!("{} is not FrankaKitchen-v1", e.name()))),
+        }
+    }
+}
+
+/// A bad argument: Python's `ValueError`.
+fn usage(message: String) -> PyErr {
+    Failure {
+        class: Class::Value,
+        message,
+    }
+    .into()
 }
 
 #[pymethods]
 impl PyEnv {
+    /// `options`: FrankaKitchen-v1's keyword arguments as JSON (gymnasium-robotics' names).
     #[new]
-    fn make(id: &str) -> PyResult<Self> {
+    #[pyo3(signature = (id, options=None))]
+    fn make(id: &str, options: Option<&str>) -> PyResult<Self> {
+        let name = EnvName::parse(id).map_err(Failure::from)?;
+        if name.id != EnvId::Kitchen {
+            if options.is_some() {
+                return Err(usage(format!(
+                    "{}: keyword arguments are FrankaKitchen-v1's; this env takes none",
+                    name.display()
+                )));
+            }
+            return Ok(PyEnv {
+                env: Inner::Any(pdt_env::make_env(name).map_err(Failure::from)?),
+            });
+        }
+        let opts: KitchenOptions = match options {
+            Some(json) => {
+                serde_json::from_str(json).map_err(|e| usage(format!("FrankaKitchen-v1: {e}")))?
+            }
+            None => KitchenOptions::default(),
+        };
         Ok(PyEnv {
-            env: pdt_env::make(id).map_err(Failure::from)?,
+            env: Inner::Kitchen(Box::new(Kitchen::new(opts).map_err(Failure::from)?)),
         })
+    }
+
+    /// Kitchen's 59-dim `observation` (gymnasium-robotics' dict's).
+    fn observation<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        Ok(PyArray1::from_slice(py, self.kitchen()?.observation()))
+    }
+
+    /// Kitchen's goals: `(task, achieved qpos, desired goal)` per task of the env.
+    #[allow(clippy::type_complexity)]
+    fn goals<'py>(
+        &self,
+        py: Python<'py>,
+    ) -> PyResult<
+        Vec<(
+            &'static str,
+            Bound<'py, PyArray1<f64>>,
+            Bound<'py, PyArray1<f64>>,
+        )>,
+    > {
+        let k = self.kitchen()?;
+        Ok(k.achieved_goal()
+            .into_iter()
+            .map(|(task, achieved)| {
+                let goal = pdt_env::kitchen::TASKS
+                    .iter()
+                    .find(|t| t.0 == task)
+                    .map_or(&[][..], |t| t.2);
+                (
+                    task,
+                    PyArray1::from_vec(py, achieved),
+                    PyArray1::from_slice(py, goal),
+                )
+            })
+            .collect())
+    }
+
+    /// Kitchen's `info`: tasks to complete, this step's completions, the episode's.
+    #[allow(clippy::type_complexity)]
+    fn kitchen_info(&self) -> PyResult<(Vec<&'static str>, Vec<&'static str>, Vec<&'static str>)> {
+        let k = self.kitchen()?;
+        Ok((
+            k.tasks_to_complete(),
+            k.step_task_completions(),
+            k.episode_task_completions(),
+        ))
     }
 
     #[pyo3(signature = (seed=None))]
     fn reset<'py>(&mut self, py: Python<'py>, seed: Option<u64>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_vec(py, self.env.reset(seed))
+        PyArray1::from_vec(py, self.env_mut().reset(seed))
     }
 
     /// `(obs, reward, terminated, truncated)`.
@@ -34,14 +138,17 @@ impl PyEnv {
         py: Python<'py>,
         action: PyReadonlyArray1<'py, f32>,
     ) -> PyResult<(Bound<'py, PyArray1<f64>>, f64, bool, bool)> {
-        let step = self.env.step(action.as_slice()?).map_err(|e| match e {
-            // Stepping a finished episode is a usage error, as in gymnasium.
-            EnvError::EpisodeOver { .. } => Failure {
-                class: Class::Other,
-                message: e.to_string(),
-            },
-            e => Failure::from(e),
-        })?;
+        let step = self
+            .env_mut()
+            .step(action.as_slice()?)
+            .map_err(|e| match e {
+                // Stepping a finished episode is a usage error, as in gymnasium.
+                EnvError::EpisodeOver { .. } => Failure {
+                    class: Class::Other,
+                    message: e.to_string(),
+                },
+                e => Failure::from(e),
+            })?;
         Ok((
             PyArray1::from_vec(py, step.obs),
             step.reward,
@@ -57,50 +164,50 @@ impl PyEnv {
         qvel: PyReadonlyArray1<'py, f64>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let obs = self
-            .env
+            .env_mut()
             .set_state(qpos.as_slice()?, qvel.as_slice()?)
             .map_err(Failure::from)?;
         Ok(PyArray1::from_vec(py, obs))
     }
 
     fn qpos<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_vec(py, self.env.qpos())
+        PyArray1::from_vec(py, self.env().qpos())
     }
 
     fn qvel<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_vec(py, self.env.qvel())
+        PyArray1::from_vec(py, self.env().qvel())
     }
 
     fn action_bounds<'py>(
         &self,
         py: Python<'py>,
     ) -> (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>) {
-        let (lo, hi) = self.env.action_bounds();
+        let (lo, hi) = self.env().action_bounds();
         (PyArray1::from_vec(py, lo), PyArray1::from_vec(py, hi))
     }
 
     #[getter]
     fn name(&self) -> String {
-        self.env.name()
+        self.env().name()
     }
 
     #[getter]
     fn obs_dim(&self) -> usize {
-        self.env.obs_dim()
+        self.env().obs_dim()
     }
 
     #[getter]
     fn act_dim(&self) -> usize {
-        self.env.act_dim()
+        self.env().act_dim()
     }
 
     #[getter]
     fn dt(&self) -> f64 {
-        self.env.dt()
+        self.env().dt()
     }
 
     #[getter]
     fn max_episode_steps(&self) -> usize {
-        self.env.max_episode_steps()
+        self.env().max_episode_steps()
     }
 }

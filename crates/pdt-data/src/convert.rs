@@ -569,9 +569,9 @@ impl Staging {
         if self.tmp.is_dir() {
             self.commit_dir()?;
         } else if self.replace {
-            durable::place(&self.tmp, &self.target)?;
+            durable::place(&self.tmp, &self.target).map_err(|e| self.named(e))?;
         } else {
-            durable::sync_file(&self.tmp)?;
+            durable::sync_file(&self.tmp).map_err(|e| self.named(e))?;
             // A hard link never replaces: a writer that finished first keeps its output.
             match std::fs::hard_link(&self.tmp, &self.target) {
                 Ok(()) => remove_any(&self.tmp),
@@ -594,7 +594,7 @@ impl Staging {
         if replacing && !self.replace {
             return Err(self.taken());
         }
-        durable::sync_tree(&self.tmp)?;
+        durable::sync_tree(&self.tmp).map_err(|e| self.named(e))?;
         let mut old = self.tmp.clone().into_os_string();
         old.push(".old");
         let old = PathBuf::from(old);

@@ -50,6 +50,7 @@ __all__ = [
     "Box",
     "Dataset",
     "Env",
+    "KitchenEnv",
     "LabelledSubset",
     "PdtError",
     "Policy",
@@ -554,8 +555,8 @@ class Env:
     Actions are float32 (the action space's dtype); observations float64. ``info`` is empty.
     """
 
-    def __init__(self, id: str):
-        self._env = _pdt._Env(id)
+    def __init__(self, id: str, _env: Any = None):
+        self._env = _env if _env is not None else _pdt._Env(id)
         self.id: str = self._env.name
         low, high = self._env.action_bounds()
         self.action_space = _box(low, high, np.float32)
@@ -619,9 +620,67 @@ class Env:
         return f"pdt.Env({self.id})"
 
 
-def make_env(id: str) -> Env:
+class KitchenEnv(Env):
+    """FrankaKitchen-v1 as gymnasium-robotics 1.4.2 gives it, bit for bit (its observation noise
+    follows numpy's stream for the seed): observations are its dict, ``observation`` (59),
+    ``achieved_goal`` and ``desired_goal`` (per task), and ``info`` its task lists. ``Env``'s
+    flat view, D4RL's 60-dim layout, is what datasets and training use (``d4rl_obs``)."""
+
+    def __init__(self, id: str, _env: Any):
+        super().__init__(id, _env)
+        tasks = [t for t, _, _ in self._env.goals()]
+        try:
+            from gymnasium import spaces
+        except ImportError:
+            self.observation_space = None
+        else:
+            per_task = {t: spaces.Box(-np.inf, np.inf, shape=g.shape, dtype="float64")
+                        for t, g, _ in self._env.goals()}
+            self.observation_space = spaces.Dict({
+                "desired_goal": spaces.Dict(dict(per_task)),
+                "achieved_goal": spaces.Dict(dict(per_task)),
+                "observation": spaces.Box(-np.inf, np.inf, shape=(59,), dtype="float64"),
+            })
+        self.tasks: list = tasks
+        self.d4rl_obs: Optional[np.ndarray] = None
+
+    def _obs(self, flat: np.ndarray) -> dict:
+        self.d4rl_obs = flat
+        goals = self._env.goals()
+        return {"observation": self._env.observation(),
+                "achieved_goal": {t: a for t, a, _ in goals},
+                "desired_goal": {t: g for t, _, g in goals}}
+
+    def _info(self) -> dict:
+        remaining, step, episode = self._env.kitchen_info()
+        return {"tasks_to_complete": list(remaining), "step_task_completions": list(step),
+                "episode_task_completions": list(episode)}
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None) -> Tuple[dict, dict]:
+        """Starts an episode; ``seed`` gives numpy's noise stream for it, as the reference's."""
+        obs = self._obs(self._env.reset(seed))
+        return obs, self._info()
+
+    def step(self, action: Any) -> Tuple[dict, float, bool, bool, dict]:
+        flat, reward, terminated, truncated, _ = super().step(action)
+        return self._obs(flat), reward, terminated, truncated, self._info()
+
+    def set_state(self, qpos: Any, qvel: Any) -> dict:
+        """Sets the physics state, then draws the observation (the next target reads it)."""
+        return self._obs(super().set_state(qpos, qvel))
+
+
+def make_env(id: str, **kwargs: Any) -> Env:
     """An environment by name: gymnasium's ("Hopper-v4", "HalfCheetah-v5", "Walker2d-v4"),
-    pdt's ("hopper", "walker2d-v5") or D4RL's ("hopper-medium-replay-v2", "maze2d-umaze-v1").
-    The locomotion robots need gymnasium==1.4.0's XMLs (``pip install 'pdt-py[gym]'``) or
-    ``PDT_ASSETS``."""
-    return Env(id)
+    pdt's ("hopper", "walker2d-v5") or D4RL's ("hopper-medium-replay-v2", "maze2d-umaze-v1"),
+    and "FrankaKitchen-v1" (a :class:`KitchenEnv`), which takes gymnasium-robotics' keyword
+    arguments: ``tasks_to_complete``, ``robot_noise_ratio``, ``object_noise_ratio``,
+    ``remove_task_when_completed``, ``terminate_on_tasks_completed`` and ``max_episode_steps``.
+    The locomotion robots need gymnasium==1.4.0's XMLs, the kitchen gymnasium-robotics==1.4.2's
+    scene (``pip install 'pdt-py[gym]'``), or ``PDT_ASSETS`` / ``PDT_KITCHEN_ASSETS``."""
+    if "tasks_to_complete" in kwargs:
+        kwargs["tasks_to_complete"] = list(kwargs["tasks_to_complete"])
+    env = _pdt._Env(id, json.dumps(kwargs) if kwargs else None)
+    if env.name == "FrankaKitchen-v1":
+        return KitchenEnv(id, env)
+    return Env(id, env)
