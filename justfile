@@ -70,10 +70,11 @@ py-install: setup
 wheel:
     @scripts/wheel.sh
 
-# Benchmarks against the Python references (`just bench convert`, `train`, `eval`, `cql`), and
-# `just bench equivalence`: pdt's DT and CQL against independent PyTorch references; not tests.
+# Benchmarks against the Python references (`just bench convert`, `train`, `eval`, `cql`),
+# `just bench equivalence`: pdt's DT and CQL against independent PyTorch references, and
+# `just bench fsync`: what durable outputs cost; not tests.
 bench what="convert": setup
-    if [ "{{what}}" != convert ]; then bench/setup_bench.sh; fi
+    if [ "{{what}}" != convert ] && [ "{{what}}" != fsync ]; then bench/setup_bench.sh; fi
     cargo build --release -p pdt-cli
     {{python}} bench/{{what}}_bench.py --pdt {{root}}/target/release/pdt
 

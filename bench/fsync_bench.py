@@ -105,7 +105,7 @@ def main() -> int:
                        *cmd], True)
             total = [line.split() for line in log.read_text().splitlines()
                      if line.rstrip().endswith("total")]
-            secs, calls = (float(total[0][1]), int(total[0][2])) if total else (0.0, 0)
+            secs, calls = (float(total[0][1]), int(total[0][-2])) if total else (0.0, 0)
             inside[what] = {"run_s": t, "in_syncs_s": secs, "syncs": calls,
                             "share_pct": 100 * secs / t}
             print(f"{what} under strace: {t:.2f} s, {calls} syncs taking {secs:.3f} s",
