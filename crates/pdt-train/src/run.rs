@@ -161,9 +161,9 @@ impl RunLog {
         }
         let text = std::fs::read_to_string(&self.path).unwrap_or_default();
         text.lines()
+            .rev()
             .filter_map(|l| serde_json::from_str::<Line<L>>(l).ok())
-            .filter(|l| l.step <= step0)
-            .last()
+            .find(|l| l.step <= step0)
             .map(|l| l.line)
     }
 
