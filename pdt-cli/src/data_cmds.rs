@@ -38,6 +38,12 @@ pub struct ConvertArgs {
     /// Start a new shard after this many MiB of (uncompressed) trajectories.
     #[arg(long, default_value_t = pdt_data::DEFAULT_SHARD_MIB, value_parser = clap::value_parser!(u64).range(1..))]
     pub shard_mib: u64,
+    /// Kitchen only: the rewards the dataset carries, computed from its states. `ordered` (the
+    /// default, the paper's): +1 when the next of microwave, kettle, light switch, slide
+    /// cabinet completes; `once` (D4RL's): +1 the first time each completes; `count`
+    /// (Minari's): how many are complete at each step.
+    #[arg(long, value_name = "ordered|once|count")]
+    pub kitchen_reward: Option<pdt_data::kitchen::KitchenReward>,
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -49,6 +55,7 @@ pub fn convert(args: ConvertArgs) -> Result<()> {
         force: args.force,
         shard_bytes: args.shard_mib << 20,
         cancel: crate::stop(),
+        kitchen_reward: args.kitchen_reward,
         ..ConvertOptions::new(env)
     };
     let started = Instant::now();

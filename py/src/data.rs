@@ -16,8 +16,10 @@ use crate::errors::Failure;
 /// `pdt.convert`: a D4RL HDF5 file -> a pdt dataset directory; the CLI's `--json` summary.
 #[pyfunction]
 #[pyo3(signature = (
-    src, out, env=None, force=false, shard_mib=pdt_data::DEFAULT_SHARD_MIB, threads=0
+    src, out, env=None, force=false, shard_mib=pdt_data::DEFAULT_SHARD_MIB, threads=0,
+    kitchen_reward=None
 ))]
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn convert(
     py: Python<'_>,
     src: PathBuf,
@@ -26,7 +28,12 @@ pub(crate) fn convert(
     force: bool,
     shard_mib: u64,
     threads: usize,
+    kitchen_reward: Option<String>,
 ) -> PyResult<String> {
+    let kitchen_reward = kitchen_reward
+        .map(|r| r.parse::<pdt_data::kitchen::KitchenReward>())
+        .transpose()
+        .map_err(Failure::value)?;
     let env = env
         .map(|e| e.parse::<EnvId>())
         .transpose()
@@ -40,6 +47,7 @@ pub(crate) fn convert(
             force,
             shard_bytes: shard_mib << 20,
             cancel: stop.clone(),
+            kitchen_reward,
             ..ConvertOptions::new(env)
         };
         let started = Instant::now();

@@ -129,3 +129,24 @@ def test_bad_input_raises_the_clis_message(tmp_path):
     with pytest.raises(TypeError, match="path"):
         pdt.Dataset(3.5)
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [], "no temp files left"
+
+
+def test_convert_relabels_kitchen_rewards_by_the_rule_asked_for(tmp_path):
+    # Two demonstrations of 4 steps; the microwave (qpos 22) reaches its goal at step 2.
+    obs = np.zeros((8, 60), dtype=np.float32)
+    obs[2:4, 22] = obs[6:8, 22] = -0.75
+    src = tmp_path / "kitchen-partial-v0.hdf5"
+    with h5py.File(src, "w") as f:
+        f["observations"] = obs
+        f["actions"] = np.zeros((8, 9), dtype=np.float32)
+        f["rewards"] = np.full(8, 9.0, dtype=np.float32)  # the file's own: replaced
+        f["terminals"] = np.array([0, 0, 0, 1, 0, 0, 0, 1], dtype=bool)
+        f["timeouts"] = np.zeros(8, dtype=bool)
+    for rule, want in [("ordered", [0, 1, 0, 0]), ("count", [0, 1, 1, 1]), (None, [0, 1, 0, 0])]:
+        out = tmp_path / f"out-{rule}"
+        summary = pdt.convert(src, out, kitchen_reward=rule)
+        assert summary["kitchen_reward"] == (rule or "ordered")
+        first = pdt.Dataset(out)[0]
+        assert first.rewards.tolist() == want, rule
+    with pytest.raises(ValueError, match="ordered"):
+        pdt.convert(src, tmp_path / "bad", kitchen_reward="sum")

@@ -239,19 +239,60 @@ def write_maze2d_stream(path, n: int = 2200, seed: int = 3) -> dict[str, np.ndar
     return _write(path, arrays, opts)
 
 
+# FrankaKitchen's target tasks in the paper's order: qpos indices and goals (SPEC.md §11).
+KITCHEN_TARGETS = [("microwave", [22], [-0.75]),
+                   ("kettle", [23, 24, 25, 26, 27, 28, 29], [-0.23, 0.75, 1.62, 0.99, 0.0, 0.0, -0.06]),
+                   ("light switch", [17, 18], [-0.69, -0.05]),
+                   ("slide cabinet", [19], [0.37])]
+
+
+def kitchen_rewards(obs: np.ndarray, lengths, rule: str) -> np.ndarray:
+    """The labels pdt computes at conversion, written again from SPEC.md §11: each step scored
+    on the state it led to (the trajectory's next observation; the last step on its own)."""
+    done = lambda o, i: np.linalg.norm(o[KITCHEN_TARGETS[i][1]] - KITCHEN_TARGETS[i][2]) < 0.3  # noqa: E731
+    out, start = [], 0
+    for length in lengths:
+        nxt, paid = 0, [False] * 4
+        for t in range(start, start + length):
+            after = obs[min(t + 1, start + length - 1)].astype(np.float64)
+            if rule == "count":
+                r = sum(done(after, i) for i in range(4))
+            elif rule == "once":
+                new = [i for i in range(4) if not paid[i] and done(after, i)]
+                for i in new:
+                    paid[i] = True
+                r = len(new)
+            else:
+                r = 0
+                while nxt < 4 and done(after, nxt):
+                    nxt, r = nxt + 1, r + 1
+            out.append(r)
+        start += length
+    return np.array(out, dtype=np.float32)
+
+
 def write_kitchen_like(path, seed: int = 4) -> dict[str, np.ndarray]:
     """kitchen-mixed-v0-like: obs 60, act 9, a few demonstrations, each ending with
-    ``terminals`` True; ``timeouts`` present and all False; rewards 0..4 (tasks completed).
-    No infos group, no metadata, no next_observations; nothing is truncated."""
+    ``terminals`` True; ``timeouts`` present and all False. Each demonstration moves the target
+    tasks' qpos to their goals one after another (the last one out of the paper's order);
+    ``rewards`` counts the tasks done (the file's own labels, which conversion replaces). No
+    infos group, no metadata, no next_observations; nothing is truncated."""
     rng = np.random.default_rng(seed)
     lengths = [212, 167, 240, 189]
     n = sum(lengths)
     terminals, timeouts = _flags_from_ends(lengths, ["terminal"] * len(lengths))
-    rewards = np.concatenate(
-        [np.minimum(4, np.arange(length) // max(1, length // 4)) for length in lengths]
-    ).astype(np.float32)
+    obs = _random_walk(rng, n, 60, 0.02)
+    orders = [[0, 1, 2, 3], [0, 1, 2, 3], [0, 2, 1, 3], [1, 0, 3, 2]]
+    start = 0
+    for length, order in zip(lengths, orders):
+        for k, i in enumerate(order):
+            _, idx, goal = KITCHEN_TARGETS[i]
+            at = start + (k + 1) * length // 5
+            obs[at:start + length, idx] = np.asarray(goal, dtype=obs.dtype)
+        start += length
+    rewards = kitchen_rewards(obs, lengths, "count")
     arrays = {
-        "observations": _random_walk(rng, n, 60, 0.02),
+        "observations": obs,
         "actions": np.clip(_random_walk(rng, n, 9, 0.1), -1, 1),
         "rewards": rewards,
         "terminals": terminals,

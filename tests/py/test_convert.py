@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import fixtures as fx
+from test_bad_input import assert_clean_error
 from pdtlib import check_ok, describe, dtype_name, sha256_file
 
 # --env for each good fixture (its file name names no env, so --env is what picks it)
@@ -48,6 +49,10 @@ def case(request, tmp_path_factory, run) -> Case:
     arrays = fx.GOOD_WRITERS[name](src)
     out = work / "out"
     proc = run("convert", src, "-o", out, "--env", ENVS[name])
+    if name == "kitchen":
+        # Kitchen's rewards are relabelled at conversion, by default in the paper's order.
+        lengths = [e - s for s, e, _ in fx.expected_splits(arrays)]
+        arrays = {**arrays, "rewards": fx.kitchen_rewards(arrays["observations"], lengths, "ordered")}
     return Case(name, ENVS[name], src, arrays, out, proc)
 
 
@@ -394,6 +399,37 @@ def test_kitchen_has_nothing_truncated(tmp_path, run, read_shards):
     assert s.manifest["infos"] == []
     assert (s.trajectories[0]["obs_dim"], s.trajectories[0]["act_dim"]) == (60, 9)
     assert a["terminals"].sum() == 4
+    assert s.manifest["kitchen_reward"] == "ordered"
+
+
+@pytest.mark.parametrize("rule", ["ordered", "once", "count"])
+def test_kitchen_rewards_are_labelled_by_the_rule_asked_for(tmp_path, run, read_shards, rule):
+    src = tmp_path / "kitchen.hdf5"
+    a = fx.write_kitchen_like(src)
+    out = tmp_path / "out"
+    check_ok(run("convert", src, "-o", out, "--env", "kitchen", "--kitchen-reward", rule))
+    s = read_shards(out)
+    lengths = [t["T"] for t in s.trajectories]
+    want = fx.kitchen_rewards(a["observations"], lengths, rule)
+    got = np.concatenate([t["rewards"] for t in s.trajectories])
+    np.testing.assert_array_equal(got, want)
+    assert s.manifest["kitchen_reward"] == rule
+    if rule != "count":
+        # Every demonstration ends with all four done, each paid once.
+        assert [float(t["rewards"].sum()) for t in s.trajectories] == [4.0] * 4
+    if rule == "ordered":
+        # Out of order, a task pays only when the ones before it are done: later than once.
+        once = fx.kitchen_rewards(a["observations"], lengths, "once")
+        assert not np.array_equal(got, once)
+
+
+def test_kitchen_reward_labels_are_for_kitchen_only(tmp_path, run):
+    src = tmp_path / "hopper-medium-v2.hdf5"
+    fx.write_medium_like(src)
+    assert_clean_error(run("convert", src, "-o", tmp_path / "o", "--kitchen-reward", "once"),
+                       "kitchen data, not hopper")
+    assert_clean_error(run("convert", src, "-o", tmp_path / "o", "--kitchen-reward", "sum"),
+                       "ordered")
 
 
 def test_replay_float64_is_stored_as_float32(tmp_path, run, read_shards):

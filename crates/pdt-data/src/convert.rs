@@ -15,6 +15,7 @@ use crate::dataset::{Dataset, content_sha256_of, metadata_bytes};
 use crate::durable;
 use crate::env::EnvId;
 use crate::error::{DataError, Result};
+use crate::kitchen::{KitchenReward, relabel};
 use crate::manifest::{
     FORMAT, FORMAT_VERSION, InfoSpec, MANIFEST, Manifest, ReturnStats, ShardEntry,
 };
@@ -33,6 +34,8 @@ pub struct ConvertOptions {
     pub shard_bytes: u64,
     /// Once set, the work ends with [`DataError::Interrupted`] and leaves no output behind.
     pub cancel: Cancel,
+    /// A kitchen dataset's reward labels (default: the paper's order); other envs take none.
+    pub kitchen_reward: Option<KitchenReward>,
 }
 
 impl ConvertOptions {
@@ -42,6 +45,7 @@ impl ConvertOptions {
             force: false,
             shard_bytes: DEFAULT_SHARD_MIB << 20,
             cancel: Cancel::default(),
+            kitchen_reward: None,
         }
     }
 }
@@ -117,15 +121,31 @@ pub fn convert(
     refuse_existing(out, opts.force)?;
     progress.stage("reading HDF5", 1);
     let SourceFile {
-        data,
+        mut data,
         sha256,
         bytes,
     } = read_source(input)?;
     progress.advance(1);
     check_cancelled(&opts.cancel, out)?;
 
+    let spans = split_trajectories(&data.steps.terminals, &data.steps.timeouts);
+    let kitchen_reward = match (opts.env, opts.kitchen_reward) {
+        (EnvId::Kitchen, rule) => Some(rule.unwrap_or_default()),
+        (_, None) => None,
+        (env, Some(_)) => return Err(DataError::NotKitchen { env }),
+    };
+    if let Some(rule) = kitchen_reward {
+        // The labels are the dataset's rewards from here on; the manifest names the rule.
+        let s = &data.steps;
+        data.rewards = relabel(
+            &s.observations,
+            s.next_observations.as_deref(),
+            s.obs_dim,
+            &spans,
+            rule,
+        );
+    }
     let steps = &data.steps;
-    let spans = split_trajectories(&steps.terminals, &steps.timeouts);
     let attachment = metadata_bytes(&data.metadata);
     let returns: Vec<f64> = spans
         .iter()
@@ -171,6 +191,7 @@ pub fn convert(
         state_std,
         trajectory_lengths: spans.iter().map(|s| s.len).collect(),
         shards: Vec::new(),
+        kitchen_reward,
     };
 
     let staging = Staging::new(out, opts.force)?;

@@ -81,6 +81,9 @@ pub enum DataError {
     #[error("invalid subset '{0}': expected a positive number of trajectories or 'all'")]
     BadSubset(String),
 
+    #[error("kitchen reward labels (--kitchen-reward) are for kitchen data, not {env}")]
+    NotKitchen { env: crate::EnvId },
+
     #[error("{}: cannot write HDF5 ({detail})", path.display())]
     Hdf5Write { path: PathBuf, detail: String },
 

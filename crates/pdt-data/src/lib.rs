@@ -30,6 +30,7 @@ mod dataset;
 pub mod durable;
 mod env;
 mod error;
+pub mod kitchen;
 mod manifest;
 mod minari;
 mod shard;

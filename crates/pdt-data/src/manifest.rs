@@ -45,6 +45,9 @@ pub struct Manifest {
     pub state_std: Vec<f32>,
     pub trajectory_lengths: Vec<usize>,
     pub shards: Vec<ShardEntry>,
+    /// A kitchen dataset's reward labels (its rewards are these, computed at conversion).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kitchen_reward: Option<crate::kitchen::KitchenReward>,
 }
 
 /// Undiscounted trajectory returns over the whole dataset.
@@ -137,6 +140,8 @@ pub struct ManifestSummary<'a> {
     pub shards: usize,
     pub shard_bytes: u64,
     pub memory: MemoryPlan,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kitchen_reward: Option<crate::kitchen::KitchenReward>,
 }
 
 /// The bytes a dataset's columns take once opened, from its manifest alone: what a user needs
@@ -186,6 +191,7 @@ impl Manifest {
             content_sha256: &m.content_sha256,
             shards: m.shards.len(),
             shard_bytes: m.shards.iter().map(|s| s.bytes).sum(),
+            kitchen_reward: m.kitchen_reward,
             memory: m.memory_plan(),
         }
     }

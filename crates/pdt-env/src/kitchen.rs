@@ -23,23 +23,7 @@ use crate::numpy_rng::NumpyRng;
 use crate::sim::{Sim, load_model};
 use crate::{Environment, Step};
 
-/// The tasks, in the reference's order: name, qpos indices, goal (`kitchen_env.py`).
-pub const TASKS: [(&str, &[usize], &[f64]); 7] = [
-    ("bottom burner", &[11, 12], &[-0.88, -0.01]),
-    ("top burner", &[15, 16], &[-0.92, -0.01]),
-    ("light switch", &[17, 18], &[-0.69, -0.05]),
-    ("slide cabinet", &[19], &[0.37]),
-    ("hinge cabinet", &[20, 21], &[0.0, 1.45]),
-    ("microwave", &[22], &[-0.75]),
-    (
-        "kettle",
-        &[23, 24, 25, 26, 27, 28, 29],
-        &[-0.23, 0.75, 1.62, 0.99, 0.0, 0.0, -0.06],
-    ),
-];
-
-/// A task is done within this L2 distance of its goal (`BONUS_THRESH`).
-pub const BONUS_THRESH: f64 = 0.3;
+pub use pdt_data::kitchen::{BONUS_THRESH, TASKS};
 
 const FRAME_SKIP: usize = 40;
 const ROBOT: usize = 9;

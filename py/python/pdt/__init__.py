@@ -122,6 +122,7 @@ def convert(
     force: bool = False,
     shard_mib: int = DEFAULT_SHARD_MIB,
     threads: int = 0,
+    kitchen_reward: Optional[str] = None,
 ) -> dict:
     """Converts a D4RL HDF5 file into a pdt dataset directory (MCAP shards + manifest.json).
 
@@ -129,10 +130,12 @@ def convert(
     hopper, walker2d, maze2d-umaze, maze2d-medium, maze2d-large or kitchen; from the Minari
     dataset's env spec, else guessed from the file name, when omitted. Returns ``pdt convert --json``'s summary
     (paths, sizes, seconds, trajectories, returns, ...). The output appears only when complete;
-    it must not exist unless ``force``.
+    it must not exist unless ``force``. Kitchen data are relabelled: ``kitchen_reward`` is
+    "ordered" (the default, the paper's), "once" (D4RL's) or "count" (Minari's).
     """
     return json.loads(
-        _pdt.convert(_path(src, "src"), _path(out, "out"), env, force, shard_mib, threads)
+        _pdt.convert(_path(src, "src"), _path(out, "out"), env, force, shard_mib, threads,
+                     kitchen_reward)
     )
 
 

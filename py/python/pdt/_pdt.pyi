@@ -16,7 +16,13 @@ class PdtError(Exception):
     """An error from pdt: a corrupt file, a checkpoint that does not fit, unstable physics."""
 
 def convert(
-    src: str, out: str, env: Optional[str], force: bool, shard_mib: int, threads: int
+    src: str,
+    out: str,
+    env: Optional[str],
+    force: bool,
+    shard_mib: int,
+    threads: int,
+    kitchen_reward: Optional[str] = None,
 ) -> str: ...
 def export(dir: str, out: str, force: bool) -> int: ...
 def export_minari(dir: str, root: str, dataset_id: Optional[str], gym_version: int,
