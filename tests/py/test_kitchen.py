@@ -97,3 +97,81 @@ def test_bad_options_are_refused_in_one_line(pdt, tmp_path):
         assert_clean_error(run_pdt(pdt, "env", "replay", rec), said)
     rec.write_text(json.dumps({"env": "Hopper-v4", "options": {}, "episodes": []}))
     assert_clean_error(run_pdt(pdt, "env", "replay", rec), "FrankaKitchen-v1's keyword arguments")
+
+
+MAKE_MINARI = r"""
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import kitchen_ref  # noqa: F401  (the joint-type workaround, and the env registered)
+import gymnasium as gym, numpy as np, minari
+from minari.data_collector import EpisodeBuffer
+env = gym.make("FrankaKitchen-v1", max_episode_steps=12)
+rng = np.random.default_rng(0)
+
+
+def stack(dicts):
+    if isinstance(dicts[0], dict):
+        return {k: stack([d[k] for d in dicts]) for k in dicts[0]}
+    return np.array(dicts)
+
+
+bufs = []
+for ep in range(2):
+    o, _ = env.reset(seed=ep)
+    obs, acts, rews, terms, truncs = [o], [], [], [], []
+    for t in range(12):
+        a = rng.uniform(-1, 1, 9)
+        o, r, term, trunc, _ = env.step(a)
+        obs.append(o); acts.append(a); rews.append(r); terms.append(term); truncs.append(trunc)
+        if term or trunc:
+            break
+    bufs.append(EpisodeBuffer(id=ep, seed=ep, observations=stack(obs), actions=np.array(acts),
+                              rewards=np.array(rews), terminations=np.array(terms),
+                              truncations=np.array(truncs), infos={}))
+minari.create_dataset_from_buffers(dataset_id="D4RL/kitchen/tiny-v0", buffer=bufs, env=env,
+    algorithm_name="random", author="pdt", author_email="pdt@localhost",
+    code_permalink="https://example.org", description="two random FrankaKitchen-v1 episodes")
+d = minari.load_dataset("D4RL/kitchen/tiny-v0")
+out = []
+for e in d.iterate_episodes():
+    out.append({"observation": e.observations["observation"].tolist(),
+                "desired_goal": {k: v.tolist() for k, v in e.observations["desired_goal"].items()},
+                "actions": e.actions.tolist()})
+print(json.dumps(out))
+"""
+
+
+def test_a_minari_kitchen_dataset_converts_into_d4rls_layout(pdt, run, tmp_path, read_shards):
+    """A dataset the real minari package records from the reference env (dict observations,
+    T + 1 rows each) converts into D4RL's 60: robot qpos, object qpos, the goal at its
+    indices; actions as recorded."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("minari")
+    here = Path(__file__).resolve().parent
+    env = dict(os.environ, MINARI_DATASETS_PATH=str(tmp_path), PYTHONWARNINGS="ignore")
+    proc = subprocess.run([sys.executable, "-c", MAKE_MINARI, str(here)], env=env, text=True,
+                          capture_output=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    episodes = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = tmp_path / "out"
+    check_ok(run("convert", tmp_path / "D4RL" / "kitchen" / "tiny-v0", "-o", out))
+    s = read_shards(out)
+    assert s.manifest["env"] == "kitchen" and s.manifest["kitchen_reward"] == "ordered"
+    assert len(s.trajectories) == len(episodes) == 2
+    goal_at = {"microwave": [22], "kettle": list(range(23, 30)), "light switch": [17, 18],
+               "slide cabinet": [19], "hinge cabinet": [20, 21], "bottom burner": [11, 12],
+               "top burner": [15, 16]}
+    for t, e in zip(s.trajectories, episodes):
+        o = np.array(e["observation"])
+        goal = np.zeros((len(o), 30))
+        for task, g in e["desired_goal"].items():
+            goal[:, goal_at[task]] = np.array(g)
+        want = np.concatenate([o[:, :9], o[:, 18:39], goal], axis=1).astype(np.float32)
+        assert t["T"] == len(e["actions"]) == len(o) - 1
+        np.testing.assert_array_equal(t["observations"], want[:-1])
+        np.testing.assert_array_equal(t["next_observations"], want[1:])
+        np.testing.assert_array_equal(t["actions"], np.array(e["actions"], dtype=np.float32))

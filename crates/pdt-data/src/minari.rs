@@ -18,7 +18,9 @@ use hdf5_pure as h5;
 use serde_json::{Value, json};
 
 use crate::D4rlFile;
-use crate::d4rl::{Reader, SourceFile, Steps, bool_enum_type, open_hdf5, sha256_files, write_err};
+use crate::d4rl::{
+    Matrix, Reader, SourceFile, Steps, bool_enum_type, open_hdf5, sha256_files, write_err,
+};
 use crate::env::EnvId;
 use crate::error::{DataError, Result};
 use crate::values::{MetaArray, MetaNode, Values};
@@ -66,6 +68,7 @@ fn env_of_spec(id: &str) -> Option<EnvId> {
         "HalfCheetah" => Some(EnvId::Halfcheetah),
         "Hopper" => Some(EnvId::Hopper),
         "Walker2d" => Some(EnvId::Walker2d),
+        "FrankaKitchen" => Some(EnvId::Kitchen),
         _ => None,
     }
 }
@@ -105,14 +108,18 @@ pub fn read_minari_info(data: &Path) -> Result<MinariInfo> {
         bad(
             &path,
             format!(
-                "env_spec '{env_spec_id}' is not one pdt simulates (HalfCheetah, Hopper, Walker2d)"
+                "env_spec '{env_spec_id}' is not one pdt simulates (HalfCheetah, Hopper, Walker2d, \
+                 FrankaKitchen)"
             ),
         )
     })?;
     for space in ["observation_space", "action_space"] {
+        // Kitchen observes gymnasium-robotics' dict, read into D4RL's flat layout below.
+        let dict_ok = env == EnvId::Kitchen && space == "observation_space";
         if let Some(s) = meta.get(space).and_then(Value::as_str)
             && let Ok(v) = serde_json::from_str::<Value>(s)
             && v.get("type").and_then(Value::as_str) != Some("Box")
+            && !dict_ok
         {
             return Err(bad(
                 &path,
@@ -167,11 +174,12 @@ pub fn read_minari(path: &Path) -> Result<(SourceFile, MinariInfo)> {
         let key = |k: &str| format!("{name}/{k}");
         let shape = reader.shape(&key("actions"))?;
         let t = *shape.first().unwrap_or(&0);
-        let obs_rows = reader
-            .shape(&key("observations"))?
-            .first()
-            .copied()
-            .unwrap_or(0);
+        let kitchen = info.env == EnvId::Kitchen;
+        let obs_key = match kitchen {
+            true => key("observations/observation"),
+            false => key("observations"),
+        };
+        let obs_rows = reader.shape(&obs_key)?.first().copied().unwrap_or(0);
         if obs_rows != t + 1 {
             return Err(bad(
                 &file_path,
@@ -181,7 +189,10 @@ pub fn read_minari(path: &Path) -> Result<(SourceFile, MinariInfo)> {
         if t == 0 {
             continue;
         }
-        let obs = reader.matrix(&key("observations"), t + 1, true)?;
+        let obs = match kitchen {
+            true => kitchen_obs(&reader, &file_path, name, t + 1)?,
+            false => reader.matrix(&key("observations"), t + 1, true)?,
+        };
         let act = reader.matrix(&key("actions"), t, true)?;
         if steps.obs_dim == 0 {
             (steps.obs_dim, steps.act_dim) = (obs.cols, act.cols);
@@ -250,6 +261,55 @@ pub fn read_minari(path: &Path) -> Result<(SourceFile, MinariInfo)> {
         bytes: n_bytes,
     };
     Ok((source, info))
+}
+
+/// A Minari kitchen episode's dict observations (`observation` 59: robot qpos, robot qvel,
+/// object qpos, object qvel; `desired_goal/<task>`) as D4RL's 60-dim rows: robot qpos, object
+/// qpos, and each task's goal at its qpos indices (SPEC.md §11).
+fn kitchen_obs(reader: &Reader, file_path: &Path, episode: &str, rows: u64) -> Result<Matrix> {
+    let flat = reader.matrix(&format!("{episode}/observations/observation"), rows, true)?;
+    if flat.cols != 59 {
+        return Err(bad(
+            file_path,
+            format!(
+                "{episode}/observations/observation has {} columns, kitchen's 59",
+                flat.cols
+            ),
+        ));
+    }
+    let goals_at = format!("{episode}/observations/desired_goal");
+    let group = reader.file.group(&goals_at).map_err(|e| reader.err(e))?;
+    let mut goals = Vec::new();
+    for task in group.datasets().map_err(|e| reader.err(e))? {
+        let (idx, _) = crate::kitchen::task(&task)
+            .ok_or_else(|| bad(file_path, format!("{goals_at}/{task}: not a kitchen task")))?;
+        let m = reader.matrix(&format!("{goals_at}/{task}"), rows, true)?;
+        if m.cols != idx.len() {
+            return Err(bad(
+                file_path,
+                format!(
+                    "{goals_at}/{task} has {} columns, the task {}",
+                    m.cols,
+                    idx.len()
+                ),
+            ));
+        }
+        goals.push((idx, m));
+    }
+    let mut data = Vec::with_capacity(rows as usize * 60);
+    for r in 0..rows as usize {
+        let row = &flat.data[r * 59..(r + 1) * 59];
+        data.extend_from_slice(&row[..9]);
+        data.extend_from_slice(&row[18..39]);
+        let mut goal = [0.0f32; 30];
+        for (idx, m) in &goals {
+            for (k, &j) in idx.iter().enumerate() {
+                goal[j] = m.data[r * m.cols + k];
+            }
+        }
+        data.extend_from_slice(&goal);
+    }
+    Ok(Matrix { data, cols: 60 })
 }
 
 /// gymnasium's EnvSpec of a pdt env, as `EnvSpec.to_json()` writes it (gymnasium 1.x); `dir`,
