@@ -86,7 +86,8 @@ pub fn make_env(name: EnvName) -> Result<Box<dyn Environment>> {
         EnvId::Halfcheetah => Box::new(Locomotion::new(Robot::HalfCheetah, name.version)?),
         EnvId::Hopper => Box::new(Locomotion::new(Robot::Hopper, name.version)?),
         EnvId::Walker2d => Box::new(Locomotion::new(Robot::Walker2d, name.version)?),
-        EnvId::Kitchen => Box::new(Kitchen::new(KitchenOptions::default())?),
+        // Datasets, training and evaluation: the paper's four tasks, rewarded as the data.
+        EnvId::Kitchen => Box::new(Kitchen::new(KitchenOptions::paper())?),
         // Every maze has its layout, built above.
         EnvId::Maze2dUmaze | EnvId::Maze2dMedium | EnvId::Maze2dLarge => {
             return Err(EnvError::Unsupported {

@@ -23,7 +23,7 @@ use crate::numpy_rng::NumpyRng;
 use crate::sim::{Sim, load_model};
 use crate::{Environment, Step};
 
-pub use pdt_data::kitchen::{BONUS_THRESH, TASKS};
+pub use pdt_data::kitchen::{BONUS_THRESH, KitchenReward, TARGET_ORDER, TASKS};
 
 const FRAME_SKIP: usize = 40;
 const ROBOT: usize = 9;
@@ -80,6 +80,10 @@ pub struct KitchenOptions {
     pub remove_task_when_completed: bool,
     pub terminate_on_tasks_completed: bool,
     pub max_episode_steps: usize,
+    /// pdt's, not gymnasium-robotics': the reward as a dataset's labels count it
+    /// (`pdt_data::kitchen::KitchenReward`, over the env's tasks in the order given); `None`
+    /// is the reference's (+1 per task within reach, once if tasks are removed).
+    pub reward: Option<KitchenReward>,
 }
 
 impl Default for KitchenOptions {
@@ -91,6 +95,19 @@ impl Default for KitchenOptions {
             remove_task_when_completed: true,
             terminate_on_tasks_completed: true,
             max_episode_steps: 280,
+            reward: None,
+        }
+    }
+}
+
+impl KitchenOptions {
+    /// The paper's kitchen (Table 1's kitchen-partial): the four target tasks in their order,
+    /// rewarded as its data are labelled by default, +1 as the next one completes.
+    pub fn paper() -> KitchenOptions {
+        KitchenOptions {
+            tasks_to_complete: TARGET_ORDER.iter().map(|t| t.to_string()).collect(),
+            reward: Some(KitchenReward::Ordered),
+            ..KitchenOptions::default()
         }
     }
 }
@@ -190,6 +207,8 @@ pub struct Kitchen {
     remaining: Vec<usize>,
     step_done: Vec<usize>,
     episode_done: Vec<usize>,
+    /// How many of the goal's tasks, in its order, the ordered reward has paid.
+    ordered_paid: usize,
     last_robot_qpos: [f64; ROBOT],
     observation: Vec<f64>,
     dt: f64,
@@ -239,6 +258,7 @@ impl Kitchen {
             goal,
             step_done: Vec::new(),
             episode_done: Vec::new(),
+            ordered_paid: 0,
             last_robot_qpos: [0.0; ROBOT],
             observation: vec![0.0; OBSERVATION_DIM],
             dt,
@@ -358,6 +378,7 @@ impl Environment for Kitchen {
         self.remaining = self.goal.clone();
         self.step_done.clear();
         self.episode_done.clear();
+        self.ordered_paid = 0;
         self.d4rl_obs()
     }
 
@@ -376,21 +397,37 @@ impl Environment for Kitchen {
         self.sim.simulate_ctrl(env, &ctrl, FRAME_SKIP, true)?;
         self.observe();
         let qpos = self.sim.data.qpos();
+        let done = |i: usize| {
+            let (_, idx, goal) = TASKS[i];
+            let d2: f64 = idx
+                .iter()
+                .zip(goal)
+                .map(|(&j, g)| (qpos[j] - g).powi(2))
+                .sum();
+            d2.sqrt() < BONUS_THRESH
+        };
         self.step_done = self
             .remaining
             .iter()
             .copied()
-            .filter(|&i| {
-                let (_, idx, goal) = TASKS[i];
-                let d2: f64 = idx
-                    .iter()
-                    .zip(goal)
-                    .map(|(&j, g)| (qpos[j] - g).powi(2))
-                    .sum();
-                d2.sqrt() < BONUS_THRESH
-            })
+            .filter(|&i| done(i))
             .collect();
-        let reward = self.step_done.len() as f64;
+        let reward = match self.opts.reward {
+            None => self.step_done.len() as f64,
+            Some(KitchenReward::Count) => self.goal.iter().filter(|&&i| done(i)).count() as f64,
+            Some(KitchenReward::Once) => self
+                .step_done
+                .iter()
+                .filter(|i| !self.episode_done.contains(i))
+                .count() as f64,
+            Some(KitchenReward::Ordered) => {
+                let before = self.ordered_paid;
+                while self.ordered_paid < self.goal.len() && done(self.goal[self.ordered_paid]) {
+                    self.ordered_paid += 1;
+                }
+                (self.ordered_paid - before) as f64
+            }
+        };
         if self.opts.remove_task_when_completed {
             self.remaining.retain(|i| !self.step_done.contains(i));
         }

@@ -122,3 +122,49 @@ fn unknown_envs_are_named_and_d4rl_names_find_their_env() {
         ("FrankaKitchen-v1".into(), 60, 9)
     );
 }
+
+/// The paper's kitchen pays its four tasks in their order (microwave, kettle, light switch,
+/// slide cabinet); the reference's reward pays each task within reach.
+#[test]
+fn the_papers_kitchen_pays_its_tasks_in_order() {
+    use pdt_env::kitchen::{TARGET_ORDER, TASKS};
+    use pdt_env::{Environment, Kitchen, KitchenOptions};
+    let at_goal = |q: &mut Vec<f64>, task: &str| {
+        let (_, idx, goal) = TASKS.iter().find(|t| t.0 == task).copied().unwrap();
+        for (&j, &g) in idx.iter().zip(goal) {
+            q[j] = g;
+        }
+    };
+    let still = [0.0f32; 9];
+    for (opts, first, second) in [
+        (KitchenOptions::paper(), 0.0, 2.0),
+        (
+            KitchenOptions {
+                tasks_to_complete: TARGET_ORDER.iter().map(|t| t.to_string()).collect(),
+                ..KitchenOptions::default()
+            },
+            1.0,
+            1.0,
+        ),
+    ] {
+        let mut k = Kitchen::new(opts).unwrap();
+        k.reset(Some(0));
+        // The kettle on its burner first: out of the order, the paper's reward waits.
+        let mut q = k.qpos();
+        at_goal(&mut q, "kettle");
+        let v = vec![0.0; q.len() - 1];
+        k.set_state(&q, &v).unwrap();
+        assert_eq!(k.step(&still).unwrap().reward, first);
+        // Then the microwave: the order's first two are done at once.
+        let mut q = k.qpos();
+        at_goal(&mut q, "microwave");
+        k.set_state(&q, &vec![0.0; v.len()]).unwrap();
+        assert_eq!(k.step(&still).unwrap().reward, second);
+        assert_eq!(k.step(&still).unwrap().reward, 0.0);
+    }
+    // D4RL's kitchen names give the paper's: 60 = 9 + 21 + the four goals at their indices.
+    let mut k = make("kitchen-partial-v0").unwrap();
+    let obs = k.reset(Some(0));
+    assert_eq!((obs[30 + 22], obs[30 + 19]), (-0.75, 0.37));
+    assert_eq!(obs[30 + 11], 0.0, "the burners are not the paper's tasks");
+}
