@@ -48,7 +48,9 @@ def calls(log: Path) -> list[tuple[str, list[str]]]:
     pending: dict[str, str] = {}
     out = []
     for line in log.read_text().splitlines():
-        pid, _, rest = line.partition(" ")
+        # strace pads the pid column ("9065  fsync(...)" beside five-digit pids).
+        pid, _, rest = line.strip().partition(" ")
+        rest = rest.lstrip()
         if rest.endswith("<unfinished ...>"):
             pending[pid] = rest[: -len("<unfinished ...>")]
             continue
