@@ -74,21 +74,82 @@ pub fn task(name: &str) -> Option<(&'static [usize], &'static [f64])> {
     TASKS.iter().find(|t| t.0 == name).map(|t| (t.1, t.2))
 }
 
-/// Whether the target task `i` of [`TARGET_ORDER`] is done in the observation `obs` (60-dim).
-fn done(obs: &[f32], i: usize) -> bool {
-    let Some((idx, goal)) = task(TARGET_ORDER[i]) else {
-        return false;
-    };
+/// Whether the task `task` (an index into [`TASKS`]) is within [`BONUS_THRESH`] of its goal,
+/// `qpos(j)` giving qpos entry `j`: the env's own, or a 60-dim observation's head.
+pub fn within_reach(task: usize, qpos: impl Fn(usize) -> f64) -> bool {
+    let (_, idx, goal) = TASKS[task];
     let d2: f64 = idx
         .iter()
         .zip(goal)
-        .map(|(&j, &g)| (f64::from(obs[j]) - g).powi(2))
+        .map(|(&j, g)| (qpos(j) - g).powi(2))
         .sum();
     d2.sqrt() < BONUS_THRESH
 }
 
-/// Each step's reward under `rule`, from the states the steps led to. `observations` (and
-/// `next_observations`, when the file has them) are `[n, obs_dim]`; `spans` the trajectories.
+/// [`TARGET_ORDER`] as indices into [`TASKS`].
+pub fn target_tasks() -> Vec<usize> {
+    TARGET_ORDER
+        .iter()
+        .filter_map(|name| TASKS.iter().position(|t| t.0 == *name))
+        .collect()
+}
+
+/// One episode's rewards under a rule, step by step, over its tasks (indices into [`TASKS`])
+/// in their order: what a dataset's labels and the paper's env both count.
+#[derive(Clone, Debug)]
+pub struct Labeller {
+    rule: KitchenReward,
+    tasks: Vec<usize>,
+    paid: Vec<bool>,
+    /// How many of `tasks`, in order, the ordered rule has paid.
+    next: usize,
+}
+
+impl Labeller {
+    pub fn new(rule: KitchenReward, tasks: Vec<usize>) -> Labeller {
+        Labeller {
+            rule,
+            paid: vec![false; tasks.len()],
+            tasks,
+            next: 0,
+        }
+    }
+
+    /// A new episode.
+    pub fn reset(&mut self) {
+        self.paid.iter_mut().for_each(|p| *p = false);
+        self.next = 0;
+    }
+
+    /// This step's reward; `done(task)` says whether a task stands in the state it led to.
+    pub fn reward(&mut self, done: impl Fn(usize) -> bool) -> f64 {
+        match self.rule {
+            KitchenReward::Count => self.tasks.iter().filter(|&&t| done(t)).count() as f64,
+            KitchenReward::Once => {
+                let mut r = 0.0;
+                for (&t, p) in self.tasks.iter().zip(self.paid.iter_mut()) {
+                    if !*p && done(t) {
+                        *p = true;
+                        r += 1.0;
+                    }
+                }
+                r
+            }
+            KitchenReward::Ordered => {
+                // One step may finish several tasks of the order at once.
+                let before = self.next;
+                while self.next < self.tasks.len() && done(self.tasks[self.next]) {
+                    self.next += 1;
+                }
+                (self.next - before) as f64
+            }
+        }
+    }
+}
+
+/// Each step's reward under `rule` over the target tasks, from the states the steps led to.
+/// `observations` (and `next_observations`, when the file has them) are `[n, obs_dim]`;
+/// `spans` the trajectories.
 pub fn relabel(
     observations: &[f32],
     next_observations: Option<&[f32]>,
@@ -98,40 +159,20 @@ pub fn relabel(
 ) -> Vec<f32> {
     let n = observations.len() / obs_dim.max(1);
     let mut rewards = vec![0.0f32; n];
-    let row = |v: &[f32], t: usize| -> Vec<f32> { v[t * obs_dim..(t + 1) * obs_dim].to_vec() };
+    fn row(v: &[f32], t: usize, dim: usize) -> &[f32] {
+        &v[t * dim..(t + 1) * dim]
+    }
+    let mut labels = Labeller::new(rule, target_tasks());
     for s in spans {
         let range = s.range();
-        let (mut next_task, mut paid) = (0usize, [false; TARGET_ORDER.len()]);
+        labels.reset();
         for t in range.clone() {
             let after = match next_observations {
-                Some(next) => row(next, t),
-                None if t + 1 < range.end => row(observations, t + 1),
-                None => row(observations, t),
+                Some(next) => row(next, t, obs_dim),
+                None if t + 1 < range.end => row(observations, t + 1, obs_dim),
+                None => row(observations, t, obs_dim),
             };
-            rewards[t] = match rule {
-                KitchenReward::Count => {
-                    (0..TARGET_ORDER.len()).filter(|&i| done(&after, i)).count() as f32
-                }
-                KitchenReward::Once => {
-                    let mut r = 0.0;
-                    for (i, p) in paid.iter_mut().enumerate() {
-                        if !*p && done(&after, i) {
-                            *p = true;
-                            r += 1.0;
-                        }
-                    }
-                    r
-                }
-                KitchenReward::Ordered => {
-                    // One step may finish several tasks of the order at once.
-                    let mut r = 0.0;
-                    while next_task < TARGET_ORDER.len() && done(&after, next_task) {
-                        next_task += 1;
-                        r += 1.0;
-                    }
-                    r
-                }
-            };
+            rewards[t] = labels.reward(|task| within_reach(task, |j| f64::from(after[j]))) as f32;
         }
     }
     rewards

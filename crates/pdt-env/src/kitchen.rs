@@ -24,6 +24,7 @@ use crate::sim::{Sim, load_model};
 use crate::{Environment, Step};
 
 pub use pdt_data::kitchen::{BONUS_THRESH, KitchenReward, TARGET_ORDER, TASKS};
+use pdt_data::kitchen::{Labeller, within_reach};
 
 const FRAME_SKIP: usize = 40;
 const ROBOT: usize = 9;
@@ -207,8 +208,8 @@ pub struct Kitchen {
     remaining: Vec<usize>,
     step_done: Vec<usize>,
     episode_done: Vec<usize>,
-    /// How many of the goal's tasks, in its order, the ordered reward has paid.
-    ordered_paid: usize,
+    /// `opts.reward`'s rule over the goal's tasks, when the env is rewarded as data are.
+    labels: Option<Labeller>,
     last_robot_qpos: [f64; ROBOT],
     observation: Vec<f64>,
     dt: f64,
@@ -249,6 +250,7 @@ impl Kitchen {
         }
         let cfg = Config::read(&dir.join("franka_assets/franka_config.xml"), NV)?;
         let dt = sim.timestep() * FRAME_SKIP as f64;
+        let labels = opts.reward.map(|rule| Labeller::new(rule, goal.clone()));
         let mut env = Kitchen {
             sim,
             cfg,
@@ -258,7 +260,7 @@ impl Kitchen {
             goal,
             step_done: Vec::new(),
             episode_done: Vec::new(),
-            ordered_paid: 0,
+            labels,
             last_robot_qpos: [0.0; ROBOT],
             observation: vec![0.0; OBSERVATION_DIM],
             dt,
@@ -378,7 +380,9 @@ impl Environment for Kitchen {
         self.remaining = self.goal.clone();
         self.step_done.clear();
         self.episode_done.clear();
-        self.ordered_paid = 0;
+        if let Some(labels) = &mut self.labels {
+            labels.reset();
+        }
         self.d4rl_obs()
     }
 
@@ -397,36 +401,16 @@ impl Environment for Kitchen {
         self.sim.simulate_ctrl(env, &ctrl, FRAME_SKIP, true)?;
         self.observe();
         let qpos = self.sim.data.qpos();
-        let done = |i: usize| {
-            let (_, idx, goal) = TASKS[i];
-            let d2: f64 = idx
-                .iter()
-                .zip(goal)
-                .map(|(&j, g)| (qpos[j] - g).powi(2))
-                .sum();
-            d2.sqrt() < BONUS_THRESH
-        };
+        let done = |task: usize| within_reach(task, |j| qpos[j]);
         self.step_done = self
             .remaining
             .iter()
             .copied()
             .filter(|&i| done(i))
             .collect();
-        let reward = match self.opts.reward {
+        let reward = match &mut self.labels {
             None => self.step_done.len() as f64,
-            Some(KitchenReward::Count) => self.goal.iter().filter(|&&i| done(i)).count() as f64,
-            Some(KitchenReward::Once) => self
-                .step_done
-                .iter()
-                .filter(|i| !self.episode_done.contains(i))
-                .count() as f64,
-            Some(KitchenReward::Ordered) => {
-                let before = self.ordered_paid;
-                while self.ordered_paid < self.goal.len() && done(self.goal[self.ordered_paid]) {
-                    self.ordered_paid += 1;
-                }
-                (self.ordered_paid - before) as f64
-            }
+            Some(labels) => labels.reward(done),
         };
         if self.opts.remove_task_when_completed {
             self.remaining.retain(|i| !self.step_done.contains(i));
