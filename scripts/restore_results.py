@@ -21,20 +21,11 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=path.parent, prefix=path.name + ".", suffix=".partial",
-                                     delete=False) as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(f.name, path)
+sys.path.insert(0, str(ROOT / "scripts"))
+from publish_results import write_atomic  # noqa: E402
 
 
 def restorable(jobs: list[dict], published: dict[str, dict]) -> list[str]:

@@ -5,8 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use pdt_data::EnvId;
-use pdt_env::{EnvName, Environment, Kitchen, KitchenOptions};
+use pdt_env::{EnvName, KitchenOptions, MadeEnv};
 use serde::{Deserialize, Serialize};
 
 use crate::out;
@@ -77,39 +76,20 @@ struct RecordedEpisode {
     actions: Vec<Vec<f32>>,
 }
 
-/// The env a replay steps: any env through [`Environment`], or kitchen itself, whose replay
-/// reports gymnasium-robotics' observation and task completions.
-enum Replaying {
-    Any(Box<dyn Environment>),
-    Kitchen(Box<Kitchen>),
+/// The observation as the reference returns it (kitchen's: gymnasium-robotics' 59).
+fn seen(env: &MadeEnv, obs: Vec<f64>) -> Vec<f64> {
+    env.kitchen().map_or(obs, |k| k.observation().to_vec())
 }
 
-impl Replaying {
-    fn env(&mut self) -> &mut dyn Environment {
-        match self {
-            Replaying::Any(e) => e.as_mut(),
-            Replaying::Kitchen(k) => k.as_mut(),
-        }
-    }
-
-    /// The observation as the reference returns it.
-    fn seen(&self, obs: Vec<f64>) -> Vec<f64> {
-        match self {
-            Replaying::Any(_) => obs,
-            Replaying::Kitchen(k) => k.observation().to_vec(),
-        }
-    }
-
-    fn info(&self) -> Option<serde_json::Value> {
-        match self {
-            Replaying::Any(_) => None,
-            Replaying::Kitchen(k) => Some(serde_json::json!({
-                "tasks_to_complete": k.tasks_to_complete(),
-                "step_task_completions": k.step_task_completions(),
-                "episode_task_completions": k.episode_task_completions(),
-            })),
-        }
-    }
+/// Kitchen's `info`: its task lists after a step.
+fn info(env: &MadeEnv) -> Option<serde_json::Value> {
+    env.kitchen().map(|k| {
+        serde_json::json!({
+            "tasks_to_complete": k.tasks_to_complete(),
+            "step_task_completions": k.step_task_completions(),
+            "episode_task_completions": k.episode_task_completions(),
+        })
+    })
 }
 
 #[derive(Serialize)]
@@ -191,26 +171,16 @@ fn replay(args: ReplayArgs) -> Result<()> {
     let rec: Recorded = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a recorded-episodes JSON", args.file.display()))?;
     let name = EnvName::parse(&rec.env)?;
-    let mut env = match (name.id, rec.options) {
-        (EnvId::Kitchen, options) => {
-            Replaying::Kitchen(Box::new(Kitchen::new(options.unwrap_or_default())?))
-        }
-        (_, None) => Replaying::Any(pdt_env::make_env(name)?),
-        (_, Some(_)) => anyhow::bail!(
-            "{}: \"options\" are FrankaKitchen-v1's keyword arguments; {} takes none",
-            args.file.display(),
-            name.display()
-        ),
-    };
+    let mut env = pdt_env::make_with(name, rec.options)?;
     let mut episodes = Vec::new();
     for (i, ep) in rec.episodes.into_iter().enumerate() {
         let obs0 = match (&ep.qpos, &ep.qvel) {
             // gymnasium's reset: mj_resetData, then set_state.
             (Some(qpos), Some(qvel)) => {
-                env.env().reset(Some(ep.seed.unwrap_or(0)));
-                env.env().set_state(qpos, qvel)?
+                env.env_mut().reset(Some(ep.seed.unwrap_or(0)));
+                env.env_mut().set_state(qpos, qvel)?
             }
-            (None, None) => env.env().reset(ep.seed),
+            (None, None) => env.env_mut().reset(ep.seed),
             _ => anyhow::bail!(
                 "{}: episode {i} gives one of qpos and qvel; give both, or neither to start \
                  from reset(seed)",
@@ -218,7 +188,7 @@ fn replay(args: ReplayArgs) -> Result<()> {
             ),
         };
         let mut r = Replayed {
-            obs0: env.seen(obs0),
+            obs0: seen(&env, obs0),
             obs: Vec::new(),
             rewards: Vec::new(),
             terminated: Vec::new(),
@@ -227,13 +197,13 @@ fn replay(args: ReplayArgs) -> Result<()> {
             error: None,
         };
         for a in &ep.actions {
-            match env.env().step(a) {
+            match env.env_mut().step(a) {
                 Ok(step) => {
-                    r.obs.push(env.seen(step.obs));
+                    r.obs.push(seen(&env, step.obs));
                     r.rewards.push(step.reward);
                     r.terminated.push(step.terminated);
                     r.truncated.push(step.truncated);
-                    r.infos.extend(env.info());
+                    r.infos.extend(info(&env));
                 }
                 Err(e) => {
                     r.error = Some(e.to_string());

@@ -4,7 +4,7 @@ use numpy::{PyArray1, PyReadonlyArray1};
 use pyo3::prelude::*;
 
 use pdt_data::EnvId;
-use pdt_env::{EnvError, EnvName, Environment, Kitchen, KitchenOptions};
+use pdt_env::{EnvError, EnvName, Environment, Kitchen, KitchenOptions, MadeEnv};
 
 use crate::errors::{Class, Failure};
 
@@ -12,35 +12,22 @@ use crate::errors::{Class, Failure};
 // Not thread-safe, like a gymnasium env: pyo3 refuses use from another thread.
 #[pyclass(name = "_Env", module = "pdt._pdt", unsendable)]
 pub(crate) struct PyEnv {
-    env: Inner,
-}
-
-/// FrankaKitchen-v1 is kept as itself: its dict observation and task completions.
-enum Inner {
-    Any(Box<dyn Environment>),
-    Kitchen(Box<Kitchen>),
+    env: MadeEnv,
 }
 
 impl PyEnv {
     fn env(&self) -> &dyn Environment {
-        match &self.env {
-            Inner::Any(e) => e.as_ref(),
-            Inner::Kitchen(k) => k.as_ref(),
-        }
+        self.env.env()
     }
 
     fn env_mut(&mut self) -> &mut dyn Environment {
-        match &mut self.env {
-            Inner::Any(e) => e.as_mut(),
-            Inner::Kitchen(k) => k.as_mut(),
-        }
+        self.env.env_mut()
     }
 
     fn kitchen(&self) -> PyResult<&Kitchen> {
-        match &self.env {
-            Inner::Kitchen(k) => Ok(k),
-            Inner::Any(e) => Err(usage(format!("{} is not FrankaKitchen-v1", e.name()))),
-        }
+        self.env
+            .kitchen()
+            .ok_or_else(|| usage(format!("{} is not FrankaKitchen-v1", self.env().name())))
     }
 }
 
@@ -60,25 +47,16 @@ impl PyEnv {
     #[pyo3(signature = (id, options=None))]
     fn make(id: &str, options: Option<&str>) -> PyResult<Self> {
         let name = EnvName::parse(id).map_err(Failure::from)?;
-        if name.id != EnvId::Kitchen {
-            if options.is_some() {
-                return Err(usage(format!(
-                    "{}: keyword arguments are FrankaKitchen-v1's; this env takes none",
-                    name.display()
-                )));
-            }
-            return Ok(PyEnv {
-                env: Inner::Any(pdt_env::make_env(name).map_err(Failure::from)?),
-            });
-        }
-        let opts: KitchenOptions = match options {
-            Some(json) => {
-                serde_json::from_str(json).map_err(|e| usage(format!("FrankaKitchen-v1: {e}")))?
-            }
-            None => KitchenOptions::default(),
+        let opts = match options {
+            None => None,
+            // Not read: `make_with` refuses any options for another env, naming it.
+            Some(_) if name.id != EnvId::Kitchen => Some(KitchenOptions::default()),
+            Some(json) => Some(
+                serde_json::from_str(json).map_err(|e| usage(format!("FrankaKitchen-v1: {e}")))?,
+            ),
         };
         Ok(PyEnv {
-            env: Inner::Kitchen(Box::new(Kitchen::new(opts).map_err(Failure::from)?)),
+            env: pdt_env::make_with(name, opts).map_err(Failure::from)?,
         })
     }
 
@@ -99,14 +77,11 @@ impl PyEnv {
             Bound<'py, PyArray1<f64>>,
         )>,
     > {
-        let k = self.kitchen()?;
-        Ok(k.achieved_goal()
+        Ok(self
+            .kitchen()?
+            .goals()
             .into_iter()
-            .map(|(task, achieved)| {
-                let goal = pdt_env::kitchen::TASKS
-                    .iter()
-                    .find(|t| t.0 == task)
-                    .map_or(&[][..], |t| t.2);
+            .map(|(task, achieved, goal)| {
                 (
                     task,
                     PyArray1::from_vec(py, achieved),

@@ -67,7 +67,7 @@ impl EnvName {
             EnvId::Halfcheetah => format!("HalfCheetah-{v}"),
             EnvId::Hopper => format!("Hopper-{v}"),
             EnvId::Walker2d => format!("Walker2d-{v}"),
-            EnvId::Kitchen => "FrankaKitchen-v1".into(),
+            EnvId::Kitchen => crate::kitchen::NAME.into(),
             other => format!("{}-v1", other.name()),
         }
     }
@@ -96,6 +96,52 @@ pub fn make_env(name: EnvName) -> Result<Box<dyn Environment>> {
             });
         }
     })
+}
+
+/// An env as a shell steps it: any env through [`Environment`], or kitchen itself, whose
+/// gymnasium-robotics observation and task lists the reference comparisons and pdt-py read.
+pub enum MadeEnv {
+    Any(Box<dyn Environment>),
+    Kitchen(Box<Kitchen>),
+}
+
+impl MadeEnv {
+    pub fn env(&self) -> &dyn Environment {
+        match self {
+            MadeEnv::Any(e) => e.as_ref(),
+            MadeEnv::Kitchen(k) => k.as_ref(),
+        }
+    }
+
+    pub fn env_mut(&mut self) -> &mut dyn Environment {
+        match self {
+            MadeEnv::Any(e) => e.as_mut(),
+            MadeEnv::Kitchen(k) => k.as_mut(),
+        }
+    }
+
+    pub fn kitchen(&self) -> Option<&Kitchen> {
+        match self {
+            MadeEnv::Kitchen(k) => Some(k),
+            MadeEnv::Any(_) => None,
+        }
+    }
+}
+
+/// An env by name with FrankaKitchen-v1's keyword arguments, as gymnasium-robotics makes it
+/// (its defaults when `options` is `None`, not the paper's kitchen [`make_env`] gives); other
+/// envs take no options.
+pub fn make_with(name: EnvName, options: Option<KitchenOptions>) -> Result<MadeEnv> {
+    match (name.id, options) {
+        (EnvId::Kitchen, options) => Ok(MadeEnv::Kitchen(Box::new(Kitchen::new(
+            options.unwrap_or_default(),
+        )?))),
+        (_, None) => Ok(MadeEnv::Any(make_env(name)?)),
+        (_, Some(_)) => Err(EnvError::Unsupported {
+            env: name.display(),
+            what: "takes no options: they are FrankaKitchen-v1's keyword arguments".into(),
+        }),
+    }
 }
 
 /// Where a host program found the robot XMLs (the Python package: the installed gymnasium).

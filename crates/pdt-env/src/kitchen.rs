@@ -26,6 +26,9 @@ use crate::{Environment, Step};
 pub use pdt_data::kitchen::{BONUS_THRESH, KitchenReward, TARGET_ORDER, TASKS};
 use pdt_data::kitchen::{Labeller, within_reach};
 
+/// gymnasium-robotics' id.
+pub const NAME: &str = "FrankaKitchen-v1";
+
 const FRAME_SKIP: usize = 40;
 const ROBOT: usize = 9;
 /// The scene's qpos and qvel sizes (the kettle is a free joint: 7 qpos, 6 dofs).
@@ -187,7 +190,7 @@ pub fn kitchen_assets_dir() -> Result<PathBuf> {
         return Ok(dir);
     }
     Err(EnvError::Unsupported {
-        env: "FrankaKitchen-v1".into(),
+        env: NAME.into(),
         what: format!(
             "its scene comes from gymnasium-robotics 1.4.2, not found in {} (pip install \
              gymnasium-robotics==1.4.2, or set PDT_KITCHEN_ASSETS to its \
@@ -224,7 +227,7 @@ impl Kitchen {
                     .iter()
                     .position(|t| t.0 == name)
                     .ok_or_else(|| EnvError::Unsupported {
-                        env: "FrankaKitchen-v1".into(),
+                        env: NAME.into(),
                         what: format!(
                             "no task {name:?}; the tasks are {}",
                             TASKS.map(|t| format!("{:?}", t.0)).join(", ")
@@ -274,17 +277,16 @@ impl Kitchen {
         &self.observation
     }
 
-    /// The env's tasks (its `desired_goal`'s keys), in the order it was given them.
-    pub fn tasks(&self) -> Vec<&'static str> {
-        self.goal.iter().map(|&i| TASKS[i].0).collect()
-    }
-
-    /// Each task's qpos, noise-free (`achieved_goal`).
-    pub fn achieved_goal(&self) -> Vec<(&'static str, Vec<f64>)> {
+    /// Each of the env's tasks, in the order it was given them: its name, its qpos now,
+    /// noise-free (`achieved_goal`), and its goal (`desired_goal`).
+    pub fn goals(&self) -> Vec<(&'static str, Vec<f64>, &'static [f64])> {
         let qpos = self.sim.data.qpos();
         self.goal
             .iter()
-            .map(|&i| (TASKS[i].0, TASKS[i].1.iter().map(|&j| qpos[j]).collect()))
+            .map(|&i| {
+                let (name, idx, goal) = TASKS[i];
+                (name, idx.iter().map(|&j| qpos[j]).collect(), goal)
+            })
             .collect()
     }
 
@@ -343,7 +345,7 @@ impl Kitchen {
 
 impl Environment for Kitchen {
     fn name(&self) -> String {
-        "FrankaKitchen-v1".into()
+        NAME.into()
     }
 
     fn obs_dim(&self) -> usize {
@@ -373,9 +375,7 @@ impl Environment for Kitchen {
             self.rng = NumpyRng::new(u128::from(seed));
         }
         self.sim.begin(None);
-        let _ = self
-            .sim
-            .set_state("FrankaKitchen-v1", &INIT_QPOS, &[0.0; NV]);
+        let _ = self.sim.set_state(NAME, &INIT_QPOS, &[0.0; NV]);
         self.observe();
         self.remaining = self.goal.clone();
         self.step_done.clear();
@@ -387,7 +387,7 @@ impl Environment for Kitchen {
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {
-        let env = "FrankaKitchen-v1";
+        let env = NAME;
         self.sim.check_action(env, action)?;
         let c = &self.cfg;
         let mut ctrl = [0.0; ROBOT];
@@ -433,7 +433,7 @@ impl Environment for Kitchen {
 
     /// The state, then the noisy observation it gives (the next step's target reads it).
     fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>> {
-        self.sim.set_state("FrankaKitchen-v1", qpos, qvel)?;
+        self.sim.set_state(NAME, qpos, qvel)?;
         self.observe();
         Ok(self.d4rl_obs())
     }

@@ -19,7 +19,9 @@ pub mod maze;
 mod numpy_rng;
 mod sim;
 
-pub use env::{EnvName, Robot, Version, assets_dir, make, make_env, set_assets_dir};
+pub use env::{
+    EnvName, MadeEnv, Robot, Version, assets_dir, make, make_env, make_with, set_assets_dir,
+};
 pub use error::{EnvError, Result};
 pub use kitchen::{Kitchen, KitchenOptions};
 pub use maze::{Maze, MazeLayout};
