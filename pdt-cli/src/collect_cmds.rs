@@ -37,14 +37,19 @@ fn behaviour_parser() -> impl TypedValueParser<Value = Behaviour> {
 #[command(
     after_help = "Examples:\n  pdt collect hopper --quality medium-replay -o hopper-medium-replay-v2.hdf5\n  \
 pdt collect halfcheetah --behaviour sac --quality expert -o halfcheetah-expert-v2.hdf5\n  \
-pdt collect maze2d-umaze --steps 100k -o maze2d-umaze-v1.hdf5"
+pdt collect maze2d-umaze --steps 100k -o maze2d-umaze-v1.hdf5\n  \
+pdt collect kitchen --quality partial --episodes 600 -o kitchen-partial.hdf5"
 )]
 pub struct CollectArgs {
-    /// hopper, halfcheetah, walker2d (gymnasium v4, or -v5), maze2d-umaze|medium|large.
+    /// hopper, halfcheetah, walker2d (gymnasium v4, or -v5), maze2d-umaze|medium|large,
+    /// kitchen (FrankaKitchen-v1).
     pub env: String,
-    /// The behaviour policy (locomotion; maze2d always uses the waypoint controller).
-    #[arg(long, value_parser = quality_parser(), default_value = "medium")]
-    pub quality: Quality,
+    /// The behaviour policy (locomotion, default medium; maze2d always uses the waypoint
+    /// controller). Kitchen's scripted controller: `complete` does microwave, kettle, light
+    /// switch, slide cabinet in that order; `mixed` four of its seven tasks, never those in
+    /// order; `partial` (the default) a third complete, the rest mixed.
+    #[arg(long, value_parser = quality_parser())]
+    pub quality: Option<Quality>,
     /// The algorithm that trains the medium and expert policies (locomotion).
     #[arg(long, value_parser = behaviour_parser(), default_value = "ars")]
     pub behaviour: Behaviour,
@@ -74,9 +79,15 @@ pub struct CollectArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Gaussian noise added to ARS's medium and expert actions (D4RL's policies are
-    /// stochastic; SAC's are sampled from the policy itself).
+    /// stochastic; SAC's are sampled from the policy itself) and to kitchen's free moves (a
+    /// third of it in contact).
     #[arg(long, default_value_t = 0.1)]
     pub action_noise: f64,
+    /// Kitchen: the rewards recorded. `ordered` (the default, the paper's): +1 when the next
+    /// of microwave, kettle, light switch, slide cabinet completes; `once` (D4RL's): +1 the
+    /// first time each completes; `count` (Minari's): how many are complete at each step.
+    #[arg(long, value_name = "ordered|once|count")]
+    pub kitchen_reward: Option<pdt_data::kitchen::KitchenReward>,
     /// ARS's environment-step budget (default per robot: hopper 2M, others 3M).
     #[arg(long, value_parser = pdt_train::parse_steps)]
     pub budget_steps: Option<u64>,
@@ -230,9 +241,19 @@ pub fn collect(args: CollectArgs) -> Result<()> {
     if args.out.exists() && !args.force {
         bail!("{} exists (use --force to replace it)", args.out.display());
     }
+    let env = EnvName::parse(&args.env)?;
+    let kitchen = env.id == pdt_data::EnvId::Kitchen;
+    if args.kitchen_reward.is_some() && !kitchen {
+        bail!("--kitchen-reward is kitchen's ({} has its env's rewards)", env.display());
+    }
+    let default_quality = if kitchen {
+        Quality::Partial
+    } else {
+        Quality::Medium
+    };
     let req = CollectRequest {
-        env: EnvName::parse(&args.env)?,
-        quality: args.quality,
+        env,
+        quality: args.quality.unwrap_or(default_quality),
         behaviour: args.behaviour,
         sac_steps: args.sac_steps,
         episodes: args.episodes,
@@ -241,6 +262,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         sac_policies,
         seed: args.seed,
         action_noise: args.action_noise,
+        kitchen_reward: args.kitchen_reward.unwrap_or_default(),
         budget_steps: args.budget_steps,
         policy_cache: args.policy_cache.clone().unwrap_or_else(default_cache_dir),
         cancel: crate::stop(),
@@ -268,7 +290,7 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         v["wall_time"] = wall_time.into();
         return out(&serde_json::to_string_pretty(&v)?);
     }
-    out(&format!(
+    let mut text = format!(
         "collected {} -> {}: {} trajectories, {} transitions, return mean {:.1} (min {:.1}, max {:.1}; D4RL-normalized {:.1}) in {:.1} s",
         s.env,
         args.out.display(),
@@ -279,7 +301,31 @@ pub fn collect(args: CollectArgs) -> Result<()> {
         s.return_max,
         s.d4rl_normalized_mean,
         wall_time
-    ))
+    );
+    if let Some(k) = &s.kitchen {
+        text.push_str(&kitchen_lines(k));
+    }
+    out(&text)
+}
+
+/// What the kitchen controller did: the target tasks in order, then each task's rate.
+fn kitchen_lines(k: &pdt_collect::kitchen::KitchenStats) -> String {
+    let mut text = format!(
+        "\n  rewards: {}; the four target tasks in order: {} episodes done, {} planned",
+        k.reward.name(),
+        k.target_completed,
+        k.target_planned
+    );
+    for (task, r) in &k.tasks {
+        if r.planned > 0 {
+            let pct = 100.0 * r.completed as f64 / r.planned as f64;
+            text.push_str(&format!(
+                "\n  {task:<14} {:>5} of {:>5} planned ({pct:.0}%)",
+                r.completed, r.planned
+            ));
+        }
+    }
+    text
 }
 
 #[cfg(test)]
@@ -298,12 +344,13 @@ mod tests {
             .try_get_matches_from(["collect", "hopper", "--quality", "medium-replay", "-o", "x"])
             .unwrap();
         let args = CollectArgs::from_arg_matches(&m).unwrap();
-        assert_eq!(args.quality, Quality::MediumReplay);
+        assert_eq!(args.quality, Some(Quality::MediumReplay));
         assert_eq!(args.behaviour, Behaviour::Ars);
         let help = command().render_long_help().to_string();
         assert!(
             help.contains(
-                "[possible values: random, medium, medium-replay, expert, medium-expert]"
+                "[possible values: random, medium, medium-replay, expert, medium-expert, \
+                 complete, partial,"
             ),
             "{help}"
         );

@@ -42,7 +42,8 @@ pub fn medium_target(env: &str, run_expert: f64) -> f64 {
     }
 }
 
-/// D4RL's dataset qualities.
+/// D4RL's dataset qualities: locomotion's, then kitchen's (its scripted controller's plans,
+/// [`crate::kitchen`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Quality {
@@ -51,6 +52,9 @@ pub enum Quality {
     MediumReplay,
     Expert,
     MediumExpert,
+    Complete,
+    Partial,
+    Mixed,
 }
 
 impl Quality {
@@ -61,7 +65,15 @@ impl Quality {
             Quality::MediumReplay => "medium-replay",
             Quality::Expert => "expert",
             Quality::MediumExpert => "medium-expert",
+            Quality::Complete => "complete",
+            Quality::Partial => "partial",
+            Quality::Mixed => "mixed",
         }
+    }
+
+    /// Kitchen's qualities (the others are locomotion's).
+    pub fn is_kitchen(self) -> bool {
+        matches!(self, Quality::Complete | Quality::Partial | Quality::Mixed)
     }
 }
 
@@ -513,8 +525,12 @@ mod tests {
             Quality::MediumReplay,
             Quality::Expert,
             Quality::MediumExpert,
+            Quality::Complete,
+            Quality::Partial,
+            Quality::Mixed,
         ] {
             assert_eq!(q.name().parse::<Quality>(), Ok(q));
+            assert_eq!(q.is_kitchen(), ["complete", "partial", "mixed"].contains(&q.name()));
         }
         assert_eq!(
             pdt_model::names::<Quality>(),
@@ -523,12 +539,16 @@ mod tests {
                 "medium",
                 "medium-replay",
                 "expert",
-                "medium-expert"
+                "medium-expert",
+                "complete",
+                "partial",
+                "mixed"
             ]
         );
         assert_eq!(
             "best".parse::<Quality>().unwrap_err().to_string(),
-            "unknown quality 'best' (random, medium, medium-replay, expert, medium-expert)"
+            "unknown quality 'best' (random, medium, medium-replay, expert, medium-expert, \
+             complete, partial, mixed)"
         );
     }
 

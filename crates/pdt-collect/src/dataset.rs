@@ -11,7 +11,9 @@ use crate::ars::{self, ArsConfig, ArsRun, Transition};
 use crate::collect::Size;
 use crate::collect::{self, Quality};
 use crate::error::{CollectError, Result};
+use crate::kitchen::{self, KitchenCollect, KitchenStats};
 use crate::sac::{self as online, SacPolicies, SacProgress, SacRun, SacRunConfig};
+use pdt_data::kitchen::KitchenReward;
 
 /// Which algorithm trains the locomotion behaviour policies.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize)]
@@ -70,8 +72,11 @@ pub struct CollectRequest {
     pub sac_policies: Option<SacPolicies>,
     /// Seed of the policy training, the resets and the noise.
     pub seed: u64,
-    /// Gaussian noise added to medium and expert actions (D4RL's policies are stochastic).
+    /// Gaussian noise added to medium and expert actions (D4RL's policies are stochastic);
+    /// kitchen's controller adds it to its free moves, a third of it in contact.
     pub action_noise: f64,
+    /// Kitchen: how the recorded rewards are labelled.
+    pub kitchen_reward: KitchenReward,
     /// ARS's environment-step budget (default per robot).
     pub budget_steps: Option<u64>,
     /// Where trained ARS runs are cached ([`default_cache_dir`]); SAC runs live in its `sac`
@@ -158,6 +163,9 @@ pub struct CollectSummary {
     /// The SAC run behind the policies (`--behaviour sac`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sac: Option<SacSummary>,
+    /// Kitchen: the labelling rule, and how often the controller did each task.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kitchen: Option<KitchenStats>,
     pub seed: u64,
 }
 
@@ -197,16 +205,23 @@ pub fn cache_base() -> PathBuf {
 pub fn collect(req: &CollectRequest, observer: &dyn CollectObserver) -> Result<Collected> {
     let env = req.env;
     let name = env.display();
+    let q = req.quality;
+    let size = match req.transitions {
+        Some(n) => Size::Transitions(n as usize),
+        None => Size::Episodes(req.episodes.unwrap_or(100)),
+    };
     if env.id == pdt_data::EnvId::Kitchen {
-        // ARS or SAC would train for hours and learn nothing of the tasks.
+        return collect_kitchen(req, size, observer);
+    }
+    if q.is_kitchen() {
         return Err(CollectError::Unsupported {
             env: name,
-            what: "kitchen data come from a scripted controller, which pdt does not have yet; \
-                   convert D4RL's or Minari's kitchen files with `pdt convert`"
-                .into(),
+            what: format!(
+                "{q} is a kitchen quality; locomotion's are random, medium, medium-replay, \
+                 expert and medium-expert"
+            ),
         });
     }
-    let q = req.quality;
     let size = match req.transitions {
         Some(n) => Size::Transitions(n as usize),
         None => Size::Episodes(req.episodes.unwrap_or(100)),
@@ -360,6 +375,9 @@ pub fn collect(req: &CollectRequest, observer: &dyn CollectObserver) -> Result<C
                 e
             }
             Quality::Random => unreachable!("handled above"),
+            Quality::Complete | Quality::Partial | Quality::Mixed => {
+                unreachable!("kitchen's, refused above")
+            }
         };
         meta.insert(
             "policy".into(),
@@ -390,6 +408,55 @@ pub fn collect(req: &CollectRequest, observer: &dyn CollectObserver) -> Result<C
         file,
         summary,
         policies,
+    })
+}
+
+/// Kitchen: the scripted controller's episodes, labelled by the request's rule.
+fn collect_kitchen(
+    req: &CollectRequest,
+    size: Size,
+    observer: &dyn CollectObserver,
+) -> Result<Collected> {
+    let (env, q) = (req.env, req.quality);
+    if !q.is_kitchen() {
+        return Err(CollectError::Unsupported {
+            env: env.display(),
+            what: format!(
+                "kitchen's qualities are its scripted controller's plans, complete, partial and \
+                 mixed, not {q}"
+            ),
+        });
+    }
+    let kreq = KitchenCollect {
+        quality: q,
+        size,
+        seed: req.seed,
+        action_noise: req.action_noise,
+        reward: req.kitchen_reward,
+    };
+    observer.record_start(expected(size, env));
+    let eps = kitchen::episodes(&kreq, &|n| observer.recorded(n))?;
+    let stats = kitchen::stats(&eps, req.kitchen_reward);
+    let episodes: Vec<Vec<Transition>> = eps.into_iter().map(|e| e.transitions).collect();
+    let mut meta = collect::base_metadata(
+        &env.display(),
+        q.name(),
+        "scripted DLS-IK controller (pdt)",
+        req.seed,
+    );
+    let text = |s: &str| collect::scalar(pdt_data::Values::Str(vec![s.to_string()]));
+    meta.insert("kitchen_reward".into(), text(req.kitchen_reward.name()));
+    meta.insert(
+        "action_noise".into(),
+        collect::scalar(pdt_data::Values::F64(vec![req.action_noise])),
+    );
+    let file = collect::to_d4rl(&episodes, None, meta)?;
+    let mut summary = summarize(&episodes, env, q.name(), None, req.seed);
+    summary.kitchen = Some(stats);
+    Ok(Collected {
+        file,
+        summary,
+        policies: None,
     })
 }
 
@@ -520,6 +587,7 @@ fn summarize(
         d4rl_normalized_mean: env.id.reference().normalize(mean),
         policy_eval_return,
         sac: None,
+        kitchen: None,
         seed,
     }
 }

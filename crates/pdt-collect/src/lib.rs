@@ -9,6 +9,8 @@
 //!   by quality, the cache of trained ARS runs, medium-expert mixing, replay subsampling, and the
 //!   summary `pdt collect` prints.
 //!
+//! - [`kitchen`]: FrankaKitchen's scripted controller (damped-least-squares IK, per-task
+//!   scripts) and its complete, partial and mixed datasets;
 //! - [`registry`]: the paper's datasets by name (`datasets/registry.toml`), built into a cache
 //!   (`pdt datasets`), and names resolved where a dataset directory is expected;
 //! - [`sac`]: online SAC against the env (pdt-rl's learner), D4RL's own behaviour policies,
@@ -20,6 +22,7 @@ pub mod ars;
 pub mod collect;
 pub mod dataset;
 pub mod error;
+pub mod kitchen;
 pub mod registry;
 pub mod sac;
 

@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 use std::sync::LazyLock;
 use std::time::Instant;
 
+use pdt_data::kitchen::KitchenReward;
 use pdt_data::{Cancel, ConvertOptions, EnvId, Progress};
 use pdt_env::EnvName;
 use serde::{Deserialize, Serialize};
@@ -71,6 +72,9 @@ pub struct Entry {
     pub budget_steps: Option<u64>,
     #[serde(default)]
     pub sac_steps: Option<u64>,
+    /// Kitchen: the labelling rule of the rewards (default `ordered`, the paper's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kitchen_reward: Option<KitchenReward>,
     /// A file of [`SHIPPED`] holding the SAC policies.
     #[serde(default)]
     pub policies: Option<String>,
@@ -319,6 +323,7 @@ impl Entry {
             sac_policies,
             seed: self.seed,
             action_noise: 0.1,
+            kitchen_reward: self.kitchen_reward.unwrap_or_default(),
             budget_steps: self.budget_steps,
             policy_cache,
             cancel,
@@ -466,6 +471,7 @@ pub fn build(
     let copts = ConvertOptions {
         force: true,
         cancel: opts.cancel.clone(),
+        kitchen_reward: entry.kitchen_reward,
         ..ConvertOptions::new(env.id)
     };
     let report = pdt_data::convert(&hdf5, &dir, &copts, observer.converting(entry))?;

@@ -15,8 +15,14 @@
 //! its dict's goals are [`Kitchen::achieved_goal`] and [`Kitchen::tasks`]), and D4RL's 60-dim
 //! layout, what [`Environment`] returns for datasets and training: robot qpos 9, object qpos 21,
 //! and a 30-dim goal with each task's target at its qpos indices.
+//!
+//! [`Kinematics`] gives scripted controllers (pdt-collect's) the arm's forward kinematics and
+//! Jacobian on a scratch copy of the scene, so planning never touches the env's own state.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use mujoco_rs::prelude::*;
 
 use crate::error::{EnvError, Result};
 use crate::numpy_rng::NumpyRng;
@@ -31,6 +37,8 @@ pub const NAME: &str = "FrankaKitchen-v1";
 
 const FRAME_SKIP: usize = 40;
 const ROBOT: usize = 9;
+/// The arm's joints (the robot's other two are the fingers).
+pub const ARM: usize = 7;
 /// The scene's qpos and qvel sizes (the kettle is a free joint: 7 qpos, 6 dofs).
 const NQ: usize = 30;
 const NV: usize = 29;
@@ -303,6 +311,11 @@ impl Kitchen {
         self.episode_done.iter().map(|&i| TASKS[i].0).collect()
     }
 
+    /// The scene's kinematics on a scratch copy of its data, at the env's current state.
+    pub fn kinematics(&self) -> Result<Kinematics> {
+        Kinematics::new(self.sim.data.clone())
+    }
+
     /// `FrankaRobot._get_obs` then `KitchenEnv._get_obs`: the draws in the reference's order.
     fn observe(&mut self) {
         let (r, o) = (self.opts.robot_noise_ratio, self.opts.object_noise_ratio);
@@ -447,9 +460,127 @@ impl Environment for Kitchen {
     }
 }
 
+/// A frame in world coordinates: its origin, and its rotation as MuJoCo stores it (row-major;
+/// column `i` is the frame's axis `i`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Frame {
+    pub pos: [f64; 3],
+    pub rot: [[f64; 3]; 3],
+}
+
+/// The kitchen's forward kinematics on scratch data: where the end effector, a site or a joint's
+/// anchor is at any qpos, and the end effector's Jacobian over the arm's joints.
+pub struct Kinematics {
+    data: MjData<Arc<MjModel>>,
+    end_effector: usize,
+}
+
+impl Kinematics {
+    fn new(data: MjData<Arc<MjModel>>) -> Result<Kinematics> {
+        let end_effector = site_id(&data, "end_effector")?;
+        let mut k = Kinematics { data, end_effector };
+        k.data.kinematics();
+        k.data.com_pos();
+        Ok(k)
+    }
+
+    /// Places the scene at `qpos` (30) and computes every frame (`mj_kinematics`, `mj_comPos`).
+    pub fn set(&mut self, qpos: &[f64]) {
+        let n = self.data.qpos().len().min(qpos.len());
+        self.data.qpos_mut()[..n].copy_from_slice(&qpos[..n]);
+        self.data.kinematics();
+        self.data.com_pos();
+    }
+
+    /// The `end_effector` site, between the fingertips.
+    pub fn end_effector(&self) -> Frame {
+        let x = self.data.site_xmat()[self.end_effector];
+        Frame {
+            pos: self.data.site_xpos()[self.end_effector],
+            rot: [[x[0], x[1], x[2]], [x[3], x[4], x[5]], [x[6], x[7], x[8]]],
+        }
+    }
+
+    /// d(end-effector position, rotation)/d(arm joints) (`mj_jacSite`): rows x, y, z of the
+    /// position, then of the rotation.
+    pub fn jacobian(&self) -> [[f64; ARM]; 6] {
+        let nv = self.data.qvel().len();
+        let (p, r) = self.data.jac_site(true, true, self.end_effector);
+        let mut out = [[0.0; ARM]; 6];
+        for (row, out) in out.iter_mut().enumerate() {
+            let src = if row < 3 { &p } else { &r };
+            out.copy_from_slice(&src[(row % 3) * nv..(row % 3) * nv + ARM]);
+        }
+        out
+    }
+
+    /// A site's position (`light_site`, `kettle_site`, ...).
+    pub fn site(&self, name: &str) -> Result<[f64; 3]> {
+        Ok(self.data.site_xpos()[site_id(&self.data, name)?])
+    }
+
+    /// A joint's anchor, the point its axis goes through.
+    pub fn joint_anchor(&self, name: &str) -> Result<[f64; 3]> {
+        let id = self
+            .data
+            .model()
+            .name_to_id(MjtObjBase::mjOBJ_JOINT, name)
+            .ok_or_else(|| missing("joint", name))?;
+        Ok(self.data.xanchor()[id])
+    }
+
+    /// The arm joints' limits.
+    pub fn arm_range(&self) -> [[f64; 2]; ARM] {
+        let r = self.data.model().jnt_range();
+        std::array::from_fn(|j| r[j])
+    }
+}
+
+fn site_id(data: &MjData<Arc<MjModel>>, name: &str) -> Result<usize> {
+    data.model()
+        .name_to_id(MjtObjBase::mjOBJ_SITE, name)
+        .ok_or_else(|| missing("site", name))
+}
+
+fn missing(kind: &str, name: &str) -> EnvError {
+    EnvError::Unsupported {
+        env: NAME.into(),
+        what: format!("the scene has no {kind} {name:?}"),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn kinematics_read_the_scene_without_moving_the_env() {
+        let env = Kitchen::new(KitchenOptions::default()).unwrap();
+        let mut k = env.kinematics().unwrap();
+        let start = k.end_effector();
+        // gymnasium-robotics' initial pose puts the fingertips here (read with mujoco 3.17).
+        for (a, b) in start.pos.iter().zip([-0.432, 0.119, 2.025]) {
+            assert!((a - b).abs() < 1e-3, "{:?}", start.pos);
+        }
+        // The Jacobian predicts a small joint move's effect on the end effector.
+        let (j, dq) = (k.jacobian(), [0.01, -0.02, 0.015, 0.01, -0.01, 0.02, 0.01]);
+        let mut q = env.qpos();
+        for (q, d) in q.iter_mut().zip(dq) {
+            *q += d;
+        }
+        k.set(&q);
+        let moved = k.end_effector().pos;
+        for axis in 0..3 {
+            let predicted: f64 = (0..ARM).map(|c| j[axis][c] * dq[c]).sum();
+            let got = moved[axis] - start.pos[axis];
+            assert!((predicted - got).abs() < 2e-3, "axis {axis}: {predicted} vs {got}");
+        }
+        assert_eq!(env.qpos()[..ARM], INIT_QPOS[..ARM]);
+        assert!(k.site("kettle_site").is_ok() && k.joint_anchor("microwave").is_ok());
+        let err = k.site("sink").unwrap_err().to_string();
+        assert!(err.contains("no site \"sink\""), "{err}");
+        assert!(k.arm_range()[3][1] < 0.0);
+    }
 
     #[test]
     fn an_unknown_task_is_refused_by_name() {
