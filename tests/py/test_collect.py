@@ -163,7 +163,12 @@ def test_collect_errors_are_one_line(run, tmp_path):
     assert_clean_error(run("collect", "maze2d-umaze", "--steps", "10", "-o", out), "exists")
     assert out.read_bytes() == b"keep me"
     assert_clean_error(run("collect", "ant", "-o", tmp_path / "y.hdf5"), "unknown env 'ant'")
-    assert_clean_error(run("collect", "kitchen-partial", "-o", tmp_path / "y.hdf5"), "kitchen")
+    assert_clean_error(run("collect", "kitchen", "--quality", "medium", "-o", tmp_path / "y.hdf5"),
+                       "kitchen's qualities are its scripted controller's plans")
+    assert_clean_error(run("collect", "hopper", "--quality", "partial", "-o", tmp_path / "y.hdf5"),
+                       "partial is a kitchen quality")
+    assert_clean_error(run("collect", "hopper", "--kitchen-reward", "once", "-o",
+                           tmp_path / "y.hdf5"), "--kitchen-reward is kitchen's")
     # One algorithm's budget flag with the other algorithm.
     assert_clean_error(run("collect", "hopper", "--behaviour", "sac", "--budget-steps", "10k",
                            "-o", tmp_path / "y.hdf5"), "--sac-steps")

@@ -175,3 +175,92 @@ def test_a_minari_kitchen_dataset_converts_into_d4rls_layout(pdt, run, tmp_path,
         np.testing.assert_array_equal(t["observations"], want[:-1])
         np.testing.assert_array_equal(t["next_observations"], want[1:])
         np.testing.assert_array_equal(t["actions"], np.array(e["actions"], dtype=np.float32))
+
+
+TARGETS = ["microwave", "kettle", "light switch", "slide cabinet"]
+
+
+def test_collected_kitchen_data_do_the_targets_in_order_and_replay_in_the_reference(
+        run, tmp_path, read_shards):
+    """`pdt collect kitchen --quality complete`: the scripted controller does the four target
+    tasks in order within 280 steps; the file has D4RL's kitchen layout; every sampled
+    transition's state, last observed robot qpos and action give the next state in
+    gymnasium-robotics; each observation is its state with the env's noise and the targets'
+    goal; and `pdt convert` relabels the very rewards recorded."""
+    import h5py
+
+    out = tmp_path / "kitchen-complete.hdf5"
+    proc = run("collect", "kitchen", "--quality", "complete", "--episodes", "3", "-o", out,
+               "--json")
+    check_ok(proc)
+    s = json.loads(proc.stdout)
+    k = s["kitchen"]
+    assert k["reward"] == "ordered" and k["target_planned"] == 3, k
+    assert k["target_completed"] >= 2, k
+    assert s["trajectories"] == 3 and s["return_max"] == 4.0, s
+    with h5py.File(out) as f:
+        assert f["metadata/algorithm"][()] == b"scripted DLS-IK controller (pdt)"
+        assert f["metadata/kitchen_reward"][()] == b"ordered"
+        obs, nxt, act = f["observations"][:], f["next_observations"][:], f["actions"][:]
+        qpos, qvel, rew = f["infos/qpos"][:], f["infos/qvel"][:], f["rewards"][:]
+        ends = f["terminals"][:] | f["timeouts"][:]
+    assert obs.shape[1] == 60 and qpos.shape[1] == 30 and qvel.shape[1] == 29
+    assert ends.sum() == 3 and ends[-1] and np.abs(act).max() <= 1.0
+    assert len(obs) <= 3 * 280
+    # The observation: the state plus the reference's noise bounds, then the targets' goal.
+    np.testing.assert_allclose(obs[:, :9], qpos[:, :9], atol=1.1e-3)
+    np.testing.assert_allclose(obs[:, 9:30], qpos[:, 9:30], atol=1e-4)
+    goal = np.zeros(30)
+    goal[22], goal[23:30], goal[17:19], goal[19] = -0.75, [-0.23, 0.75, 1.62, 0.99, 0, 0, -0.06], \
+        [-0.69, -0.05], 0.37
+    np.testing.assert_allclose(obs[:, 30:], np.broadcast_to(goal, (len(obs), 30)), atol=1e-6)
+    np.testing.assert_array_equal(obs[1:][~ends[:-1]], nxt[:-1][~ends[:-1]])
+
+    env = gym.make("FrankaKitchen-v1", tasks_to_complete=TARGETS)
+    env.reset(seed=0)
+    robot = env.unwrapped.robot_env
+    rng = np.random.default_rng(0)
+    inside = np.flatnonzero(~ends)
+    for i in rng.choice(inside, size=min(150, len(inside)), replace=False):
+        robot.set_state(qpos[i], qvel[i])
+        robot._last_robot_qpos = obs[i, :9].astype(np.float64)
+        robot.step(act[i].astype(np.float64))
+        np.testing.assert_allclose(robot.data.qpos, qpos[i + 1], atol=1e-4)
+    env.close()
+
+    conv = tmp_path / "conv"
+    check_ok(run("convert", out, "-o", conv))
+    shards = read_shards(conv)
+    assert shards.manifest["env"] == "kitchen" and shards.manifest["kitchen_reward"] == "ordered"
+    np.testing.assert_array_equal(np.concatenate([t["rewards"] for t in shards.trajectories]), rew)
+
+
+def test_partial_and_mixed_plans_and_the_other_labelling_rules(run, tmp_path, read_shards):
+    """`mixed` never plans the targets in order and does the other tasks too; `partial` plans
+    some episodes as the targets in order; `--kitchen-reward count` records Minari's per-step
+    count, which `pdt convert --kitchen-reward count` computes again from the states."""
+    import h5py
+
+    out = tmp_path / "kitchen-mixed.hdf5"
+    proc = run("collect", "kitchen", "--quality", "mixed", "--episodes", "4", "--seed", "3",
+               "--kitchen-reward", "count", "-o", out, "--json")
+    check_ok(proc)
+    k = json.loads(proc.stdout)["kitchen"]
+    assert k["reward"] == "count" and k["target_planned"] == 0, k
+    planned = {t: r["planned"] for t, r in k["tasks"].items()}
+    assert sum(planned.values()) == 16 and sum(planned[t] for t in TARGETS) < 16, planned
+    assert sum(r["completed"] for r in k["tasks"].values()) >= 10, k
+    with h5py.File(out) as f:
+        rew = f["rewards"][:]
+        assert f["metadata/quality"][()] == b"mixed"
+    conv = tmp_path / "conv"
+    check_ok(run("convert", out, "-o", conv, "--kitchen-reward", "count"))
+    s = read_shards(conv)
+    np.testing.assert_array_equal(np.concatenate([t["rewards"] for t in s.trajectories]), rew)
+
+    proc = run("collect", "kitchen", "--episodes", "6", "-o", tmp_path / "kitchen-partial.hdf5",
+               "--json")
+    check_ok(proc)
+    s = json.loads(proc.stdout)
+    assert s["quality"] == "partial" and s["kitchen"]["reward"] == "ordered", s
+    assert 0 < s["kitchen"]["target_planned"] < 6, s

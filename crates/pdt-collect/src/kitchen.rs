@@ -704,9 +704,7 @@ mod tests {
             let last = e.transitions.last().unwrap();
             assert_eq!(last.terminated, e.in_order == 4);
             assert!(last.terminated || last.truncated);
-            eprintln!("{} steps, done {:?}", e.transitions.len(), e.completed);
         }
-        eprintln!("{s:?}");
     }
 
     #[test]
