@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+import h5py
 import numpy as np
 import pytest
 
@@ -180,6 +181,26 @@ def test_a_minari_kitchen_dataset_converts_into_d4rls_layout(pdt, run, tmp_path,
 TARGETS = ["microwave", "kettle", "light switch", "slide cabinet"]
 
 
+def assert_kitchen_replays(path, samples: int = 100) -> None:
+    """Sampled transitions of a kitchen D4RL file replay in gymnasium-robotics: the state, the
+    last observed robot qpos (the observation's first 9, which the position target reads) and
+    the action give the next transition's state."""
+    with h5py.File(path) as f:
+        obs, act = f["observations"][:], f["actions"][:]
+        qpos, qvel = f["infos/qpos"][:], f["infos/qvel"][:]
+        ends = f["terminals"][:] | f["timeouts"][:]
+    env = gym.make("FrankaKitchen-v1", tasks_to_complete=TARGETS)
+    env.reset(seed=0)
+    robot = env.unwrapped.robot_env
+    inside = np.flatnonzero(~ends)
+    for i in np.random.default_rng(0).choice(inside, size=min(samples, len(inside)), replace=False):
+        robot.set_state(qpos[i], qvel[i])
+        robot._last_robot_qpos = obs[i, :9].astype(np.float64)
+        robot.step(act[i].astype(np.float64))
+        np.testing.assert_allclose(robot.data.qpos, qpos[i + 1], atol=1e-4)
+    env.close()
+
+
 def test_collected_kitchen_data_do_the_targets_in_order_and_replay_in_the_reference(
         run, tmp_path, read_shards):
     """`pdt collect kitchen --quality complete`: the scripted controller does the four target
@@ -187,8 +208,6 @@ def test_collected_kitchen_data_do_the_targets_in_order_and_replay_in_the_refere
     transition's state, last observed robot qpos and action give the next state in
     gymnasium-robotics; each observation is its state with the env's noise and the targets'
     goal; and `pdt convert` relabels the very rewards recorded."""
-    import h5py
-
     out = tmp_path / "kitchen-complete.hdf5"
     proc = run("collect", "kitchen", "--quality", "complete", "--episodes", "3", "-o", out,
                "--json")
@@ -216,17 +235,7 @@ def test_collected_kitchen_data_do_the_targets_in_order_and_replay_in_the_refere
     np.testing.assert_allclose(obs[:, 30:], np.broadcast_to(goal, (len(obs), 30)), atol=1e-6)
     np.testing.assert_array_equal(obs[1:][~ends[:-1]], nxt[:-1][~ends[:-1]])
 
-    env = gym.make("FrankaKitchen-v1", tasks_to_complete=TARGETS)
-    env.reset(seed=0)
-    robot = env.unwrapped.robot_env
-    rng = np.random.default_rng(0)
-    inside = np.flatnonzero(~ends)
-    for i in rng.choice(inside, size=min(150, len(inside)), replace=False):
-        robot.set_state(qpos[i], qvel[i])
-        robot._last_robot_qpos = obs[i, :9].astype(np.float64)
-        robot.step(act[i].astype(np.float64))
-        np.testing.assert_allclose(robot.data.qpos, qpos[i + 1], atol=1e-4)
-    env.close()
+    assert_kitchen_replays(out, samples=150)
 
     conv = tmp_path / "conv"
     check_ok(run("convert", out, "-o", conv))
@@ -239,8 +248,6 @@ def test_partial_and_mixed_plans_and_the_other_labelling_rules(run, tmp_path, re
     """`mixed` never plans the targets in order and does the other tasks too; `partial` plans
     some episodes as the targets in order; `--kitchen-reward count` records Minari's per-step
     count, which `pdt convert --kitchen-reward count` computes again from the states."""
-    import h5py
-
     out = tmp_path / "kitchen-mixed.hdf5"
     proc = run("collect", "kitchen", "--quality", "mixed", "--episodes", "4", "--seed", "3",
                "--kitchen-reward", "count", "-o", out, "--json")

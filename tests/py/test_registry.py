@@ -1,6 +1,7 @@
 """`pdt datasets`: the registry's datasets, built small (`--transitions`) from their real recipes
 (ARS for hopper, the shipped SAC policies for halfcheetah and walker2d, SAC retrained for their
-medium-replay, the waypoint controller for maze2d-large), every one sampled for genuine physics;
+medium-replay, the waypoint controller for maze2d-large, the scripted controller for kitchen),
+every one sampled for genuine physics;
 byte-identical rebuilds; a build resumed after it was cut; registry names where `--data` goes;
 SAC policies written by one collection and recorded by another."""
 
@@ -17,6 +18,7 @@ import pytest
 from pdtlib import check_ok, sha256_file
 from test_bad_input import assert_clean_error
 from test_collect import assert_replays
+from test_kitchen import assert_kitchen_replays
 
 GYM_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
 SMALL = 2000
@@ -56,7 +58,7 @@ def assert_maze_replays(pdt, path, tmp_dir, samples: int = 100) -> None:
 def test_every_registry_dataset_builds_from_its_recipe_and_replays(built, pdt, run, tmp_path):
     root, _, reports, listed = built
     assert [r["name"] for r in reports] == [e["name"] for e in listed]
-    assert len(listed) == 10
+    assert len(listed) == 11
     for r, e in zip(reports, listed):
         s = r["collect"]
         assert s["transitions"] == SMALL and r["resized"] and r["sha256_matches"] is None, r
@@ -71,6 +73,9 @@ def test_every_registry_dataset_builds_from_its_recipe_and_replays(built, pdt, r
             assert r["policy_eval"]["episodes"] == 10, r
             assert r["policy_eval"]["expert"] >= r["policy_eval"]["medium"], r
             assert_replays(GYM_IDS[env], r["hdf5"], samples=60)
+        elif env == "kitchen":
+            assert r["policy_eval"] is None and s["kitchen"]["reward"] == "ordered", r
+            assert_kitchen_replays(r["hdf5"], samples=60)
         else:
             assert_maze_replays(pdt, r["hdf5"], tmp_path)
         check_ok(run("inspect", r["path"]))

@@ -625,7 +625,7 @@ mod tests {
     #[test]
     fn the_registry_reads_and_every_recipe_is_a_request() {
         let all = entries().expect("registry.toml reads");
-        assert_eq!(all.len(), 10);
+        assert_eq!(all.len(), 11);
         for e in all {
             let req = e.request(None, PathBuf::new(), Cancel::default()).unwrap();
             assert_eq!(req.seed, e.seed);
@@ -651,6 +651,10 @@ mod tests {
         assert_eq!(cheetah["env"], "halfcheetah");
         assert_eq!(cheetah["quality"], "medium-replay");
         assert_eq!(cheetah["behaviour"], "sac");
+        let kitchen = serde_json::to_value(by("pdt/kitchen-partial-v0")).unwrap();
+        assert_eq!(kitchen["quality"], "partial");
+        assert_eq!(kitchen["kitchen_reward"], "ordered");
+        assert!(cheetah.get("kitchen_reward").is_none());
         let back: Entry = serde_json::from_value(cheetah).unwrap();
         assert_eq!(
             (back.env, back.quality, back.behaviour),

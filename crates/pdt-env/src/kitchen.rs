@@ -458,6 +458,10 @@ impl Environment for Kitchen {
     fn qvel(&self) -> Vec<f64> {
         self.sim.data.qvel().to_vec()
     }
+
+    fn task_completions(&self) -> Option<Vec<&'static str>> {
+        Some(self.episode_task_completions())
+    }
 }
 
 /// A frame in world coordinates: its origin, and its rotation as MuJoCo stores it (row-major;

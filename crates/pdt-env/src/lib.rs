@@ -58,4 +58,9 @@ pub trait Environment: Send {
     fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<Vec<f64>>;
     fn qpos(&self) -> Vec<f64>;
     fn qvel(&self) -> Vec<f64>;
+    /// The tasks done so far this episode, in the order they were done, for envs that have
+    /// tasks (kitchen); `None` for the others.
+    fn task_completions(&self) -> Option<Vec<&'static str>> {
+        None
+    }
 }

@@ -17,7 +17,8 @@ use std::time::Instant;
 
 use burn::prelude::*;
 use pdt_data::{Cancel, EnvId};
-use pdt_env::{EnvName, Environment, make_env};
+use pdt_data::kitchen::KitchenReward;
+use pdt_env::{EnvName, Environment, Kitchen, KitchenOptions, make_env};
 use pdt_model::fused::step::{Head, Scratch, Slot, StepModel, Window};
 use pdt_model::mlp::Actor;
 use pdt_model::{
@@ -96,6 +97,9 @@ pub struct Policy {
     /// DT mode's target when none is asked for, as the run's config says.
     pub dt_target: DtTarget,
     pub kind: Kind,
+    /// Kitchen: the rule the dataset's rewards were labelled by, which episodes are rewarded
+    /// by (the paper's `ordered` when the checkpoint does not say).
+    pub kitchen_reward: KitchenReward,
 }
 
 impl Policy {
@@ -146,6 +150,13 @@ impl Policy {
             labelled_best_return: a.dataset.labelled_best_return,
             dt_target: a.config.dt_target(),
             kind: a.kind,
+            kitchen_reward: match &a.dataset.kitchen_reward {
+                Some(rule) => rule.parse().map_err(|e| EvalError::Checkpoint {
+                    path: path.to_path_buf(),
+                    detail: format!("dataset kitchen_reward: {e}"),
+                })?,
+                None => KitchenReward::default(),
+            },
         })
     }
 
@@ -537,6 +548,9 @@ pub struct EpisodeResult {
     /// Why the episode stopped early (MuJoCo instability, a non-finite action), if it did.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub failure: Option<String>,
+    /// Kitchen: the tasks done, in the order they were done.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tasks: Option<Vec<String>>,
 }
 
 /// One step of one episode, for `--record`.
@@ -600,8 +614,20 @@ struct Live {
 }
 
 impl Policy {
+    /// The env an episode runs in: kitchen rewarded by the data's rule.
+    fn make_env(&self, name: EnvName) -> Result<Box<dyn Environment>> {
+        if name.id == EnvId::Kitchen {
+            let opts = KitchenOptions {
+                reward: Some(self.kitchen_reward),
+                ..KitchenOptions::paper()
+            };
+            return Ok(Box::new(Kitchen::new(opts)?));
+        }
+        Ok(make_env(name)?)
+    }
+
     fn start(&self, opts: &EvalOptions, i: usize) -> Result<Live> {
-        let mut env = make_env(opts.env)?;
+        let mut env = self.make_env(opts.env)?;
         let (reset_seed, rng_seed) = episode_seeds(opts.seed, i);
         let obs = env.reset(Some(reset_seed));
         let mut hist = self.history(opts.mode, rng_seed);
@@ -772,6 +798,7 @@ impl Policy {
                         ret: l.ret,
                         length: l.len,
                         failure: l.failure,
+                        tasks: l.env.task_completions().map(names),
                     },
                     l.actions,
                 )
@@ -786,6 +813,10 @@ impl Policy {
             actions,
         }
     }
+}
+
+fn names(tasks: Vec<&'static str>) -> Vec<String> {
+    tasks.into_iter().map(String::from).collect()
 }
 
 /// The reference path: one episode at a time, two full forward passes per step over a
@@ -888,9 +919,23 @@ pub struct EvalSummary {
     pub failures: usize,
     pub env_steps: usize,
     pub env_steps_per_s: f64,
+    /// Kitchen: per task, the share of episodes that did it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_rates: Option<std::collections::BTreeMap<String, f64>>,
 }
 
 impl Evaluation {
+    /// Per task, the share of episodes that did it (kitchen's; `None` for envs without tasks).
+    fn task_rates(&self) -> Option<std::collections::BTreeMap<String, f64>> {
+        let mut rates = std::collections::BTreeMap::new();
+        for e in &self.episodes {
+            for t in e.tasks.as_ref()? {
+                *rates.entry(t.clone()).or_insert(0.0) += 1.0 / self.episodes.len() as f64;
+            }
+        }
+        Some(rates)
+    }
+
     pub fn summary(&self, env: EnvId, best_return: Option<f64>, mode: Mode) -> EvalSummary {
         let n = self.episodes.len().max(1) as f64;
         let mean = self.episodes.iter().map(|e| e.ret).sum::<f64>() / n;
@@ -916,6 +961,7 @@ impl Evaluation {
             failures: self.episodes.iter().filter(|e| e.failure.is_some()).count(),
             env_steps: self.env_steps,
             env_steps_per_s: self.env_steps as f64 / self.seconds.max(1e-9),
+            task_rates: self.task_rates(),
         }
     }
 }

@@ -38,6 +38,7 @@ fn checkpoint_in(
             labelled: None,
             best_return: Some(300.0),
             labelled_best_return: Some(250.0),
+            kitchen_reward: None,
         },
     );
     ckpt.state_dim = obs;

@@ -200,6 +200,7 @@ mod tests {
                 failures: 0,
                 env_steps: 0,
                 env_steps_per_s: 0.0,
+                task_rates: None,
             },
         }
     }

@@ -129,6 +129,11 @@ pub struct DatasetIdentity {
     /// for checkpoints written before pdt recorded it.
     #[serde(default)]
     pub labelled_best_return: Option<f64>,
+    /// Kitchen: the rule the dataset's rewards were labelled by (`ordered`, `once`, `count`),
+    /// which evaluation rewards episodes by. Absent elsewhere, so other checkpoints' bytes are
+    /// as before.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kitchen_reward: Option<String>,
 }
 
 /// The fixed target return a DT-mode evaluation (the DT baseline, the no-RTG-head ablation)

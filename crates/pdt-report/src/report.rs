@@ -238,7 +238,7 @@ fn best_methods(
 pub fn paper_score(dataset: &str, method: Method, labels: Option<Subset>) -> Option<f64> {
     // (dataset, BC, [DT; full 25 10], [PDT], [CQL], [CQL+BC])
     type Row = (&'static str, f64, [f64; 3], [f64; 3], [f64; 3], [f64; 3]);
-    const TABLE: [Row; 9] = [
+    const TABLE: [Row; 10] = [
         (
             "halfcheetah-medium-replay-v2",
             0.85,
@@ -310,6 +310,14 @@ pub fn paper_score(dataset: &str, method: Method, labels: Option<Subset>) -> Opt
             [0.99, 0.98, 0.97],
             [0.85, 0.63, 0.48],
             [0.92, 0.86, 0.75],
+        ),
+        (
+            "kitchen-partial-v0",
+            0.00,
+            [0.39, 0.31, 0.25],
+            [0.57, 0.19, 0.51],
+            [0.50, 0.25, 0.25],
+            [0.17, 0.00, 0.10],
         ),
     ];
     let row = TABLE.iter().find(|r| r.0 == dataset)?;
@@ -446,5 +454,9 @@ mod tests {
         assert_eq!(p(Method::Bc, None), Some(0.70));
         assert_eq!(p(Method::Pdt, Some(Subset::Count(5))), None);
         assert_eq!(paper_score("hopper-medium-replay", Method::Pdt, None), None);
+        // Kitchen, where the paper has PDT ahead at 10 labels and CQL+BC collapse.
+        let k = |m, l| paper_score("kitchen-partial-v0", m, Some(l));
+        assert_eq!(k(Method::Pdt, Subset::Count(10)), Some(0.51));
+        assert_eq!(k(Method::CqlBc, Subset::Count(25)), Some(0.00));
     }
 }

@@ -366,6 +366,7 @@ pub fn train<E: Serialize + DeserializeOwned>(
                 labelled: Some(labelled.indices().to_vec()),
                 best_return: Some(m.returns.max),
                 labelled_best_return: Some(labelled.max_return()),
+                kitchen_reward: m.kitchen_reward.map(|r| r.name().to_string()),
             },
         )
     };

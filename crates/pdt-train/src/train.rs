@@ -156,6 +156,7 @@ pub fn pretrain<E: Serialize + DeserializeOwned>(
                 labelled: None,
                 best_return: None,
                 labelled_best_return: None,
+                kitchen_reward: None,
             },
         )
     });
@@ -281,6 +282,7 @@ pub fn finetune<E: Serialize + DeserializeOwned>(
                 labelled: Some(labelled.indices().to_vec()),
                 best_return: Some(m.returns.max),
                 labelled_best_return: Some(labelled.max_return()),
+                kitchen_reward: m.kitchen_reward.map(|r| r.name().to_string()),
             },
         )
     });
