@@ -110,6 +110,9 @@ fn recipe(e: &Entry, transitions: Option<u64>) -> String {
     let what = match (e.behaviour, &e.policies) {
         (Some(Behaviour::Sac), Some(_)) => format!("{} {quality}, SAC, shipped policies", e.env),
         (Some(b), _) => format!("{} {quality}, {}", e.env, b.name().to_uppercase()),
+        (None, _) if e.env == pdt_data::EnvId::Kitchen => {
+            format!("{} {quality}, scripted controller", e.env)
+        }
         (None, _) => format!("{}, waypoint controller", e.env),
     };
     format!("{what}, seed {}, {size}", e.seed)

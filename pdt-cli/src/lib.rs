@@ -44,7 +44,7 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Record a D4RL-style dataset in MuJoCo (ARS or online-SAC behaviour policies; maze2d's waypoint controller).
+    /// Record a D4RL-style dataset in MuJoCo (ARS or online-SAC behaviour policies; maze2d's waypoint controller; kitchen's scripted controller).
     Collect(collect_cmds::CollectArgs),
     /// The paper's datasets by name: list them, build them (collect + convert), find them.
     #[command(subcommand)]

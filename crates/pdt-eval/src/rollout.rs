@@ -615,7 +615,7 @@ struct Live {
 
 impl Policy {
     /// The env an episode runs in: kitchen rewarded by the data's rule.
-    fn make_env(&self, name: EnvName) -> Result<Box<dyn Environment>> {
+    pub fn make_env(&self, name: EnvName) -> Result<Box<dyn Environment>> {
         if name.id == EnvId::Kitchen {
             let opts = KitchenOptions {
                 reward: Some(self.kitchen_reward),

@@ -267,3 +267,37 @@ fn cancelling_stops_an_evaluation() {
         "{err}"
     );
 }
+
+#[test]
+fn kitchen_is_rewarded_by_the_rule_its_data_were_labelled_by() {
+    let kitchen = EnvName {
+        id: EnvId::Kitchen,
+        version: Version::V4,
+    };
+    let path = Path::new("kitchen.mpk");
+    // The kettle on its burner and the slide cabinet open: the second and fourth target tasks,
+    // not the microwave the paper's order starts with.
+    let rewards = |rule: Option<&str>| {
+        let mut ckpt = checkpoint(Kind::Finetune, EnvId::Kitchen, 60, 9);
+        ckpt.dataset.kitchen_reward = rule.map(String::from);
+        let policy = Policy::from_artifact(&ckpt, path).unwrap();
+        let mut env = policy.make_env(kitchen).unwrap();
+        env.reset(Some(0));
+        let mut qpos = env.qpos();
+        qpos[23..30].copy_from_slice(&[-0.23, 0.75, 1.62, 0.99, 0.0, 0.0, -0.06]);
+        qpos[19] = 0.37;
+        env.set_state(&qpos, &vec![0.0; 29]).unwrap();
+        (0..3)
+            .map(|_| env.step(&[0.0; 9]).unwrap().reward)
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(rewards(Some("count")), [2.0, 2.0, 2.0]);
+    assert_eq!(rewards(Some("once")), [2.0, 0.0, 0.0]);
+    assert_eq!(rewards(Some("ordered")), [0.0, 0.0, 0.0]);
+    // Checkpoints that do not say are rewarded as the paper labels.
+    assert_eq!(rewards(None), [0.0, 0.0, 0.0]);
+    let mut ckpt = checkpoint(Kind::Finetune, EnvId::Kitchen, 60, 9);
+    ckpt.dataset.kitchen_reward = Some("sometimes".into());
+    let err = Policy::from_artifact(&ckpt, path).err().unwrap().to_string();
+    assert!(err.contains("kitchen_reward") && err.contains("sometimes"), "{err}");
+}
