@@ -71,10 +71,11 @@ wheel:
     @scripts/wheel.sh
 
 # Benchmarks against the Python references (`just bench convert`, `train`, `eval`, `cql`),
-# `just bench equivalence`: pdt's DT and CQL against independent PyTorch references, and
-# `just bench fsync`: what durable outputs cost; not tests.
+# `just bench equivalence`: pdt's DT and CQL against independent PyTorch references,
+# `just bench kitchen`: FrankaKitchen's step against gymnasium-robotics', and `just bench fsync`:
+# what durable outputs cost; not tests.
 bench what="convert": setup
-    if [ "{{what}}" != convert ] && [ "{{what}}" != fsync ]; then bench/setup_bench.sh; fi
+    case "{{what}}" in convert|fsync|kitchen) ;; *) bench/setup_bench.sh ;; esac
     cargo build --release -p pdt-cli
     {{python}} bench/{{what}}_bench.py --pdt {{root}}/target/release/pdt
 

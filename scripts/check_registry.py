@@ -1,6 +1,6 @@
 """Checks the registry datasets built in a cache (`pdt datasets build --all`): each file's sha256
-against its report and the registry, and sampled transitions replayed in gymnasium (maze2d in
-pdt's own env), as tests/py/test_registry.py does for the small builds CI makes.
+against its report and the registry, and sampled transitions replayed in gymnasium (kitchen in
+gymnasium-robotics, maze2d in pdt's own env), as tests/py/test_registry.py does for the small builds CI makes.
 
     .venv/bin/python scripts/check_registry.py [--dir DIR] [--samples 300]
 """
@@ -20,6 +20,7 @@ sys.path.insert(0, str(ROOT / "tests" / "py"))
 
 from pdtlib import sha256_file  # noqa: E402
 from test_collect import assert_replays  # noqa: E402
+from test_kitchen import assert_kitchen_replays  # noqa: E402
 from test_registry import assert_maze_replays  # noqa: E402
 
 GYM_IDS = {"hopper": "Hopper-v4", "halfcheetah": "HalfCheetah-v4", "walker2d": "Walker2d-v4"}
@@ -46,6 +47,8 @@ def main() -> int:
         try:
             if e["env"] in GYM_IDS:
                 assert_replays(GYM_IDS[e["env"]], r["hdf5"], samples=args.samples)
+            elif e["env"] == "kitchen":
+                assert_kitchen_replays(r["hdf5"], samples=args.samples)
             else:
                 with tempfile.TemporaryDirectory() as tmp:
                     assert_maze_replays(args.pdt, r["hdf5"], tmp, samples=args.samples)

@@ -22,6 +22,8 @@ import pdt.experiment
 from conftest import REPO
 
 SMOKE = REPO / "experiments" / "smoke.toml"
+# smoke.toml's jobs: two datasets x two seeds x 12.
+SMOKE_JOBS = 48
 # No machine here reaches the internet; Ray's usage report would only time out.
 os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
 
@@ -42,7 +44,7 @@ def local_run(tmp_path_factory) -> Path:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, check=False)
     assert out.returncode == 0, out.stderr.decode()[-2000:]
     summary = json.loads(out.stdout)
-    assert summary["run"]["done"] == summary["run"]["total"] == 24, summary
+    assert summary["run"]["done"] == summary["run"]["total"] == SMOKE_JOBS, summary
     return runs / "smoke"
 
 
@@ -78,7 +80,7 @@ def test_python_m_pdt_is_the_command_line():
 def test_ray_gives_the_local_table(cluster, local_run, tmp_path):
     result = pdt.experiment.run(SMOKE, executor="ray", runs=tmp_path, progress=False)
     run = result["run"]
-    assert (run["done"], run["already_done"], run["failed"], run["blocked"]) == (24, 0, [], []), run
+    assert (run["done"], run["already_done"], run["failed"], run["blocked"]) == (SMOKE_JOBS, 0, [], []), run
     here = tmp_path / "smoke"
     assert (here / "table.csv").read_text() == (local_run / "table.csv").read_text()
     assert (here / "table.md").read_text() == (local_run / "table.md").read_text()
@@ -103,7 +105,7 @@ def test_ray_gives_the_local_table(cluster, local_run, tmp_path):
 
     # Again: nothing to do, and it says so.
     again = pdt.experiment.run(SMOKE, executor="ray", runs=tmp_path, progress=False)
-    assert (again["run"]["done"], again["run"]["already_done"]) == (0, 24), again["run"]
+    assert (again["run"]["done"], again["run"]["already_done"]) == (0, SMOKE_JOBS), again["run"]
 
 
 def test_ray_resumes_what_is_missing(cluster, local_run, tmp_path):
@@ -140,8 +142,8 @@ def test_python_m_pdt_experiment_joins_a_cluster_by_address(cluster, local_run, 
          address, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, check=False)
     assert out.returncode == 0, out.stderr.decode()[-2000:]
     result = json.loads(out.stdout)
-    assert (result["run"]["done"], result["run"]["already_done"]) == (0, 24), result["run"]
-    assert "24 finished earlier" in result["message"]
+    assert (result["run"]["done"], result["run"]["already_done"]) == (0, SMOKE_JOBS), result["run"]
+    assert f"{SMOKE_JOBS} finished earlier" in result["message"]
     bad = subprocess.run([sys.executable, "-m", "pdt.experiment", str(tmp_path / "nope.toml")],
                          stderr=subprocess.PIPE, check=False)
     assert bad.returncode == 1

@@ -23,6 +23,9 @@ from test_bad_input import assert_clean_error
 
 ROOT = Path(__file__).resolve().parents[2]
 SMOKE = ROOT / "experiments" / "smoke.toml"
+# smoke.toml's jobs: per dataset (hopper, kitchen) and seed, pre-training, pdt x 2, pdt-joint x 2,
+# dt x 2, bc, cql x 2, cql-bc x 2.
+SMOKE_JOBS = 2 * 2 * 12
 # Student t's 0.975 quantiles, df 1..5.
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571}
 
@@ -72,8 +75,7 @@ def mean_ci(xs):
 def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
     root, out, seconds = smoke
     run = out["run"]
-    # Per seed: pre-training, pdt x 2, pdt-joint x 2, dt x 2, bc, cql x 2, cql-bc x 2.
-    assert run["total"] == 2 * 12 and run["done"] == run["total"], run
+    assert run["total"] == SMOKE_JOBS and run["done"] == run["total"], run
     assert not run["failed"] and not run["blocked"], run
     assert seconds < 180, seconds
     for job in json.loads((root / "plan.json").read_text())["jobs"]:
@@ -90,7 +92,8 @@ def test_smoke_runs_every_method_and_the_report_is_the_summaries(smoke):
             assert s["score"]["epochs_averaged"] == 2, (job["id"], s["score"])
     cells = cell_values(root)
     rows = list(csv.DictReader((root / "table.csv").open()))
-    assert len(rows) == len(cells) == 2 * 5 + 1  # five labelled methods x 2 sizes, BC once
+    # Per dataset: five labelled methods x 2 sizes, BC once.
+    assert len(rows) == len(cells) == 2 * (2 * 5 + 1)
     for r in rows:
         vals = cells[(r["dataset"], r["method"], r["labels"])]
         assert int(r["seeds"]) == len(vals) == 2
@@ -127,7 +130,7 @@ def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
     assert not list(root.glob("*.partial*"))
     # A learning-curve figure per training job.
     curves = sorted((root / "curves").glob("*.png"))
-    assert out["report"]["curves"] == len(curves) == 24, curves
+    assert out["report"]["curves"] == len(curves) == SMOKE_JOBS, curves
     with Image.open(root / "curves" / "pdt-hopper-medium-replay-l10-s0.png") as im:
         im.load()
         assert im.size == (1000, 380)
@@ -257,7 +260,7 @@ def test_killed_mid_way_and_run_again_gives_the_uninterrupted_table(pdt, smoke, 
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     done = len(list((runs / "smoke").rglob("summary.json")))
-    assert 0 < done < 24, done
+    assert 0 < done < SMOKE_JOBS, done
     check_ok(experiment(pdt, SMOKE, "--runs", runs, "--jobs", "2"))
     assert (runs / "smoke" / "table.csv").read_text() == (whole / "table.csv").read_text()
 
@@ -280,7 +283,7 @@ def test_sigterm_stops_the_jobs_and_running_again_gives_the_uninterrupted_table(
     last = stderr.strip().splitlines()[-1]
     assert last.startswith("error: stopped with ") and "resumes" in last, stderr
     done = len(list((runs / "smoke").rglob("summary.json")))
-    assert 0 < done < 24, done
+    assert 0 < done < SMOKE_JOBS, done
     assert not list((runs / "smoke").rglob("error.txt")), "a stopped job is not a failed one"
     check_ok(experiment(pdt, SMOKE, "--runs", runs, "--jobs", "2"))
     assert (runs / "smoke" / "table.csv").read_text() == (whole / "table.csv").read_text()
