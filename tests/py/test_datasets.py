@@ -38,7 +38,7 @@ def test_every_shipped_file_has_its_readme_hash_and_the_total_is_small():
         ("maze2d-umaze", ["collect", "maze2d-umaze", "--steps", "100k", "--seed", "0", "-o", "maze2d-umaze-v1.hdf5"]),
         ("hopper-medium-replay", ["collect", "hopper", "--quality", "medium-replay", "--seed", "0",
                                   "--budget-steps", "300k", "-o", "hopper-medium-replay-v2.hdf5"]),
-        ("kitchen-partial", ["collect", "kitchen", "--quality", "partial", "--episodes", "24",
+        ("kitchen-partial", ["collect", "kitchen", "--quality", "partial", "--episodes", "32",
                              "--seed", "0", "-o", "kitchen-partial-v0.hdf5"]),
     ],
 )

@@ -139,15 +139,16 @@ def test_figures_2_and_4_are_drawn_as_png_and_svg(smoke):
     assert out["report"]["plateau_md"] == str(root / "plateau.md")
     assert out["report"]["still_rising"] == []
     assert "| pdt-hopper-medium-replay-l10-s0 | | no full window |" in plateau, plateau
-    # Paired tests over smoke's two seeds: every PDT against every baseline it ran beside.
+    # Paired tests over smoke's two datasets x two seeds: every PDT against every baseline it ran
+    # beside.
     paired = (root / "paired.md").read_text()
     assert out["report"]["paired_md"] == str(root / "paired.md")
     got = {(c["a"], c["b"], c["labels"]) for c in out["report"]["paired"]}
     want = {(a, b, l) for a in ("pdt", "pdt-joint") for b in ("dt", "bc", "cql-bc") for l in ("10", "25")}
     assert got == want | {("pdt", "pdt-joint", "10"), ("pdt", "pdt-joint", "25")}, got
     for c in out["report"]["paired"]:
-        assert c["pairs"] == 2, c
-        assert f"| {c['labels']} | {c['a']} vs {c['b']} | 2 |" in paired, paired
+        assert c["pairs"] == 4, c
+        assert f"| {c['labels']} | {c['a']} vs {c['b']} | 4 |" in paired, paired
 
 
 def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, tmp_path):
@@ -166,7 +167,7 @@ def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, t
     raw = sorted(p.stem for p in (out / "raw").glob("*.json"))
     assert raw == sorted(j["id"] for j in plan["jobs"]), raw
     rows = list(csv.DictReader((out / "raw" / "scores.csv").open()))
-    assert len(rows) == sum(j["cell"] is not None for j in plan["jobs"]) == 22
+    assert len(rows) == sum(j["cell"] is not None for j in plan["jobs"]) == 2 * 22
     for r in rows:
         s = json.loads((root / r["job"] / "summary.json").read_text())
         assert float(r["d4rl_normalized"]) == pytest.approx(s["score"]["d4rl_normalized_mean"], abs=1e-3)
@@ -213,7 +214,7 @@ def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, t
 
 
 def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
-    """The paper-budget presets and cpu-small plan without running: Table 1's grid is 9
+    """The paper-budget presets and cpu-small plan without running: Table 1's grid is 10
     datasets x 3 seeds x (pre-training, BC, 3 label sizes x 5 methods)."""
     counts = {}
     for f in sorted((ROOT / "experiments").glob("*.toml")):
@@ -221,7 +222,10 @@ def test_every_preset_is_a_valid_experiment(pdt, tmp_path):
         jobs = json.loads(proc.stdout)
         counts[f.stem] = sum(j["job"]["job"] != "build" for j in jobs)
         assert not (tmp_path / f.stem).exists(), "a dry run wrote nothing"
-    assert counts["table1"] == 9 * 3 * (1 + 1 + 3 * 5), counts
+    # Per dataset and seed: pre-training, BC, and five labelled methods at each label size.
+    assert counts["table1"] == 10 * 3 * (1 + 1 + 3 * 5), counts
+    assert counts["cpu-table1"] == 10 * 3 * (1 + 1 + 3 * 5), counts
+    assert counts["cpu-kitchen"] == 3 * (1 + 1 + 2 * 4), counts
     assert counts["cpu-small"] == 9 * 2 * (1 + 1 + 3 * 5), counts
     assert counts["table2-mask"] == 3 * 3 * (2 + 3 * 2), counts
     assert counts["maze2d-rtg-head"] == 3 * (1 + 4 * 4), counts
