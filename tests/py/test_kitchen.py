@@ -271,3 +271,26 @@ def test_partial_and_mixed_plans_and_the_other_labelling_rules(run, tmp_path, re
     s = json.loads(proc.stdout)
     assert s["quality"] == "partial" and s["kitchen"]["reward"] == "ordered", s
     assert 0 < s["kitchen"]["target_planned"] < 6, s
+
+
+def test_a_kitchen_checkpoint_keeps_its_labelling_rule_and_eval_lists_the_tasks(run, tmp_path):
+    """Training on kitchen data records the rule its rewards were labelled by; `pdt eval --json`
+    says which tasks each episode did and how often each was done."""
+    from pdtlib import REPO
+
+    data = tmp_path / "count"
+    src = tmp_path / "kitchen-mixed.hdf5"
+    check_ok(run("collect", "kitchen", "--quality", "mixed", "--episodes", "3", "-o", src))
+    check_ok(run("convert", src, "-o", data, "--kitchen-reward", "count"))
+    cfg = REPO / "configs" / "demo.toml"
+    for name, dataset in (("shipped", REPO / "datasets" / "kitchen-partial"), ("count", data)):
+        ckpt = tmp_path / f"{name}.mpk"
+        check_ok(run("train", "dt", "--data", dataset, "--trajectories", "2", "--steps", "5",
+                     "--config", cfg, "--out", ckpt))
+        info = json.loads(check_ok(run("checkpoint", ckpt, "--json")).stdout)
+        assert info["dataset"]["kitchen_reward"] == ("count" if name == "count" else "ordered")
+    ev = json.loads(check_ok(run("eval", "--checkpoint", tmp_path / "shipped.mpk", "--episodes",
+                                 "2", "--max-steps", "30", "--json")).stdout)
+    assert ev["env"] == "FrankaKitchen-v1" and len(ev["episodes"]) == 2, ev
+    assert all(isinstance(e["tasks"], list) for e in ev["episodes"]), ev
+    assert isinstance(ev["task_rates"], dict), ev
