@@ -244,7 +244,10 @@ pub fn collect(args: CollectArgs) -> Result<()> {
     let env = EnvName::parse(&args.env)?;
     let kitchen = env.id == pdt_data::EnvId::Kitchen;
     if args.kitchen_reward.is_some() && !kitchen {
-        bail!("--kitchen-reward is kitchen's ({} has its env's rewards)", env.display());
+        bail!(
+            "--kitchen-reward is kitchen's ({} has its env's rewards)",
+            env.display()
+        );
     }
     let default_quality = if kitchen {
         Quality::Partial

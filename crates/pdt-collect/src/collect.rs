@@ -530,7 +530,10 @@ mod tests {
             Quality::Mixed,
         ] {
             assert_eq!(q.name().parse::<Quality>(), Ok(q));
-            assert_eq!(q.is_kitchen(), ["complete", "partial", "mixed"].contains(&q.name()));
+            assert_eq!(
+                q.is_kitchen(),
+                ["complete", "partial", "mixed"].contains(&q.name())
+            );
         }
         assert_eq!(
             pdt_model::names::<Quality>(),

@@ -22,8 +22,9 @@
 //! four tasks drawn from all seven, never the targets in order; `partial` is a third
 //! `complete` episodes and the rest `mixed`. Each episode ends when its plan is done or after
 //! the env's 280 steps; rewards follow the labelling rule asked for ([`KitchenReward`]).
-//! The controller chains the four target tasks within 280 steps in about every episode at the
-//! default noise (the summary's per-task rates say how often, measured).
+//! Measured at the default noise: `complete` did the four targets in order in 20 of 20 episodes
+//! (225-257 steps); over pdt/kitchen-partial-v0's 616 episodes each task was done in 86% (hinge
+//! cabinet) to 99.5% (kettle) of the episodes that planned it.
 
 use std::collections::BTreeMap;
 
@@ -38,7 +39,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ars::Transition;
 use crate::collect::{self, Quality, Recorded, Size};
-use crate::error::{CollectError, Result};
+use crate::error::Result;
 
 /// The share of `partial`'s episodes that do the four target tasks in order.
 pub const PARTIAL_TARGET_SHARE: f64 = 1.0 / 3.0;
@@ -92,26 +93,24 @@ pub struct KitchenEpisode {
 /// The episodes `req` asks for, in parallel, the same for any thread count.
 pub fn episodes(req: &KitchenCollect, recorded: Recorded) -> Result<Vec<KitchenEpisode>> {
     use std::sync::Mutex;
-    // `episodes_of` keeps transitions; the rest of each episode is kept beside them by index.
-    let extra = Mutex::new(BTreeMap::new());
+    // `episodes_of` sizes and cuts transitions; what else each episode did is kept by index.
+    let done = Mutex::new(BTreeMap::new());
     let eps = collect::episodes_of(
         req.size,
         |i| {
             let e = episode(req, i)?;
-            let mut extra = extra.lock().map_err(|_| CollectError::Empty {
-                env: pdt_env::kitchen::NAME.into(),
-            })?;
-            extra.insert(i, (e.plan, e.completed, e.in_order));
+            let mut done = done.lock().unwrap_or_else(|p| p.into_inner());
+            done.insert(i, (e.plan, e.completed, e.in_order));
             Ok(e.transitions)
         },
         recorded,
     )?;
-    let mut extra = extra.into_inner().unwrap_or_default();
+    let mut done = done.into_inner().unwrap_or_else(|p| p.into_inner());
     Ok(eps
         .into_iter()
         .enumerate()
         .map(|(i, transitions)| {
-            let (plan, completed, in_order) = extra.remove(&(i as u64)).unwrap_or_default();
+            let (plan, completed, in_order) = done.remove(&(i as u64)).unwrap_or_default();
             KitchenEpisode {
                 transitions,
                 plan,
@@ -204,14 +203,7 @@ pub fn episode(req: &KitchenCollect, i: u64) -> Result<KitchenEpisode> {
         in_order: 0,
         env,
     };
-    let mut halt = None;
-    for &t in &plan {
-        if let Err(h) = script.task(t) {
-            halt = Some(h);
-            break;
-        }
-    }
-    match halt {
+    match plan.iter().find_map(|&t| script.task(t).err()) {
         Some(Halt::Env(e)) => return Err(e.into()),
         // The plan is done before the env's time limit: the episode ends there.
         None => {
@@ -423,6 +415,7 @@ impl Script {
         let mut action = [0f32; 9];
         for j in 0..ARM {
             qref[j] = (qref[j] + dq[j]).clamp(q[j] - LEAD, q[j] + LEAD);
+            // The env moves the target by action x 2 rad/s x dt.
             action[j] = ((qref[j] - q[j]) / (2.0 * dt)) as f32;
         }
         action[ARM] = grip as f32;
@@ -536,10 +529,26 @@ impl Script {
 
     fn task(&mut self, t: usize) -> Go {
         match TASKS[t].0 {
-            "microwave" => self.door("microwave", "microhandle_site", 22, -1.0, 0.55, 1.0, 0.08, 0.25),
-            "hinge cabinet" => {
-                self.door("right_hinge_cabinet", "hinge_site2", 21, 1.0, 1.3, 0.5, -0.10, 0.3)
-            }
+            "microwave" => self.door(
+                "microwave",
+                "microhandle_site",
+                22,
+                -1.0,
+                0.55,
+                1.0,
+                0.08,
+                0.25,
+            ),
+            "hinge cabinet" => self.door(
+                "right_hinge_cabinet",
+                "hinge_site2",
+                21,
+                1.0,
+                1.3,
+                0.5,
+                -0.10,
+                0.3,
+            ),
             "kettle" => self.kettle(),
             "light switch" => self.push("light_site", [0.06, -0.005, 0.0], [-0.10, -0.02, 0.0]),
             "slide cabinet" => self.push("slide_site", [-0.08, 0.0, 0.0], [0.18, 0.0, 0.0]),

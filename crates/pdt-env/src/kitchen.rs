@@ -577,7 +577,10 @@ mod tests {
         for axis in 0..3 {
             let predicted: f64 = (0..ARM).map(|c| j[axis][c] * dq[c]).sum();
             let got = moved[axis] - start.pos[axis];
-            assert!((predicted - got).abs() < 2e-3, "axis {axis}: {predicted} vs {got}");
+            assert!(
+                (predicted - got).abs() < 2e-3,
+                "axis {axis}: {predicted} vs {got}"
+            );
         }
         assert_eq!(env.qpos()[..ARM], INIT_QPOS[..ARM]);
         assert!(k.site("kettle_site").is_ok() && k.joint_anchor("microwave").is_ok());

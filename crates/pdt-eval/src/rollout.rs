@@ -16,8 +16,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use burn::prelude::*;
-use pdt_data::{Cancel, EnvId};
 use pdt_data::kitchen::KitchenReward;
+use pdt_data::{Cancel, EnvId};
 use pdt_env::{EnvName, Environment, Kitchen, KitchenOptions, make_env};
 use pdt_model::fused::step::{Head, Scratch, Slot, StepModel, Window};
 use pdt_model::mlp::Actor;

@@ -298,6 +298,12 @@ fn kitchen_is_rewarded_by_the_rule_its_data_were_labelled_by() {
     assert_eq!(rewards(None), [0.0, 0.0, 0.0]);
     let mut ckpt = checkpoint(Kind::Finetune, EnvId::Kitchen, 60, 9);
     ckpt.dataset.kitchen_reward = Some("sometimes".into());
-    let err = Policy::from_artifact(&ckpt, path).err().unwrap().to_string();
-    assert!(err.contains("kitchen_reward") && err.contains("sometimes"), "{err}");
+    let err = Policy::from_artifact(&ckpt, path)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("kitchen_reward") && err.contains("sometimes"),
+        "{err}"
+    );
 }
