@@ -145,7 +145,7 @@ def test_registry_errors_are_one_line(run, tmp_path, monkeypatch):
 def test_no_listing_of_pdts_data_wears_a_d4rl_name(run, tmp_path):
     p = check_ok(run("datasets", "list", "--dir", tmp_path, "--json"))
     rows = json.loads(p.stdout)
-    assert len(rows) == 10
+    assert len(rows) == 11
     for row in rows:
         assert row["name"].startswith("pdt/") and row["name"].endswith("-v0"), row
         assert "regenerates" not in row and "-v2" not in json.dumps(row), row
