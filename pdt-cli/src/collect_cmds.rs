@@ -57,8 +57,8 @@ pub struct CollectArgs {
     /// directory: a longer budget later continues it.
     #[arg(long, value_parser = pdt_train::parse_steps)]
     pub sac_steps: Option<u64>,
-    /// Episodes to record (locomotion; default 100; medium-replay keeps every training
-    /// rollout unless set, else spreads this many over training).
+    /// Episodes to record (locomotion and kitchen; default 100; medium-replay keeps every
+    /// training rollout unless set, else spreads this many over training).
     #[arg(long, conflicts_with = "transitions")]
     pub episodes: Option<usize>,
     /// Record exactly this many transitions, the last episode cut and marked a time limit
