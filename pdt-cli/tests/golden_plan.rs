@@ -56,20 +56,24 @@ fn smoke_plans_the_jobs_the_command_line_planner_planned() {
     let repo = repo();
     let x = Experiment::load(&repo.join("experiments/smoke.toml")).unwrap();
     let plan = x.plan(&root, 1).unwrap();
+    // The golden plan predates kitchen in smoke.toml: its jobs come first, in its order, and
+    // kitchen's follow.
+    let ids: Vec<&str> = plan.jobs.iter().map(|n| n.id.as_str()).collect();
+    let old_ids: Vec<&str> = golden.jobs.iter().map(|j| j.id.as_str()).collect();
     assert_eq!(
-        plan.jobs.iter().map(|n| n.id.as_str()).collect::<Vec<_>>(),
-        golden
-            .jobs
-            .iter()
-            .map(|j| j.id.as_str())
-            .collect::<Vec<_>>(),
+        ids[..old_ids.len().min(ids.len())],
+        old_ids[..],
         "the same jobs, in the same order"
+    );
+    assert!(
+        ids[old_ids.len()..].iter().all(|id| id.contains("kitchen-partial")),
+        "{ids:?}"
     );
     // The old command lines of fine-tuning read their pre-trained checkpoints: make them.
     for node in plan
         .jobs
         .iter()
-        .filter(|n| matches!(n.job, Job::Pretrain(_)))
+        .filter(|n| matches!(n.job, Job::Pretrain(_)) && old_ids.contains(&n.id.as_str()))
     {
         pdt_job::execute(&node.job.under(&root), &Quiet).unwrap();
     }
