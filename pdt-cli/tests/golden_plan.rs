@@ -66,7 +66,9 @@ fn smoke_plans_the_jobs_the_command_line_planner_planned() {
         "the same jobs, in the same order"
     );
     assert!(
-        ids[old_ids.len()..].iter().all(|id| id.contains("kitchen-partial")),
+        ids[old_ids.len()..]
+            .iter()
+            .all(|id| id.contains("kitchen-partial")),
         "{ids:?}"
     );
     // The old command lines of fine-tuning read their pre-trained checkpoints: make them.
