@@ -29,7 +29,7 @@ pub struct ConvertArgs {
     pub out: PathBuf,
     /// The environment (halfcheetah, hopper, walker2d, maze2d-umaze, maze2d-medium,
     /// maze2d-large, kitchen). From a Minari dataset's env_spec, else guessed from the file
-    /// name, when omitted.
+    /// name, else from the file's metadata/env (what `pdt collect` writes), when omitted.
     #[arg(long, value_parser = parse_env)]
     pub env: Option<EnvId>,
     /// Replace the output directory if it exists.

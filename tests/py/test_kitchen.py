@@ -248,7 +248,8 @@ def test_partial_and_mixed_plans_and_the_other_labelling_rules(run, tmp_path, re
     """`mixed` never plans the targets in order and does the other tasks too; `partial` plans
     some episodes as the targets in order; `--kitchen-reward count` records Minari's per-step
     count, which `pdt convert --kitchen-reward count` computes again from the states."""
-    out = tmp_path / "kitchen-mixed.hdf5"
+    # No "kitchen" in the name: convert reads the env from the file's metadata/env.
+    out = tmp_path / "mixed.hdf5"
     proc = run("collect", "kitchen", "--quality", "mixed", "--episodes", "4", "--seed", "3",
                "--kitchen-reward", "count", "-o", out, "--json")
     check_ok(proc)

@@ -100,7 +100,10 @@ pub fn env_for(input: &Path, env: Option<EnvId>) -> Result<EnvId> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    EnvId::guess_from_file_name(&name).ok_or(DataError::EnvNotGuessed { name })
+    // Then the file's own `metadata/env` (pdt collect writes the gymnasium id there).
+    EnvId::guess_from_file_name(&name)
+        .or_else(|| crate::d4rl::metadata_env(input))
+        .ok_or(DataError::EnvNotGuessed { name })
 }
 
 /// A D4RL HDF5 file, or a Minari dataset's directory.

@@ -12,6 +12,7 @@ use hdf5_pure as h5;
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
+use crate::EnvId;
 use crate::error::{DataError, Result};
 use crate::values::{InfoColumn, MetaArray, MetaNode, Values, each_values};
 
@@ -143,6 +144,14 @@ pub(crate) fn open_hdf5(path: &Path) -> Result<h5::File> {
         });
     }
     h5::File::open_streaming(path).map_err(|e| h5_err(path, e))
+}
+
+/// The env a D4RL file's `metadata/env` names (`Hopper-v4`, `FrankaKitchen-v1`: what
+/// `pdt collect` writes), read without the rest of the file; `None` where it has none.
+pub(crate) fn metadata_env(path: &Path) -> Option<EnvId> {
+    let file = open_hdf5(path).ok()?;
+    let names = file.dataset("metadata/env").ok()?.read_string().ok()?;
+    EnvId::guess_from_file_name(names.first()?)
 }
 
 /// Lower-case hex of a digest (how pdt prints every sha256).

@@ -88,7 +88,7 @@ pub enum DataError {
     Hdf5Write { path: PathBuf, detail: String },
 
     #[error(
-        "cannot tell the env from the file name '{name}'; pass --env, or env= in Python (one of: {})",
+        "cannot tell the env from the file name '{name}' or its metadata/env; pass --env, or env= in Python (one of: {})",
         crate::EnvId::ALL.map(|e| e.name()).join(", ")
     )]
     EnvNotGuessed { name: String },
