@@ -31,6 +31,8 @@ D4RL = {
     "walker2d-medium-replay-v2": (302_000, 1093, None),
     "walker2d-medium-expert-v2": (2_000_000, 2191, None),
     "maze2d-large-v1": (4_000_000, None, None),
+    # The paper's Table 1 gives 601 trajectories; Minari's partial-v2 has 156,560 steps in 621.
+    "kitchen-partial-v0": (None, 601, None),
 }
 
 
@@ -60,7 +62,7 @@ def main() -> None:
         old = regenerates.get(e["name"])
         t, n, norm = D4RL.get(old, (None, None, None))
         p = r.get("policy_eval")
-        behaviour = e.get("behaviour") or "waypoint"
+        behaviour = e.get("behaviour") or ("scripted" if e["env"] == "kitchen" else "waypoint")
         pol = (f"{behaviour.upper()} {p['medium_normalized']:.1f} / {p['expert_normalized']:.1f}"
                if p else behaviour)
         print(f"| {e['name']} | {s['transitions']:,} | {s['trajectories']:,} "
