@@ -29,7 +29,7 @@
 use std::collections::BTreeMap;
 
 use nalgebra::{Matrix3, Matrix6, SMatrix, SVector, Vector3, Vector6};
-use pdt_data::kitchen::{KitchenReward, Labeller, TARGET_ORDER, TASKS, within_reach};
+use pdt_data::kitchen::{KitchenReward, Labeller, TARGET_ORDER, TASKS, target_tasks, within_reach};
 use pdt_env::kitchen::{ARM, Kinematics};
 use pdt_env::{EnvError, Environment, Kitchen, KitchenOptions};
 use rand::{RngExt, SeedableRng};
@@ -123,7 +123,7 @@ pub fn episodes(req: &KitchenCollect, recorded: Recorded) -> Result<Vec<KitchenE
 
 /// Per-task rates over `episodes`.
 pub fn stats(episodes: &[KitchenEpisode], reward: KitchenReward) -> KitchenStats {
-    let target = target_plan();
+    let target = target_tasks();
     let mut tasks: BTreeMap<String, TaskRate> = TASKS
         .iter()
         .map(|t| (t.0.to_string(), TaskRate::default()))
@@ -146,16 +146,9 @@ pub fn stats(episodes: &[KitchenEpisode], reward: KitchenReward) -> KitchenStats
     }
 }
 
-fn target_plan() -> Vec<usize> {
-    TARGET_ORDER
-        .iter()
-        .filter_map(|n| TASKS.iter().position(|t| t.0 == *n))
-        .collect()
-}
-
 /// Episode `i`'s plan: the targets in order, or four of the seven tasks that are not.
 fn plan(quality: Quality, rng: &mut ChaCha8Rng) -> Vec<usize> {
-    let target = target_plan();
+    let target = target_tasks();
     let complete = match quality {
         Quality::Complete => true,
         Quality::Partial => rng.random_bool(PARTIAL_TARGET_SHARE),
@@ -189,7 +182,7 @@ pub fn episode(req: &KitchenCollect, i: u64) -> Result<KitchenEpisode> {
     })?;
     let obs = env.reset(Some(seed));
     let kin = env.kinematics()?;
-    let target = target_plan();
+    let target = target_tasks();
     let mut script = Script {
         r0: to_matrix(kin.end_effector().rot),
         kin,
@@ -719,7 +712,7 @@ mod tests {
     #[test]
     fn mixed_plans_never_are_the_targets_in_order_and_partial_mixes_both() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let target = target_plan();
+        let target = target_tasks();
         let mut targets = 0;
         for _ in 0..300 {
             let p = plan(Quality::Mixed, &mut rng);
