@@ -122,16 +122,7 @@ fn list(args: ListArgs) -> Result<()> {
     let root = args.cache.root();
     let entries = registry::entries()?;
     if args.json {
-        let rows: Vec<serde_json::Value> = entries
-            .iter()
-            .map(|e| {
-                let mut v = serde_json::to_value(e).unwrap_or_default();
-                v["built"] = e.built(&root).map(|r| serde_json::json!(r)).into();
-                v["path"] = e.dir(&root).display().to_string().into();
-                v
-            })
-            .collect();
-        return out(&serde_json::to_string_pretty(&rows)?);
+        return out(&serde_json::to_string_pretty(&registry::listing(&root)?)?);
     }
     let mut text = format!(
         "datasets in {} (pdt's regenerations in MuJoCo, not D4RL's files)\n",
@@ -159,21 +150,12 @@ fn list(args: ListArgs) -> Result<()> {
 }
 
 fn path(args: PathArgs) -> Result<()> {
-    let root = args.cache.root();
-    let e = registry::get(&args.name)?;
-    if e.built(&root).is_none() {
-        bail!(
-            "{} is not built in {}: run `pdt datasets build {}`",
-            e.name,
-            root.display(),
-            e.name
-        );
-    }
-    out(&e.dir(&root).display().to_string())
+    let dir = registry::built_dir(&args.name, &args.cache.root())?;
+    out(&dir.display().to_string())
 }
 
 /// One collect bar per dataset and one conversion bar for all.
-pub(crate) struct BuildBars {
+pub struct BuildBars {
     collect: Vec<(String, CollectBar)>,
     convert: Bars,
     transitions: Option<u64>,
@@ -226,12 +208,13 @@ impl registry::BuildObserver for BuildBars {
 }
 
 impl BuildBars {
-    /// The bars of one dataset's build (an experiment's build job).
-    pub(crate) fn one(entry: &Entry) -> BuildBars {
+    /// The bars of one dataset's build (an experiment's build job, `pdt.datasets.build`), at
+    /// `transitions` when resized.
+    pub fn one(entry: &Entry, transitions: Option<u64>) -> BuildBars {
         BuildBars {
             collect: vec![(entry.name.clone(), CollectBar::new(false))],
             convert: Bars::new(),
-            transitions: None,
+            transitions,
             quiet: false,
         }
     }

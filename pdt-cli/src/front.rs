@@ -31,7 +31,7 @@ impl Front for Terminal {
     }
 
     fn building(&self, entry: &Entry) -> Box<dyn BuildObserver + '_> {
-        Box::new(BuildBars::one(entry))
+        Box::new(BuildBars::one(entry, None))
     }
 
     fn cancel(&self) -> Cancel {

@@ -23,6 +23,7 @@ use std::sync::{Arc, OnceLock};
 
 use clap::{Parser, Subcommand};
 
+pub use datasets_cmds::BuildBars;
 pub use lab_cmds::{Ran, job_launcher, run_experiment};
 
 /// Pre-trained Decision Transformers for semi-supervised offline RL: convert D4RL data, pre-train

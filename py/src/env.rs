@@ -4,7 +4,7 @@ use numpy::{PyArray1, PyReadonlyArray1};
 use pyo3::prelude::*;
 
 use pdt_data::EnvId;
-use pdt_env::{EnvError, EnvName, Environment, Kitchen, KitchenOptions, MadeEnv};
+use pdt_env::{EnvError, EnvName, Environment, InfoValue, Kitchen, KitchenOptions, MadeEnv};
 
 use crate::errors::{Class, Failure};
 
@@ -143,6 +143,24 @@ impl PyEnv {
             .set_state(qpos.as_slice()?, qvel.as_slice()?)
             .map_err(Failure::from)?;
         Ok(PyArray1::from_vec(py, obs))
+    }
+
+    /// gymnasium's `info` numbers of the last reset or step: `(key, value, is_float32)`.
+    fn info(&self) -> Vec<(&'static str, f64, bool)> {
+        self.env()
+            .info()
+            .into_iter()
+            .map(|(k, v)| match v {
+                InfoValue::F64(x) => (k, x, false),
+                InfoValue::F32(x) => (k, f64::from(x), true),
+            })
+            .collect()
+    }
+
+    /// `None`: the env never truncates itself, gymnasium's `TimeLimit` does (`gymnasium.make`).
+    #[pyo3(signature = (steps))]
+    fn set_time_limit(&mut self, steps: Option<usize>) {
+        self.env_mut().set_time_limit(steps);
     }
 
     fn qpos<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {

@@ -5,6 +5,7 @@ use pyo3::create_exception;
 use pyo3::exceptions::{PyException, PyFileExistsError, PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
 
+use pdt_collect::CollectError;
 use pdt_data::DataError;
 use pdt_env::EnvError;
 use pdt_eval::EvalError;
@@ -106,7 +107,29 @@ pub(crate) fn job_class(e: &JobError) -> Class {
         JobError::Train(t) => train_class(t),
         JobError::Data(d) => data_class(d),
         JobError::Eval(e) => eval_class(e),
-        JobError::Collect(_) => Class::Other,
+        JobError::Collect(c) => collect_class(c),
+    }
+}
+
+pub(crate) fn collect_class(e: &CollectError) -> Class {
+    match e {
+        CollectError::Env(e) => env_class(e),
+        CollectError::Data(d) => data_class(d),
+        CollectError::Interrupted { .. } | CollectError::SacInterrupted { .. } => {
+            Class::Interrupted
+        }
+        // A name not in the registry, or not built yet: the argument cannot be used.
+        CollectError::Registry { .. } => Class::Value,
+        _ => Class::Other,
+    }
+}
+
+impl From<CollectError> for Failure {
+    fn from(e: CollectError) -> Self {
+        Failure {
+            class: collect_class(&e),
+            message: e.to_string(),
+        }
     }
 }
 

@@ -5,9 +5,11 @@
 //! and the `pdt` binary compute the same thing: the summaries are the CLI's `--json` objects
 //! (handed over as JSON text), the errors are the CLI's messages.
 //!
-//! By subject: [`data`] (conversion, export, datasets as numpy), [`train`] (every training and
+//! By subject: [`data`] (conversion, export, datasets as numpy), [`datasets`] (the registry by
+//! name), [`train`] (every training and
 //! evaluation run: keyword arguments made into pdt-job's typed job by the CLI's rule), [`eval`]
-//! (a policy in the caller's loop), [`env`] (MuJoCo environments), [`experiment`] (plans, the
+//! (a policy in the caller's loop), [`env`] (MuJoCo environments), [`vec_env`] (N of them
+//! stepped in one call), [`experiment`] (plans, the
 //! local executor, the job directories' contract the Ray executor shares), [`errors`].
 //!
 //! Long calls run on a worker thread with the GIL released while the calling thread watches
@@ -18,15 +20,18 @@
 
 mod blocking;
 mod data;
+mod datasets;
 mod env;
 mod errors;
 mod eval;
 mod experiment;
 mod train;
+mod vec_env;
 
 use pyo3::prelude::*;
 
 use data::{PyDataset, convert, export, export_minari};
+use datasets::{datasets_build, datasets_list, datasets_path, datasets_resolve};
 use env::PyEnv;
 use errors::PdtError;
 use eval::PyPolicy;
@@ -35,6 +40,7 @@ use experiment::{
     job_command, job_finished, set_assets_dir,
 };
 use train::run_job;
+use vec_env::PyVecEnv;
 
 #[pymodule]
 fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -62,8 +68,13 @@ fn _pdt(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(job_finished, m)?)?;
     m.add_function(wrap_pyfunction!(job_command, m)?)?;
     m.add_function(wrap_pyfunction!(datasets_dir, m)?)?;
+    m.add_function(wrap_pyfunction!(datasets_list, m)?)?;
+    m.add_function(wrap_pyfunction!(datasets_path, m)?)?;
+    m.add_function(wrap_pyfunction!(datasets_build, m)?)?;
+    m.add_function(wrap_pyfunction!(datasets_resolve, m)?)?;
     m.add_class::<PyDataset>()?;
     m.add_class::<PyPolicy>()?;
     m.add_class::<PyEnv>()?;
+    m.add_class::<PyVecEnv>()?;
     Ok(())
 }

@@ -6,7 +6,11 @@ installed there, never against the source tree.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+# Rendering (check_env's render check, RecordVideo) on a machine without a display: Mesa's EGL.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import h5py
 import numpy as np

@@ -25,9 +25,10 @@ def test_make_env_steps_like_gymnasium(env_id):
     for episode in range(2):
         # The reset noise comes from different generators (numpy's PCG64, pdt's ChaCha8): start
         # pdt from the state gymnasium drew, then step both with the same actions.
-        o_ref, _ = ref.reset(seed=10 + episode)
+        o_ref, info_ref = ref.reset(seed=10 + episode)
         o, info = env.reset(seed=10 + episode)
-        assert info == {} and o.dtype == np.float64 and o.shape == o_ref.shape
+        assert list(info) == list(info_ref)  # the values: test_gym.py
+        assert o.dtype == np.float64 and o.shape == o_ref.shape
         o = env.set_state(ref.unwrapped.data.qpos, ref.unwrapped.data.qvel)
         np.testing.assert_array_equal(o, o_ref)
         for t in range(200):

@@ -209,6 +209,16 @@ pub fn resolve_in(arg: &Path, root: &Path) -> Result<PathBuf> {
     let Some(entry) = arg.to_str().map(find).transpose()?.flatten() else {
         return Ok(arg.to_path_buf());
     };
+    built_entry_dir(entry, root)
+}
+
+/// Where registry dataset `name` is built under `root`, or the one-line error `--data NAME`
+/// gives when it is not built (how to build it, and what that costs).
+pub fn built_dir(name: &str, root: &Path) -> Result<PathBuf> {
+    built_entry_dir(get(name)?, root)
+}
+
+fn built_entry_dir(entry: &Entry, root: &Path) -> Result<PathBuf> {
     if entry.built(root).is_some() {
         return Ok(entry.dir(root));
     }
@@ -224,6 +234,20 @@ pub fn resolve_in(arg: &Path, root: &Path) -> Result<PathBuf> {
             entry.name
         ),
     })
+}
+
+/// `pdt datasets list --json`'s rows: each entry's recipe, `built` (its build report, or
+/// null) and `path` under `root`.
+pub fn listing(root: &Path) -> Result<Vec<serde_json::Value>> {
+    Ok(entries()?
+        .iter()
+        .map(|e| {
+            let mut v = serde_json::to_value(e).unwrap_or_default();
+            v["built"] = e.built(root).map(|r| serde_json::json!(r)).into();
+            v["path"] = e.dir(root).display().to_string().into();
+            v
+        })
+        .collect())
 }
 
 /// "40 s", "12 min", "2.5 h".

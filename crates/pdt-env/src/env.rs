@@ -11,7 +11,7 @@ use crate::error::{EnvError, Result};
 use crate::kitchen::{Kitchen, KitchenOptions};
 use crate::maze::{Maze, MazeLayout};
 use crate::sim::{Sim, load_model};
-use crate::{Environment, Step};
+use crate::{Environment, Info, InfoValue, Step};
 
 /// gymnasium's v4 and v5 locomotion envs differ in the walker's XML and in whether the step that
 /// falls over still earns the healthy reward (v4 does, as D4RL's gym-v3 data does).
@@ -193,6 +193,8 @@ pub struct Locomotion {
     name: String,
     sim: Sim,
     frame_skip: usize,
+    /// gymnasium's `info` of the last reset or step.
+    info: Info,
 }
 
 impl Locomotion {
@@ -218,8 +220,9 @@ impl Locomotion {
             id,
             version,
             name: EnvName { id, version }.display(),
-            sim: Sim::new(model),
+            sim: Sim::new(model, id.max_episode_steps()),
             frame_skip,
+            info: Vec::new(),
         })
     }
 
@@ -250,6 +253,24 @@ impl Locomotion {
                 state_ok && 0.7 < z && z < f64::INFINITY && -0.2 < angle && angle < 0.2
             }
             Robot::Walker2d => 0.8 < z && z < 2.0 && -1.0 < angle && angle < 1.0,
+        }
+    }
+
+    /// `qpos[1] - init_qpos[1]`: v5's `z_distance_from_origin`.
+    fn z_distance(&self) -> f64 {
+        self.sim.data.qpos()[1] - self.sim.init_qpos[1]
+    }
+
+    /// gymnasium's `_get_reset_info`: v4's is empty, v5's the position.
+    fn reset_info(&self) -> Info {
+        let x = InfoValue::F64(self.sim.data.qpos()[0]);
+        match (self.version, self.robot) {
+            (Version::V4, _) => Vec::new(),
+            (Version::V5, Robot::HalfCheetah) => vec![("x_position", x)],
+            (Version::V5, _) => vec![
+                ("x_position", x),
+                ("z_distance_from_origin", InfoValue::F64(self.z_distance())),
+            ],
         }
     }
 
@@ -308,6 +329,7 @@ impl Environment for Locomotion {
         let qvel = plus(&self.sim.init_qvel, &qvel);
         // Lengths come from the model itself, so this cannot fail.
         let _ = self.sim.set_state(&self.name, &qpos, &qvel);
+        self.info = self.reset_info();
         self.obs()
     }
 
@@ -320,20 +342,46 @@ impl Environment for Locomotion {
         let x_velocity = (x_after - x_before) / self.dt();
         // numpy computes `w * sum(square(a))` in float32 for a float32 action, summing in order.
         let squares = action.iter().fold(0.0f32, |s, &a| s + a * a);
-        let ctrl_cost = f64::from(self.ctrl_cost_weight() * squares);
+        let ctrl_cost32 = self.ctrl_cost_weight() * squares;
+        let ctrl_cost = f64::from(ctrl_cost32);
         let forward_reward = x_velocity;
         let healthy = self.is_healthy();
+        let healthy_reward = match self.version {
+            Version::V4 => 1.0,
+            Version::V5 => f64::from(u8::from(healthy)),
+        };
         let (reward, terminated) = match self.robot {
             Robot::HalfCheetah => (forward_reward - ctrl_cost, false),
             Robot::Hopper | Robot::Walker2d => {
-                let healthy_reward = match self.version {
-                    Version::V4 => 1.0,
-                    Version::V5 => f64::from(u8::from(healthy)),
-                };
                 ((forward_reward + healthy_reward) - ctrl_cost, !healthy)
             }
         };
-        let truncated = self.sim.finish(terminated, self.max_episode_steps());
+        let (x, v) = (InfoValue::F64(x_after), InfoValue::F64(x_velocity));
+        let (forward, ctrl) = (InfoValue::F64(forward_reward), InfoValue::F32(-ctrl_cost32));
+        self.info = match (self.version, self.robot) {
+            (Version::V4, Robot::HalfCheetah) => vec![
+                ("x_position", x),
+                ("x_velocity", v),
+                ("reward_run", forward),
+                ("reward_ctrl", ctrl),
+            ],
+            (Version::V4, _) => vec![("x_position", x), ("x_velocity", v)],
+            (Version::V5, Robot::HalfCheetah) => vec![
+                ("x_position", x),
+                ("x_velocity", v),
+                ("reward_forward", forward),
+                ("reward_ctrl", ctrl),
+            ],
+            (Version::V5, _) => vec![
+                ("x_position", x),
+                ("z_distance_from_origin", InfoValue::F64(self.z_distance())),
+                ("x_velocity", v),
+                ("reward_forward", forward),
+                ("reward_ctrl", ctrl),
+                ("reward_survive", InfoValue::F64(healthy_reward)),
+            ],
+        };
+        let truncated = self.sim.finish(terminated);
         Ok(Step {
             obs: self.obs(),
             reward,
@@ -353,5 +401,13 @@ impl Environment for Locomotion {
 
     fn qvel(&self) -> Vec<f64> {
         self.sim.data.qvel().to_vec()
+    }
+
+    fn info(&self) -> Info {
+        self.info.clone()
+    }
+
+    fn set_time_limit(&mut self, steps: Option<usize>) {
+        self.sim.time_limit = steps;
     }
 }

@@ -247,7 +247,7 @@ impl Kitchen {
         }
         let dir = kitchen_assets_dir()?;
         let model = load_model(&dir.join("kitchen_assets/kitchen_env_model.xml"))?;
-        let sim = Sim::new(model);
+        let sim = Sim::new(model, opts.max_episode_steps);
         if (sim.nq(), sim.nv(), sim.ctrl_range().0.len()) != (NQ, NV, ROBOT) {
             return Err(EnvError::Model {
                 path: dir,
@@ -377,6 +377,10 @@ impl Environment for Kitchen {
         (vec![-1.0; ROBOT], vec![1.0; ROBOT])
     }
 
+    fn set_time_limit(&mut self, steps: Option<usize>) {
+        self.sim.time_limit = steps;
+    }
+
     fn max_episode_steps(&self) -> usize {
         self.opts.max_episode_steps
     }
@@ -435,7 +439,7 @@ impl Environment for Kitchen {
         }
         let terminated =
             self.opts.terminate_on_tasks_completed && self.episode_done.len() == self.goal.len();
-        let truncated = self.sim.finish(terminated, self.opts.max_episode_steps);
+        let truncated = self.sim.finish(terminated);
         Ok(Step {
             obs: self.d4rl_obs(),
             reward,

@@ -36,6 +36,17 @@ pub struct Step {
     pub truncated: bool,
 }
 
+/// One value of a step's `info`: gymnasium's envs give `reward_ctrl` as float32 (a float32
+/// action's cost) and the rest as float64, and a vector env's info arrays take that dtype.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum InfoValue {
+    F64(f64),
+    F32(f32),
+}
+
+/// A step's or a reset's `info`, in gymnasium's key order.
+pub type Info = Vec<(&'static str, InfoValue)>;
+
 /// One environment in gymnasium's shape.
 pub trait Environment: Send {
     /// The env's name (`Hopper-v4`).
@@ -63,4 +74,14 @@ pub trait Environment: Send {
     fn task_completions(&self) -> Option<Vec<&'static str>> {
         None
     }
+    /// The numbers gymnasium 1.4.0's env of the same id puts in `info` after the last `reset`
+    /// or `step` (`x_position`, `reward_run`, ...); empty where it puts none (D4RL's maze2d).
+    /// Kitchen's task lists are [`Kitchen`]'s own.
+    fn info(&self) -> Info {
+        Vec::new()
+    }
+    /// After how many steps the env truncates an episode itself: `Some(n)` (by default
+    /// [`Environment::max_episode_steps`], as `gymnasium.make` sets `TimeLimit`), or `None` to
+    /// leave it to a wrapper, as gymnasium's envs leave it to `TimeLimit`.
+    fn set_time_limit(&mut self, steps: Option<usize>);
 }

@@ -150,7 +150,7 @@ impl Maze {
             .map_or([0.0, 0.0], |&(i, j)| [i as f64, j as f64]);
         Ok(Maze {
             layout,
-            sim: Sim::new(model),
+            sim: Sim::new(model, layout.max_episode_steps()),
             starts,
             goal,
         })
@@ -204,6 +204,10 @@ impl Environment for Maze {
         self.sim.ctrl_range()
     }
 
+    fn set_time_limit(&mut self, steps: Option<usize>) {
+        self.sim.time_limit = steps;
+    }
+
     fn max_episode_steps(&self) -> usize {
         self.layout.max_episode_steps()
     }
@@ -237,7 +241,7 @@ impl Environment for Maze {
         let obs = self.obs();
         let dist = ((obs[0] - self.goal[0]).powi(2) + (obs[1] - self.goal[1]).powi(2)).sqrt();
         let reward = if dist <= 0.5 { 1.0 } else { 0.0 };
-        let truncated = self.sim.finish(false, self.max_episode_steps());
+        let truncated = self.sim.finish(false);
         Ok(Step {
             obs,
             reward,

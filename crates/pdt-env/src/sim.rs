@@ -58,6 +58,9 @@ pub(crate) struct Sim {
     pub rng: ChaCha8Rng,
     pub elapsed: usize,
     pub done: bool,
+    /// The steps after which the env truncates an episode itself (gymnasium's `TimeLimit`);
+    /// `None` when a wrapper does it (`gymnasium.make` of pdt's registered envs).
+    pub time_limit: Option<usize>,
     warnings: Vec<i32>,
 }
 
@@ -69,7 +72,8 @@ const INSTABILITY: [(MjtWarning, &str); 3] = [
 ];
 
 impl Sim {
-    pub fn new(model: Arc<MjModel>) -> Sim {
+    /// A simulation whose episodes are truncated after `max_steps` steps.
+    pub fn new(model: Arc<MjModel>, max_steps: usize) -> Sim {
         let data = MjData::new(model);
         let init_qpos = data.qpos().to_vec();
         let init_qvel = data.qvel().to_vec();
@@ -81,6 +85,7 @@ impl Sim {
             rng: ChaCha8Rng::seed_from_u64(0),
             elapsed: 0,
             done: false,
+            time_limit: Some(max_steps),
             warnings,
         }
     }
@@ -224,9 +229,10 @@ impl Sim {
         Ok(())
     }
 
-    /// gymnasium's `TimeLimit`, and no more steps once an episode ended.
-    pub fn finish(&mut self, terminated: bool, max_steps: usize) -> bool {
-        let truncated = self.elapsed >= max_steps;
+    /// gymnasium's `TimeLimit` (where the env keeps one), and no more steps once an episode
+    /// ended.
+    pub fn finish(&mut self, terminated: bool) -> bool {
+        let truncated = self.time_limit.is_some_and(|n| self.elapsed >= n);
         self.done = terminated || truncated;
         truncated
     }

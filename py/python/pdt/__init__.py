@@ -11,9 +11,12 @@ as the ``pdt`` command line), so the summaries it returns are the CLI's ``--json
     pdt.finetune("pre.mpk", "data/hopper-mr", "ft.mpk", trajectories=10, steps=5000)
     print(pdt.evaluate("ft.mpk", episodes=10)["d4rl_normalized_mean"])
 
-Conventions follow gymnasium and d3rlpy: ``make_env(id)`` gives ``reset(seed=) -> (obs, info)``
-and ``step(a) -> (obs, reward, terminated, truncated, info)``; a ``Dataset`` holds trajectories
-of numpy arrays; ``Policy.act(obs, reward)`` drives a checkpoint from your own loop.
+Conventions follow gymnasium and d3rlpy: ``make_env(id)`` gives a ``gymnasium.Env`` (and
+``import pdt`` registers ``gymnasium.make("pdt/Hopper-v4")`` and the others); ``make_vec(id, n)``
+a ``gymnasium.vector.VectorEnv`` stepped in Rust; a ``Dataset`` holds trajectories of numpy
+arrays; ``Policy.act(obs, reward)`` drives a checkpoint from your own loop. Every ``data`` or
+``pool`` argument, and ``Dataset``, takes a registry name (``"pdt/hopper-medium-v0"``) once
+``pdt.datasets.build`` has built it.
 
 Long calls release the GIL and draw a progress bar on stderr when it is a terminal; Ctrl-C
 stops them cleanly (no half-written output; an interrupted training run keeps its checkpoint
@@ -55,12 +58,15 @@ __all__ = [
     "PdtError",
     "Policy",
     "Trajectory",
+    "VecEnv",
     "convert",
+    "datasets",
     "evaluate",
     "export",
     "export_minari",
     "finetune",
     "make_env",
+    "make_vec",
     "pretrain",
     "train_bc",
     "train_cql",
@@ -142,7 +148,7 @@ def convert(
 def export(dataset: Union[PathLike, "Dataset"], out: PathLike, *, force: bool = False) -> int:
     """Writes a pdt dataset back to a D4RL HDF5 file (for any other D4RL tool); returns its size
     in bytes."""
-    return _pdt.export(_path(dataset, "dataset"), _path(out, "out"), force)
+    return _pdt.export(datasets.resolve(_path(dataset, "dataset")), _path(out, "out"), force)
 
 
 def export_minari(dataset: Union[PathLike, "Dataset"], root: PathLike, *,
@@ -152,7 +158,8 @@ def export_minari(dataset: Union[PathLike, "Dataset"], root: PathLike, *,
     so ``MINARI_DATASETS_PATH=root`` and ``minari.load_dataset(dataset_id)`` read it); the id
     defaults to ``pdt/<env>/<dataset dir name>-v0`` and the env spec names gymnasium's
     ``-v{gym_version}`` env. Returns the dataset's directory and id."""
-    written, id_ = _pdt.export_minari(_path(dataset, "dataset"), _path(root, "root"), dataset_id,
+    written, id_ = _pdt.export_minari(datasets.resolve(_path(dataset, "dataset")),
+                                      _path(root, "root"), dataset_id,
                                       gym_version, force)
     return Path(written), id_
 
@@ -202,12 +209,12 @@ class Trajectory:
 
 
 class Dataset:
-    """A dataset directory written by ``pdt.convert`` / ``pdt convert``, loaded into memory
-    (every shard checked against the manifest). ``len(ds)`` trajectories; ``ds[i]`` is a
+    """A dataset directory written by ``pdt.convert`` / ``pdt convert``, or a built registry
+    dataset by name, loaded into memory (every shard checked against the manifest). ``len(ds)`` trajectories; ``ds[i]`` is a
     :class:`Trajectory`."""
 
     def __init__(self, path: PathLike):
-        self.path: str = _path(path, "path")
+        self.path: str = datasets.resolve(_path(path, "path"))
         self._ds = _pdt._Dataset(self.path)
         #: ``pdt inspect --json``: env, dims, counts, returns, reference scores, hashes.
         self.info: dict = json.loads(self._ds.info())
@@ -511,179 +518,9 @@ class Policy:
 
 
 # --------------------------------------------------------------------------------------------
-# Environments
+# Environments (pdt.envs): gymnasium's classes, registered as pdt/<id>.
 
+from .envs import Box, Env, KitchenEnv, VecEnv, make_env, make_vec, register_envs  # noqa: E402
+from . import datasets  # noqa: E402
 
-class Box:
-    """A stand-in for ``gymnasium.spaces.Box`` when gymnasium is not installed: ``low``,
-    ``high``, ``shape``, ``dtype``, ``sample()``, ``contains(x)``."""
-
-    def __init__(self, low: np.ndarray, high: np.ndarray, dtype: Any):
-        self.dtype = np.dtype(dtype)
-        self.low = np.asarray(low, dtype=self.dtype)
-        self.high = np.asarray(high, dtype=self.dtype)
-        self.shape: Tuple[int, ...] = self.low.shape
-        self._rng = np.random.default_rng()
-
-    def seed(self, seed: Optional[int] = None) -> None:
-        self._rng = np.random.default_rng(seed)
-
-    def sample(self) -> np.ndarray:
-        lo = np.where(np.isfinite(self.low), self.low, -1.0)
-        hi = np.where(np.isfinite(self.high), self.high, 1.0)
-        return self._rng.uniform(lo, hi).astype(self.dtype)
-
-    def contains(self, x: Any) -> bool:
-        x = np.asarray(x)
-        return x.shape == self.shape and bool(np.all(x >= self.low) and np.all(x <= self.high))
-
-    __contains__ = contains
-
-    def __repr__(self) -> str:
-        return f"Box({self.low.min()}, {self.high.max()}, {self.shape}, {self.dtype})"
-
-
-def _box(low: np.ndarray, high: np.ndarray, dtype: Any) -> Any:
-    try:
-        from gymnasium.spaces import Box as GymBox
-    except ImportError:
-        return Box(low, high, dtype)
-    return GymBox(low=np.asarray(low, dtype=dtype), high=np.asarray(high, dtype=dtype), dtype=dtype)
-
-
-class Env:
-    """A MuJoCo environment in gymnasium's shape, stepped by pdt's Rust code (bit-exact with
-    gymnasium 1.4.0 for HalfCheetah, Hopper and Walker2d v4/v5; D4RL's maze2d).
-
-    Actions are float32 (the action space's dtype); observations float64. ``info`` is empty.
-    """
-
-    def __init__(self, id: str, _env: Any = None):
-        self._env = _env if _env is not None else _pdt._Env(id)
-        self.id: str = self._env.name
-        low, high = self._env.action_bounds()
-        self.action_space = _box(low, high, np.float32)
-        inf = np.full(self._env.obs_dim, np.inf)
-        self.observation_space = _box(-inf, inf, np.float64)
-
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None) -> Tuple[np.ndarray, dict]:
-        """Starts an episode; ``seed`` reseeds the reset noise (None continues its stream)."""
-        return self._env.reset(seed), {}
-
-    def step(self, action: Any) -> Tuple[np.ndarray, float, bool, bool, dict]:
-        """``(obs, reward, terminated, truncated, info)``. A wrong-length or non-finite action
-        is a ``ValueError`` and leaves the physics untouched; unstable physics (MuJoCo's
-        BADQACC etc.) is a ``pdt.PdtError``."""
-        a = np.ascontiguousarray(action, dtype=np.float32)
-        if a.ndim != 1:
-            a = a.reshape(-1) if a.size == self._env.act_dim else a
-        if a.ndim != 1:
-            raise ValueError(f"{self.id}: an action is 1-D, got shape {a.shape}")
-        obs, reward, terminated, truncated = self._env.step(a)
-        return obs, reward, terminated, truncated, {}
-
-    def set_state(self, qpos: Any, qvel: Any) -> np.ndarray:
-        """Sets the physics state (gymnasium's ``set_state``) and returns the observation."""
-        return self._env.set_state(
-            np.ascontiguousarray(qpos, dtype=np.float64), np.ascontiguousarray(qvel, dtype=np.float64)
-        )
-
-    @property
-    def qpos(self) -> np.ndarray:
-        return self._env.qpos()
-
-    @property
-    def qvel(self) -> np.ndarray:
-        return self._env.qvel()
-
-    @property
-    def dt(self) -> float:
-        """Seconds per step (timestep x frame skip)."""
-        return self._env.dt
-
-    @property
-    def max_episode_steps(self) -> int:
-        """Steps after which an episode is truncated (1000; maze2d 300/600/800)."""
-        return self._env.max_episode_steps
-
-    @property
-    def unwrapped(self) -> "Env":
-        return self
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self) -> "Env":
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.close()
-
-    def __repr__(self) -> str:
-        return f"pdt.Env({self.id})"
-
-
-class KitchenEnv(Env):
-    """FrankaKitchen-v1 as gymnasium-robotics 1.4.2 gives it, bit for bit (its observation noise
-    follows numpy's stream for the seed): observations are its dict, ``observation`` (59),
-    ``achieved_goal`` and ``desired_goal`` (per task), and ``info`` its task lists. ``Env``'s
-    flat view, D4RL's 60-dim layout, is what datasets and training use (``d4rl_obs``)."""
-
-    def __init__(self, id: str, _env: Any):
-        super().__init__(id, _env)
-        tasks = [t for t, _, _ in self._env.goals()]
-        try:
-            from gymnasium import spaces
-        except ImportError:
-            self.observation_space = None
-        else:
-            per_task = {t: spaces.Box(-np.inf, np.inf, shape=g.shape, dtype="float64")
-                        for t, g, _ in self._env.goals()}
-            self.observation_space = spaces.Dict({
-                "desired_goal": spaces.Dict(dict(per_task)),
-                "achieved_goal": spaces.Dict(dict(per_task)),
-                "observation": spaces.Box(-np.inf, np.inf, shape=(59,), dtype="float64"),
-            })
-        self.tasks: list = tasks
-        self.d4rl_obs: Optional[np.ndarray] = None
-
-    def _obs(self, flat: np.ndarray) -> dict:
-        self.d4rl_obs = flat
-        goals = self._env.goals()
-        return {"observation": self._env.observation(),
-                "achieved_goal": {t: a for t, a, _ in goals},
-                "desired_goal": {t: g for t, _, g in goals}}
-
-    def _info(self) -> dict:
-        remaining, step, episode = self._env.kitchen_info()
-        return {"tasks_to_complete": list(remaining), "step_task_completions": list(step),
-                "episode_task_completions": list(episode)}
-
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None) -> Tuple[dict, dict]:
-        """Starts an episode; ``seed`` gives numpy's noise stream for it, as the reference's."""
-        obs = self._obs(self._env.reset(seed))
-        return obs, self._info()
-
-    def step(self, action: Any) -> Tuple[dict, float, bool, bool, dict]:
-        flat, reward, terminated, truncated, _ = super().step(action)
-        return self._obs(flat), reward, terminated, truncated, self._info()
-
-    def set_state(self, qpos: Any, qvel: Any) -> dict:
-        """Sets the physics state, then draws the observation (the next target reads it)."""
-        return self._obs(super().set_state(qpos, qvel))
-
-
-def make_env(id: str, **kwargs: Any) -> Env:
-    """An environment by name: gymnasium's ("Hopper-v4", "HalfCheetah-v5", "Walker2d-v4"),
-    pdt's ("hopper", "walker2d-v5") or D4RL's ("hopper-medium-replay-v2", "maze2d-umaze-v1"),
-    and "FrankaKitchen-v1" (a :class:`KitchenEnv`), which takes gymnasium-robotics' keyword
-    arguments: ``tasks_to_complete``, ``robot_noise_ratio``, ``object_noise_ratio``,
-    ``remove_task_when_completed``, ``terminate_on_tasks_completed`` and ``max_episode_steps``.
-    The locomotion robots need gymnasium==1.4.0's XMLs, the kitchen gymnasium-robotics==1.4.2's
-    scene (``pip install 'pdt-py[gym]'``), or ``PDT_ASSETS`` / ``PDT_KITCHEN_ASSETS``."""
-    if "tasks_to_complete" in kwargs:
-        kwargs["tasks_to_complete"] = list(kwargs["tasks_to_complete"])
-    env = _pdt._Env(id, json.dumps(kwargs) if kwargs else None)
-    if env.name == "FrankaKitchen-v1":
-        return KitchenEnv(id, env)
-    return Env(id, env)
+register_envs()
