@@ -9,7 +9,7 @@ as the ``pdt`` command line), so the summaries it returns are the CLI's ``--json
     pdt.convert("hopper-medium-replay-v2.hdf5", "data/hopper-mr")
     pdt.pretrain("data/hopper-mr", "pre.mpk", steps="100k")
     pdt.finetune("pre.mpk", "data/hopper-mr", "ft.mpk", trajectories=10, steps=5000)
-    print(pdt.evaluate("ft.mpk", episodes=10)["d4rl_normalized_mean"])
+    print(pdt.evaluate("ft.mpk", episodes=10).d4rl_normalized_mean)
 
 Conventions follow gymnasium and d3rlpy: ``make_env(id)`` gives a ``gymnasium.Env`` (and
 ``import pdt`` registers ``gymnasium.make("pdt/Hopper-v4")`` and the others); ``make_vec(id, n)``
@@ -31,11 +31,12 @@ import json
 import os
 import warnings
 from pathlib import Path
-from typing import Any, Iterator, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
 from . import _pdt
+from .results import ConvertSummary, EvalSummary, RlSummary, TrainSummary
 from ._pdt import (
     DEFAULT_EPISODES,
     DEFAULT_RTG_SAMPLES,
@@ -58,6 +59,10 @@ __all__ = [
     "PdtError",
     "Policy",
     "Trajectory",
+    "TrainSummary",
+    "RlSummary",
+    "EvalSummary",
+    "ConvertSummary",
     "VecEnv",
     "convert",
     "datasets",
@@ -68,6 +73,7 @@ __all__ = [
     "make_env",
     "make_vec",
     "pretrain",
+    "results",
     "train_bc",
     "train_cql",
     "train_cql_bc",
@@ -129,20 +135,21 @@ def convert(
     shard_mib: int = DEFAULT_SHARD_MIB,
     threads: int = 0,
     kitchen_reward: Optional[str] = None,
-) -> dict:
+) -> ConvertSummary:
     """Converts a D4RL HDF5 file into a pdt dataset directory (MCAP shards + manifest.json).
 
     ``src`` is a D4RL HDF5 file or a Minari dataset's directory. ``env`` is halfcheetah,
     hopper, walker2d, maze2d-umaze, maze2d-medium, maze2d-large or kitchen; from the Minari
-    dataset's env spec, else guessed from the file name, when omitted. Returns ``pdt convert --json``'s summary
-    (paths, sizes, seconds, trajectories, returns, ...). The output appears only when complete;
+    dataset's env spec, else guessed from the file name, when omitted. Returns a
+    :class:`pdt.results.ConvertSummary` (``pdt convert --json``: paths, sizes, seconds,
+    trajectories, returns, ...). The output appears only when complete;
     it must not exist unless ``force``. Kitchen data are relabelled: ``kitchen_reward`` is
     "ordered" (the default, the paper's), "once" (D4RL's) or "count" (Minari's).
     """
-    return json.loads(
+    return ConvertSummary.from_dict(json.loads(
         _pdt.convert(_path(src, "src"), _path(out, "out"), env, force, shard_mib, threads,
                      kitchen_reward)
-    )
+    ))
 
 
 def export(dataset: Union[PathLike, "Dataset"], out: PathLike, *, force: bool = False) -> int:
@@ -301,10 +308,10 @@ class LabelledSubset:
 _PATH_KEYWORDS = ("data", "out", "checkpoint", "pool", "config", "run_dir", "record")
 
 
-def _run(kind: str, **keywords: Any) -> dict:
+def _run(kind: str, **keywords: Any) -> Dict[str, Any]:
     """One job of ``kind`` from keyword arguments, through the rule the CLI's flags go through
     (pdt-job's ``TrainRequest``): the request's own keywords, every other one a setting by the
-    config's field name. Returns the result, the CLI's ``--json`` dict."""
+    config's field name. Returns the result's JSON object, the CLI's ``--json``."""
     for k in _PATH_KEYWORDS:
         if keywords.get(k) is not None:
             keywords[k] = _path(keywords[k], k)
@@ -327,22 +334,22 @@ _TRAIN_DOC = """
     without them) with ``env``, ``mode``, ``target_return``, ``rtg_samples`` and ``max_steps``
     as :func:`evaluate` takes them, and the summary's ``score`` is the mean of the last five.
 
-    Returns the summary ``pdt ... --json`` prints: kind, checkpoint, steps, losses, steps/s,
-    weights sha256, epochs, score, ...
+    Returns a :class:`pdt.results.TrainSummary` (what ``pdt ... --json`` prints, ``to_dict()``):
+    kind, checkpoint, steps, losses, steps/s, weights sha256, epochs, score, ...
 """
 
 
 def pretrain(data: Union[PathLike, Dataset], out: PathLike, steps: Optional[Steps] = None,
-             **keywords: Any) -> dict:
+             **keywords: Any) -> TrainSummary:
     """Pre-trains on the reward-free data: RTG tokens zeroed and masked, action loss only
     (``rtg_mask=False`` is the paper's Table 2 ablation). The rewards are never read.
     """
-    return _run("pretrain", data=data, out=out, steps=steps, **keywords)
+    return TrainSummary.from_dict(_run("pretrain", data=data, out=out, steps=steps, **keywords))
 
 
 def finetune(checkpoint: PathLike, data: Union[PathLike, Dataset], out: PathLike,
              trajectories: Optional[Union[int, str]] = None, steps: Optional[Steps] = None,
-             **keywords: Any) -> dict:
+             **keywords: Any) -> TrainSummary:
     """Fine-tunes a pre-trained checkpoint on ``trajectories`` labelled trajectories (a number
     or "all"; ``subset_seed`` picks them): action MSE plus the RTG head's cross-entropy (paper
     Eq. 2). ``freeze`` ("none", "attention", "attention-mlp") leaves parameters unchanged
@@ -352,28 +359,29 @@ def finetune(checkpoint: PathLike, data: Union[PathLike, Dataset], out: PathLike
     setting that asks for another shape is a ``ValueError``. A ``UserWarning`` says when the
     action loss grew over the run.
     """
-    summary = _run("finetune", checkpoint=checkpoint, data=data, out=out,
-                   trajectories=trajectories, steps=steps, **keywords)
-    if summary.get("action_loss_warning"):
-        warnings.warn(summary["action_loss_warning"], stacklevel=2)
+    summary = TrainSummary.from_dict(_run("finetune", checkpoint=checkpoint, data=data, out=out,
+                                          trajectories=trajectories, steps=steps, **keywords))
+    if summary.action_loss_warning:
+        warnings.warn(summary.action_loss_warning, stacklevel=2)
     return summary
 
 
 def train_dt(data: Union[PathLike, Dataset], out: PathLike,
              trajectories: Optional[Union[int, str]] = None, steps: Optional[Steps] = None,
-             **keywords: Any) -> dict:
+             **keywords: Any) -> TrainSummary:
     """The Decision Transformer baseline: the same model from scratch on the labelled subset
     only (actions loss, as Chen et al.). It aims at ``dt_target`` (a setting: "labelled-best",
     the default, the best return of the labelled trajectories; "chen", Chen et al.'s per-env
     target; or a number)."""
-    return _run("dt", data=data, out=out, trajectories=trajectories, steps=steps, **keywords)
+    return TrainSummary.from_dict(
+        _run("dt", data=data, out=out, trajectories=trajectories, steps=steps, **keywords))
 
 
 def train_bc(data: Union[PathLike, Dataset], out: PathLike, steps: Optional[Steps] = None,
-             **keywords: Any) -> dict:
+             **keywords: Any) -> TrainSummary:
     """Behavioural cloning baseline: actions only, on the whole reward-free data, scored by
     the paper's protocol as every other method is."""
-    return _run("bc", data=data, out=out, steps=steps, **keywords)
+    return TrainSummary.from_dict(_run("bc", data=data, out=out, steps=steps, **keywords))
 
 
 for _f in (pretrain, finetune, train_dt, train_bc):
@@ -391,28 +399,30 @@ _RL_DOC = """
     ``steps_per_epoch``, ``env``, ``max_steps``). ``out`` must not exist unless ``force``;
     ``resume`` continues it exactly.
 
-    Returns the summary ``pdt train cql --json`` prints: kind, steps, the last update's TD loss,
-    CQL gap, Q, alpha (and the pool's NLL for CQL+BC), updates/s, weights sha256, epochs, score.
+    Returns a :class:`pdt.results.RlSummary` (``pdt train cql --json``): kind, steps, the last
+    update's TD loss, CQL gap, Q, alpha (and the pool's NLL for CQL+BC), updates/s, weights
+    sha256, epochs, score.
     The checkpoint is a policy: :meth:`Policy.load` and :func:`evaluate` take it.
 """
 
 
 def train_cql(data: Union[PathLike, Dataset], out: PathLike,
               trajectories: Optional[Union[int, str]] = None, steps: Optional[Steps] = None,
-              **keywords: Any) -> dict:
+              **keywords: Any) -> RlSummary:
     """CQL (CORL's CQL(H)): an MLP actor and two critics trained on ``trajectories`` labelled
     trajectories (a number or "all") of ``data`` only."""
-    return _run("cql", data=data, out=out, trajectories=trajectories, steps=steps, **keywords)
+    return RlSummary.from_dict(
+        _run("cql", data=data, out=out, trajectories=trajectories, steps=steps, **keywords))
 
 
 def train_cql_bc(data: Union[PathLike, Dataset], out: PathLike,
                  trajectories: Optional[Union[int, str]] = None, steps: Optional[Steps] = None,
-                 **keywords: Any) -> dict:
+                 **keywords: Any) -> RlSummary:
     """CQL+BC: CQL on the labelled trajectories while the actor imitates every (s, a) of the
     reward-free ``pool`` (default: ``data`` itself, read without rewards), weighted by
     ``bc_weight`` (default 1)."""
-    return _run("cql-bc", data=data, out=out, trajectories=trajectories, steps=steps,
-                **keywords)
+    return RlSummary.from_dict(
+        _run("cql-bc", data=data, out=out, trajectories=trajectories, steps=steps, **keywords))
 
 
 for _f in (train_cql, train_cql_bc):
@@ -424,8 +434,9 @@ for _f in (train_cql, train_cql_bc):
 
 
 def evaluate(checkpoint: PathLike, env: Optional[str] = None, episodes: int = DEFAULT_EPISODES,
-             seed: int = 0, **keywords: Any) -> dict:
-    """Rolls a checkpoint out in MuJoCo, all episodes side by side; ``pdt eval --json``'s dict.
+             seed: int = 0, **keywords: Any) -> EvalSummary:
+    """Rolls a checkpoint out in MuJoCo, all episodes side by side: a
+    :class:`pdt.results.EvalSummary` (``pdt eval --json``).
 
     ``env`` defaults to the checkpoint's dataset env (gymnasium v4; "hopper-v5" for v5).
     ``mode`` "pdt" takes R_t as the largest of ``rtg_samples`` bins drawn from the RTG head
@@ -438,10 +449,12 @@ def evaluate(checkpoint: PathLike, env: Optional[str] = None, episodes: int = DE
     pool; ``record`` writes every step to an MCAP file (topics /joint_states, /observation,
     /action, /reward, /return_to_go).
 
-    The dict has ``return_mean``, ``return_std``, ``d4rl_normalized_mean``,
-    ``dataset_normalized_mean``, ``episodes`` (return, length, failure), ``env_steps_per_s``, ...
+    It has ``return_mean``, ``return_std``, ``d4rl_normalized_mean``,
+    ``dataset_normalized_mean``, ``episodes`` (``return_``, length, failure), ``env_steps_per_s``,
+    ...
     """
-    return _run("eval", checkpoint=checkpoint, env=env, episodes=episodes, seed=seed, **keywords)
+    return EvalSummary.from_dict(
+        _run("eval", checkpoint=checkpoint, env=env, episodes=episodes, seed=seed, **keywords))
 
 
 class Policy:
@@ -516,6 +529,8 @@ class Policy:
     def __repr__(self) -> str:
         return f"Policy({self.path!r}: {self.kind}, {self.env}, obs {self.state_dim}, act {self.act_dim})"
 
+
+from . import results  # noqa: E402
 
 # --------------------------------------------------------------------------------------------
 # Environments (pdt.envs): gymnasium's classes, registered as pdt/<id>.

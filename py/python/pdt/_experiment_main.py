@@ -42,5 +42,5 @@ def main(argv: Optional[List[str]] = None) -> int:
     except KeyboardInterrupt as e:
         print(f"stopped: {e}", file=sys.stderr)
         return 130
-    print(json.dumps(result, indent=2) if a.json else result["message"])
+    print(json.dumps(result.to_dict(), indent=2) if a.json else result.message)
     return 0

@@ -1,7 +1,9 @@
-"""Type stubs of pdt's extension module (the public API is ``pdt``, in __init__.py)."""
+"""Type stubs of pdt's extension module (the public API is ``pdt``, in __init__.py): every
+function and class py/src/lib.rs adds. JSON results travel as text; ``pdt`` makes them
+dataclasses (pdt.results)."""
 
 from pathlib import Path
-from typing import List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -24,70 +26,37 @@ def convert(
     threads: int,
     kitchen_reward: Optional[str] = None,
 ) -> str: ...
-def export(dir: str, out: str, force: bool) -> int: ...
-def export_minari(dir: str, root: str, dataset_id: Optional[str], gym_version: int,
-                  force: bool) -> Tuple[str, str]: ...
-def train(
-    kind: str,
-    data: str,
-    out: str,
-    settings: str,
-    checkpoint: Optional[str] = None,
-    config: Optional[str] = None,
-    resume: bool = False,
+def export(dir: str, out: str, force: bool = False) -> int: ...
+def export_minari(
+    dir: str, root: str, dataset_id: Optional[str] = None, gym_version: int = 4,
     force: bool = False,
-    run_dir: Optional[str] = None,
-    eval_episodes: int = 0,
-    epochs: Optional[int] = None,
-    steps_per_epoch: Optional[int] = None,
-    env: Optional[str] = None,
-    mode: Optional[str] = None,
-    target_return: Optional[Union[float, str]] = None,
-    rtg_samples: Optional[int] = None,
-    max_steps: Optional[int] = None,
-) -> str: ...
-def train_rl(
-    kind: str,
-    data: str,
-    out: str,
-    settings: str,
-    pool: Optional[str] = None,
-    config: Optional[str] = None,
-    resume: bool = False,
-    force: bool = False,
-    run_dir: Optional[str] = None,
-    eval_episodes: int = 0,
-    epochs: Optional[int] = None,
-    steps_per_epoch: Optional[int] = None,
-    env: Optional[str] = None,
-    max_steps: Optional[int] = None,
-) -> str: ...
-def evaluate(
-    checkpoint: str,
-    env: Optional[str] = None,
-    episodes: int = 10,
-    seed: int = 0,
-    mode: Optional[str] = None,
-    target_return: Optional[Union[float, str]] = None,
-    rtg_samples: Optional[int] = None,
-    max_steps: Optional[int] = None,
-    threads: int = 0,
-    record: Optional[str] = None,
-) -> str: ...
+) -> Tuple[str, str]: ...
+def run_job(kind: str, keywords: str) -> str: ...
 def set_assets_dir(dir: str) -> None: ...
 def cli(argv: List[str]) -> int: ...
 def experiment_plan(file: str, runs: str, threads: Optional[int] = None) -> str: ...
 def experiment_report(dir: str) -> str: ...
+def experiment_files() -> Dict[str, str]: ...
+def experiment_local(file: str, runs: str, jobs: int, threads: Optional[int] = None) -> str: ...
+def job_finished(dir: str) -> bool: ...
+def job_command(root: str, id: str, launcher: List[str]) -> str: ...
 def datasets_dir() -> Path: ...
+def datasets_list(dir: Optional[str] = None) -> str: ...
+def datasets_path(name: str, dir: Optional[str] = None) -> Path: ...
+def datasets_build(
+    name: str, transitions: Optional[int] = None, dir: Optional[str] = None,
+    force: bool = False, threads: int = 0,
+) -> str: ...
+def datasets_resolve(arg: str) -> Path: ...
 
 class _Dataset:
     def __init__(self, dir: str) -> None: ...
     def __len__(self) -> int: ...
     def info(self) -> str: ...
-    def dir(self) -> str: ...
+    def dir(self) -> Path: ...
     def state_mean_std(self) -> Tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]: ...
-    def trajectory(self, i: int) -> dict: ...
-    def labelled_indices(self, n: str, seed: int) -> list[int]: ...
+    def trajectory(self, i: int) -> Dict[str, Any]: ...
+    def labelled_indices(self, n: str, seed: int) -> List[int]: ...
 
 class _Policy:
     def __init__(self, path: str) -> None: ...
@@ -112,6 +81,8 @@ class _Env:
         self,
     ) -> List[Tuple[str, npt.NDArray[np.float64], npt.NDArray[np.float64]]]: ...
     def kitchen_info(self) -> Tuple[List[str], List[str], List[str]]: ...
+    def info(self) -> List[Tuple[str, float, bool]]: ...
+    def set_time_limit(self, steps: Optional[int]) -> None: ...
     def reset(self, seed: Optional[int] = None) -> npt.NDArray[np.float64]: ...
     def step(
         self, action: npt.NDArray[np.float32]
@@ -125,5 +96,28 @@ class _Env:
     name: str
     obs_dim: int
     act_dim: int
+    dt: float
+    max_episode_steps: int
+
+class _VecEnv:
+    def __init__(
+        self, id: str, n: int, threads: int = 0, max_episode_steps: Optional[int] = None
+    ) -> None: ...
+    def reset(
+        self, seeds: List[Optional[int]], mask: Optional[List[bool]] = None
+    ) -> Tuple[npt.NDArray[np.float64], Dict[str, Any]]: ...
+    def step(
+        self, actions: npt.NDArray[np.float32]
+    ) -> Tuple[
+        npt.NDArray[np.float64],
+        npt.NDArray[np.float64],
+        npt.NDArray[np.bool_],
+        npt.NDArray[np.bool_],
+        Dict[str, Any],
+    ]: ...
+    def action_bounds(self) -> Tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]: ...
+    num_envs: int
+    name: str
+    obs_dim: int
     dt: float
     max_episode_steps: int

@@ -3,7 +3,7 @@ D4RL's files, so never D4RL's names: ``pdt/hopper-medium-v0``, ``pdt/kitchen-par
 
     import pdt
 
-    print([d["name"] for d in pdt.datasets.list()])
+    print([d.name for d in pdt.datasets.list()])
     pdt.datasets.build("pdt/hopper-medium-replay-v0", transitions=20_000)   # a small one
     pdt.pretrain("pdt/hopper-medium-replay-v0", "pre.mpk", steps=2000)     # names work as paths
     print(pdt.datasets.path("pdt/hopper-medium-replay-v0"))
@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
 from . import _pdt
+from .results import BuildReport, RegistryEntry
 
 __all__ = ["list", "build", "path", "resolve", "NAMESPACE"]
 
@@ -33,23 +34,23 @@ def _dir(dir: _Dir) -> Optional[str]:
     return None if dir is None else os.fspath(dir)
 
 
-def list(dir: _Dir = None) -> List[Dict[str, Any]]:  # noqa: A001 (the registry's verb)
+def list(dir: _Dir = None) -> List[RegistryEntry]:  # noqa: A001 (the registry's verb)
     """Every registry dataset: ``name``, ``env``, the recipe (behaviour, quality, seed,
     ``transitions``), ``sha256`` and ``build_seconds`` as measured here, ``path`` (under ``dir``)
     and ``built`` (its build report, or None when not built). ``pdt datasets list --json``."""
     rows: List[Dict[str, Any]] = json.loads(_pdt.datasets_list(_dir(dir)))
-    return rows
+    return [RegistryEntry.from_dict(r) for r in rows]
 
 
 def build(name: str, transitions: Optional[int] = None, *, dir: _Dir = None,
-          force: bool = False, threads: int = 0) -> Dict[str, Any]:
+          force: bool = False, threads: int = 0) -> BuildReport:
     """Builds registry dataset ``name``: collects it in MuJoCo with its behaviour policy, then
     converts it (the registry's size, or ``transitions``: a resized build says so in its
     report). An interrupted build resumes; a built one is returned as it is unless ``force``.
-    Returns the build report (``path``, ``sha256``, ``sha256_matches``, ``collect``, ...)."""
-    report: Dict[str, Any] = json.loads(
-        _pdt.datasets_build(name, transitions, _dir(dir), force, threads))
-    return report
+    Returns its :class:`pdt.results.BuildReport` (``path``, ``sha256``, ``sha256_matches``,
+    ``collect``, ...)."""
+    return BuildReport.from_dict(json.loads(
+        _pdt.datasets_build(name, transitions, _dir(dir), force, threads)))
 
 
 def path(name: str, dir: _Dir = None) -> Path:

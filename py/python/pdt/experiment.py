@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Union
 
 from . import _pdt
+from .results import ExperimentSummary
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -59,9 +60,10 @@ def run(
     threads: Optional[int] = None,
     address: Optional[str] = None,
     progress: bool = True,
-) -> Dict[str, Any]:
-    """Runs an experiment file; returns ``pdt experiment --json``'s object (``run``: jobs done,
-    finished earlier, failed, blocked; ``report``: the files ``pdt report`` wrote).
+) -> ExperimentSummary:
+    """Runs an experiment file; returns an :class:`pdt.results.ExperimentSummary`, ``pdt
+    experiment --json``'s object (``run``: jobs done, finished earlier, failed, blocked;
+    ``report``: the files ``pdt report`` wrote).
 
     ``executor="local"``: ``jobs`` at a time on this machine (``pdt experiment --jobs``).
     ``executor="ray"``: Ray tasks, on the cluster at ``address`` (``"auto"``, ``"ray://..."``), on
@@ -70,9 +72,9 @@ def run(
     the cores shared out among ``jobs``. A failed job raises ``pdt.PdtError`` after the others ran.
     """
     if executor == "local":
-        return _run_local(file, runs, jobs, threads)
+        return ExperimentSummary.from_dict(_run_local(file, runs, jobs, threads))
     if executor == "ray":
-        return _run_ray(file, runs, threads, address, progress)
+        return ExperimentSummary.from_dict(_run_ray(file, runs, threads, address, progress))
     raise ValueError(f"executor {executor!r}: \"local\" or \"ray\"")
 
 
