@@ -72,9 +72,17 @@ wheel:
 
 # Benchmarks against the Python references (`just bench convert`, `train`, `eval`, `cql`),
 # `just bench equivalence`: pdt's DT and CQL against independent PyTorch references,
-# `just bench kitchen`: FrankaKitchen's step against gymnasium-robotics', and `just bench fsync`:
-# what durable outputs cost; not tests.
+# `just bench kitchen`: FrankaKitchen's step against gymnasium-robotics', `just bench fsync`:
+# what durable outputs cost, and `just bench vec`: pdt.make_vec against gymnasium's
+# SyncVectorEnv (on the release build of pdt-py, installed into target/bench-venv); not tests.
 bench what="convert": setup
+    #!/usr/bin/env bash
+    set -euo pipefail
+    if [ "{{what}}" = vec ]; then
+        [ -x target/bench-venv/bin/python ] || python3 -m venv target/bench-venv
+        target/bench-venv/bin/python -m pip install --quiet --disable-pip-version-check "./py[test]"
+        exec target/bench-venv/bin/python bench/vec_bench.py
+    fi
     case "{{what}}" in convert|fsync|kitchen) ;; *) bench/setup_bench.sh ;; esac
     cargo build --release -p pdt-cli
     {{python}} bench/{{what}}_bench.py --pdt {{root}}/target/release/pdt

@@ -7,7 +7,9 @@
 #    policies and gives it the oldest platform tag its glibc symbols allow. libmujoco is left out
 #    on purpose: the extension loads the `mujoco` wheel's own copy (rpath $ORIGIN/../mujoco), so a
 #    process that also imports mujoco has one library (SPEC.md §3).
-# 3. A fresh venv installs it from dist/ alone (its dependencies from the index) and runs it.
+# 3. A fresh venv installs it from dist/ alone (its dependencies from the index), runs it, and
+#    runs py/tests' Python-ecosystem tests against it: gymnasium envs and wrappers, the vector
+#    env, registry datasets by name, mypy --strict on the typed API, the quickstart.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 py="${PYTHON:-python3}"
@@ -47,7 +49,7 @@ EOF
 echo "wheel: installing $(basename "${wheel[0]}") into a fresh venv ($check)" >&2
 rm -rf "$check"
 "$py" -m venv "$check"
-"$check/bin/python" "${pipq[@]}" --only-binary pdt-py --find-links "$root/dist" "pdt-py[gym]==$version"
+"$check/bin/python" "${pipq[@]}" --only-binary pdt-py --find-links "$root/dist" "pdt-py[gym,test]==$version"
 cd "$check"
 "$check/bin/python" - <<'EOF'
 import subprocess, sys
@@ -60,4 +62,7 @@ assert out.stdout.strip() == f"pdt {pdt.__version__}", out.stdout
 print(f"wheel: pdt {pdt.__version__} imports, steps MuJoCo and runs `python -m pdt` from the installed wheel")
 EOF
 "$check/bin/pdt" --version >/dev/null
+echo "wheel: py/tests' gymnasium, vector env, registry, typing and quickstart tests on the wheel" >&2
+(cd "$root/py/tests" && "$check/bin/python" -m pytest -q -p no:cacheprovider test_gym.py \
+    test_datasets.py test_typing.py test_quickstart.py >&2)
 echo "${wheel[0]}"
