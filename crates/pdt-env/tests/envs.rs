@@ -1,5 +1,5 @@
 //! The environments' contract beyond gymnasium conformance (tests/py/test_env_conformance.py):
-//! seeded resets, bad actions, MuJoCo instability, maze2d rewards and time limits.
+//! seeded resets, bad actions, MuJoCo instability, maze2d rewards, time limits and info.
 
 use pdt_env::{EnvError, make};
 
@@ -167,4 +167,62 @@ fn the_papers_kitchen_pays_its_tasks_in_order() {
     let obs = k.reset(Some(0));
     assert_eq!((obs[30 + 22], obs[30 + 19]), (-0.75, 0.37));
     assert_eq!(obs[30 + 11], 0.0, "the burners are not the paper's tasks");
+}
+
+#[test]
+fn the_time_limit_is_the_envs_own_unless_a_wrapper_takes_it() {
+    let mut env = make("halfcheetah-v5").unwrap();
+    env.set_time_limit(Some(7));
+    env.reset(Some(0));
+    let flags: Vec<bool> = (0..7)
+        .map(|_| env.step(&[0.0; 6]).unwrap().truncated)
+        .collect();
+    assert_eq!(flags, [false, false, false, false, false, false, true]);
+    // Off, as under gymnasium's TimeLimit: past the registered 1000 steps without truncating.
+    env.set_time_limit(None);
+    env.reset(Some(0));
+    assert!((0..1200).all(|_| !env.step(&[0.0; 6]).unwrap().truncated));
+}
+
+#[test]
+fn info_carries_gymnasiums_keys() {
+    let keys = |name: &str| {
+        let mut env = make(name).unwrap();
+        env.reset(Some(0));
+        let reset: Vec<&str> = env.info().iter().map(|(k, _)| *k).collect();
+        env.step(&vec![0.1; env.act_dim()]).unwrap();
+        let step: Vec<&str> = env.info().iter().map(|(k, _)| *k).collect();
+        (reset, step)
+    };
+    let (reset, step) = keys("HalfCheetah-v4");
+    assert!(reset.is_empty());
+    assert_eq!(
+        step,
+        ["x_position", "x_velocity", "reward_run", "reward_ctrl"]
+    );
+    let (reset, step) = keys("Hopper-v5");
+    assert_eq!(reset, ["x_position", "z_distance_from_origin"]);
+    assert_eq!(
+        step,
+        [
+            "x_position",
+            "z_distance_from_origin",
+            "x_velocity",
+            "reward_forward",
+            "reward_ctrl",
+            "reward_survive"
+        ]
+    );
+    let mut env = make("Walker2d-v4").unwrap();
+    env.reset(Some(0));
+    env.step(&[0.5; 6]).unwrap();
+    assert!(!env.info().iter().any(|(k, _)| *k == "reward_ctrl"));
+    // The control cost as numpy computes it for a float32 action: w * sum(a^2) in float32.
+    let cost = 1e-3f32 * (6.0 * 0.25);
+    let mut v5 = make("Walker2d-v5").unwrap();
+    v5.reset(Some(0));
+    v5.step(&[0.5; 6]).unwrap();
+    let ctrl = v5.info().into_iter().find(|(k, _)| *k == "reward_ctrl");
+    assert_eq!(ctrl, Some(("reward_ctrl", pdt_env::InfoValue::F32(-cost))));
+    assert!(make("maze2d-umaze").unwrap().info().is_empty());
 }
