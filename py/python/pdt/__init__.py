@@ -217,8 +217,8 @@ class Trajectory:
 
 class Dataset:
     """A dataset directory written by ``pdt.convert`` / ``pdt convert``, or a built registry
-    dataset by name, loaded into memory (every shard checked against the manifest). ``len(ds)`` trajectories; ``ds[i]`` is a
-    :class:`Trajectory`."""
+    dataset by name, loaded into memory (every shard checked against the manifest).
+    ``len(ds)`` trajectories; ``ds[i]`` is a :class:`Trajectory`."""
 
     def __init__(self, path: PathLike):
         self.path: str = datasets.resolve(_path(path, "path"))
