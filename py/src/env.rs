@@ -4,7 +4,9 @@ use numpy::{PyArray1, PyReadonlyArray1};
 use pyo3::prelude::*;
 
 use pdt_data::EnvId;
-use pdt_env::{EnvError, EnvName, Environment, InfoValue, Kitchen, KitchenOptions, MadeEnv};
+use pdt_env::{
+    EnvError, EnvName, Environment, InfoValue, Kitchen, KitchenOptions, MadeEnv, ModelSource,
+};
 
 use crate::errors::{Class, Failure};
 
@@ -161,6 +163,14 @@ impl PyEnv {
     #[pyo3(signature = (steps))]
     fn set_time_limit(&mut self, steps: Option<usize>) {
         self.env_mut().set_time_limit(steps);
+    }
+
+    /// The MuJoCo model, for a renderer: `(true, path)` of an XML file or `(false, xml)`.
+    fn model_source(&self) -> (bool, String) {
+        match self.env().model_source() {
+            ModelSource::File(p) => (true, p.display().to_string()),
+            ModelSource::Xml(x) => (false, x),
+        }
     }
 
     fn qpos<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {

@@ -119,17 +119,34 @@ def test_common_wrappers(tmp_path):
     assert sorted(p.suffix for p in (tmp_path / "video").iterdir()) == [".mp4"]
 
 
-def test_render_draws_the_state():
-    env = gym.make("pdt/Hopper-v4", render_mode="rgb_array")
+@pytest.mark.parametrize("env_id", LOCOMOTION)
+def test_frames_are_gymnasiums_for_the_same_state(env_id):
+    # After a step gymnasium draws the kinematics mj_step computed before its last
+    # integration, pdt those of the state itself, so frames are compared at a set state.
+    ref = gym.make(env_id, render_mode="rgb_array")
+    env = gym.make(f"pdt/{env_id}", render_mode="rgb_array")
+    ref.reset(seed=3)
+    env.reset(seed=3)
+    env.unwrapped.set_state(ref.unwrapped.data.qpos, ref.unwrapped.data.qvel)
+    np.testing.assert_array_equal(env.render(), ref.render())
+    env.close()
+    ref.close()
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v4", "maze2d-medium-v1", "FrankaKitchen-v1"])
+def test_render_draws_the_state(env_id):
+    env = gym.make(f"pdt/{env_id}", render_mode="rgb_array")
     env.reset(seed=0)
     first = env.render()
     assert first.shape == (480, 480, 3) and first.dtype == np.uint8
+    assert first.std() > 10, "a blank frame"
+    act = np.full(env.action_space.shape, 0.5, np.float32)
     for _ in range(10):
-        env.step(np.full(3, 0.5, np.float32))
+        env.step(act)
     assert not np.array_equal(first, env.render())
     env.close()
-    with pytest.raises(ValueError, match="do not render"):
-        pdt.make_env("maze2d-umaze-v1", render_mode="rgb_array")
+    with pytest.raises(ValueError, match="render_mode 'human'"):
+        pdt.make_env(env_id, render_mode="human")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ use crate::error::{EnvError, Result};
 use crate::kitchen::{Kitchen, KitchenOptions};
 use crate::maze::{Maze, MazeLayout};
 use crate::sim::{Sim, load_model};
-use crate::{Environment, Info, InfoValue, Step};
+use crate::{Environment, Info, InfoValue, ModelSource, Step};
 
 /// gymnasium's v4 and v5 locomotion envs differ in the walker's XML and in whether the step that
 /// falls over still earns the healthy reward (v4 does, as D4RL's gym-v3 data does).
@@ -195,6 +195,8 @@ pub struct Locomotion {
     frame_skip: usize,
     /// gymnasium's `info` of the last reset or step.
     info: Info,
+    /// The robot's XML.
+    xml: PathBuf,
 }
 
 impl Locomotion {
@@ -205,7 +207,8 @@ impl Locomotion {
             (Robot::Walker2d, Version::V4) => "walker2d.xml",
             (Robot::Walker2d, Version::V5) => "walker2d_v5.xml",
         };
-        let model = load_model(&assets_dir()?.join(xml))?;
+        let xml = assets_dir()?.join(xml);
+        let model = load_model(&xml)?;
         let frame_skip = match robot {
             Robot::HalfCheetah => 5,
             Robot::Hopper | Robot::Walker2d => 4,
@@ -223,6 +226,7 @@ impl Locomotion {
             sim: Sim::new(model, id.max_episode_steps()),
             frame_skip,
             info: Vec::new(),
+            xml,
         })
     }
 
@@ -409,5 +413,9 @@ impl Environment for Locomotion {
 
     fn set_time_limit(&mut self, steps: Option<usize>) {
         self.sim.time_limit = steps;
+    }
+
+    fn model_source(&self) -> ModelSource {
+        ModelSource::File(self.xml.clone())
     }
 }

@@ -27,7 +27,7 @@ use mujoco_rs::prelude::*;
 use crate::error::{EnvError, Result};
 use crate::numpy_rng::NumpyRng;
 use crate::sim::{Sim, load_model};
-use crate::{Environment, Step};
+use crate::{Environment, ModelSource, Step};
 
 pub use pdt_data::kitchen::{BONUS_THRESH, KitchenReward, TARGET_ORDER, TASKS};
 use pdt_data::kitchen::{Labeller, within_reach};
@@ -222,6 +222,8 @@ pub struct Kitchen {
     /// `opts.reward`'s rule over the goal's tasks, when the env is rewarded as data are.
     labels: Option<Labeller>,
     last_robot_qpos: [f64; ROBOT],
+    /// The scene's XML (for renderers outside pdt).
+    xml: PathBuf,
     observation: Vec<f64>,
     dt: f64,
 }
@@ -246,7 +248,8 @@ impl Kitchen {
             }
         }
         let dir = kitchen_assets_dir()?;
-        let model = load_model(&dir.join("kitchen_assets/kitchen_env_model.xml"))?;
+        let xml = dir.join("kitchen_assets/kitchen_env_model.xml");
+        let model = load_model(&xml)?;
         let sim = Sim::new(model, opts.max_episode_steps);
         if (sim.nq(), sim.nv(), sim.ctrl_range().0.len()) != (NQ, NV, ROBOT) {
             return Err(EnvError::Model {
@@ -275,6 +278,7 @@ impl Kitchen {
             last_robot_qpos: [0.0; ROBOT],
             observation: vec![0.0; OBSERVATION_DIM],
             dt,
+            xml,
         };
         env.reset(Some(0));
         Ok(env)
@@ -379,6 +383,10 @@ impl Environment for Kitchen {
 
     fn set_time_limit(&mut self, steps: Option<usize>) {
         self.sim.time_limit = steps;
+    }
+
+    fn model_source(&self) -> ModelSource {
+        ModelSource::File(self.xml.clone())
     }
 
     fn max_episode_steps(&self) -> usize {

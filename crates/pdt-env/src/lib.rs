@@ -44,6 +44,14 @@ pub enum InfoValue {
     F32(f32),
 }
 
+/// Where an env's MuJoCo model comes from: what a renderer outside pdt loads to draw the env's
+/// state (pdt-py draws frames with the `mujoco` package from a copy of qpos and qvel).
+#[derive(Clone, Debug, PartialEq)]
+pub enum ModelSource {
+    File(std::path::PathBuf),
+    Xml(String),
+}
+
 /// A step's or a reset's `info`, in gymnasium's key order.
 pub type Info = Vec<(&'static str, InfoValue)>;
 
@@ -84,4 +92,6 @@ pub trait Environment: Send {
     /// [`Environment::max_episode_steps`], as `gymnasium.make` sets `TimeLimit`), or `None` to
     /// leave it to a wrapper, as gymnasium's envs leave it to `TimeLimit`.
     fn set_time_limit(&mut self, steps: Option<usize>);
+    /// The model this env simulates.
+    fn model_source(&self) -> ModelSource;
 }

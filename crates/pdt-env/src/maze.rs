@@ -10,7 +10,7 @@
 
 use crate::error::Result;
 use crate::sim::{Sim, load_model_str};
-use crate::{Environment, Step};
+use crate::{Environment, ModelSource, Step};
 
 /// D4RL's three evaluation mazes (`U_MAZE`, `MEDIUM_MAZE`, `LARGE_MAZE`); `G` is the goal.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -206,6 +206,10 @@ impl Environment for Maze {
 
     fn set_time_limit(&mut self, steps: Option<usize>) {
         self.sim.time_limit = steps;
+    }
+
+    fn model_source(&self) -> ModelSource {
+        ModelSource::Xml(self.layout.mjcf())
     }
 
     fn max_episode_steps(&self) -> usize {

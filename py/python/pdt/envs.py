@@ -11,17 +11,16 @@ is installed), registered under the ``pdt/`` namespace, and ``pdt.make_vec`` a
 The physics is pdt's Rust code, bit-exact with gymnasium 1.4.0's HalfCheetah, Hopper and
 Walker2d (v4 and v5), D4RL's maze2d and gymnasium-robotics 1.4.2's FrankaKitchen-v1. ``info``
 carries gymnasium's keys (``x_position``, ``x_velocity``, ``reward_run`` / ``reward_forward``,
-``reward_ctrl``, and v5's ``z_distance_from_origin`` and ``reward_survive``). Locomotion envs
-render (``render_mode="rgb_array"``) through the ``mujoco`` package's renderer, the same camera
-as gymnasium's; headless machines set ``MUJOCO_GL=egl``. maze2d and kitchen do not render.
+``reward_ctrl``, and v5's ``z_distance_from_origin`` and ``reward_survive``). Every env renders
+(``render_mode="rgb_array"``) through the ``mujoco`` package's renderer, with the camera of
+gymnasium's (or gymnasium-robotics') env of the same id, maze2d from above; headless machines
+set ``MUJOCO_GL=egl``.
 """
 
 from __future__ import annotations
 
 import importlib
 import json
-import os
-from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -94,23 +93,30 @@ def _info(raw: Sequence[Tuple[str, float, bool]]) -> Dict[str, Any]:
     return {k: (np.float32(v) if f32 else np.float64(v)) for k, v, f32 in raw}
 
 
-# The robot XML and gymnasium's camera module of each locomotion id, for rendering.
-_RENDER = {
-    "HalfCheetah-v4": ("half_cheetah.xml", "half_cheetah_v4"),
-    "HalfCheetah-v5": ("half_cheetah.xml", "half_cheetah_v5"),
-    "Hopper-v4": ("hopper.xml", "hopper_v4"),
-    "Hopper-v5": ("hopper.xml", "hopper_v5"),
-    "Walker2d-v4": ("walker2d.xml", "walker2d_v4"),
-    "Walker2d-v5": ("walker2d_v5.xml", "walker2d_v5"),
+# gymnasium's camera module of each locomotion id, for rendering.
+_CAMERA_MODULES = {
+    "HalfCheetah-v4": "half_cheetah_v4",
+    "HalfCheetah-v5": "half_cheetah_v5",
+    "Hopper-v4": "hopper_v4",
+    "Hopper-v5": "hopper_v5",
+    "Walker2d-v4": "walker2d_v4",
+    "Walker2d-v5": "walker2d_v5",
 }
 
 
-def _assets_dir() -> Path:
-    if os.environ.get("PDT_ASSETS"):
-        return Path(os.environ["PDT_ASSETS"])
-    if _gym is None:
-        raise RuntimeError("rendering needs gymnasium (pip install 'pdt-py[gym]')")
-    return Path(_gym.__file__).parent / "envs" / "mujoco" / "assets"
+def _camera(id: str, model: Any) -> Dict[str, Any]:
+    """The camera gymnasium's env of the same id renders with: its module's for locomotion,
+    gymnasium-robotics' for the kitchen; maze2d (D4RL's, no gymnasium env) is seen from
+    above."""
+    if id in _CAMERA_MODULES:
+        module = importlib.import_module(f"gymnasium.envs.mujoco.{_CAMERA_MODULES[id]}")
+        return dict(module.DEFAULT_CAMERA_CONFIG)
+    if id == "FrankaKitchen-v1":
+        from gymnasium_robotics.envs.franka_kitchen import franka_env
+
+        return dict(franka_env.DEFAULT_CAMERA_CONFIG)
+    return {"distance": 1.6 * float(model.stat.extent), "elevation": -90.0, "azimuth": 90.0,
+            "lookat": np.array(model.stat.center)}
 
 
 _EnvBase: Any = _gym.Env if _gym is not None else object
@@ -121,8 +127,8 @@ class Env(_EnvBase):  # type: ignore[misc]
     installed (``check_env`` passes; wrappers apply), gymnasium's API otherwise.
 
     Actions are float32 (the action space's dtype); observations float64. ``info`` carries
-    gymnasium 1.4.0's keys for the same id. ``render_mode="rgb_array"`` renders the locomotion
-    envs (``width`` x ``height``). By default the env truncates its own episodes after
+    gymnasium 1.4.0's keys for the same id. ``render_mode="rgb_array"`` renders
+    (``width`` x ``height``). By default the env truncates its own episodes after
     :attr:`max_episode_steps`; the registered envs (``gymnasium.make("pdt/Hopper-v4")``) leave
     that to gymnasium's ``TimeLimit``, as gymnasium's own envs do.
     """
@@ -140,11 +146,12 @@ class Env(_EnvBase):  # type: ignore[misc]
         self.action_space = _box(low, high, np.float32)
         inf = np.full(self._env.obs_dim, np.inf)
         self.observation_space = _box(-inf, inf, np.float64)
-        modes = ["rgb_array"] if self.id in _RENDER else []
+        modes = ["rgb_array"] if _gym is not None else []
         self.metadata = {"render_modes": modes, "render_fps": int(np.round(1.0 / self._env.dt))}
         if render_mode is not None and render_mode not in modes:
             raise ValueError(f"{self.id}: render_mode {render_mode!r} is not one of {modes}"
-                             + ("" if modes else " (maze2d and kitchen do not render)"))
+                             + ("" if modes else " (rendering needs gymnasium: pip install "
+                                                 "'pdt-py[gym]')"))
         self.render_mode = render_mode
         self._size = (width, height)
         self._renderer: Any = None
@@ -171,20 +178,20 @@ class Env(_EnvBase):  # type: ignore[misc]
 
     def render(self) -> Optional[np.ndarray]:
         """The current frame as a [height, width, 3] uint8 array (``render_mode="rgb_array"``),
-        drawn by the ``mujoco`` package from a copy of this env's state with gymnasium's camera;
-        None without a render mode."""
+        drawn by the ``mujoco`` package from a copy of this env's state (the same model file),
+        with the camera of gymnasium's env of the same id; None without a render mode."""
         if self.render_mode is None:
             return None
         if self._renderer is None:
             import mujoco
             from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
 
-            xml, module = _RENDER[self.id]
-            model = mujoco.MjModel.from_xml_path(str(_assets_dir() / xml))
+            is_file, source = self._env.model_source()
+            model = (mujoco.MjModel.from_xml_path(source) if is_file
+                     else mujoco.MjModel.from_xml_string(source))
             model.vis.global_.offwidth, model.vis.global_.offheight = self._size
-            camera = importlib.import_module(f"gymnasium.envs.mujoco.{module}")
             self._model, self._data = model, mujoco.MjData(model)
-            self._renderer = MujocoRenderer(model, self._data, dict(camera.DEFAULT_CAMERA_CONFIG),
+            self._renderer = MujocoRenderer(model, self._data, _camera(self.id, model),
                                             width=self._size[0], height=self._size[1])
         import mujoco
 
