@@ -208,8 +208,19 @@ impl Environment for Maze {
         self.sim.time_limit = steps;
     }
 
+    /// The model with its goal marker where D4RL's `set_marker` draws it (the goal cell's
+    /// centre); the simulated model keeps it at the origin, where it changes nothing.
     fn model_source(&self) -> ModelSource {
-        ModelSource::Xml(self.layout.mjcf())
+        let marker = format!(
+            r#"<site name="target_site" pos="{} {} 0""#,
+            self.goal[0] + 1.0,
+            self.goal[1] + 1.0
+        );
+        ModelSource::Xml(
+            self.layout
+                .mjcf()
+                .replace(r#"<site name="target_site" pos="0 0 0""#, &marker),
+        )
     }
 
     fn max_episode_steps(&self) -> usize {

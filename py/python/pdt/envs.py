@@ -115,8 +115,11 @@ def _camera(id: str, model: Any) -> Dict[str, Any]:
         from gymnasium_robotics.envs.franka_kitchen import franka_env
 
         return dict(franka_env.DEFAULT_CAMERA_CONFIG)
-    return {"distance": 1.6 * float(model.stat.extent), "elevation": -90.0, "azimuth": 90.0,
-            "lookat": np.array(model.stat.center)}
+    walls = np.array([model.geom_pos[g] for g in range(model.ngeom)
+                      if model.geom(g).name.startswith("wall")])
+    lo, hi = walls.min(axis=0), walls.max(axis=0)
+    return {"distance": 1.3 * float(max(hi - lo)) + 1.0, "elevation": -90.0, "azimuth": 90.0,
+            "lookat": (lo + hi) / 2}
 
 
 _EnvBase: Any = _gym.Env if _gym is not None else object
