@@ -5,7 +5,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
 use crate::Cancel;
@@ -216,18 +215,42 @@ pub fn convert(
         content: Sha256::new(),
     };
     let in_flight = crate::shard::shards_in_flight();
-    for window in spans.chunks(in_flight * ENCODE_WINDOW) {
-        let messages = encode_trajectories(steps, &data.rewards, window);
-        check_cancelled(&opts.cancel, out)?;
-        for m in messages {
-            shards.push(m, opts.shard_bytes);
+    // Each shard is compressed, written and flushed to disk on the pool as soon as it is cut,
+    // while the trajectories after it are encoded: the flush, the disk's share of a durable
+    // output (crate::durable), overlaps the work instead of following it. At most `in_flight`
+    // shards are being written at once, which bounds the memory.
+    let (done_tx, done_rx) = std::sync::mpsc::channel();
+    rayon::in_place_scope(|scope| -> Result<()> {
+        let mut writing = Writing {
+            results: &done_rx,
+            outstanding: 0,
+        };
+        let spawn = |shards: &mut ShardSink, writing: &mut Writing| -> Result<()> {
+            for (i, messages) in std::mem::take(&mut shards.ready) {
+                writing.wait_below(in_flight, &mut shards.entries)?;
+                let job = shards.job(i);
+                let tx = done_tx.clone();
+                scope.spawn(move |_| {
+                    let _ = tx.send(job.write(messages));
+                });
+                writing.outstanding += 1;
+            }
+            Ok(())
+        };
+        for window in spans.chunks(in_flight * ENCODE_WINDOW) {
+            let messages = encode_trajectories(steps, &data.rewards, window);
+            check_cancelled(&opts.cancel, out)?;
+            for m in messages {
+                shards.push(m, opts.shard_bytes);
+            }
+            spawn(&mut shards, &mut writing)?;
+            progress.advance(window.len() as u64);
         }
-        if shards.ready.len() >= in_flight {
-            shards.write().map_err(|e| staging.named(e))?;
-        }
-        progress.advance(window.len() as u64);
-    }
-    shards.finish().map_err(|e| staging.named(e))?;
+        shards.finish();
+        spawn(&mut shards, &mut writing)?;
+        writing.wait_below(1, &mut shards.entries)
+    })
+    .map_err(|e| staging.named(e))?;
     manifest.content_sha256 = content_sha256_of(shards.content, &attachment);
     manifest.shards = shards.entries;
     let output_bytes = manifest.shards.iter().map(|s| s.bytes).sum();
@@ -294,46 +317,99 @@ impl ShardSink<'_> {
         self.pending_bytes = 0;
     }
 
-    /// Writes the cut shards, in parallel.
-    fn write(&mut self) -> Result<()> {
-        let ready = std::mem::take(&mut self.ready);
-        let sizes: Vec<(usize, u64)> = ready
-            .par_iter()
-            .map(|(i, messages)| {
-                let entry = &self.entries[*i];
-                let header = ShardHeader {
-                    dataset: self.dataset.clone(),
-                    shard: BTreeMap::from([
-                        ("shard_index".into(), i.to_string()),
-                        (
-                            "first_trajectory".into(),
-                            entry.first_trajectory.to_string(),
-                        ),
-                        ("n_trajectories".into(), entry.n_trajectories.to_string()),
-                        ("n_transitions".into(), entry.n_transitions.to_string()),
-                    ]),
-                    attachment: (*i == 0 && !self.attachment.is_empty())
-                        .then(|| self.attachment.to_vec()),
-                };
-                let path = self.dir.join(&entry.file);
-                let bytes = write_shard(&header, entry.first_trajectory as u64, messages)
-                    .map_err(|e| DataError::io(&path, std::io::Error::other(e.to_string())))?;
-                std::fs::write(&path, &bytes).map_err(|e| DataError::io(&path, e))?;
-                Ok((*i, bytes.len() as u64))
-            })
-            .collect::<Result<_>>()?;
-        for (i, size) in sizes {
-            self.entries[i].bytes = size;
+    /// What writing cut shard `i` needs, owned, to run on the pool beside the encoding.
+    fn job(&self, i: usize) -> ShardJob {
+        let entry = &self.entries[i];
+        ShardJob {
+            index: i,
+            path: self.dir.join(&entry.file),
+            first_trajectory: entry.first_trajectory as u64,
+            header: ShardHeader {
+                dataset: self.dataset.clone(),
+                shard: BTreeMap::from([
+                    ("shard_index".into(), i.to_string()),
+                    (
+                        "first_trajectory".into(),
+                        entry.first_trajectory.to_string(),
+                    ),
+                    ("n_trajectories".into(), entry.n_trajectories.to_string()),
+                    ("n_transitions".into(), entry.n_transitions.to_string()),
+                ]),
+                attachment: (i == 0 && !self.attachment.is_empty())
+                    .then(|| self.attachment.to_vec()),
+            },
+        }
+    }
+
+    /// Cuts the last shard.
+    fn finish(&mut self) {
+        if !self.pending.is_empty() {
+            self.cut();
+        }
+    }
+}
+
+/// One cut shard to compress, write and flush.
+struct ShardJob {
+    index: usize,
+    path: PathBuf,
+    first_trajectory: u64,
+    header: ShardHeader,
+}
+
+impl ShardJob {
+    /// Writes the shard and syncs it; its index and size.
+    fn write(self, messages: Vec<Vec<u8>>) -> Result<(usize, u64)> {
+        let path = &self.path;
+        let bytes = write_shard(&self.header, self.first_trajectory, &messages)
+            .map_err(|e| DataError::io(path, std::io::Error::other(e.to_string())))?;
+        drop(messages);
+        std::fs::write(path, &bytes).map_err(|e| DataError::io(path, e))?;
+        durable::sync_file(path)?;
+        Ok((self.index, bytes.len() as u64))
+    }
+}
+
+/// The shards being written on the pool: how many, and where their results arrive.
+struct Writing<'a> {
+    results: &'a std::sync::mpsc::Receiver<Result<(usize, u64)>>,
+    outstanding: usize,
+}
+
+impl Writing<'_> {
+    /// Waits until fewer than `limit` shards are being written, recording each finished one's
+    /// size; the first failed write's error. The wait runs the pool's queued work meanwhile
+    /// (a one-thread pool writes its shards here), so it never blocks a worker the writes need.
+    fn wait_below(&mut self, limit: usize, entries: &mut [ShardEntry]) -> Result<()> {
+        while self.outstanding >= limit {
+            let done = match self.results.try_recv() {
+                Ok(done) => done,
+                Err(_) => {
+                    match rayon::yield_now() {
+                        Some(rayon::Yield::Executed) => {}
+                        // Another worker is writing (or no pool at all): wait for it.
+                        _ => {
+                            if let Ok(done) = self
+                                .results
+                                .recv_timeout(std::time::Duration::from_millis(1))
+                            {
+                                self.apply(done, entries)?;
+                            }
+                        }
+                    }
+                    continue;
+                }
+            };
+            self.apply(done, entries)?;
         }
         Ok(())
     }
 
-    /// Cuts the last shard and writes what is left.
-    fn finish(&mut self) -> Result<()> {
-        if !self.pending.is_empty() {
-            self.cut();
-        }
-        self.write()
+    fn apply(&mut self, done: Result<(usize, u64)>, entries: &mut [ShardEntry]) -> Result<()> {
+        self.outstanding -= 1;
+        let (i, size) = done?;
+        entries[i].bytes = size;
+        Ok(())
     }
 }
 

@@ -38,6 +38,39 @@ fn trajectories_come_back_in_order_across_shards() {
 }
 
 #[test]
+fn shards_written_beside_the_encoding_are_the_same_bytes_at_any_thread_count() {
+    // Shards are compressed and flushed on the pool while later trajectories are encoded; a
+    // one-thread pool writes them in its waits. Many small shards, so writes overlap.
+    let tmp = tempfile::tempdir().unwrap();
+    let src = fixture(3);
+    let files = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        // The same file name (the manifest and shards record it), in its own directory.
+        let root = tmp.path().join(format!("threads-{threads}"));
+        std::fs::create_dir(&root).unwrap();
+        let dir = pool.install(|| converted(&root, "same", &src, 1_500));
+        let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| {
+                let e = e.unwrap();
+                let bytes = std::fs::read(e.path()).unwrap();
+                (e.file_name().to_string_lossy().into_owned(), bytes)
+            })
+            .collect();
+        files.sort();
+        files
+    };
+    let one = files(1);
+    assert!(one.len() > 6, "{} files", one.len());
+    assert_eq!(one, files(3));
+    let data = Dataset::open(&tmp.path().join("threads-1/same")).unwrap();
+    assert_eq!(data.steps().observations, src.steps.observations);
+}
+
+#[test]
 fn random_access_returns_the_trajectory_at_its_offset() {
     let tmp = tempfile::tempdir().unwrap();
     let src = fixture(1);
