@@ -66,7 +66,7 @@ fn shards_written_beside_the_encoding_are_the_same_bytes_at_any_thread_count() {
     let one = files(1);
     assert!(one.len() > 6, "{} files", one.len());
     assert_eq!(one, files(3));
-    let data = Dataset::open(&tmp.path().join("threads-1/same")).unwrap();
+    let data = Dataset::open(tmp.path().join("threads-1/same")).unwrap();
     assert_eq!(data.steps().observations, src.steps.observations);
 }
 
