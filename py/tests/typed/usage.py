@@ -12,8 +12,8 @@ import numpy.typing as npt
 
 import pdt
 import pdt.experiment
-from pdt.results import (BuildReport, ConvertSummary, Episode, EvalSummary, RegistryEntry,
-                         RlSummary, Score, TrainSummary)
+from pdt.results import (BuildReport, ConvertSummary, Episode, EvalSummary, ExperimentRun,
+                         ExperimentSummary, RegistryEntry, RlSummary, Score, TrainSummary)
 
 TINY: Dict[str, Any] = dict(n_layer=1, embed_dim=16, n_head=1, context=5, rtg_bins=8,
                                batch_size=8, warmup_steps=5, log_every=5, save_every=1000,
@@ -101,8 +101,15 @@ def registry(work: Path) -> None:
         pdt.datasets.path("pdt/hopper-medium-v0", dir=work / "registry")
     except ValueError as e:
         assert "pdt datasets build" in str(e)
-    summary = pdt.experiment.run  # typed: (file, executor, ...) -> ExperimentSummary
-    assert callable(summary) and issubclass(pdt.PdtError, Exception)
+    assert issubclass(pdt.PdtError, Exception)
+
+
+def experiment_line(file: Path, runs: Path) -> str:
+    """An experiment's outcome in a line (typed; test_experiment_ray.py runs experiments)."""
+    summary: ExperimentSummary = pdt.experiment.run(file, runs=runs, jobs=2)
+    run: Optional[ExperimentRun] = summary.run
+    done = 0 if run is None else run.done + run.already_done
+    return f"{done} jobs, table {summary.report.table_md}, {len(summary.report.still_rising)} rising"
 
 
 def main(shipped: Path, work: Path) -> None:
