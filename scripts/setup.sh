@@ -37,12 +37,16 @@ PY
     ln -sf "$lib" "$link/libmujoco.so"
 fi
 
-# strace: tests/py/test_durable.py watches the system calls that put outputs in place.
-if ! command -v strace >/dev/null 2>&1; then
-    echo "setup: installing strace (apt)" >&2
+# Debian packages the tests need, installed with apt when missing.
+apt_install() {
+    echo "setup: installing $* (apt)" >&2
     sudo=""
     [ "$(id -u)" -eq 0 ] || sudo="sudo"
-    $sudo apt-get install -y -qq strace >/dev/null || {
-        $sudo apt-get update -qq && $sudo apt-get install -y -qq strace >/dev/null
+    $sudo apt-get install -y -qq "$@" >/dev/null || {
+        $sudo apt-get update -qq && $sudo apt-get install -y -qq "$@" >/dev/null
     }
-fi
+}
+# strace: tests/py/test_durable.py watches the system calls that put outputs in place.
+command -v strace >/dev/null 2>&1 || apt_install strace
+# Mesa's EGL: py/tests draw frames without a display (MUJOCO_GL=egl: check_env, RecordVideo).
+ldconfig -p | grep -q 'libEGL_mesa\.so' || apt_install libegl1 libegl-mesa0 libgl1 libopengl0
