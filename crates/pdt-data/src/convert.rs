@@ -382,25 +382,15 @@ impl Writing<'_> {
     /// (a one-thread pool writes its shards here), so it never blocks a worker the writes need.
     fn wait_below(&mut self, limit: usize, entries: &mut [ShardEntry]) -> Result<()> {
         while self.outstanding >= limit {
-            let done = match self.results.try_recv() {
-                Ok(done) => done,
-                Err(_) => {
-                    match rayon::yield_now() {
-                        Some(rayon::Yield::Executed) => {}
-                        // Another worker is writing (or no pool at all): wait for it.
-                        _ => {
-                            if let Ok(done) = self
-                                .results
-                                .recv_timeout(std::time::Duration::from_millis(1))
-                            {
-                                self.apply(done, entries)?;
-                            }
-                        }
-                    }
-                    continue;
+            if let Ok(done) = self.results.try_recv() {
+                self.apply(done, entries)?;
+            } else if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                // Another worker is writing (or there is no pool at all): wait for it.
+                let wait = std::time::Duration::from_millis(1);
+                if let Ok(done) = self.results.recv_timeout(wait) {
+                    self.apply(done, entries)?;
                 }
-            };
-            self.apply(done, entries)?;
+            }
         }
         Ok(())
     }
