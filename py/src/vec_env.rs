@@ -33,9 +33,6 @@ pub(crate) struct PyVecEnv {
     autoreset: Vec<bool>,
     /// [n, obs_dim]: the last observation of every sub-env (a masked reset keeps the others').
     obs: Array2<f64>,
-    rewards: Vec<f64>,
-    terminated: Vec<bool>,
-    truncated: Vec<bool>,
     /// Steps after which a sub-env's episode is truncated.
     limit: usize,
     pool: Option<rayon::ThreadPool>,
@@ -66,10 +63,15 @@ impl PyVecEnv {
         })
     }
 
-    /// Stores the outcomes and batches them with gymnasium's info layout: every key that some
-    /// sub-env reported, as an array over the sub-envs, with the mask `_key` saying which did.
+    /// Stores the observations, batches the outcomes (rewards and flags of the sub-envs left
+    /// alone are 0 and false; only a masked reset leaves any, and it returns neither) and the
+    /// info in gymnasium's layout: every key that some sub-env reported, as an array over the
+    /// sub-envs, with the mask `_key` saying which did.
     fn gather<'py>(&mut self, py: Python<'py>, outcomes: Vec<Outcome>) -> PyResult<Batch<'py>> {
         let n = self.envs.len();
+        let mut rewards = vec![0.0; n];
+        let mut terminated = vec![false; n];
+        let mut truncated = vec![false; n];
         // gymnasium's dict order: keys in the order the sub-envs, in turn, first report them.
         let mut keys: Vec<(&'static str, Vec<InfoValue>, Vec<bool>)> = Vec::new();
         let mut failure = None;
@@ -87,9 +89,9 @@ impl PyVecEnv {
             self.obs
                 .row_mut(i)
                 .assign(&numpy::ndarray::ArrayView1::from(&step.obs));
-            self.rewards[i] = step.reward;
-            self.terminated[i] = step.terminated;
-            self.truncated[i] = step.truncated;
+            rewards[i] = step.reward;
+            terminated[i] = step.terminated;
+            truncated[i] = step.truncated;
             self.autoreset[i] = step.terminated || step.truncated;
             for (key, value) in info {
                 let slot = match keys.iter().position(|(k, _, _)| *k == key) {
@@ -130,9 +132,9 @@ impl PyVecEnv {
         }
         Ok((
             self.obs.clone().into_pyarray(py),
-            self.rewards.clone().into_pyarray(py),
-            self.terminated.clone().into_pyarray(py),
-            self.truncated.clone().into_pyarray(py),
+            rewards.into_pyarray(py),
+            terminated.into_pyarray(py),
+            truncated.into_pyarray(py),
             info,
         ))
     }
@@ -211,9 +213,6 @@ impl PyVecEnv {
             envs,
             autoreset: vec![false; n],
             obs: Array2::zeros((n, obs_dim)),
-            rewards: vec![0.0; n],
-            terminated: vec![false; n],
-            truncated: vec![false; n],
             limit,
             pool,
         })
