@@ -22,6 +22,7 @@ __all__ = [
     "RegistryEntry",
     "ReportFiles",
     "RlSummary",
+    "RunSummary",
     "Score",
     "Stats",
     "TrainSummary",
@@ -151,9 +152,9 @@ class Score(Result):
 
 
 @dataclass(frozen=True)
-class TrainSummary(Result):
-    """A transformer run's summary: :func:`pdt.pretrain`, :func:`pdt.finetune`,
-    :func:`pdt.train_dt` and :func:`pdt.train_bc` (``pdt pretrain --json`` ...)."""
+class RunSummary(Result):
+    """What every training run reports; :class:`TrainSummary` and :class:`RlSummary` add
+    their own."""
 
     kind: str
     checkpoint: str
@@ -161,13 +162,20 @@ class TrainSummary(Result):
     steps: int
     resumed_from: int
     steps_per_s: float
+    n_params: int
+    weights_sha256: str
+    wall_time: float
+
+
+@dataclass(frozen=True)
+class TrainSummary(RunSummary):
+    """A transformer run's summary: :func:`pdt.pretrain`, :func:`pdt.finetune`,
+    :func:`pdt.train_dt` and :func:`pdt.train_bc` (``pdt pretrain --json`` ...)."""
+
     loss_action: float
     loss_rtg: Optional[float]
     loss_action_early: Optional[float]
     loss_action_late: Optional[float]
-    n_params: int
-    weights_sha256: str
-    wall_time: float
     action_loss_grew: bool = False
     action_loss_warning: Optional[str] = None
     #: One evaluation per epoch (the paper's protocol); empty without ``eval_episodes``.
@@ -191,23 +199,14 @@ class UpdateMetrics(Result):
 
 
 @dataclass(frozen=True)
-class RlSummary(Result):
+class RlSummary(RunSummary):
     """A TD baseline's summary: :func:`pdt.train_cql`, :func:`pdt.train_cql_bc`."""
 
-    kind: str
-    checkpoint: str
-    run_dir: str
-    steps: int
-    resumed_from: int
-    steps_per_s: float
     #: The last update's metrics (None when no update ran in this call).
     last: Optional[UpdateMetrics]
     labelled_transitions: int
     #: CQL+BC: the pool's (s, a) pairs.
     pool_pairs: Optional[int]
-    n_params: int
-    weights_sha256: str
-    wall_time: float
     epochs: List[EvalSummary] = field(default_factory=list)
     score: Optional[Score] = None
 
