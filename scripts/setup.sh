@@ -50,3 +50,8 @@ apt_install() {
 command -v strace >/dev/null 2>&1 || apt_install strace
 # Mesa's EGL: py/tests draw frames without a display (MUJOCO_GL=egl: check_env, RecordVideo).
 ldconfig -p | grep -q 'libEGL_mesa\.so' || apt_install libegl1 libegl-mesa0 libgl1 libopengl0
+# A Vulkan device for `--device wgpu`: the loader, and lavapipe (Mesa's Vulkan on the CPU) where
+# no driver is installed; crates/pdt-train/tests/devices.rs trains on it against the CPU.
+ldconfig -p | grep -q 'libvulkan\.so\.1' || apt_install libvulkan1
+ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1 ||
+    apt_install mesa-vulkan-drivers

@@ -21,6 +21,13 @@ import pytest
 import pdtlib
 
 
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers",
+        "wgpu: needs a pdt built with the wgpu device (`just test-wgpu`; `just test` deselects)",
+    )
+
+
 @pytest.fixture(scope="session")
 def pdt() -> Path:
     path = pdtlib.pdt_path()

@@ -28,7 +28,7 @@ pub use artifact::{
     ActorShape, Artifact, ArtifactError, BadTarget, ConfigView, DatasetIdentity, DtTarget, Kind,
     ModelSection, Normalizer, PolicyConfig, RtgBins, STATE_STD_EPS, WeightsError, weights_bytes,
 };
-pub use device::{DeviceChoice, DeviceError};
+pub use device::{DeviceChoice, DeviceError, init_seeded};
 pub use names::{NameError, names, parse_name};
 
 pub use model::{

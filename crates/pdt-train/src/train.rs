@@ -11,7 +11,7 @@ use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
 use pdt_data::{Dataset, EnvId, RewardFreeDataset};
 use pdt_model::{
-    Artifact, DatasetIdentity, DropoutKey, Kind, Normalizer, Pdt, RtgMode, TokenOrder,
+    Artifact, DatasetIdentity, DropoutKey, Kind, Normalizer, Pdt, RtgMode, TokenOrder, init_seeded,
 };
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -350,13 +350,13 @@ fn start<E>(s: &Setup<'_, E>) -> Result<Start> {
         false => None,
     };
 
-    // Same seed, same thread count -> same weights: the seeded backend RNG drives the
-    // initialisation, a ChaCha8 stream the batches, and (seed, step) keys the dropout masks.
-    s.device.seed(t.seed);
+    // Same seed, same thread count -> same weights on any device: the CPU's seeded backend RNG
+    // draws the initialisation, a ChaCha8 stream the batches, and (seed, step) keys the dropout
+    // masks.
     let mut model = match (&resume, &s.init) {
         (Some(c), _) => c.load_model(s.device, &opts.out)?,
         (None, Some((c, path))) => c.load_model(s.device, path)?,
-        (None, None) => s.base.model_config().init(s.device),
+        (None, None) => init_seeded(s.device, t.seed, |d| s.base.model_config().init(d)),
     };
     model = match s.freeze {
         Freeze::None => model,
