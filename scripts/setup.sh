@@ -48,10 +48,14 @@ apt_install() {
 }
 # strace: tests/py/test_durable.py watches the system calls that put outputs in place.
 command -v strace >/dev/null 2>&1 || apt_install strace
+# (grep reads all of ldconfig's list: `grep -q` stops early, ldconfig dies of SIGPIPE, and
+# pipefail counts the check as failed, so the packages would install again each time.)
 # Mesa's EGL: py/tests draw frames without a display (MUJOCO_GL=egl: check_env, RecordVideo).
-ldconfig -p | grep -q 'libEGL_mesa\.so' || apt_install libegl1 libegl-mesa0 libgl1 libopengl0
+ldconfig -p | grep 'libEGL_mesa\.so' >/dev/null || apt_install libegl1 libegl-mesa0 libgl1 libopengl0
 # A Vulkan device for `--device wgpu`: the loader, and lavapipe (Mesa's Vulkan on the CPU) where
-# no driver is installed; crates/pdt-train/tests/devices.rs trains on it against the CPU.
-ldconfig -p | grep -q 'libvulkan\.so\.1' || apt_install libvulkan1
-ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1 ||
-    apt_install mesa-vulkan-drivers
+# no driver is installed; `just test-wgpu` trains on it against the CPU. Only that recipe needs
+# it, so a failed install is said and set-up goes on (`--device wgpu` then names the packages).
+vulkan_missing() { echo "setup: could not install $1; --device wgpu needs it (docs/DEVICES.md)" >&2; }
+ldconfig -p | grep 'libvulkan\.so\.1' >/dev/null || apt_install libvulkan1 || vulkan_missing libvulkan1
+compgen -G '/usr/share/vulkan/icd.d/*.json' >/dev/null || compgen -G '/etc/vulkan/icd.d/*.json' >/dev/null ||
+    apt_install mesa-vulkan-drivers || vulkan_missing mesa-vulkan-drivers
