@@ -49,12 +49,16 @@ test: setup
     target/py-venv/bin/python -m pytest py/tests -q
 
 # The GPU path (docs/DEVICES.md): a second build, with the wgpu device, into target/wgpu (about
-# 23 minutes more on two cores, once), then pre-training and fine-tuning on this machine's Vulkan
+# 40 minutes on two cores, once), then pre-training and fine-tuning on this machine's Vulkan
 # device against the CPU, step by step (lavapipe, Mesa's Vulkan on the CPU, where there is no GPU:
 # `setup` installs it), and the CLI on both devices.
 test-wgpu: setup
-    CARGO_TARGET_DIR={{root}}/target/wgpu cargo build --workspace --all-targets --features pdt-cli/wgpu,pdt-train/wgpu
-    CARGO_TARGET_DIR={{root}}/target/wgpu cargo test --workspace --features pdt-cli/wgpu,pdt-train/wgpu --test devices -- --nocapture
+    #!/usr/bin/env bash
+    set -euo pipefail
+    export CARGO_TARGET_DIR={{root}}/target/wgpu
+    features=pdt-cli/wgpu,pdt-train/wgpu
+    cargo build --workspace --all-targets --features "$features"
+    cargo test --workspace --features "$features" --test devices -- --nocapture
     PDT_BIN={{root}}/target/wgpu/debug/pdt {{python}} -m pytest tests/py/test_wgpu.py -q -m wgpu
 
 # The fault-injection suite in its long form: every long command SIGKILLed at 50 seeded moments

@@ -42,10 +42,10 @@ def pdt() -> Path:
 
 @pytest.fixture(scope="session")
 def run(pdt):
-    """run(*args) -> CompletedProcess(text=True); never raises on a non-zero exit."""
+    """run(*args, env=None) -> CompletedProcess(text=True); never raises on a non-zero exit."""
 
-    def _run(*args, timeout: float = pdtlib.RUN_TIMEOUT_S):
-        return pdtlib.run_pdt(pdt, *args, timeout=timeout)
+    def _run(*args, timeout: float = pdtlib.RUN_TIMEOUT_S, env: dict | None = None):
+        return pdtlib.run_pdt(pdt, *args, timeout=timeout, env=env)
 
     return _run
 

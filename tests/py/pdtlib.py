@@ -64,14 +64,17 @@ def pdt_path() -> Path:
     return Path(os.environ.get("PDT_BIN", str(DEFAULT_PDT)))
 
 
-def run_pdt(binary, *args, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess:
+def run_pdt(
+    binary, *args, timeout: float = RUN_TIMEOUT_S, env: dict | None = None
+) -> subprocess.CompletedProcess:
+    """`env`: variables set for this run on top of the environment."""
     return subprocess.run(
         [str(binary), *[str(a) for a in args]],
         capture_output=True,
         text=True,
         timeout=timeout,
         stdin=subprocess.DEVNULL,
-        env={**os.environ, "NO_COLOR": "1", "RUST_BACKTRACE": "0"},
+        env={**os.environ, **(env or {}), "NO_COLOR": "1", "RUST_BACKTRACE": "0"},
     )
 
 

@@ -11,8 +11,6 @@ step model is plain buffers (crates/pdt-model/src/fused/step.rs)."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 
 import pytest
 
@@ -114,15 +112,11 @@ def test_pretrain_finetune_and_eval_on_wgpu_match_the_cpu(env, run):
 
 
 @pytest.mark.wgpu
-def test_without_a_vulkan_device_wgpu_says_what_to_install(env, pdt):
+def test_without_a_vulkan_device_wgpu_says_what_to_install(env, run):
     d, data, cfg = env
     # The Vulkan loader reads its drivers from these; pointing both at nothing leaves none.
     no_driver = {"VK_ICD_FILENAMES": str(d / "none.json"), "VK_DRIVER_FILES": str(d / "none.json")}
-    proc = subprocess.run(
-        [str(pdt), "pretrain", "--data", str(data), "--steps", "2", "--config", str(cfg),
-         "--device", "wgpu", "--out", str(d / "never.mpk")],
-        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
-        env={**os.environ, **no_driver, "NO_COLOR": "1", "RUST_BACKTRACE": "0"},
-    )
+    proc = run("pretrain", "--data", data, "--steps", "2", "--config", cfg, "--device", "wgpu",
+               "--out", d / "never.mpk", timeout=120, env=no_driver)
     assert_clean_error(proc, "no Vulkan device", "mesa-vulkan-drivers")
     assert not (d / "never.mpk").exists()
