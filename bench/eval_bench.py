@@ -15,6 +15,11 @@
    (the same weights and the same N of RTG samples: the same policy; env_steps_per_s)
 3. Raw stepping, one thread, uniform random actions: `pdt env bench ENV --steps S` against a
    gymnasium loop of the same length, for HalfCheetah, Hopper and Walker2d (v4).
+4. The exact policy's ceiling: the multiply-adds one env-step needs in pdt's rollout
+   (`step_flops`, counted from pdt_model::fused::step), and what one thread's GEMM reaches on
+   the rollout's own shapes in the same minute (torch.mm, MKL; faer matched it on these shapes,
+   bench/NOTES.md). Their quotient is the env-steps/s pdt eval could reach at N threads if
+   everything but those GEMMs took no time, and the ratio to the Python loop it allows.
 Prints markdown tables with the ratios; --json puts the numbers on stdout.
 """
 
@@ -90,6 +95,48 @@ def gym_steps_per_s(env_id: str, steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def step_flops(ckpt: Path) -> tuple[float, int, int]:
+    """FLOPs of one env-step of pdt eval's PDT mode (pdt_model::fused::step), default token order,
+    with the window's tokens T and the width d.
+
+    read at s_t over the window's T = 3K - 2 tokens: layer 0 (q, k, v came with the tokens)
+    attends and runs its projection and MLP over every token; a middle layer adds its q, k, v;
+    the last layer runs only at the newest token and attends to its inputs (W_k q, two T x d
+    passes, W_v); then extend (R_t, one token through every layer), and the three new tokens'
+    embeddings and first-layer q, k, v.
+    """
+    import msgpack
+
+    c = msgpack.unpackb(ckpt.read_bytes(), raw=False)
+    m = c["config"]["model"]
+    d, n_layer, t = m["embed_dim"], m["n_layer"], 3 * m["context"] - 2
+    attention = 2 * t * t * d  # scores and weighted values over the causal window (full T x T)
+    first = attention + 9 * d * d * t  # projection d^2 and MLP 8 d^2 per token
+    middle = 3 * d * d * t + first
+    last = 14 * d * d + 2 * t * d if n_layer > 1 else 0
+    extend = n_layer * (12 * d * d + 2 * (t + 1) * d)
+    push = 3 * (3 * d * d + d * max(c["state_dim"], c["act_dim"], 1))
+    heads = d * (m["rtg_bins"] + c["act_dim"])
+    macs = first + max(n_layer - 2, 0) * middle + last + extend + push + heads
+    return 2.0 * macs, t, d
+
+
+def gemm_flops_per_s(rows: int, d: int) -> float:
+    """One thread's float32 GEMM speed on the rollout's MLP shapes ([rows, d] x [d, 4d] and back)."""
+    import torch
+
+    torch.set_num_threads(1)
+    a, w1, w2 = torch.randn(rows, d), torch.randn(d, 4 * d), torch.randn(4 * d, d)
+    u, y = torch.empty(rows, 4 * d), torch.empty(rows, d)
+    reps = 200
+    torch.mm(a, w1, out=u)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        torch.mm(a, w1, out=u)
+        torch.mm(u, w2, out=y)
+    return reps * 4.0 * rows * d * 4 * d / (time.perf_counter() - t0)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--pdt", default=str(ROOT / "target" / "release" / "pdt"))
@@ -105,6 +152,8 @@ def main() -> int:
     threads = [int(t) for t in args.threads.split(",")]
 
     policy = {t: {"pdt": [], "torch": []} for t in threads}
+    ceiling = {t: [] for t in threads}
+    flops, tokens, dim = step_flops(ckpt)
     for rep in range(args.repeats):
         for t in threads:
             env = dict(os.environ, OMP_NUM_THREADS=str(t), MKL_NUM_THREADS=str(t))
@@ -122,6 +171,9 @@ def main() -> int:
                         sys.exit(f"error: torch model did not take the checkpoint's weights: {r}")
                 policy[t][side].append(r["env_steps_per_s"])
                 log(f"repeat {rep} threads {t} {side}: {r['env_steps_per_s']:.0f} env-steps/s")
+            # Each thread runs its share of the episodes as one group: [share x T, d] rows.
+            share = -(-args.episodes // t)
+            ceiling[t].append(t * gemm_flops_per_s(share * tokens, dim) / flops)
 
     raw = {}
     for env_id, name in [("HalfCheetah-v4", "halfcheetah"), ("Hopper-v4", "hopper"), ("Walker2d-v4", "walker2d")]:
@@ -135,14 +187,21 @@ def main() -> int:
         "cpus": os.cpu_count(),
         "episodes": args.episodes,
         "policy": {str(t): {"pdt": med(v["pdt"]), "torch": med(v["torch"]),
-                            "ratio": med(v["pdt"]) / med(v["torch"])} for t, v in policy.items()},
+                            "ratio": med(v["pdt"]) / med(v["torch"]),
+                            "gemm_ceiling": med(ceiling[t]),
+                            "ceiling_ratio": med(ceiling[t]) / med(v["torch"])} for t, v in policy.items()},
+        "flops_per_env_step": flops,
         "raw_env": raw,
     }
     table = [f"HalfCheetah-v4, {args.episodes} episodes x 1000 steps, {args.rtg_samples} RTG samples, policy + env "
              f"(env-steps/s, median of {args.repeats})",
-             "", "| threads | pdt eval | Python DT loop | pdt/Python |", "|---|---|---|---|"]
+             "", "| threads | pdt eval | Python DT loop | pdt/Python | GEMM-only ceiling | ceiling/Python |",
+             "|---|---|---|---|---|---|"]
     for t, v in result["policy"].items():
-        table.append(f"| {t} | {v['pdt']:.0f} | {v['torch']:.0f} | {v['ratio']:.1f}x |")
+        table.append(f"| {t} | {v['pdt']:.0f} | {v['torch']:.0f} | {v['ratio']:.1f}x "
+                     f"| {v['gemm_ceiling']:.0f} | {v['ceiling_ratio']:.1f}x |")
+    table += ["", f"Ceiling: {flops / 1e6:.1f} MFLOP per env-step at the same minute's one-thread GEMM "
+              "speed on the rollout's shapes, times the threads, as if nothing else took time."]
     table += ["", f"Raw stepping, 1 thread, random actions, {args.env_steps} steps (steps/s)", "",
               "| env | pdt | gymnasium | pdt/gymnasium |", "|---|---|---|---|"]
     for e, v in raw.items():

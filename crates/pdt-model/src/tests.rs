@@ -19,13 +19,17 @@ fn tiny() -> (Pdt, Device) {
 }
 
 fn tiny_in(order: TokenOrder) -> (Pdt, Device) {
+    tiny_deep(order, 2)
+}
+
+fn tiny_deep(order: TokenOrder, n_layer: usize) -> (Pdt, Device) {
     let _guard = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let device = Device::flex();
     let cfg = PdtConfig::new(S, A)
         .with_max_ep_len(50)
         .with_context(K)
         .with_embed_dim(8)
-        .with_n_layer(2)
+        .with_n_layer(n_layer)
         .with_n_head(2)
         .with_rtg_bins(7)
         .with_token_order(order);
@@ -453,9 +457,32 @@ fn biases_start_at_zero_and_every_parameter_has_its_own_id() {
     );
 }
 
+/// `model` with a small wave added to every parameter: the initialisation's zero biases and
+/// unit LayerNorms would hide a bias or scale a computation drops.
+fn every_parameter_moved(model: Pdt) -> Pdt {
+    use burn::module::{Module, ModuleMapper, Param};
+    struct Wave(usize);
+    impl ModuleMapper for Wave {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let (id, value, mapper) = p.consume();
+            let (shape, device) = (value.shape(), value.device());
+            let n = shape.num_elements();
+            self.0 += 1;
+            let wave: Vec<f32> = (0..n)
+                .map(|i| 0.2 * ((i * 7 + self.0 * 13) as f32 * 0.37).sin())
+                .collect();
+            let wave = Tensor::<1>::from_data(TensorData::new(wave, [n]), &device).reshape(shape);
+            Param::from_mapped_value(id, value + wave, mapper)
+        }
+    }
+    model.map(&mut Wave(0))
+}
+
 /// The rollout's forward on plain buffers ([`crate::fused::step`]) equals the training forward
 /// at the newest step of every window an episode passes through, filling and then sliding, in
-/// both token orders and both views of returns, for two episodes batched together.
+/// both token orders and both views of returns, for two episodes batched together, with one
+/// layer (whose keys and values come with the tokens), two and three (the last layer attending
+/// to its inputs, and a middle one).
 #[test]
 fn the_step_model_equals_the_full_forward_along_an_episode() {
     use crate::fused::step::{Head, Scratch, Slot, Window};
@@ -478,8 +505,12 @@ fn the_step_model_equals_the_full_forward_along_an_episode() {
             .collect::<Vec<_>>()
     };
     let rtg = |e: usize, t: usize| wave(t, 5.0 + e as f32) * 3.0;
-    for order in [TokenOrder::StateFirst, TokenOrder::ReturnFirst] {
-        let (model, device) = tiny_in(order);
+    let configs = [1, 2, 3].into_iter().flat_map(|n_layer| {
+        [TokenOrder::StateFirst, TokenOrder::ReturnFirst].map(|order| (order, n_layer))
+    });
+    for (order, n_layer) in configs {
+        let (model, device) = tiny_deep(order, n_layer);
+        let model = every_parameter_moved(model);
         for mode in [RtgMode::Masked, RtgMode::Visible] {
             let step = model.step_model(mode).unwrap();
             let mut windows = [Window::default(), Window::default()];
@@ -508,7 +539,7 @@ fn the_step_model_equals_the_full_forward_along_an_episode() {
                 let full = model.forward(inputs, mode);
                 let want: Vec<f32> = full.action.into_data().try_to_vec().unwrap();
                 let want_action = |e: usize| &want[((e * k) + k - 1) * A..(e * k + k) * A];
-                let what = format!("{order:?} {mode:?} step {t}");
+                let what = format!("{order:?} {mode:?} {n_layer} layers, step {t}");
                 match order {
                     TokenOrder::StateFirst => {
                         let logits: Vec<f32> =

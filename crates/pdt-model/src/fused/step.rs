@@ -12,9 +12,13 @@
 //!   later layer sees the whole window, which changes every step, and is recomputed;
 //! - [`StepModel::read`] runs the window's tokens through the layers, the last layer only at the
 //!   newest token, and reads a head there: the RTG logits at `s_t` (PDT's first pass) or the
-//!   action at `s_t` (return-first models);
+//!   action at `s_t` (return-first models). The last layer's one query needs no key or value
+//!   projected: `q . (h_j W_k) = (W_k q) . h_j` and `sum_j p_j h_j W_v = (sum_j p_j h_j) W_v`, so
+//!   it attends to the layer's normalised inputs `h_j` directly (d, not 2d^2, per token: about
+//!   a tenth of a step's arithmetic at the default size);
 //! - [`StepModel::extend`] runs the one token pushed since (`R_t`, PDT's second pass) against the
-//!   keys and values `read` left in the [`Scratch`], and reads the action there.
+//!   keys and values (the last layer's inputs) `read` left in the [`Scratch`], and reads the
+//!   action there.
 //!
 //! The model's tests hold both to [`crate::Pdt::forward`].
 
@@ -36,35 +40,6 @@ impl Dense {
             out.extend_from_slice(&self.b);
         }
         self.add_product(x, rows, out);
-    }
-
-    /// [`Dense::apply`] of a `[d, 3d]` query-key-value projection; with `every = Some(t)`, the
-    /// queries (the first d columns) only of every t-th row, the last of each context of `t`.
-    fn apply_qkv(&self, x: &[f32], rows: usize, every: Option<usize>, out: &mut Vec<f32>) {
-        let Some(t) = every else {
-            return self.apply(x, rows, out);
-        };
-        let (k, n, d) = (self.k, self.n, self.n / 3);
-        out.clear();
-        for _ in 0..rows {
-            out.extend_from_slice(&self.b);
-        }
-        let w = MatRef::from_row_major_slice(&self.w, k, n);
-        let xs = MatRef::from_row_major_slice(&x[..rows * k], rows, k);
-        let mut y = MatMut::from_row_major_slice_mut(&mut out[..rows * n], rows, n);
-        let kv = y.as_mut().subcols_mut(d, 2 * d);
-        matmul(kv, Accum::Add, xs, w.subcols(d, 2 * d), 1.0f32, Par::Seq); // (rows, 2d)
-        for r in (t - 1..rows).step_by(t) {
-            let q = y.as_mut().submatrix_mut(r, 0, 1, d);
-            matmul(
-                q,
-                Accum::Add,
-                xs.subrows(r, 1),
-                w.subcols(0, d),
-                1.0f32,
-                Par::Seq,
-            ); // (1, d)
-        }
     }
 
     /// `acc` (`[rows, n]`) += `x` @ w + b: the way back onto the residual stream.
@@ -208,8 +183,13 @@ pub struct Scratch {
     /// Windows and tokens of the last `read`.
     b: usize,
     t: usize,
-    /// Per layer `[B, T, 3d]`: the last `read`'s queries, keys and values.
+    /// Per layer `[B, T, 3d]`: the last `read`'s queries, keys and values (none for the last
+    /// layer unless it is the first).
     qkv: Vec<Vec<f32>>,
+    /// `[B, T, d]`: the last layer's normalised inputs, which stand in for its keys and values.
+    last: Vec<f32>,
+    /// `[d]`: a head's query turned into the inputs' space, `W_k q`.
+    q_in: Vec<f32>,
     x: Vec<f32>,
     h: Vec<f32>,
     y: Vec<f32>,
@@ -309,11 +289,9 @@ impl StepModel {
         // Every layer's causal mask over the window; the last layer reads its last row.
         self.fill_mask(&mut s.mask, 0, t, t);
         for (l, layer) in self.layers.iter().enumerate() {
-            if l > 0 {
+            if l > 0 && l < last {
                 layer.ln_1.apply(&s.x, &mut s.h); // (B*T, d)
-                // The last layer's queries only at the newest tokens: the others' go unread.
-                let newest = (l == last).then_some(t);
-                layer.c_attn.apply_qkv(&s.h, n, newest, &mut s.qkv[l]); // (B*T, 3d)
+                layer.c_attn.apply(&s.h, n, &mut s.qkv[l]); // (B*T, 3d)
             }
             if l < last {
                 // Every token's output: the next layer's keys and values need them all.
@@ -332,13 +310,41 @@ impl StepModel {
                 // The newest token only.
                 let mask = &s.mask[(t - 1) * t..];
                 s.rows.clear();
-                s.y.resize(b * d, 0.0);
                 for e in 0..b {
                     s.rows
                         .extend_from_slice(&s.x[(e * t + t - 1) * d..(e * t + t) * d]); // (B, d)
-                    let qkv = &s.qkv[l][e * t * 3 * d..(e + 1) * t * 3 * d];
-                    let y = &mut s.y[e * d..(e + 1) * d];
-                    self.attend(qkv, t, t - 1, 1, None, mask, &mut s.scores, y);
+                }
+                s.y.resize(b * d, 0.0);
+                if l == 0 {
+                    // A one-layer model: its keys and values came with the tokens.
+                    for e in 0..b {
+                        let qkv = &s.qkv[0][e * t * 3 * d..(e + 1) * t * 3 * d];
+                        let y = &mut s.y[e * d..(e + 1) * d];
+                        self.attend(qkv, t, t - 1, 1, None, mask, &mut s.scores, y);
+                    }
+                } else {
+                    layer.ln_1.apply(&s.x, &mut s.last); // (B*T, d)
+                    s.h.clear();
+                    for e in 0..b {
+                        s.h.extend_from_slice(&s.last[(e * t + t - 1) * d..(e * t + t) * d]); // (B, d)
+                    }
+                    layer.c_attn.apply(&s.h, b, &mut s.u); // (B, 3d) only q is read
+                    for e in 0..b {
+                        let q = &s.u[e * 3 * d..e * 3 * d + d];
+                        let inputs = &s.last[e * t * d..(e + 1) * t * d];
+                        let y = &mut s.y[e * d..(e + 1) * d];
+                        self.attend_inputs(
+                            layer,
+                            inputs,
+                            t,
+                            q,
+                            None,
+                            mask,
+                            &mut s.q_in,
+                            &mut s.scores,
+                            y,
+                        );
+                    }
                 }
                 self.finish_block(layer, b, s);
             }
@@ -361,6 +367,7 @@ impl StepModel {
             s.u.extend_from_slice(&w.qkv0[t]); // (B, 3d) the new tokens' q, k, v
         }
         self.fill_mask(&mut s.mask, t, 1, t + 1);
+        let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter().enumerate() {
             if l > 0 {
                 layer.ln_1.apply(&s.rows, &mut s.h); // (B, d)
@@ -368,10 +375,26 @@ impl StepModel {
             }
             s.y.resize(b * d, 0.0);
             for e in 0..b {
-                let past = &s.qkv[l][e * t * 3 * d..(e + 1) * t * 3 * d];
                 let new = &s.u[e * 3 * d..(e + 1) * 3 * d];
                 let y = &mut s.y[e * d..(e + 1) * d];
-                self.attend(past, t, t, 1, Some(new), &s.mask, &mut s.scores, y);
+                if l > 0 && l == last {
+                    let inputs = &s.last[e * t * d..(e + 1) * t * d];
+                    let q = &new[..d];
+                    self.attend_inputs(
+                        layer,
+                        inputs,
+                        t,
+                        q,
+                        Some(new),
+                        &s.mask,
+                        &mut s.q_in,
+                        &mut s.scores,
+                        y,
+                    );
+                } else {
+                    let past = &s.qkv[l][e * t * 3 * d..(e + 1) * t * 3 * d];
+                    self.attend(past, t, t, 1, Some(new), &s.mask, &mut s.scores, y);
+                }
             }
             self.finish_block(layer, b, s);
         }
@@ -399,6 +422,84 @@ impl StepModel {
             }
         }
         out
+    }
+
+    /// Attention of one query `q` (`[d]`, bias included) over a context whose keys and values
+    /// are `layer`'s projections of `inputs` (`[tk, d]`, normalised), which are never formed:
+    /// per head, the scores are `h_j . (W_k q) + q . b_k` and the output `(sum_j p_j h_j) W_v +
+    /// (sum_j p_j) b_v`. `new` (`[3d]`) is one more token after the context, whose own key and
+    /// value are given. `mask` is `[keys]`; -> `y` `[d]`.
+    #[allow(clippy::too_many_arguments)]
+    fn attend_inputs(
+        &self,
+        layer: &Layer,
+        inputs: &[f32],
+        tk: usize,
+        q: &[f32],
+        new: Option<&[f32]>,
+        mask: &[u8],
+        q_in: &mut Vec<f32>,
+        scores: &mut Vec<f32>,
+        y: &mut [f32],
+    ) {
+        let (d, nh) = (self.d, self.n_head);
+        let hs = d / nh;
+        let keys = tk + usize::from(new.is_some());
+        let scale = 1.0 / (hs as f32).sqrt();
+        let bias = &layer.c_attn.b; // [3d]
+        let w = MatRef::from_row_major_slice(&layer.c_attn.w, d, 3 * d); // [d, 3d]
+        let h_mat = MatRef::from_row_major_slice(&inputs[..tk * d], tk, d); // (Tk, d)
+        scores.resize(keys, 0.0);
+        q_in.resize(d, 0.0);
+        for h in 0..nh {
+            let qh = &q[h * hs..(h + 1) * hs]; // (hs)
+            let (k_cols, v_cols) = (w.subcols(d + h * hs, hs), w.subcols(2 * d + h * hs, hs));
+            let into_inputs = MatMut::from_column_major_slice_mut(q_in, d, 1);
+            matmul(
+                into_inputs,
+                Accum::Replace,
+                k_cols,
+                MatRef::from_column_major_slice(qh, hs, 1),
+                1.0f32,
+                Par::Seq,
+            ); // (d) = W_k q
+            let at_bias = lane_dot(&bias[d + h * hs..d + (h + 1) * hs], qh);
+            let sc = MatMut::from_column_major_slice_mut(&mut scores[..tk], tk, 1);
+            matmul(
+                sc,
+                Accum::Replace,
+                h_mat,
+                MatRef::from_column_major_slice(q_in, d, 1),
+                1.0f32,
+                Par::Seq,
+            ); // (Tk)
+            scores[..tk].iter_mut().for_each(|sc| *sc += at_bias);
+            if let Some(new) = new {
+                scores[tk] = lane_dot(qh, &new[d + h * hs..d + (h + 1) * hs]);
+            }
+            softmax_rows(scores, mask, keys, scale);
+            // z = sum_j p_j h_j, in q_in's buffer.
+            let p = MatRef::from_row_major_slice(&scores[..tk], 1, tk);
+            let z = MatMut::from_row_major_slice_mut(q_in, 1, d);
+            matmul(z, Accum::Replace, p, h_mat, 1.0f32, Par::Seq); // (1, d)
+            let p_context: f32 = scores[..tk].iter().sum();
+            let out = &mut y[h * hs..(h + 1) * hs];
+            for (o, &b) in out
+                .iter_mut()
+                .zip(&bias[2 * d + h * hs..2 * d + (h + 1) * hs])
+            {
+                *o = p_context * b;
+            }
+            let z = MatRef::from_row_major_slice(q_in, 1, d);
+            let out_row = MatMut::from_row_major_slice_mut(out, 1, hs);
+            matmul(out_row, Accum::Add, z, v_cols, 1.0f32, Par::Seq); // (1, hs) = z W_v
+            if let Some(new) = new {
+                let (p, vn) = (scores[tk], &new[2 * d + h * hs..2 * d + (h + 1) * hs]);
+                for (o, &v) in out.iter_mut().zip(vn) {
+                    *o += p * v;
+                }
+            }
+        }
     }
 
     /// Attention of `tq` queries at positions `q0..` of one context over its keys: `qkv`
