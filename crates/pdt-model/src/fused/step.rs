@@ -15,7 +15,7 @@
 //!   action at `s_t` (return-first models). The last layer's one query needs no key or value
 //!   projected: `q . (h_j W_k) = (W_k q) . h_j` and `sum_j p_j h_j W_v = (sum_j p_j h_j) W_v`, so
 //!   it attends to the layer's normalised inputs `h_j` directly (d, not 2d^2, per token: about
-//!   a tenth of a step's arithmetic at the default size);
+//!   8% of a step's arithmetic at the default size);
 //! - [`StepModel::extend`] runs the one token pushed since (`R_t`, PDT's second pass) against the
 //!   keys and values (the last layer's inputs) `read` left in the [`Scratch`], and reads the
 //!   action there.
