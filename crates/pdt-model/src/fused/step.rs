@@ -64,6 +64,14 @@ impl Dense {
     }
 }
 
+/// The newest token's row of each `t`-token window in `src` (`[B * t, d]`) -> `out` `[B, d]`.
+fn newest_rows(src: &[f32], t: usize, d: usize, out: &mut Vec<f32>) {
+    out.clear();
+    for window in src.chunks_exact(t * d) {
+        out.extend_from_slice(&window[(t - 1) * d..]);
+    }
+}
+
 /// A LayerNorm's scale and shift.
 #[derive(Clone, Debug)]
 pub struct Norm {
@@ -289,11 +297,11 @@ impl StepModel {
         // Every layer's causal mask over the window; the last layer reads its last row.
         self.fill_mask(&mut s.mask, 0, t, t);
         for (l, layer) in self.layers.iter().enumerate() {
-            if l > 0 && l < last {
-                layer.ln_1.apply(&s.x, &mut s.h); // (B*T, d)
-                layer.c_attn.apply(&s.h, n, &mut s.qkv[l]); // (B*T, 3d)
-            }
             if l < last {
+                if l > 0 {
+                    layer.ln_1.apply(&s.x, &mut s.h); // (B*T, d)
+                    layer.c_attn.apply(&s.h, n, &mut s.qkv[l]); // (B*T, 3d)
+                }
                 // Every token's output: the next layer's keys and values need them all.
                 s.y.resize(n * d, 0.0);
                 for e in 0..b {
@@ -309,11 +317,7 @@ impl StepModel {
             } else {
                 // The newest token only.
                 let mask = &s.mask[(t - 1) * t..];
-                s.rows.clear();
-                for e in 0..b {
-                    s.rows
-                        .extend_from_slice(&s.x[(e * t + t - 1) * d..(e * t + t) * d]); // (B, d)
-                }
+                newest_rows(&s.x, t, d, &mut s.rows); // (B, d)
                 s.y.resize(b * d, 0.0);
                 if l == 0 {
                     // A one-layer model: its keys and values came with the tokens.
@@ -324,10 +328,7 @@ impl StepModel {
                     }
                 } else {
                     layer.ln_1.apply(&s.x, &mut s.last); // (B*T, d)
-                    s.h.clear();
-                    for e in 0..b {
-                        s.h.extend_from_slice(&s.last[(e * t + t - 1) * d..(e * t + t) * d]); // (B, d)
-                    }
+                    newest_rows(&s.last, t, d, &mut s.h); // (B, d)
                     layer.c_attn.apply(&s.h, b, &mut s.u); // (B, 3d) only q is read
                     for e in 0..b {
                         let q = &s.u[e * 3 * d..e * 3 * d + d];
