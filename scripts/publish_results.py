@@ -17,6 +17,7 @@ curve), then writes under OUT:
   float sums differ between SIMD widths, so a seed's run is reproduced exactly only on the
   same kind of CPU, with the same thread count;
 - raw/scores.csv: one line per (dataset, method, labels, seed), the per-seed results;
+- status.json: how many of the plan's jobs (and of its scored jobs) have finished;
 - resume/JOB.summary.json.gz and resume/JOB.metrics.jsonl.gz: the job's whole result and its
   log, exactly as the run wrote them, so that scripts/restore_results.py can put them back
   into a fresh runs/NAME/ on another machine and `pdt experiment` goes on from there.
@@ -51,7 +52,9 @@ def compact(job_dir: Path, node: dict) -> dict:
     summary = json.loads((job_dir / "summary.json").read_text())
     epochs = [
         {"epoch": e["epoch"], "return_mean": e["return_mean"],
-         "d4rl_normalized_mean": e["d4rl_normalized_mean"], "mode": e.get("mode")}
+         "d4rl_normalized_mean": e["d4rl_normalized_mean"], "mode": e.get("mode"),
+         # what the epoch's evaluation cost: env_steps / env_steps_per_s seconds
+         "env_steps": e.get("env_steps"), "env_steps_per_s": e.get("env_steps_per_s")}
         for e in summary.get("epochs", [])
         if "return_mean" in e
     ]
@@ -143,6 +146,12 @@ def main() -> None:
     text = io.StringIO(newline="")
     csv.writer(text).writerows(lines)
     write_atomic(out / "raw" / "scores.csv", text.getvalue().encode())
+    finished = sum((args.run / n["id"] / "summary.json").exists() for n in plan["jobs"])
+    status = {"experiment": plan["experiment"].get("name", out.name),
+              "jobs": len(plan["jobs"]), "finished": finished,
+              "scored_jobs": sum(n.get("cell") is not None for n in plan["jobs"]),
+              "scored_finished": len(rows)}
+    write_atomic(out / "status.json", (json.dumps(status, indent=1) + "\n").encode())
     print(f"{out}: {len(REPORT_FILES)} report files, {len(rows)} scored jobs in raw/, "
           f"{len(curves)} curves, {len(report.get('still_rising', []))} still rising")
 

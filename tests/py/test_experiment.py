@@ -175,6 +175,9 @@ def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, t
         assert [e["d4rl_normalized_mean"] for e in one["epochs"]] == [
             e["d4rl_normalized_mean"] for e in s["epochs"]]
     assert not list(out.rglob("*.partial"))
+    status = json.loads((out / "status.json").read_text())
+    assert status["finished"] == status["jobs"] == len(plan["jobs"]), status
+    check_results_page(out, tmp_path / "page.md")
 
     # On a fresh machine the published jobs go back into runs/ and the experiment goes on from
     # there: all restored, nothing runs and the report is the original one.
@@ -211,6 +214,79 @@ def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, t
     for j in plan["jobs"]:
         waiting = j["id"] in (pre, finetune["id"])
         assert f"{j['id']} [{'to run' if waiting else 'done'}]" in listed, (j["id"], listed)
+
+
+def check_results_page(published: Path, page: Path, marked: bool = False):
+    """scripts/results_page.py: every cell of table.csv in Table 1's layout with its CI and the
+    paper's number, the still-rising seeds counted from plateau.md, the hand-written findings
+    kept when the page is rebuilt."""
+    import sys
+
+    script = ROOT / "scripts" / "results_page.py"
+
+    def build():
+        proc = subprocess.run([sys.executable, script, published, "--out", page],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 0, proc.stderr
+
+    build()
+    text = page.read_text()
+    assert "All " in text and "Running:" not in text, text[:400]
+    rows = {}
+    for line in text.split("## D4RL-normalized")[0].splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 8 and cells[1] in ("10", "25", "full"):
+            rows[(cells[0], cells[1])] = cells[2:]
+    methods = ["pdt", "pdt-joint", "dt", "bc", "cql", "cql-bc"]
+    verdicts = {}
+    for line in (published / "plateau.md").read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 3 and line.startswith("| ") and cells[0] != "job":
+            verdicts[cells[0]] = cells[2]
+
+    def cell_of(job):
+        c = json.loads((published / "raw" / f"{job}.json").read_text())["cell"] or {}
+        if not c:
+            return None
+        labels = "pool" if c["labels"] is None else ("full" if c["labels"] == "all" else c["labels"])
+        return c["dataset"], c["method"], labels
+
+    seen = 0
+    for r in csv.DictReader((published / "table.csv").open()):
+        if not r["dataset_normalized_mean"]:
+            continue
+        labels = ["10", "25", "full"] if r["labels"] == "pool" else [r["labels"]]
+        for lab in labels:
+            if (r["dataset"], lab) not in rows:
+                continue
+            cell = rows[(r["dataset"], lab)][methods.index(r["method"])]
+            want = f"{float(r['dataset_normalized_mean']):.2f}"
+            if r["dataset_normalized_ci95"]:
+                want += f" ± {float(r['dataset_normalized_ci95']):.2f}"
+            assert cell.startswith(want), (r, cell)
+            if r["paper"]:
+                assert f"[{float(r['paper']):.2f}]" in cell, (r, cell)
+            jobs = [j for j in verdicts if cell_of(j) == (r["dataset"], r["method"], r["labels"])]
+            rising = sum(verdicts[j] == "still rising" for j in jobs)
+            assert (f"↑{rising}/{len(jobs)}" in cell) == (rising > 0), (r, cell, jobs)
+            seen += 1
+    assert seen >= 20 and verdicts, rows
+    if marked:
+        assert "↑" in text
+        return
+    # The findings are written by hand and survive a rebuild.
+    page.write_text(text.replace("(Written by hand", "PDT wins on hopper. (Written by hand"))
+    build()
+    assert "PDT wins on hopper." in page.read_text()
+    # A job the plateau rule calls still rising marks its cell (smoke's short curves have none).
+    copy = page.parent / "marked"
+    shutil.copytree(published, copy)
+    plateau = (copy / "plateau.md").read_text()
+    job = next(j for j, v in verdicts.items() if v != "still rising" and cell_of(j)[1] != "bc")
+    row = next(line for line in plateau.splitlines() if line.startswith(f"| {job} |"))
+    (copy / "plateau.md").write_text(
+        plateau.replace(row, row.replace(f"| {verdicts[job]} |", "| still rising |")))
+    check_results_page(copy, page.parent / "marked.md", marked=True)
 
 
 def test_every_preset_is_a_valid_experiment(pdt, tmp_path):

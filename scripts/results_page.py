@@ -1,0 +1,267 @@
+#!/usr/bin/env python3
+"""Writes an experiment's results page (docs/results/NAME.md) from its published files.
+
+    .venv/bin/python scripts/results_page.py docs/results/cpu-table1 [--out docs/results/cpu-table1.md]
+
+Reads only what scripts/publish_results.py committed under the directory (table.csv,
+paired.md, plateau.md, raw/, status.json, curves/), so the page can be rebuilt from a clone
+without the runs. It writes:
+- the status: how many of the plan's jobs have finished (a page of a grid still running says
+  so first; its numbers are not a result yet);
+- Table 1's layout: one row per (dataset, labels), one column per method, the
+  dataset-normalized score's mean +- 95% CI over seeds, the paper's number in brackets, and
+  "k/n rising" where k of the cell's n seeds end "still rising" by the plateau rule;
+- the same in D4RL-normalized points, Figure 2, the paired and sign tests (paired.md);
+- the still-rising jobs with their curves, the per-seed scores, and the cost by method
+  (wall time per job, of it evaluating: each epoch's env steps over its env-steps/s).
+The prose between the `findings` markers is written by hand and kept when the page is rebuilt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import re
+import statistics
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+BEGIN, END = "<!-- findings:begin -->", "<!-- findings:end -->"
+PLACEHOLDER = "(Written by hand once the grid has finished: where the paper's claims hold on pdt's data and where they do not, with the numbers.)"
+
+METHODS = [
+    ("pdt", "PDT (stop-gradient RTG head)"),
+    ("pdt-joint", "PDT, Eq. 2 (`pdt-joint`)"),
+    ("dt", "DT"),
+    ("bc", "BC (pool)"),
+    ("cql", "CQL"),
+    ("cql-bc", "CQL+BC"),
+]
+LABELS = ["10", "25", "full"]
+
+
+def write_atomic(path: Path, text: str) -> None:
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=path.name + ".",
+                                     suffix=".partial", delete=False) as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(f.name, path)
+
+
+def md_table(header: list[str], rows: list[list[str]], right_from: int = 1) -> list[str]:
+    align = ["---" if i < right_from else "---:" for i in range(len(header))]
+    return ["| " + " | ".join(r) + " |" for r in [header, align] + rows]
+
+
+def label_key(labels) -> str:
+    """raw/'s labels ('10', 'all', None) as table.csv names them ('10', 'full', 'pool')."""
+    return "pool" if labels is None else ("full" if labels == "all" else str(labels))
+
+
+def plateau_verdicts(text: str) -> dict[str, str]:
+    """job -> verdict, from plateau.md's table."""
+    out = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 3 and cells[0] not in ("job", "") and not cells[0].startswith("---"):
+            out[cells[0]] = cells[2]
+    return out
+
+
+def load(src: Path):
+    raw = {}
+    for p in sorted((src / "raw").glob("*.json")):
+        raw[p.stem] = json.loads(p.read_text())
+    table = {}
+    with (src / "table.csv").open() as f:
+        for r in csv.DictReader(f):
+            table[(r["dataset"], r["method"], r["labels"])] = r
+    verdicts = plateau_verdicts((src / "plateau.md").read_text())
+    status = json.loads((src / "status.json").read_text())
+    return raw, table, verdicts, status
+
+
+def rising_marks(raw: dict, verdicts: dict) -> dict:
+    """(dataset, method, labels) -> (seeds still rising, seeds judged)."""
+    marks = defaultdict(lambda: [0, 0])
+    for job, verdict in verdicts.items():
+        cell = (raw.get(job) or {}).get("cell")
+        if not cell:
+            continue
+        m = marks[(cell["dataset"], cell["method"], label_key(cell["labels"]))]
+        m[1] += 1
+        m[0] += verdict == "still rising"
+    return marks
+
+
+def fmt(mean: str, ci: str, scale: float, digits: int) -> str:
+    if not mean:
+        return "—"
+    text = f"{float(mean) * scale:.{digits}f}"
+    return text + (f" ± {float(ci) * scale:.{digits}f}" if ci else " (1 seed)")
+
+
+def score_rows(table: dict, marks: dict, datasets: list[str], d4rl: bool) -> list[list[str]]:
+    rows = []
+    for ds in datasets:
+        for lab in LABELS:
+            row = [ds, lab]
+            any_cell = False
+            for method, _ in METHODS:
+                r = table.get((ds, method, "pool" if method == "bc" else lab))
+                if r is None:
+                    row.append("")
+                    continue
+                if d4rl:
+                    text = fmt(r["d4rl_normalized_mean"], r["d4rl_normalized_ci95"], 1.0, 1)
+                else:
+                    text = fmt(r["dataset_normalized_mean"], r["dataset_normalized_ci95"], 1.0, 2)
+                    if r["paper"]:
+                        text += f" [{float(r['paper']):.2f}]"
+                any_cell |= bool(r["dataset_normalized_mean"]) or bool(r["paper"])
+                k, n = marks.get((ds, method, "pool" if method == "bc" else lab), (0, 0))
+                if k:
+                    text += f" ↑{k}/{n}"
+                row.append(text)
+            if any_cell:
+                rows.append(row)
+    return rows
+
+
+def per_seed(raw: dict) -> list[str]:
+    by_cell = defaultdict(dict)
+    for job in raw.values():
+        cell, score = job.get("cell"), job.get("score")
+        if cell and score:
+            key = (cell["dataset"], cell["method"], label_key(cell["labels"]))
+            by_cell[key][cell["seed"]] = score["d4rl_normalized_mean"]
+    seeds = sorted({s for v in by_cell.values() for s in v})
+    order = {m: i for i, (m, _) in enumerate(METHODS)}
+    rows = []
+    for (ds, method, lab) in sorted(by_cell, key=lambda k: (k[0], order.get(k[1], 99), k[2])):
+        v = by_cell[(ds, method, lab)]
+        rows.append([ds, method, lab] + [f"{v[s]:.1f}" if s in v else "—" for s in seeds])
+    return md_table(["dataset", "method", "labels"] + [f"seed {s}" for s in seeds], rows,
+                    right_from=3)
+
+
+def cost(raw: dict) -> tuple[list[str], float]:
+    """Median wall time per finished job by method, budget and environment; of it evaluating."""
+    groups = defaultdict(list)
+    envs = []
+    for job in raw.values():
+        spec = job["job"]
+        kind = spec["job"]
+        method = (job.get("cell") or {}).get("method", kind)
+        env = str(spec.get("data") or "").removeprefix("pdt/").split("-")[0] or "-"
+        epochs = (spec.get("protocol") or {}).get("epochs")
+        steps = ((spec.get("config") or {}).get("train") or {}).get("steps")
+        budget = (f"{epochs['count']} x {epochs['steps']:,}" if epochs
+                  else (f"{steps:,} steps" if steps else "-"))
+        evaluating = sum(e["env_steps"] / e["env_steps_per_s"] for e in job.get("epochs", [])
+                         if e.get("env_steps") and e.get("env_steps_per_s"))
+        if job.get("wall_time"):
+            groups[(method, budget, env)].append((job["wall_time"], evaluating))
+            envs += [env] if env not in envs else []
+    order = {m: i for i, (m, _) in enumerate(METHODS)}
+    rows, total = [], 0.0
+    for method, budget in sorted({k[:2] for k in groups}, key=lambda k: (order.get(k[0], -1), k[1])):
+        row, n = [method, budget], 0
+        for env in envs:
+            xs = groups.get((method, budget, env))
+            if not xs:
+                row.append("")
+                continue
+            walls = [w for w, _ in xs]
+            total += sum(walls)
+            n += len(xs)
+            share = sum(e for _, e in xs) / sum(walls)
+            row.append(f"{statistics.median(walls):,.0f} s" + (f" ({share:.0%})" if share else ""))
+        rows.append(row[:2] + [str(n)] + row[2:])
+    lines = md_table(["job", "budget (epochs x steps)", "finished"] + envs, rows, right_from=2)
+    return lines, total
+
+
+def page(src: Path, out: Path, kept: str) -> str:
+    raw, table, verdicts, status = load(src)
+    marks = rising_marks(raw, verdicts)
+    datasets = list(dict.fromkeys(ds for ds, _, _ in table))
+    rel = os.path.relpath(src, out.parent)
+    name = status["experiment"]
+    done = status["finished"] == status["jobs"]
+    cost_lines, cpu_s = cost(raw)
+    lines = [f"# Table 1 on two cores ({name})", ""]
+    if done:
+        lines += [f"All {status['jobs']} jobs of `experiments/{name}.toml` have finished "
+                  f"({status['scored_jobs']} scored)."]
+    else:
+        lines += [f"**Running: {status['finished']} of {status['jobs']} jobs finished "
+                  f"({status['scored_finished']} of {status['scored_jobs']} scored).** "
+                  "The tables hold the finished cells only; they are not a result until the "
+                  "grid has run to the end."]
+    lines += ["", f"Finished jobs took {cpu_s / 3600:.1f} CPU-hours (one thread each), "
+              f"{cpu_s / 7200:.1f} hours of wall time at `--jobs 2` if the two slots were never "
+              "idle; the cost table below splits it by method.", "",
+              "Rows named `pdt/...` are pdt's regenerations of D4RL's datasets in MuJoCo "
+              "(`pdt datasets`), not D4RL's files. The bracketed numbers are the paper's Table 1 "
+              "on D4RL's files (its PDT is Eq. 2), for orientation, not a like-for-like "
+              "comparison.", "", "## What the numbers say", "", BEGIN, kept.strip(), END, ""]
+    header = ["dataset", "labels"] + [title for _, title in METHODS]
+    lines += ["## Table 1: score over the dataset's best trajectory return", "",
+              "Mean over seeds ± the 95% confidence interval (Student t), the paper's number in "
+              "brackets. ↑k/n: k of the cell's n seeds are \"still rising\" by the plateau rule "
+              "(docs/BUDGET.md): read those cells with their curves (below). BC trains on the "
+              "reward-free pool, the same at every label size.", ""]
+    lines += md_table(header, score_rows(table, marks, datasets, d4rl=False), right_from=2)
+    lines += ["", "## D4RL-normalized score (x100)", ""]
+    lines += md_table(header, score_rows(table, marks, datasets, d4rl=True), right_from=2)
+    lines += ["", "## Figure 2", "", f"![Figure 2]({rel}/fig2.png)", "",
+              f"Per dataset: ![bars]({rel}/bars.png)", ""]
+    paired = (src / "paired.md").read_text().split("\n", 1)[1].strip()
+    lines += ["## Paired tests", "", paired, ""]
+    rising = sorted(j for j, v in verdicts.items() if v == "still rising")
+    lines += ["## Still rising", "",
+              f"{len(rising)} of the {len(verdicts)} judged jobs end \"still rising\" "
+              f"([plateau.md]({rel}/plateau.md) has every verdict and its numbers):", ""]
+    lines += [f"- [{j}]({rel}/curves/{j}.png)" if (src / "curves" / f"{j}.png").exists()
+              else f"- {j}" for j in rising]
+    lines += ["", "## Per seed (D4RL-normalized)", "",
+              f"Every job's epochs, losses and machine are in [raw/]({rel}/raw/).", ""]
+    lines += per_seed(raw)
+    lines += ["", "## Cost", "", "The median wall time of a finished job, one thread, two jobs "
+              "at once, by environment; in brackets the share of it spent evaluating (each "
+              "epoch's env steps over its env-steps/s). Jobs that ran beside builds or the test "
+              "suite took up to 4x longer: medians, not sums, are the costs.", ""]
+    lines += cost_lines
+    lines += ["", "## Reproduce", "", "```", f"pdt experiment experiments/{name}.toml --jobs 2",
+              f".venv/bin/python scripts/publish_results.py runs/{name} --pdt target/release/pdt",
+              f".venv/bin/python scripts/results_page.py docs/results/{name}", "```", ""]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("published", type=Path, help="what publish_results.py wrote (docs/results/NAME)")
+    ap.add_argument("--out", type=Path, help="default: the directory's name + .md beside it")
+    args = ap.parse_args()
+    src = args.published
+    for need in ("table.csv", "paired.md", "plateau.md", "status.json", "raw"):
+        if not (src / need).exists():
+            raise SystemExit(f"error: {src / need} is missing: run scripts/publish_results.py first")
+    out = args.out or src.parent / f"{src.name}.md"
+    kept = PLACEHOLDER
+    if out.exists():
+        m = re.search(re.escape(BEGIN) + r"(.*?)" + re.escape(END), out.read_text(), re.S)
+        if m and m.group(1).strip():
+            kept = m.group(1)
+    write_atomic(out, page(src, out, kept))
+    print(out)
+
+
+if __name__ == "__main__":
+    main()
