@@ -13,7 +13,7 @@ curve), then writes under OUT:
   score, each epoch's mean return and D4RL-normalized score, its losses and wall time: what a
   later reader needs to recompute every number of the table, without the checkpoints; and the
   machine that ran it (CPU model, whether it has AVX-512; a job that restore_results.py put
-  back names its own in JOB/machine.json):
+  back names its own in JOB/machine.json), and when it finished (`finished_at`):
   float sums differ between SIMD widths, so a seed's run is reproduced exactly only on the
   same kind of CPU, with the same thread count;
 - raw/scores.csv: one line per (dataset, method, labels, seed), the per-seed results;
@@ -36,6 +36,7 @@ import json
 import os
 import subprocess
 import tempfile
+from datetime import datetime, timezone
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -129,6 +130,13 @@ def main() -> None:
         # A job restored from an earlier publication ran there, not here.
         restored = job_dir / "machine.json"
         raw["machine"] = json.loads(restored.read_text()) if restored.exists() else machine
+        # When it finished (UTC, the summary's mtime here), kept from the earlier publication
+        # for a job that restore_results.py put back: the grid's wall time is the union of the
+        # jobs' [finished_at - wall_time, finished_at].
+        earlier = out / "raw" / f"{node['id']}.json"
+        kept = json.loads(earlier.read_text()).get("finished_at") if earlier.exists() else None
+        raw["finished_at"] = kept if restored.exists() and kept else datetime.fromtimestamp(
+            (job_dir / "summary.json").stat().st_mtime, timezone.utc).isoformat(timespec="seconds")
         write_atomic(out / "raw" / f"{node['id']}.json",
                      (json.dumps(raw, indent=1) + "\n").encode())
         for name in ["summary.json", "metrics.jsonl"]:

@@ -27,6 +27,7 @@ import re
 import statistics
 import tempfile
 from collections import defaultdict
+from datetime import datetime
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -187,6 +188,26 @@ def cost(raw: dict) -> tuple[list[str], float]:
     return lines, total
 
 
+def busy_hours(raw: dict) -> tuple[float, int] | None:
+    """Hours in which at least one job ran (the union of the jobs' [finished_at - wall_time,
+    finished_at]), and the sittings: stretches with no gap over 10 minutes."""
+    spans = sorted((end - job["wall_time"], end) for job in raw.values()
+                   if job.get("finished_at") and job.get("wall_time")
+                   for end in [datetime.fromisoformat(job["finished_at"]).timestamp()])
+    if not spans:
+        return None
+    total, sittings = 0.0, 1
+    start, stop = spans[0]
+    for a, b in spans[1:]:
+        if a > stop:
+            total += stop - start
+            sittings += a - stop > 600
+            start, stop = a, b
+        else:
+            stop = max(stop, b)
+    return (total + stop - start) / 3600, sittings
+
+
 def page(src: Path, out: Path, kept: str) -> str:
     raw, table, verdicts, status = load(src)
     marks = rising_marks(raw, verdicts)
@@ -204,9 +225,11 @@ def page(src: Path, out: Path, kept: str) -> str:
                   f"({status['scored_finished']} of {status['scored_jobs']} scored).** "
                   "The tables hold the finished cells only; they are not a result until the "
                   "grid has run to the end."]
-    lines += ["", f"Finished jobs took {cpu_s / 3600:.1f} CPU-hours (one thread each), "
-              f"{cpu_s / 7200:.1f} hours of wall time at `--jobs 2` if the two slots were never "
-              "idle; the cost table below splits it by method.", "",
+    busy = busy_hours(raw)
+    ran = (f"; the grid has run for {busy[0]:.1f} hours of wall time with `--jobs 2`, in {busy[1]} "
+           "sittings, often beside builds and the test suite" if busy else "")
+    lines += ["", f"Finished jobs took {cpu_s / 3600:.1f} CPU-hours (one thread each){ran}; the "
+              "cost table below splits the time by method.", "",
               "Rows named `pdt/...` are pdt's regenerations of D4RL's datasets in MuJoCo "
               "(`pdt datasets`), not D4RL's files. The bracketed numbers are the paper's Table 1 "
               "on D4RL's files (its PDT is Eq. 2), for orientation, not a like-for-like "

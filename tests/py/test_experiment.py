@@ -10,6 +10,7 @@ import csv
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -232,6 +233,12 @@ def check_results_page(published: Path, page: Path, marked: bool = False):
     build()
     text = page.read_text()
     assert "All " in text and "Running:" not in text, text[:400]
+    # The grid's wall time: the union of the jobs' spans, which end at their finished_at.
+    m = re.search(r"the grid has run for ([0-9.]+) hours of wall time", text)
+    spans = [json.loads(p.read_text()) for p in (published / "raw").glob("*.json")]
+    assert m and all(j["finished_at"] for j in spans), text[:600]
+    longest = max(j["wall_time"] for j in spans if j.get("wall_time")) / 3600
+    assert longest - 0.05 <= float(m.group(1)) <= sum(j.get("wall_time") or 0 for j in spans) / 3600 + 0.05
     rows = {}
     for line in text.split("## D4RL-normalized")[0].splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
