@@ -188,6 +188,15 @@ def cost(raw: dict) -> tuple[list[str], float]:
     return lines, total
 
 
+def late_trend(job: dict) -> float | None:
+    """The least-squares slope of the last five epochs' D4RL scores, times four."""
+    ys = [e["d4rl_normalized_mean"] for e in job.get("epochs", [])][-5:]
+    if len(ys) < 5:
+        return None
+    mean = sum(ys) / 5
+    return 4 * sum((i - 2) * (y - mean) for i, y in enumerate(ys)) / 10
+
+
 def busy_hours(raw: dict) -> tuple[float, int] | None:
     """Hours in which at least one job ran (the union of the jobs' [finished_at - wall_time,
     finished_at]), and the sittings: stretches with no gap over 10 minutes."""
@@ -248,11 +257,26 @@ def page(src: Path, out: Path, kept: str) -> str:
     paired = (src / "paired.md").read_text().split("\n", 1)[1].strip()
     lines += ["## Paired tests", "", paired, ""]
     rising = sorted(j for j, v in verdicts.items() if v == "still rising")
+    trends = {j: late_trend(raw[j]) for j in rising if j in raw}
+    flat_late = sum(t is not None and abs(t) <= 1.0 for t in trends.values())
     lines += ["## Still rising", "",
-              f"{len(rising)} of the {len(verdicts)} judged jobs end \"still rising\" "
-              f"([plateau.md]({rel}/plateau.md) has every verdict and its numbers):", ""]
-    lines += [f"- [{j}]({rel}/curves/{j}.png)" if (src / "curves" / f"{j}.png").exists()
-              else f"- {j}" for j in rising]
+              f"{len(rising)} of the {len(verdicts)} judged jobs end \"still rising\" by the "
+              f"rule ([plateau.md]({rel}/plateau.md) has every verdict and its numbers). With 10 "
+              "epochs per cell the rule's rise, `w(10) - w(5)`, is the mean of epochs 6-10 less "
+              "that of epochs 1-5, so a run that climbed early and is level since reads as "
+              "rising. Beside the verdict, not instead of it: the *late trend*, the least-squares "
+              "slope over the last five epochs times four (the rise a straight line through them "
+              f"makes from the first to the last); {flat_late} of these {len(trends)} jobs have a "
+              "late trend within ±1 point.", ""]
+    rows = []
+    for j in rising:
+        job = raw.get(j, {})
+        last5 = [e["d4rl_normalized_mean"] for e in job.get("epochs", [])][-5:]
+        curve = f"[curve]({rel}/curves/{j}.png)" if (src / "curves" / f"{j}.png").exists() else ""
+        t = trends.get(j)
+        rows.append([j, ", ".join(f"{x:.1f}" for x in last5),
+                     "" if t is None else f"{t:+.1f}", curve])
+    lines += md_table(["job", "last five epochs (D4RL)", "late trend", ""], rows, right_from=2)
     lines += ["", "## Per seed (D4RL-normalized)", "",
               f"Every job's epochs, losses and machine are in [raw/]({rel}/raw/).", ""]
     lines += per_seed(raw)

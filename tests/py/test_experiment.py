@@ -394,3 +394,20 @@ def test_bad_experiment_files_are_refused_before_anything_runs(pdt, tmp_path):
     # A label size is pdt-data's Subset, refused in its words wherever one is read.
     refused(data + 'methods = ["pdt"]\nlabels = [0]', "invalid subset '0'", "positive number", "labels = [0]")
     assert_clean_error(run_pdt(pdt, "report", tmp_path), "no plan.json")
+
+
+def test_the_results_pages_late_trend_is_the_fitted_rise_over_the_last_five_epochs():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("results_page", ROOT / "scripts" / "results_page.py")
+    page = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(page)
+
+    def job(*scores):
+        return {"epochs": [{"d4rl_normalized_mean": s} for s in scores]}
+
+    # Only the last five epochs count: an early climb then level reads as flat.
+    assert page.late_trend(job(0, 10, 20, 30, 30, 30, 30, 30, 30)) == pytest.approx(0.0)
+    assert page.late_trend(job(9, 9, 0, 1, 2, 3, 4)) == pytest.approx(4.0)
+    assert page.late_trend(job(5, 4, 3, 2, 1)) == pytest.approx(-4.0)
+    assert page.late_trend(job(1, 2, 3, 4)) is None
