@@ -45,7 +45,7 @@ REPORT_FILES = ["table.md", "table.csv", "paired.md", "plateau.md", "fig2.png", 
                 "bars.png", "bars.svg"]
 
 # What a training summary keeps beside its epochs (the rest is per-episode detail).
-KEEP = ["kind", "steps", "steps_per_s", "loss_action", "loss_rtg", "loss_action_early",
+KEEP = ["kind", "steps", "resumed_from", "steps_per_s", "loss_action", "loss_rtg", "loss_action_early",
         "loss_action_late", "n_params", "weights_sha256", "wall_time", "score"]
 
 

@@ -151,7 +151,7 @@ def per_seed(raw: dict) -> list[str]:
                     right_from=3)
 
 
-def cost(raw: dict) -> tuple[list[str], float]:
+def cost(raw: dict) -> list[str]:
     """Median wall time per finished job by method, budget and environment; of it evaluating."""
     groups = defaultdict(list)
     envs = []
@@ -166,11 +166,12 @@ def cost(raw: dict) -> tuple[list[str], float]:
                   else (f"{steps:,} steps" if steps else "-"))
         evaluating = sum(e["env_steps"] / e["env_steps_per_s"] for e in job.get("epochs", [])
                          if e.get("env_steps") and e.get("env_steps_per_s"))
-        if job.get("wall_time"):
+        # A job resumed after an interruption times only its last stretch.
+        if job.get("wall_time") and not job.get("resumed_from"):
             groups[(method, budget, env)].append((job["wall_time"], evaluating))
             envs += [env] if env not in envs else []
     order = {m: i for i, (m, _) in enumerate(METHODS)}
-    rows, total = [], 0.0
+    rows = []
     for method, budget in sorted({k[:2] for k in groups}, key=lambda k: (order.get(k[0], -1), k[1])):
         row, n = [method, budget], 0
         for env in envs:
@@ -179,13 +180,11 @@ def cost(raw: dict) -> tuple[list[str], float]:
                 row.append("")
                 continue
             walls = [w for w, _ in xs]
-            total += sum(walls)
             n += len(xs)
             share = sum(e for _, e in xs) / sum(walls)
             row.append(f"{statistics.median(walls):,.0f} s" + (f" ({share:.0%})" if share else ""))
         rows.append(row[:2] + [str(n)] + row[2:])
-    lines = md_table(["job", "budget (epochs x steps)", "finished"] + envs, rows, right_from=2)
-    return lines, total
+    return md_table(["job", "budget (epochs x steps)", "finished"] + envs, rows, right_from=2)
 
 
 def late_trend(job: dict) -> float | None:
@@ -224,7 +223,8 @@ def page(src: Path, out: Path, kept: str) -> str:
     rel = os.path.relpath(src, out.parent)
     name = status["experiment"]
     done = status["finished"] == status["jobs"]
-    cost_lines, cpu_s = cost(raw)
+    cost_lines = cost(raw)
+    cpu_s = sum(job.get("wall_time") or 0 for job in raw.values())
     lines = [f"# Table 1 on two cores ({name})", ""]
     if done:
         lines += [f"All {status['jobs']} jobs of `experiments/{name}.toml` have finished "
@@ -283,7 +283,8 @@ def page(src: Path, out: Path, kept: str) -> str:
     lines += ["", "## Cost", "", "The median wall time of a finished job, one thread, two jobs "
               "at once, by environment; in brackets the share of it spent evaluating (each "
               "epoch's env steps over its env-steps/s). Jobs that ran beside builds or the test "
-              "suite took up to 4x longer: medians, not sums, are the costs.", ""]
+              "suite took up to 4x longer: medians, not sums, are the costs. Jobs resumed after an "
+              "interruption time only their last stretch and are left out.", ""]
     lines += cost_lines
     lines += ["", "## Reproduce", "", "```", f"pdt experiment experiments/{name}.toml --jobs 2",
               f".venv/bin/python scripts/publish_results.py runs/{name} --pdt target/release/pdt",
