@@ -45,8 +45,9 @@ REPORT_FILES = ["table.md", "table.csv", "paired.md", "plateau.md", "fig2.png", 
                 "bars.png", "bars.svg"]
 
 # What a training summary keeps beside its epochs (the rest is per-episode detail).
-KEEP = ["kind", "steps", "resumed_from", "steps_per_s", "loss_action", "loss_rtg", "loss_action_early",
-        "loss_action_late", "n_params", "weights_sha256", "wall_time", "score"]
+KEEP = ["kind", "steps", "resumed_from", "steps_per_s", "loss_action", "loss_rtg",
+        "loss_action_early", "loss_action_late", "n_params", "weights_sha256", "wall_time",
+        "score"]
 
 
 def compact(job_dir: Path, node: dict) -> dict:
