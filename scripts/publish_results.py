@@ -122,11 +122,12 @@ def main() -> None:
             write_atomic(out / "curves" / png.name, small_png(png))
     plan = json.loads((args.run / "plan.json").read_text())
     machine = this_machine()
-    rows = []
+    rows, finished = [], 0
     for node in plan["jobs"]:
         job_dir = args.run / node["id"]
         if not (job_dir / "summary.json").exists():
             continue
+        finished += 1
         raw = compact(job_dir, node)
         # A job restored from an earlier publication ran there, not here.
         restored = job_dir / "machine.json"
@@ -155,7 +156,6 @@ def main() -> None:
     text = io.StringIO(newline="")
     csv.writer(text).writerows(lines)
     write_atomic(out / "raw" / "scores.csv", text.getvalue().encode())
-    finished = sum((args.run / n["id"] / "summary.json").exists() for n in plan["jobs"])
     status = {"experiment": plan["experiment"].get("name", out.name),
               "jobs": len(plan["jobs"]), "finished": finished,
               "scored_jobs": sum(n.get("cell") is not None for n in plan["jobs"]),

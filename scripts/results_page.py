@@ -25,12 +25,15 @@ import json
 import os
 import re
 import statistics
-import tempfile
+import sys
 from collections import defaultdict
 from datetime import datetime
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "scripts"))
+from publish_results import write_atomic  # noqa: E402
+
 BEGIN, END = "<!-- findings:begin -->", "<!-- findings:end -->"
 PLACEHOLDER = "(Written by hand once the grid has finished: where the paper's claims hold on pdt's data and where they do not, with the numbers.)"
 
@@ -43,15 +46,7 @@ METHODS = [
     ("cql-bc", "CQL+BC"),
 ]
 LABELS = ["10", "25", "full"]
-
-
-def write_atomic(path: Path, text: str) -> None:
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, prefix=path.name + ".",
-                                     suffix=".partial", delete=False) as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(f.name, path)
+ORDER = {m: i for i, (m, _) in enumerate(METHODS)}
 
 
 def md_table(header: list[str], rows: list[list[str]], right_from: int = 1) -> list[str]:
@@ -100,11 +95,11 @@ def rising_marks(raw: dict, verdicts: dict) -> dict:
     return marks
 
 
-def fmt(mean: str, ci: str, scale: float, digits: int) -> str:
+def fmt(mean: str, ci: str, digits: int) -> str:
     if not mean:
         return "—"
-    text = f"{float(mean) * scale:.{digits}f}"
-    return text + (f" ± {float(ci) * scale:.{digits}f}" if ci else " (1 seed)")
+    text = f"{float(mean):.{digits}f}"
+    return text + (f" ± {float(ci):.{digits}f}" if ci else " (1 seed)")
 
 
 def score_rows(table: dict, marks: dict, datasets: list[str], d4rl: bool) -> list[list[str]]:
@@ -114,18 +109,19 @@ def score_rows(table: dict, marks: dict, datasets: list[str], d4rl: bool) -> lis
             row = [ds, lab]
             any_cell = False
             for method, _ in METHODS:
-                r = table.get((ds, method, "pool" if method == "bc" else lab))
+                cell = (ds, method, "pool" if method == "bc" else lab)
+                r = table.get(cell)
                 if r is None:
                     row.append("")
                     continue
                 if d4rl:
-                    text = fmt(r["d4rl_normalized_mean"], r["d4rl_normalized_ci95"], 1.0, 1)
+                    text = fmt(r["d4rl_normalized_mean"], r["d4rl_normalized_ci95"], 1)
                 else:
-                    text = fmt(r["dataset_normalized_mean"], r["dataset_normalized_ci95"], 1.0, 2)
+                    text = fmt(r["dataset_normalized_mean"], r["dataset_normalized_ci95"], 2)
                     if r["paper"]:
                         text += f" [{float(r['paper']):.2f}]"
                 any_cell |= bool(r["dataset_normalized_mean"]) or bool(r["paper"])
-                k, n = marks.get((ds, method, "pool" if method == "bc" else lab), (0, 0))
+                k, n = marks.get(cell, (0, 0))
                 if k:
                     text += f" ↑{k}/{n}"
                 row.append(text)
@@ -142,9 +138,8 @@ def per_seed(raw: dict) -> list[str]:
             key = (cell["dataset"], cell["method"], label_key(cell["labels"]))
             by_cell[key][cell["seed"]] = score["d4rl_normalized_mean"]
     seeds = sorted({s for v in by_cell.values() for s in v})
-    order = {m: i for i, (m, _) in enumerate(METHODS)}
     rows = []
-    for (ds, method, lab) in sorted(by_cell, key=lambda k: (k[0], order.get(k[1], 99), k[2])):
+    for (ds, method, lab) in sorted(by_cell, key=lambda k: (k[0], ORDER.get(k[1], 99), k[2])):
         v = by_cell[(ds, method, lab)]
         rows.append([ds, method, lab] + [f"{v[s]:.1f}" if s in v else "—" for s in seeds])
     return md_table(["dataset", "method", "labels"] + [f"seed {s}" for s in seeds], rows,
@@ -170,9 +165,8 @@ def cost(raw: dict) -> list[str]:
         if job.get("wall_time") and not job.get("resumed_from"):
             groups[(method, budget, env)].append((job["wall_time"], evaluating))
             envs += [env] if env not in envs else []
-    order = {m: i for i, (m, _) in enumerate(METHODS)}
     rows = []
-    for method, budget in sorted({k[:2] for k in groups}, key=lambda k: (order.get(k[0], -1), k[1])):
+    for method, budget in sorted({k[:2] for k in groups}, key=lambda k: (ORDER.get(k[0], -1), k[1])):
         row, n = [method, budget], 0
         for env in envs:
             xs = groups.get((method, budget, env))
@@ -307,7 +301,7 @@ def main() -> None:
         m = re.search(re.escape(BEGIN) + r"(.*?)" + re.escape(END), out.read_text(), re.S)
         if m and m.group(1).strip():
             kept = m.group(1)
-    write_atomic(out, page(src, out, kept))
+    write_atomic(out, page(src, out, kept).encode())
     print(out)
 
 

@@ -43,6 +43,11 @@ def smoke(pdt, tmp_path_factory):
     return runs / "smoke", json.loads(proc.stdout), time.time() - t
 
 
+def label_name(labels) -> str:
+    """A cell's labels (10, "all", None for BC's pool) as the report's table names them."""
+    return "pool" if labels is None else ("full" if labels == "all" else str(labels))
+
+
 def cell_values(root: Path):
     """(dataset, method, labels) -> [(d4rl, dataset-normalized)], from each job's summary."""
     plan = json.loads((root / "plan.json").read_text())
@@ -59,7 +64,7 @@ def cell_values(root: Path):
         dn = score["dataset_normalized_mean"]
         if dn is None:  # BC: reward-free, normalized by the dataset's best return
             dn = score["return_mean"] / best[cell["dataset"]]
-        labels = "pool" if cell["labels"] is None else ("full" if cell["labels"] == "all" else str(cell["labels"]))
+        labels = label_name(cell["labels"])
         cells.setdefault((cell["dataset"], cell["method"], labels), []).append(
             (score["d4rl_normalized_mean"], dn))
     return cells
@@ -255,8 +260,7 @@ def check_results_page(published: Path, page: Path, marked: bool = False):
         c = json.loads((published / "raw" / f"{job}.json").read_text())["cell"] or {}
         if not c:
             return None
-        labels = "pool" if c["labels"] is None else ("full" if c["labels"] == "all" else c["labels"])
-        return c["dataset"], c["method"], labels
+        return c["dataset"], c["method"], label_name(c["labels"])
 
     seen = 0
     for r in csv.DictReader((published / "table.csv").open()):
