@@ -212,6 +212,8 @@ def busy_hours(raw: dict) -> tuple[float, int] | None:
 
 def page(src: Path, out: Path, kept: str) -> str:
     raw, table, verdicts, status = load(src)
+    # plateau.md also judges the jobs still running at publication (their partial curves).
+    verdicts = {j: v for j, v in verdicts.items() if j in raw}
     marks = rising_marks(raw, verdicts)
     datasets = list(dict.fromkeys(ds for ds, _, _ in table))
     rel = os.path.relpath(src, out.parent)
