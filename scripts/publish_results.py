@@ -136,14 +136,15 @@ def main() -> None:
         # for a job that restore_results.py put back (whose summary's mtime is the restore's,
         # so a restored job the earlier publication did not date stays undated): the grid's
         # wall time is the union of the jobs' [finished_at - wall_time, finished_at].
-        earlier = out / "raw" / f"{node['id']}.json"
-        kept = json.loads(earlier.read_text()).get("finished_at") if earlier.exists() else None
         if not restored.exists():
             raw["finished_at"] = datetime.fromtimestamp(
                 (job_dir / "summary.json").stat().st_mtime, timezone.utc).isoformat(
                     timespec="seconds")
-        elif kept:
-            raw["finished_at"] = kept
+        else:
+            earlier = out / "raw" / f"{node['id']}.json"
+            kept = json.loads(earlier.read_text()).get("finished_at") if earlier.exists() else None
+            if kept:
+                raw["finished_at"] = kept
         write_atomic(out / "raw" / f"{node['id']}.json",
                      (json.dumps(raw, indent=1) + "\n").encode())
         for name in ["summary.json", "metrics.jsonl"]:
