@@ -208,6 +208,23 @@ def test_the_publish_script_copies_the_report_and_each_jobs_result(pdt, smoke, t
     assert f"all {len(plan['jobs'])} jobs finished earlier; nothing to do" in said, said
     for name in ("table.md", "plateau.md", "paired.md"):
         assert (fresh / "smoke" / name).read_text() == (root / name).read_text(), name
+    # Published again from the fresh machine, a restored job keeps the time it finished at on the
+    # first one, and one the first publication did not date stays undated: its summary's mtime
+    # here is the restore's, which would stretch the grid's wall time.
+    again = tmp_path / "again"
+    shutil.copytree(out, again)
+    undated = plan["jobs"][1]["id"]
+    one = json.loads((again / "raw" / f"{undated}.json").read_text())
+    del one["finished_at"]
+    (again / "raw" / f"{undated}.json").write_text(json.dumps(one, indent=1) + "\n")
+    proc = subprocess.run([sys.executable, script, fresh / "smoke", "--out", again, "--pdt", pdt],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    for j in plan["jobs"]:
+        was = json.loads((out / "raw" / f"{j['id']}.json").read_text())
+        now = json.loads((again / "raw" / f"{j['id']}.json").read_text())
+        assert now.get("finished_at") == (None if j["id"] == undated else was["finished_at"]), j
+        assert now["machine"] == was["machine"], j["id"]
     # A fine-tuning not published: its pre-training (whose checkpoint is not published) runs
     # again, and the rest of what it trained is restored.
     finetune = next(j for j in plan["jobs"] if j["job"]["job"] == "finetune")
