@@ -25,7 +25,7 @@ pub struct JobScore {
 /// The scores of every job of the plan that has a summary.
 pub fn scores(plan: &Plan) -> Result<Vec<JobScore>> {
     let mut out = Vec::new();
-    let mut best: BTreeMap<String, Option<f64>> = BTreeMap::new();
+    let mut returns = Vec::new();
     for job in &plan.jobs {
         let Some(cell) = &job.cell else { continue };
         let path = plan.job_dir(job).join(files::SUMMARY);
@@ -38,25 +38,44 @@ pub fn scores(plan: &Plan) -> Result<Vec<JobScore>> {
         let s = result
             .score()
             .ok_or_else(|| LabError::io(&path, "no protocol score in the summary"))?;
-        let d4rl = s.d4rl_normalized_mean;
-        // A reward-free policy (BC) does not know its data's best return; the manifest does.
-        let dataset_normalized = s.dataset_normalized_mean.or_else(|| {
-            let best = *best
-                .entry(cell.dataset.clone())
-                .or_insert_with(|| best_return(plan, &cell.dataset));
-            best.filter(|b| *b > 0.0).map(|b| s.return_mean / b)
-        });
+        returns.push(s.return_mean);
         out.push(JobScore {
             job: job.id.clone(),
             dataset: cell.dataset.clone(),
             method: cell.method,
             labels: cell.labels,
             seed: cell.seed,
-            d4rl,
-            dataset_normalized,
+            d4rl: s.d4rl_normalized_mean,
+            dataset_normalized: s.dataset_normalized_mean,
         });
     }
+    fill_dataset_normalized(&mut out, &returns, |dataset| best_return(plan, dataset));
     Ok(out)
+}
+
+/// A reward-free policy (BC) does not know its data's best return. The labelled jobs of the same
+/// dataset scored against it (their `return / dataset_normalized`), so the table is the same on a
+/// machine without the dataset (results restored from a publication); failing those, the
+/// dataset's manifest.
+fn fill_dataset_normalized(
+    scores: &mut [JobScore],
+    returns: &[f64],
+    manifest: impl Fn(&str) -> Option<f64>,
+) {
+    let mut best: BTreeMap<String, Option<f64>> = BTreeMap::new();
+    for (s, ret) in scores.iter().zip(returns) {
+        if let Some(dn) = s.dataset_normalized.filter(|dn| *dn != 0.0) {
+            best.entry(s.dataset.clone()).or_insert(Some(ret / dn));
+        }
+    }
+    for (s, ret) in scores.iter_mut().zip(returns) {
+        if s.dataset_normalized.is_none() {
+            let b = *best
+                .entry(s.dataset.clone())
+                .or_insert_with(|| manifest(&s.dataset));
+            s.dataset_normalized = b.filter(|b| *b > 0.0).map(|b| ret / b);
+        }
+    }
 }
 
 /// The best trajectory return of one of the plan's datasets, from its manifest.
@@ -128,5 +147,29 @@ mod tests {
         assert!((s.ci95.expect("an interval") - 4.303 / 3f64.sqrt()).abs() < 1e-12);
         assert_eq!(Stat::of(&[5.0]).expect("a stat").ci95, None);
         assert!((t975(100) - 1.984).abs() < 2e-3);
+    }
+
+    #[test]
+    fn a_reward_free_policy_is_scored_against_the_best_return_its_labelled_siblings_used() {
+        let job = |dataset: &str, method, dn| JobScore {
+            job: format!("{dataset}-{method:?}"),
+            dataset: dataset.into(),
+            method,
+            labels: None,
+            seed: 0,
+            d4rl: 0.0,
+            dataset_normalized: dn,
+        };
+        let mut s = vec![
+            job("a", Method::Bc, None),
+            job("a", Method::Pdt, Some(0.5)),
+            job("b", Method::Bc, None),
+            job("c", Method::Bc, None),
+        ];
+        // Dataset a's best return is 300 / 0.5; b has only its manifest; c has neither.
+        let manifest = |d: &str| (d == "b").then_some(400.0);
+        fill_dataset_normalized(&mut s, &[150.0, 300.0, 100.0, 100.0], manifest);
+        let dn: Vec<_> = s.iter().map(|s| s.dataset_normalized).collect();
+        assert_eq!(dn, [Some(0.25), Some(0.5), Some(0.25), None]);
     }
 }
